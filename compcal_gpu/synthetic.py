@@ -1,0 +1,84 @@
+"""Synthetic point sets: the paper's experiment and random compound distortions."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .models import Model, get_model
+
+__all__ = ["PAPER_TRUE", "PAPER_START", "SyntheticCase", "grid_points", "paper_case", "random_case"]
+
+#: The paper's true coefficients (section IV.1), for its Eq. 1-3 (model ``paper``).
+PAPER_TRUE = {"k": -1e-6, "xc": 300.0, "yc": 300.0, "a1": 0.01, "a2": 0.0001, "a3": 20.0,
+              "b1": 0.1, "b2": 0.0, "b3": 10.0, "c1": 1e-5, "c2": 1e-5}
+#: The paper's initial (k, xc, yc), with k = 1 replaced by 0 (SPEC.md, section 1).
+PAPER_START = {"k": 0.0, "xc": 310.0, "yc": 290.0}
+
+
+@dataclass
+class SyntheticCase:
+    """Ideal points, their true distorted positions and noisy observations.
+
+    Attributes:
+        model: the true model.
+        params: (P,) true parameters.
+        ideal: (N, 2) ideal points.
+        truth: (N, 2) noise-free distorted points.
+        observed: (N, 2) ``truth`` plus noise.
+        image_size: (width, height).
+        sigma: noise standard deviation per coordinate, px.
+    """
+
+    model: Model
+    params: np.ndarray
+    ideal: np.ndarray
+    truth: np.ndarray
+    observed: np.ndarray
+    image_size: tuple
+    sigma: float
+
+
+def grid_points(cols: int, rows: int, spacing: float, center) -> np.ndarray:
+    """Ideal grid (cols * rows, 2), row by row, the grid's middle at ``center`` (2,)."""
+    i = (np.arange(cols) - (cols - 1) / 2.0) * spacing + center[0]
+    j = (np.arange(rows) - (rows - 1) / 2.0) * spacing + center[1]
+    xx, yy = np.meshgrid(i, j)
+    return np.column_stack([xx.ravel(), yy.ravel()])
+
+
+def paper_case(sigma: float = 0.0, rng=None) -> SyntheticCase:
+    """The paper's synthetic experiment: 600x600 image, 9x9 points from 100 to 500 step 50,
+    :data:`PAPER_TRUE` through model ``paper``; optional Gaussian noise ``sigma`` px."""
+    model = get_model("paper")
+    params = model.pack(PAPER_TRUE)
+    ideal = grid_points(9, 9, 50.0, (300.0, 300.0))
+    truth = model.forward(params, ideal)
+    observed = truth + (rng.normal(0.0, sigma, truth.shape) if sigma > 0 else 0.0)
+    return SyntheticCase(model, params, ideal, truth, observed, (600, 600), sigma)
+
+
+def random_case(rng, model="projective", grid=(9, 9), sigma: float = 0.3) -> SyntheticCase:
+    """A random compound distortion of the ranges in issue 2: ``|a1|, |a2|, |b1|, |b2| <= 0.1``,
+    ``|a3|, |b3| <= 40`` px, ``|c1|, |c2| <= 2e-4``, ``k r_max^2`` in [-0.15, 0.15], centre within
+    60 px of the image centre. A 9x9 grid lies on a 600x600 image (spacing 50), a 15x11 grid on
+    800x600 (spacing 40)."""
+    model = get_model(model)
+    cols, rows = grid
+    spacing = 50.0 if cols <= 9 else 40.0
+    size = (600, 600) if cols <= 9 else (800, 600)
+    c = ((size[0] - 1) / 2.0, (size[1] - 1) / 2.0)
+    ideal = grid_points(cols, rows, spacing, c)
+    r_max = float(np.max(np.hypot(ideal[:, 0] - c[0], ideal[:, 1] - c[1])))
+    ang, rad = rng.uniform(0, 2 * np.pi), 60.0 * np.sqrt(rng.uniform())
+    values = {
+        "a1": rng.uniform(-0.1, 0.1), "a2": rng.uniform(-0.1, 0.1), "a3": rng.uniform(-40, 40),
+        "b1": rng.uniform(-0.1, 0.1), "b2": rng.uniform(-0.1, 0.1), "b3": rng.uniform(-40, 40),
+        "c1": rng.uniform(-2e-4, 2e-4), "c2": rng.uniform(-2e-4, 2e-4),
+        "k": rng.uniform(-0.15, 0.15) / r_max ** 2,
+        "xc": c[0] + rad * np.cos(ang), "yc": c[1] + rad * np.sin(ang),
+    }
+    params = model.pack({s: values[s] for s in model.slots})
+    truth = model.forward(params, ideal)
+    observed = truth + rng.normal(0.0, sigma, truth.shape)
+    return SyntheticCase(model, params, ideal, truth, observed, size, sigma)
