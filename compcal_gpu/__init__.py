@@ -1,5 +1,6 @@
 """compcal-gpu: calibrate compound (perspective + radial) image distortion from one photo of a grid
 target, and correct images and videos with it on the GPU (Han & Kim 2001, fixed and extended)."""
+from .calibration import Calibration, CalibrationError
 from .fitting import FitResult, StageResult, fit
 from .models import MODELS, SLOT_ORDER, Model, get_model
 from .synthetic import PAPER_START, PAPER_TRUE, grid_points, paper_case, random_case
@@ -7,6 +8,6 @@ from .synthetic import PAPER_START, PAPER_TRUE, grid_points, paper_case, random_
 __version__ = "0.1.0"
 
 __all__ = [
-    "FitResult", "MODELS", "Model", "PAPER_START", "PAPER_TRUE", "SLOT_ORDER", "StageResult",
+    "Calibration", "CalibrationError", "FitResult", "MODELS", "Model", "PAPER_START", "PAPER_TRUE", "SLOT_ORDER", "StageResult",
     "fit", "get_model", "grid_points", "paper_case", "random_case",
 ]

@@ -1,0 +1,233 @@
+"""The calibration object and its JSON file (``"format": "compcal/1"``, SPEC.md section 4).
+
+Example file::
+
+    {
+      "format": "compcal/1",
+      "model": "projective",
+      "coefficients": {"k": -1e-06, "xc": 300.0, ...},
+      "ideal": {"size": [600, 600], "spacing": 50.0, "origin": [300.0, 300.0]},
+      "fit": {"rms": 0.12, "max": 0.31, "n_points": 81, "success": true, "message": "...",
+              "covariance": [[...], ...], "stderr": {"k": 1e-9, ...}},
+      "source": {"name": "grid.png", "sha256": "..."},
+      "created_by": "compcal-gpu 0.1.0"
+    }
+
+``ideal.size`` is (width, height) of the corrected image; ``ideal.origin`` is the pixel position of
+lattice index (0, 0) and ``ideal.spacing`` the grid spacing in px, so the ideal point of index
+(i, j) is ``(i * spacing + origin[0], j * spacing + origin[1])`` (SPEC.md section 3).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._io import atomic_write_bytes
+from .inverse import radial_valid_radius, undistort_points
+from .models import Model, get_model
+
+__all__ = ["Calibration", "CalibrationError", "FORMAT", "file_sha256"]
+
+FORMAT = "compcal/1"
+
+
+class CalibrationError(ValueError):
+    """A calibration file or object is invalid; the message names the file and the problem."""
+
+
+def file_sha256(path) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _finite_number(value, what):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise CalibrationError(f"{what} must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise CalibrationError(f"{what} is not finite ({value!r})")
+    return float(value)
+
+
+@dataclass
+class Calibration:
+    """A fitted distortion model plus the ideal-image geometry.
+
+    Attributes:
+        model: the :class:`~compcal_gpu.models.Model`.
+        params: (P,) pixel-space coefficients in the model's slot order.
+        size: (width, height) of the ideal (corrected) image, px.
+        spacing: grid spacing in the ideal image, px (None if not from a grid).
+        origin: (2,) ideal position of lattice index (0, 0), px.
+        fit: fit statistics (``rms``, ``max``, ``n_points``, ``covariance``, ...).
+        source: ``{"name": ..., "sha256": ...}`` of the calibration image, or None.
+    """
+
+    model: Model
+    params: np.ndarray
+    size: tuple
+    spacing: float | None = None
+    origin: tuple = (0.0, 0.0)
+    fit: dict = field(default_factory=dict)
+    source: dict | None = None
+
+    def __post_init__(self):
+        self.model = get_model(self.model)
+        self.params = np.asarray(self.params, dtype=np.float64)
+        if self.params.shape != (self.model.n_params,):
+            raise CalibrationError(f"params must have shape ({self.model.n_params},) for model "
+                                   f"{self.model.name!r}, got {self.params.shape}")
+        if not np.all(np.isfinite(self.params)):
+            raise CalibrationError(f"coefficients must be finite, got {self.coefficients}")
+        if (len(self.size) != 2 or any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1
+                                       for v in self.size)):
+            raise CalibrationError(f"size must be two positive integers (width, height), got {self.size!r}")
+        self.size = (int(self.size[0]), int(self.size[1]))
+
+    # -- construction -----------------------------------------------------------------------
+    @classmethod
+    def from_fit(cls, result, size, spacing=None, origin=(0.0, 0.0), source_path=None) -> "Calibration":
+        """Calibration from a :class:`~compcal_gpu.fitting.FitResult`.
+
+        Raises ``CalibrationError`` if the fit did not succeed."""
+        if not result.success:
+            raise CalibrationError(f"the fit did not converge ({result.message}); refusing to build a calibration")
+        fit = {"rms": result.rms, "max": result.max, "n_points": result.n_points,
+               "success": bool(result.success), "message": result.message,
+               "iterations": result.iterations, "sigma": result.sigma,
+               "covariance": result.covariance.tolist(),
+               "stderr": dict(zip(result.model.slots, result.stderr.tolist()))}
+        source = None
+        if source_path is not None:
+            source = {"name": os.path.basename(str(source_path)), "sha256": file_sha256(source_path)}
+        return cls(result.model, result.params, tuple(size), spacing, tuple(origin), fit, source)
+
+    @property
+    def coefficients(self) -> dict:
+        return self.model.unpack(self.params)
+
+    # -- points -----------------------------------------------------------------------------
+    def distort(self, points) -> np.ndarray:
+        """Ideal -> distorted; points (N, 2) -> (N, 2)."""
+        return self.model.forward(self.params, _points(points))
+
+    def undistort(self, points) -> np.ndarray:
+        """Distorted -> ideal, the exact inverse of :meth:`distort`; points (N, 2) -> (N, 2).
+
+        Raises ``ValueError`` for points outside :attr:`valid_radius` (or beyond the horizon)."""
+        return undistort_points(self.model, self.params, _points(points))
+
+    @property
+    def valid_radius(self) -> float:
+        """Distorted-image radius around (xc, yc) inside which :meth:`undistort` is defined."""
+        c = self.coefficients
+        return radial_valid_radius(c["k"]) if "k" in c else math.inf
+
+    # -- files ------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        from . import __version__
+
+        d = {"format": FORMAT, "model": self.model.name, "coefficients": self.coefficients,
+             "ideal": {"size": list(self.size), "spacing": self.spacing, "origin": [float(v) for v in self.origin]},
+             "fit": self.fit, "source": self.source, "created_by": f"compcal-gpu {__version__}"}
+        return d
+
+    def save(self, path) -> None:
+        """Write the JSON file atomically (temporary file in the same folder, then rename)."""
+        text = json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n"
+        atomic_write_bytes(path, text.encode("utf-8"))
+
+    @classmethod
+    def from_dict(cls, d, where="calibration") -> "Calibration":
+        """Validate and build; ``where`` names the source in error messages."""
+        try:
+            if not isinstance(d, dict):
+                raise CalibrationError("top level must be a JSON object")
+            fmt = d.get("format")
+            if fmt != FORMAT:
+                raise CalibrationError(f"unknown format {fmt!r} (expected {FORMAT!r})")
+            try:
+                model = get_model(d.get("model"))
+            except ValueError as exc:
+                raise CalibrationError(str(exc)) from None
+            coeffs = d.get("coefficients")
+            if not isinstance(coeffs, dict):
+                raise CalibrationError("'coefficients' must be an object of name: number")
+            missing = [s for s in model.slots if s not in coeffs]
+            extra = sorted(set(coeffs) - set(model.slots))
+            if missing or extra:
+                raise CalibrationError(f"coefficients for model {model.name!r} must be exactly {list(model.slots)}"
+                                       + (f"; missing {missing}" if missing else "")
+                                       + (f"; unexpected {extra}" if extra else ""))
+            params = [_finite_number(coeffs[s], f"coefficient {s!r}") for s in model.slots]
+            ideal = d.get("ideal")
+            if not isinstance(ideal, dict):
+                raise CalibrationError("'ideal' must be an object with 'size', 'spacing' and 'origin'")
+            size = ideal.get("size")
+            if not (isinstance(size, list) and len(size) == 2):
+                raise CalibrationError(f"ideal.size must be [width, height], got {size!r}")
+            spacing = ideal.get("spacing")
+            if spacing is not None:
+                spacing = _finite_number(spacing, "ideal.spacing")
+                if spacing <= 0:
+                    raise CalibrationError(f"ideal.spacing must be positive, got {spacing}")
+            origin = ideal.get("origin", [0.0, 0.0])
+            if not (isinstance(origin, list) and len(origin) == 2):
+                raise CalibrationError(f"ideal.origin must be [x, y], got {origin!r}")
+            origin = tuple(_finite_number(v, "ideal.origin") for v in origin)
+            fit = d.get("fit", {})
+            if not isinstance(fit, dict):
+                raise CalibrationError("'fit' must be an object")
+            for key in ("rms", "max"):
+                if key in fit:
+                    _finite_number(fit[key], f"fit.{key}")
+            cov = fit.get("covariance")
+            if cov is not None:
+                arr = np.asarray(cov, dtype=object)
+                if arr.shape != (model.n_params, model.n_params):
+                    raise CalibrationError(f"fit.covariance must be {model.n_params}x{model.n_params}")
+                for v in arr.ravel():
+                    _finite_number(v, "fit.covariance entry")
+            source = d.get("source")
+            if source is not None and not isinstance(source, dict):
+                raise CalibrationError("'source' must be an object with 'name' and 'sha256'")
+            return cls(model, np.array(params), tuple(size), spacing, origin, fit, source)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{where}: {exc}") from None
+
+    @classmethod
+    def load(cls, path) -> "Calibration":
+        """Read and validate a calibration file; ``CalibrationError`` names the file and problem."""
+
+        def reject_constant(name):
+            raise CalibrationError(f"non-finite number {name} in the file")
+
+        try:
+            with open(path, "rb") as f:
+                raw = f.read()
+        except OSError as exc:
+            raise CalibrationError(f"{path}: cannot read ({exc.strerror or exc})") from None
+        try:
+            d = json.loads(raw.decode("utf-8"), parse_constant=reject_constant)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{path}: {exc}") from None
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise CalibrationError(f"{path}: not a JSON file ({exc})") from None
+        return cls.from_dict(d, where=str(path))
+
+
+def _points(points) -> np.ndarray:
+    a = np.asarray(points, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 2:
+        raise ValueError(f"points must have shape (N, 2), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("points contain NaN or inf")
+    return a
