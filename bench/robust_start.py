@@ -32,13 +32,15 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--trials", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--method", default="lm", choices=["lm", "paper"])
-    ap.add_argument("--single-start", action="store_true")
+    ap.add_argument("--methods", default="lm,paper", help="comma-separated: lm (default fit), paper "
+                    "(faithful Algorithm 1 + 2)")
+    ap.add_argument("--single-start", action="store_true", help="the paper's staged start only")
     a = ap.parse_args()
-    for name, (rate, fails, dt) in run(a.trials, a.seed, method=a.method, multistart=not a.single_start).items():
-        print(f"{name:>10} method={a.method}: global optimum in {100 * rate:.2f} % of {a.trials} ({dt:.1f} s)")
-        for f in fails[:10]:
-            print("    trial %d: rms %.4g vs %.4g from truth (%s)" % f)
+    for method in a.methods.split(","):
+        for name, (rate, fails, dt) in run(a.trials, a.seed, method=method, multistart=not a.single_start).items():
+            print(f"{name:>10} method={method}: global optimum in {100 * rate:.2f} % of {a.trials} ({dt:.1f} s)")
+            for f in fails[:5]:
+                print("    trial %d: rms %.4g vs %.4g from truth (%s)" % f)
 
 
 if __name__ == "__main__":

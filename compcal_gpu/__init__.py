@@ -1,13 +1,17 @@
 """compcal-gpu: calibrate compound (perspective + radial) image distortion from one photo of a grid
 target, and correct images and videos with it on the GPU (Han & Kim 2001, fixed and extended)."""
 from .calibration import Calibration, CalibrationError
+from . import geometry
+from .correct import Corrector, correct
 from .fitting import FitResult, StageResult, fit
+from .maps import remap_maps, stmap, write_stmap
 from .models import MODELS, SLOT_ORDER, Model, get_model
 from .synthetic import PAPER_START, PAPER_TRUE, grid_points, paper_case, random_case
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Calibration", "CalibrationError", "FitResult", "MODELS", "Model", "PAPER_START", "PAPER_TRUE", "SLOT_ORDER", "StageResult",
-    "fit", "get_model", "grid_points", "paper_case", "random_case",
+    "Calibration", "CalibrationError", "Corrector", "FitResult", "MODELS", "Model", "PAPER_START", "PAPER_TRUE", "SLOT_ORDER", "StageResult",
+    "correct", "fit", "geometry", "get_model", "grid_points", "paper_case", "random_case", "remap_maps", "stmap",
+    "write_stmap",
 ]

@@ -195,7 +195,8 @@ class _Problem:
         if self.method == "paper":
             res = paper_algorithm1(fun, x0, max_iter=self.max_iter)
         else:
-            res = levenberg_marquardt(fun, x0, max_iter=self.max_iter)
+            solver = levenberg_marquardt if self.method == "lm" else self.method
+            res = solver(fun, x0, max_iter=self.max_iter)
             res.x = model.denormalize(res.x, self.c0, self.scale)
         self.nfev += res.nfev
         return res
@@ -206,7 +207,7 @@ class _Problem:
             t = np.mean(self.observed[idx] - self.ideal[idx], axis=0)
             p = model.pack({"a3": t[0], "b3": t[1]})
             it, ok, msg = 0, True, "closed form"
-        elif name == "affine" and self.method == "lm":
+        elif name == "affine" and self.method != "paper":
             # linear least squares: exact in one solve (the paper iterates Algorithm 1 instead)
             src = np.column_stack([self.ideal_n[idx], np.ones(idx.size)])
             sol, *_ = np.linalg.lstsq(src, self.observed_n[idx] - self.ideal_n[idx], rcond=None)
@@ -278,8 +279,10 @@ def fit(ideal, observed, model="projective", *, method="lm", center=None, image_
         ideal: (N, 2) ideal (corrected-image) pixel positions of the grid points.
         observed: (N, 2) observed (distorted-image) pixel positions of the same points.
         model: a model name (see :data:`~compcal_gpu.models.MODELS`) or a Model.
-        method: ``"lm"`` (scaled LM in normalised coordinates, the default) or ``"paper"`` (the
-            faithful Algorithm 1 in pixel units, for reproduction).
+        method: ``"lm"`` (scaled LM in normalised coordinates, the default), ``"paper"`` (the
+            faithful Algorithm 1 in pixel units, for reproduction), or a solver callable
+            ``solver(fun, x0, max_iter=...) -> LMResult`` with the interface of
+            :func:`~compcal_gpu.lm.levenberg_marquardt`, run in normalised coordinates like "lm".
         center: (2,) initial distortion centre ``(xc, yc)`` in px. Default: the centre of
             ``image_size`` if given, else the centre of the observed points' bounding box.
         image_size: (width, height) of the distorted image, used only for the default ``center``.
@@ -298,8 +301,8 @@ def fit(ideal, observed, model="projective", *, method="lm", center=None, image_
             collinear points.
     """
     model = get_model(model)
-    if method not in _METHODS:
-        raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
+    if not (callable(method) or method in _METHODS):
+        raise ValueError(f"method must be one of {_METHODS} or a solver callable, got {method!r}")
     ideal, observed = validate_points(ideal, observed, model.n_params)
     if not (isinstance(max_iter, (int, np.integer)) and max_iter > 0):
         raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
@@ -349,7 +352,7 @@ def fit(ideal, observed, model="projective", *, method="lm", center=None, image_
 
     # Starts of the final stage, lazily: the paper's (Algorithm 2) first, then the alternatives.
     starts = {"staged": lambda: base}
-    if method == "lm" and multistart:
+    if method != "paper" and multistart:
         if model.n_params == 11:
             starts["dlt"] = lambda: _dlt_start(prob, model, center)
             # the 1/4-zone affine map is the least disturbed by strong radial distortion

@@ -109,17 +109,16 @@ def levenberg_marquardt(fun, x0, *, ftol=1e-12, xtol=1e-12, gtol=1e-14, max_iter
             success, message = True, "step below xtol"
             break
         x_new = x + step
-        r_new = fun(x_new, False)
+        # residual and Jacobian together: most trial steps are accepted, and a separate
+        # Jacobian call after acceptance would evaluate the model twice
+        r_new, jac_new = fun(x_new, True)
         nfev += 1
         cost_new = 0.5 * float(r_new @ r_new) if _finite(r_new) else np.inf
         predicted = 0.5 * float(step_s @ (lam * step_s - g))
         actual = cost - cost_new
         rho = actual / predicted if predicted > 0 else -1.0
-        if rho > 0 and np.isfinite(cost_new):
-            x = x_new
-            r_new_full, jac = fun(x, True)
-            nfev += 1
-            r = r_new_full
+        if rho > 0 and np.isfinite(cost_new) and _finite(jac_new):
+            x, r, jac = x_new, r_new, jac_new
             old = cost
             cost = cost_new
             accepted += 1
@@ -134,6 +133,10 @@ def levenberg_marquardt(fun, x0, *, ftol=1e-12, xtol=1e-12, gtol=1e-14, max_iter
                 success, message = True, f"relative cost decrease below {stall_tol:g} for {stall_steps} steps"
                 break
         else:
+            if predicted <= ftol * cost and abs(actual) <= ftol * cost:
+                # at the minimum: rounding decides the sign of a negligible change
+                success, message = True, "relative cost decrease below ftol"
+                break
             lam *= nu
             nu *= 2.0
             if not np.isfinite(lam) or lam > 1e300:

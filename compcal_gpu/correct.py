@@ -1,0 +1,239 @@
+"""Image correction on the GPU (or Warp's CPU device): the public entry points.
+
+``correct(frames, calibration)`` corrects one image or a batch; :class:`Corrector` holds a
+prepared kernel and coefficient rows for repeated calls on same-shaped batches (video, folders,
+benchmarks). Both evaluate the forward compound map per output pixel; no per-pixel map is stored.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._kernels import kernels_module
+from .calibration import Calibration
+from .geometry import MODES, OutputGeometry, output_geometry
+
+__all__ = ["Corrector", "correct", "resolve_device", "kernel_rows", "INTERPS", "BORDERS", "WHATS"]
+
+INTERPS = ("bilinear", "bicubic")
+BORDERS = ("constant", "replicate", "reflect")
+WHATS = ("all", "lens")
+
+
+def _wp():
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    return wp
+
+
+def resolve_device(device=None):
+    """A Warp device: ``None`` means CUDA when present, else the CPU."""
+    wp = _wp()
+    if device is None:
+        return wp.get_device("cuda" if wp.is_cuda_available() else "cpu")
+    try:
+        return wp.get_device(device)
+    except (RuntimeError, ValueError, TypeError) as exc:
+        raise ValueError(f"device {device!r} is not available: {exc}") from None
+
+
+def _dtypes():
+    wp = _wp()
+    return {np.dtype(np.uint8): (wp.uint8, 255.0), np.dtype(np.uint16): (wp.uint16, 65535.0),
+            np.dtype(np.float32): (wp.float32, 0.0), np.dtype(np.float16): (wp.float16, 0.0)}
+
+
+def kernel_rows(calibrations, geometry: OutputGeometry, what="all", sub=1, off=(0.0, 0.0)) -> np.ndarray:
+    """Folded coefficient rows (M, 20) float32 for :func:`kernels.remap.map_position`.
+
+    Folds, in float64, the output geometry (output pixel -> ideal point), the plane subsampling
+    (plane pixel x -> luma pixel ``x * sub + off``, and back) and each model's planar part into
+    ``u = alpha.X + beta.X / gamma.X`` relative to the distortion centre (X = (xo, yo, 1)).
+
+    Args:
+        calibrations: M calibrations.
+        geometry: the output geometry.
+        what: ``"all"`` or ``"lens"`` (planar part dropped: only the radial part is removed).
+        sub, off: plane subsampling factor and chroma siting offset in luma pixels.
+    """
+    s = geometry.scale
+    ox, oy = geometry.origin
+    # plane pixel -> ideal point
+    t = np.array([[sub * s, 0.0, off[0] * s + ox], [0.0, sub * s, off[1] * s + oy], [0.0, 0.0, 1.0]])
+    rows = []
+    for cal in calibrations:
+        full = cal.model.expand(cal.params)
+        k, xc, yc = full[0], full[1], full[2]
+        if what == "lens":
+            full = full.copy()
+            full[3:] = 0.0
+        a1, a2, a3, b1, b2, b3, c1, c2 = full[3:]
+        gamma = np.array([c1, c2, 1.0]) @ t
+        if cal.model.family == "projective":
+            h = np.array([[1.0 + a1, a2, a3], [b1, 1.0 + b2, b3]]) @ t
+            alpha_u = alpha_v = np.zeros(3)
+            beta_u = h[0] - xc * gamma
+            beta_v = h[1] - yc * gamma
+        else:  # paper: p = x + (A x + t) / D
+            alpha_u = t[0] - np.array([0.0, 0.0, xc])
+            alpha_v = t[1] - np.array([0.0, 0.0, yc])
+            beta_u = np.array([a1, a2, a3]) @ t
+            beta_v = np.array([b1, b2, b3]) @ t
+        if not cal.model.has_radial:
+            k = 0.0
+        rows.append(np.concatenate([alpha_u, beta_u, alpha_v, beta_v, gamma,
+                                    [k, (xc - off[0]) / sub, (yc - off[1]) / sub, 0.0, 1.0 / sub]]))
+    return np.asarray(rows, dtype=np.float32)
+
+
+@dataclass
+class Corrector:
+    """A prepared correction for batches of one shape and dtype.
+
+    Args:
+        calibration: a :class:`Calibration`, or a list of N (one per frame).
+        input_shape: (N, H, W, C) of the batches to come.
+        dtype: numpy dtype of the frames (uint8, uint16, float32, float16).
+        device: Warp device or name; None for CUDA when present, else CPU.
+        interp: ``"bilinear"`` (the paper's area weights) or ``"bicubic"`` (Catmull-Rom).
+        border: ``"constant"`` (``fill``), ``"replicate"`` or ``"reflect"`` (reflect-101).
+        fill: the constant border value, in the dtype's units.
+        what: ``"all"`` (the paper's full rectification) or ``"lens"`` (remove only the radial part).
+        output_size, mode, scale, origin: see :mod:`compcal_gpu.geometry`.
+    """
+
+    calibration: object
+    input_shape: tuple
+    dtype: object = np.uint8
+    device: object = None
+    interp: str = "bilinear"
+    border: str = "constant"
+    fill: float = 0.0
+    what: str = "all"
+    output_size: tuple | None = None
+    mode: str = "same"
+    scale: float | None = None
+    origin: tuple | None = None
+
+    def __post_init__(self):
+        wp = _wp()
+        get_kernel = kernels_module("remap").get_kernel
+
+        if self.interp not in INTERPS:
+            raise ValueError(f"interp must be one of {INTERPS}, got {self.interp!r}")
+        if self.border not in BORDERS:
+            raise ValueError(f"border must be one of {BORDERS}, got {self.border!r}")
+        if self.what not in WHATS:
+            raise ValueError(f"what must be one of {WHATS}, got {self.what!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if not np.isfinite(self.fill):
+            raise ValueError(f"fill must be finite, got {self.fill!r}")
+        shape = tuple(int(v) for v in self.input_shape)
+        if len(shape) != 4 or min(shape) < 1 or shape[3] > 4:
+            raise ValueError(f"input_shape must be (N, H, W, C) with C in 1..4, got {self.input_shape!r}")
+        self.input_shape = shape
+        dt = np.dtype(self.dtype)
+        table = _dtypes()
+        if dt not in table:
+            raise ValueError(f"dtype must be one of uint8, uint16, float32, float16, got {dt}")
+        self.wp_dtype, self.max_val = table[dt]
+        self.np_dtype = dt
+        cals = self.calibration if isinstance(self.calibration, (list, tuple)) else [self.calibration]
+        for c in cals:
+            if not isinstance(c, Calibration):
+                raise ValueError(f"calibration must be a Calibration (or a list of them), got {type(c).__name__}")
+        n, h, w, ch = shape
+        if len(cals) not in (1, n):
+            raise ValueError(f"{len(cals)} calibrations for a batch of {n} frames (give 1 or {n})")
+        first = cals[0]
+        model = first.model
+        params = first.params.copy()
+        if self.what == "lens":
+            full = model.expand(params)
+            full[3:] = 0.0
+            params = model.restrict(full)
+        self.geometry = output_geometry(model, params, (w, h), self.output_size, self.mode, self.scale, self.origin)
+        rows = kernel_rows(cals, self.geometry, self.what)
+        self.device = resolve_device(self.device)
+        self.per_frame = 1 if len(cals) > 1 else 0
+        self.coef = wp.array(rows, dtype=wp.float32, device=self.device)
+        self.kernel = get_kernel(self.wp_dtype, ch, self.interp, self.border)
+        wo, ho = self.geometry.size
+        self.output_shape = (n, ho, wo, ch)
+
+    def empty_output(self):
+        wp = _wp()
+        return wp.empty(self.output_shape, dtype=self.wp_dtype, device=self.device)
+
+    def launch(self, src, dst, stream=None, coef=None):
+        """Launch on Warp arrays ``src`` (N, H, W, C) and ``dst`` (N, Ho, Wo, C) already on the device."""
+        wp = _wp()
+        n, ho, wo, _ = dst.shape
+        wp.launch(self.kernel, dim=(n, ho, wo),
+                  inputs=[src, dst, self.coef if coef is None else coef, self.per_frame,
+                          float(self.fill), float(self.max_val)], device=self.device, stream=stream)
+
+    def __call__(self, frames):
+        """Correct a batch: a numpy array (returned as numpy) or a Warp array (returned on its device)."""
+        wp = _wp()
+        if isinstance(frames, wp.array):
+            if tuple(frames.shape) != self.input_shape or frames.dtype != self.wp_dtype:
+                raise ValueError(f"frames must be {self.input_shape} {self.np_dtype}, got {tuple(frames.shape)}")
+            src = frames if frames.device == self.device else frames.to(self.device)
+            dst = self.empty_output()
+            self.launch(src, dst)
+            return dst
+        arr = np.ascontiguousarray(frames)
+        if arr.shape != self.input_shape or arr.dtype != self.np_dtype:
+            raise ValueError(f"frames must be {self.input_shape} {self.np_dtype}, got {arr.shape} {arr.dtype}")
+        src = wp.array(arr, dtype=self.wp_dtype, device=self.device)
+        dst = self.empty_output()
+        self.launch(src, dst)
+        return dst.numpy()
+
+
+def _as_batch(frames):
+    """(batch (N, H, W, C), restore callable) for a numpy image or batch."""
+    a = np.asarray(frames)
+    if a.ndim == 2:
+        return a[None, :, :, None], lambda o: o[0, :, :, 0]
+    if a.ndim == 3:
+        if a.shape[2] > 4:
+            raise ValueError(f"a 3-D array is one (H, W, C) image with C <= 4, got shape {a.shape}; "
+                             "give a grey batch as (N, H, W, 1)")
+        return a[None], lambda o: o[0]
+    if a.ndim == 4:
+        return a, lambda o: o
+    raise ValueError(f"frames must be (H, W), (H, W, C) or (N, H, W, C), got shape {a.shape}")
+
+
+def correct(frames, calibration, device=None, **options):
+    """Correct an image or a batch of frames.
+
+    Args:
+        frames: (H, W), (H, W, C) or (N, H, W, C) numpy array (uint8, uint16, float32 or float16;
+            C in 1..4), or a Warp array (N, H, W, C) already on a device.
+        calibration: a :class:`Calibration`, or a list of N for per-frame coefficients.
+        device: Warp device or name; None: the Warp array's own device, else CUDA when present,
+            else CPU.
+        **options: ``interp``, ``border``, ``fill``, ``what``, ``output_size``, ``mode``,
+            ``scale``, ``origin`` (see :class:`Corrector`).
+
+    Returns:
+        The corrected frames, same batch layout and dtype (size per the output geometry): numpy
+        for numpy input, a Warp array on the device for Warp input.
+    """
+    wp = _wp()
+    if isinstance(frames, wp.array):
+        if frames.ndim != 4:
+            raise ValueError(f"a Warp array must be (N, H, W, C), got shape {frames.shape}")
+        dt = np.dtype(wp.dtype_to_numpy(frames.dtype))
+        corr = Corrector(calibration, tuple(frames.shape), dt, device or frames.device, **options)
+        return corr(frames)
+    batch, restore = _as_batch(frames)
+    corr = Corrector(calibration, batch.shape, batch.dtype, device, **options)
+    return restore(corr(batch))

@@ -1,0 +1,103 @@
+"""Exporting the correction as maps for other tools: OpenCV float maps and Nuke-style STMaps.
+
+The correction itself never builds these (the kernels evaluate the map inline); they are for
+tools that only take maps: ``cv2.remap``, NPP, Nuke's STMap node, game engines.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ._io import atomic_output
+from .calibration import Calibration
+from .geometry import output_geometry
+
+__all__ = ["remap_maps", "stmap", "write_stmap"]
+
+
+def _lens_only(cal: Calibration, what: str):
+    if what not in ("all", "lens"):
+        raise ValueError(f"what must be 'all' or 'lens', got {what!r}")
+    params = cal.params
+    if what == "lens":
+        full = cal.model.expand(params)
+        full[3:] = 0.0
+        params = cal.model.restrict(full)
+    return cal.model, params
+
+
+def _ideal_grid(geom):
+    wo, ho = geom.size
+    yy, xx = np.mgrid[0:ho, 0:wo].astype(np.float64)
+    return np.column_stack([xx.ravel() * geom.scale + geom.origin[0], yy.ravel() * geom.scale + geom.origin[1]])
+
+
+def remap_maps(cal: Calibration, input_size, output_size=None, mode="same", scale=None, origin=None, what="all"):
+    """``(map_x, map_y)``, each (Ho, Wo) float32, for ``cv2.remap(img, map_x, map_y, ...)``: the
+    input position that each output pixel samples (computed in float64).
+
+    Args:
+        cal: the calibration.
+        input_size: (width, height) of the images to correct.
+        output_size, mode, scale, origin, what: as for :func:`compcal_gpu.correct`.
+    """
+    model, params = _lens_only(cal, what)
+    geom = output_geometry(model, params, input_size, output_size, mode, scale, origin)
+    d = model.forward(params, _ideal_grid(geom))
+    wo, ho = geom.size
+    return d[:, 0].reshape(ho, wo).astype(np.float32), d[:, 1].reshape(ho, wo).astype(np.float32)
+
+
+def stmap(cal: Calibration, input_size, direction="forward", output_size=None, mode="same", scale=None,
+          origin=None, what="all") -> np.ndarray:
+    """A Nuke-style STMap (H, W, 3) float32: R = (x + 0.5) / width, G = 1 - (y + 0.5) / height
+    (origin bottom-left, pixel centres), B = 0.
+
+    ``direction="forward"`` (the undistorting map): an image of the output size whose pixels hold
+    the input UV to sample. ``direction="backward"`` (the redistorting map): an image of the input
+    size whose pixels hold the output UV where that input pixel lands; pixels with no ideal
+    position (beyond the radial model's valid radius) hold -1.
+    """
+    model, params = _lens_only(cal, what)
+    w, h = (int(v) for v in input_size)
+    geom = output_geometry(model, params, (w, h), output_size, mode, scale, origin)
+    wo, ho = geom.size
+    if direction == "forward":
+        d = model.forward(params, _ideal_grid(geom))
+        uv = np.column_stack([(d[:, 0] + 0.5) / w, 1.0 - (d[:, 1] + 0.5) / h])
+        shape = (ho, wo)
+    elif direction == "backward":
+        from .inverse import radial_valid_radius, undistort_points
+
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+        pts = np.column_stack([xx.ravel(), yy.ravel()])
+        uv = np.full((pts.shape[0], 2), -1.0)
+        ok = np.ones(pts.shape[0], bool)
+        full = model.expand(params)
+        if model.has_radial:
+            ok = np.hypot(pts[:, 0] - full[1], pts[:, 1] - full[2]) < radial_valid_radius(full[0])
+        ideal = undistort_points(model, params, pts[ok])
+        o = (ideal - np.asarray(geom.origin)) / geom.scale
+        uv[ok] = np.column_stack([(o[:, 0] + 0.5) / wo, 1.0 - (o[:, 1] + 0.5) / ho])
+        shape = (h, w)
+    else:
+        raise ValueError(f"direction must be 'forward' or 'backward', got {direction!r}")
+    out = np.zeros(shape + (3,), np.float32)
+    out[..., 0] = uv[:, 0].reshape(shape)
+    out[..., 1] = uv[:, 1].reshape(shape)
+    return out
+
+
+def write_stmap(path, cal: Calibration, input_size, direction="forward", **kw) -> None:
+    """Write :func:`stmap` as a float32 EXR through OpenImageIO (atomically)."""
+    import OpenImageIO as oiio
+
+    img = stmap(cal, input_size, direction, **kw)
+    h, w = img.shape[:2]
+    with atomic_output(path, ".exr") as tmp:
+        out = oiio.ImageOutput.create(tmp)
+        if out is None:
+            raise OSError(f"{path}: OpenImageIO cannot write EXR ({oiio.geterror()})")
+        spec = oiio.ImageSpec(w, h, 3, "float")
+        spec.attribute("compression", "zip")
+        if not (out.open(tmp, spec) and out.write_image(img) and out.close()):
+            raise OSError(f"{path}: writing the STMap failed ({out.geterror()})")

@@ -1,0 +1,168 @@
+"""Warp kernels: evaluate the forward compound map per output pixel and sample the input there.
+
+For every output pixel (xo, yo) of every frame n the kernel
+
+1. maps it to an ideal (corrected-image) position ``x = xo * sx + ox``, ``y = yo * sy + oy``
+   (plane coordinates are first taken to luma coordinates for subsampled chroma planes),
+2. evaluates the model's forward map (:func:`map_position`, one formula for every model of
+   :mod:`compcal_gpu.models`, with the model folded into its coefficient row) to get the
+   distorted position (xd, yd),
+3. samples the input at (xd, yd): bilinear (the paper's four sub-pixel area weights d1..d4) or
+   bicubic (Catmull-Rom, Keys a = -0.5), with a constant, replicate or reflect-101 border,
+4. rounds and clamps once to the output dtype.
+
+No per-pixel map is stored. Kernels are specialised at build time (dtype, channels,
+interpolation, border) by :func:`get_kernel`, so the inner loops carry no run-time branches.
+
+Coefficient rows (``wp.array2d(dtype=float32)``, one row per batch or per frame), 20 floats:
+``[alpha_u(3), beta_u(3), alpha_v(3), beta_v(3), gamma(3), k, xc', yc', 0, q]`` (see
+:func:`map_position`).
+"""
+
+import functools
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+#: Row layout of the coefficient array.
+COEF_LEN = 20
+INTERPS = ("bilinear", "bicubic")
+BORDERS = ("constant", "replicate", "reflect")
+
+
+@wp.func
+def map_position(cf: wp.array2d(dtype=wp.float32), r: int, xo: float, yo: float) -> wp.vec2:
+    """Output plane pixel (xo, yo) -> input plane position, from a folded coefficient row.
+
+    With X = (xo, yo, 1): ``u = alpha_u.X + beta_u.X / gamma.X`` (likewise v) is the planar
+    position relative to the distortion centre, then ``s = k (u^2 + v^2)`` and the input
+    position is ``centre' + q u (1 + s)``. :func:`compcal_gpu.correct.kernel_rows` folds each
+    model (``projective``: alpha = 0; ``paper``: alpha carries Eq. 1's ``+ x``), the output
+    geometry and the chroma-plane subsampling into the row, in float64 on the host.
+    """
+    g = 1.0 / (cf[r, 12] * xo + cf[r, 13] * yo + cf[r, 14])
+    u = cf[r, 0] * xo + cf[r, 1] * yo + cf[r, 2] + (cf[r, 3] * xo + cf[r, 4] * yo + cf[r, 5]) * g
+    v = cf[r, 6] * xo + cf[r, 7] * yo + cf[r, 8] + (cf[r, 9] * xo + cf[r, 10] * yo + cf[r, 11]) * g
+    t = cf[r, 19] * (1.0 + cf[r, 15] * (u * u + v * v))
+    return wp.vec2(cf[r, 16] + t * u, cf[r, 17] + t * v)
+
+
+@wp.func
+def reflect101(i: int, n: int) -> int:
+    """Reflect-101 index (``dcb|abcd|cba``) into [0, n)."""
+    if n == 1:
+        return 0
+    period = 2 * (n - 1)
+    j = wp.abs(i) % period
+    if j >= n:
+        j = period - j
+    return j
+
+
+@wp.func
+def cubic_weight(t: float) -> float:
+    """Keys cubic kernel with a = -0.5 (Catmull-Rom) at distance |t|."""
+    a = wp.abs(t)
+    if a < 1.0:
+        return (1.5 * a - 2.5) * a * a + 1.0
+    if a < 2.0:
+        return ((-0.5 * a + 2.5) * a - 4.0) * a + 2.0
+    return 0.0
+
+
+@functools.lru_cache(maxsize=None)
+def get_kernel(dtype, channels: int, interp: str, border: str):
+    """The remap kernel specialised for one combination (cached).
+
+    Kernel arguments:
+        src: ``wp.array4d(dtype)`` (N, H, W, C) input planes.
+        dst: ``wp.array4d(dtype)`` (N, Ho, Wo, C) output planes; every element is written.
+        cf: ``wp.array2d(float32)`` (1 or N, 20) coefficient rows.
+        per_frame: 1 to use row n for frame n, 0 to use row 0 for all.
+        fill: the constant border value.
+        max_val: the largest output value (integer dtypes), unused for floats.
+    """
+    if interp not in INTERPS or border not in BORDERS:
+        raise ValueError(f"no kernel for interp={interp!r}, border={border!r}")
+    is_int = dtype in (wp.uint8, wp.uint16)
+    bicubic = interp == "bicubic"
+    b_const = border == "constant"
+    b_repl = border == "replicate"
+    nch = int(channels)
+
+    @wp.func
+    def tap_index(i: int, n: int) -> int:
+        if wp.static(b_repl):
+            return wp.clamp(i, 0, n - 1)
+        if wp.static(b_const):
+            return wp.clamp(i, 0, n - 1)  # the weight of an outside tap goes to the fill value
+        return reflect101(i, n)
+
+    @wp.func
+    def inside(i: int, n: int) -> float:
+        if wp.static(b_const):
+            if i < 0 or i >= n:
+                return 0.0
+        return 1.0
+
+    @wp.func
+    def store(dst: wp.array4d(dtype=dtype), n: int, y: int, x: int, c: int, v: float, max_val: float):
+        if wp.static(is_int):
+            dst[n, y, x, c] = dtype(wp.clamp(wp.floor(v + 0.5), 0.0, max_val))
+        else:
+            dst[n, y, x, c] = dtype(v)
+
+    @wp.kernel(module="unique")
+    def remap(src: wp.array4d(dtype=dtype), dst: wp.array4d(dtype=dtype), cf: wp.array2d(dtype=wp.float32),
+               per_frame: int, fill: float, max_val: float):
+        n, yo, xo = wp.tid()
+        r = n * per_frame
+        h = src.shape[1]
+        w = src.shape[2]
+        d = map_position(cf, r, float(xo), float(yo))
+        xs = d[0]
+        ys = d[1]
+        x0f = wp.floor(xs)
+        y0f = wp.floor(ys)
+        fx = xs - x0f
+        fy = ys - y0f
+        x0 = int(x0f)
+        y0 = int(y0f)
+        if wp.static(not bicubic):
+            # the paper's area weights d1..d4 of the four neighbours
+            xa = tap_index(x0, w)
+            xb = tap_index(x0 + 1, w)
+            ya = tap_index(y0, h)
+            yb = tap_index(y0 + 1, h)
+            w00 = (1.0 - fx) * (1.0 - fy) * inside(x0, w) * inside(y0, h)
+            w10 = fx * (1.0 - fy) * inside(x0 + 1, w) * inside(y0, h)
+            w01 = (1.0 - fx) * fy * inside(x0, w) * inside(y0 + 1, h)
+            w11 = fx * fy * inside(x0 + 1, w) * inside(y0 + 1, h)
+            wf = 1.0 - (w00 + w10 + w01 + w11)
+            for c in range(wp.static(nch)):
+                v = (w00 * float(src[n, ya, xa, c]) + w10 * float(src[n, ya, xb, c])
+                     + w01 * float(src[n, yb, xa, c]) + w11 * float(src[n, yb, xb, c]))
+                if wp.static(b_const):
+                    v = v + wf * fill
+                store(dst, n, yo, xo, c, v, max_val)
+        else:
+            wxs = wp.vec4(cubic_weight(fx + 1.0), cubic_weight(fx), cubic_weight(1.0 - fx), cubic_weight(2.0 - fx))
+            wys = wp.vec4(cubic_weight(fy + 1.0), cubic_weight(fy), cubic_weight(1.0 - fy), cubic_weight(2.0 - fy))
+            for c in range(wp.static(nch)):
+                acc = float(0.0)
+                wsum = float(0.0)
+                for j in range(4):
+                    yy = y0 - 1 + j
+                    yi = tap_index(yy, h)
+                    wy = wys[j] * inside(yy, h)
+                    for i in range(4):
+                        xx = x0 - 1 + i
+                        wgt = wxs[i] * wy * inside(xx, w)
+                        acc += wgt * float(src[n, yi, tap_index(xx, w), c])
+                        wsum += wgt
+                if wp.static(b_const):
+                    acc = acc + (1.0 - wsum) * fill
+                store(dst, n, yo, xo, c, acc, max_val)
+
+    return remap

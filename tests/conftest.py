@@ -1,0 +1,30 @@
+import os
+import pathlib
+
+import numpy as np
+import pytest
+
+SHARED_DATA = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)
+
+
+@pytest.fixture
+def shared_data():
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"real data folder {SHARED_DATA} not present (it sits beside the checkout as ../shared/data)")
+    return SHARED_DATA
+
+
+def random_params(rng, model):
+    """Random parameters of realistic size for ``model``, in its slot order."""
+    full = {
+        "k": rng.uniform(-2e-6, 2e-6), "xc": rng.uniform(250, 350), "yc": rng.uniform(250, 350),
+        "a1": rng.uniform(-0.1, 0.1), "a2": rng.uniform(-0.1, 0.1), "a3": rng.uniform(-30, 30),
+        "b1": rng.uniform(-0.1, 0.1), "b2": rng.uniform(-0.1, 0.1), "b3": rng.uniform(-30, 30),
+        "c1": rng.uniform(-2e-4, 2e-4), "c2": rng.uniform(-2e-4, 2e-4),
+    }
+    return model.pack({s: full[s] for s in model.slots})

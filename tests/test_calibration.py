@@ -1,0 +1,178 @@
+import json
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+import compcal_gpu as cc
+from compcal_gpu.calibration import CalibrationError
+from compcal_gpu.inverse import invert_radial, radial_valid_radius
+from compcal_gpu.models import MODELS
+
+from conftest import random_params
+
+
+def calib(name="projective", **values):
+    m = MODELS[name]
+    base = {s: cc.PAPER_TRUE[s] for s in m.slots}
+    base.update(values)
+    return cc.Calibration(name, m.pack(base), (600, 600), 50.0, (300.0, 300.0))
+
+
+@pytest.mark.parametrize("name", ["projective", "paper", "radial"])
+@pytest.mark.parametrize("k", [-1e-6, 0.0, 2e-6])
+def test_round_trip_inside_the_valid_radius(name, k, rng):
+    cal = calib(name, k=k)
+    c = cal.coefficients
+    x = rng.uniform(-50, 650, (2000, 2))
+    d = cal.distort(x)
+    # keep points whose undistorted-side radius is below the fold of the radial map
+    p = MODELS["paper_perspective" if name == "paper" else "perspective"].forward(
+        MODELS["paper_perspective" if name == "paper" else "perspective"].restrict(cal.model.expand(cal.params)), x) \
+        if name != "radial" else x
+    inside = (k >= 0) | (np.hypot(p[:, 0] - c["xc"], p[:, 1] - c["yc"]) < 0.999 / np.sqrt(-3 * k if k < 0 else 1))
+    assert inside.sum() > 1000
+    np.testing.assert_allclose(cal.undistort(d[inside]), x[inside], atol=1e-6)
+    # and the other way round
+    dd = rng.uniform(0, 600, (2000, 2))
+    ok = np.hypot(dd[:, 0] - c["xc"], dd[:, 1] - c["yc"]) < 0.999 * cal.valid_radius
+    np.testing.assert_allclose(cal.distort(cal.undistort(dd[ok])), dd[ok], atol=1e-6)
+
+
+def test_undistort_outside_the_valid_radius_is_a_clear_error():
+    cal = calib("projective", k=-1e-6)
+    r = cal.valid_radius
+    assert r == pytest.approx((2 / 3) / np.sqrt(3e-6))
+    with pytest.raises(ValueError, match="outside the valid radius"):
+        cal.undistort([[300 + 1.01 * r, 300.0]])
+
+
+def test_radial_inverse_matches_opencv_undistort_points(rng):
+    # OpenCV's k1 model with focal f equals ours with k = k1 / f^2 (see test_models).
+    k, c, f = -9e-7, np.array([320.0, 240.0]), 500.0
+    d = c + rng.uniform(-250, 250, (300, 2))
+    cam = np.array([[f, 0, c[0]], [0, f, c[1]], [0, 0, 1.0]])
+    # reference: cv2.undistortPoints(d, cam, [k f^2, 0, 0, 0], R=None, P=cam, criteria=(COUNT + EPS, 200, 1e-14))
+    # (OpenCV 4 names the variant with criteria undistortPointsIter)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-14)
+    dist = np.array([k * f * f, 0, 0, 0.0])
+    if hasattr(cv2, "undistortPointsIter"):
+        ref = cv2.undistortPointsIter(d[:, None], cam, dist, None, cam, crit)[:, 0]
+    else:
+        ref = cv2.undistortPoints(d[:, None], cam, dist, R=None, P=cam, criteria=crit)[:, 0]
+    np.testing.assert_allclose(invert_radial(d, k, c), ref, atol=1e-6)
+
+
+def test_radial_inverse_closed_form_across_the_whole_range():
+    # the cubic's root for w = k r_d^2 from the fold (-4/27) to large positive values
+    for k in (-1e-6, -1e-9, 1e-9, 1e-6, 1e-3):
+        r = np.linspace(0, min(radial_valid_radius(k), 1e4), 1001)[:-1]
+        pts = np.column_stack([r, np.zeros_like(r)])
+        p = invert_radial(pts, k, (0.0, 0.0))
+        np.testing.assert_allclose(p[:, 0] * (1 + k * p[:, 0] ** 2), r, rtol=1e-12, atol=1e-9)
+
+
+def test_homography_inverse_matches_opencv(rng):
+    cal = calib("projective", k=0.0)
+    c = cal.coefficients
+    h = np.array([[1 + c["a1"], c["a2"], c["a3"]], [c["b1"], 1 + c["b2"], c["b3"]], [c["c1"], c["c2"], 1.0]])
+    d = rng.uniform(0, 600, (100, 2))
+    # reference: cv2.perspectiveTransform(d[None], inv(h))
+    ref = cv2.perspectiveTransform(d[None], np.linalg.inv(h))[0]
+    np.testing.assert_allclose(cal.undistort(d), ref, atol=1e-9)
+
+
+def test_save_load_round_trip(tmp_path, rng):
+    case = cc.paper_case(sigma=0.2, rng=rng)
+    res = cc.fit(case.ideal, case.observed, "paper", center=(310, 290))
+    src = tmp_path / "grid.png"
+    src.write_bytes(b"not really a png, but bytes to hash")
+    cal = cc.Calibration.from_fit(res, (600, 600), 50.0, (300.0, 300.0), source_path=src)
+    path = tmp_path / "calib.json"
+    cal.save(path)
+    d = json.loads(path.read_text())
+    assert d["format"] == "compcal/1" and d["model"] == "paper"
+    assert set(d["fit"]) >= {"rms", "max", "n_points", "covariance"}
+    assert d["source"]["name"] == "grid.png" and len(d["source"]["sha256"]) == 64
+    back = cc.Calibration.load(path)
+    np.testing.assert_array_equal(back.params, cal.params)
+    assert back.size == (600, 600) and back.spacing == 50.0 and back.origin == (300.0, 300.0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["calib.json", "grid.png"]  # no temporaries left
+
+
+def test_from_fit_refuses_a_failed_fit():
+    case = cc.paper_case()
+    res = cc.fit(case.ideal, case.observed, "paper", max_iter=1)
+    with pytest.raises(CalibrationError, match="did not converge"):
+        cc.Calibration.from_fit(res, (600, 600))
+
+
+def _good_dict():
+    return calib().to_dict()
+
+
+@pytest.mark.parametrize("mutate, pattern", [
+    (lambda d: d.update(format="compcal/9"), "unknown format 'compcal/9'"),
+    (lambda d: d.update(model="fisheye"), "unknown model 'fisheye'"),
+    (lambda d: d["coefficients"].pop("k"), r"missing \['k'\]"),
+    (lambda d: d["coefficients"].update(k3=1.0), r"unexpected \['k3'\]"),
+    (lambda d: d["coefficients"].update(k="big"), "coefficient 'k' must be a number"),
+    (lambda d: d["ideal"].update(size=[0, 10]), "size must be two positive integers"),
+    (lambda d: d["ideal"].update(size=[600]), r"ideal.size must be \[width, height\]"),
+    (lambda d: d["ideal"].update(spacing=-1.0), "spacing must be positive"),
+    (lambda d: d["fit"].update(covariance=[[1.0]]), "covariance must be 11x11"),
+    (lambda d: d.update(fit=[]), "'fit' must be an object"),
+])
+def test_load_rejects_invalid_files(tmp_path, mutate, pattern):
+    d = _good_dict()
+    d["fit"] = {"rms": 0.1, "max": 0.2, "n_points": 81}
+    mutate(d)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(d))
+    with pytest.raises(CalibrationError, match=pattern) as exc:
+        cc.Calibration.load(path)
+    assert str(path) in str(exc.value)
+
+
+@pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity"])
+def test_load_rejects_non_finite_numbers(tmp_path, literal):
+    text = json.dumps(_good_dict()).replace('"k": -1e-06', f'"k": {literal}')
+    path = tmp_path / "nan.json"
+    path.write_text(text)
+    with pytest.raises(CalibrationError, match=f"nan.json: non-finite number {literal}"):
+        cc.Calibration.load(path)
+
+
+def test_load_rejects_non_json_and_missing_files(tmp_path):
+    p = tmp_path / "img.json"
+    p.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
+    with pytest.raises(CalibrationError, match="img.json: not a JSON file"):
+        cc.Calibration.load(p)
+    with pytest.raises(CalibrationError, match="missing.json: cannot read"):
+        cc.Calibration.load(tmp_path / "missing.json")
+
+
+def test_failed_save_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
+    path = tmp_path / "calib.json"
+    cal = calib()
+    cal.save(path)
+    before = path.read_bytes()
+    cal.fit = {"rms": float("nan")}  # cannot be written as JSON
+    with pytest.raises(ValueError):
+        cal.save(path)
+    assert path.read_bytes() == before
+    assert os.listdir(tmp_path) == ["calib.json"]
+
+
+def test_calibration_rejects_non_finite_coefficients():
+    with pytest.raises(CalibrationError, match="coefficients must be finite"):
+        cc.Calibration("radial", [np.nan, 0.0, 0.0], (10, 10))
+
+
+def test_point_arguments_are_validated():
+    cal = calib()
+    with pytest.raises(ValueError, match=r"points must have shape \(N, 2\)"):
+        cal.distort(np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        cal.undistort([[np.nan, 1.0]])

@@ -1,0 +1,44 @@
+import subprocess
+import sys
+import tempfile
+
+import cv2
+
+
+def run(*args):
+    # run outside the checkout so that the installed package, not the source folder, is imported
+    return subprocess.run([sys.executable, "-m", "compcal_gpu.cli", *args], capture_output=True, text=True,
+                          cwd=tempfile.gettempdir())
+
+
+def test_compcal_paper_prints_tables_and_writes_figures(tmp_path):
+    p = run("paper", "--out", str(tmp_path))
+    assert p.returncode == 0, p.stderr
+    out = p.stdout
+    assert "Table 1" in out and "Table 2" in out and "Fig. 9" in out
+    assert "22.675877967678" in out  # the translation stage, ours and the paper's
+    names = sorted(f.name for f in tmp_path.iterdir())
+    assert names == ["fig05_ideal.png", "fig06_perspective.png", "fig07_radial.png", "fig08_compound.png",
+                     "fig09_traditional_estimate.png", "fig10_proposed_estimate.png"]
+    for n in names:
+        img = cv2.imread(str(tmp_path / n))
+        assert img is not None and img.shape == (600, 600, 3) and img.min() < 100
+
+
+def test_usage_errors_exit_2_with_one_line():
+    p = run("frobnicate")
+    assert p.returncode == 2
+    assert p.stderr.strip().count("\n") == 0 and "error" in p.stderr
+    assert "Traceback" not in p.stderr
+
+
+def test_no_command_exits_2():
+    assert run().returncode == 2
+
+
+def test_unwritable_output_is_a_one_line_error(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    p = run("paper", "--out", str(blocker / "sub"))
+    assert p.returncode == 2
+    assert "Traceback" not in p.stderr and p.stderr.startswith("compcal: error:")

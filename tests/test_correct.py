@@ -1,0 +1,193 @@
+"""The correction kernels on Warp's CPU device against independent float64 references."""
+import cv2
+import numpy as np
+import pytest
+
+import compcal_gpu as cc
+from compcal_gpu.models import MODELS
+
+from reference import reference_correct, to_dtype
+
+warp = pytest.importorskip("warp")
+
+DTYPES = {np.uint8: 255, np.uint16: 65535, np.float32: 1.0}
+
+
+def smooth_image(rng, h, w, c, dtype):
+    """Band-limited random image (like a photo, unlike white noise) spanning the dtype's range."""
+    small = rng.uniform(0, 1, (max(h // 4, 2), max(w // 4, 2), c))
+    img = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC).reshape(h, w, c)
+    img = np.clip(img + rng.normal(0, 0.02, img.shape), 0, 1) * DTYPES[dtype]
+    return img.astype(dtype)
+
+
+def random_calibration(rng, name, w, h):
+    m = MODELS[name]
+    r = 0.5 * np.hypot(w, h)
+    full = {"k": rng.uniform(-0.12, 0.12) / r ** 2, "xc": w / 2 + rng.uniform(-5, 5), "yc": h / 2 + rng.uniform(-5, 5),
+            "a1": rng.uniform(-0.05, 0.05), "a2": rng.uniform(-0.05, 0.05), "a3": rng.uniform(-3, 3),
+            "b1": rng.uniform(-0.05, 0.05), "b2": rng.uniform(-0.05, 0.05), "b3": rng.uniform(-3, 3),
+            "c1": rng.uniform(-1e-3, 1e-3) * 40 / w, "c2": rng.uniform(-1e-3, 1e-3) * 40 / h}
+    return cc.Calibration(name, m.pack({s: full[s] for s in m.slots}), (w, h))
+
+
+def assert_close(out, ref, dtype):
+    if np.issubdtype(dtype, np.integer):
+        diff = np.abs(out.astype(np.int64) - to_dtype(ref, dtype).astype(np.int64))
+        assert diff.max() <= 1, diff.max()
+    else:
+        scale = max(np.abs(ref).max(), 1e-30)
+        assert np.abs(out - ref).max() <= 1e-4 * scale
+
+
+@pytest.mark.parametrize("dtype", list(DTYPES))
+@pytest.mark.parametrize("channels", [1, 3, 4])
+@pytest.mark.parametrize("interp", ["bilinear", "bicubic"])
+@pytest.mark.parametrize("border", ["constant", "replicate", "reflect"])
+def test_matches_float64_reference(dtype, channels, interp, border, rng):
+    name = ["projective", "paper", "radial"][rng.integers(3)]
+    h, w = int(rng.integers(1, 60)), int(rng.integers(1, 70))  # odd sizes and 1-pixel images included
+    cal = random_calibration(rng, name, w, h)
+    img = smooth_image(rng, h, w, channels, dtype)
+    fill = 0.25 * DTYPES[dtype]
+    out = cc.correct(img, cal, device="cpu", interp=interp, border=border, fill=fill)
+    ref = reference_correct(img, cal.model, cal.params, interp=interp, border=border, fill=fill)
+    assert out.shape == img.shape and out.dtype == img.dtype
+    assert_close(out, ref, dtype)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 7), (5, 1), (2, 3)])
+def test_tiny_images(shape, rng):
+    img = rng.integers(0, 256, shape + (3,), dtype=np.uint8)
+    cal = random_calibration(rng, "projective", shape[1], shape[0])
+    out = cc.correct(img, cal, device="cpu")
+    assert_close(out, reference_correct(img, cal.model, cal.params), np.uint8)
+
+
+@pytest.mark.parametrize("interp", ["bilinear", "bicubic"])
+@pytest.mark.parametrize("dtype", list(DTYPES))
+def test_identity_returns_the_input_exactly(interp, dtype, rng):
+    img = smooth_image(rng, 37, 53, 3, dtype)
+    cal = cc.Calibration("projective", MODELS["projective"].identity((26.0, 18.0)), (53, 37))
+    np.testing.assert_array_equal(cc.correct(img, cal, device="cpu", interp=interp), img)
+
+
+@pytest.mark.parametrize("shift", [(3, 0), (0, -2), (5, 4), (-7, -1)])
+def test_integer_translation_returns_the_shifted_input_exactly(shift, rng):
+    img = rng.integers(0, 65536, (40, 50, 1), dtype=np.uint16)
+    m = MODELS["projective"]
+    cal = cc.Calibration("projective", m.pack({"a3": shift[0], "b3": shift[1], "xc": 25, "yc": 20}), (50, 40))
+    out = cc.correct(img, cal, device="cpu", interp="bicubic", border="constant", fill=0)
+    dx, dy = shift
+    # output (x, y) shows input (x + dx, y + dy)
+    ys, xs = np.mgrid[0:40, 0:50]
+    sx, sy = xs + dx, ys + dy
+    ok = (sx >= 0) & (sx < 50) & (sy >= 0) & (sy < 40)
+    np.testing.assert_array_equal(out[ok], img[sy[ok], sx[ok]])
+    assert (out[~ok] == 0).all()
+
+
+def test_batches_and_per_frame_coefficients(rng):
+    n, h, w = 3, 31, 45
+    frames = np.stack([smooth_image(rng, h, w, 3, np.uint8) for _ in range(n)])
+    cals = [random_calibration(rng, name, w, h) for name in ("projective", "paper", "radial")]
+    out = cc.correct(frames, cals, device="cpu")
+    for i in range(n):
+        assert_close(out[i], reference_correct(frames[i], cals[i].model, cals[i].params), np.uint8)
+    one = cc.correct(frames, cals[0], device="cpu")
+    for i in range(n):
+        assert_close(one[i], reference_correct(frames[i], cals[0].model, cals[0].params), np.uint8)
+
+
+def test_every_output_pixel_is_written(rng):
+    # poison a preallocated output, run, and check that no poison survives
+    img = smooth_image(rng, 33, 47, 3, np.float32)
+    cal = random_calibration(rng, "projective", 47, 33)
+    corr = cc.Corrector(cal, (2,) + img.shape, np.float32, device="cpu", border="constant", fill=0.0)
+    src = warp.array(np.stack([img, img]), dtype=warp.float32, device="cpu")
+    dst = corr.empty_output()
+    dst.fill_(float("nan"))
+    corr.launch(src, dst)
+    assert np.isfinite(dst.numpy()).all()
+
+
+def test_output_geometry_scale_and_size(rng):
+    img = smooth_image(rng, 40, 60, 1, np.float32)
+    cal = random_calibration(rng, "projective", 60, 40)
+    out = cc.correct(img, cal, device="cpu", output_size=(90, 25), scale=0.5, origin=(10.0, 5.0))
+    assert out.shape == (25, 90, 1)
+    ref = reference_correct(img, cal.model, cal.params, out_size=(90, 25), scale=0.5, origin=(10.0, 5.0))
+    assert_close(out, ref, np.float32)
+
+
+def test_full_and_crop_modes(rng):
+    w, h = 80, 60
+    m = MODELS["projective"]
+    cal = cc.Calibration("projective", m.pack({"k": -0.1 / (50 ** 2), "xc": 40, "yc": 30, "a1": 0.05, "c1": 5e-4}), (w, h))
+    img = np.full((h, w, 1), 200, np.uint8)
+    crop = cc.correct(img, cal, device="cpu", mode="crop", border="constant", fill=0)
+    assert crop.shape == img.shape
+    assert (crop >= 199).all()  # every pixel inside the input: no fill value anywhere
+    full = cc.correct(img, cal, device="cpu", mode="full", border="constant", fill=0)
+    # the whole corrected field is visible: the input's border maps inside the output
+    g = cc.geometry.output_geometry(cal.model, cal.params, (w, h), mode="full")
+    border = cc.geometry._field_points(cal.model, cal.params, w, h)
+    pix = (border - g.origin) / g.scale
+    assert pix.min() >= -1e-6 and pix[:, 0].max() <= w - 1 + 1e-6 and pix[:, 1].max() <= h - 1 + 1e-6
+    assert (full == 0).any() and (full >= 199).any()
+
+
+def test_lens_mode_removes_only_the_radial_part(rng):
+    w, h = 64, 48
+    cal = random_calibration(rng, "projective", w, h)
+    img = smooth_image(rng, h, w, 1, np.float32)
+    out = cc.correct(img, cal, device="cpu", what="lens")
+    c = cal.coefficients
+    radial = MODELS["radial"]
+    ref = reference_correct(img, radial, radial.pack({"k": c["k"], "xc": c["xc"], "yc": c["yc"]}))
+    assert_close(out, ref, np.float32)
+
+
+def test_agrees_with_cv2_remap_through_exported_maps(rng):
+    w, h = 96, 72
+    cal = random_calibration(rng, "projective", w, h)
+    img = smooth_image(rng, h, w, 3, np.uint8)
+    mx, my = cc.remap_maps(cal, (w, h))
+    # reference: cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    ref = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    out = cc.correct(img, cal, device="cpu")
+    interior = (mx > 1) & (mx < w - 2) & (my > 1) & (my < h - 2)
+    diff = np.abs(out.astype(int) - ref.astype(int))[interior]
+    assert diff.max() <= 1
+
+
+@pytest.mark.parametrize("kw, pattern", [
+    ({"interp": "lanczos"}, "interp must be one of"),
+    ({"border": "wrap"}, "border must be one of"),
+    ({"what": "most"}, "what must be one of"),
+    ({"mode": "stretch"}, "mode must be one of"),
+    ({"fill": float("nan")}, "fill must be finite"),
+    ({"device": "cuda:7"}, "device 'cuda:7' is not available"),
+    ({"mode": "crop", "scale": 2.0}, "scale and origin are chosen by mode"),
+])
+def test_correct_rejects_bad_options(kw, pattern, rng):
+    cal = random_calibration(rng, "projective", 20, 10)
+    with pytest.raises(ValueError, match=pattern):
+        cc.correct(np.zeros((10, 20, 3), np.uint8), cal, **({"device": "cpu"} | kw))
+
+
+@pytest.mark.parametrize("frames, pattern", [
+    (np.zeros((10, 20, 3), np.int32), "dtype must be one of"),
+    (np.zeros((10, 20, 7), np.uint8), "one .H, W, C. image with C <= 4"),
+    (np.zeros((2, 2, 10, 20, 3), np.uint8), "frames must be"),
+])
+def test_correct_rejects_bad_frames(frames, pattern, rng):
+    cal = random_calibration(rng, "projective", 20, 10)
+    with pytest.raises(ValueError, match=pattern):
+        cc.correct(frames, cal, device="cpu")
+
+
+def test_wrong_number_of_per_frame_calibrations(rng):
+    cal = random_calibration(rng, "projective", 20, 10)
+    with pytest.raises(ValueError, match="2 calibrations for a batch of 3 frames"):
+        cc.correct(np.zeros((3, 10, 20, 1), np.uint8), [cal, cal], device="cpu")
