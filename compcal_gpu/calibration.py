@@ -125,6 +125,14 @@ class Calibration:
         Raises ``ValueError`` for points outside :attr:`valid_radius` (or beyond the horizon)."""
         return undistort_points(self.model, self.params, _points(points))
 
+    def lens_only(self) -> "Calibration":
+        """The same calibration with the planar part dropped: correcting with it removes only the
+        radial (lens) part and keeps the perspective."""
+        full = self.model.expand(self.params)
+        full[3:] = 0.0
+        return Calibration(self.model, self.model.restrict(full), self.size, self.spacing, self.origin,
+                           dict(self.fit), self.source)
+
     @property
     def valid_radius(self) -> float:
         """Distorted-image radius around (xc, yc) inside which :meth:`undistort` is defined."""

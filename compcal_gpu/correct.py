@@ -6,6 +6,7 @@ benchmarks). Both evaluate the forward compound map per output pixel; no per-pix
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,7 +15,7 @@ from ._kernels import kernels_module
 from .calibration import Calibration
 from .geometry import MODES, OutputGeometry, output_geometry
 
-__all__ = ["Corrector", "correct", "resolve_device", "kernel_rows", "INTERPS", "BORDERS", "WHATS"]
+__all__ = ["Corrector", "Yuv420Corrector", "correct", "correct_yuv420", "resolve_device", "kernel_rows", "INTERPS", "BORDERS", "WHATS"]
 
 INTERPS = ("bilinear", "bicubic")
 BORDERS = ("constant", "replicate", "reflect")
@@ -46,7 +47,7 @@ def _dtypes():
             np.dtype(np.float32): (wp.float32, 0.0), np.dtype(np.float16): (wp.float16, 0.0)}
 
 
-def kernel_rows(calibrations, geometry: OutputGeometry, what="all", sub=1, off=(0.0, 0.0)) -> np.ndarray:
+def kernel_rows(calibrations, geometry: OutputGeometry, sub=1, off=(0.0, 0.0)) -> np.ndarray:
     """Folded coefficient rows (M, 20) float32 for :func:`kernels.remap.map_position`.
 
     Folds, in float64, the output geometry (output pixel -> ideal point), the plane subsampling
@@ -56,7 +57,6 @@ def kernel_rows(calibrations, geometry: OutputGeometry, what="all", sub=1, off=(
     Args:
         calibrations: M calibrations.
         geometry: the output geometry.
-        what: ``"all"`` or ``"lens"`` (planar part dropped: only the radial part is removed).
         sub, off: plane subsampling factor and chroma siting offset in luma pixels.
     """
     s = geometry.scale
@@ -67,9 +67,6 @@ def kernel_rows(calibrations, geometry: OutputGeometry, what="all", sub=1, off=(
     for cal in calibrations:
         full = cal.model.expand(cal.params)
         k, xc, yc = full[0], full[1], full[2]
-        if what == "lens":
-            full = full.copy()
-            full[3:] = 0.0
         a1, a2, a3, b1, b2, b3, c1, c2 = full[3:]
         gamma = np.array([c1, c2, 1.0]) @ t
         if cal.model.family == "projective":
@@ -149,15 +146,12 @@ class Corrector:
         n, h, w, ch = shape
         if len(cals) not in (1, n):
             raise ValueError(f"{len(cals)} calibrations for a batch of {n} frames (give 1 or {n})")
-        first = cals[0]
-        model = first.model
-        params = first.params.copy()
         if self.what == "lens":
-            full = model.expand(params)
-            full[3:] = 0.0
-            params = model.restrict(full)
-        self.geometry = output_geometry(model, params, (w, h), self.output_size, self.mode, self.scale, self.origin)
-        rows = kernel_rows(cals, self.geometry, self.what)
+            cals = [c.lens_only() for c in cals]
+        self.calibrations = cals
+        self.geometry = output_geometry(cals[0].model, cals[0].params, (w, h), self.output_size, self.mode,
+                                        self.scale, self.origin)
+        rows = kernel_rows(cals, self.geometry)
         self.device = resolve_device(self.device)
         self.per_frame = 1 if len(cals) > 1 else 0
         self.coef = wp.array(rows, dtype=wp.float32, device=self.device)
@@ -237,3 +231,110 @@ def correct(frames, calibration, device=None, **options):
     batch, restore = _as_batch(frames)
     corr = Corrector(calibration, batch.shape, batch.dtype, device, **options)
     return restore(corr(batch))
+
+
+#: Chroma siting of 4:2:0 as (x, y) offsets of chroma sample (0, 0) in luma pixels.
+SITINGS = {"left": (0.0, 0.5), "center": (0.5, 0.5), "topleft": (0.0, 0.0)}
+LAYOUTS = ("i420", "nv12")
+
+
+class Yuv420Corrector:
+    """Correct planar YUV 4:2:0 frames without an RGB round trip; each plane is sampled at its own
+    sites (chroma at the siting's positions, mapped through the same distortion).
+
+    Frames are packed as FFmpeg lays them out, (N, H * 3 / 2, W): the Y plane, then for ``"i420"``
+    the U and V planes (each (H/2, W/2)), for ``"nv12"`` one interleaved UV plane (H/2, W/2, 2).
+
+    Args:
+        calibration: a :class:`Calibration` or a list of N.
+        n, height, width: batch size and luma size (both even).
+        layout: ``"i420"`` or ``"nv12"``.
+        dtype: uint8, or uint16 for 9..16-bit video (``bit_depth`` sets the clamp).
+        siting: ``"left"`` (MPEG-2, H.264, HEVC default), ``"center"`` (JPEG, MPEG-1) or ``"topleft"``.
+        full_range: the constant border is black in full range (Y = 0) instead of limited (Y = 16).
+        device, interp, border, what, scale, origin: as for :class:`Corrector` (the output has the
+            input's size).
+    """
+
+    def __init__(self, calibration, n, height, width, layout="i420", dtype=np.uint8, bit_depth=None, device=None,
+                 interp="bilinear", border="constant", siting="left", full_range=False, what="all",
+                 scale=None, origin=None):
+        wp = _wp()
+        if layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+        if siting not in SITINGS:
+            raise ValueError(f"siting must be one of {sorted(SITINGS)}, got {siting!r}")
+        if height % 2 or width % 2 or height < 2 or width < 2:
+            raise ValueError(f"4:2:0 frames need an even width and height, got {width}x{height}")
+        dt = np.dtype(dtype)
+        if dt not in (np.dtype(np.uint8), np.dtype(np.uint16)):
+            raise ValueError(f"dtype must be uint8 or uint16 for YUV, got {dt}")
+        bits = bit_depth or (8 if dt == np.uint8 else 16)
+        if not (8 <= bits <= dt.itemsize * 8):
+            raise ValueError(f"bit_depth must be 8..{dt.itemsize * 8} for {dt}, got {bit_depth!r}")
+        black = 0.0 if full_range else float(16 << (bits - 8))
+        mid = float(128 << (bits - 8))
+        self.luma = Corrector(calibration, (n, height, width, 1), dt, device, interp, border, black, what,
+                              None, "same", scale, origin)
+        self.luma.max_val = float((1 << bits) - 1)
+        self.device = self.luma.device
+        self.layout, self.n, self.height, self.width, self.np_dtype = layout, n, height, width, dt
+        off = SITINGS[siting]
+        rows = kernel_rows(self.luma.calibrations, self.luma.geometry, sub=2, off=off)
+        self.chroma_coef = wp.array(rows, dtype=wp.float32, device=self.device)
+        self.chroma_kernel = kernels_module("remap").get_kernel(self.luma.wp_dtype, 1 if layout == "i420" else 2,
+                                                                interp, border)
+        self.chroma_fill = mid
+        self.shape = (n, height * 3 // 2, width)
+
+    def planes(self, buf):
+        """Warp views (Y, [U, V] or [UV]) of a packed (N, H*3/2, W) Warp array."""
+        wp = _wp()
+        n, h, w = self.n, self.height, self.width
+        es = np.dtype(self.np_dtype).itemsize
+        frame = buf.strides[0]
+        mk = functools.partial(wp.array, dtype=buf.dtype, device=buf.device)
+        y = mk(ptr=buf.ptr, shape=(n, h, w, 1), strides=(frame, w * es, es, es))
+        ch, cw = h // 2, w // 2
+        if self.layout == "i420":
+            u = mk(ptr=buf.ptr + h * w * es, shape=(n, ch, cw, 1), strides=(frame, cw * es, es, es))
+            v = mk(ptr=buf.ptr + (h * w + ch * cw) * es, shape=(n, ch, cw, 1), strides=(frame, cw * es, es, es))
+            return y, [u, v]
+        uv = mk(ptr=buf.ptr + h * w * es, shape=(n, ch, cw, 2), strides=(frame, w * es, 2 * es, es))
+        return y, [uv]
+
+    def launch(self, src, dst, stream=None):
+        """Correct packed Warp arrays ``src`` -> ``dst`` (both (N, H*3/2, W), contiguous, on the device)."""
+        wp = _wp()
+        ys, cs = self.planes(src)
+        yd, cd = self.planes(dst)
+        self.luma.launch(ys, yd, stream=stream)
+        for a, b in zip(cs, cd):
+            wp.launch(self.chroma_kernel, dim=b.shape[:3],
+                      inputs=[a, b, self.chroma_coef, self.luma.per_frame, self.chroma_fill, self.luma.max_val],
+                      device=self.device, stream=stream)
+
+    def __call__(self, frames):
+        """Correct a packed numpy batch (N, H*3/2, W); returns numpy of the same shape and dtype."""
+        wp = _wp()
+        arr = np.ascontiguousarray(frames)
+        if arr.shape != self.shape or arr.dtype != self.np_dtype:
+            raise ValueError(f"frames must be {self.shape} {self.np_dtype}, got {arr.shape} {arr.dtype}")
+        src = wp.array(arr, dtype=self.luma.wp_dtype, device=self.device)
+        dst = wp.empty(self.shape, dtype=self.luma.wp_dtype, device=self.device)
+        self.launch(src, dst)
+        return dst.numpy()
+
+
+def correct_yuv420(frames, calibration, layout="i420", device=None, **options):
+    """Correct packed YUV 4:2:0 frames (N, H*3/2, W) or one frame (H*3/2, W); see :class:`Yuv420Corrector`."""
+    a = np.asarray(frames)
+    single = a.ndim == 2
+    if single:
+        a = a[None]
+    if a.ndim != 3 or a.shape[1] % 3:
+        raise ValueError(f"4:2:0 frames must be (N, H*3/2, W) or (H*3/2, W), got shape {np.shape(frames)}")
+    h = a.shape[1] * 2 // 3
+    corr = Yuv420Corrector(calibration, a.shape[0], h, a.shape[2], layout, a.dtype, device=device, **options)
+    out = corr(a)
+    return out[0] if single else out

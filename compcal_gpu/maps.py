@@ -17,12 +17,8 @@ __all__ = ["remap_maps", "stmap", "write_stmap"]
 def _lens_only(cal: Calibration, what: str):
     if what not in ("all", "lens"):
         raise ValueError(f"what must be 'all' or 'lens', got {what!r}")
-    params = cal.params
-    if what == "lens":
-        full = cal.model.expand(params)
-        full[3:] = 0.0
-        params = cal.model.restrict(full)
-    return cal.model, params
+    cal = cal.lens_only() if what == "lens" else cal
+    return cal.model, cal.params
 
 
 def _ideal_grid(geom):

@@ -191,3 +191,54 @@ def test_wrong_number_of_per_frame_calibrations(rng):
     cal = random_calibration(rng, "projective", 20, 10)
     with pytest.raises(ValueError, match="2 calibrations for a batch of 3 frames"):
         cc.correct(np.zeros((3, 10, 20, 1), np.uint8), [cal, cal], device="cpu")
+
+
+def _yuv_reference(frame, cal, layout, siting, h, w, fills):
+    """float64 reference of one packed 4:2:0 frame: each plane sampled at its own sites."""
+    from reference import sample
+
+    off = {"left": (0.0, 0.5), "center": (0.5, 0.5), "topleft": (0.0, 0.0)}[siting]  # luma px of chroma (0, 0)
+    y = frame[:h].reshape(h, w, 1)
+    yy, xx = np.mgrid[0:h, 0:w].astype(float)
+    d = cal.distort(np.column_stack([xx.ravel(), yy.ravel()]))
+    out_y = sample(y, d[:, 0].reshape(h, w), d[:, 1].reshape(h, w), fill=fills[0])
+    ch, cw = h // 2, w // 2
+    cy, cx = np.mgrid[0:ch, 0:cw].astype(float)
+    dc = cal.distort(np.column_stack([cx.ravel() * 2 + off[0], cy.ravel() * 2 + off[1]]))
+    sx, sy = ((dc[:, 0] - off[0]) / 2).reshape(ch, cw), ((dc[:, 1] - off[1]) / 2).reshape(ch, cw)
+    rest = frame[h:].reshape(-1)
+    if layout == "i420":
+        planes = [rest[: ch * cw].reshape(ch, cw, 1), rest[ch * cw:].reshape(ch, cw, 1)]
+    else:
+        planes = [rest.reshape(ch, cw, 2)]
+    outs = [sample(p, sx, sy, fill=fills[1]) for p in planes]
+    return out_y, outs
+
+
+@pytest.mark.parametrize("layout", ["i420", "nv12"])
+@pytest.mark.parametrize("siting", ["left", "center"])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_yuv420_planes_are_sampled_at_their_own_sites(layout, siting, dtype, rng):
+    n, h, w = 2, 36, 50
+    cal = random_calibration(rng, "projective", w, h)
+    bits = 8 if dtype == np.uint8 else 10
+    frames = np.stack([(smooth_image(rng, h * 3 // 2, w, 1, np.float32)[..., 0] * ((1 << bits) - 1)).astype(dtype)
+                       for _ in range(n)])
+    out = cc.correct_yuv420(frames, cal, layout, device="cpu", siting=siting, bit_depth=bits)
+    assert out.shape == frames.shape and out.dtype == frames.dtype
+    fills = (16 << (bits - 8), 128 << (bits - 8))
+    for i in range(n):
+        ref_y, ref_c = _yuv_reference(frames[i], cal, layout, siting, h, w, fills)
+        assert_close(out[i, :h].reshape(h, w, 1), ref_y, dtype)
+        rest = out[i, h:].reshape(-1)
+        ch, cw = h // 2, w // 2
+        got = [rest[: ch * cw].reshape(ch, cw, 1), rest[ch * cw:].reshape(ch, cw, 1)] if layout == "i420" \
+            else [rest.reshape(ch, cw, 2)]
+        for g_, r_ in zip(got, ref_c):
+            assert_close(g_, r_, dtype)
+
+
+def test_yuv420_rejects_odd_sizes(rng):
+    cal = random_calibration(rng, "projective", 11, 8)
+    with pytest.raises(ValueError, match="even width and height"):
+        cc.correct_yuv420(np.zeros((12, 11), np.uint8), cal, device="cpu")

@@ -18,7 +18,7 @@ def test_warp_map_position_matches_the_numpy_model(name, sub, off, rng):
     # the kernel's forward map (folded float32 row) against models.forward in float64
     cal = random_calibration(rng, name, 640, 480)
     geom = OutputGeometry((640, 480), 0.75, (20.0, -10.0))
-    rows = wp.array(kernel_rows([cal], geom, "all", sub, off), dtype=wp.float32, device="cpu")
+    rows = wp.array(kernel_rows([cal], geom, sub, off), dtype=wp.float32, device="cpu")
     remap = kernels_module("remap")
 
     @wp.kernel

@@ -1,0 +1,232 @@
+"""GPU correction throughput (issue 4), with every baseline measured in the same run on the same card.
+
+Rows: our Warp kernel (GPU-resident batches), a device-to-device copy of the same bytes, NVIDIA NPP
+``nppiRemap_8u_C3R_Ctx`` with precomputed float maps (ctypes), torch ``grid_sample`` on
+uint8 -> float -> uint8, and ``cv2.remap`` on all host cores. Frames/s count whole frames; GB/s
+count input plus output bytes once each. Timing: warm-up, CUDA events on the working stream,
+median of repeats; GPU batches are larger than L2, so repeats do not measure the cache.
+
+Usage: python bench/bench_correct.py [--sections resident,baselines,formats,host,cpu] [--frames N]
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import glob
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import compcal_gpu as cc  # noqa: E402
+from compcal_gpu.models import MODELS  # noqa: E402
+
+
+def demo_calibration(w, h):
+    """A realistic compound distortion for a w x h camera: 8 % barrel at the corners, a tilt."""
+    m = MODELS["projective"]
+    r = 0.5 * np.hypot(w, h)
+    return cc.Calibration("projective", m.pack({
+        "k": -0.08 / r ** 2, "xc": w / 2 + 7.0, "yc": h / 2 - 5.0, "a1": 0.02, "a2": -0.015, "a3": 12.0,
+        "b1": 0.01, "b2": 0.025, "b3": -9.0, "c1": 2e-5 * 1920 / w, "c2": -1.5e-5 * 1080 / h}), (w, h))
+
+
+def gpu_time(fn, wp, device, reps=30, warm=5):
+    """Median seconds per call of fn() on the device, by events on Warp's stream."""
+    for _ in range(warm):
+        fn()
+    wp.synchronize_device(device)
+    times = []
+    for _ in range(reps):
+        e0 = wp.Event(device, enable_timing=True)
+        e1 = wp.Event(device, enable_timing=True)
+        wp.record_event(e0)
+        fn()
+        wp.record_event(e1)
+        wp.synchronize_event(e1)
+        times.append(wp.get_event_elapsed_time(e0, e1) / 1e3)
+    return statistics.median(times)
+
+
+def row(label, frames, seconds, nbytes, copy_gbs=None):
+    gbs = nbytes / seconds / 1e9
+    frac = f"{100 * gbs / copy_gbs:6.1f} %" if copy_gbs else "      -"
+    print(f"{label:<58} {frames / seconds:>12,.0f} fr/s {gbs:>9.1f} GB/s {frac}", flush=True)
+    return gbs
+
+
+# -- NPP through ctypes ------------------------------------------------------------------------
+class NppiSize(ctypes.Structure):
+    _fields_ = [("width", ctypes.c_int), ("height", ctypes.c_int)]
+
+
+class NppiRect(ctypes.Structure):
+    _fields_ = [("x", ctypes.c_int), ("y", ctypes.c_int), ("width", ctypes.c_int), ("height", ctypes.c_int)]
+
+
+class NppStreamContext(ctypes.Structure):
+    _fields_ = [("hStream", ctypes.c_void_p), ("nCudaDeviceId", ctypes.c_int),
+                ("nMultiProcessorCount", ctypes.c_int), ("nMaxThreadsPerMultiProcessor", ctypes.c_int),
+                ("nMaxThreadsPerBlock", ctypes.c_int), ("nSharedMemPerBlock", ctypes.c_size_t),
+                ("nCudaDevAttrComputeCapabilityMajor", ctypes.c_int),
+                ("nCudaDevAttrComputeCapabilityMinor", ctypes.c_int), ("nStreamFlags", ctypes.c_uint),
+                ("nReserved0", ctypes.c_int)]
+
+
+def load_npp():
+    roots = ["/usr/local/cuda/lib64", "/usr/local/cuda/targets/x86_64-linux/lib", "/usr/lib/x86_64-linux-gnu"]
+    roots += glob.glob("/opt/**/nvidia/npp/lib", recursive=True) + glob.glob("/usr/local/lib/python3*/dist-packages/nvidia/npp/lib")
+    for root in roots:
+        c = sorted(glob.glob(os.path.join(root, "libnppc.so*")))
+        g = sorted(glob.glob(os.path.join(root, "libnppig.so*")))
+        if c and g:
+            return ctypes.CDLL(c[0], mode=ctypes.RTLD_GLOBAL), ctypes.CDLL(g[0])
+    return None, None
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--sections", default="check,resident,baselines,formats,host")
+    ap.add_argument("--frames", type=int, default=8, help="4K frames per GPU batch")
+    ap.add_argument("--reps", type=int, default=30)
+    a = ap.parse_args()
+    sections = set(a.sections.split(","))
+
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    device = wp.get_device("cuda:0") if wp.is_cuda_available() else wp.get_device("cpu")
+    print(f"device: {device.name}; warp {wp.__version__}; host cores {os.cpu_count()}")
+    import torch
+
+    print(f"torch {torch.__version__}, card {torch.cuda.get_device_name(0) if torch.cuda.is_available() else '-'}")
+    stream = wp.get_stream(device)
+    tstream = torch.cuda.ExternalStream(stream.cuda_stream) if device.is_cuda else None
+
+    w, h, n = 3840, 2160, a.frames
+    cal = demo_calibration(w, h)
+    g = torch.Generator(device="cuda").manual_seed(0)
+
+    def rgb_batch(n_, h_, w_, c=3, dtype=torch.uint8):
+        if dtype == torch.uint8:
+            return torch.randint(0, 256, (n_, h_, w_, c), dtype=torch.uint8, device="cuda", generator=g)
+        if dtype == torch.uint16:
+            return torch.randint(0, 65536, (n_, h_, w_, c), dtype=torch.int32, device="cuda", generator=g).to(torch.uint16)
+        return torch.rand((n_, h_, w_, c), dtype=dtype, device="cuda", generator=g)
+
+    results = {}
+    if "check" in sections:
+        # GPU output against the float64 reference on a small image (same kernels as CI's CPU run)
+        sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+        from reference import reference_correct, to_dtype
+
+        rng = np.random.default_rng(1)
+        small = rng.integers(0, 256, (97, 131, 3), dtype=np.uint8)
+        scal = demo_calibration(131, 97)
+        for interp in ("bilinear", "bicubic"):
+            out = cc.correct(small, scal, device=device, interp=interp)
+            ref = to_dtype(reference_correct(small, scal.model, scal.params, interp=interp), np.uint8)
+            print(f"check {interp}: max |gpu - float64 ref| = {np.abs(out.astype(int) - ref.astype(int)).max()} code values")
+
+    nbytes_4k = 2 * n * h * w * 3
+    copy_gbs = None
+    if "resident" in sections or "baselines" in sections:
+        src_t = rgb_batch(n, h, w)
+        dst_t = torch.empty_like(src_t)
+        src = wp.from_torch(src_t, dtype=wp.uint8)
+        dst = wp.from_torch(dst_t, dtype=wp.uint8)
+        t = gpu_time(lambda: wp.copy(dst, src), wp, device, a.reps)
+        copy_gbs = row(f"device-to-device copy, {n}x 3840x2160x3 u8", n, t, nbytes_4k)
+        corr = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)
+        t = gpu_time(lambda: corr.launch(src, dst), wp, device, a.reps)
+        results["ours_4k"] = t
+        row("compcal bilinear, 3840x2160 RGB u8, projective", n, t, nbytes_4k, copy_gbs)
+
+    if "baselines" in sections:
+        mx, my = cc.remap_maps(cal, (w, h))
+        # NPP nppiRemap_8u_C3R_Ctx with the precomputed float maps, frame by frame
+        nppc, nppig = load_npp()
+        if nppig is None:
+            print("NPP: libnppig not found on this machine: not measured")
+        else:
+            ctx = NppStreamContext()
+            nppc.nppGetStreamContext(ctypes.byref(ctx))
+            ctx.hStream = ctypes.c_void_p(stream.cuda_stream)
+            mxt = torch.from_numpy(mx).cuda()
+            myt = torch.from_numpy(my).cuda()
+            fn = nppig.nppiRemap_8u_C3R_Ctx
+            fn.restype = ctypes.c_int
+            size, roi = NppiSize(w, h), NppiRect(0, 0, w, h)
+            frame = h * w * 3
+
+            def npp_batch():
+                for i in range(n):
+                    st = fn(ctypes.c_void_p(src_t.data_ptr() + i * frame), size, ctypes.c_int(w * 3), roi,
+                            ctypes.c_void_p(mxt.data_ptr()), ctypes.c_int(w * 4), ctypes.c_void_p(myt.data_ptr()),
+                            ctypes.c_int(w * 4), ctypes.c_void_p(dst_t.data_ptr() + i * frame), ctypes.c_int(w * 3),
+                            size, ctypes.c_int(2), ctx)
+                    if st != 0:
+                        raise RuntimeError(f"nppiRemap_8u_C3R_Ctx returned {st}")
+
+            t = gpu_time(npp_batch, wp, device, a.reps)
+            results["npp_4k"] = t
+            row("NPP nppiRemap 8u C3 bilinear, float maps", n, t, nbytes_4k, copy_gbs)
+            print(f"ratio compcal / NPP: {t / results['ours_4k']:.2f}")
+        # torch grid_sample, uint8 -> float -> uint8, NHWC in and out
+        gx = torch.from_numpy(2 * (mx + 0.5) / w - 1).cuda()
+        gy = torch.from_numpy(2 * (my + 0.5) / h - 1).cuda()
+        grid = torch.stack([gx, gy], -1)[None].expand(n, h, w, 2)
+
+        def torch_gs():
+            with torch.cuda.stream(tstream):
+                x = src_t.permute(0, 3, 1, 2).float()
+                y = torch.nn.functional.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+                dst_t.copy_(y.round_().clamp_(0, 255).to(torch.uint8).permute(0, 2, 3, 1))
+
+        t = gpu_time(torch_gs, wp, device, max(5, a.reps // 3))
+        row("torch grid_sample u8->f32->u8 (bilinear)", n, t, nbytes_4k, copy_gbs)
+        del grid, gx, gy
+        torch.cuda.empty_cache()
+        # cv2.remap on all host cores
+        import cv2
+
+        cv2.setNumThreads(os.cpu_count())
+        img = np.random.default_rng(0).integers(0, 256, (h, w, 3), dtype=np.uint8)
+        m1, m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+        for label, args in (("cv2.remap fixed-point maps (CV_16SC2)", (m1, m2)), ("cv2.remap float maps", (mx, my))):
+            cv2.remap(img, *args, cv2.INTER_LINEAR)
+            ts = []
+            for _ in range(10):
+                t0 = time.perf_counter()
+                cv2.remap(img, *args, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+                ts.append(time.perf_counter() - t0)
+            row(f"{label}, {os.cpu_count()} host threads", 1, statistics.median(ts), 2 * h * w * 3, copy_gbs)
+
+    if "formats" in sections:
+        if copy_gbs is None:
+            print("formats: run with 'resident' for the copy baseline")
+        for label, (fw, fh, fn_, c, tdt, npdt, interp) in {
+            "1920x1080 RGB u8 bilinear": (1920, 1080, 4 * n, 3, torch.uint8, np.uint8, "bilinear"),
+            "3840x2160 RGB u8 bicubic": (3840, 2160, n, 3, torch.uint8, np.uint8, "bicubic"),
+            "3840x2160 RGB u16 bilinear": (3840, 2160, n // 2, 3, torch.uint16, np.uint16, "bilinear"),
+            "3840x2160 RGB f32 bilinear": (3840, 2160, n // 4, 3, torch.float32, np.float32, "bilinear"),
+            "3840x2160 RGBA u8 bilinear": (3840, 2160, n, 4, torch.uint8, np.uint8, "bilinear"),
+        }.items():
+            s_t = rgb_batch(fn_, fh, fw, c, tdt)
+            d_t = torch.empty_like(s_t)
+            wdt = {torch.uint8: wp.uint8, torch.uint16: wp.uint16, torch.float32: wp.float32}[tdt]
+            s_w = wp.array(ptr=s_t.data_ptr(), shape=tuple(s_t.shape), dtype=wdt, device=device)
+            d_w = wp.array(ptr=d_t.data_ptr(), shape=tuple(d_t.shape), dtype=wdt, device=device)
+            corr = cc.Corrector(demo_calibration(fw, fh), tuple(s_t.shape), npdt, device=device, interp=interp)
+            t = gpu_time(lambda: corr.launch(s_w, d_w), wp, device, a.reps)
+            row(f"compcal {label}", fn_, t, 2 * s_t.numel() * s_t.element_size(), copy_gbs)
+            del s_t, d_t
+
+
+if __name__ == "__main__":
+    main()
