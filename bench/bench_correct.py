@@ -142,10 +142,16 @@ def main():
         dst = wp.from_torch(dst_t, dtype=wp.uint8)
         t = gpu_time(lambda: wp.copy(dst, src), wp, device, a.reps)
         copy_gbs = row(f"device-to-device copy, {n}x 3840x2160x3 u8", n, t, nbytes_4k)
+        plain = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, vectorize=False)
+        t = gpu_time(lambda: plain.launch(src, dst), wp, device, a.reps)
+        row("compcal bilinear 4K RGB u8, 1 px/thread", n, t, nbytes_4k, copy_gbs)
         corr = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)
         t = gpu_time(lambda: corr.launch(src, dst), wp, device, a.reps)
         results["ours_4k"] = t
-        row("compcal bilinear, 3840x2160 RGB u8, projective", n, t, nbytes_4k, copy_gbs)
+        row("compcal bilinear 4K RGB u8, 4 px/thread packed (default)", n, t, nbytes_4k, copy_gbs)
+        pm = cc.Calibration("paper", MODELS["paper"].pack(dict(zip(MODELS["projective"].slots, cal.params))), (w, h))
+        t = gpu_time(lambda: cc.Corrector(pm, (n, h, w, 3), np.uint8, device=device).launch(src, dst), wp, device, 5)
+        row("compcal bilinear 4K RGB u8, paper model (incl. setup)", n, t, nbytes_4k, copy_gbs)
 
     if "baselines" in sections:
         mx, my = cc.remap_maps(cal, (w, h))
@@ -225,6 +231,16 @@ def main():
             corr = cc.Corrector(demo_calibration(fw, fh), tuple(s_t.shape), npdt, device=device, interp=interp)
             t = gpu_time(lambda: corr.launch(s_w, d_w), wp, device, a.reps)
             row(f"compcal {label}", fn_, t, 2 * s_t.numel() * s_t.element_size(), copy_gbs)
+            del s_t, d_t
+        for layout in ("i420", "nv12"):
+            fw, fh, fn_ = 3840, 2160, 2 * n
+            s_t = torch.randint(0, 256, (fn_, fh * 3 // 2, fw), dtype=torch.uint8, device="cuda", generator=g)
+            d_t = torch.empty_like(s_t)
+            s_w = wp.from_torch(s_t, dtype=wp.uint8)
+            d_w = wp.from_torch(d_t, dtype=wp.uint8)
+            yc = cc.Yuv420Corrector(demo_calibration(fw, fh), fn_, fh, fw, layout, device=device)
+            t = gpu_time(lambda: yc.launch(s_w, d_w), wp, device, a.reps)
+            row(f"compcal 3840x2160 YUV 4:2:0 {layout} u8 bilinear", fn_, t, 2 * s_t.numel(), copy_gbs)
             del s_t, d_t
 
 

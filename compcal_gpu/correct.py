@@ -7,6 +7,7 @@ benchmarks). Both evaluate the forward compound map per output pixel; no per-pix
 from __future__ import annotations
 
 import functools
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,6 +101,8 @@ class Corrector:
         fill: the constant border value, in the dtype's units.
         what: ``"all"`` (the paper's full rectification) or ``"lens"`` (remove only the radial part).
         output_size, mode, scale, origin: see :mod:`compcal_gpu.geometry`.
+        vectorize: use the four-pixels-a-thread uint8 bilinear kernel where it applies (the same
+            arithmetic, fewer instructions and wider stores).
     """
 
     calibration: object
@@ -114,6 +117,7 @@ class Corrector:
     mode: str = "same"
     scale: float | None = None
     origin: tuple | None = None
+    vectorize: bool = True
 
     def __post_init__(self):
         wp = _wp()
@@ -158,18 +162,39 @@ class Corrector:
         self.kernel = get_kernel(self.wp_dtype, ch, self.interp, self.border)
         wo, ho = self.geometry.size
         self.output_shape = (n, ho, wo, ch)
+        # four pixels a thread, packed 32-bit stores: uint8 bilinear rows of a multiple of 4 pixels
+        self.packed = None
+        if self.vectorize and self.np_dtype == np.uint8 and self.interp == "bilinear" and wo % 4 == 0:
+            self.packed = kernels_module("remap").get_kernel_u8x4(ch, self.border)
 
     def empty_output(self):
         wp = _wp()
         return wp.empty(self.output_shape, dtype=self.wp_dtype, device=self.device)
 
     def launch(self, src, dst, stream=None, coef=None):
-        """Launch on Warp arrays ``src`` (N, H, W, C) and ``dst`` (N, Ho, Wo, C) already on the device."""
+        """Launch on Warp arrays ``src`` (N, H, W, C) and ``dst`` (N, Ho, Wo, C) already on the device.
+
+        On the CPU device the rows are split over the host's cores (Warp runs one CPU launch on
+        one thread; the launches release the GIL)."""
         wp = _wp()
-        n, ho, wo, _ = dst.shape
-        wp.launch(self.kernel, dim=(n, ho, wo),
-                  inputs=[src, dst, self.coef if coef is None else coef, self.per_frame,
-                          float(self.fill), float(self.max_val)], device=self.device, stream=stream)
+        n, ho, wo, ch = dst.shape
+        coef = self.coef if coef is None else coef
+        if self.packed is not None and dst.is_contiguous:
+            kernel, out, width = self.packed, wp.array(ptr=dst.ptr, dtype=wp.uint32, shape=(n, ho, wo * ch // 4),
+                                                       device=dst.device), wo // 4
+        else:
+            kernel, out, width = self.kernel, dst, wo
+
+        def run(r0, r1):
+            wp.launch(kernel, dim=(n, r1 - r0, width),
+                      inputs=[src, out, coef, self.per_frame, float(self.fill), float(self.max_val), r0],
+                      device=self.device, stream=stream)
+
+        chunks = _row_chunks(ho, self.device)
+        if len(chunks) == 1:
+            run(0, ho)
+        else:
+            list(_cpu_pool().map(lambda c: run(*c), chunks))
 
     def __call__(self, frames):
         """Correct a batch: a numpy array (returned as numpy) or a Warp array (returned on its device)."""
@@ -188,6 +213,20 @@ class Corrector:
         dst = self.empty_output()
         self.launch(src, dst)
         return dst.numpy()
+
+
+@functools.lru_cache(maxsize=1)
+def _cpu_pool():
+    from concurrent.futures import ThreadPoolExecutor
+
+    return ThreadPoolExecutor(max_workers=os.cpu_count() or 1, thread_name_prefix="compcal-cpu")
+
+
+def _row_chunks(rows, device):
+    """Row ranges for one launch each: one on a GPU, one per core on the CPU device."""
+    parts = 1 if device.is_cuda or rows < 64 else min(os.cpu_count() or 1, rows // 32)
+    edges = np.linspace(0, rows, parts + 1).astype(int)
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
 
 
 def _as_batch(frames):
@@ -311,7 +350,7 @@ class Yuv420Corrector:
         self.luma.launch(ys, yd, stream=stream)
         for a, b in zip(cs, cd):
             wp.launch(self.chroma_kernel, dim=b.shape[:3],
-                      inputs=[a, b, self.chroma_coef, self.luma.per_frame, self.chroma_fill, self.luma.max_val],
+                      inputs=[a, b, self.chroma_coef, self.luma.per_frame, self.chroma_fill, self.luma.max_val, 0],
                       device=self.device, stream=stream)
 
     def __call__(self, frames):

@@ -82,6 +82,8 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
         per_frame: 1 to use row n for frame n, 0 to use row 0 for all.
         fill: the constant border value.
         max_val: the largest output value (integer dtypes), unused for floats.
+        row0: first output row of this launch (the launch covers rows row0 .. row0 + dim[1] - 1),
+            so that CPU launches can be split over threads.
     """
     if interp not in INTERPS or border not in BORDERS:
         raise ValueError(f"no kernel for interp={interp!r}, border={border!r}")
@@ -115,8 +117,9 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
 
     @wp.kernel(module="unique")
     def remap(src: wp.array4d(dtype=dtype), dst: wp.array4d(dtype=dtype), cf: wp.array2d(dtype=wp.float32),
-               per_frame: int, fill: float, max_val: float):
+               per_frame: int, fill: float, max_val: float, row0: int):
         n, yo, xo = wp.tid()
+        yo = yo + row0
         r = n * per_frame
         h = src.shape[1]
         w = src.shape[2]
@@ -166,3 +169,70 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
                 store(dst, n, yo, xo, c, acc, max_val)
 
     return remap
+
+
+@functools.lru_cache(maxsize=None)
+def get_kernel_u8x4(channels: int, border: str):
+    """Bilinear uint8 kernel writing four adjacent output pixels per thread as ``channels`` packed
+    32-bit words (for output rows whose width is a multiple of 4).
+
+    Kernel arguments as :func:`get_kernel`, but ``dst`` is a ``wp.array3d(dtype=uint32)`` view
+    (N, Ho, Wo * C / 4) of the uint8 output.
+    """
+    if border not in BORDERS:
+        raise ValueError(f"no kernel for border={border!r}")
+    b_const = border == "constant"
+    b_repl = border == "replicate"
+    nch = int(channels)
+
+    @wp.func
+    def tap_index(i: int, n: int) -> int:
+        if wp.static(b_const or b_repl):
+            return wp.clamp(i, 0, n - 1)
+        return reflect101(i, n)
+
+    @wp.func
+    def inside(i: int, n: int) -> float:
+        if wp.static(b_const):
+            if i < 0 or i >= n:
+                return 0.0
+        return 1.0
+
+    @wp.kernel(module="unique")
+    def remap_u8x4(src: wp.array4d(dtype=wp.uint8), dst: wp.array3d(dtype=wp.uint32), cf: wp.array2d(dtype=wp.float32),
+                   per_frame: int, fill: float, max_val: float, row0: int):
+        n, yo, q = wp.tid()
+        yo = yo + row0
+        r = n * per_frame
+        h = src.shape[1]
+        w = src.shape[2]
+        words = wp.vector(dtype=wp.uint32, length=wp.static(nch))
+        for p in range(4):
+            d = map_position(cf, r, float(4 * q + p), float(yo))
+            x0f = wp.floor(d[0])
+            y0f = wp.floor(d[1])
+            fx = d[0] - x0f
+            fy = d[1] - y0f
+            x0 = int(x0f)
+            y0 = int(y0f)
+            xa = tap_index(x0, w)
+            xb = tap_index(x0 + 1, w)
+            ya = tap_index(y0, h)
+            yb = tap_index(y0 + 1, h)
+            w00 = (1.0 - fx) * (1.0 - fy) * inside(x0, w) * inside(y0, h)
+            w10 = fx * (1.0 - fy) * inside(x0 + 1, w) * inside(y0, h)
+            w01 = (1.0 - fx) * fy * inside(x0, w) * inside(y0 + 1, h)
+            w11 = fx * fy * inside(x0 + 1, w) * inside(y0 + 1, h)
+            wf = 1.0 - (w00 + w10 + w01 + w11)
+            for c in range(wp.static(nch)):
+                v = (w00 * float(src[n, ya, xa, c]) + w10 * float(src[n, ya, xb, c])
+                     + w01 * float(src[n, yb, xa, c]) + w11 * float(src[n, yb, xb, c]))
+                if wp.static(b_const):
+                    v = v + wf * fill
+                b = wp.uint32(wp.clamp(wp.floor(v + 0.5), 0.0, 255.0))
+                k = p * wp.static(nch) + c
+                words[k // 4] = words[k // 4] | (b << wp.uint32(8 * (k % 4)))
+        for j in range(wp.static(nch)):
+            dst[n, yo, q * wp.static(nch) + j] = words[j]
+
+    return remap_u8x4

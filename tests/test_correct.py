@@ -242,3 +242,18 @@ def test_yuv420_rejects_odd_sizes(rng):
     cal = random_calibration(rng, "projective", 11, 8)
     with pytest.raises(ValueError, match="even width and height"):
         cc.correct_yuv420(np.zeros((12, 11), np.uint8), cal, device="cpu")
+
+
+@pytest.mark.parametrize("channels", [1, 3, 4])
+@pytest.mark.parametrize("border", ["constant", "replicate", "reflect"])
+def test_packed_uint8_kernel_equals_the_plain_kernel(channels, border, rng):
+    # the four-pixels-a-thread kernel must give bit-identical results to the one-pixel kernel
+    n, h, w = 2, 30, 44
+    frames = np.stack([smooth_image(rng, h, w, channels, np.uint8) for _ in range(n)])
+    cal = random_calibration(rng, "paper", w, h)
+    fast = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0)
+    slow = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0, vectorize=False)
+    assert fast.packed is not None and slow.packed is None
+    np.testing.assert_array_equal(fast(frames), slow(frames))
+    assert_close(fast(frames)[1], reference_correct(frames[1], cal.model, cal.params, border=border, fill=40.0),
+                 np.uint8)
