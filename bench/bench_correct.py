@@ -213,6 +213,54 @@ def main():
                 ts.append(time.perf_counter() - t0)
             row(f"{label}, {os.cpu_count()} host threads", 1, statistics.median(ts), 2 * h * w * 3, copy_gbs)
 
+    if "host" in sections:
+        from compcal_gpu.stream import HostPipeline
+
+        nb = max(1, n // 2)
+        shape = (nb, h, w, 3)
+        nbytes = nb * h * w * 3
+        hin = wp.empty(shape, dtype=wp.uint8, device="cpu", pinned=True)
+        hout = wp.empty(shape, dtype=wp.uint8, device="cpu", pinned=True)
+        hin.numpy()[...] = np.random.default_rng(0).integers(0, 256, shape, dtype=np.uint8)
+        d_in = wp.empty(shape, dtype=wp.uint8, device=device)
+        d_out = wp.empty(shape, dtype=wp.uint8, device=device)
+        s1, s2 = wp.Stream(device), wp.Stream(device)
+
+        def wall(fn, reps=10):
+            fn()
+            wp.synchronize_device(device)
+            ts = []
+            for _ in range(reps):
+                t0 = time.perf_counter()
+                fn()
+                wp.synchronize_device(device)
+                ts.append(time.perf_counter() - t0)
+            return statistics.median(ts)
+
+        t_up = wall(lambda: wp.copy(d_in, hin, stream=s1))
+        t_dn = wall(lambda: wp.copy(hout, d_out, stream=s2))
+
+        def both():
+            wp.copy(d_in, hin, stream=s1)
+            wp.copy(hout, d_out, stream=s2)
+
+        t_both = wall(both)
+        print(f"PCIe pinned: upload {nbytes / t_up / 1e9:.1f} GB/s, download {nbytes / t_dn / 1e9:.1f} GB/s, "
+              f"both at once {nbytes / t_both / 1e9:.1f} GB/s each way -> round trip {nb / t_both:,.0f} 4K frames/s")
+        pipe = HostPipeline(cc.Corrector(cal, shape, np.uint8, device=device), depth=3)
+        ring = [wp.empty(shape, dtype=wp.uint8, device="cpu", pinned=True) for _ in range(3)]
+        for r_ in ring:
+            r_.numpy()[...] = hin.numpy()
+        m = 24
+        for _ in pipe.run([ring[i % 3] for i in range(6)]):
+            pass
+        t0 = time.perf_counter()
+        for _ in pipe.run([ring[i % 3] for i in range(m)]):
+            pass
+        t = time.perf_counter() - t0
+        print(f"host-fed pipeline, pinned in/out, 3 streams: {m * nb / t:,.0f} 4K RGB u8 frames/s "
+              f"= {100 * (m * nb / t) / (nb / t_both):.1f} % of the measured PCIe round trip")
+
     if "formats" in sections:
         if copy_gbs is None:
             print("formats: run with 'resident' for the copy baseline")

@@ -1,0 +1,254 @@
+"""Lattice labelling: integer (i, j) indices for detected grid points.
+
+Growth starts at the point nearest the image centre, index (0, 0), with a local basis (e1 to the
+right, e2 downwards) from its nearest neighbours. Each labelled point predicts its four
+neighbours: by extrapolating along its row or column where the point behind it is labelled (this
+follows barrel and pincushion curvature and perspective), else by the local basis. A prediction
+takes the single candidate within ``tol`` of it; a candidate wanted by two labels, or a label with
+two candidates close together, is dropped. Finally every labelled point whose second differences
+along its row and column are inconsistent is dropped: a point is never mislabelled on purpose.
+"""
+from __future__ import annotations
+
+import heapq
+
+import numpy as np
+
+__all__ = ["label_lattice", "nearest_neighbour_spacing"]
+
+
+class _Hash:
+    """Uniform-grid spatial hash for radius queries."""
+
+    def __init__(self, pts, cell):
+        self.pts = pts
+        self.cell = cell
+        self.buckets = {}
+        for k, (x, y) in enumerate(pts):
+            self.buckets.setdefault((int(x // cell), int(y // cell)), []).append(k)
+
+    def near(self, q, r):
+        cx, cy = int(q[0] // self.cell), int(q[1] // self.cell)
+        span = int(np.ceil(r / self.cell))
+        out = []
+        for gx in range(cx - span, cx + span + 1):
+            for gy in range(cy - span, cy + span + 1):
+                out.extend(self.buckets.get((gx, gy), ()))
+        if not out:
+            return np.empty(0, int), np.empty(0)
+        out = np.asarray(out)
+        d = np.hypot(*(self.pts[out] - q).T)
+        keep = d <= r
+        order = np.argsort(d[keep])
+        return out[keep][order], d[keep][order]
+
+
+def nearest_neighbour_spacing(pts) -> float:
+    """Median distance from each point to its nearest other point."""
+    pts = np.asarray(pts, dtype=np.float64)
+    if len(pts) < 2:
+        raise ValueError("need at least 2 points to estimate the spacing")
+    best = np.full(len(pts), np.inf)
+    for a in range(0, len(pts), 512):
+        d = np.hypot(pts[a:a + 512, None, 0] - pts[None, :, 0], pts[a:a + 512, None, 1] - pts[None, :, 1])
+        d[np.arange(d.shape[0]), np.arange(a, a + d.shape[0])] = np.inf
+        best[a:a + 512] = d.min(axis=1)
+    return float(np.median(best))
+
+
+def _seed_basis(pts, grid, seed, spacing):
+    """e1 (rightwards) and e2 (downwards) from the seed's neighbours, or None. Each direction must
+    be confirmed by a neighbour on the opposite side (clutter rarely is)."""
+    idx, _ = grid.near(pts[seed], 1.8 * spacing)
+    vecs = pts[idx[1:13]] - pts[seed]
+    if len(vecs) < 4:
+        return None
+    pairs = []
+    for a in range(len(vecs)):
+        for b in range(a + 1, len(vecs)):
+            s = vecs[a] + vecs[b]
+            la, lb = np.hypot(*vecs[a]), np.hypot(*vecs[b])
+            if np.hypot(*s) < 0.15 * min(la, lb) and 0.75 < la / lb < 1.33:
+                pairs.append(0.5 * (vecs[a] - vecs[b]))
+    if len(pairs) < 2:
+        return None
+    pairs.sort(key=lambda v: np.hypot(*v))
+    e1 = e2 = None
+    base = pairs[0]
+    for v in pairs[1:]:
+        cross = abs(base[0] * v[1] - base[1] * v[0]) / (np.hypot(*base) * np.hypot(*v))
+        if cross > 0.85 and np.hypot(*v) < 1.6 * np.hypot(*base):  # not the diagonal (cross 0.71)
+            e1, e2 = base, v
+            break
+    if e1 is None:
+        return None
+    # Lagrange-Gauss reduction: the shortest basis, never a diagonal of the lattice
+    for _ in range(8):
+        if np.hypot(*e2) < np.hypot(*e1):
+            e1, e2 = e2, e1
+        m = np.round(float(e1 @ e2) / float(e1 @ e1))
+        if m == 0:
+            break
+        e2 = e2 - m * e1
+    if abs(e1[0]) / np.hypot(*e1) < abs(e2[0]) / np.hypot(*e2):
+        e1, e2 = e2, e1
+    e1 = e1 if e1[0] > 0 else -e1
+    e2 = e2 if e2[1] > 0 else -e2
+    return e1, e2
+
+
+def _residuals(pts, point_of, lab):
+    """Distances from a labelled point to the predictions of its row and column neighbours."""
+    i, j = lab
+    p = pts[point_of[lab]]
+    out = []
+    for di, dj in ((1, 0), (0, 1)):
+        a, b = point_of.get((i - di, j - dj)), point_of.get((i + di, j + dj))
+        if a is not None and b is not None:
+            out.append(np.hypot(*(0.5 * (pts[a] + pts[b]) - p)))
+        for s in (1, -1):
+            n1, n2 = point_of.get((i - s * di, j - s * dj)), point_of.get((i - 2 * s * di, j - 2 * s * dj))
+            if n1 is not None and n2 is not None:
+                out.append(np.hypot(*(2 * pts[n1] - pts[n2] - p)))
+    return out
+
+
+def _edge_ok(pts, point_of, a, b, d):
+    """Is the lattice edge a -> b (direction d) continuous with the edge behind a?"""
+    v = pts[point_of[b]] - pts[point_of[a]]
+    prev = point_of.get((a[0] - d[0], a[1] - d[1]))
+    nxt = point_of.get((b[0] + d[0], b[1] + d[1]))
+    for other, ref in ((prev, a), (nxt, b)):
+        if other is None:
+            continue
+        u = (pts[point_of[ref]] - pts[other]) if other == prev else (pts[other] - pts[point_of[ref]])
+        ratio = np.hypot(*v) / max(np.hypot(*u), 1e-9)
+        cos = float(v @ u) / max(np.hypot(*v) * np.hypot(*u), 1e-9)
+        if not (0.75 < ratio < 1.33 and cos > 0.95):
+            return False
+    return True
+
+
+def _verified(pts, point_of, spacing, seed=(0, 0), limit=0.05):
+    """Labels that (1) agree with a prediction of their row or column neighbours within
+    ``limit * spacing`` and (2) connect to the seed through geometrically continuous edges.
+    Iterated until stable."""
+    while True:
+        bad = [lab for lab in point_of
+               if not (res := _residuals(pts, point_of, lab)) or min(res) > limit * spacing]
+        if not bad:
+            break
+        for lab in bad:
+            point_of.pop(lab)
+    if seed not in point_of:
+        return [], []
+    seen, stack = {seed}, [seed]
+    while stack:
+        lab = stack.pop()
+        for d in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            nb = (lab[0] + d[0], lab[1] + d[1])
+            if nb in point_of and nb not in seen and _edge_ok(pts, point_of, lab, nb, d):
+                seen.add(nb)
+                stack.append(nb)
+    keep = [point_of[lab] for lab in seen]
+    return keep, list(seen)
+
+
+def label_lattice(points, image_size=None, tol=0.3, seed_point=None):
+    """Label ``points`` (K, 2) with lattice indices.
+
+    Args:
+        points: (K, 2) candidate positions (px).
+        image_size: (width, height); the seed is the candidate nearest its centre.
+        tol: acceptance radius around a prediction, as a fraction of the local spacing.
+        seed_point: (2,) position to seed from instead of the image centre.
+
+    Returns:
+        ``(keep, indices)``: indices into ``points`` (M,) and their (i, j) (M, 2) int, i growing
+        to the right and j downwards in the image, (0, 0) at the seed.
+
+    Raises:
+        ValueError: fewer than 5 points, or no lattice around the seed.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 5:
+        raise ValueError(f"need at least 5 candidate points of shape (K, 2), got {pts.shape}")
+    spacing = nearest_neighbour_spacing(pts)
+    grid = _Hash(pts, spacing)
+    if seed_point is None:
+        seed_point = (0.5 * (pts.min(0) + pts.max(0)) if image_size is None
+                      else np.array([(image_size[0] - 1) / 2.0, (image_size[1] - 1) / 2.0]))
+    order = np.argsort(np.hypot(*(pts - np.asarray(seed_point, dtype=np.float64)).T))
+    best = None
+    tried = 0
+    for seed in order[:12]:
+        basis = _seed_basis(pts, grid, seed, spacing)
+        if basis is None:
+            continue
+        tried += 1
+        keep, idx = _grow(pts, grid, int(seed), basis, spacing, tol)
+        if best is None or len(keep) > len(best[0]):
+            best = (keep, idx)
+        if len(keep) >= 0.5 * len(pts) or tried >= 3:
+            break
+    if best is None:
+        raise ValueError("no lattice found around the image centre (neighbours not in two directions)")
+    keep, idx = best
+    if not keep:
+        raise ValueError("no lattice found: no labelled point is confirmed by its neighbours")
+    keep = np.asarray(keep)
+    idx = np.asarray(idx, dtype=np.int64)
+    order = np.lexsort((idx[:, 0], idx[:, 1]))
+    return keep[order], idx[order]
+
+
+def _grow(pts, grid, seed, basis, spacing, tol):
+    """Region growing from ``seed`` with local ``basis``; returns verified (keep, labels)."""
+    label_of = {int(seed): (0, 0)}
+    point_of = {(0, 0): int(seed)}
+    local = {(0, 0): basis}
+    bad_points, bad_labels = set(), set()
+    heap = [(0.0, 0, 0)]
+    steps = ((1, 0), (-1, 0), (0, 1), (0, -1))
+    while heap:
+        _, i, j = heapq.heappop(heap)
+        if (i, j) in bad_labels or (i, j) not in point_of:
+            continue
+        p = pts[point_of[(i, j)]]
+        e1, e2 = local[(i, j)]
+        for di, dj in steps:
+            lab = (i + di, j + dj)
+            if lab in point_of or lab in bad_labels:
+                continue
+            back = point_of.get((i - di, j - dj))
+            step = e1 * di + e2 * dj
+            q = 2 * p - pts[back] if back is not None else p + step
+            r = tol * np.hypot(*step)
+            cand, dist = grid.near(q, 2.0 * r)
+            cand = [c for c in cand if c not in bad_points]
+            if not cand:
+                continue
+            c0 = cand[0]
+            d0 = np.hypot(*(pts[c0] - q))
+            if d0 > r:
+                continue
+            if len(cand) > 1 and np.hypot(*(pts[cand[1]] - q)) < 2.0 * d0 + 0.5:
+                bad_labels.add(lab)  # two candidates too close to tell apart
+                continue
+            if c0 in label_of:
+                # wanted by two labels: trust neither
+                other = label_of.pop(c0)
+                point_of.pop(other, None)
+                bad_labels.update((other, lab))
+                bad_points.add(c0)
+                continue
+            label_of[c0] = lab
+            point_of[lab] = c0
+            v = pts[c0] - p
+            ne1, ne2 = (v * di, e2) if di else (e1, v * dj)
+            local[lab] = (ne1, ne2)
+            heapq.heappush(heap, (float(abs(lab[0]) + abs(lab[1])), lab[0], lab[1]))
+    # consistency: each point must agree with what its row and column neighbours predict
+    # (interpolation from both sides, or extrapolation from two on one side); clutter accepted
+    # in place of a missing point fails this, true points pass with noise-level residuals
+    return _verified(pts, point_of, spacing)

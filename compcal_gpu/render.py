@@ -1,0 +1,178 @@
+"""Synthetic target renderer: line grids, chessboards and dot grids photographed through a model.
+
+Every output (distorted) pixel is supersampled ``ss x ss`` times; each sample is taken back to the
+ideal image through the exact inverse map and the target is evaluated there, so edges are
+anti-aliased and the truth is exact. Optional blur, noise, uneven light, JPEG compression and
+cropping follow. The truth lists every lattice point of the target with its index, ideal position,
+distorted position and whether it is visible in the image.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .calibration import Calibration
+from .inverse import radial_valid_radius
+
+__all__ = ["RenderSpec", "Rendered", "render"]
+
+TARGETS = ("lines", "chessboard", "dots")
+
+
+@dataclass
+class RenderSpec:
+    """What to render.
+
+    Attributes:
+        target: ``"lines"``, ``"chessboard"`` or ``"dots"``.
+        size: (width, height) of the photo.
+        spacing: lattice spacing in ideal px.
+        origin: ideal position of lattice index (0, 0); default the image centre.
+        extent: (i_min, i_max, j_min, j_max) of lattice indices drawn; default: far beyond the
+            image (the target runs off every edge). Chessboard squares span [i_min, i_max) etc.
+        line_width: line width in ideal px (lines); dot radius is ``dot_radius``.
+        dot_radius: dot radius in ideal px.
+        dark_on_light: dark target on a light background.
+        supersample: samples per pixel along each axis.
+        blur: Gaussian blur sigma in px (0 for none).
+        noise: Gaussian noise sigma in grey levels.
+        light: relative amplitude of a smooth illumination gradient (0 for even light).
+        jpeg: JPEG quality 1..100, or 0 for none.
+        crop: (x, y, width, height) of the photo to keep, or None.
+        seed: random seed for noise and light.
+    """
+
+    target: str = "lines"
+    size: tuple = (1280, 960)
+    spacing: float = 40.0
+    origin: tuple | None = None
+    extent: tuple | None = None
+    line_width: float = 3.0
+    dot_radius: float = 8.0
+    dark_on_light: bool = True
+    supersample: int = 4
+    blur: float = 0.0
+    noise: float = 0.0
+    light: float = 0.0
+    jpeg: int = 0
+    crop: tuple | None = None
+    seed: int = 0
+
+
+@dataclass
+class Rendered:
+    """A rendered photo (H, W) uint8 and its truth."""
+
+    image: np.ndarray
+    indices: np.ndarray  # (M, 2) int lattice indices (i, j) of the target's points
+    ideal: np.ndarray  # (M, 2) ideal positions
+    points: np.ndarray  # (M, 2) true positions in the photo (after crop)
+    visible: np.ndarray  # (M,) bool, inside the photo (1 px margin) and in front of the fold
+    spec: RenderSpec = field(default_factory=RenderSpec)
+    calibration: Calibration | None = None
+
+    def truth_dict(self) -> dict:
+        return {"format": "compcal-truth/1", "spec": {k: v for k, v in vars(self.spec).items()},
+                "calibration": self.calibration.to_dict() if self.calibration else None,
+                "points": [{"i": int(i), "j": int(j), "ideal": [float(a), float(b)], "x": float(x), "y": float(y),
+                            "visible": bool(v)}
+                           for (i, j), (a, b), (x, y), v in zip(self.indices, self.ideal, self.points, self.visible)]}
+
+    def truth_json(self) -> str:
+        return json.dumps(self.truth_dict(), indent=1, allow_nan=False)
+
+
+def _pattern(spec: RenderSpec, u, v, valid):
+    """Target coverage in [0, 1] (1 = target ink) at lattice coordinates u, v (ideal px / spacing)."""
+    i0, i1, j0, j1 = spec.extent
+    if spec.target == "lines":
+        half = 0.5 * spec.line_width / spec.spacing
+        inside_u = (u >= i0 - half) & (u <= i1 + half)
+        inside_v = (v >= j0 - half) & (v <= j1 + half)
+        on_u = (np.abs(u - np.round(u)) <= half) & (np.round(u) >= i0) & (np.round(u) <= i1) & inside_v
+        on_v = (np.abs(v - np.round(v)) <= half) & (np.round(v) >= j0) & (np.round(v) <= j1) & inside_u
+        ink = on_u | on_v
+    elif spec.target == "chessboard":
+        fu, fv = np.floor(u), np.floor(v)
+        inside = (fu >= i0) & (fu < i1) & (fv >= j0) & (fv < j1)
+        ink = inside & (((fu + fv) % 2) == 0)
+    else:
+        r = spec.dot_radius / spec.spacing
+        du, dv = u - np.round(u), v - np.round(v)
+        inside = (np.round(u) >= i0) & (np.round(u) <= i1) & (np.round(v) >= j0) & (np.round(v) <= j1)
+        ink = inside & (du * du + dv * dv <= r * r)
+    return (ink & valid).astype(np.float32)
+
+
+def render(cal: Calibration, spec: RenderSpec) -> Rendered:
+    """Render ``spec`` as photographed through ``cal`` (ideal -> photo map)."""
+    import cv2
+
+    if spec.target not in TARGETS:
+        raise ValueError(f"target must be one of {TARGETS}, got {spec.target!r}")
+    w, h = (int(v) for v in spec.size)
+    if w < 8 or h < 8:
+        raise ValueError(f"size must be at least 8x8, got {spec.size!r}")
+    if not spec.spacing > 2:
+        raise ValueError(f"spacing must be > 2 px, got {spec.spacing!r}")
+    ss = int(spec.supersample)
+    origin = spec.origin if spec.origin is not None else ((w - 1) / 2.0, (h - 1) / 2.0)
+    spec = RenderSpec(**{**vars(spec), "origin": tuple(float(v) for v in origin)})
+    if spec.extent is None:
+        n = int(np.ceil(2 * max(w, h) / spec.spacing)) + 2
+        spec.extent = (-n, n, -n, n)
+    # supersampled photo positions -> ideal positions
+    offs = (np.arange(ss) + 0.5) / ss - 0.5
+    acc = np.zeros((h, w), np.float32)
+    model, params = cal.model, cal.params
+    full = model.expand(params)
+    lim = radial_valid_radius(full[0]) if model.has_radial else np.inf
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    for oy in offs:
+        for ox in offs:
+            pts = np.column_stack([(xs + ox).ravel(), (ys + oy).ravel()])
+            valid = np.hypot(pts[:, 0] - full[1], pts[:, 1] - full[2]) < 0.999 * lim if model.has_radial \
+                else np.ones(len(pts), bool)
+            ideal = np.full_like(pts, np.nan)
+            ideal[valid] = cal.undistort(pts[valid])
+            u = (ideal[:, 0] - spec.origin[0]) / spec.spacing
+            v = (ideal[:, 1] - spec.origin[1]) / spec.spacing
+            acc += _pattern(spec, np.nan_to_num(u), np.nan_to_num(v), valid).reshape(h, w)
+    cover = acc / (ss * ss)
+    lo, hi = (40.0, 215.0) if spec.dark_on_light else (215.0, 40.0)
+    img = hi + (lo - hi) * cover
+    rng = np.random.default_rng(spec.seed)
+    if spec.light:
+        gx = np.linspace(-1, 1, w)[None, :]
+        gy = np.linspace(-1, 1, h)[:, None]
+        a, b, c = rng.uniform(-1, 1, 3)
+        img = img * (1.0 + spec.light * (a * gx + b * gy + c * gx * gy) / 3.0)
+    if spec.blur > 0:
+        img = cv2.GaussianBlur(img, (0, 0), spec.blur)
+    if spec.noise > 0:
+        img = img + rng.normal(0, spec.noise, img.shape)
+    img = np.clip(np.round(img), 0, 255).astype(np.uint8)
+    if spec.jpeg:
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(spec.jpeg)])
+        img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    # truth
+    i0, i1, j0, j1 = spec.extent
+    jj, ii = np.mgrid[j0:j1 + 1, i0:i1 + 1]
+    idx = np.column_stack([ii.ravel(), jj.ravel()])
+    ideal = idx * spec.spacing + np.asarray(spec.origin)
+    pts = cal.distort(ideal)
+    front = np.ones(len(pts), bool)
+    if model.has_radial and full[0] < 0:
+        r_fold = 1.0 / np.sqrt(-3.0 * full[0])
+        p = model.forward(model.restrict(np.concatenate([[0.0], full[1:]])), ideal)
+        front = np.hypot(p[:, 0] - full[1], p[:, 1] - full[2]) < 0.999 * r_fold
+    cx, cy = 0, 0
+    if spec.crop is not None:
+        cx, cy, cw, ch = (int(v) for v in spec.crop)
+        img = img[cy:cy + ch, cx:cx + cw].copy()
+        pts = pts - [cx, cy]
+    hh, ww = img.shape
+    vis = front & (pts[:, 0] >= 1) & (pts[:, 0] <= ww - 2) & (pts[:, 1] >= 1) & (pts[:, 1] <= hh - 2)
+    return Rendered(img, idx, ideal, pts, vis, spec, cal)

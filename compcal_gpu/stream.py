@@ -1,0 +1,92 @@
+"""Host-fed streaming: frames start and end in host memory, and upload, kernel and download of
+successive batches overlap on three CUDA streams through pinned staging buffers.
+
+On the CPU device there is nothing to overlap: batches are corrected in turn.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .correct import Corrector, _wp
+
+__all__ = ["HostPipeline"]
+
+
+class HostPipeline:
+    """Overlapped host -> device -> host correction of same-shaped batches.
+
+    Args:
+        corrector: a prepared :class:`~compcal_gpu.correct.Corrector` (its input shape and dtype).
+        depth: batches in flight (staging slots); 3 lets upload, kernel and download of three
+            successive batches run at once.
+
+    Use :meth:`pinned_input` for host buffers that upload without an extra copy, then
+    :meth:`run` over an iterable of batches; each yielded output is a view of a pinned buffer that
+    stays valid until the next one is taken (pass ``copy=True`` to keep copies).
+    """
+
+    def __init__(self, corrector: Corrector, depth: int = 3):
+        wp = _wp()
+        if depth < 1:
+            raise ValueError(f"depth must be at least 1, got {depth}")
+        self.corr = corrector
+        self.device = corrector.device
+        self.depth = depth
+        self.cuda = bool(self.device.is_cuda)
+        dt = corrector.wp_dtype
+        if self.cuda:
+            self.dev_in = [wp.empty(corrector.input_shape, dtype=dt, device=self.device) for _ in range(depth)]
+            self.dev_out = [corrector.empty_output() for _ in range(depth)]
+            self.host_in = [wp.empty(corrector.input_shape, dtype=dt, device="cpu", pinned=True) for _ in range(depth)]
+            self.host_out = [wp.empty(corrector.output_shape, dtype=dt, device="cpu", pinned=True)
+                             for _ in range(depth)]
+            self.s_up, self.s_k, self.s_down = (wp.Stream(self.device) for _ in range(3))
+            self.done = [None] * depth
+
+    def pinned_input(self):
+        """A pinned host array (numpy view) of the input shape, for producers that fill it in place."""
+        wp = _wp()
+        return wp.empty(self.corr.input_shape, dtype=self.corr.wp_dtype, device="cpu", pinned=True).numpy()
+
+    def _submit(self, slot, batch):
+        wp = _wp()
+        hin = self.host_in[slot]
+        src = batch
+        if isinstance(batch, np.ndarray):
+            view = hin.numpy()
+            if batch.shape != view.shape or batch.dtype != view.dtype:
+                raise ValueError(f"batch must be {view.shape} {view.dtype}, got {batch.shape} {batch.dtype}")
+            np.copyto(view, batch)
+            src = hin
+        wp.copy(self.dev_in[slot], src, stream=self.s_up)
+        up = self.s_up.record_event()
+        self.s_k.wait_event(up)
+        self.corr.launch(self.dev_in[slot], self.dev_out[slot], stream=self.s_k)
+        k = self.s_k.record_event()
+        self.s_down.wait_event(k)
+        wp.copy(self.host_out[slot], self.dev_out[slot], stream=self.s_down)
+        self.done[slot] = self.s_down.record_event()
+
+    def _collect(self, slot, copy):
+        wp = _wp()
+        wp.synchronize_event(self.done[slot])
+        self.done[slot] = None
+        out = self.host_out[slot].numpy()
+        return out.copy() if copy else out
+
+    def run(self, batches, copy: bool = False):
+        """Yield the corrected batch for each input batch (numpy (N, H, W, C) or pinned Warp arrays),
+        in order."""
+        if not self.cuda:
+            for b in batches:
+                yield self.corr(np.asarray(b))
+            return
+        pending = []
+        for i, batch in enumerate(batches):
+            slot = i % self.depth
+            if self.done[slot] is not None:
+                yield self._collect(pending.pop(0), copy)
+            self._submit(slot, batch)
+            pending.append(slot)
+        while pending:
+            yield self._collect(pending.pop(0), copy)
