@@ -1,0 +1,335 @@
+"""Grid target detection: observed points with integer lattice indices.
+
+Status (issue 3, in progress): the line-grid detector finds and labels crossings on rendered
+grids but its sub-pixel accuracy (about 0.08 px noise-free, 0.2 px with noise) is not yet at the
+0.05 px goal, and noisy images can defeat the candidate stage; chessboards use OpenCV; dots are
+plain weighted centroids. ``compcal calibrate`` is not written yet.
+
+- ``lines`` (the paper's target): adaptive threshold, a junction response (a box filter of the
+  line mask counts about twice the ink at a crossing), connected-component labelling (the paper's
+  centroids, kept as ``centroids``), lattice labelling, then sub-pixel refinement: both lines of a
+  crossing are located by darkness-weighted centroids of profiles across them on either side of
+  the crossing, fitted with quadratics and intersected.
+- ``chessboard``: OpenCV's ``findChessboardCornersSB`` (accuracy flag), falling back to the
+  classic detector plus ``cornerSubPix``.
+- ``dots``: blob centres by intensity-weighted centroids, lattice-labelled.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .lattice import label_lattice
+
+__all__ = ["Detection", "DetectionError", "detect", "TARGETS"]
+
+TARGETS = ("lines", "chessboard", "dots")
+
+
+class DetectionError(ValueError):
+    """No grid (or too little of one) was found."""
+
+
+@dataclass
+class Detection:
+    """Detected grid points.
+
+    Attributes:
+        points: (N, 2) float64 sub-pixel positions (px).
+        indices: (N, 2) int lattice indices (i right, j down; (0, 0) nearest the image centre).
+        target: the target kind.
+        image_size: (width, height).
+        centroids: (N, 2) the paper-style connected-component centroids of the same points
+            (lines only; NaN otherwise), for comparison.
+        candidates: (K, 2) all candidate positions before labelling.
+        spacing: median neighbour distance of the candidates (px).
+        polarity: ``"dark"`` (dark target on light) or ``"light"``.
+    """
+
+    points: np.ndarray
+    indices: np.ndarray
+    target: str
+    image_size: tuple
+    centroids: np.ndarray = field(default_factory=lambda: np.empty((0, 2)))
+    candidates: np.ndarray = field(default_factory=lambda: np.empty((0, 2)))
+    spacing: float = float("nan")
+    polarity: str = "dark"
+
+
+def _gray(image):
+    import cv2
+
+    a = np.asarray(image)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[:, :, 0]
+    if a.ndim == 3:
+        a = cv2.cvtColor(a[:, :, :3], cv2.COLOR_BGR2GRAY) if a.dtype == np.uint8 else a[:, :, :3].mean(axis=2)
+    if a.ndim != 2:
+        raise ValueError(f"image must be (H, W) or (H, W, C), got shape {np.shape(image)}")
+    if a.shape[0] < 16 or a.shape[1] < 16:
+        raise ValueError(f"image too small for a grid: {a.shape[1]}x{a.shape[0]}")
+    a = a.astype(np.float32)
+    if np.issubdtype(np.asarray(image).dtype, np.integer) and np.asarray(image).dtype != np.uint8:
+        a *= 255.0 / float(np.iinfo(np.asarray(image).dtype).max)
+    return a
+
+
+def detect(image, target="lines", *, grid=None, min_points=6) -> Detection:
+    """Detect a grid target.
+
+    Args:
+        image: (H, W) or (H, W, C) image (uint8, uint16 or float in 0..255).
+        target: ``"lines"``, ``"chessboard"`` or ``"dots"``.
+        grid: (cols, rows) of inner corners, required for ``"chessboard"``; optional otherwise.
+        min_points: fewer labelled points than this raises :class:`DetectionError`.
+
+    Raises:
+        ValueError: bad arguments; DetectionError: no grid found.
+    """
+    if target not in TARGETS:
+        raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
+    g = _gray(image)
+    if target == "chessboard":
+        det = _chessboard(g, grid)
+    elif target == "lines":
+        det = _lines(g)
+    else:
+        det = _dots(g)
+    if len(det.points) < min_points:
+        raise DetectionError(f"only {len(det.points)} grid point(s) found (need {min_points})")
+    return det
+
+
+# -- line grids ------------------------------------------------------------------------------
+def _line_mask(g):
+    import cv2
+
+    h, w = g.shape
+    block = max(15, (min(h, w) // 16) | 1)
+    mean = cv2.blur(g, (block, block))
+    diff = g - mean
+    c = max(3.0, 0.5 * float(np.std(diff)) * 0.3)
+    dark = (diff < -c).astype(np.uint8)
+    light = (diff > c).astype(np.uint8)
+    return (dark, "dark") if dark.mean() <= light.mean() else (light, "light")
+
+
+def _line_width(mask):
+    import cv2
+
+    dt = cv2.distanceTransform(mask, cv2.DIST_L2, 5)
+    ridge = (dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8))) & (dt > 0)
+    vals = dt[ridge]
+    if vals.size == 0:
+        raise DetectionError("no lines found")
+    return float(max(1.0, 2.0 * np.median(vals)))
+
+
+def _junctions(mask, lw):
+    """Candidate crossings: components of a high box-filtered ink fraction; (K, 2) centroids."""
+    import cv2
+
+    k = int(max(5, round(3.0 * lw))) | 1
+    frac = cv2.boxFilter(mask.astype(np.float32), -1, (k, k), normalize=True)
+    # the typical response on a line (most ink pixels lie on lines, not at crossings); a crossing
+    # has about 2 - lw / k times as much
+    line_only = min(float(np.median(frac[mask > 0])), lw / k)
+    strong = (frac > 1.4 * line_only).astype(np.uint8)
+    n, lab, stats, cents = cv2.connectedComponentsWithStats(strong, connectivity=8)
+    if n <= 1:
+        raise DetectionError("no line crossings found")
+    area = stats[1:, cv2.CC_STAT_AREA]
+    keep = area >= max(2, 0.3 * np.median(area))
+    return cents[1:][keep].astype(np.float64)
+
+
+def _neighbour_dirs(points, indices):
+    """Unit directions of the two lattice lines through each point, and the half-distances to
+    the neighbours along them; NaN where a direction has no neighbour."""
+    lut = {(int(i), int(j)): k for k, (i, j) in enumerate(indices)}
+    n = len(points)
+    dirs = np.full((n, 2, 2), np.nan)
+    reach = np.full((n, 2), np.nan)
+    for k, (i, j) in enumerate(indices):
+        for a, (di, dj) in enumerate(((1, 0), (0, 1))):
+            f = lut.get((int(i) + di, int(j) + dj))
+            b = lut.get((int(i) - di, int(j) - dj))
+            if f is not None and b is not None:
+                v = points[f] - points[b]
+                r = 0.25 * np.hypot(*v)
+            elif f is not None:
+                v = points[f] - points[k]
+                r = 0.5 * np.hypot(*v)
+            elif b is not None:
+                v = points[k] - points[b]
+                r = 0.5 * np.hypot(*v)
+            else:
+                continue
+            dirs[k, a] = v / np.hypot(*v)
+            reach[k, a] = r
+    return dirs, reach
+
+
+def _refine_lines(g, pts, indices, lw, polarity):
+    """Sub-pixel crossings by intersecting locally fitted line centres. Returns (points, ok)."""
+    import cv2
+
+    dirs, reach = _neighbour_dirs(pts, indices)
+    ok = np.isfinite(dirs).all(axis=(1, 2)) & np.isfinite(reach).all(axis=1)
+    out = pts.copy()
+    if not ok.any():
+        return out, ok
+    p = pts[ok]
+    t = dirs[ok]  # (P, 2 lines, 2)
+    nrm = np.stack([-t[..., 1], t[..., 0]], axis=-1)
+    r_out = 0.85 * reach[ok].min(axis=1)  # along-line extent (px), within half a cell
+    r_in = np.minimum(1.5 * lw + 2.0, 0.6 * r_out)
+    ns = 6
+    frac = np.linspace(0.0, 1.0, ns)
+    s_pos = r_in[:, None] + (r_out - r_in)[:, None] * frac  # (P, ns)
+    s = np.concatenate([-s_pos[:, ::-1], s_pos], axis=1)  # (P, S)
+    half = lw + 3.0
+    o = np.arange(-half, half + 1e-9, 0.5)  # across offsets
+    # positions (P, 2, S, O, 2)
+    pos = (p[:, None, None, None, :] + s[:, None, :, None, None] * t[:, :, None, None, :]
+           + o[None, None, None, :, None] * nrm[:, :, None, None, :])
+    shape = pos.shape[:-1]
+    mx = pos[..., 0].reshape(-1, len(o)).astype(np.float32)
+    my = pos[..., 1].reshape(-1, len(o)).astype(np.float32)
+    prof = cv2.remap(g, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(shape).astype(np.float64)
+    edge = 3
+    base = 0.5 * (prof[..., :edge].mean(-1) + prof[..., -edge:].mean(-1))
+    ink = (base[..., None] - prof) if polarity == "dark" else (prof - base[..., None])
+    ink = np.clip(ink, 0.0, None)
+    strength = ink.sum(-1)
+    centre = (ink * o).sum(-1) / np.maximum(strength, 1e-9)  # (P, 2, S)
+    # inside the image, and with real ink
+    inside = ((pos[..., 0] >= 0) & (pos[..., 0] <= g.shape[1] - 1) & (pos[..., 1] >= 0)
+              & (pos[..., 1] <= g.shape[0] - 1)).all(-1)
+    wgt = np.where(inside & (strength > 0.25 * np.median(strength)), strength, 0.0)
+    # weighted quadratic fit c(s) = q0 + q1 s + q2 s^2 per line
+    sv = np.broadcast_to(s[:, None, :], centre.shape)
+    basis = np.stack([np.ones_like(sv), sv, sv * sv], axis=-1)  # (P, 2, S, 3)
+    ata = np.einsum("plsi,pls,plsj->plij", basis, wgt, basis)
+    atb = np.einsum("plsi,pls,pls->pli", basis, wgt, centre)
+    good = (np.count_nonzero(wgt > 0, axis=-1) >= 6).all(axis=1)
+    ata[~good] = np.eye(3)
+    q = np.linalg.solve(ata + 1e-9 * np.eye(3), atb[..., None])[..., 0]  # (P, 2, 3)
+    # intersect: p + s1 t1 + c1(s1) n1 = p + s2 t2 + c2(s2) n2, Newton on (s1, s2)
+    sol = np.zeros((len(p), 2))
+    for _ in range(4):
+        s1, s2 = sol[:, 0], sol[:, 1]
+        c1 = q[:, 0, 0] + q[:, 0, 1] * s1 + q[:, 0, 2] * s1 * s1
+        c2 = q[:, 1, 0] + q[:, 1, 1] * s2 + q[:, 1, 2] * s2 * s2
+        d1 = q[:, 0, 1] + 2 * q[:, 0, 2] * s1
+        d2 = q[:, 1, 1] + 2 * q[:, 1, 2] * s2
+        f = s1[:, None] * t[:, 0] + c1[:, None] * nrm[:, 0] - s2[:, None] * t[:, 1] - c2[:, None] * nrm[:, 1]
+        j1 = t[:, 0] + d1[:, None] * nrm[:, 0]
+        j2 = -(t[:, 1] + d2[:, None] * nrm[:, 1])
+        jac = np.stack([j1, j2], axis=-1)  # (P, 2, 2)
+        det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
+        good &= np.abs(det) > 0.2
+        det = np.where(np.abs(det) > 1e-12, det, 1.0)
+        step = np.stack([(jac[:, 1, 1] * f[:, 0] - jac[:, 0, 1] * f[:, 1]) / det,
+                         (-jac[:, 1, 0] * f[:, 0] + jac[:, 0, 0] * f[:, 1]) / det], axis=1)
+        sol -= step
+    s1 = sol[:, 0]
+    c1 = q[:, 0, 0] + q[:, 0, 1] * s1 + q[:, 0, 2] * s1 * s1
+    x = p + s1[:, None] * t[:, 0] + c1[:, None] * nrm[:, 0]
+    good &= np.hypot(*(x - p).T) < 0.5 * lw + 2.0
+    idx = np.flatnonzero(ok)
+    out[idx[good]] = x[good]
+    ok[idx[~good]] = False
+    return out, ok
+
+
+def _lines(g):
+    mask, polarity = _line_mask(g)
+    lw = _line_width(mask)
+    cand = _junctions(mask, lw)
+    if len(cand) < 5:
+        raise DetectionError(f"only {len(cand)} line crossing(s) found")
+    h, w = g.shape
+    try:
+        keep, idx = label_lattice(cand, (w, h))
+    except ValueError as exc:
+        raise DetectionError(str(exc)) from None
+    cents = cand[keep]
+    # two passes: refine, then refine again from the refined positions (better directions)
+    pts, ok = _refine_lines(g, cents, idx, lw, polarity)
+    pts2, ok2 = _refine_lines(g, np.where(ok[:, None], pts, cents), idx, lw, polarity)
+    ok &= ok2
+    from .lattice import nearest_neighbour_spacing
+
+    return Detection(pts2[ok], idx[ok], "lines", (w, h), cents[ok], cand, nearest_neighbour_spacing(cand), polarity)
+
+
+# -- dots --------------------------------------------------------------------------------------
+def _dots(g):
+    import cv2
+
+    mask, polarity = _line_mask(g)
+    n, lab, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n <= 6:
+        raise DetectionError("no dot grid found")
+    area = stats[1:, cv2.CC_STAT_AREA].astype(float)
+    med = np.median(area)
+    sel = np.flatnonzero((area > 0.3 * med) & (area < 3.0 * med)) + 1
+    # intensity-weighted centroids inside each blob's bounding box
+    h, w = g.shape
+    pts = []
+    for c in sel:
+        x, y, bw, bh = stats[c, :4]
+        x0, y0, x1, y1 = max(x - 2, 0), max(y - 2, 0), min(x + bw + 2, w), min(y + bh + 2, h)
+        patch = g[y0:y1, x0:x1]
+        base = np.percentile(patch, 90 if polarity == "dark" else 10)
+        wgt = np.clip(base - patch if polarity == "dark" else patch - base, 0, None)
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        s = wgt.sum()
+        if s > 0:
+            pts.append(((wgt * xx).sum() / s, (wgt * yy).sum() / s))
+    pts = np.asarray(pts)
+    if len(pts) < 5:
+        raise DetectionError("no dot grid found")
+    try:
+        keep, idx = label_lattice(pts, (w, h))
+    except ValueError as exc:
+        raise DetectionError(str(exc)) from None
+    from .lattice import nearest_neighbour_spacing
+
+    return Detection(pts[keep], idx, "dots", (w, h), np.full((len(keep), 2), np.nan), pts,
+                     nearest_neighbour_spacing(pts), polarity)
+
+
+# -- chessboards -------------------------------------------------------------------------------
+def _chessboard(g, grid):
+    import cv2
+
+    if grid is None or len(grid) != 2 or min(grid) < 2:
+        raise ValueError(f"a chessboard needs grid=(cols, rows) of inner corners, got {grid!r}")
+    cols, rows = int(grid[0]), int(grid[1])
+    img = np.clip(g, 0, 255).astype(np.uint8)
+    found, corners = cv2.findChessboardCornersSB(img, (cols, rows), flags=cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_EXHAUSTIVE)
+    if not found:
+        found, corners = cv2.findChessboardCorners(img, (cols, rows), flags=cv2.CALIB_CB_ADAPTIVE_THRESH
+                                                   | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if not found:
+            raise DetectionError(f"no {cols}x{rows} chessboard found")
+        corners = cv2.cornerSubPix(img, corners, (11, 11), (-1, -1),
+                                   (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4))
+    pts = corners.reshape(-1, 2).astype(np.float64)
+    ii, jj = np.meshgrid(np.arange(cols), np.arange(rows))
+    idx = np.column_stack([ii.ravel(), jj.ravel()])
+    # orient: i grows to the right, j downwards
+    grid_pts = pts.reshape(rows, cols, 2)
+    if grid_pts[0, -1, 0] < grid_pts[0, 0, 0] and grid_pts[-1, 0, 1] < grid_pts[0, 0, 1]:
+        grid_pts = grid_pts[::-1, ::-1]
+    elif abs(grid_pts[0, -1, 1] - grid_pts[0, 0, 1]) > abs(grid_pts[0, -1, 0] - grid_pts[0, 0, 0]):
+        pass  # rotated by about 90 degrees: keep OpenCV's order (consistent within the board)
+    pts = grid_pts.reshape(-1, 2)
+    h, w = g.shape
+    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    c = int(np.argmin(np.hypot(*(pts - centre).T)))
+    idx = idx - idx[c]
+    return Detection(pts, idx, "chessboard", (w, h), np.full(pts.shape, np.nan), pts, float("nan"), "dark")
