@@ -20,6 +20,7 @@ Coefficient rows (``wp.array2d(dtype=float32)``, one row per batch or per frame)
 """
 
 import functools
+from typing import Any
 
 import warp as wp
 
@@ -71,6 +72,76 @@ def cubic_weight(t: float) -> float:
     return 0.0
 
 
+@wp.struct
+class Taps:
+    """The four bilinear neighbours of a sample position and their area weights (d1..d4)."""
+
+    xa: int
+    xb: int
+    ya: int
+    yb: int
+    w00: float
+    w10: float
+    w01: float
+    w11: float
+
+
+@functools.lru_cache(maxsize=None)
+def border_funcs(border: str):
+    """(tap_index, inside, bilinear_taps, bilinear) Warp functions for one border policy.
+
+    ``tap_index(i, n)`` maps a tap index into [0, n); ``inside(i, n)`` is 1 for a tap inside the
+    image, 0 outside under the constant border (its weight goes to the fill value);
+    ``bilinear_taps(xs, ys, w, h)`` gives the four neighbours of (xs, ys) with their weights, and
+    ``bilinear(src, n, taps, c, fill)`` the interpolated value of channel c."""
+    if border not in BORDERS:
+        raise ValueError(f"no kernel for border={border!r}")
+    b_const = border == "constant"
+    b_repl = border == "replicate"
+
+    @wp.func
+    def tap_index(i: int, n: int) -> int:
+        if wp.static(b_const or b_repl):
+            return wp.clamp(i, 0, n - 1)
+        return reflect101(i, n)
+
+    @wp.func
+    def inside(i: int, n: int) -> float:
+        if wp.static(b_const):
+            if i < 0 or i >= n:
+                return 0.0
+        return 1.0
+
+    @wp.func
+    def bilinear_taps(xs: float, ys: float, w: int, h: int) -> Taps:
+        x0f = wp.floor(xs)
+        y0f = wp.floor(ys)
+        fx = xs - x0f
+        fy = ys - y0f
+        x0 = int(x0f)
+        y0 = int(y0f)
+        t = Taps()
+        t.xa = tap_index(x0, w)
+        t.xb = tap_index(x0 + 1, w)
+        t.ya = tap_index(y0, h)
+        t.yb = tap_index(y0 + 1, h)
+        t.w00 = (1.0 - fx) * (1.0 - fy) * inside(x0, w) * inside(y0, h)
+        t.w10 = fx * (1.0 - fy) * inside(x0 + 1, w) * inside(y0, h)
+        t.w01 = (1.0 - fx) * fy * inside(x0, w) * inside(y0 + 1, h)
+        t.w11 = fx * fy * inside(x0 + 1, w) * inside(y0 + 1, h)
+        return t
+
+    @wp.func
+    def bilinear(src: wp.array4d(dtype=Any), n: int, t: Taps, c: int, fill: float) -> float:
+        v = (t.w00 * float(src[n, t.ya, t.xa, c]) + t.w10 * float(src[n, t.ya, t.xb, c])
+             + t.w01 * float(src[n, t.yb, t.xa, c]) + t.w11 * float(src[n, t.yb, t.xb, c]))
+        if wp.static(b_const):
+            v = v + (1.0 - (t.w00 + t.w10 + t.w01 + t.w11)) * fill
+        return v
+
+    return tap_index, inside, bilinear_taps, bilinear
+
+
 @functools.lru_cache(maxsize=None)
 def get_kernel(dtype, channels: int, interp: str, border: str):
     """The remap kernel specialised for one combination (cached).
@@ -90,23 +161,9 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
     is_int = dtype in (wp.uint8, wp.uint16)
     bicubic = interp == "bicubic"
     b_const = border == "constant"
-    b_repl = border == "replicate"
     nch = int(channels)
 
-    @wp.func
-    def tap_index(i: int, n: int) -> int:
-        if wp.static(b_repl):
-            return wp.clamp(i, 0, n - 1)
-        if wp.static(b_const):
-            return wp.clamp(i, 0, n - 1)  # the weight of an outside tap goes to the fill value
-        return reflect101(i, n)
-
-    @wp.func
-    def inside(i: int, n: int) -> float:
-        if wp.static(b_const):
-            if i < 0 or i >= n:
-                return 0.0
-        return 1.0
+    tap_index, inside, bilinear_taps, bilinear = border_funcs(border)
 
     @wp.func
     def store(dst: wp.array4d(dtype=dtype), n: int, y: int, x: int, c: int, v: float, max_val: float):
@@ -126,30 +183,18 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
         d = map_position(cf, r, float(xo), float(yo))
         xs = d[0]
         ys = d[1]
-        x0f = wp.floor(xs)
-        y0f = wp.floor(ys)
-        fx = xs - x0f
-        fy = ys - y0f
-        x0 = int(x0f)
-        y0 = int(y0f)
         if wp.static(not bicubic):
             # the paper's area weights d1..d4 of the four neighbours
-            xa = tap_index(x0, w)
-            xb = tap_index(x0 + 1, w)
-            ya = tap_index(y0, h)
-            yb = tap_index(y0 + 1, h)
-            w00 = (1.0 - fx) * (1.0 - fy) * inside(x0, w) * inside(y0, h)
-            w10 = fx * (1.0 - fy) * inside(x0 + 1, w) * inside(y0, h)
-            w01 = (1.0 - fx) * fy * inside(x0, w) * inside(y0 + 1, h)
-            w11 = fx * fy * inside(x0 + 1, w) * inside(y0 + 1, h)
-            wf = 1.0 - (w00 + w10 + w01 + w11)
+            t = bilinear_taps(xs, ys, w, h)
             for c in range(wp.static(nch)):
-                v = (w00 * float(src[n, ya, xa, c]) + w10 * float(src[n, ya, xb, c])
-                     + w01 * float(src[n, yb, xa, c]) + w11 * float(src[n, yb, xb, c]))
-                if wp.static(b_const):
-                    v = v + wf * fill
-                store(dst, n, yo, xo, c, v, max_val)
+                store(dst, n, yo, xo, c, bilinear(src, n, t, c, fill), max_val)
         else:
+            x0f = wp.floor(xs)
+            y0f = wp.floor(ys)
+            fx = xs - x0f
+            fy = ys - y0f
+            x0 = int(x0f)
+            y0 = int(y0f)
             wxs = wp.vec4(cubic_weight(fx + 1.0), cubic_weight(fx), cubic_weight(1.0 - fx), cubic_weight(2.0 - fx))
             wys = wp.vec4(cubic_weight(fy + 1.0), cubic_weight(fy), cubic_weight(1.0 - fy), cubic_weight(2.0 - fy))
             for c in range(wp.static(nch)):
@@ -179,24 +224,8 @@ def get_kernel_u8x4(channels: int, border: str):
     Kernel arguments as :func:`get_kernel`, but ``dst`` is a ``wp.array3d(dtype=uint32)`` view
     (N, Ho, Wo * C / 4) of the uint8 output.
     """
-    if border not in BORDERS:
-        raise ValueError(f"no kernel for border={border!r}")
-    b_const = border == "constant"
-    b_repl = border == "replicate"
     nch = int(channels)
-
-    @wp.func
-    def tap_index(i: int, n: int) -> int:
-        if wp.static(b_const or b_repl):
-            return wp.clamp(i, 0, n - 1)
-        return reflect101(i, n)
-
-    @wp.func
-    def inside(i: int, n: int) -> float:
-        if wp.static(b_const):
-            if i < 0 or i >= n:
-                return 0.0
-        return 1.0
+    _, _, bilinear_taps, bilinear = border_funcs(border)
 
     @wp.kernel(module="unique")
     def remap_u8x4(src: wp.array4d(dtype=wp.uint8), dst: wp.array3d(dtype=wp.uint32), cf: wp.array2d(dtype=wp.float32),
@@ -209,26 +238,9 @@ def get_kernel_u8x4(channels: int, border: str):
         words = wp.vector(dtype=wp.uint32, length=wp.static(nch))
         for p in range(4):
             d = map_position(cf, r, float(4 * q + p), float(yo))
-            x0f = wp.floor(d[0])
-            y0f = wp.floor(d[1])
-            fx = d[0] - x0f
-            fy = d[1] - y0f
-            x0 = int(x0f)
-            y0 = int(y0f)
-            xa = tap_index(x0, w)
-            xb = tap_index(x0 + 1, w)
-            ya = tap_index(y0, h)
-            yb = tap_index(y0 + 1, h)
-            w00 = (1.0 - fx) * (1.0 - fy) * inside(x0, w) * inside(y0, h)
-            w10 = fx * (1.0 - fy) * inside(x0 + 1, w) * inside(y0, h)
-            w01 = (1.0 - fx) * fy * inside(x0, w) * inside(y0 + 1, h)
-            w11 = fx * fy * inside(x0 + 1, w) * inside(y0 + 1, h)
-            wf = 1.0 - (w00 + w10 + w01 + w11)
+            t = bilinear_taps(d[0], d[1], w, h)
             for c in range(wp.static(nch)):
-                v = (w00 * float(src[n, ya, xa, c]) + w10 * float(src[n, ya, xb, c])
-                     + w01 * float(src[n, yb, xa, c]) + w11 * float(src[n, yb, xb, c]))
-                if wp.static(b_const):
-                    v = v + wf * fill
+                v = bilinear(src, n, t, c, fill)
                 b = wp.uint32(wp.clamp(wp.floor(v + 0.5), 0.0, 255.0))
                 k = p * wp.static(nch) + c
                 words[k // 4] = words[k // 4] | (b << wp.uint32(8 * (k % 4)))
