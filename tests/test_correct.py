@@ -257,3 +257,23 @@ def test_packed_uint8_kernel_equals_the_plain_kernel(channels, border, rng):
     np.testing.assert_array_equal(fast(frames), slow(frames))
     assert_close(fast(frames)[1], reference_correct(frames[1], cal.model, cal.params, border=border, fill=40.0),
                  np.uint8)
+
+
+def test_warp_array_input_returns_a_warp_array(rng):
+    frames = np.stack([smooth_image(rng, 20, 24, 3, np.uint8) for _ in range(2)])
+    cal = random_calibration(rng, "projective", 24, 20)
+    out = cc.correct(warp.array(frames, dtype=warp.uint8, device="cpu"), cal)
+    assert isinstance(out, warp.array) and out.shape == frames.shape
+    np.testing.assert_array_equal(out.numpy(), cc.correct(frames, cal, device="cpu"))
+
+
+def test_host_pipeline_yields_each_batch_in_order(rng):
+    from compcal_gpu.stream import HostPipeline
+
+    cal = random_calibration(rng, "projective", 24, 20)
+    batches = [np.stack([smooth_image(rng, 20, 24, 1, np.uint16)]) for _ in range(5)]
+    pipe = HostPipeline(cc.Corrector(cal, batches[0].shape, np.uint16, device="cpu"), depth=2)
+    outs = list(pipe.run(batches, copy=True))
+    assert len(outs) == 5
+    for b, o in zip(batches, outs):
+        np.testing.assert_array_equal(o, cc.correct(b, cal, device="cpu"))
