@@ -25,6 +25,8 @@ from .lattice import label_lattice
 __all__ = ["Detection", "DetectionError", "detect", "TARGETS"]
 
 TARGETS = ("lines", "chessboard", "dots")
+HALO = 2.0  # across-line window beyond half the line width, px
+ALONG = 1.8  # along-line fit range, in half-spacings (up to the neighbouring crossings)
 
 
 class DetectionError(ValueError):
@@ -171,75 +173,102 @@ def _neighbour_dirs(points, indices):
     return dirs, reach
 
 
+def _line_centres(g, p, t, reach, lw, polarity):
+    """Centres of one line through each point, on the pixel grid (no interpolation).
+
+    For a line closer to horizontal, each pixel column near the point gives the darkness-weighted
+    centroid of the rows across the line (exact for a pixel-integrated straight line); for a line
+    closer to vertical, each row gives it over columns. Columns or rows within the crossing are
+    skipped. Returns (along (P, S), across (P, S), weight (P, S), column_mode (P,)) in coordinates
+    relative to the point: ``across = f(along)``.
+    """
+    h, w = g.shape
+    col = np.abs(t[:, 0]) >= np.abs(t[:, 1])
+    # along/across axes per point: (x, y) for column mode, (y, x) for row mode
+    pa = np.where(col, p[:, 0], p[:, 1])
+    pc = np.where(col, p[:, 1], p[:, 0])
+    slope = np.where(col, t[:, 1] / np.where(col, t[:, 0], 1.0), t[:, 0] / np.where(col, 1.0, t[:, 1]))
+    r_in = np.full(len(p), np.ceil(0.75 * lw + 2.0))
+    r_out = np.maximum(np.floor(reach * np.where(col, np.abs(t[:, 0]), np.abs(t[:, 1]))), r_in + 3)
+    smax = int(r_out.max())
+    steps = np.arange(-smax, smax + 1)
+    along = np.round(pa)[:, None] + steps[None, :]  # integer columns (or rows)
+    rel = along - pa[:, None]
+    use = (np.abs(rel) >= r_in[:, None]) & (np.abs(rel) <= r_out[:, None])
+    centre = pc[:, None] + slope[:, None] * rel  # predicted line position across
+    half = int(np.ceil(0.5 * lw + HALO))
+    offs = np.arange(-half, half + 1)
+    across = np.round(centre)[:, :, None] + offs[None, None, :]  # (P, S, O) integer
+    xs = np.where(col[:, None, None], along[:, :, None], across)
+    ys = np.where(col[:, None, None], across, along[:, :, None])
+    inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
+    vals = g[np.clip(ys, 0, h - 1).astype(int), np.clip(xs, 0, w - 1).astype(int)].astype(np.float64)
+    base = 0.5 * (vals[..., :2].mean(-1) + vals[..., -2:].mean(-1))
+    ink = (base[..., None] - vals) if polarity == "dark" else (vals - base[..., None])
+    ink = np.where(inside, ink, 0.0)
+    strength = ink.sum(-1)
+    pos = (ink * across).sum(-1) / np.where(np.abs(strength) > 1e-9, strength, 1.0)
+    # iterated Gaussian-weighted centroid: less noise than the plain one, and unbiased for a
+    # symmetric profile at its fixed point (the weights are wide enough to sum smoothly)
+    sw = max(1.2, 0.45 * lw)
+    for _ in range(4):
+        wts = ink * np.exp(-0.5 * ((across - pos[..., None]) / sw) ** 2)
+        den = wts.sum(-1)
+        pos = np.where(np.abs(den) > 1e-9, (wts * across).sum(-1) / np.where(np.abs(den) > 1e-9, den, 1.0), pos)
+    ok = use & inside.all(-1) & (strength > 0)
+    med = np.median(strength[ok]) if ok.any() else 1.0
+    ok &= strength > 0.4 * med
+    return rel, pos - pc[:, None], np.where(ok, 1.0, 0.0), col
+
+
+def _fit_quadratic(x, y, wgt):
+    """Weighted least squares ``y = q0 + q1 x + q2 x^2`` per row; (P, 3) and a validity mask."""
+    basis = np.stack([np.ones_like(x), x, x * x], axis=-1)
+    ata = np.einsum("psi,ps,psj->pij", basis, wgt, basis)
+    atb = np.einsum("psi,ps,ps->pi", basis, wgt, y)
+    good = np.count_nonzero(wgt > 0, axis=-1) >= 6
+    ata[~good] = np.eye(3)
+    return np.linalg.solve(ata + 1e-9 * np.eye(3), atb[..., None])[..., 0], good
+
+
 def _refine_lines(g, pts, indices, lw, polarity):
     """Sub-pixel crossings by intersecting locally fitted line centres. Returns (points, ok)."""
-    import cv2
-
     dirs, reach = _neighbour_dirs(pts, indices)
     ok = np.isfinite(dirs).all(axis=(1, 2)) & np.isfinite(reach).all(axis=1)
     out = pts.copy()
     if not ok.any():
         return out, ok
     p = pts[ok]
-    t = dirs[ok]  # (P, 2 lines, 2)
-    nrm = np.stack([-t[..., 1], t[..., 0]], axis=-1)
-    r_out = 0.85 * reach[ok].min(axis=1)  # along-line extent (px), within half a cell
-    r_in = np.minimum(1.5 * lw + 2.0, 0.6 * r_out)
-    ns = 6
-    frac = np.linspace(0.0, 1.0, ns)
-    s_pos = r_in[:, None] + (r_out - r_in)[:, None] * frac  # (P, ns)
-    s = np.concatenate([-s_pos[:, ::-1], s_pos], axis=1)  # (P, S)
-    half = lw + 3.0
-    o = np.arange(-half, half + 1e-9, 0.5)  # across offsets
-    # positions (P, 2, S, O, 2)
-    pos = (p[:, None, None, None, :] + s[:, None, :, None, None] * t[:, :, None, None, :]
-           + o[None, None, None, :, None] * nrm[:, :, None, None, :])
-    shape = pos.shape[:-1]
-    mx = pos[..., 0].reshape(-1, len(o)).astype(np.float32)
-    my = pos[..., 1].reshape(-1, len(o)).astype(np.float32)
-    prof = cv2.remap(g, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(shape).astype(np.float64)
-    edge = 3
-    base = 0.5 * (prof[..., :edge].mean(-1) + prof[..., -edge:].mean(-1))
-    ink = (base[..., None] - prof) if polarity == "dark" else (prof - base[..., None])
-    ink = np.clip(ink, 0.0, None)
-    strength = ink.sum(-1)
-    centre = (ink * o).sum(-1) / np.maximum(strength, 1e-9)  # (P, 2, S)
-    # inside the image, and with real ink
-    inside = ((pos[..., 0] >= 0) & (pos[..., 0] <= g.shape[1] - 1) & (pos[..., 1] >= 0)
-              & (pos[..., 1] <= g.shape[0] - 1)).all(-1)
-    wgt = np.where(inside & (strength > 0.25 * np.median(strength)), strength, 0.0)
-    # weighted quadratic fit c(s) = q0 + q1 s + q2 s^2 per line
-    sv = np.broadcast_to(s[:, None, :], centre.shape)
-    basis = np.stack([np.ones_like(sv), sv, sv * sv], axis=-1)  # (P, 2, S, 3)
-    ata = np.einsum("plsi,pls,plsj->plij", basis, wgt, basis)
-    atb = np.einsum("plsi,pls,pls->pli", basis, wgt, centre)
-    good = (np.count_nonzero(wgt > 0, axis=-1) >= 6).all(axis=1)
-    ata[~good] = np.eye(3)
-    q = np.linalg.solve(ata + 1e-9 * np.eye(3), atb[..., None])[..., 0]  # (P, 2, 3)
-    # intersect: p + s1 t1 + c1(s1) n1 = p + s2 t2 + c2(s2) n2, Newton on (s1, s2)
+    fits, modes = [], []
+    good = np.ones(len(p), bool)
+    for a in range(2):
+        rel, pos, wgt, col = _line_centres(g, p, dirs[ok, a], ALONG * reach[ok].min(axis=1), lw, polarity)
+        q, gd = _fit_quadratic(rel, pos, wgt)
+        fits.append(q)
+        modes.append(col)
+        good &= gd
+    # a point is (X, Y) relative to p; a column-mode line says Y = f(X), a row-mode line X = f(Y)
     sol = np.zeros((len(p), 2))
-    for _ in range(4):
-        s1, s2 = sol[:, 0], sol[:, 1]
-        c1 = q[:, 0, 0] + q[:, 0, 1] * s1 + q[:, 0, 2] * s1 * s1
-        c2 = q[:, 1, 0] + q[:, 1, 1] * s2 + q[:, 1, 2] * s2 * s2
-        d1 = q[:, 0, 1] + 2 * q[:, 0, 2] * s1
-        d2 = q[:, 1, 1] + 2 * q[:, 1, 2] * s2
-        f = s1[:, None] * t[:, 0] + c1[:, None] * nrm[:, 0] - s2[:, None] * t[:, 1] - c2[:, None] * nrm[:, 1]
-        j1 = t[:, 0] + d1[:, None] * nrm[:, 0]
-        j2 = -(t[:, 1] + d2[:, None] * nrm[:, 1])
-        jac = np.stack([j1, j2], axis=-1)  # (P, 2, 2)
+    for _ in range(5):
+        f = np.empty((len(p), 2))
+        jac = np.empty((len(p), 2, 2))
+        for a in range(2):
+            q, col = fits[a], modes[a]
+            u = np.where(col, sol[:, 0], sol[:, 1])  # the along coordinate
+            v = np.where(col, sol[:, 1], sol[:, 0])  # the across coordinate
+            fv = q[:, 0] + q[:, 1] * u + q[:, 2] * u * u
+            dv = q[:, 1] + 2 * q[:, 2] * u
+            f[:, a] = v - fv
+            jac[:, a, 0] = np.where(col, -dv, 1.0)
+            jac[:, a, 1] = np.where(col, 1.0, -dv)
         det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
         good &= np.abs(det) > 0.2
         det = np.where(np.abs(det) > 1e-12, det, 1.0)
-        step = np.stack([(jac[:, 1, 1] * f[:, 0] - jac[:, 0, 1] * f[:, 1]) / det,
+        sol -= np.stack([(jac[:, 1, 1] * f[:, 0] - jac[:, 0, 1] * f[:, 1]) / det,
                          (-jac[:, 1, 0] * f[:, 0] + jac[:, 0, 0] * f[:, 1]) / det], axis=1)
-        sol -= step
-    s1 = sol[:, 0]
-    c1 = q[:, 0, 0] + q[:, 0, 1] * s1 + q[:, 0, 2] * s1 * s1
-    x = p + s1[:, None] * t[:, 0] + c1[:, None] * nrm[:, 0]
-    good &= np.hypot(*(x - p).T) < 0.5 * lw + 2.0
+    good &= np.hypot(*sol.T) < 0.5 * lw + 2.0
     idx = np.flatnonzero(ok)
-    out[idx[good]] = x[good]
+    out[idx[good]] = p[good] + sol[good]
     ok[idx[~good]] = False
     return out, ok
 

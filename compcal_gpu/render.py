@@ -85,25 +85,36 @@ class Rendered:
 
 
 def _pattern(spec: RenderSpec, u, v, valid):
-    """Target coverage in [0, 1] (1 = target ink) at lattice coordinates u, v (ideal px / spacing)."""
+    """Target coverage in [0, 1] (1 = ink) of one supersample at lattice coordinates u, v.
+
+    Each supersample is itself a box 1/ss px wide across the nearest edge (coverage ramps
+    linearly within half a sample of it), so that edge positions are not quantised to the sample
+    grid: binary samples would bias rendered line centres by up to 1 / (2 ss) px."""
     i0, i1, j0, j1 = spec.extent
+    ramp = spec.supersample * spec.spacing  # lattice units -> samples
+
+    def soft(dist):  # signed distance (lattice units, > 0 inside) -> coverage
+        return np.clip(0.5 + dist * ramp, 0.0, 1.0)
+
+    ru, rv = np.round(u), np.round(v)
     if spec.target == "lines":
         half = 0.5 * spec.line_width / spec.spacing
-        inside_u = (u >= i0 - half) & (u <= i1 + half)
-        inside_v = (v >= j0 - half) & (v <= j1 + half)
-        on_u = (np.abs(u - np.round(u)) <= half) & (np.round(u) >= i0) & (np.round(u) <= i1) & inside_v
-        on_v = (np.abs(v - np.round(v)) <= half) & (np.round(v) >= j0) & (np.round(v) <= j1) & inside_u
-        ink = on_u | on_v
+        in_u = (ru >= i0) & (ru <= i1) & (v >= j0 - half) & (v <= j1 + half)
+        in_v = (rv >= j0) & (rv <= j1) & (u >= i0 - half) & (u <= i1 + half)
+        cov = np.maximum(np.where(in_u, soft(half - np.abs(u - ru)), 0.0),
+                         np.where(in_v, soft(half - np.abs(v - rv)), 0.0))
     elif spec.target == "chessboard":
         fu, fv = np.floor(u), np.floor(v)
         inside = (fu >= i0) & (fu < i1) & (fv >= j0) & (fv < j1)
-        ink = inside & (((fu + fv) % 2) == 0)
+        # coverage of an even cell along each axis, ramped across the nearest edge
+        pu = soft(np.where(fu % 2 == 0, 1.0, -1.0) * np.minimum(u - fu, fu + 1 - u))
+        pv = soft(np.where(fv % 2 == 0, 1.0, -1.0) * np.minimum(v - fv, fv + 1 - v))
+        cov = np.where(inside, pu * pv + (1 - pu) * (1 - pv), 0.0)
     else:
         r = spec.dot_radius / spec.spacing
-        du, dv = u - np.round(u), v - np.round(v)
-        inside = (np.round(u) >= i0) & (np.round(u) <= i1) & (np.round(v) >= j0) & (np.round(v) <= j1)
-        ink = inside & (du * du + dv * dv <= r * r)
-    return (ink & valid).astype(np.float32)
+        inside = (ru >= i0) & (ru <= i1) & (rv >= j0) & (rv <= j1)
+        cov = np.where(inside, soft(r - np.hypot(u - ru, v - rv)), 0.0)
+    return np.where(valid, cov, 0.0).astype(np.float32)
 
 
 def render(cal: Calibration, spec: RenderSpec) -> Rendered:
