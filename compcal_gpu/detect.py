@@ -129,21 +129,44 @@ def _line_width(mask):
 
 
 def _junctions(mask, lw):
-    """Candidate crossings: components of a high box-filtered ink fraction; (K, 2) centroids."""
+    """Candidate crossings (K, 2): centroids of the plateaus where the box-filtered ink fraction
+    is well above its value on a line. A k x k box centred anywhere within about (k - lw) / 2 of
+    a crossing holds both lines' ink (about 2 - lw / k times a line's), so each crossing gives a
+    plateau whose centroid is the paper's (biased) crossing estimate."""
     import cv2
 
     k = int(max(5, round(3.0 * lw))) | 1
     frac = cv2.boxFilter(mask.astype(np.float32), -1, (k, k), normalize=True)
-    # the typical response on a line (most ink pixels lie on lines, not at crossings); a crossing
-    # has about 2 - lw / k times as much
     line_only = min(float(np.median(frac[mask > 0])), lw / k)
-    strong = (frac > 1.4 * line_only).astype(np.uint8)
+    # the threshold between the line and the crossing levels: Otsu on the ink pixels' responses
+    # (two populations), kept within sane bounds of the line level
+    vals = frac[(mask > 0) & (frac > 0.5 * line_only)]
+    hist, edges = np.histogram(vals, bins=128)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    w0 = np.cumsum(hist)
+    w1 = w0[-1] - w0
+    m0 = np.cumsum(hist * centres) / np.maximum(w0, 1)
+    m1 = (np.sum(hist * centres) - np.cumsum(hist * centres)) / np.maximum(w1, 1)
+    otsu = centres[int(np.argmax(w0 * w1 * (m0 - m1) ** 2))]
+    thr = float(np.clip(otsu, 1.2 * line_only, 1.8 * line_only))
+    strong = cv2.morphologyEx((frac > thr).astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     n, lab, stats, cents = cv2.connectedComponentsWithStats(strong, connectivity=8)
     if n <= 1:
         raise DetectionError("no line crossings found")
-    area = stats[1:, cv2.CC_STAT_AREA]
-    keep = area >= max(2, 0.3 * np.median(area))
-    return cents[1:][keep].astype(np.float64)
+    area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
+    keep = area >= max(2.0, 0.25 * np.median(area))
+    cand, wgt = cents[1:][keep].astype(np.float64), area[keep]
+    # fragments of one plateau (noise): merge centroids closer than k / 2, weighted by area
+    order = np.argsort(-wgt, kind="stable")
+    used = np.zeros(len(cand), bool)
+    out = []
+    for c in order:
+        if used[c]:
+            continue
+        close = (~used) & (np.hypot(*(cand - cand[c]).T) < 0.5 * k)
+        used |= close
+        out.append((cand[close] * wgt[close, None]).sum(0) / wgt[close].sum())
+    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
 
 
 def _neighbour_dirs(points, indices):
