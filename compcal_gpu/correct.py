@@ -172,22 +172,31 @@ class Corrector:
         return wp.empty(self.output_shape, dtype=self.wp_dtype, device=self.device)
 
     def launch(self, src, dst, stream=None, coef=None):
-        """Launch on Warp arrays ``src`` (N, H, W, C) and ``dst`` (N, Ho, Wo, C) already on the device.
+        """Launch on Warp arrays ``src`` (N, H, W, C) and ``dst`` (N, Ho, Wo, C) already on the device
+        (any strides whose channels are consecutive).
 
         On the CPU device the rows are split over the host's cores (Warp runs one CPU launch on
         one thread; the launches release the GIL)."""
         wp = _wp()
         n, ho, wo, ch = dst.shape
         coef = self.coef if coef is None else coef
-        if self.packed is not None and dst.is_contiguous:
-            kernel, out, width = self.packed, wp.array(ptr=dst.ptr, dtype=wp.uint32, shape=(n, ho, wo * ch // 4),
-                                                       device=dst.device), wo // 4
+        s_flat, sp = flat_plane(src)
+        d_strides = tuple(int(v) for v in dst.strides)
+        if (self.packed is not None and dst.ptr % 4 == 0 and d_strides[0] % 4 == 0 and d_strides[1] % 4 == 0
+                and d_strides[2] == ch and (wo * ch) % 4 == 0):
+            # packed 32-bit stores; rows and frames may be strided (planes of a YUV frame)
+            span = (n - 1) * d_strides[0] // 4 + (ho - 1) * d_strides[1] // 4 + wo * ch // 4
+            words = wp.array(ptr=dst.ptr, dtype=wp.uint32, shape=(span,), device=dst.device)
+            kernel, width = self.packed, wo // 4
+            head = [s_flat, sp, words, d_strides[1] // 4, d_strides[0] // 4]
         else:
-            kernel, out, width = self.kernel, dst, wo
+            d_flat, dp = flat_plane(dst)
+            kernel, width = self.kernel, wo
+            head = [s_flat, sp, d_flat, dp]
 
         def run(r0, r1):
             wp.launch(kernel, dim=(n, r1 - r0, width),
-                      inputs=[src, out, coef, self.per_frame, float(self.fill), float(self.max_val), r0],
+                      inputs=head + [coef, self.per_frame, float(self.fill), float(self.max_val), r0],
                       device=self.device, stream=stream)
 
         chunks = _row_chunks(ho, self.device)
@@ -213,6 +222,25 @@ class Corrector:
         dst = self.empty_output()
         self.launch(src, dst)
         return dst.numpy()
+
+
+def flat_plane(a):
+    """A flat 1-D view of a 4-D Warp array (N, H, W, C) and its :class:`kernels.remap.Plane`.
+
+    Raises ``ValueError`` for a layout whose channels are not consecutive, or one too large for
+    32-bit element offsets (split the batch)."""
+    wp = _wp()
+    es = np.dtype(wp.dtype_to_numpy(a.dtype)).itemsize
+    n, h, w, c = a.shape
+    sn, sy, sx, sc = (int(v) // es for v in a.strides)
+    if sc != 1 and c > 1:
+        raise ValueError(f"the channels of a pixel must be consecutive, got strides {a.strides}")
+    span = 1 + (n - 1) * sn + (h - 1) * sy + (w - 1) * sx + (c - 1)
+    if span >= 2 ** 31:
+        raise ValueError(f"a batch of {span} elements is too large for one launch; split it (< 2**31)")
+    plane = kernels_module("remap").Plane()
+    plane.h, plane.w, plane.sn, plane.sy, plane.sx = h, w, sn, sy, sx
+    return wp.array(ptr=a.ptr, dtype=a.dtype, shape=(span,), device=a.device), plane
 
 
 @functools.lru_cache(maxsize=1)
@@ -319,11 +347,12 @@ class Yuv420Corrector:
         self.device = self.luma.device
         self.layout, self.n, self.height, self.width, self.np_dtype = layout, n, height, width, dt
         off = SITINGS[siting]
-        rows = kernel_rows(self.luma.calibrations, self.luma.geometry, sub=2, off=off)
-        self.chroma_coef = wp.array(rows, dtype=wp.float32, device=self.device)
-        self.chroma_kernel = kernels_module("remap").get_kernel(self.luma.wp_dtype, 1 if layout == "i420" else 2,
-                                                                interp, border)
-        self.chroma_fill = mid
+        # the chroma planes: the same kernels with rows folded for their own sample sites
+        self.chroma = Corrector(self.luma.calibrations, (n, height // 2, width // 2, 1 if layout == "i420" else 2),
+                                dt, self.device, interp, border, mid, "all", None, "same", 1.0, (0.0, 0.0))
+        self.chroma.coef = wp.array(kernel_rows(self.luma.calibrations, self.luma.geometry, sub=2, off=off),
+                                    dtype=wp.float32, device=self.device)
+        self.chroma.max_val = self.luma.max_val
         self.shape = (n, height * 3 // 2, width)
 
     def planes(self, buf):
@@ -349,9 +378,7 @@ class Yuv420Corrector:
         yd, cd = self.planes(dst)
         self.luma.launch(ys, yd, stream=stream)
         for a, b in zip(cs, cd):
-            wp.launch(self.chroma_kernel, dim=b.shape[:3],
-                      inputs=[a, b, self.chroma_coef, self.luma.per_frame, self.chroma_fill, self.luma.max_val, 0],
-                      device=self.device, stream=stream)
+            self.chroma.launch(a, b, stream=stream)
 
     def __call__(self, frames):
         """Correct a packed numpy batch (N, H*3/2, W); returns numpy of the same shape and dtype."""

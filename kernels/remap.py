@@ -86,6 +86,17 @@ class Taps:
     w11: float
 
 
+@wp.struct
+class Plane:
+    """Geometry of an image plane inside a flat array: size and element strides."""
+
+    h: int
+    w: int
+    sn: int  # frame stride
+    sy: int  # row stride
+    sx: int  # pixel stride (channels of a pixel are consecutive)
+
+
 @functools.lru_cache(maxsize=None)
 def border_funcs(border: str):
     """(tap_index, inside, bilinear_taps, bilinear) Warp functions for one border policy.
@@ -93,7 +104,7 @@ def border_funcs(border: str):
     ``tap_index(i, n)`` maps a tap index into [0, n); ``inside(i, n)`` is 1 for a tap inside the
     image, 0 outside under the constant border (its weight goes to the fill value);
     ``bilinear_taps(xs, ys, w, h)`` gives the four neighbours of (xs, ys) with their weights, and
-    ``bilinear(src, n, taps, c, fill)`` the interpolated value of channel c."""
+    ``bilinear(src, plane, n, taps, c, fill)`` the interpolated value of channel c of frame n."""
     if border not in BORDERS:
         raise ValueError(f"no kernel for border={border!r}")
     b_const = border == "constant"
@@ -132,9 +143,14 @@ def border_funcs(border: str):
         return t
 
     @wp.func
-    def bilinear(src: wp.array4d(dtype=Any), n: int, t: Taps, c: int, fill: float) -> float:
-        v = (t.w00 * float(src[n, t.ya, t.xa, c]) + t.w10 * float(src[n, t.ya, t.xb, c])
-             + t.w01 * float(src[n, t.yb, t.xa, c]) + t.w11 * float(src[n, t.yb, t.xb, c]))
+    def bilinear(src: wp.array(dtype=Any), sp: Plane, n: int, t: Taps, c: int, fill: float) -> float:
+        base = n * sp.sn + c
+        ra = base + t.ya * sp.sy
+        rb = base + t.yb * sp.sy
+        xa = t.xa * sp.sx
+        xb = t.xb * sp.sx
+        v = (t.w00 * float(src[ra + xa]) + t.w10 * float(src[ra + xb])
+             + t.w01 * float(src[rb + xa]) + t.w11 * float(src[rb + xb]))
         if wp.static(b_const):
             v = v + (1.0 - (t.w00 + t.w10 + t.w01 + t.w11)) * fill
         return v
@@ -147,8 +163,8 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
     """The remap kernel specialised for one combination (cached).
 
     Kernel arguments:
-        src: ``wp.array4d(dtype)`` (N, H, W, C) input planes.
-        dst: ``wp.array4d(dtype)`` (N, Ho, Wo, C) output planes; every element is written.
+        src, sp: the flat input array and its :class:`Plane` (N, H, W, C with element strides).
+        dst, dp: the flat output array and its plane; every output element is written.
         cf: ``wp.array2d(float32)`` (1 or N, 20) coefficient rows.
         per_frame: 1 to use row n for frame n, 0 to use row 0 for all.
         fill: the constant border value.
@@ -166,20 +182,21 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
     tap_index, inside, bilinear_taps, bilinear = border_funcs(border)
 
     @wp.func
-    def store(dst: wp.array4d(dtype=dtype), n: int, y: int, x: int, c: int, v: float, max_val: float):
+    def store(dst: wp.array(dtype=dtype), i: int, v: float, max_val: float):
         if wp.static(is_int):
-            dst[n, y, x, c] = dtype(wp.clamp(wp.floor(v + 0.5), 0.0, max_val))
+            dst[i] = dtype(wp.clamp(wp.floor(v + 0.5), 0.0, max_val))
         else:
-            dst[n, y, x, c] = dtype(v)
+            dst[i] = dtype(v)
 
     @wp.kernel(module="unique")
-    def remap(src: wp.array4d(dtype=dtype), dst: wp.array4d(dtype=dtype), cf: wp.array2d(dtype=wp.float32),
-               per_frame: int, fill: float, max_val: float, row0: int):
+    def remap(src: wp.array(dtype=dtype), sp: Plane, dst: wp.array(dtype=dtype), dp: Plane,
+              cf: wp.array2d(dtype=wp.float32), per_frame: int, fill: float, max_val: float, row0: int):
         n, yo, xo = wp.tid()
         yo = yo + row0
         r = n * per_frame
-        h = src.shape[1]
-        w = src.shape[2]
+        h = sp.h
+        w = sp.w
+        out = n * dp.sn + yo * dp.sy + xo * dp.sx
         d = map_position(cf, r, float(xo), float(yo))
         xs = d[0]
         ys = d[1]
@@ -187,7 +204,7 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
             # the paper's area weights d1..d4 of the four neighbours
             t = bilinear_taps(xs, ys, w, h)
             for c in range(wp.static(nch)):
-                store(dst, n, yo, xo, c, bilinear(src, n, t, c, fill), max_val)
+                store(dst, out + c, bilinear(src, sp, n, t, c, fill), max_val)
         else:
             x0f = wp.floor(xs)
             y0f = wp.floor(ys)
@@ -202,16 +219,16 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
                 wsum = float(0.0)
                 for j in range(4):
                     yy = y0 - 1 + j
-                    yi = tap_index(yy, h)
+                    row = n * sp.sn + tap_index(yy, h) * sp.sy + c
                     wy = wys[j] * inside(yy, h)
                     for i in range(4):
                         xx = x0 - 1 + i
                         wgt = wxs[i] * wy * inside(xx, w)
-                        acc += wgt * float(src[n, yi, tap_index(xx, w), c])
+                        acc += wgt * float(src[row + tap_index(xx, w) * sp.sx])
                         wsum += wgt
                 if wp.static(b_const):
                     acc = acc + (1.0 - wsum) * fill
-                store(dst, n, yo, xo, c, acc, max_val)
+                store(dst, out + c, acc, max_val)
 
     return remap
 
@@ -221,30 +238,32 @@ def get_kernel_u8x4(channels: int, border: str):
     """Bilinear uint8 kernel writing four adjacent output pixels per thread as ``channels`` packed
     32-bit words (for output rows whose width is a multiple of 4).
 
-    Kernel arguments as :func:`get_kernel`, but ``dst`` is a ``wp.array3d(dtype=uint32)`` view
-    (N, Ho, Wo * C / 4) of the uint8 output.
+    Kernel arguments as :func:`get_kernel`, but ``dst`` is a flat ``uint32`` view of the uint8
+    output, whose row and frame strides are ``row_words`` and ``frame_words`` 32-bit words.
     """
     nch = int(channels)
     _, _, bilinear_taps, bilinear = border_funcs(border)
 
     @wp.kernel(module="unique")
-    def remap_u8x4(src: wp.array4d(dtype=wp.uint8), dst: wp.array3d(dtype=wp.uint32), cf: wp.array2d(dtype=wp.float32),
-                   per_frame: int, fill: float, max_val: float, row0: int):
+    def remap_u8x4(src: wp.array(dtype=wp.uint8), sp: Plane, dst: wp.array(dtype=wp.uint32), row_words: int,
+                   frame_words: int,
+                   cf: wp.array2d(dtype=wp.float32), per_frame: int, fill: float, max_val: float, row0: int):
         n, yo, q = wp.tid()
         yo = yo + row0
         r = n * per_frame
-        h = src.shape[1]
-        w = src.shape[2]
+        h = sp.h
+        w = sp.w
         words = wp.vector(dtype=wp.uint32, length=wp.static(nch))
         for p in range(4):
             d = map_position(cf, r, float(4 * q + p), float(yo))
             t = bilinear_taps(d[0], d[1], w, h)
             for c in range(wp.static(nch)):
-                v = bilinear(src, n, t, c, fill)
+                v = bilinear(src, sp, n, t, c, fill)
                 b = wp.uint32(wp.clamp(wp.floor(v + 0.5), 0.0, 255.0))
                 k = p * wp.static(nch) + c
                 words[k // 4] = words[k // 4] | (b << wp.uint32(8 * (k % 4)))
+        out = n * frame_words + yo * row_words + q * wp.static(nch)
         for j in range(wp.static(nch)):
-            dst[n, yo, q * wp.static(nch) + j] = words[j]
+            dst[out + j] = words[j]
 
     return remap_u8x4

@@ -218,8 +218,9 @@ def _yuv_reference(frame, cal, layout, siting, h, w, fills):
 @pytest.mark.parametrize("layout", ["i420", "nv12"])
 @pytest.mark.parametrize("siting", ["left", "center"])
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
-def test_yuv420_planes_are_sampled_at_their_own_sites(layout, siting, dtype, rng):
-    n, h, w = 2, 36, 50
+@pytest.mark.parametrize("h, w", [(36, 50), (32, 48)])  # 48: the packed kernel on strided planes
+def test_yuv420_planes_are_sampled_at_their_own_sites(layout, siting, dtype, h, w, rng):
+    n = 2
     cal = random_calibration(rng, "projective", w, h)
     bits = 8 if dtype == np.uint8 else 10
     frames = np.stack([(smooth_image(rng, h * 3 // 2, w, 1, np.float32)[..., 0] * ((1 << bits) - 1)).astype(dtype)
