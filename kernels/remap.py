@@ -32,8 +32,39 @@ INTERPS = ("bilinear", "bicubic")
 BORDERS = ("constant", "replicate", "reflect")
 
 
+@wp.struct
+class Coef:
+    """One folded coefficient row in registers (see :func:`map_position`)."""
+
+    au: wp.vec3
+    bu: wp.vec3
+    av: wp.vec3
+    bv: wp.vec3
+    g: wp.vec3
+    k: float
+    cx: float
+    cy: float
+    q: float
+
+
 @wp.func
-def map_position(cf: wp.array2d(dtype=wp.float32), r: int, xo: float, yo: float) -> wp.vec2:
+def load_coef(cf: wp.array2d(dtype=wp.float32), r: int) -> Coef:
+    """Read row r of the coefficient array once (the row is reused for every pixel of a thread)."""
+    c = Coef()
+    c.au = wp.vec3(cf[r, 0], cf[r, 1], cf[r, 2])
+    c.bu = wp.vec3(cf[r, 3], cf[r, 4], cf[r, 5])
+    c.av = wp.vec3(cf[r, 6], cf[r, 7], cf[r, 8])
+    c.bv = wp.vec3(cf[r, 9], cf[r, 10], cf[r, 11])
+    c.g = wp.vec3(cf[r, 12], cf[r, 13], cf[r, 14])
+    c.k = cf[r, 15]
+    c.cx = cf[r, 16]
+    c.cy = cf[r, 17]
+    c.q = cf[r, 19]
+    return c
+
+
+@wp.func
+def map_position(c: Coef, xo: float, yo: float) -> wp.vec2:
     """Output plane pixel (xo, yo) -> input plane position, from a folded coefficient row.
 
     With X = (xo, yo, 1): ``u = alpha_u.X + beta_u.X / gamma.X`` (likewise v) is the planar
@@ -42,11 +73,12 @@ def map_position(cf: wp.array2d(dtype=wp.float32), r: int, xo: float, yo: float)
     model (``projective``: alpha = 0; ``paper``: alpha carries Eq. 1's ``+ x``), the output
     geometry and the chroma-plane subsampling into the row, in float64 on the host.
     """
-    g = 1.0 / (cf[r, 12] * xo + cf[r, 13] * yo + cf[r, 14])
-    u = cf[r, 0] * xo + cf[r, 1] * yo + cf[r, 2] + (cf[r, 3] * xo + cf[r, 4] * yo + cf[r, 5]) * g
-    v = cf[r, 6] * xo + cf[r, 7] * yo + cf[r, 8] + (cf[r, 9] * xo + cf[r, 10] * yo + cf[r, 11]) * g
-    t = cf[r, 19] * (1.0 + cf[r, 15] * (u * u + v * v))
-    return wp.vec2(cf[r, 16] + t * u, cf[r, 17] + t * v)
+    x = wp.vec3(xo, yo, 1.0)
+    inv = 1.0 / wp.dot(c.g, x)
+    u = wp.dot(c.au, x) + wp.dot(c.bu, x) * inv
+    v = wp.dot(c.av, x) + wp.dot(c.bv, x) * inv
+    t = c.q * (1.0 + c.k * (u * u + v * v))
+    return wp.vec2(c.cx + t * u, c.cy + t * v)
 
 
 @wp.func
@@ -197,7 +229,7 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
         h = sp.h
         w = sp.w
         out = n * dp.sn + yo * dp.sy + xo * dp.sx
-        d = map_position(cf, r, float(xo), float(yo))
+        d = map_position(load_coef(cf, r), float(xo), float(yo))
         xs = d[0]
         ys = d[1]
         if wp.static(not bicubic):
@@ -254,8 +286,9 @@ def get_kernel_u8x4(channels: int, border: str):
         h = sp.h
         w = sp.w
         words = wp.vector(dtype=wp.uint32, length=wp.static(nch))
+        co = load_coef(cf, r)
         for p in range(4):
-            d = map_position(cf, r, float(4 * q + p), float(yo))
+            d = map_position(co, float(4 * q + p), float(yo))
             t = bilinear_taps(d[0], d[1], w, h)
             for c in range(wp.static(nch)):
                 v = bilinear(src, sp, n, t, c, fill)

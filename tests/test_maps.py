@@ -24,7 +24,7 @@ def test_warp_map_position_matches_the_numpy_model(name, sub, off, rng):
     @wp.kernel
     def probe(cf: wp.array2d(dtype=wp.float32), pts: wp.array(dtype=wp.vec2), out: wp.array(dtype=wp.vec2)):
         i = wp.tid()
-        out[i] = remap.map_position(cf, 0, pts[i][0], pts[i][1])
+        out[i] = remap.map_position(remap.load_coef(cf, 0), pts[i][0], pts[i][1])
 
     plane = rng.uniform(0, 640 / sub, (500, 2))
     out = wp.zeros(500, dtype=wp.vec2, device="cpu")
