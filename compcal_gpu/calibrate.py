@@ -1,0 +1,147 @@
+"""One photo of a grid target -> calibration: detect, fit, report (the paper's Table 3 quantities)."""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._io import atomic_output
+from .calibration import Calibration
+from .detect import Detection, detect
+from .fitting import FitResult, fit
+
+__all__ = ["CalibrationRun", "calibrate_image", "read_image", "table3", "write_report"]
+
+
+def read_image(path) -> np.ndarray:
+    """Read an image file (any depth, grey or colour); ``ValueError`` naming the file otherwise."""
+    import cv2
+
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: no such file")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise ValueError(f"{path}: not a readable image (unknown format or corrupt data)")
+    return img
+
+
+@dataclass
+class CalibrationRun:
+    """What :func:`calibrate_image` produced."""
+
+    calibration: Calibration
+    fit: FitResult
+    detection: Detection
+    ideal: np.ndarray  # (N, 2) ideal points of the detected ones
+    table3: dict
+
+
+def table3(ideal, observed, cal: Calibration) -> dict:
+    """The paper's Table 3: mean and max distance of the points from the ideal grid before
+    correction (observed) and after (observed points mapped through the inverse), and the ratio
+    of calibration ``(1 - E_corrected / E_distorted) * 100`` for each."""
+    before = np.hypot(*(observed - ideal).T)
+    after = np.hypot(*(cal.undistort(observed) - ideal).T)
+    out = {"distorted_mean": float(before.mean()), "distorted_max": float(before.max()),
+           "corrected_mean": float(after.mean()), "corrected_max": float(after.max())}
+    out["ratio_mean"] = (1 - out["corrected_mean"] / out["distorted_mean"]) * 100 if out["distorted_mean"] else 0.0
+    out["ratio_max"] = (1 - out["corrected_max"] / out["distorted_max"]) * 100 if out["distorted_max"] else 0.0
+    return out
+
+
+def _local_spacing(det: Detection) -> float:
+    """Median distance between 4-neighbours within the central third of the image (px)."""
+    lut = {(int(i), int(j)): p for (i, j), p in zip(det.indices, det.points)}
+    w, h = det.image_size
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    radius = max(w, h) / 3.0
+    d = []
+    for (i, j), p in lut.items():
+        if np.hypot(*(p - c)) > radius:
+            continue
+        for di, dj in ((1, 0), (0, 1)):
+            q = lut.get((i + di, j + dj))
+            if q is not None:
+                d.append(np.hypot(*(q - p)))
+    if not d:
+        d = [np.hypot(*(lut[k2] - p)) for (i, j), p in lut.items() for k2 in ((i + 1, j),) if k2 in lut]
+    if not d:
+        raise ValueError("cannot estimate the grid spacing: no two neighbouring points")
+    return float(np.median(d))
+
+
+def calibrate_image(path, target="lines", grid=None, spacing=None, model="projective") -> CalibrationRun:
+    """Detect the target in the photo at ``path`` and fit ``model``.
+
+    The ideal grid has spacing ``spacing`` (default: the photo's own spacing near its centre) and
+    lattice index (0, 0) (the point nearest the image centre) at the image centre.
+
+    Raises:
+        ValueError (DetectionError included): unreadable image, no grid, too few points.
+    """
+    img = read_image(path)
+    det = detect(img, target, grid=grid)
+    h, w = img.shape[:2]
+    s = float(spacing) if spacing is not None else _local_spacing(det)
+    if not (np.isfinite(s) and s > 0):
+        raise ValueError(f"spacing must be positive, got {spacing!r}")
+    origin = ((w - 1) / 2.0, (h - 1) / 2.0)
+    ideal = det.indices * s + np.asarray(origin)
+    res = fit(ideal, det.points, model, image_size=(w, h), ideal_center=origin)
+    if not res.success:
+        raise ValueError(f"{path}: the fit did not converge ({res.message})")
+    cal = Calibration.from_fit(res, (w, h), s, origin, source_path=path)
+    return CalibrationRun(cal, res, det, ideal, table3(ideal, det.points, cal))
+
+
+def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
+    """Pictures and a summary: detected points with labels, magnified residual vectors, the
+    corrected preview and ``summary.txt``. Returns the paths written (each atomically)."""
+    import cv2
+
+    from .correct import correct
+
+    os.makedirs(out_dir, exist_ok=True)
+    img8 = image if image.dtype == np.uint8 else (image / (np.iinfo(image.dtype).max / 255.0)).astype(np.uint8)
+    base = cv2.cvtColor(img8, cv2.COLOR_GRAY2BGR) if img8.ndim == 2 else img8[:, :, :3].copy()
+    det, res = run.detection, run.fit
+    overlay = base.copy()
+    for (i, j), p in zip(det.indices, det.points):
+        c = tuple(int(round(v * 16)) for v in p)
+        cv2.circle(overlay, c, 3 * 16, (0, 0, 255), 1, cv2.LINE_AA, 4)
+        if (i % 5 == 0 and j % 5 == 0) or len(det.points) < 150:
+            cv2.putText(overlay, f"{i},{j}", (int(p[0]) + 4, int(p[1]) - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.3,
+                        (0, 160, 0), 1, cv2.LINE_AA)
+    resid = base.copy()
+    mag = 0.25 * det.spacing / max(np.max(np.hypot(*res.residuals.T)), 1e-9) if np.isfinite(det.spacing) else 50.0
+    for p, r in zip(det.points, res.residuals):
+        a = tuple(int(round(v)) for v in p)
+        b = tuple(int(round(v)) for v in p + r * mag)
+        cv2.arrowedLine(resid, a, b, (0, 0, 255), 1, cv2.LINE_AA, tipLength=0.3)
+    cv2.putText(resid, f"residuals x{mag:.0f}, rms {res.rms:.3f} px, max {res.max:.3f} px", (10, 20),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 255), 1, cv2.LINE_AA)
+    corrected = correct(image, run.calibration, device=device)
+    t3 = run.table3
+    summary = "\n".join([
+        f"source: {run.calibration.source['name']} (sha256 {run.calibration.source['sha256'][:16]}...)",
+        f"target: {det.target}, points: {len(det.points)} labelled of {len(det.candidates)} candidates",
+        f"model: {res.model.name}, rms {res.rms:.4f} px, max {res.max:.4f} px, start {res.start}",
+        f"ideal grid: spacing {run.calibration.spacing:.3f} px, index (0, 0) at {run.calibration.origin}",
+        "Table 3 (px): distorted mean {distorted_mean:.3f} max {distorted_max:.3f}; corrected mean "
+        "{corrected_mean:.3f} max {corrected_max:.3f}; ratio of calibration mean {ratio_mean:.2f} % "
+        "max {ratio_max:.2f} %".format(**t3),
+        "", res.summary(), ""])
+    paths = []
+    for name, pic in (("detected.png", overlay), ("residuals.png", resid), ("corrected.png", corrected)):
+        path = os.path.join(out_dir, name)
+        with atomic_output(path) as tmp:
+            if not cv2.imwrite(tmp, pic):
+                raise OSError(f"{path}: could not write the PNG")
+        paths.append(path)
+    path = os.path.join(out_dir, "summary.txt")
+    with atomic_output(path) as tmp:
+        with open(tmp, "w") as f:
+            f.write(summary)
+    paths.append(path)
+    return paths
