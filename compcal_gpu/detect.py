@@ -26,6 +26,9 @@ __all__ = ["Detection", "DetectionError", "detect", "TARGETS"]
 
 TARGETS = ("lines", "chessboard", "dots")
 HALO = 2.0  # across-line window beyond half the line width, px
+PASSES_W = 3  # iterations of the weighted centroid
+TWO_PASS = True  # refine again from the refined positions (windows centred on the lines)
+COMPLETE_MARGIN = 2.0  # px from the border for a crossing found by prediction
 ALONG = 1.8  # along-line fit range, in half-spacings (up to the neighbouring crossings)
 
 
@@ -171,28 +174,28 @@ def _junctions(mask, lw):
 
 def _neighbour_dirs(points, indices):
     """Unit directions of the two lattice lines through each point, and the half-distances to
-    the neighbours along them; NaN where a direction has no neighbour."""
+    the neighbours along them; NaN where no direction can be had. The direction comes from the
+    point's own neighbours along the line where they exist, else from the parallel line segment
+    of a labelled neighbour row or column (a neighbour may be occluded or off the image)."""
     lut = {(int(i), int(j)): k for k, (i, j) in enumerate(indices)}
     n = len(points)
     dirs = np.full((n, 2, 2), np.nan)
     reach = np.full((n, 2), np.nan)
     for k, (i, j) in enumerate(indices):
+        i, j = int(i), int(j)
         for a, (di, dj) in enumerate(((1, 0), (0, 1))):
-            f = lut.get((int(i) + di, int(j) + dj))
-            b = lut.get((int(i) - di, int(j) - dj))
-            if f is not None and b is not None:
-                v = points[f] - points[b]
-                r = 0.25 * np.hypot(*v)
-            elif f is not None:
-                v = points[f] - points[k]
-                r = 0.5 * np.hypot(*v)
-            elif b is not None:
-                v = points[k] - points[b]
-                r = 0.5 * np.hypot(*v)
-            else:
-                continue
-            dirs[k, a] = v / np.hypot(*v)
-            reach[k, a] = r
+            oi, oj = dj, di  # the other lattice direction
+            pairs = [((i + di, j + dj), (i - di, j - dj), 0.25), ((i + di, j + dj), (i, j), 0.5),
+                     ((i, j), (i - di, j - dj), 0.5)]
+            for s in (1, -1):
+                ri, rj = i + s * oi, j + s * oj
+                pairs += [((ri + di, rj + dj), (ri, rj), 0.5), ((ri, rj), (ri - di, rj - dj), 0.5)]
+            for f, b, scale in pairs:
+                if f in lut and b in lut:
+                    v = points[lut[f]] - points[lut[b]]
+                    dirs[k, a] = v / np.hypot(*v)
+                    reach[k, a] = scale * np.hypot(*v)
+                    break
     return dirs, reach
 
 
@@ -225,7 +228,8 @@ def _line_centres(g, p, t, reach, lw, polarity):
     xs = np.where(col[:, None, None], along[:, :, None], across)
     ys = np.where(col[:, None, None], across, along[:, :, None])
     inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
-    vals = g[np.clip(ys, 0, h - 1).astype(int), np.clip(xs, 0, w - 1).astype(int)].astype(np.float64)
+    vals = g[np.clip(ys, 0, h - 1).astype(np.intp), np.clip(xs, 0, w - 1).astype(np.intp)].astype(np.float32)
+    across = across.astype(np.float32)
     base = 0.5 * (vals[..., :2].mean(-1) + vals[..., -2:].mean(-1))
     ink = (base[..., None] - vals) if polarity == "dark" else (vals - base[..., None])
     ink = np.where(inside, ink, 0.0)
@@ -234,7 +238,7 @@ def _line_centres(g, p, t, reach, lw, polarity):
     # iterated Gaussian-weighted centroid: less noise than the plain one, and unbiased for a
     # symmetric profile at its fixed point (the weights are wide enough to sum smoothly)
     sw = max(1.2, 0.45 * lw)
-    for _ in range(4):
+    for _ in range(PASSES_W):
         wts = ink * np.exp(-0.5 * ((across - pos[..., None]) / sw) ** 2)
         den = wts.sum(-1)
         pos = np.where(np.abs(den) > 1e-9, (wts * across).sum(-1) / np.where(np.abs(den) > 1e-9, den, 1.0), pos)
@@ -310,11 +314,54 @@ def _lines(g):
     cents = cand[keep]
     # two passes: refine, then refine again from the refined positions (better directions)
     pts, ok = _refine_lines(g, cents, idx, lw, polarity)
-    pts2, ok2 = _refine_lines(g, np.where(ok[:, None], pts, cents), idx, lw, polarity)
-    ok &= ok2
+    if TWO_PASS:
+        pts2, ok2 = _refine_lines(g, np.where(ok[:, None], pts, cents), idx, lw, polarity)
+        ok &= ok2
+    else:
+        pts2 = pts
     from .lattice import nearest_neighbour_spacing
 
-    return Detection(pts2[ok], idx[ok], "lines", (w, h), cents[ok], cand, nearest_neighbour_spacing(cand), polarity)
+    spacing = nearest_neighbour_spacing(cand)
+    pts, idx, cents = pts2[ok], idx[ok], cents[ok]
+    pts, idx, cents = _complete(g, pts, idx, cents, lw, polarity, spacing)
+    return Detection(pts, idx, "lines", (w, h), cents, cand, spacing, polarity)
+
+
+def _complete(g, pts, idx, cents, lw, polarity, spacing):
+    """Crossings the candidate stage missed (cut by the image border, or next to an occlusion):
+    predict each unlabelled 4-neighbour of a labelled crossing from a model fitted to the labelled
+    ones, refine it like the others, and keep it if it is in the image and within 1 px of the
+    prediction (0.5 px) and at least COMPLETE_MARGIN px inside the image. Returns the extended (points, indices, centroids); centroids NaN for the new ones."""
+    from .fitting import fit
+
+    if len(pts) < 12:
+        return pts, idx, cents
+    have = {(int(i), int(j)) for i, j in idx}
+    new = sorted({(i + a, j + b) for i, j in have for a, b in ((1, 0), (-1, 0), (0, 1), (0, -1))} - have)
+    if not new:
+        return pts, idx, cents
+    new = np.asarray(new, dtype=np.int64)
+    try:
+        res = fit(idx * spacing, pts, "projective")
+    except ValueError:
+        return pts, idx, cents
+    if not res.success:
+        return pts, idx, cents
+    pred = res.model.forward(res.params, new * spacing)
+    h, w = g.shape
+    inside = (pred[:, 0] >= 1) & (pred[:, 0] <= w - 2) & (pred[:, 1] >= 1) & (pred[:, 1] <= h - 2)
+    if not inside.any():
+        return pts, idx, cents
+    all_pts = np.vstack([pts, pred[inside]])
+    all_idx = np.vstack([idx, new[inside]])
+    out, ok = _refine_lines(g, all_pts, all_idx, lw, polarity)
+    m = len(pts)
+    got = out[m:]
+    margin = COMPLETE_MARGIN
+    good = ok[m:] & (np.hypot(*(got - pred[inside]).T) < 0.5) & (got[:, 0] >= margin) & (got[:, 0] <= w - 1 - margin) \
+        & (got[:, 1] >= margin) & (got[:, 1] <= h - 1 - margin)
+    return (np.vstack([pts, got[good]]), np.vstack([idx, new[inside][good]]),
+            np.vstack([cents, np.full((int(good.sum()), 2), np.nan)]))
 
 
 # -- dots --------------------------------------------------------------------------------------

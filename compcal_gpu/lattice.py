@@ -90,6 +90,16 @@ def _seed_basis(pts, grid, seed, spacing):
         if m == 0:
             break
         e2 = e2 - m * e1
+    # a basis of diagonals spans only half the lattice (its seed's four neighbours were missing):
+    # if points sit at the half-diagonal positions, the true basis is the half-diagonals
+    for h1, h2 in ((0.5 * (e1 + e2), 0.5 * (e1 - e2)),):
+        hits = 0
+        for hv in (h1, -h1, h2, -h2):
+            near, dist = grid.near(pts[seed] + hv, 0.2 * np.hypot(*hv))
+            hits += int(len(near) > 0)
+        if hits >= 2:
+            e1, e2 = h1, h2
+            break
     if abs(e1[0]) / np.hypot(*e1) < abs(e2[0]) / np.hypot(*e2):
         e1, e2 = e2, e1
     e1 = e1 if e1[0] > 0 else -e1

@@ -41,7 +41,8 @@ class RenderSpec:
         light: relative amplitude of a smooth illumination gradient (0 for even light).
         jpeg: JPEG quality 1..100, or 0 for none.
         crop: (x, y, width, height) of the photo to keep, or None.
-        seed: random seed for noise and light.
+        occlude: fraction of lattice points hidden under background-coloured discs.
+        seed: random seed for noise, light and occlusion.
     """
 
     target: str = "lines"
@@ -58,6 +59,7 @@ class RenderSpec:
     light: float = 0.0
     jpeg: int = 0
     crop: tuple | None = None
+    occlude: float = 0.0
     seed: int = 0
 
 
@@ -69,7 +71,7 @@ class Rendered:
     indices: np.ndarray  # (M, 2) int lattice indices (i, j) of the target's points
     ideal: np.ndarray  # (M, 2) ideal positions
     points: np.ndarray  # (M, 2) true positions in the photo (after crop)
-    visible: np.ndarray  # (M,) bool, inside the photo (1 px margin) and in front of the fold
+    visible: np.ndarray  # (M,) bool, inside the photo (1 px margin), in front of the fold, not occluded
     spec: RenderSpec = field(default_factory=RenderSpec)
     calibration: Calibration | None = None
 
@@ -153,8 +155,28 @@ def render(cal: Calibration, spec: RenderSpec) -> Rendered:
             acc += _pattern(spec, np.nan_to_num(u), np.nan_to_num(v), valid).reshape(h, w)
     cover = acc / (ss * ss)
     lo, hi = (40.0, 215.0) if spec.dark_on_light else (215.0, 40.0)
-    img = hi + (lo - hi) * cover
     rng = np.random.default_rng(spec.seed)
+    # truth: every lattice point of the target, its photo position, and whether it is in front of
+    # the radial fold (beyond it, barrel distortion folds far points back into the picture)
+    i0, i1, j0, j1 = spec.extent
+    jj, ii = np.mgrid[j0:j1 + 1, i0:i1 + 1]
+    idx = np.column_stack([ii.ravel(), jj.ravel()])
+    ideal = idx * spec.spacing + np.asarray(spec.origin)
+    pts = cal.distort(ideal)
+    front = np.ones(len(pts), bool)
+    if model.has_radial and full[0] < 0:
+        r_fold = 1.0 / np.sqrt(-3.0 * full[0])
+        p = model.forward(model.restrict(np.concatenate([[0.0], full[1:]])), ideal)
+        front = np.hypot(p[:, 0] - full[1], p[:, 1] - full[2]) < 0.999 * r_fold
+    hidden = np.zeros(len(pts), bool)
+    if spec.occlude > 0:
+        # discs of background over a random subset of the lattice points (a finger, dirt, a label)
+        hidden = (rng.uniform(size=len(pts)) < spec.occlude) & front
+        rad = int(round(0.3 * spec.spacing))
+        for x, y in pts[hidden]:
+            if -rad <= x <= w + rad and -rad <= y <= h + rad:
+                cv2.circle(cover, (int(round(x)), int(round(y))), rad, 0.0, -1)
+    img = hi + (lo - hi) * cover
     if spec.light:
         gx = np.linspace(-1, 1, w)[None, :]
         gy = np.linspace(-1, 1, h)[:, None]
@@ -168,17 +190,6 @@ def render(cal: Calibration, spec: RenderSpec) -> Rendered:
     if spec.jpeg:
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(spec.jpeg)])
         img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
-    # truth
-    i0, i1, j0, j1 = spec.extent
-    jj, ii = np.mgrid[j0:j1 + 1, i0:i1 + 1]
-    idx = np.column_stack([ii.ravel(), jj.ravel()])
-    ideal = idx * spec.spacing + np.asarray(spec.origin)
-    pts = cal.distort(ideal)
-    front = np.ones(len(pts), bool)
-    if model.has_radial and full[0] < 0:
-        r_fold = 1.0 / np.sqrt(-3.0 * full[0])
-        p = model.forward(model.restrict(np.concatenate([[0.0], full[1:]])), ideal)
-        front = np.hypot(p[:, 0] - full[1], p[:, 1] - full[2]) < 0.999 * r_fold
     cx, cy = 0, 0
     if spec.crop is not None:
         cx, cy, cw, ch = (int(v) for v in spec.crop)
@@ -186,4 +197,5 @@ def render(cal: Calibration, spec: RenderSpec) -> Rendered:
         pts = pts - [cx, cy]
     hh, ww = img.shape
     vis = front & (pts[:, 0] >= 1) & (pts[:, 0] <= ww - 2) & (pts[:, 1] >= 1) & (pts[:, 1] <= hh - 2)
+    vis &= ~hidden
     return Rendered(img, idx, ideal, pts, vis, spec, cal)

@@ -1,0 +1,168 @@
+"""Grid detection (issue 3): accuracy on rendered line grids, labelling over random renders, real
+photos and speed. Usage: python bench/bench_detect.py [--sections accuracy,labelling,real,speed]"""
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import compcal_gpu as cc  # noqa: E402
+from compcal_gpu.detect import DetectionError, detect  # noqa: E402
+from compcal_gpu.models import MODELS  # noqa: E402
+from compcal_gpu.render import RenderSpec, render  # noqa: E402
+
+DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "data")
+
+
+def paper_like(w, h):
+    """The paper's compound coefficients carried to a w x h image (its 600 x 600 experiment scaled)."""
+    m = MODELS["paper"]
+    s = max(w, h) / 600.0
+    t = cc.PAPER_TRUE
+    return cc.Calibration("paper", m.pack({"k": t["k"] / s ** 2, "xc": w / 2, "yc": h / 2, "a1": t["a1"], "a2": t["a2"],
+                                           "a3": t["a3"] * s, "b1": t["b1"], "b2": t["b2"], "b3": t["b3"] * s,
+                                           "c1": t["c1"] / s, "c2": t["c2"] / s}), (w, h))
+
+
+def random_cal(rng, w, h):
+    m = MODELS["projective"]
+    r = 0.5 * np.hypot(w, h)
+    return cc.Calibration("projective", m.pack({
+        "k": rng.uniform(-0.12, 0.12) / r ** 2, "xc": w / 2 + rng.uniform(-30, 30), "yc": h / 2 + rng.uniform(-30, 30),
+        "a1": rng.uniform(-0.06, 0.06), "a2": rng.uniform(-0.06, 0.06), "a3": rng.uniform(-15, 15),
+        "b1": rng.uniform(-0.06, 0.06), "b2": rng.uniform(-0.06, 0.06), "b3": rng.uniform(-15, 15),
+        "c1": rng.uniform(-1e-4, 1e-4) * 1280 / w, "c2": rng.uniform(-1e-4, 1e-4) * 960 / h}), (w, h))
+
+
+def match(det, r):
+    """(errors of the detected points, errors of the paper-style centroids, labelling offsets)
+    against the truth, matching by lattice index up to one constant offset."""
+    lut = {(int(i), int(j)): k for k, (i, j) in enumerate(r.indices)}
+    vis = r.points[r.visible]
+    # the offset between our labels and the truth: from the detected point nearest the truth's
+    d = np.hypot(vis[None, :, 0] - det.points[:, None, 0], vis[None, :, 1] - det.points[:, None, 1])
+    near = d.argmin(1)
+    offsets = r.indices[r.visible][near] - det.indices
+    vals, counts = np.unique(offsets, axis=0, return_counts=True)
+    off = vals[np.argmax(counts)]
+    k = np.array([lut.get((int(i + off[0]), int(j + off[1])), -1) for i, j in det.indices])
+    truth = r.points[np.maximum(k, 0)]
+    err = np.hypot(*(det.points - truth).T)
+    cen = np.hypot(*(det.centroids - truth).T)
+    cen = cen[np.isfinite(cen)]
+    wrong = int(np.count_nonzero((k < 0) | (err > 0.5 * r.spec.spacing)))
+    on_visible = int(np.count_nonzero((k >= 0) & r.visible[np.maximum(k, 0)] & (err <= 0.5 * r.spec.spacing)))
+    return err, cen, wrong, on_visible
+
+
+def accuracy():
+    print("Accuracy, rendered 1280x960 line grids, spacing 40 px, lines 3 px, supersample 4")
+    print(f"{'distortion':<12} {'noise':>5} {'blur':>4} {'found':>10} {'rms px':>8} {'max px':>7} {'centroid rms':>12}")
+    rng = np.random.default_rng(5)
+    for name, cal in (("paper", paper_like(1280, 960)), ("random 1", random_cal(rng, 1280, 960)),
+                      ("random 2", random_cal(rng, 1280, 960))):
+        for noise, blur in ((0, 0), (5, 1), (5, 2), (10, 1), (10, 2)):
+            r = render(cal, RenderSpec("lines", (1280, 960), 40.0, line_width=3.0, noise=noise, blur=blur, seed=1))
+            det = detect(r.image, "lines")
+            err, cen, wrong, _ = match(det, r)
+            print(f"{name:<12} {noise:>5} {blur:>4} {len(det.points):>5}/{int(r.visible.sum()):<4} "
+                  f"{np.sqrt(np.mean(err ** 2)):>8.4f} {err.max():>7.3f} {np.sqrt(np.mean(cen ** 2)):>12.3f}"
+                  + (f"  {wrong} WRONG" if wrong else ""), flush=True)
+
+
+def labelling(n=300):
+    print(f"Labelling over {n} random renders (640x480 lines, spacing 32, 40 % crops, 10 % occluded, noise 3, blur 1)")
+    wrong = found = visible = failed = 0
+    t0 = time.time()
+    for s in range(n):
+        rng = np.random.default_rng(1000 + s)
+        cal = random_cal(rng, 640, 480)
+        cx, cy = int(rng.uniform(0, 0.4 * 640)), int(rng.uniform(0, 0.4 * 480))
+        r = render(cal, RenderSpec("lines", (640, 480), 32.0, line_width=3.0, noise=3, blur=1.0, occlude=0.1,
+                                   crop=(cx, cy, 384, 288), supersample=2, seed=s))
+        visible += int(r.visible.sum())
+        try:
+            det = detect(r.image, "lines")
+        except DetectionError:
+            failed += 1
+            continue
+        _, _, w_, on_vis = match(det, r)
+        wrong += w_
+        found += on_vis
+    print(f"mislabelled {wrong}; labelled {found} of {visible} visible ({100 * found / visible:.1f} %); "
+          f"{failed} renders without a result; {time.time() - t0:.0f} s")
+
+
+def real():
+    import cv2
+
+    base = os.path.join(DATA, "opencv-samples")
+    if not os.path.isdir(base):
+        print(f"real photos: {DATA} not present")
+        return
+    from compcal_gpu.calibrate import calibrate_image
+
+    rows = []
+    for f in sorted(glob.glob(os.path.join(base, "*.jpg"))):
+        run = calibrate_image(f, "chessboard", (9, 6))
+        rows.append((os.path.basename(f), run.fit.rms, run.fit.max))
+    ok = sum(r[1] <= 0.25 for r in rows)
+    print(f"OpenCV samples, chessboard 9x6, projective, one view at a time: {len(rows)} detected; "
+          f"rms <= 0.25 px in {ok} of {len(rows)}")
+    print("  " + ", ".join(f"{n} {rms:.3f}" for n, rms, _ in rows))
+    f = os.path.join(DATA, "discorpy", "line_pattern_01.jpg")
+    run = calibrate_image(f, "lines")
+    g = cv2.imread(f, 0)
+    h, w = g.shape
+    det = run.detection
+    i0, i1 = det.indices[:, 0].min() - 2, det.indices[:, 0].max() + 2
+    j0, j1 = det.indices[:, 1].min() - 2, det.indices[:, 1].max() + 2
+    jj, ii = np.mgrid[j0:j1 + 1, i0:i1 + 1]
+    pred = run.calibration.distort(np.column_stack([ii.ravel(), jj.ravel()]) * run.calibration.spacing
+                                   + np.asarray(run.calibration.origin))
+    vis = int(np.count_nonzero((pred[:, 0] >= 2) & (pred[:, 0] <= w - 3) & (pred[:, 1] >= 2) & (pred[:, 1] <= h - 3)))
+    print(f"discorpy line_pattern_01.jpg: {len(det.points)} labelled of {vis} visible crossings "
+          f"({100 * len(det.points) / vis:.1f} %), fit rms {run.fit.rms:.4f} px, max {run.fit.max:.4f} px")
+
+
+def speed():
+    import cv2
+
+    cv2.setNumThreads(1)
+    cal = paper_like(1920, 1080)
+    r = render(cal, RenderSpec("lines", (1920, 1080), 48.0, line_width=3.0, noise=3, blur=1.0, supersample=2))
+    img = r.image
+    det = detect(img, "lines")
+    ts = []
+    for _ in range(5):
+        t = time.perf_counter()
+        detect(img, "lines")
+        ts.append(time.perf_counter() - t)
+    print(f"speed, one core: 1920x1080 line grid, {len(det.points)} crossings: {1e3 * statistics.median(ts):.0f} ms")
+    rc = render(cal, RenderSpec("chessboard", (1920, 1080), 48.0, extent=(-19, 19, -11, 11), supersample=2))
+    ts = []
+    for _ in range(3):
+        t = time.perf_counter()
+        ok, c = cv2.findChessboardCornersSB(rc.image, (37, 21), flags=cv2.CALIB_CB_ACCURACY)
+        ts.append(time.perf_counter() - t)
+    print(f"  cv2.findChessboardCornersSB 37x21 (777 corners) on 1920x1080: {1e3 * statistics.median(ts):.0f} ms "
+          f"(found: {bool(ok)})")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--sections", default="accuracy,labelling,real,speed")
+    ap.add_argument("--renders", type=int, default=300)
+    a = ap.parse_args()
+    for s in a.sections.split(","):
+        labelling(a.renders) if s == "labelling" else globals()[s]()
+
+
+if __name__ == "__main__":
+    main()
