@@ -28,7 +28,9 @@ TARGETS = ("lines", "chessboard", "dots")
 HALO = 2.0  # across-line window beyond half the line width, px
 PASSES_W = 3  # iterations of the weighted centroid
 TWO_PASS = True  # refine again from the refined positions (windows centred on the lines)
-COMPLETE_MARGIN = 2.0  # px from the border for a crossing found by prediction
+COMPLETE_ROUNDS = 4  # rings of crossings added by prediction (corners of strong distortion)
+COMPLETE_MARGIN = 2.0
+COMPLETE_SCATTER = 4.0  # a predicted crossing's line fits may scatter this many times the typical  # px from the border for a crossing found by prediction
 ALONG = 1.8  # along-line fit range, in half-spacings (up to the neighbouring crossings)
 
 
@@ -259,7 +261,8 @@ def _fit_quadratic(x, y, wgt):
 
 
 def _refine_lines(g, pts, indices, lw, polarity):
-    """Sub-pixel crossings by intersecting locally fitted line centres. Returns (points, ok)."""
+    """Sub-pixel crossings by intersecting locally fitted line centres. Returns (points, ok,
+    scatter): scatter is the larger RMS deviation of the two lines' centres from their fits (px)."""
     dirs, reach = _neighbour_dirs(pts, indices)
     ok = np.isfinite(dirs).all(axis=(1, 2)) & np.isfinite(reach).all(axis=1)
     out = pts.copy()
@@ -268,12 +271,15 @@ def _refine_lines(g, pts, indices, lw, polarity):
     p = pts[ok]
     fits, modes = [], []
     good = np.ones(len(p), bool)
+    scatter = np.zeros(len(p))
     for a in range(2):
         rel, pos, wgt, col = _line_centres(g, p, dirs[ok, a], ALONG * reach[ok].min(axis=1), lw, polarity)
         q, gd = _fit_quadratic(rel, pos, wgt)
         fits.append(q)
         modes.append(col)
         good &= gd
+        resid = pos - (q[:, :1] + q[:, 1:2] * rel + q[:, 2:3] * rel * rel)
+        scatter = np.maximum(scatter, np.sqrt((wgt * resid ** 2).sum(-1) / np.maximum(wgt.sum(-1), 1.0)))
     # a point is (X, Y) relative to p; a column-mode line says Y = f(X), a row-mode line X = f(Y)
     sol = np.zeros((len(p), 2))
     for _ in range(5):
@@ -297,7 +303,9 @@ def _refine_lines(g, pts, indices, lw, polarity):
     idx = np.flatnonzero(ok)
     out[idx[good]] = p[good] + sol[good]
     ok[idx[~good]] = False
-    return out, ok
+    quality = np.full(len(pts), np.inf)
+    quality[idx] = scatter
+    return out, ok, quality
 
 
 def _lines(g):
@@ -313,9 +321,9 @@ def _lines(g):
         raise DetectionError(str(exc)) from None
     cents = cand[keep]
     # two passes: refine, then refine again from the refined positions (better directions)
-    pts, ok = _refine_lines(g, cents, idx, lw, polarity)
+    pts, ok, _ = _refine_lines(g, cents, idx, lw, polarity)
     if TWO_PASS:
-        pts2, ok2 = _refine_lines(g, np.where(ok[:, None], pts, cents), idx, lw, polarity)
+        pts2, ok2, _ = _refine_lines(g, np.where(ok[:, None], pts, cents), idx, lw, polarity)
         ok &= ok2
     else:
         pts2 = pts
@@ -323,7 +331,11 @@ def _lines(g):
 
     spacing = nearest_neighbour_spacing(cand)
     pts, idx, cents = pts2[ok], idx[ok], cents[ok]
-    pts, idx, cents = _complete(g, pts, idx, cents, lw, polarity, spacing)
+    for _ in range(COMPLETE_ROUNDS):
+        n_before = len(pts)
+        pts, idx, cents = _complete(g, pts, idx, cents, lw, polarity, spacing)
+        if len(pts) == n_before:
+            break
     return Detection(pts, idx, "lines", (w, h), cents, cand, spacing, polarity)
 
 
@@ -354,12 +366,13 @@ def _complete(g, pts, idx, cents, lw, polarity, spacing):
         return pts, idx, cents
     all_pts = np.vstack([pts, pred[inside]])
     all_idx = np.vstack([idx, new[inside]])
-    out, ok = _refine_lines(g, all_pts, all_idx, lw, polarity)
+    out, ok, scatter = _refine_lines(g, all_pts, all_idx, lw, polarity)
     m = len(pts)
     got = out[m:]
+    typical = np.median(scatter[:m][ok[:m]]) if ok[:m].any() else np.inf
     margin = COMPLETE_MARGIN
     good = ok[m:] & (np.hypot(*(got - pred[inside]).T) < 0.5) & (got[:, 0] >= margin) & (got[:, 0] <= w - 1 - margin) \
-        & (got[:, 1] >= margin) & (got[:, 1] <= h - 1 - margin)
+        & (got[:, 1] >= margin) & (got[:, 1] <= h - 1 - margin) & (scatter[m:] <= COMPLETE_SCATTER * typical)
     return (np.vstack([pts, got[good]]), np.vstack([idx, new[inside][good]]),
             np.vstack([cents, np.full((int(good.sum()), 2), np.nan)]))
 

@@ -46,23 +46,6 @@ def test_render_rejects_unknown_target():
         render(calibration(64, 64), RenderSpec("hexagons", (64, 64)))
 
 
-def test_line_grid_detection_finds_and_labels_crossings():
-    # a regression guard for the (unfinished, issue 3) line detector: most crossings found,
-    # no mislabels, sub-pixel positions within 0.3 px rms (the goal of 0.05 px is not met yet)
-    w, h = 640, 480
-    cal = calibration(w, h)
-    r = render(cal, RenderSpec("lines", (w, h), 32.0, line_width=3.0, supersample=3, blur=1.0))
-    det = detect(r.image, "lines")
-    lut = {(int(i), int(j)): p for (i, j), p in zip(r.indices, r.points)}
-    centre = np.array([(w - 1) / 2, (h - 1) / 2])
-    vis = r.points[r.visible]
-    i0 = r.indices[np.argmin(np.hypot(*(r.points - centre).T) + 1e9 * ~r.visible)]
-    err = np.array([np.hypot(*(p - lut[(int(i + i0[0]), int(j + i0[1]))])) for (i, j), p in zip(det.indices, det.points)])
-    assert len(det.points) >= 0.85 * len(vis)
-    assert err.max() < 1.0  # a mislabel would be a whole spacing (32 px) off
-    assert np.sqrt(np.mean(err ** 2)) < 0.3
-
-
 def test_detection_of_a_blank_image_is_a_clear_error():
     with pytest.raises(DetectionError):
         detect(np.full((100, 100), 128, np.uint8), "lines")

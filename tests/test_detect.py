@@ -1,0 +1,177 @@
+"""Grid detection against rendered truth and real photos (issue 3)."""
+import glob
+import os
+import subprocess
+import sys
+import tempfile
+
+import numpy as np
+import pytest
+
+import compcal_gpu as cc
+from compcal_gpu.calibrate import calibrate_image
+from compcal_gpu.detect import DetectionError, detect
+from compcal_gpu.models import MODELS
+from compcal_gpu.render import RenderSpec, render
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "bench"))
+from bench_detect import match, paper_like, random_cal  # noqa: E402
+
+
+def moderate(w, h):
+    """A compound distortion with 10 % barrel at the corners, a tilt and a shear."""
+    m = MODELS["projective"]
+    return cc.Calibration("projective", m.pack(dict(k=-0.1 / (0.5 * np.hypot(w, h)) ** 2, xc=w / 2 + 10, yc=h / 2 - 10,
+                                                    a1=0.03, a2=-0.04, a3=10, b1=0.02, b2=0.01, b3=-5,
+                                                    c1=5e-5, c2=3e-5)), (w, h))
+
+
+@pytest.mark.parametrize("noise, blur, limit", [(5, 1.0, 0.05), (5, 2.0, 0.05), (10, 1.0, 0.10)])
+def test_line_grid_subpixel_accuracy(noise, blur, limit):
+    # 1280x960, spacing 40 px, lines 3 px: the issue's goals, met under this distortion
+    r = render(moderate(1280, 960), RenderSpec("lines", (1280, 960), 40.0, line_width=3.0, noise=noise, blur=blur,
+                                               supersample=3, seed=1))
+    det = detect(r.image, "lines")
+    err, cen, wrong, on_visible = match(det, r)
+    assert wrong == 0
+    assert on_visible >= 0.95 * r.visible.sum()
+    assert np.sqrt(np.mean(err ** 2)) <= limit
+    assert np.sqrt(np.mean(cen ** 2)) > 2 * np.sqrt(np.mean(err ** 2))  # the paper's centroids are worse
+
+
+@pytest.mark.parametrize("noise, blur, limit", [(5, 1.0, 0.05), (5, 2.0, 0.07), (10, 1.0, 0.13)])
+def test_line_grid_under_the_papers_distortion(noise, blur, limit):
+    # the paper's coefficients scaled to 1280x960 (14 % barrel at the corners, 42 px shift): the
+    # corner crossings are less accurate; the issue's 0.05 / 0.10 px goals are NOT met here for
+    # blur 2 and for noise 10 (see bench/RESULTS.md); these bounds guard what is achieved
+    r = render(paper_like(1280, 960), RenderSpec("lines", (1280, 960), 40.0, line_width=3.0, noise=noise, blur=blur,
+                                                 supersample=3, seed=2))
+    det = detect(r.image, "lines")
+    err, cen, wrong, on_visible = match(det, r)
+    assert wrong == 0
+    assert on_visible >= 0.95 * r.visible.sum()
+    assert np.sqrt(np.mean(err ** 2)) <= limit
+
+
+def test_light_lines_on_dark(rng):
+    cal = random_cal(rng, 640, 480)
+    r = render(cal, RenderSpec("lines", (640, 480), 32.0, dark_on_light=False, noise=3, blur=1.0, supersample=3))
+    det = detect(r.image, "lines")
+    err, _, wrong, on_visible = match(det, r)
+    assert det.polarity == "light" and wrong == 0 and on_visible >= 0.9 * r.visible.sum()
+    assert np.sqrt(np.mean(err ** 2)) < 0.06
+
+
+def test_labelling_with_crops_and_occlusions_never_mislabels():
+    # 40 % crops, 10 % of the crossings occluded (a smaller set than bench/bench_detect.py's 300)
+    wrong = found = visible = 0
+    for s in range(25):
+        rng = np.random.default_rng(5000 + s)
+        cal = random_cal(rng, 640, 480)
+        cx, cy = int(rng.uniform(0, 0.4 * 640)), int(rng.uniform(0, 0.4 * 480))
+        r = render(cal, RenderSpec("lines", (640, 480), 32.0, noise=3, blur=1.0, occlude=0.1, crop=(cx, cy, 384, 288),
+                                   supersample=2, seed=s))
+        det = detect(r.image, "lines")
+        _, _, w_, on_vis = match(det, r)
+        wrong += w_
+        found += on_vis
+        visible += int(r.visible.sum())
+    assert wrong == 0
+    assert found >= 0.95 * visible
+
+
+def test_orientation_i_right_j_down(rng):
+    r = render(random_cal(rng, 480, 360), RenderSpec("lines", (480, 360), 30.0, supersample=2))
+    det = detect(r.image, "lines")
+    p = {(int(i), int(j)): q for (i, j), q in zip(det.indices, det.points)}
+    assert p[(1, 0)][0] > p[(0, 0)][0] and p[(0, 1)][1] > p[(0, 0)][1]
+
+
+def test_dots_detected_and_labelled(rng):
+    cal = random_cal(rng, 640, 480)
+    r = render(cal, RenderSpec("dots", (640, 480), 40.0, dot_radius=8, extent=(-7, 7, -5, 5), supersample=3))
+    det = detect(r.image, "dots")
+    err, _, wrong, on_visible = match(det, r)
+    assert wrong == 0 and on_visible >= 0.9 * r.visible.sum()
+    assert np.sqrt(np.mean(err ** 2)) < 0.3  # plain blob centroids: no ellipse-centre correction yet
+
+
+def test_chessboard_through_the_renderer(rng):
+    cal = random_cal(rng, 800, 600)
+    r = render(cal, RenderSpec("chessboard", (800, 600), 50.0, extent=(-5, 5, -4, 4), supersample=3, noise=2))
+    det = detect(r.image, "chessboard", grid=(9, 7))
+    truth = r.points[(np.abs(r.indices[:, 0]) <= 4) & (np.abs(r.indices[:, 1]) <= 3)]
+    d = np.hypot(truth[None, :, 0] - det.points[:, None, 0], truth[None, :, 1] - det.points[:, None, 1]).min(1)
+    assert len(det.points) == 63 and np.sqrt(np.mean(d ** 2)) < 0.1
+
+
+def test_chessboard_needs_its_grid():
+    with pytest.raises(ValueError, match="grid=\\(cols, rows\\)"):
+        detect(np.zeros((100, 100), np.uint8), "chessboard")
+
+
+def test_no_grid_is_a_detection_error():
+    with pytest.raises(DetectionError):
+        detect(np.random.default_rng(0).integers(0, 255, (200, 200), dtype=np.uint8), "lines")
+
+
+def test_bad_target_name():
+    with pytest.raises(ValueError, match="target must be one of"):
+        detect(np.zeros((50, 50), np.uint8), "hexagons")
+
+
+# -- real photos -------------------------------------------------------------------------------
+def test_opencv_sample_chessboards(shared_data):
+    files = sorted(glob.glob(str(shared_data / "opencv-samples" / "*.jpg")))
+    assert len(files) == 26
+    rms = []
+    for f in files:
+        run = calibrate_image(f, "chessboard", (9, 6))
+        assert len(run.detection.points) == 54
+        rms.append(run.fit.rms)
+    # issue 3 asks for <= 0.25 px in every view; today 20 of 26 views meet it, the worst is 0.31 px
+    assert max(rms) < 0.35
+    assert sum(r <= 0.25 for r in rms) >= 20
+
+
+def test_discorpy_line_grid(shared_data):
+    run = calibrate_image(str(shared_data / "discorpy" / "line_pattern_01.jpg"), "lines")
+    assert len(run.detection.points) >= 1300  # of about 1374 visible crossings
+    assert run.fit.rms <= 0.2
+
+
+# -- the command -------------------------------------------------------------------------------
+def compcal(*args):
+    return subprocess.run([sys.executable, "-m", "compcal_gpu.cli", *args], capture_output=True, text=True,
+                          cwd=tempfile.gettempdir())
+
+
+def test_synth_then_calibrate_with_report(tmp_path):
+    img = tmp_path / "grid.png"
+    p = compcal("synth", str(img), "--size", "640x480", "--spacing", "32", "--noise", "2", "--blur", "1")
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "grid.truth.json").exists()
+    out = tmp_path / "calib.json"
+    p = compcal("calibrate", str(img), "-o", str(out), "--report", str(tmp_path / "rep"), "--device", "cpu")
+    assert p.returncode == 0, p.stderr
+    assert "Table 3" in p.stdout
+    cal = cc.Calibration.load(out)
+    assert cal.fit["rms"] < 0.1 and cal.source["name"] == "grid.png"
+    assert sorted(f.name for f in (tmp_path / "rep").iterdir()) == ["corrected.png", "detected.png", "residuals.png",
+                                                                    "summary.txt"]
+
+
+def test_calibrate_unreadable_and_gridless_images_exit_2(tmp_path):
+    bad = tmp_path / "notes.png"
+    bad.write_text("not an image")
+    p = compcal("calibrate", str(bad), "-o", str(tmp_path / "c.json"))
+    assert p.returncode == 2 and "notes.png: not a readable image" in p.stderr and "Traceback" not in p.stderr
+    import cv2
+
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((120, 160), 200, np.uint8))
+    p = compcal("calibrate", str(blank), "-o", str(tmp_path / "c.json"))
+    assert p.returncode == 2 and p.stderr.startswith("compcal: error:") and p.stderr.count("\n") == 1
+    assert not (tmp_path / "c.json").exists()
+    p = compcal("calibrate", str(tmp_path / "missing.png"), "-o", str(tmp_path / "c.json"))
+    assert p.returncode == 2 and "missing.png: no such file" in p.stderr
