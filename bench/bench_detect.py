@@ -145,14 +145,14 @@ def speed():
         detect(img, "lines")
         ts.append(time.perf_counter() - t)
     print(f"speed, one core: 1920x1080 line grid, {len(det.points)} crossings: {1e3 * statistics.median(ts):.0f} ms")
-    rc = render(cal, RenderSpec("chessboard", (1920, 1080), 48.0, extent=(-19, 19, -11, 11), supersample=2))
+    rc = render(cal, RenderSpec("chessboard", (1920, 1080), 48.0, extent=(-15, 15, -9, 9), supersample=2))
     ts = []
     for _ in range(3):
         t = time.perf_counter()
-        ok, c = cv2.findChessboardCornersSB(rc.image, (37, 21), flags=cv2.CALIB_CB_ACCURACY)
+        ok, c = cv2.findChessboardCornersSB(rc.image, (29, 17), flags=cv2.CALIB_CB_ACCURACY)
         ts.append(time.perf_counter() - t)
-    print(f"  cv2.findChessboardCornersSB 37x21 (777 corners) on 1920x1080: {1e3 * statistics.median(ts):.0f} ms "
-          f"(found: {bool(ok)})")
+    print(f"  cv2.findChessboardCornersSB 29x17 (493 corners) on 1920x1080, one thread: "
+          f"{1e3 * statistics.median(ts):.0f} ms (found: {bool(ok)})")
 
 
 def main():

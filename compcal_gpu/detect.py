@@ -1,18 +1,17 @@
 """Grid target detection: observed points with integer lattice indices.
 
-Status (issue 3, in progress): the line-grid detector finds and labels crossings on rendered
-grids but its sub-pixel accuracy (about 0.08 px noise-free, 0.2 px with noise) is not yet at the
-0.05 px goal, and noisy images can defeat the candidate stage; chessboards use OpenCV; dots are
-plain weighted centroids. ``compcal calibrate`` is not written yet.
-
 - ``lines`` (the paper's target): adaptive threshold, a junction response (a box filter of the
   line mask counts about twice the ink at a crossing), connected-component labelling (the paper's
-  centroids, kept as ``centroids``), lattice labelling, then sub-pixel refinement: both lines of a
-  crossing are located by darkness-weighted centroids of profiles across them on either side of
-  the crossing, fitted with quadratics and intersected.
+  centroids, kept as ``centroids``), lattice labelling, then sub-pixel refinement: each line of a
+  crossing is located column by column (or row by row) on the pixel grid by iterated
+  Gaussian-weighted centroids of its darkness, over the whole cell on both sides of the crossing,
+  fitted with a quadratic; the two fits are intersected. Crossings the candidate stage missed
+  (cut by the border, beside an occlusion) are predicted from a model fitted to the others and
+  refined the same way.
 - ``chessboard``: OpenCV's ``findChessboardCornersSB`` (accuracy flag), falling back to the
   classic detector plus ``cornerSubPix``.
-- ``dots``: blob centres by intensity-weighted centroids, lattice-labelled.
+- ``dots``: blob centres by intensity-weighted centroids, lattice-labelled (no correction of the
+  ellipse-centre bias under perspective yet).
 """
 from __future__ import annotations
 
