@@ -30,24 +30,23 @@ def _cmd_paper(args) -> int:
     return EXIT_OK if ok else EXIT_PARTIAL
 
 
-def _grid_arg(text):
-    try:
-        cols, rows = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"grid must be COLSxROWS, e.g. 9x6, got {text!r}") from None
-    if cols < 2 or rows < 2:
-        raise argparse.ArgumentTypeError(f"grid needs at least 2x2, got {text!r}")
-    return cols, rows
+def _pair_arg(name, form, minimum):
+    """An argparse type for ``AxB`` integer pairs, each at least ``minimum``."""
+
+    def parse(text):
+        try:
+            a, b = (int(v) for v in text.lower().split("x"))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be {form}, got {text!r}") from None
+        if a < minimum or b < minimum:
+            raise argparse.ArgumentTypeError(f"{name} must be at least {minimum}x{minimum}, got {text!r}")
+        return a, b
+
+    return parse
 
 
-def _size_arg(text):
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, got {text!r}") from None
-    if w < 8 or h < 8:
-        raise argparse.ArgumentTypeError(f"size must be at least 8x8, got {text!r}")
-    return w, h
+_grid_arg = _pair_arg("grid", "COLSxROWS (e.g. 9x6)", 2)
+_size_arg = _pair_arg("size", "WIDTHxHEIGHT", 8)
 
 
 def _cmd_calibrate(args) -> int:

@@ -82,6 +82,13 @@ def map_position(c: Coef, xo: float, yo: float) -> wp.vec2:
 
 
 @wp.func
+def floor_frac(v: float):
+    """(floor(v) as int, v - floor(v))."""
+    f = wp.floor(v)
+    return int(f), v - f
+
+
+@wp.func
 def reflect101(i: int, n: int) -> int:
     """Reflect-101 index (``dcb|abcd|cba``) into [0, n)."""
     if n == 1:
@@ -157,12 +164,8 @@ def border_funcs(border: str):
 
     @wp.func
     def bilinear_taps(xs: float, ys: float, w: int, h: int) -> Taps:
-        x0f = wp.floor(xs)
-        y0f = wp.floor(ys)
-        fx = xs - x0f
-        fy = ys - y0f
-        x0 = int(x0f)
-        y0 = int(y0f)
+        x0, fx = floor_frac(xs)
+        y0, fy = floor_frac(ys)
         t = Taps()
         t.xa = tap_index(x0, w)
         t.xb = tap_index(x0 + 1, w)
@@ -238,12 +241,8 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
             for c in range(wp.static(nch)):
                 store(dst, out + c, bilinear(src, sp, n, t, c, fill), max_val)
         else:
-            x0f = wp.floor(xs)
-            y0f = wp.floor(ys)
-            fx = xs - x0f
-            fy = ys - y0f
-            x0 = int(x0f)
-            y0 = int(y0f)
+            x0, fx = floor_frac(xs)
+            y0, fy = floor_frac(ys)
             wxs = wp.vec4(cubic_weight(fx + 1.0), cubic_weight(fx), cubic_weight(1.0 - fx), cubic_weight(2.0 - fx))
             wys = wp.vec4(cubic_weight(fy + 1.0), cubic_weight(fy), cubic_weight(1.0 - fy), cubic_weight(2.0 - fy))
             for c in range(wp.static(nch)):

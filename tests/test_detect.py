@@ -26,17 +26,24 @@ def moderate(w, h):
                                                     c1=5e-5, c2=3e-5)), (w, h))
 
 
-@pytest.mark.parametrize("noise, blur, limit", [(5, 1.0, 0.05), (5, 2.0, 0.05), (10, 1.0, 0.10)])
-def test_line_grid_subpixel_accuracy(noise, blur, limit):
-    # 1280x960, spacing 40 px, lines 3 px: the issue's goals, met under this distortion
-    r = render(moderate(1280, 960), RenderSpec("lines", (1280, 960), 40.0, line_width=3.0, noise=noise, blur=blur,
-                                               supersample=3, seed=1))
+def check_render(cal, noise, blur, limit, seed):
+    """Render a 1280x960 line grid (spacing 40 px, lines 3 px) through cal and check detection:
+    no mislabel, >= 95 % of the visible crossings, rms error <= limit; returns the rms values."""
+    r = render(cal, RenderSpec("lines", (1280, 960), 40.0, line_width=3.0, noise=noise, blur=blur,
+                               supersample=3, seed=seed))
     det = detect(r.image, "lines")
     err, cen, wrong, on_visible = match(det, r)
     assert wrong == 0
     assert on_visible >= 0.95 * r.visible.sum()
     assert np.sqrt(np.mean(err ** 2)) <= limit
-    assert np.sqrt(np.mean(cen ** 2)) > 2 * np.sqrt(np.mean(err ** 2))  # the paper's centroids are worse
+    return np.sqrt(np.mean(err ** 2)), np.sqrt(np.mean(cen ** 2))
+
+
+@pytest.mark.parametrize("noise, blur, limit", [(5, 1.0, 0.05), (5, 2.0, 0.05), (10, 1.0, 0.10)])
+def test_line_grid_subpixel_accuracy(noise, blur, limit):
+    # the issue's goals, met under this distortion
+    rms, centroid_rms = check_render(moderate(1280, 960), noise, blur, limit, seed=1)
+    assert centroid_rms > 2 * rms  # the paper's centroids are worse
 
 
 @pytest.mark.parametrize("noise, blur, limit", [(5, 1.0, 0.05), (5, 2.0, 0.07), (10, 1.0, 0.13)])
@@ -44,13 +51,7 @@ def test_line_grid_under_the_papers_distortion(noise, blur, limit):
     # the paper's coefficients scaled to 1280x960 (14 % barrel at the corners, 42 px shift): the
     # corner crossings are less accurate; the issue's 0.05 / 0.10 px goals are NOT met here for
     # blur 2 and for noise 10 (see bench/RESULTS.md); these bounds guard what is achieved
-    r = render(paper_like(1280, 960), RenderSpec("lines", (1280, 960), 40.0, line_width=3.0, noise=noise, blur=blur,
-                                                 supersample=3, seed=2))
-    det = detect(r.image, "lines")
-    err, cen, wrong, on_visible = match(det, r)
-    assert wrong == 0
-    assert on_visible >= 0.95 * r.visible.sum()
-    assert np.sqrt(np.mean(err ** 2)) <= limit
+    check_render(paper_like(1280, 960), noise, blur, limit, seed=2)
 
 
 def test_light_lines_on_dark(rng):
