@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .inverse import radial_valid_radius, undistort_points
+from .inverse import before_fold, radial_valid_radius, undistort_points
 
 __all__ = ["OutputGeometry", "output_geometry", "MODES"]
 
@@ -43,12 +43,7 @@ def _valid_forward(model, params, ideal, w, h):
     """Ideal points whose forward image lies inside the input and before the radial fold."""
     d = model.forward(params, ideal)
     ok = (d[:, 0] >= 0) & (d[:, 0] <= w - 1) & (d[:, 1] >= 0) & (d[:, 1] <= h - 1)
-    full = model.expand(params)
-    if model.has_radial and full[0] < 0:
-        r_fold = 1.0 / np.sqrt(-3.0 * full[0])
-        p = model.forward(model.restrict(np.concatenate([[0.0], full[1:]])), ideal)
-        ok &= np.hypot(p[:, 0] - full[1], p[:, 1] - full[2]) < r_fold
-    return ok
+    return ok & before_fold(model, params, ideal)
 
 
 def _field_points(model, params, w, h):

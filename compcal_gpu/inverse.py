@@ -16,7 +16,7 @@ import numpy as np
 from .homography import params_to_homography
 from .models import MODELS, Model
 
-__all__ = ["radial_valid_radius", "invert_radial", "undistort_points"]
+__all__ = ["before_fold", "radial_valid_radius", "invert_radial", "undistort_points"]
 
 
 def radial_valid_radius(k: float) -> float:
@@ -55,6 +55,18 @@ def _radial_scale(w):
         f = (w * s * s + 1.0) * s - 1.0
         s = s - f / (3.0 * w * s * s + 1.0)
     return s
+
+
+def before_fold(model: Model, params, ideal, margin: float = 1.0) -> np.ndarray:
+    """(N,) bool: ideal points whose planar position lies inside the radial fold
+    ``r < margin / sqrt(-3 k)`` (always true for k >= 0), where the forward map is one-to-one.
+    Beyond the fold, barrel distortion maps far points back into the picture."""
+    full = model.expand(params)
+    ideal = np.asarray(ideal, dtype=np.float64)
+    if not model.has_radial or full[0] >= 0:
+        return np.ones(len(ideal), bool)
+    p = model.forward(model.restrict(np.concatenate([[0.0], full[1:]])), ideal)
+    return np.hypot(p[:, 0] - full[1], p[:, 1] - full[2]) < margin / np.sqrt(-3.0 * full[0])
 
 
 def invert_radial(points, k: float, center) -> np.ndarray:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .calibration import Calibration
-from .inverse import radial_valid_radius
+from .inverse import before_fold, radial_valid_radius
 
 __all__ = ["RenderSpec", "Rendered", "render"]
 
@@ -163,11 +163,7 @@ def render(cal: Calibration, spec: RenderSpec) -> Rendered:
     idx = np.column_stack([ii.ravel(), jj.ravel()])
     ideal = idx * spec.spacing + np.asarray(spec.origin)
     pts = cal.distort(ideal)
-    front = np.ones(len(pts), bool)
-    if model.has_radial and full[0] < 0:
-        r_fold = 1.0 / np.sqrt(-3.0 * full[0])
-        p = model.forward(model.restrict(np.concatenate([[0.0], full[1:]])), ideal)
-        front = np.hypot(p[:, 0] - full[1], p[:, 1] - full[2]) < 0.999 * r_fold
+    front = before_fold(model, params, ideal, 0.999)
     hidden = np.zeros(len(pts), bool)
     if spec.occlude > 0:
         # discs of background over a random subset of the lattice points (a finger, dirt, a label)
