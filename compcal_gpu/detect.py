@@ -259,14 +259,18 @@ def _fit_quadratic(x, y, wgt):
     return np.linalg.solve(ata + 1e-9 * np.eye(3), atb[..., None])[..., 0], good
 
 
-def _refine_lines(g, pts, indices, lw, polarity):
+def _refine_lines(g, pts, indices, lw, polarity, only=None):
     """Sub-pixel crossings by intersecting locally fitted line centres. Returns (points, ok,
-    scatter): scatter is the larger RMS deviation of the two lines' centres from their fits (px)."""
+    scatter): scatter is the larger RMS deviation of the two lines' centres from their fits (px).
+    ``only`` (N,) bool limits the work to some points (the others only lend their positions to
+    the line directions); the rest come back unchanged with ok False."""
     dirs, reach = _neighbour_dirs(pts, indices)
     ok = np.isfinite(dirs).all(axis=(1, 2)) & np.isfinite(reach).all(axis=1)
+    if only is not None:
+        ok &= only
     out = pts.copy()
     if not ok.any():
-        return out, ok
+        return out, ok, np.full(len(pts), np.inf)
     p = pts[ok]
     fits, modes = [], []
     good = np.ones(len(p), bool)
@@ -320,29 +324,31 @@ def _lines(g):
         raise DetectionError(str(exc)) from None
     cents = cand[keep]
     # two passes: refine, then refine again from the refined positions (better directions)
-    pts, ok, _ = _refine_lines(g, cents, idx, lw, polarity)
+    pts, ok, scatter = _refine_lines(g, cents, idx, lw, polarity)
     if TWO_PASS:
-        pts2, ok2, _ = _refine_lines(g, np.where(ok[:, None], pts, cents), idx, lw, polarity)
+        pts2, ok2, scatter = _refine_lines(g, np.where(ok[:, None], pts, cents), idx, lw, polarity)
         ok &= ok2
     else:
         pts2 = pts
     from .lattice import nearest_neighbour_spacing
 
     spacing = nearest_neighbour_spacing(cand)
+    typical = float(np.median(scatter[ok])) if ok.any() else np.inf
     pts, idx, cents = pts2[ok], idx[ok], cents[ok]
     for _ in range(COMPLETE_ROUNDS):
         n_before = len(pts)
-        pts, idx, cents = _complete(g, pts, idx, cents, lw, polarity, spacing)
+        pts, idx, cents = _complete(g, pts, idx, cents, lw, polarity, spacing, typical)
         if len(pts) == n_before:
             break
     return Detection(pts, idx, "lines", (w, h), cents, cand, spacing, polarity)
 
 
-def _complete(g, pts, idx, cents, lw, polarity, spacing):
+def _complete(g, pts, idx, cents, lw, polarity, spacing, typical):
     """Crossings the candidate stage missed (cut by the image border, or next to an occlusion):
     predict each unlabelled 4-neighbour of a labelled crossing from a model fitted to the labelled
     ones, refine it like the others, and keep it if it is in the image and within 1 px of the
-    prediction (0.5 px) and at least COMPLETE_MARGIN px inside the image. Returns the extended (points, indices, centroids); centroids NaN for the new ones."""
+    prediction (0.5 px), at least COMPLETE_MARGIN px inside the image, and with line fits that
+    scatter at most COMPLETE_SCATTER times the ``typical`` scatter of the others. Returns the extended (points, indices, centroids); centroids NaN for the new ones."""
     from .fitting import fit
 
     if len(pts) < 12:
@@ -365,10 +371,10 @@ def _complete(g, pts, idx, cents, lw, polarity, spacing):
         return pts, idx, cents
     all_pts = np.vstack([pts, pred[inside]])
     all_idx = np.vstack([idx, new[inside]])
-    out, ok, scatter = _refine_lines(g, all_pts, all_idx, lw, polarity)
     m = len(pts)
+    only = np.arange(len(all_pts)) >= m  # refine the predicted ones; the others lend directions
+    out, ok, scatter = _refine_lines(g, all_pts, all_idx, lw, polarity, only)
     got = out[m:]
-    typical = np.median(scatter[:m][ok[:m]]) if ok[:m].any() else np.inf
     margin = COMPLETE_MARGIN
     good = ok[m:] & (np.hypot(*(got - pred[inside]).T) < 0.5) & (got[:, 0] >= margin) & (got[:, 0] <= w - 1 - margin) \
         & (got[:, 1] >= margin) & (got[:, 1] <= h - 1 - margin) & (scatter[m:] <= COMPLETE_SCATTER * typical)
