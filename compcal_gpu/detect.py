@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .lattice import label_lattice
+from .lattice import label_lattice, nearest_neighbour_spacing
 
 __all__ = ["Detection", "DetectionError", "detect", "TARGETS"]
 
@@ -28,8 +28,8 @@ HALO = 2.0  # across-line window beyond half the line width, px
 PASSES_W = 3  # iterations of the weighted centroid
 TWO_PASS = True  # refine again from the refined positions (windows centred on the lines)
 COMPLETE_ROUNDS = 4  # rings of crossings added by prediction (corners of strong distortion)
-COMPLETE_MARGIN = 2.0
-COMPLETE_SCATTER = 4.0  # a predicted crossing's line fits may scatter this many times the typical  # px from the border for a crossing found by prediction
+COMPLETE_MARGIN = 2.0  # px from the border for a crossing found by prediction
+COMPLETE_SCATTER = 4.0  # a predicted crossing's line fits may scatter this many times the typical
 ALONG = 1.8  # along-line fit range, in half-spacings (up to the neighbouring crossings)
 
 
@@ -115,7 +115,7 @@ def _line_mask(g):
     block = max(15, (min(h, w) // 16) | 1)
     mean = cv2.blur(g, (block, block))
     diff = g - mean
-    c = max(3.0, 0.5 * float(np.std(diff)) * 0.3)
+    c = max(3.0, 0.15 * float(np.std(diff)))
     dark = (diff < -c).astype(np.uint8)
     light = (diff > c).astype(np.uint8)
     return (dark, "dark") if dark.mean() <= light.mean() else (light, "light")
@@ -330,8 +330,6 @@ def _lines(g):
         ok &= ok2
     else:
         pts2 = pts
-    from .lattice import nearest_neighbour_spacing
-
     spacing = nearest_neighbour_spacing(cand)
     typical = float(np.median(scatter[ok])) if ok.any() else np.inf
     pts, idx, cents = pts2[ok], idx[ok], cents[ok]
@@ -413,8 +411,6 @@ def _dots(g):
         keep, idx = label_lattice(pts, (w, h))
     except ValueError as exc:
         raise DetectionError(str(exc)) from None
-    from .lattice import nearest_neighbour_spacing
-
     return Detection(pts[keep], idx, "dots", (w, h), np.full((len(keep), 2), np.nan), pts,
                      nearest_neighbour_spacing(pts), polarity)
 
@@ -441,9 +437,7 @@ def _chessboard(g, grid):
     # orient: i grows to the right, j downwards
     grid_pts = pts.reshape(rows, cols, 2)
     if grid_pts[0, -1, 0] < grid_pts[0, 0, 0] and grid_pts[-1, 0, 1] < grid_pts[0, 0, 1]:
-        grid_pts = grid_pts[::-1, ::-1]
-    elif abs(grid_pts[0, -1, 1] - grid_pts[0, 0, 1]) > abs(grid_pts[0, -1, 0] - grid_pts[0, 0, 0]):
-        pass  # rotated by about 90 degrees: keep OpenCV's order (consistent within the board)
+        grid_pts = grid_pts[::-1, ::-1]  # OpenCV gave the board upside down
     pts = grid_pts.reshape(-1, 2)
     h, w = g.shape
     centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])

@@ -8,7 +8,7 @@ import numpy as np
 
 from .homography import dlt_homography, homography_to_params
 from .lm import LMResult, levenberg_marquardt, paper_algorithm1
-from .models import MODELS, Model, get_model
+from .models import MODELS, SLOT_ORDER, Model, get_model
 
 __all__ = ["FitResult", "StageResult", "fit", "validate_points"]
 
@@ -226,7 +226,7 @@ def _lift(target: Model, source: Model, params, extra=None) -> np.ndarray:
     """``source`` parameters carried into ``target``'s slots (missing slots zero, then ``extra``)."""
     full = source.expand(params)
     for name, value in (extra or {}).items():
-        full[list(MODELS["projective"].slots).index(name)] = value
+        full[SLOT_ORDER.index(name)] = value
     return target.restrict(full)
 
 
