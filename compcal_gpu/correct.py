@@ -101,8 +101,9 @@ class Corrector:
         fill: the constant border value, in the dtype's units.
         what: ``"all"`` (the paper's full rectification) or ``"lens"`` (remove only the radial part).
         output_size, mode, scale, origin: see :mod:`compcal_gpu.geometry`.
-        vectorize: use the four-pixels-a-thread uint8 bilinear kernel where it applies (the same
-            arithmetic, fewer instructions and wider stores).
+        vectorize: use the four-pixels-a-thread uint8 bilinear kernel where it applies (output
+            width a multiple of 4, an integer ``fill``): the same weights in fixed point, fewer
+            instructions and wider stores.
     """
 
     calibration: object
@@ -164,7 +165,8 @@ class Corrector:
         self.output_shape = (n, ho, wo, ch)
         # four pixels a thread, packed 32-bit stores: uint8 bilinear rows of a multiple of 4 pixels
         self.packed = None
-        if self.vectorize and self.np_dtype == np.uint8 and self.interp == "bilinear" and wo % 4 == 0:
+        if (self.vectorize and self.np_dtype == np.uint8 and self.interp == "bilinear" and wo % 4 == 0
+                and float(self.fill).is_integer()):
             self.packed = kernels_module("remap").get_kernel_u8x4(ch, self.border)
 
     def empty_output(self):
@@ -195,8 +197,8 @@ class Corrector:
             head = [s_flat, sp, d_flat, dp]
 
         def run(r0, r1):
-            wp.launch(kernel, dim=(n, r1 - r0, width),
-                      inputs=head + [coef, self.per_frame, float(self.fill), float(self.max_val), r0],
+            wp.launch(kernel, dim=n * (r1 - r0) * width,
+                      inputs=head + [coef, self.per_frame, float(self.fill), float(self.max_val), r0, r1 - r0, width],
                       device=self.device, stream=stream)
 
         chunks = _row_chunks(ho, self.device)

@@ -89,6 +89,17 @@ def floor_frac(v: float):
 
 
 @wp.func
+def unravel(i: int, rows: int, width: int):
+    """1-D thread index -> (frame, row, column) of a launch of ``rows`` rows of ``width``.
+
+    32-bit division: Warp's multi-dimensional ``wp.tid()`` unravels with 64-bit divisions, which
+    cost more than the pixel's arithmetic on a GPU."""
+    r = i // width
+    n = r // rows
+    return n, r - n * rows, i - r * width
+
+
+@wp.func
 def reflect101(i: int, n: int) -> int:
     """Reflect-101 index (``dcb|abcd|cba``) into [0, n)."""
     if n == 1:
@@ -204,8 +215,9 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
         per_frame: 1 to use row n for frame n, 0 to use row 0 for all.
         fill: the constant border value.
         max_val: the largest output value (integer dtypes), unused for floats.
-        row0: first output row of this launch (the launch covers rows row0 .. row0 + dim[1] - 1),
-            so that CPU launches can be split over threads.
+        row0, rows, width: the launch covers output rows row0 .. row0 + rows - 1 of every frame
+            (so that CPU launches can be split over threads), ``width`` pixels a row; it is a 1-D
+            launch of N * rows * width threads (see :func:`unravel`).
     """
     if interp not in INTERPS or border not in BORDERS:
         raise ValueError(f"no kernel for interp={interp!r}, border={border!r}")
@@ -225,8 +237,9 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
 
     @wp.kernel(module="unique")
     def remap(src: wp.array(dtype=dtype), sp: Plane, dst: wp.array(dtype=dtype), dp: Plane,
-              cf: wp.array2d(dtype=wp.float32), per_frame: int, fill: float, max_val: float, row0: int):
-        n, yo, xo = wp.tid()
+              cf: wp.array2d(dtype=wp.float32), per_frame: int, fill: float, max_val: float, row0: int,
+              rows: int, width: int):
+        n, yo, xo = unravel(wp.tid(), rows, width)
         yo = yo + row0
         r = n * per_frame
         h = sp.h
@@ -264,34 +277,79 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
     return remap
 
 
+#: Fixed-point bits of the packed uint8 kernel's sample positions (1/2048 pixel).
+FRAC_BITS = 11
+#: Sample positions are clamped to +-POS_LIMIT pixels before the fixed-point conversion.
+POS_LIMIT = 262144.0
+
+
+@wp.func
+def fixed_position(v: float):
+    """(tap index floor(v), fraction in 1/2048 units) of a position rounded to 1/2048 pixel.
+
+    NaN goes to -POS_LIMIT (outside); the clamp keeps ``v * 2048`` in 32 bits."""
+    if wp.isnan(v):
+        v = -POS_LIMIT
+    f = int(wp.floor(wp.clamp(v, -POS_LIMIT, POS_LIMIT) * float(1 << FRAC_BITS) + 0.5))
+    return f >> FRAC_BITS, f & ((1 << FRAC_BITS) - 1)
+
+
 @functools.lru_cache(maxsize=None)
 def get_kernel_u8x4(channels: int, border: str):
     """Bilinear uint8 kernel writing four adjacent output pixels per thread as ``channels`` packed
     32-bit words (for output rows whose width is a multiple of 4).
 
+    The same area weights as :func:`get_kernel` in fixed point: the sample position is rounded to
+    1/2048 pixel and the four products are summed in 32-bit integers (at most 0.13 code values
+    from the float formula before the one rounding), which avoids the int/float conversions that
+    limit the float kernel. Constant-border taps outside the image take the fill value
+    (``fill`` is rounded to an integer code value here).
+
     Kernel arguments as :func:`get_kernel`, but ``dst`` is a flat ``uint32`` view of the uint8
-    output, whose row and frame strides are ``row_words`` and ``frame_words`` 32-bit words.
+    output, whose row and frame strides are ``row_words`` and ``frame_words`` 32-bit words, and
+    ``width`` counts groups of four pixels.
     """
     nch = int(channels)
-    _, _, bilinear_taps, bilinear = border_funcs(border)
+    tap_index, _, _, _ = border_funcs(border)
+    b_const = border == "constant"
+    one = 1 << FRAC_BITS
+
+    @wp.func
+    def texel(src: wp.array(dtype=wp.uint8), row: int, xa: int, x: int, y: int, w: int, h: int, fill: int) -> int:
+        v = int(src[row + xa])
+        if wp.static(b_const):
+            if x < 0 or x >= w or y < 0 or y >= h:
+                v = fill
+        return v
 
     @wp.kernel(module="unique")
     def remap_u8x4(src: wp.array(dtype=wp.uint8), sp: Plane, dst: wp.array(dtype=wp.uint32), row_words: int,
                    frame_words: int,
-                   cf: wp.array2d(dtype=wp.float32), per_frame: int, fill: float, max_val: float, row0: int):
-        n, yo, q = wp.tid()
+                   cf: wp.array2d(dtype=wp.float32), per_frame: int, fill: float, max_val: float, row0: int,
+                   rows: int, width: int):
+        n, yo, q = unravel(wp.tid(), rows, width)
         yo = yo + row0
-        r = n * per_frame
         h = sp.h
         w = sp.w
+        fill_i = int(wp.clamp(wp.floor(fill + 0.5), 0.0, 255.0))
         words = wp.vector(dtype=wp.uint32, length=wp.static(nch))
-        co = load_coef(cf, r)
+        co = load_coef(cf, n * per_frame)
+        base = n * sp.sn
         for p in range(4):
             d = map_position(co, float(4 * q + p), float(yo))
-            t = bilinear_taps(d[0], d[1], w, h)
+            x0, ax = fixed_position(d[0])
+            y0, ay = fixed_position(d[1])
+            ra = base + tap_index(y0, h) * sp.sy
+            rb = base + tap_index(y0 + 1, h) * sp.sy
+            xa = tap_index(x0, w) * sp.sx
+            xb = tap_index(x0 + 1, w) * sp.sx
             for c in range(wp.static(nch)):
-                v = bilinear(src, sp, n, t, c, fill)
-                b = wp.uint32(wp.clamp(wp.floor(v + 0.5), 0.0, 255.0))
+                top = (texel(src, ra + c, xa, x0, y0, w, h, fill_i) * (wp.static(one) - ax)
+                       + texel(src, ra + c, xb, x0 + 1, y0, w, h, fill_i) * ax)
+                bot = (texel(src, rb + c, xa, x0, y0 + 1, w, h, fill_i) * (wp.static(one) - ax)
+                       + texel(src, rb + c, xb, x0 + 1, y0 + 1, w, h, fill_i) * ax)
+                b = wp.uint32((top * (wp.static(one) - ay) + bot * ay + wp.static(1 << (2 * FRAC_BITS - 1)))
+                              >> wp.static(2 * FRAC_BITS))
                 k = p * wp.static(nch) + c
                 words[k // 4] = words[k // 4] | (b << wp.uint32(8 * (k % 4)))
         out = n * frame_words + yo * row_words + q * wp.static(nch)

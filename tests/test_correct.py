@@ -248,16 +248,37 @@ def test_yuv420_rejects_odd_sizes(rng):
 @pytest.mark.parametrize("channels", [1, 3, 4])
 @pytest.mark.parametrize("border", ["constant", "replicate", "reflect"])
 def test_packed_uint8_kernel_equals_the_plain_kernel(channels, border, rng):
-    # the four-pixels-a-thread kernel must give bit-identical results to the one-pixel kernel
+    # the four-pixels-a-thread kernel (fixed-point weights) against the one-pixel float kernel and
+    # the float64 reference: within one code value, and nearly always the same value
     n, h, w = 2, 30, 44
     frames = np.stack([smooth_image(rng, h, w, channels, np.uint8) for _ in range(n)])
     cal = random_calibration(rng, "paper", w, h)
     fast = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0)
     slow = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0, vectorize=False)
     assert fast.packed is not None and slow.packed is None
-    np.testing.assert_array_equal(fast(frames), slow(frames))
-    assert_close(fast(frames)[1], reference_correct(frames[1], cal.model, cal.params, border=border, fill=40.0),
-                 np.uint8)
+    a, b = fast(frames).astype(int), slow(frames).astype(int)
+    assert np.abs(a - b).max() <= 1 and np.mean(a == b) > 0.98
+    for i in range(n):
+        assert_close(a[i].astype(np.uint8), reference_correct(frames[i], cal.model, cal.params, border=border,
+                                                              fill=40.0), np.uint8)
+
+
+def test_packed_uint8_kernel_is_exact_for_identity_and_integer_shifts(rng):
+    frames = smooth_image(rng, 24, 32, 3, np.uint8)[None]
+    for shift in [(0.0, 0.0), (3.0, -2.0)]:
+        cal = cc.Calibration("projective", MODELS["projective"].pack(
+            {"a3": shift[0], "b3": shift[1], "xc": 16, "yc": 12}), (32, 24))
+        corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border="replicate")
+        assert corr.packed is not None
+        dx, dy = int(shift[0]), int(shift[1])
+        idx_y = np.clip(np.arange(24) + dy, 0, 23)
+        idx_x = np.clip(np.arange(32) + dx, 0, 31)
+        np.testing.assert_array_equal(corr(frames)[0], frames[0][idx_y][:, idx_x])
+
+
+def test_packed_kernel_is_skipped_for_a_fractional_fill(rng):
+    cal = random_calibration(rng, "projective", 32, 24)
+    assert cc.Corrector(cal, (1, 24, 32, 3), np.uint8, device="cpu", fill=10.5).packed is None
 
 
 def test_warp_array_input_returns_a_warp_array(rng):
