@@ -75,23 +75,14 @@ def _cmd_synth(args) -> int:
     from .calibration import Calibration
     from .models import MODELS
     from .render import RenderSpec, render
+    from .synthetic import camera_distortion
 
     w, h = args.size
     m = MODELS[args.model]
     if args.distortion == "none":
         params = m.identity(((w - 1) / 2, (h - 1) / 2))
     else:
-        rng = np.random.default_rng(args.seed)
-        r = 0.5 * np.hypot(w, h)
-        scale = 1.0 if args.distortion == "random" else 0.0
-        vals = {"k": (rng.uniform(-0.12, 0.12) if scale else -0.08) / r ** 2,
-                "xc": w / 2 + rng.uniform(-20, 20) * scale, "yc": h / 2 + rng.uniform(-20, 20) * scale,
-                "a1": rng.uniform(-0.05, 0.05) if scale else 0.02, "a2": rng.uniform(-0.05, 0.05) if scale else -0.03,
-                "a3": rng.uniform(-10, 10) if scale else 8.0, "b1": rng.uniform(-0.05, 0.05) if scale else 0.02,
-                "b2": rng.uniform(-0.05, 0.05) if scale else 0.01, "b3": rng.uniform(-10, 10) if scale else -6.0,
-                "c1": rng.uniform(-1e-4, 1e-4) * 1280 / w if scale else 4e-5 * 1280 / w,
-                "c2": rng.uniform(-1e-4, 1e-4) * 960 / h if scale else 3e-5 * 960 / h}
-        params = m.pack({k: vals[k] for k in m.slots})
+        params = camera_distortion(m, w, h, args.seed if args.distortion == "random" else None)
     cal = Calibration(m, params, (w, h))
     crop = tuple(int(v) for v in args.crop.split(",")) if args.crop else None
     spec = RenderSpec(args.target, (w, h), args.spacing, line_width=args.line_width, blur=args.blur,
@@ -108,6 +99,79 @@ def _cmd_synth(args) -> int:
     print(f"wrote {args.output} ({out.image.shape[1]}x{out.image.shape[0]}, {int(out.visible.sum())} visible "
           f"points) and {truth}")
     return EXIT_OK
+
+
+def _cmd_correct(args) -> int:
+    from ._io import atomic_write_bytes
+    from .batch import BatchOptions, correct_files, plan_jobs, stale_partials
+    from .calibration import Calibration
+    from .progress import Progress
+
+    cal = Calibration.load(args.calibration)
+    opts = BatchOptions(batch=args.batch, jobs=args.jobs, device=args.device, interp=args.interp, border=args.border,
+                        fill=args.fill, what=args.what, mode=args.mode, quality=args.quality,
+                        metadata=not args.no_metadata)
+    jobs, ignored = plan_jobs(args.inputs, args.output, args.calibration, args.overwrite, args.resume,
+                              args.inside_input)
+    todo = [j for j in jobs if j.action == "correct"]
+    if args.dry_run:
+        for j in jobs:
+            print(f"{'skip (up to date)' if j.action == 'skip' else 'correct'}: {j.src} -> {j.dst}")
+        print(f"dry run: {len(todo)} to correct, {len(jobs) - len(todo)} up to date, {ignored} non-image files ignored")
+        return EXIT_OK
+    for p in stale_partials(jobs):
+        os.unlink(p)  # a temporary file of a killed run, never a final output
+    progress = Progress(len(todo), "files", quiet=args.quiet, label="correct: ")
+    summary = correct_files(cal, jobs, opts, progress)
+    for f in summary.failed:
+        print(f"compcal: error: {f['error']}", file=sys.stderr)
+    if not args.quiet or summary.failed:
+        print(f"{summary.done} corrected, {summary.skipped} up to date, {len(summary.failed)} failed, "
+              f"{ignored} non-image files ignored; {summary.wall_s:.1f} s, {summary.files_per_s:.1f} files/s on "
+              f"{summary.device} (decode {summary.decode_s:.1f} s, kernel {summary.kernel_s:.1f} s, encode "
+              f"{summary.encode_s:.1f} s of thread time)", file=sys.stderr)
+    if args.summary:
+        atomic_write_bytes(args.summary, summary.to_json().encode())
+    return EXIT_PARTIAL if summary.failed else EXIT_OK
+
+
+def _cmd_video(args) -> int:
+    from .calibration import Calibration
+    from .progress import Progress
+    from .video import VideoOptions, correct_video, probe_frames
+
+    cal = Calibration.load(args.calibration)
+    if os.path.exists(args.output) and not args.overwrite:
+        raise ValueError(f"{args.output}: exists already; pass --overwrite")
+    opts = VideoOptions(codec=args.codec, crf=args.crf, preset=args.preset, batch=args.batch, device=args.device,
+                        interp=args.interp, border=args.border, what=args.what, strict=args.strict)
+    progress = Progress(probe_frames(args.input), "frames", quiet=args.quiet, label="video: ")
+    s = correct_video(args.input, args.output, cal, opts, progress)
+    if s.error:
+        kept = f"kept {s.frames} corrected frames in {s.dst}" if s.written else "no output written"
+        print(f"compcal: error: {s.error}; {kept}", file=sys.stderr)
+    if not args.quiet:
+        print(f"{s.src} -> {s.dst}: {s.frames} frames ({s.path}, {s.pix_fmt}, {s.codec}) in {s.wall_s:.1f} s, "
+              f"{s.fps:.1f} fps; correction {s.kernel_s:.1f} s", file=sys.stderr)
+    return EXIT_PARTIAL if s.error else EXIT_OK
+
+
+def _cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    run_demo(args.out, device=args.device, frames=args.frames)
+    return EXIT_OK
+
+
+def _add_correction_options(p):
+    """Options shared by ``correct`` and ``video``."""
+    p.add_argument("-c", "--calibration", required=True, metavar="CALIB.json")
+    p.add_argument("--device", default=None, help="Warp device: cuda, cuda:1, cpu (default: CUDA if present)")
+    p.add_argument("--interp", choices=["bilinear", "bicubic"], default="bilinear")
+    p.add_argument("--border", choices=["constant", "replicate", "reflect"], default="constant")
+    p.add_argument("--what", choices=["all", "lens"], default="all",
+                   help="all: the full rectification; lens: remove only the radial part")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -156,6 +220,53 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--supersample", type=int, default=4)
     y.add_argument("--truth", metavar="TRUTH.json", help="default: OUT.truth.json")
     y.set_defaults(func=_cmd_synth)
+    k = sub.add_parser("correct", help="correct image files and folders",
+                       description="Correct image files and folders (recursive) into OUTDIR, mirroring the input "
+                                   "tree, in each file's own format, bit depth, channels and metadata. Outputs are "
+                                   "written under temporary names and renamed; a bad file is reported and the "
+                                   "batch goes on (exit 1 at the end).")
+    k.add_argument("inputs", nargs="+", metavar="INPUT")
+    k.add_argument("-o", "--output", required=True, metavar="OUTDIR")
+    _add_correction_options(k)
+    k.add_argument("--fill", type=float, default=0.0, help="constant border value (code values)")
+    k.add_argument("--mode", choices=["same", "full", "crop"], default="same",
+                   help="output geometry: the input's size, the whole corrected field, or the largest valid rectangle")
+    k.add_argument("--batch", type=int, default=8, help="images per GPU batch")
+    k.add_argument("--jobs", type=int, default=0, help="decode and encode threads (default: all cores)")
+    g = k.add_mutually_exclusive_group()
+    g.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    g.add_argument("--resume", action="store_true", help="skip outputs newer than their input and the calibration")
+    k.add_argument("--dry-run", action="store_true", help="list what would be done, write nothing")
+    k.add_argument("--inside-input", action="store_true", help="allow OUTDIR inside an input folder")
+    k.add_argument("--quality", type=int, default=95, help="JPEG quality of JPEG outputs")
+    k.add_argument("--no-metadata", action="store_true", help="do not copy EXIF, ICC and other metadata")
+    k.add_argument("--summary", metavar="FILE.json", help="write a JSON summary")
+    k.set_defaults(func=_cmd_correct)
+
+    v = sub.add_parser("video", help="correct a video file",
+                       description="Correct the video stream of IN into OUT (container from OUT's extension). "
+                                   "4:2:0 video is corrected as planes (no RGB round trip); time stamps, colour "
+                                   "tags and rotation are kept; audio and subtitles are copied. A truncated or "
+                                   "corrupt input ends with exit 1 and the frames done (none with --strict).")
+    v.add_argument("input", metavar="IN")
+    v.add_argument("-o", "--output", required=True, metavar="OUT")
+    _add_correction_options(v)
+    v.add_argument("--codec", help="encoder (default: the input's codec family, e.g. libx264 for H.264)")
+    v.add_argument("--crf", type=float, help="constant-rate factor (x264, x265, vp9, svt-av1)")
+    v.add_argument("--preset", help="encoder preset (x264, x265)")
+    v.add_argument("--batch", type=int, default=8, help="frames per GPU batch")
+    v.add_argument("--strict", action="store_true", help="write no output when the input is truncated or corrupt")
+    v.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
+    v.set_defaults(func=_cmd_video)
+
+    d = sub.add_parser("demo", help="the whole job on built-in data: render, calibrate, correct a photo and a clip",
+                       description="Render a compound-distorted line-grid photo and a scene, calibrate from the grid, "
+                                   "correct the scene and a short generated clip (on the GPU when present) and write "
+                                   "before/after images and the calibration report into DIR.")
+    d.add_argument("--out", default="out/demo", metavar="DIR")
+    d.add_argument("--device", default=None, help="Warp device (default: CUDA if present, else cpu)")
+    d.add_argument("--frames", type=int, default=36, help="frames of the generated clip (0: no clip)")
+    d.set_defaults(func=_cmd_demo)
     return ap
 
 

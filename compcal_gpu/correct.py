@@ -26,7 +26,10 @@ WHATS = ("all", "lens")
 def _wp():
     import warp as wp
 
-    wp.config.quiet = True
+    if hasattr(wp, "LOG_WARNING"):  # Warp >= 1.19: log levels
+        wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+    else:
+        wp.config.quiet = True
     wp.init()
     return wp
 

@@ -7,7 +7,7 @@ import numpy as np
 
 from .models import Model, get_model
 
-__all__ = ["PAPER_TRUE", "PAPER_START", "SyntheticCase", "grid_points", "paper_case", "random_case"]
+__all__ = ["PAPER_TRUE", "PAPER_START", "SyntheticCase", "camera_distortion", "grid_points", "paper_case", "random_case"]
 
 #: The paper's true coefficients (section IV.1), for its Eq. 1-3 (model ``paper``).
 PAPER_TRUE = {"k": -1e-6, "xc": 300.0, "yc": 300.0, "a1": 0.01, "a2": 0.0001, "a3": 20.0,
@@ -82,3 +82,24 @@ def random_case(rng, model="projective", grid=(9, 9), sigma: float = 0.3) -> Syn
     truth = model.forward(params, ideal)
     observed = truth + rng.normal(0.0, sigma, truth.shape)
     return SyntheticCase(model, params, ideal, truth, observed, size, sigma)
+
+
+def camera_distortion(model, w, h, seed=None):
+    """Pixel-space parameters of a camera-like compound distortion for a w x h image.
+
+    ``seed=None`` gives the preset (8 % barrel at the corners, a small tilt and shift); an integer
+    gives a random one of the same kind (up to 12 % radial either way, shifts up to 20 px).
+    """
+    m = get_model(model)
+    r = 0.5 * np.hypot(w, h)
+    if seed is None:
+        vals = {"k": -0.08 / r ** 2, "xc": w / 2, "yc": h / 2, "a1": 0.02, "a2": -0.03, "a3": 8.0, "b1": 0.02,
+                "b2": 0.01, "b3": -6.0, "c1": 4e-5 * 1280 / w, "c2": 3e-5 * 960 / h}
+    else:
+        rng = np.random.default_rng(seed)
+        vals = {"k": rng.uniform(-0.12, 0.12) / r ** 2, "xc": w / 2 + rng.uniform(-20, 20),
+                "yc": h / 2 + rng.uniform(-20, 20), "a1": rng.uniform(-0.05, 0.05), "a2": rng.uniform(-0.05, 0.05),
+                "a3": rng.uniform(-10, 10), "b1": rng.uniform(-0.05, 0.05), "b2": rng.uniform(-0.05, 0.05),
+                "b3": rng.uniform(-10, 10), "c1": rng.uniform(-1e-4, 1e-4) * 1280 / w,
+                "c2": rng.uniform(-1e-4, 1e-4) * 960 / h}
+    return m.pack({k: vals[k] for k in m.slots})

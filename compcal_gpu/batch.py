@@ -1,0 +1,310 @@
+"""Correct folders of image files: plan (mirror the input tree, safety checks), then decode and
+encode in worker threads around GPU batches grouped by image shape.
+
+Safety rules: inputs are never modified; nothing is written inside an input folder unless
+``inside_ok``; every output is written under a temporary name and renamed, so a crash or
+``kill -9`` leaves no partial file under a final name; existing outputs are kept unless
+``overwrite`` (or skipped when up to date with ``resume``); a bad file is reported and the batch
+goes on.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .calibration import Calibration
+from .images import ImageError, image_extensions, read_image, write_image
+from .progress import Progress
+
+__all__ = ["Job", "PlanError", "BatchOptions", "BatchSummary", "plan_jobs", "correct_files", "stale_partials"]
+
+
+class PlanError(ValueError):
+    """The job cannot start (bad inputs, unsafe output folder, existing outputs)."""
+
+
+@dataclass
+class Job:
+    src: str
+    dst: str
+    action: str = "correct"  # "correct" or "skip" (resume: output up to date)
+
+
+@dataclass
+class BatchOptions:
+    """Options of :func:`correct_files` (see ``compcal correct --help``)."""
+
+    batch: int = 8
+    jobs: int = 0  # decode / encode threads each; 0: the host's cores
+    device: object = None
+    interp: str = "bilinear"
+    border: str = "constant"
+    fill: float = 0.0
+    what: str = "all"
+    mode: str = "same"
+    quality: int = 95
+    metadata: bool = True
+
+    def __post_init__(self):
+        if int(self.batch) < 1:
+            raise ValueError(f"batch must be at least 1, got {self.batch!r}")
+        if int(self.jobs) < 0:
+            raise ValueError(f"jobs must be 0 (all cores) or more, got {self.jobs!r}")
+        if not 1 <= int(self.quality) <= 100:
+            raise ValueError(f"quality must be 1..100, got {self.quality!r}")
+
+
+@dataclass
+class BatchSummary:
+    """What a batch run did; ``to_json`` for ``--summary``."""
+
+    total: int = 0
+    done: int = 0
+    skipped: int = 0
+    failed: list = field(default_factory=list)  # [{"file": ..., "error": ...}]
+    wall_s: float = 0.0
+    decode_s: float = 0.0  # summed over worker threads
+    kernel_s: float = 0.0  # GPU batches, upload and download included
+    encode_s: float = 0.0  # summed over worker threads
+    device: str = ""
+
+    @property
+    def files_per_s(self) -> float:
+        return self.done / self.wall_s if self.wall_s > 0 else 0.0
+
+    def to_json(self) -> str:
+        d = asdict(self)
+        d["files_per_s"] = self.files_per_s
+        return json.dumps(d, indent=2)
+
+
+def _is_partial(name: str) -> bool:
+    """A temporary name of :func:`compcal_gpu._io.atomic_output` (``.NAME.XXXX.partEXT``)."""
+    return name.startswith(".") and ".part" in name
+
+
+def _walk_images(folder, exclude):
+    exts = image_extensions()
+    found, ignored = [], 0
+    for root, dirs, files in os.walk(folder):
+        dirs[:] = sorted(d for d in dirs if not d.startswith(".")
+                         and os.path.realpath(os.path.join(root, d)) not in exclude)
+        for name in sorted(files):
+            if _is_partial(name) or name.startswith("."):
+                continue
+            if os.path.splitext(name)[1].lower() in exts:
+                found.append(os.path.join(root, name))
+            else:
+                ignored += 1
+    return found, ignored
+
+
+def _inside(path, folder) -> bool:
+    path, folder = os.path.realpath(path), os.path.realpath(folder)
+    return path == folder or path.startswith(folder.rstrip(os.sep) + os.sep)
+
+
+def plan_jobs(inputs, outdir, calibration_path=None, overwrite=False, resume=False, inside_ok=False):
+    """Map input files and folders (recursive) to outputs mirroring the tree under ``outdir``.
+
+    A folder's files keep their paths relative to the folder; a file given by name goes to
+    ``outdir/<name>``. Returns ``(jobs, ignored)`` where ``ignored`` counts files in the folders
+    that are not images by extension.
+
+    Raises:
+        PlanError: a missing input, no images, ``outdir`` inside an input folder (without
+            ``inside_ok``), two inputs for one output, an output that is an input, or existing
+            outputs without ``overwrite``/``resume``.
+    """
+    if overwrite and resume:
+        raise PlanError("--overwrite and --resume exclude each other")
+    if not inputs:
+        raise PlanError("no inputs given")
+    outdir = os.path.abspath(outdir)
+    pairs, ignored = [], 0
+    for item in inputs:
+        if os.path.isdir(item):
+            if _inside(outdir, item) and not inside_ok:
+                raise PlanError(f"{outdir}: the output folder is inside the input folder {item}; "
+                                "choose another or pass --inside-input")
+            files, n_ign = _walk_images(item, {os.path.realpath(outdir)})
+            ignored += n_ign
+            pairs += [(f, os.path.join(outdir, os.path.relpath(f, item))) for f in files]
+        elif os.path.isfile(item):
+            if _inside(outdir, os.path.dirname(os.path.abspath(item))) and not inside_ok:
+                raise PlanError(f"{outdir}: the output folder is the folder of the input {item}; "
+                                "choose another or pass --inside-input")
+            pairs.append((item, os.path.join(outdir, os.path.basename(item))))
+        else:
+            raise PlanError(f"{item}: no such file or folder")
+    if not pairs:
+        raise PlanError(f"no image files found in {', '.join(map(str, inputs))}")
+    seen = {}
+    for src, dst in pairs:
+        if os.path.realpath(src) == os.path.realpath(dst):
+            raise PlanError(f"{dst}: the output would overwrite its input")
+        if dst in seen:
+            raise PlanError(f"{dst}: two inputs map to this output ({seen[dst]} and {src})")
+        seen[dst] = src
+    cal_time = os.path.getmtime(calibration_path) if calibration_path else 0.0
+    jobs, existing = [], []
+    for src, dst in pairs:
+        job = Job(src, dst)
+        if os.path.exists(dst):
+            if resume:
+                if os.path.getmtime(dst) > max(os.path.getmtime(src), cal_time):
+                    job.action = "skip"
+            elif not overwrite:
+                existing.append(dst)
+        jobs.append(job)
+    if existing:
+        raise PlanError(f"{existing[0]}: {len(existing)} output(s) exist already; pass --overwrite or --resume")
+    return jobs, ignored
+
+
+def stale_partials(jobs, min_age_s=60.0):
+    """Temporary files of earlier, killed runs beside the planned outputs (untouched for
+    ``min_age_s`` seconds, so that a concurrent run's files are left alone)."""
+    by_dir = collections.defaultdict(set)
+    for j in jobs:
+        by_dir[os.path.dirname(j.dst)].add(os.path.basename(j.dst))
+    now, found = time.time(), []
+    for folder, names in by_dir.items():
+        if not os.path.isdir(folder):
+            continue
+        for entry in os.listdir(folder):
+            if _is_partial(entry) and any(entry.startswith("." + n + ".") for n in names):
+                p = os.path.join(folder, entry)
+                if now - os.path.getmtime(p) >= min_age_s:
+                    found.append(p)
+    return found
+
+
+class _Kernels:
+    """One prepared Corrector per (shape, dtype), built on first use; channels beyond 4 in chunks."""
+
+    def __init__(self, calibration, opts: BatchOptions):
+        self.cal, self.opts, self.cache = calibration, opts, {}
+
+    def corrector(self, shape, dtype):
+        from .correct import Corrector
+
+        key = (shape, np.dtype(dtype))
+        if key not in self.cache:
+            o = self.opts
+            self.cache[key] = Corrector(self.cal, shape, dtype, o.device, o.interp, o.border, o.fill, o.what,
+                                        mode=o.mode)
+        return self.cache[key]
+
+    def __call__(self, batch: np.ndarray) -> np.ndarray:
+        n, h, w, c = batch.shape
+        if c <= 4:
+            return self.corrector(batch.shape, batch.dtype)(batch)
+        parts = [self(np.ascontiguousarray(batch[..., i:i + 4])) for i in range(0, c, 4)]
+        return np.concatenate(parts, axis=-1)
+
+    def device_name(self):
+        from .correct import resolve_device
+
+        return str(resolve_device(self.opts.device))
+
+
+def _decode(job, size):
+    t0 = time.perf_counter()
+    img = read_image(job.src)
+    h, w = img.pixels.shape[:2]
+    if (w, h) != tuple(size):
+        raise ImageError(f"{job.src}: image is {w}x{h}, the calibration is for {size[0]}x{size[1]}")
+    return img, time.perf_counter() - t0
+
+
+def _encode(job, pixels, spec, opts):
+    t0 = time.perf_counter()
+    os.makedirs(os.path.dirname(job.dst), exist_ok=True)
+    write_image(job.dst, pixels, spec if opts.metadata else None, quality=opts.quality)
+    return time.perf_counter() - t0
+
+
+def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = None, progress: Progress | None = None
+                  ) -> BatchSummary:
+    """Correct every job's input into its output. Decoding and encoding run in ``opts.jobs``
+    threads each, feeding GPU batches of up to ``opts.batch`` same-shaped images; at most a few
+    batches are in memory at once. Failures are collected, never raised."""
+    opts = opts or BatchOptions()
+    threads = opts.jobs or os.cpu_count() or 1
+    todo = [j for j in jobs if j.action == "correct"]
+    summary = BatchSummary(total=len(jobs), skipped=len(jobs) - len(todo))
+    progress = progress or Progress(len(todo), quiet=True)
+    kernels = _Kernels(calibration, opts)
+    summary.device = kernels.device_name()
+    t_start = time.perf_counter()
+    window = max(2 * opts.batch, 2 * threads)
+
+    def fail(job, exc):
+        msg = str(exc) if str(exc).startswith(job.src) or str(exc).startswith(job.dst) else f"{job.src}: {exc}"
+        summary.failed.append({"file": job.src, "error": msg})
+        progress.update(1, failed=1)
+
+    with ThreadPoolExecutor(threads, thread_name_prefix="decode") as dpool, \
+            ThreadPoolExecutor(threads, thread_name_prefix="encode") as epool:
+        decodes = collections.deque()
+        encodes = collections.deque()
+        groups = collections.OrderedDict()  # (h, w, c, dtype) -> [(job, image)]
+
+        def drain_encodes(limit):
+            while len(encodes) > limit:
+                job, fut = encodes.popleft()
+                try:
+                    summary.encode_s += fut.result()
+                    summary.done += 1
+                    progress.update(1)
+                except Exception as exc:  # noqa: BLE001 - reported per file, the batch goes on
+                    fail(job, exc)
+
+        def run_group(key):
+            items = groups.pop(key)
+            t0 = time.perf_counter()
+            try:
+                out = kernels(np.stack([img.pixels for _, img in items]))
+            except Exception as exc:  # noqa: BLE001
+                for job, _ in items:
+                    fail(job, f"correction failed: {exc}")
+                return
+            summary.kernel_s += time.perf_counter() - t0
+            for i, (job, img) in enumerate(items):
+                encodes.append((job, epool.submit(_encode, job, out[i], img.spec, opts)))
+            drain_encodes(window)
+
+        def take_decode():
+            job, fut = decodes.popleft()
+            try:
+                img, dt = fut.result()
+            except Exception as exc:  # noqa: BLE001
+                fail(job, exc)
+                return
+            summary.decode_s += dt
+            key = img.pixels.shape + (img.pixels.dtype.str,)
+            groups.setdefault(key, []).append((job, img))
+            if len(groups[key]) >= opts.batch:
+                run_group(key)
+            elif sum(len(v) for v in groups.values()) > window:
+                run_group(next(iter(groups)))  # many shapes: do not hold images forever
+
+        for job in todo:
+            decodes.append((job, dpool.submit(_decode, job, calibration.size)))
+            while len(decodes) > window:
+                take_decode()
+        while decodes:
+            take_decode()
+        for key in list(groups):
+            run_group(key)
+        drain_encodes(0)
+    summary.wall_s = time.perf_counter() - t_start
+    progress.close()
+    return summary

@@ -1,0 +1,128 @@
+"""Image files through OpenImageIO: read in the file's own pixel type, write the same format, bit
+depth and channel count with the input's metadata, atomically.
+
+Orientation: a calibration describes the camera's stored pixel grid, so pixels are corrected as
+stored and the ``Orientation`` tag (EXIF) is copied unchanged; viewers then turn the corrected
+image exactly as they turned the original. (``compcal calibrate`` also reads stored pixels.)
+"""
+from __future__ import annotations
+
+import functools
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._io import atomic_output
+
+__all__ = ["ImageError", "ImageData", "read_image", "write_image", "image_extensions", "PIXEL_TYPES"]
+
+#: Pixel types the kernels take (OpenImageIO type name -> numpy dtype).
+PIXEL_TYPES = {"uint8": np.uint8, "uint16": np.uint16, "half": np.float16, "float": np.float32}
+
+
+class ImageError(ValueError):
+    """An image file that cannot be read or written; the message names the file and the problem."""
+
+
+@dataclass
+class ImageData:
+    """Pixels (H, W, C) in the file's own type plus the OpenImageIO spec they came with."""
+
+    pixels: np.ndarray
+    spec: object
+    path: str
+
+
+def _oiio():
+    import OpenImageIO as oiio
+
+    return oiio
+
+
+@functools.lru_cache(maxsize=1)
+def image_extensions() -> frozenset:
+    """Lower-case file extensions (with the dot) that this OpenImageIO build reads."""
+    oiio = _oiio()
+    exts = set()
+    for entry in oiio.get_string_attribute("extension_list").split(";"):
+        _, _, names = entry.partition(":")
+        exts.update("." + e.lower() for e in names.split(",") if e)
+    exts -= {".null", ".nul"}
+    return frozenset(exts)
+
+
+def read_image(path) -> ImageData:
+    """Read subimage 0 of an image file in its own pixel type (uint8, uint16, half or float).
+
+    Raises:
+        ImageError: missing, unreadable or corrupt file, or a pixel type the kernels do not take.
+    """
+    oiio = _oiio()
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ImageError(f"{path}: no such file")
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise ImageError(f"{path}: not a readable image ({oiio.geterror().strip() or 'unknown format'})")
+    try:
+        spec = inp.spec()
+        fmt = str(spec.format)
+        if fmt not in PIXEL_TYPES or any(str(t) != fmt for t in spec.channelformats):
+            raise ImageError(f"{path}: pixel type {fmt} is not supported (uint8, uint16, half or float)")
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.UNKNOWN)
+        if pixels is None or inp.has_error:
+            raise ImageError(f"{path}: corrupt image data ({inp.geterror().strip() or 'read failed'})")
+    finally:
+        inp.close()
+    pixels = np.asarray(pixels)
+    if pixels.ndim == 2:
+        pixels = pixels[:, :, None]
+    if pixels.shape != (spec.height, spec.width, spec.nchannels) or pixels.dtype != PIXEL_TYPES[fmt]:
+        raise ImageError(f"{path}: decoded {pixels.shape} {pixels.dtype}, expected "
+                         f"{(spec.height, spec.width, spec.nchannels)} {fmt}")
+    return ImageData(pixels, spec, path)
+
+
+def write_image(path, pixels: np.ndarray, like=None, quality: int = 95) -> None:
+    """Write ``pixels`` (H, W, C) to ``path`` atomically (temporary name, then rename).
+
+    Args:
+        path: the output file; its extension picks the format.
+        pixels: (H, W, C) or (H, W) array of uint8, uint16, float16 or float32.
+        like: the input's OpenImageIO spec: its metadata (EXIF, ICC profile, orientation, colour
+            space, compression, ...) is copied; None writes plain pixels.
+        quality: JPEG/WebP quality 1..100, used when the input spec names none.
+    """
+    oiio = _oiio()
+    path = os.fspath(path)
+    a = np.ascontiguousarray(pixels)
+    if a.ndim == 2:
+        a = a[:, :, None]
+    fmt = {np.dtype(v): k for k, v in PIXEL_TYPES.items()}.get(a.dtype)
+    if a.ndim != 3 or fmt is None:
+        raise ImageError(f"{path}: cannot write an array of shape {a.shape} and dtype {a.dtype}")
+    h, w, c = a.shape
+    if like is not None:
+        spec = oiio.ImageSpec(like)
+        spec.width, spec.height, spec.nchannels = w, h, c
+        spec.full_width, spec.full_height = w, h
+        spec.x = spec.y = spec.full_x = spec.full_y = 0
+        spec.tile_width = spec.tile_height = 0
+        spec.set_format(oiio.TypeDesc(fmt))
+    else:
+        spec = oiio.ImageSpec(w, h, c, fmt)
+    if os.path.splitext(path)[1].lower() in (".jpg", ".jpeg", ".jpe", ".jfif", ".jif", ".jfi", ".webp"):
+        if not str(spec.get_string_attribute("compression", "")).lower().startswith(("jpeg:", "webp:")):
+            spec.attribute("compression", f"jpeg:{int(quality)}")
+    with atomic_output(path) as tmp:
+        out = oiio.ImageOutput.create(tmp)
+        if out is None:
+            raise ImageError(f"{path}: no writer for this format ({oiio.geterror().strip()})")
+        try:
+            if not out.open(tmp, spec):
+                raise ImageError(f"{path}: cannot open for writing ({out.geterror().strip()})")
+            if not out.write_image(a):
+                raise ImageError(f"{path}: write failed ({out.geterror().strip()})")
+        finally:
+            out.close()

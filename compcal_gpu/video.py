@@ -1,0 +1,372 @@
+"""Correct video files: PyAV (FFmpeg's libraries) decodes and encodes, the Warp kernels correct
+batches of frames in between, and decoding, correction and encoding run in three threads.
+
+4:2:0 input (yuv420p, yuvj420p, nv12, yuv420p10le) goes through the kernels as planes, with no
+RGB round trip; other pixel formats go through RGB (rgb24, or rgb48 above 8 bits) and back to
+the input's format when the encoder takes it. Frame rate, time stamps, colour range, matrix,
+primaries and transfer tags and the display rotation are kept; audio, subtitle and data streams
+are copied packet for packet. The output is written under a temporary name and renamed at the
+end; a truncated or corrupt input ends with an error and (unless ``strict``) a valid output of
+the frames done.
+"""
+from __future__ import annotations
+
+import os
+import queue
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .calibration import Calibration
+from .progress import Progress
+
+__all__ = ["VideoError", "VideoOptions", "VideoSummary", "correct_video", "probe_frames", "ENCODERS"]
+
+#: Encoder for each input codec when ``codec`` is not given.
+ENCODERS = {"h264": "libx264", "hevc": "libx265", "vp9": "libvpx-vp9", "av1": "libsvtav1", "mpeg4": "mpeg4",
+            "ffv1": "ffv1"}
+#: Planar 4:2:0 pixel formats -> (layout, dtype, bits).
+YUV420 = {"yuv420p": ("i420", np.uint8, 8), "yuvj420p": ("i420", np.uint8, 8), "nv12": ("nv12", np.uint8, 8),
+          "yuv420p10le": ("i420", np.uint16, 10)}
+_CRF_CODECS = ("libx264", "libx265", "libvpx-vp9", "libsvtav1")
+
+
+class VideoError(ValueError):
+    """A video that cannot be processed; the message names the file and the problem."""
+
+
+@dataclass
+class VideoOptions:
+    codec: str | None = None  # encoder name; None: the input's codec family (ENCODERS), else libx264
+    crf: float | None = None  # constant-rate factor for x264/x265/vp9/svtav1
+    preset: str | None = None  # encoder preset (x264/x265)
+    batch: int = 8
+    device: object = None
+    interp: str = "bilinear"
+    border: str = "constant"
+    what: str = "all"
+    strict: bool = False  # no output at all when the input is truncated or corrupt
+
+    def __post_init__(self):
+        if int(self.batch) < 1:
+            raise ValueError(f"batch must be at least 1, got {self.batch!r}")
+
+
+@dataclass
+class VideoSummary:
+    src: str
+    dst: str
+    frames: int = 0
+    expected: int | None = None
+    path: str = ""  # "yuv420" or "rgb"
+    pix_fmt: str = ""
+    codec: str = ""
+    wall_s: float = 0.0
+    kernel_s: float = 0.0
+    error: str | None = None  # truncated / corrupt input
+    written: bool = False
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def _av():
+    import av
+
+    av.logging.set_level(av.logging.ERROR)
+    return av
+
+
+def probe_frames(path):
+    """The frame count a container declares for its first video stream (None if unknown or unreadable)."""
+    av = _av()
+    try:
+        with av.open(os.fspath(path)) as c:
+            v = c.streams.video[0] if c.streams.video else None
+            if v is None:
+                return None
+            if v.frames:
+                return int(v.frames)
+            if v.duration and v.average_rate:
+                return int(round(float(v.duration * v.time_base * v.average_rate)))
+    except (av.error.FFmpegError, OSError):
+        return None
+    return None
+
+
+class _FrameCorrector:
+    """Batches of decoded frames -> corrected ndarrays, as planes (4:2:0) or RGB; one prepared
+    corrector per batch length."""
+
+    def __init__(self, cal, pix_fmt, w, h, opts: VideoOptions, full_range):
+        self.cal, self.pix_fmt, self.w, self.h, self.opts = cal, pix_fmt, w, h, opts
+        self.full_range = full_range
+        self.cache = {}
+        if pix_fmt in YUV420:
+            self.layout, self.dtype, self.bits = YUV420[pix_fmt]
+            self.path, self.array_format = "yuv420", pix_fmt
+        else:
+            deep = any(c.bits > 8 for c in _av().VideoFormat(pix_fmt).components)
+            self.path, self.array_format = "rgb", ("rgb48le" if deep else "rgb24")
+            self.dtype = np.uint16 if deep else np.uint8
+
+    def _corrector(self, n):
+        from .correct import Corrector, Yuv420Corrector
+
+        if n not in self.cache:
+            o = self.opts
+            if self.path == "yuv420":
+                self.cache[n] = Yuv420Corrector(self.cal, n, self.h, self.w, self.layout, self.dtype, self.bits,
+                                                o.device, o.interp, o.border, full_range=self.full_range,
+                                                what=o.what)
+            else:
+                self.cache[n] = Corrector(self.cal, (n, self.h, self.w, 3), self.dtype, o.device, o.interp, o.border,
+                                          0.0, o.what)
+        return self.cache[n]
+
+    def __call__(self, frames):
+        arrays = np.stack([f.to_ndarray(format=self.array_format) for f in frames])
+        return self._corrector(len(frames))(arrays)
+
+
+def _encoder_name(opts, in_codec):
+    av = _av()
+    name = opts.codec or ENCODERS.get(in_codec, "libx264")
+    try:
+        av.codec.Codec(name, "w")
+    except Exception:  # noqa: BLE001 - PyAV raises several types for unknown codecs
+        raise VideoError(f"encoder {name!r} is not available in this FFmpeg build") from None
+    return name
+
+
+def _copy_color_tags(dst, src):
+    for attr in ("color_range", "colorspace", "color_primaries", "color_trc"):
+        try:
+            setattr(dst, attr, getattr(src, attr))
+        except (AttributeError, TypeError, ValueError):
+            pass
+
+
+def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None = None,
+                  progress: Progress | None = None) -> VideoSummary:
+    """Correct the first video stream of ``src`` into ``dst`` (container from its extension).
+
+    Returns a :class:`VideoSummary`; ``summary.error`` is set for a truncated or corrupt input
+    (then ``summary.written`` tells whether the frames done were kept).
+
+    Raises:
+        VideoError: ``src`` cannot be opened or has no video stream, its size does not match the
+            calibration, or the encoder is unknown.
+    """
+    av = _av()
+    opts = opts or VideoOptions()
+    src, dst = os.fspath(src), os.fspath(dst)
+    if os.path.realpath(src) == os.path.realpath(dst):
+        raise VideoError(f"{dst}: the output would overwrite its input")
+    if not os.path.isfile(src):
+        raise VideoError(f"{src}: no such file")
+    try:
+        inp = av.open(src)
+    except av.error.FFmpegError as exc:
+        raise VideoError(f"{src}: not a readable video ({exc.strerror or exc})") from None
+    t_start = time.perf_counter()
+    summary = VideoSummary(src, dst)
+    out = tmp = None
+    try:
+        if not inp.streams.video:
+            raise VideoError(f"{src}: no video stream")
+        vin = inp.streams.video[0]
+        vin.thread_type = "AUTO"
+        cc_in = vin.codec_context
+        w, h = cc_in.width, cc_in.height
+        if (w, h) != tuple(calibration.size):
+            raise VideoError(f"{src}: video is {w}x{h}, the calibration is for "
+                             f"{calibration.size[0]}x{calibration.size[1]}")
+        summary.expected = vin.frames or None
+        enc = _encoder_name(opts, cc_in.name)
+        folder = os.path.dirname(os.path.abspath(dst))
+        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(dst) + ".", suffix=".part" + os.path.splitext(dst)[1],
+                                   dir=folder)
+        os.close(fd)
+        out = av.open(tmp, "w", format=inp.format.name.split(",")[0] if not os.path.splitext(dst)[1] else None)
+        rate = vin.average_rate or vin.guessed_rate or 25
+        vout = out.add_stream(enc, rate=rate)
+        vout.width, vout.height = w, h
+        pix_fmt = cc_in.pix_fmt
+        supported = [f.name for f in (av.codec.Codec(enc, "w").video_formats or [])]
+        vout.pix_fmt = pix_fmt if (not supported or pix_fmt in supported) else (
+            "yuv420p10le" if "10" in pix_fmt and "yuv420p10le" in supported else "yuv420p")
+        vout.time_base = vin.time_base
+        vout.codec_context.time_base = vin.time_base
+        _copy_color_tags(vout.codec_context, cc_in)
+        options = {}
+        if opts.crf is not None and enc in _CRF_CODECS:
+            options["crf"] = str(opts.crf)
+        if opts.preset and enc in ("libx264", "libx265"):
+            options["preset"] = opts.preset
+        vout.codec_context.options = options
+        if vin.sample_aspect_ratio:
+            vout.codec_context.sample_aspect_ratio = vin.sample_aspect_ratio
+        copies = {}
+        for s in inp.streams:
+            if s.index != vin.index and s.type in ("audio", "subtitle", "data"):
+                try:
+                    copies[s.index] = out.add_stream_from_template(s)
+                except (ValueError, av.error.FFmpegError):
+                    pass  # a stream the output container cannot hold
+        full_range = cc_in.color_range == 2 or pix_fmt == "yuvj420p"
+        corrector = _FrameCorrector(calibration, pix_fmt, w, h, opts, full_range)
+        summary.path, summary.pix_fmt, summary.codec = corrector.path, vout.pix_fmt, enc
+        progress = progress or Progress(summary.expected, "frames", quiet=True)
+        _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress)
+        if summary.expected and summary.frames < summary.expected and summary.error is None:
+            summary.error = f"{src}: truncated: {summary.frames} of {summary.expected} frames decoded"
+        out.close()
+        out = None
+        if summary.error and opts.strict:
+            os.unlink(tmp)
+        elif summary.frames == 0:
+            os.unlink(tmp)
+            summary.error = summary.error or f"{src}: no frames decoded"
+        else:
+            os.replace(tmp, dst)
+            summary.written = True
+        tmp = None
+    finally:
+        if out is not None:
+            try:
+                out.close()
+            except Exception:  # noqa: BLE001 - already failing; the temporary file goes below
+                pass
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)
+        inp.close()
+        summary.wall_s = time.perf_counter() - t_start
+    progress.close()
+    return summary
+
+
+_END = object()
+
+
+def _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress):
+    """Decode (thread) -> correct in batches (this thread) -> encode and mux (thread)."""
+    av = _av()
+    decoded = queue.Queue(maxsize=4 * opts.batch)
+    encoded = queue.Queue(maxsize=4)
+    errors = []
+    stop = threading.Event()
+
+    def corrupt(exc):
+        errors.append(f"{summary.src}: corrupt input after {summary.frames} frames ({exc})")
+
+    def items(packets):
+        for packet in packets:
+            if packet.stream.index == vin.index:
+                for frame in packet.decode():
+                    yield "frame", frame
+            elif packet.dts is not None:
+                yield "packet", packet
+
+    # the first frame before anything is muxed: its display rotation goes into the header
+    source = items(inp.demux([vin] + [s for s in inp.streams if s.index in copies]))
+    head = []
+    try:
+        for kind, item in source:
+            head.append((kind, item))
+            if kind == "frame":
+                angle = getattr(item, "rotation", 0) or 0
+                if angle and hasattr(vout, "set_display_rotation"):
+                    vout.set_display_rotation(angle)
+                break
+    except (av.error.FFmpegError, ValueError) as exc:
+        corrupt(exc)
+        source = iter(())
+
+    def reader():
+        try:
+            for it in head:
+                decoded.put(it)
+            for it in source:
+                if stop.is_set():
+                    break
+                decoded.put(it)
+        except (av.error.FFmpegError, ValueError) as exc:
+            corrupt(exc)
+        finally:
+            decoded.put((_END, None))
+
+    def writer():
+        try:
+            while True:
+                kind, item = encoded.get()
+                if kind is _END:
+                    break
+                if kind == "packet":
+                    item.stream = copies[item.stream.index]
+                    out.mux(item)
+                    continue
+                for frame in item:
+                    for p in vout.encode(frame):
+                        out.mux(p)
+                progress.update(len(item))
+            for p in vout.encode():
+                out.mux(p)
+        except Exception as exc:  # noqa: BLE001 - reported; the queue is drained so the others finish
+            errors.append(f"{summary.dst}: encoding failed ({exc})")
+            stop.set()
+            while encoded.get()[0] is not _END:
+                pass
+
+    def flush(batch):
+        t0 = time.perf_counter()
+        arrays = corrector(batch)
+        summary.kernel_s += time.perf_counter() - t0
+        frames = []
+        for f, a in zip(batch, arrays):
+            g = av.VideoFrame.from_ndarray(a, format=corrector.array_format)
+            if corrector.path == "rgb":
+                g = g.reformat(format=vout.pix_fmt)
+            g.pts, g.time_base = f.pts, f.time_base
+            _copy_color_tags(g, f)
+            frames.append(g)
+        summary.frames += len(frames)
+        encoded.put(("frames", frames))
+
+    threads = [threading.Thread(target=reader, name="video-decode", daemon=True),
+               threading.Thread(target=writer, name="video-encode", daemon=True)]
+    for t in threads:
+        t.start()
+    batch = []
+    finished = False
+    try:
+        while True:
+            kind, item = decoded.get()
+            if kind is _END:
+                finished = True
+                break
+            if stop.is_set():
+                continue
+            if kind == "packet":
+                encoded.put(("packet", item))
+                continue
+            batch.append(item)
+            if len(batch) == opts.batch:
+                flush(batch)
+                batch = []
+        if batch and not stop.is_set():
+            flush(batch)
+    finally:
+        encoded.put((_END, None))
+        if not finished:  # an exception here: let the reader finish
+            stop.set()
+            while decoded.get()[0] is not _END:
+                pass
+        for t in threads:
+            t.join()
+    if errors:
+        summary.error = errors[0]
