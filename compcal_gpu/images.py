@@ -34,6 +34,12 @@ class ImageData:
     path: str
 
 
+def _reason(text, default):
+    """OpenImageIO's error text on one line (it may hold several)."""
+    lines = [ln.strip() for ln in str(text or "").splitlines() if ln.strip()]
+    return "; ".join(dict.fromkeys(lines)) or default
+
+
 def _oiio():
     import OpenImageIO as oiio
 
@@ -64,7 +70,7 @@ def read_image(path) -> ImageData:
         raise ImageError(f"{path}: no such file")
     inp = oiio.ImageInput.open(path)
     if inp is None:
-        raise ImageError(f"{path}: not a readable image ({oiio.geterror().strip() or 'unknown format'})")
+        raise ImageError(f"{path}: not a readable image ({_reason(oiio.geterror(), 'unknown format')})")
     try:
         spec = inp.spec()
         fmt = str(spec.format)
@@ -72,7 +78,7 @@ def read_image(path) -> ImageData:
             raise ImageError(f"{path}: pixel type {fmt} is not supported (uint8, uint16, half or float)")
         pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.UNKNOWN)
         if pixels is None or inp.has_error:
-            raise ImageError(f"{path}: corrupt image data ({inp.geterror().strip() or 'read failed'})")
+            raise ImageError(f"{path}: corrupt image data ({_reason(inp.geterror(), 'read failed')})")
     finally:
         inp.close()
     pixels = np.asarray(pixels)
@@ -118,11 +124,11 @@ def write_image(path, pixels: np.ndarray, like=None, quality: int = 95) -> None:
     with atomic_output(path) as tmp:
         out = oiio.ImageOutput.create(tmp)
         if out is None:
-            raise ImageError(f"{path}: no writer for this format ({oiio.geterror().strip()})")
+            raise ImageError(f"{path}: no writer for this format ({_reason(oiio.geterror(), 'unknown format')})")
         try:
             if not out.open(tmp, spec):
-                raise ImageError(f"{path}: cannot open for writing ({out.geterror().strip()})")
+                raise ImageError(f"{path}: cannot open for writing ({_reason(out.geterror(), 'unknown error')})")
             if not out.write_image(a):
-                raise ImageError(f"{path}: write failed ({out.geterror().strip()})")
+                raise ImageError(f"{path}: write failed ({_reason(out.geterror(), 'unknown error')})")
         finally:
             out.close()

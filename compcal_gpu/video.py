@@ -81,21 +81,28 @@ def _av():
     return av
 
 
+def _expected_frames(container, v):
+    """Frames the container declares (count, or duration x rate), None when it does not say."""
+    if v.frames:
+        return int(v.frames)
+    rate = v.average_rate or v.guessed_rate
+    if not rate:
+        return None
+    if v.duration:
+        return int(round(float(v.duration * v.time_base * rate)))
+    if container.duration:
+        return int(round(container.duration / 1e6 * float(rate)))
+    return None
+
+
 def probe_frames(path):
-    """The frame count a container declares for its first video stream (None if unknown or unreadable)."""
+    """The frame count a file declares for its first video stream (None if unknown or unreadable)."""
     av = _av()
     try:
         with av.open(os.fspath(path)) as c:
-            v = c.streams.video[0] if c.streams.video else None
-            if v is None:
-                return None
-            if v.frames:
-                return int(v.frames)
-            if v.duration and v.average_rate:
-                return int(round(float(v.duration * v.time_base * v.average_rate)))
+            return _expected_frames(c, c.streams.video[0]) if c.streams.video else None
     except (av.error.FFmpegError, OSError):
         return None
-    return None
 
 
 class _FrameCorrector:
@@ -186,7 +193,7 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         if (w, h) != tuple(calibration.size):
             raise VideoError(f"{src}: video is {w}x{h}, the calibration is for "
                              f"{calibration.size[0]}x{calibration.size[1]}")
-        summary.expected = vin.frames or None
+        summary.expected = _expected_frames(inp, vin)
         enc = _encoder_name(opts, cc_in.name)
         folder = os.path.dirname(os.path.abspath(dst))
         fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(dst) + ".", suffix=".part" + os.path.splitext(dst)[1],
@@ -223,7 +230,9 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         summary.path, summary.pix_fmt, summary.codec = corrector.path, vout.pix_fmt, enc
         progress = progress or Progress(summary.expected, "frames", quiet=True)
         _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress)
-        if summary.expected and summary.frames < summary.expected and summary.error is None:
+        # a declared count is exact; one from the duration may be off by a frame or two
+        slack = 0 if vin.frames else max(2, (summary.expected or 0) // 100)
+        if summary.expected and summary.frames < summary.expected - slack and summary.error is None:
             summary.error = f"{src}: truncated: {summary.frames} of {summary.expected} frames decoded"
         out.close()
         out = None

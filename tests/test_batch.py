@@ -1,0 +1,247 @@
+"""compcal correct: tree mirroring, formats, metadata, safety, bad files, resume after kill -9."""
+import hashlib
+import json
+import re
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import compcal_gpu as cc
+from compcal_gpu.batch import PlanError, plan_jobs
+from compcal_gpu.cli import main
+from compcal_gpu.images import ImageError, read_image, write_image
+from compcal_gpu.models import MODELS
+
+W, H = 64, 48
+
+
+def calibration(w=W, h=H):
+    m = MODELS["projective"]
+    return cc.Calibration("projective", m.pack({"k": -2e-5, "xc": w / 2 + 1, "yc": h / 2 - 1, "a1": 0.01,
+                                                 "a3": 1.5, "b3": -0.7, "c1": 1e-4}), (w, h))
+
+
+def smooth(rng, h, w, c, dtype):
+    y, x = np.mgrid[0:h, 0:w]
+    base = np.stack([np.sin(x / (5 + k) + k) * np.cos(y / (7 + k)) for k in range(c)], axis=-1)
+    base = 0.5 + 0.4 * base + 0.05 * rng.standard_normal((h, w, c))
+    if np.dtype(dtype).kind == "f":
+        return base.astype(dtype)
+    return np.clip(base * np.iinfo(dtype).max, 0, np.iinfo(dtype).max).astype(dtype)
+
+
+def digest(folder):
+    out = {}
+    for root, _, files in os.walk(folder):
+        for f in files:
+            p = os.path.join(root, f)
+            out[os.path.relpath(p, folder)] = (hashlib.sha256(open(p, "rb").read()).hexdigest(), os.path.getmtime(p))
+    return out
+
+
+@pytest.fixture
+def tree(tmp_path, rng):
+    """An input tree of several formats, depths and channel counts, plus a calibration file."""
+    src = tmp_path / "in"
+    (src / "sub" / "deep").mkdir(parents=True)
+    files = {"a.png": (3, np.uint8), "sub/b.tif": (1, np.uint16), "sub/deep/c.exr": (4, np.float16),
+             "sub/d.tif": (3, np.float32), "e.jpg": (3, np.uint8)}
+    for name, (c, dt) in files.items():
+        write_image(src / name, smooth(rng, H, W, c, dt))
+    (src / "notes.txt").write_text("not an image")
+    cal_path = tmp_path / "calib.json"
+    calibration().save(cal_path)
+    return src, cal_path, files
+
+
+def run_cli(*args):
+    return main([str(a) for a in args])
+
+
+def test_correct_mirrors_the_tree_with_formats_and_depths(tree, tmp_path, capsys):
+    src, cal_path, files = tree
+    before = digest(src)
+    out = tmp_path / "out"
+    assert run_cli("correct", src, "-c", cal_path, "-o", out, "--device", "cpu", "--quiet",
+                   "--summary", tmp_path / "s.json") == 0
+    got = sorted(os.path.relpath(os.path.join(r, f), out) for r, _, fs in os.walk(out) for f in fs)
+    assert got == sorted(files)
+    cal = calibration()
+    for name, (c, dt) in files.items():
+        a, b = read_image(src / name), read_image(out / name)
+        assert b.pixels.dtype == np.dtype(dt) and b.pixels.shape == (H, W, c)
+        assert str(b.spec.format) == str(a.spec.format)
+        want = cc.correct(a.pixels, cal, device="cpu")
+        if name.endswith(".jpg"):  # re-encoded: JPEG's own loss only
+            assert np.abs(b.pixels.astype(float) - want).mean() < 3.0
+        else:
+            np.testing.assert_array_equal(b.pixels, want)
+    assert digest(src) == before  # inputs untouched
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["done"] == len(files) and summary["failed"] == [] and summary["total"] == len(files)
+
+
+def test_metadata_is_kept(tmp_path, rng):
+    import OpenImageIO as oiio
+
+    spec = oiio.ImageSpec(W, H, 3, "uint16")
+    spec.attribute("Orientation", 6)
+    spec.attribute("Make", "Acme")
+    spec.attribute("ImageDescription", "line 7")
+    icc = np.arange(64, dtype=np.uint8)
+    spec.attribute("ICCProfile", oiio.TypeDesc("uint8[64]"), icc)
+    (tmp_path / "in").mkdir()
+    write_image(tmp_path / "in" / "m.tif", smooth(rng, H, W, 3, np.uint16), spec)
+    calibration().save(tmp_path / "c.json")
+    assert run_cli("correct", tmp_path / "in", "-c", tmp_path / "c.json", "-o", tmp_path / "out", "--device", "cpu",
+                   "--quiet") == 0
+    s = read_image(tmp_path / "out" / "m.tif").spec
+    assert s.get_int_attribute("Orientation") == 6  # stored pixels corrected, the tag kept
+    assert s.get_string_attribute("Make") == "Acme" and s.get_string_attribute("ImageDescription") == "line 7"
+    np.testing.assert_array_equal(np.asarray(s.getattribute("ICCProfile"), np.uint8), icc)
+    assert run_cli("correct", tmp_path / "in", "-c", tmp_path / "c.json", "-o", tmp_path / "bare", "--device", "cpu",
+                   "--quiet", "--no-metadata") == 0
+    assert read_image(tmp_path / "bare" / "m.tif").spec.get_string_attribute("Make") == ""
+
+
+def test_bad_files_are_reported_and_the_batch_goes_on(tree, tmp_path, capsys):
+    src, cal_path, files = tree
+    (src / "corrupt.jpg").write_bytes(b"\xff\xd8\xff\xe0 this is not a jpeg")
+    good = (src / "a.png").read_bytes()
+    (src / "sub" / "truncated.png").write_bytes(good[: len(good) // 2])
+    write_image(src / "wrong_size.png", np.zeros((H + 2, W, 3), np.uint8))
+    rc = run_cli("correct", src, "-c", cal_path, "-o", tmp_path / "out", "--device", "cpu", "--quiet",
+                 "--summary", tmp_path / "s.json")
+    assert rc == 1
+    err = capsys.readouterr().err
+    summary = json.loads((tmp_path / "s.json").read_text())
+    failed = {os.path.basename(f["file"]): f["error"] for f in summary["failed"]}
+    assert set(failed) == {"corrupt.jpg", "truncated.png", "wrong_size.png"}
+    assert "calibration is for 64x48" in failed["wrong_size.png"]
+    for name, msg in failed.items():
+        assert name in msg and "\n" not in msg
+        assert f"compcal: error: {msg}" in err
+    assert summary["done"] == len(files)
+    assert not (tmp_path / "out" / "corrupt.jpg").exists() and not (tmp_path / "out" / "sub" / "truncated.png").exists()
+
+
+def test_safety_rules(tree, tmp_path, capsys):
+    src, cal_path, files = tree
+    before = digest(src)
+    # output inside the input folder: refused, nothing written
+    assert run_cli("correct", src, "-c", cal_path, "-o", src / "out", "--device", "cpu") == 2
+    assert "inside the input folder" in capsys.readouterr().err and not (src / "out").exists()
+    # the folder of a single input file: refused too
+    assert run_cli("correct", src / "a.png", "-c", cal_path, "-o", src, "--device", "cpu") == 2
+    assert digest(src) == before
+    out = tmp_path / "out"
+    assert run_cli("correct", src, "-c", cal_path, "-o", out, "--device", "cpu", "--quiet") == 0
+    first = digest(out)
+    # existing outputs need --overwrite or --resume
+    assert run_cli("correct", src, "-c", cal_path, "-o", out, "--device", "cpu", "--quiet") == 2
+    assert "exist already" in capsys.readouterr().err
+    assert digest(out) == first
+    # dry run writes nothing
+    assert run_cli("correct", src, "-c", cal_path, "-o", tmp_path / "dry", "--dry-run") == 0
+    assert not (tmp_path / "dry").exists() and "5 to correct" in capsys.readouterr().out
+    # resume: all up to date; overwrite: rewritten
+    assert run_cli("correct", src, "-c", cal_path, "-o", out, "--device", "cpu", "--resume",
+                   "--summary", tmp_path / "r.json", "--quiet") == 0
+    assert json.loads((tmp_path / "r.json").read_text())["skipped"] == len(files) and digest(out) == first
+    os.utime(src / "a.png")  # a newer input is corrected again
+    time.sleep(0.01)
+    assert run_cli("correct", src, "-c", cal_path, "-o", out, "--device", "cpu", "--resume",
+                   "--summary", tmp_path / "r.json", "--quiet") == 0
+    assert json.loads((tmp_path / "r.json").read_text())["done"] == 1
+    assert run_cli("correct", src, "-c", cal_path, "-o", out, "--device", "cpu", "--overwrite", "--quiet") == 0
+
+
+def test_plan_rejects_collisions_and_missing_inputs(tmp_path):
+    for d in ("x", "y"):
+        (tmp_path / d).mkdir()
+        write_image(tmp_path / d / "same.png", np.zeros((4, 4, 1), np.uint8))
+    with pytest.raises(PlanError, match="two inputs map to this output"):
+        plan_jobs([tmp_path / "x" / "same.png", tmp_path / "y" / "same.png"], tmp_path / "out")
+    with pytest.raises(PlanError, match="no such file or folder"):
+        plan_jobs([tmp_path / "nope"], tmp_path / "out")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(PlanError, match="no image files"):
+        plan_jobs([tmp_path / "empty"], tmp_path / "out")
+    with pytest.raises(PlanError, match="exclude each other"):
+        plan_jobs([tmp_path / "x"], tmp_path / "out", overwrite=True, resume=True)
+
+
+def test_bad_calibration_file_is_a_one_line_error(tree, tmp_path, capsys):
+    src, cal_path, _ = tree
+    text = re.sub(r'"k": [^,}]+', '"k": NaN', cal_path.read_text(), count=1)
+    assert "NaN" in text
+    (tmp_path / "nan.json").write_text(text)
+    assert run_cli("correct", src, "-c", tmp_path / "nan.json", "-o", tmp_path / "out") == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("compcal: error:") and "nan.json" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_more_than_four_channels_in_chunks(tmp_path, rng):
+    img = smooth(rng, H, W, 6, np.float32)
+    (tmp_path / "in").mkdir()
+    write_image(tmp_path / "in" / "six.exr", img)
+    calibration().save(tmp_path / "c.json")
+    assert run_cli("correct", tmp_path / "in", "-c", tmp_path / "c.json", "-o", tmp_path / "out", "--device", "cpu",
+                   "--quiet") == 0
+    got = read_image(tmp_path / "out" / "six.exr").pixels
+    cal = calibration()
+    want = np.concatenate([cc.correct(img[..., :4], cal, device="cpu"), cc.correct(img[..., 4:], cal, device="cpu")],
+                          axis=-1)
+    np.testing.assert_array_equal(got, want)
+
+
+def test_read_image_errors_name_the_file(tmp_path):
+    with pytest.raises(ImageError, match="no such file"):
+        read_image(tmp_path / "missing.png")
+    (tmp_path / "x.png").write_bytes(b"garbage")
+    with pytest.raises(ImageError, match="x.png: not a readable image"):
+        read_image(tmp_path / "x.png")
+
+
+def test_kill_9_leaves_no_partial_file_and_resume_completes(tmp_path, rng):
+    src, out = tmp_path / "in", tmp_path / "out"
+    src.mkdir()
+    w, h = 320, 240
+    n = 60
+    for i in range(n):
+        write_image(src / f"f{i:03d}.png", smooth(rng, h, w, 3, np.uint8))
+    calibration(w, h).save(tmp_path / "c.json")
+    # a temporary file of an earlier killed run, old enough to be cleaned up
+    stale = out / ".f000.png.abcd1234.part.png"
+    out.mkdir()
+    stale.write_bytes(b"partial")
+    os.utime(stale, (time.time() - 3600, time.time() - 3600))
+    cmd = [sys.executable, "-m", "compcal_gpu.cli", "correct", str(src), "-c", str(tmp_path / "c.json"), "-o",
+           str(out), "--device", "cpu", "--batch", "1", "--jobs", "1", "--quiet", "--resume"]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if len([f for f in os.listdir(out) if not f.startswith(".")]) >= 3:
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    finals = [f for f in os.listdir(out) if not f.startswith(".")]
+    assert 0 < len(finals) < n, "the run was not interrupted mid-way"
+    cal = calibration(w, h)
+    for f in finals:  # every file under a final name is complete and right
+        np.testing.assert_array_equal(read_image(out / f).pixels,
+                                      cc.correct(read_image(src / f).pixels, cal, device="cpu"))
+    assert run_cli("correct", src, "-c", tmp_path / "c.json", "-o", out, "--device", "cpu", "--resume", "--quiet",
+                   "--summary", tmp_path / "s.json") == 0
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["skipped"] >= len(finals) and s["done"] + s["skipped"] == n
+    assert sorted(f for f in os.listdir(out) if not f.startswith(".")) == sorted(os.listdir(src))
+    assert not stale.exists()

@@ -1,0 +1,166 @@
+"""compcal video: frames and time stamps kept, planes corrected like correct_yuv420, audio copied
+packet for packet, 10-bit kept, colour tags and rotation kept, truncated input handled."""
+import os
+
+import numpy as np
+import pytest
+
+av = pytest.importorskip("av", reason="PyAV is needed for video")
+
+import compcal_gpu as cc  # noqa: E402
+from compcal_gpu.cli import main  # noqa: E402
+from compcal_gpu.models import MODELS  # noqa: E402
+from compcal_gpu.video import VideoOptions, correct_video  # noqa: E402
+
+W, H = 96, 64
+
+
+def calibration():
+    m = MODELS["projective"]
+    return cc.Calibration("projective", m.pack({"k": -1.5e-5, "xc": W / 2 + 1, "yc": H / 2, "a1": 0.01,
+                                                 "a3": 1.2, "b3": -0.8, "c2": 1e-4}), (W, H))
+
+
+def frame_rgb(i):
+    y, x = np.mgrid[0:H, 0:W]
+    return np.stack([127 + 100 * np.sin((x + 2 * i) / 6.0), 127 + 100 * np.cos(y / 5.0 + i / 4),
+                     np.full((H, W), 40 + 4 * i)], axis=-1).astype(np.uint8)
+
+
+def make_clip(path, n=30, pix_fmt="yuv420p", audio=True, rotation=0, full_range=False, fmt=None, codec="libx264"):
+    with av.open(str(path), "w", format=fmt) as out:
+        v = out.add_stream(codec, rate=24)
+        v.width, v.height, v.pix_fmt = W, H, pix_fmt
+        v.codec_context.options = {"crf": "12"}
+        if full_range:
+            v.codec_context.color_range = 2
+            v.codec_context.colorspace = 1  # BT.709
+        if rotation:
+            v.set_display_rotation(rotation)
+        a = None
+        if audio:
+            a = out.add_stream("aac", rate=48000)
+            a.layout = "mono"
+        for i in range(n):
+            f = av.VideoFrame.from_ndarray(frame_rgb(i), format="rgb24").reformat(format=pix_fmt)
+            if full_range:
+                f.color_range = 2
+            f.pts = i
+            for p in v.encode(f):
+                out.mux(p)
+        for p in v.encode():
+            out.mux(p)
+        if a is not None:
+            for k in range(0, 48000 * n // 24, 1024):
+                af = av.AudioFrame.from_ndarray(np.sin(np.arange(k, k + 1024, dtype=np.float32)[None] / 9.0) * 0.3,
+                                                format="fltp", layout="mono")
+                af.sample_rate, af.pts = 48000, k
+                for p in a.encode(af):
+                    out.mux(p)
+            for p in a.encode():
+                out.mux(p)
+
+
+def video_frames(path, fmt=None):
+    with av.open(str(path)) as c:
+        return [(f.pts, f.to_ndarray(format=fmt) if fmt else f.to_ndarray()) for f in c.decode(video=0)]
+
+
+def audio_packets(path):
+    with av.open(str(path)) as c:
+        return [(p.pts, p.dts, bytes(p)) for p in c.demux(c.streams.audio[0]) if p.dts is not None]
+
+
+def psnr(a, b):
+    mse = np.mean((a.astype(float) - b.astype(float)) ** 2)
+    return 10 * np.log10(255.0 ** 2 / max(mse, 1e-12))
+
+
+def test_video_keeps_frames_timestamps_and_audio(tmp_path):
+    src, dst = tmp_path / "in.mp4", tmp_path / "out.mp4"
+    make_clip(src)
+    cal = calibration()
+    cal.save(tmp_path / "c.json")
+    assert main(["video", str(src), "-c", str(tmp_path / "c.json"), "-o", str(dst), "--device", "cpu",
+                 "--crf", "10", "--quiet"]) == 0
+    fin, fout = video_frames(src), video_frames(dst)
+    assert [p for p, _ in fout] == [p for p, _ in fin] and len(fout) == 30
+    assert audio_packets(dst) == audio_packets(src)
+    with av.open(str(dst)) as c, av.open(str(src)) as d:
+        assert c.streams.video[0].average_rate == d.streams.video[0].average_rate
+        assert c.streams.video[0].codec_context.pix_fmt == "yuv420p"
+    # the frames are the decoded input corrected as planes, up to the encoder's loss
+    for (_, a), (_, b) in zip(fin, fout):
+        want = cc.correct_yuv420(a, cal, device="cpu")
+        assert a.shape == b.shape == (H * 3 // 2, W) and psnr(b, want) > 35
+    assert not [f for f in os.listdir(tmp_path) if ".part" in f]
+
+
+def test_ten_bit_stays_ten_bit(tmp_path):
+    src, dst = tmp_path / "in10.mkv", tmp_path / "out10.mkv"
+    make_clip(src, n=8, pix_fmt="yuv420p10le", audio=False)
+    s = correct_video(src, dst, calibration(), VideoOptions(device="cpu", crf=8))
+    assert s.error is None and s.path == "yuv420" and s.pix_fmt == "yuv420p10le"
+    a, b = video_frames(src), video_frames(dst)
+    assert b[0][1].dtype == np.uint16 and b[0][1].max() > 255
+    want = cc.correct_yuv420(a[3][1], calibration(), device="cpu", bit_depth=10)
+    assert np.abs(b[3][1].astype(float) - want).mean() < 8  # 10-bit codes
+
+
+def test_non_420_goes_through_rgb_and_keeps_its_format(tmp_path):
+    src, dst = tmp_path / "in444.mkv", tmp_path / "out444.mkv"
+    make_clip(src, n=6, pix_fmt="yuv444p", audio=False)
+    s = correct_video(src, dst, calibration(), VideoOptions(device="cpu", crf=8))
+    assert s.path == "rgb" and s.pix_fmt == "yuv444p"
+    a, b = video_frames(src, "rgb24"), video_frames(dst, "rgb24")
+    assert psnr(b[2][1], cc.correct(a[2][1], calibration(), device="cpu")) > 33
+
+
+def test_colour_tags_and_rotation_are_kept(tmp_path):
+    src, dst = tmp_path / "tag.mp4", tmp_path / "tag_out.mp4"
+    make_clip(src, n=6, pix_fmt="yuv420p", audio=False, rotation=90, full_range=True)
+    correct_video(src, dst, calibration(), VideoOptions(device="cpu"))
+    with av.open(str(src)) as c, av.open(str(dst)) as d:
+        fi, fo = next(c.decode(video=0)), next(d.decode(video=0))
+        assert fi.rotation == 90 and fo.rotation == 90
+        assert fo.color_range == fi.color_range == 2
+        assert d.streams.video[0].codec_context.colorspace == c.streams.video[0].codec_context.colorspace
+
+
+def test_truncated_input_keeps_the_frames_done_or_nothing_with_strict(tmp_path, capsys):
+    full, cut = tmp_path / "full.mkv", tmp_path / "cut.mkv"
+    make_clip(full, n=48, audio=False)
+    data = full.read_bytes()
+    cut.write_bytes(data[: len(data) * 6 // 10])
+    calibration().save(tmp_path / "c.json")
+    out = tmp_path / "o.mkv"
+    rc = main(["video", str(cut), "-c", str(tmp_path / "c.json"), "-o", str(out), "--device", "cpu", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and len(err) == 1 and "cut.mkv: truncated" in err[0] and "of 48 frames" in err[0]
+    n_done = len(video_frames(out))  # a valid, playable file of the frames done
+    assert 10 < n_done < 48
+    strict = tmp_path / "s.mkv"
+    assert main(["video", str(cut), "-c", str(tmp_path / "c.json"), "-o", str(strict), "--device", "cpu",
+                 "--quiet", "--strict"]) == 1
+    assert not strict.exists() and not [f for f in os.listdir(tmp_path) if ".part" in f]
+
+
+def test_unreadable_or_mismatched_video_is_a_one_line_error(tmp_path, capsys):
+    calibration().save(tmp_path / "c.json")
+    (tmp_path / "junk.mp4").write_bytes(b"\x00" * 1000)
+    assert main(["video", str(tmp_path / "junk.mp4"), "-c", str(tmp_path / "c.json"), "-o",
+                 str(tmp_path / "o.mp4"), "--device", "cpu"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("compcal: error:") and "junk.mp4: not a readable video" in err
+    m = MODELS["projective"]
+    cc.Calibration("projective", m.identity((50.0, 40.0)), (100, 80)).save(tmp_path / "other.json")
+    make_clip(tmp_path / "ok.mp4", n=3, audio=False)
+    assert main(["video", str(tmp_path / "ok.mp4"), "-c", str(tmp_path / "other.json"), "-o",
+                 str(tmp_path / "o.mp4"), "--device", "cpu"]) == 2
+    assert "calibration is for 100x80" in capsys.readouterr().err
+    assert not (tmp_path / "o.mp4").exists()
+    # an existing output is not replaced without --overwrite
+    (tmp_path / "keep.mp4").write_bytes(b"precious")
+    assert main(["video", str(tmp_path / "ok.mp4"), "-c", str(tmp_path / "c.json"), "-o",
+                 str(tmp_path / "keep.mp4"), "--device", "cpu"]) == 2
+    assert (tmp_path / "keep.mp4").read_bytes() == b"precious"
