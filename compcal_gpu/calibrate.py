@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -11,7 +11,10 @@ from .calibration import Calibration
 from .detect import Detection, detect
 from .fitting import FitResult, fit
 
-__all__ = ["CalibrationRun", "calibrate_image", "read_image", "table3", "write_report"]
+__all__ = ["CalibrationRun", "calibrate_image", "dot_centre_bias", "read_image", "table3", "write_report"]
+
+#: Fit / bias-correction rounds for dot grids (the bias changes little once the model is close).
+DOT_ROUNDS = 3
 
 
 def read_image(path) -> np.ndarray:
@@ -71,11 +74,33 @@ def _local_spacing(det: Detection) -> float:
     return float(np.median(d))
 
 
+def dot_centre_bias(cal: Calibration, centres, radius, n=128) -> np.ndarray:
+    """(N, 2) offset of each dot's image centroid from the image of its centre, px.
+
+    A circle of ``radius`` (ideal px) around each ideal centre (N, 2) is mapped through the model
+    as a polygon of ``n`` vertices; its area centroid minus the mapped centre is the bias that a
+    blob centroid carries (second order in the radius: perspective and lens curvature)."""
+    c = np.asarray(centres, dtype=np.float64)
+    t = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    ring = c[:, None, :] + radius * np.stack([np.cos(t), np.sin(t)], axis=-1)[None]
+    p = cal.distort(ring.reshape(-1, 2)).reshape(len(c), n, 2)
+    x, y = p[..., 0], p[..., 1]
+    x1, y1 = np.roll(x, -1, axis=1), np.roll(y, -1, axis=1)
+    cross = x * y1 - x1 * y
+    area = cross.sum(axis=1) / 2.0
+    cx = ((x + x1) * cross).sum(axis=1) / (6.0 * area)
+    cy = ((y + y1) * cross).sum(axis=1) / (6.0 * area)
+    return np.column_stack([cx, cy]) - cal.distort(c)
+
+
 def calibrate_image(path, target="lines", grid=None, spacing=None, model="projective") -> CalibrationRun:
     """Detect the target in the photo at ``path`` and fit ``model``.
 
     The ideal grid has spacing ``spacing`` (default: the photo's own spacing near its centre) and
-    lattice index (0, 0) (the point nearest the image centre) at the image centre.
+    lattice index (0, 0) (the point nearest the image centre) at the image centre. For dot grids
+    the blob centroids are corrected for the ellipse-centre bias (:func:`dot_centre_bias`) under
+    the model fitted so far, and the model is fitted again (``DOT_ROUNDS`` fits in all); the
+    returned detection holds the corrected points.
 
     Raises:
         ValueError (DetectionError included): unreadable image, no grid, too few points.
@@ -88,10 +113,17 @@ def calibrate_image(path, target="lines", grid=None, spacing=None, model="projec
         raise ValueError(f"spacing must be positive, got {spacing!r}")
     origin = ((w - 1) / 2.0, (h - 1) / 2.0)
     ideal = det.indices * s + np.asarray(origin)
-    res = fit(ideal, det.points, model, image_size=(w, h), ideal_center=origin)
-    if not res.success:
-        raise ValueError(f"{path}: the fit did not converge ({res.message})")
-    cal = Calibration.from_fit(res, (w, h), s, origin, source_path=path)
+    observed = det.points
+    rounds = DOT_ROUNDS if det.target == "dots" and np.isfinite(det.radius) else 1
+    for r in range(rounds):
+        res = fit(ideal, observed, model, image_size=(w, h), ideal_center=origin)
+        if not res.success:
+            raise ValueError(f"{path}: the fit did not converge ({res.message})")
+        cal = Calibration.from_fit(res, (w, h), s, origin, source_path=path)
+        if r + 1 < rounds:  # blob centroids -> images of the dot centres, under the model so far
+            observed = det.points - dot_centre_bias(cal, ideal, det.radius * s / det.spacing)
+    if rounds > 1:
+        det = replace(det, points=observed)
     return CalibrationRun(cal, res, det, ideal, table3(ideal, det.points, cal))
 
 

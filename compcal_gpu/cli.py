@@ -1,7 +1,8 @@
 """The ``compcal`` command.
 
-Exit codes: 0 success; 1 some inputs failed (the rest were processed); 2 usage or configuration
-error. Expected bad input prints one line ``compcal: error: ...`` naming the file and the problem,
+Exit codes: 0 success; 1 some inputs failed (the rest were processed), or a video input was
+truncated or corrupt; 2 usage or configuration error (bad calibration file, unsafe output folder,
+existing outputs, unreadable video). Expected bad input prints one line ``compcal: error: ...`` naming the file and the problem,
 never a traceback.
 """
 from __future__ import annotations

@@ -10,8 +10,9 @@
   refined the same way.
 - ``chessboard``: OpenCV's ``findChessboardCornersSB`` (accuracy flag), falling back to the
   classic detector plus ``cornerSubPix``.
-- ``dots``: blob centres by intensity-weighted centroids, lattice-labelled (no correction of the
-  ellipse-centre bias under perspective yet).
+- ``dots``: blob centres by intensity-weighted centroids, lattice-labelled. A blob's centroid is
+  not the image of the dot's centre under perspective and lens distortion; that bias needs the
+  model, so :func:`compcal_gpu.calibrate.calibrate_image` removes it (see ``dot_centre_bias``).
 """
 from __future__ import annotations
 
@@ -31,6 +32,8 @@ COMPLETE_ROUNDS = 4  # rings of crossings added by prediction (corners of strong
 COMPLETE_MARGIN = 2.0  # px from the border for a crossing found by prediction
 COMPLETE_SCATTER = 4.0  # a predicted crossing's line fits may scatter this many times the typical
 ALONG = 1.8  # along-line fit range, in half-spacings (up to the neighbouring crossings)
+DOT_SMOOTH = 1.0  # Gaussian sigma (px) of the image the dot mask is thresholded from
+DOT_MIN_AREA = 12  # px; smaller components are speckle, left out of the typical dot size
 
 
 class DetectionError(ValueError):
@@ -51,6 +54,8 @@ class Detection:
         candidates: (K, 2) all candidate positions before labelling.
         spacing: median neighbour distance of the candidates (px).
         polarity: ``"dark"`` (dark target on light) or ``"light"``.
+        radius: dots only: the blobs' median radius from their weighted second moments, px (for the ellipse-centre
+            bias correction in :func:`compcal_gpu.calibrate.calibrate_image`).
     """
 
     points: np.ndarray
@@ -61,6 +66,7 @@ class Detection:
     candidates: np.ndarray = field(default_factory=lambda: np.empty((0, 2)))
     spacing: float = float("nan")
     polarity: str = "dark"
+    radius: float = float("nan")  # dots: median radius of the blobs from their second moments, px
 
 
 def _gray(image):
@@ -384,16 +390,20 @@ def _complete(g, pts, idx, cents, lw, polarity, spacing, typical):
 def _dots(g):
     import cv2
 
-    mask, polarity = _line_mask(g)
+    # the mask from a lightly smoothed image, so that noise does not break it into speckles
+    mask, polarity = _line_mask(cv2.GaussianBlur(g, (0, 0), DOT_SMOOTH))
     n, lab, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if n <= 6:
         raise DetectionError("no dot grid found")
     area = stats[1:, cv2.CC_STAT_AREA].astype(float)
-    med = np.median(area)
+    big = area[area >= DOT_MIN_AREA]
+    if len(big) < 5:
+        raise DetectionError("no dot grid found")
+    med = np.median(big)
     sel = np.flatnonzero((area > 0.3 * med) & (area < 3.0 * med)) + 1
     # intensity-weighted centroids inside each blob's bounding box
     h, w = g.shape
-    pts = []
+    pts, radii = [], []
     for c in sel:
         x, y, bw, bh = stats[c, :4]
         x0, y0, x1, y1 = max(x - 2, 0), max(y - 2, 0), min(x + bw + 2, w), min(y + bh + 2, h)
@@ -403,7 +413,10 @@ def _dots(g):
         yy, xx = np.mgrid[y0:y1, x0:x1]
         s = wgt.sum()
         if s > 0:
-            pts.append(((wgt * xx).sum() / s, (wgt * yy).sum() / s))
+            mx, my = (wgt * xx).sum() / s, (wgt * yy).sum() / s
+            pts.append((mx, my))
+            # a uniform disc of radius R has second central moments R^2 / 4 along each axis
+            radii.append(np.sqrt(2.0 * (wgt * ((xx - mx) ** 2 + (yy - my) ** 2)).sum() / s))
     pts = np.asarray(pts)
     if len(pts) < 5:
         raise DetectionError("no dot grid found")
@@ -412,7 +425,7 @@ def _dots(g):
     except ValueError as exc:
         raise DetectionError(str(exc)) from None
     return Detection(pts[keep], idx, "dots", (w, h), np.full((len(keep), 2), np.nan), pts,
-                     nearest_neighbour_spacing(pts), polarity)
+                     nearest_neighbour_spacing(pts), polarity, float(np.median(radii)))
 
 
 # -- chessboards -------------------------------------------------------------------------------

@@ -176,3 +176,42 @@ def test_calibrate_unreadable_and_gridless_images_exit_2(tmp_path):
     assert not (tmp_path / "c.json").exists()
     p = compcal("calibrate", str(tmp_path / "missing.png"), "-o", str(tmp_path / "c.json"))
     assert p.returncode == 2 and "missing.png: no such file" in p.stderr
+
+
+def test_dot_centre_bias_correction_under_strong_perspective(tmp_path):
+    # blob centroids are biased under perspective; calibrate_image removes the bias with the model
+    from compcal_gpu.calibrate import calibrate_image, dot_centre_bias
+    from compcal_gpu.synthetic import camera_distortion
+
+    w, h = 1280, 960
+    m = MODELS["projective"]
+    vals = dict(zip(m.slots, camera_distortion(m, w, h)))
+    vals.update(c1=3 * vals["c1"], c2=3 * vals["c2"], k=1.5 * vals["k"])
+    cal = cc.Calibration(m, m.pack(vals), (w, h))
+    r = render(cal, RenderSpec("dots", (w, h), 48.0, dot_radius=12, extent=(-12, 12, -9, 9), supersample=4))
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "dots.png"), r.image)
+    run = calibrate_image(tmp_path / "dots.png", "dots", spacing=48.0)
+    def rms_to_truth(points):
+        d = np.hypot(r.points[None, :, 0] - points[:, None, 0], r.points[None, :, 1] - points[:, None, 1])
+        assert d.min(axis=1).max() < 1.0
+        return np.sqrt(np.mean(d.min(axis=1) ** 2))
+
+    raw_err = rms_to_truth(detect(r.image, "dots").points)
+    fixed_err = rms_to_truth(run.detection.points)
+    # the bias is the plain centroids' error: removing it must cut the error several times
+    assert raw_err > 0.015 and fixed_err < raw_err / 4
+    # and the bias formula itself: a pure translation has none
+    shift = cc.Calibration(m, m.pack({"a3": 3.0, "b3": 1.0, "xc": 640.0, "yc": 480.0}), (w, h))
+    np.testing.assert_allclose(dot_centre_bias(shift, [[100.0, 200.0]], 10.0), 0.0, atol=1e-9)
+
+
+def test_noisy_dot_grid_is_detected(rng):
+    # noise must not break the dot mask into speckles that set the typical dot size
+    cal = random_cal(rng, 640, 480)
+    r = render(cal, RenderSpec("dots", (640, 480), 40.0, dot_radius=8, extent=(-7, 7, -5, 5), supersample=3,
+                               noise=4.0, seed=3))
+    det = detect(r.image, "dots")
+    err, _, wrong, on_visible = match(det, r)
+    assert wrong == 0 and on_visible >= 0.9 * r.visible.sum() and np.sqrt(np.mean(err ** 2)) < 0.1

@@ -1,0 +1,222 @@
+"""End-to-end throughput (issue 5): image folders and a video file, beside the CPU tools, in one run.
+
+Folders: N 1920x1080 JPEGs and M 1920x1080 16-bit RGB TIFFs. ``compcal correct`` (the library
+call behind it) against cv2.imread + cv2.remap + cv2.imwrite on all host cores (one image per
+thread, cv2's own threading off so the cores are not oversubscribed), same formats and quality.
+Where the time goes: decode / kernel / encode thread-seconds from the batch summary.
+
+Video: a 1080p H.264 clip of F frames. ``compcal video`` beside plain decode + encode through the
+same PyAV pipeline with the correction left out, ``ffmpeg`` with no filter, and ``ffmpeg -vf
+perspective,lenscorrection`` (an equivalent chain), all with the same encoder settings.
+
+Usage: python bench/bench_pipeline.py [--jpegs 500] [--tiffs 200] [--frames 600] [--work DIR] [--device cuda]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import compcal_gpu as cc  # noqa: E402
+from compcal_gpu.batch import BatchOptions, correct_files, plan_jobs  # noqa: E402
+from compcal_gpu.demo import _distortion_maps, photograph, scene_image  # noqa: E402
+from compcal_gpu.models import MODELS  # noqa: E402
+from compcal_gpu.synthetic import camera_distortion  # noqa: E402
+
+W, H = 1920, 1080
+CRF, PRESET = "20", "veryfast"
+
+
+def make_inputs(work, n_jpeg, n_tiff, threads):
+    import cv2
+
+    m = MODELS["projective"]
+    truth = cc.Calibration(m, camera_distortion(m, W, H), (W, H))
+    maps = _distortion_maps(truth)
+    jdir, tdir = os.path.join(work, "jpeg"), os.path.join(work, "tiff")
+    os.makedirs(jdir, exist_ok=True)
+    os.makedirs(tdir, exist_ok=True)
+    base = photograph(scene_image(W + 400, H), (maps[0] + 0, maps[1]))
+
+    def one(i):
+        img = np.roll(base, 3 * i, axis=1)
+        if i < n_jpeg:
+            cv2.imwrite(os.path.join(jdir, f"f{i:04d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        if i < n_tiff:
+            cv2.imwrite(os.path.join(tdir, f"t{i:04d}.tif"), img.astype(np.uint16) * 257)
+
+    with ThreadPoolExecutor(threads) as pool:
+        list(pool.map(one, range(max(n_jpeg, n_tiff))))
+    return truth, maps, jdir, tdir
+
+
+def bench_folder(label, folder, cal, cal_path, work, device, threads, batch):
+    import cv2
+
+    out = os.path.join(work, "out_" + os.path.basename(folder))
+    shutil.rmtree(out, ignore_errors=True)
+    jobs, _ = plan_jobs([folder], out, cal_path)
+    s = correct_files(cal, jobs, BatchOptions(batch=batch, jobs=threads, device=device))
+    assert not s.failed, s.failed[:3]
+    mx, my = cc.remap_maps(cal, (W, H))
+    ref = os.path.join(work, "ref_" + os.path.basename(folder))
+    os.makedirs(ref, exist_ok=True)
+    cv2.setNumThreads(1)
+
+    def one(name):
+        img = cv2.imread(os.path.join(folder, name), cv2.IMREAD_UNCHANGED)
+        o = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        params = [cv2.IMWRITE_JPEG_QUALITY, 95] if name.endswith(".jpg") else []
+        cv2.imwrite(os.path.join(ref, name), o, params)
+
+    names = sorted(os.listdir(folder))
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(threads) as pool:
+        list(pool.map(one, names))
+    t_cv = time.perf_counter() - t0
+    cv2.setNumThreads(-1)
+    n = len(names)
+    print(f"{label}: {n} files  compcal {s.files_per_s:8.1f} files/s ({s.wall_s:.2f} s)   cv2 imread+remap+imwrite "
+          f"{n / t_cv:8.1f} files/s ({t_cv:.2f} s)   ratio {s.files_per_s / (n / t_cv):.2f}x", flush=True)
+    print(f"    compcal on {s.device}, {threads} decode + {threads} encode threads, batch {batch}: thread-seconds "
+          f"decode {s.decode_s:.1f}, kernel (upload+kernel+download, main thread) {s.kernel_s:.2f}, encode "
+          f"{s.encode_s:.1f}; per file decode {1e3 * s.decode_s / n:.1f} ms, encode {1e3 * s.encode_s / n:.1f} ms",
+          flush=True)
+    shutil.rmtree(ref, ignore_errors=True)
+    shutil.rmtree(out, ignore_errors=True)
+
+
+def make_clip(path, maps, frames):
+    import av
+
+    scene = scene_image(W + 2 * frames, H)
+    with av.open(path, "w") as out:
+        v = out.add_stream("libx264", rate=30)
+        v.width, v.height, v.pix_fmt = W, H, "yuv420p"
+        v.codec_context.options = {"crf": "18", "preset": "veryfast"}
+        base = photograph(scene, maps)
+        for i in range(frames):
+            f = av.VideoFrame.from_ndarray(np.ascontiguousarray(base[:, 2 * i:2 * i + W]) if base.shape[1] > W else base,
+                                           format="bgr24")
+            f.pts = i
+            for p in v.encode(f):
+                out.mux(p)
+        for p in v.encode():
+            out.mux(p)
+
+
+class _PassThrough:
+    """The video pipeline's corrector interface with the correction left out (plain decode + encode)."""
+
+    path, array_format = "yuv420", "yuv420p"
+
+    def __call__(self, frames):
+        return np.stack([f.to_ndarray(format=self.array_format) for f in frames])
+
+
+def ffmpeg_exe():
+    try:
+        import imageio_ffmpeg
+
+        return imageio_ffmpeg.get_ffmpeg_exe()
+    except Exception:  # noqa: BLE001
+        return shutil.which("ffmpeg")
+
+
+def ffmpeg_chain(cal):
+    """perspective + lenscorrection approximating the calibration (for the speed comparison)."""
+    full = cal.model.expand(cal.params)
+    k, xc, yc = full[:3]
+    planar = cc.Calibration("projective", np.concatenate([[0.0, xc, yc], full[3:]]), cal.size)
+    corners = planar.distort(np.array([[0, 0], [W - 1, 0], [0, H - 1], [W - 1, H - 1]], float))
+    pers = ":".join(f"x{i}={x:.2f}:y{i}={y:.2f}" for i, (x, y) in enumerate(corners))
+    r2 = (W / 2) ** 2 + (H / 2) ** 2  # lenscorrection's radius is relative to the half diagonal
+    return f"perspective={pers}:interpolation=linear,lenscorrection=cx={xc / W:.4f}:cy={yc / H:.4f}:k1={k * r2:.5f}:k2=0"
+
+
+def bench_video(work, cal, maps, frames, device, batch):
+    from compcal_gpu.video import VideoOptions, VideoSummary, _run_pipeline, correct_video  # noqa: F401
+    import av
+
+    clip = os.path.join(work, "clip.mp4")
+    make_clip(clip, maps, frames)
+    opts = VideoOptions(device=device, crf=float(CRF), preset=PRESET, batch=batch)
+    rows = {}
+    out = os.path.join(work, "c.mp4")
+    s = correct_video(clip, out, cal, opts)
+    assert s.error is None and s.frames == frames, s
+    rows["compcal video"] = s.wall_s
+    # the same pipeline, correction left out
+    t0 = time.perf_counter()
+    with av.open(clip) as inp, av.open(os.path.join(work, "p.mp4"), "w") as o:
+        vin = inp.streams.video[0]
+        vin.thread_type = "AUTO"
+        vout = o.add_stream("libx264", rate=vin.average_rate)
+        vout.width, vout.height, vout.pix_fmt = W, H, "yuv420p"
+        vout.time_base = vout.codec_context.time_base = vin.time_base
+        vout.codec_context.options = {"crf": CRF, "preset": PRESET}
+        summ = VideoSummary(clip, "p.mp4")
+        from compcal_gpu.progress import Progress
+
+        _run_pipeline(inp, vin, o, vout, {}, _PassThrough(), opts, summ, Progress(None, quiet=True))
+    rows["PyAV decode + encode, same pipeline, no correction"] = time.perf_counter() - t0
+    exe = ffmpeg_exe()
+    if exe:
+        enc = ["-c:v", "libx264", "-crf", CRF, "-preset", PRESET, "-an"]
+        for label, vf in (("ffmpeg decode + encode, no filter", []),
+                          ("ffmpeg -vf perspective,lenscorrection", ["-vf", ffmpeg_chain(cal)])):
+            t0 = time.perf_counter()
+            subprocess.run([exe, "-y", "-loglevel", "error", "-i", clip] + vf + enc + [os.path.join(work, "f.mp4")],
+                           check=True)
+            rows[label] = time.perf_counter() - t0
+    print(f"video 1920x1080 H.264, {frames} frames, libx264 crf {CRF} preset {PRESET} (compcal on {device}, "
+          f"{s.path} planes, batch {batch}):", flush=True)
+    for label, t in rows.items():
+        print(f"    {label:<55} {frames / t:8.1f} fps  ({t:.2f} s)", flush=True)
+    plain = rows["PyAV decode + encode, same pipeline, no correction"]
+    print(f"    correction adds {100 * (rows['compcal video'] / plain - 1):+.1f} % to plain decode + encode (same "
+          f"pipeline); correction thread time {s.kernel_s:.2f} s", flush=True)
+    if "ffmpeg -vf perspective,lenscorrection" in rows:
+        print(f"    compcal video vs ffmpeg filter chain: "
+              f"{rows['ffmpeg -vf perspective,lenscorrection'] / rows['compcal video']:.2f}x faster; vs ffmpeg "
+              f"without filter {rows['ffmpeg decode + encode, no filter'] / rows['compcal video']:.2f}x", flush=True)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--jpegs", type=int, default=500)
+    ap.add_argument("--tiffs", type=int, default=200)
+    ap.add_argument("--frames", type=int, default=600)
+    ap.add_argument("--work", default="/tmp/compcal-bench")
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--threads", type=int, default=os.cpu_count())
+    args = ap.parse_args()
+    device = str(cc.correct.__globals__["resolve_device"](args.device))
+    shutil.rmtree(args.work, ignore_errors=True)
+    os.makedirs(args.work)
+    t0 = time.perf_counter()
+    truth, maps, jdir, tdir = make_inputs(args.work, args.jpegs, args.tiffs, args.threads)
+    print(f"inputs made in {time.perf_counter() - t0:.1f} s; device {device}; {args.threads} host threads", flush=True)
+    cal = truth
+    cal_path = os.path.join(args.work, "calib.json")
+    cal.save(cal_path)
+    if args.jpegs:
+        bench_folder("1920x1080 JPEG (q90 in, q95 out)", jdir, cal, cal_path, args.work, device, args.threads, args.batch)
+    if args.tiffs:
+        bench_folder("1920x1080 16-bit RGB TIFF (LZW)", tdir, cal, cal_path, args.work, device, args.threads, args.batch)
+    if args.frames:
+        bench_video(args.work, cal, maps, args.frames, device, args.batch)
+    shutil.rmtree(args.work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
