@@ -56,6 +56,8 @@ class Detection:
         polarity: ``"dark"`` (dark target on light) or ``"light"``.
         radius: dots only: the blobs' median radius from their weighted second moments, px (for the ellipse-centre
             bias correction in :func:`compcal_gpu.calibrate.calibrate_image`).
+        labeller: what labelled the points: ``"compcal"`` (our lattice labelling),
+            ``"cv2.findCirclesGrid"``, ``"cv2.findChessboardCornersSB"`` or the classic detector.
     """
 
     points: np.ndarray
@@ -67,6 +69,7 @@ class Detection:
     spacing: float = float("nan")
     polarity: str = "dark"
     radius: float = float("nan")  # dots: median radius of the blobs from their second moments, px
+    labeller: str = "compcal"  # what gave the lattice indices
 
 
 def _gray(image):
@@ -93,7 +96,9 @@ def detect(image, target="lines", *, grid=None, min_points=6) -> Detection:
     Args:
         image: (H, W) or (H, W, C) image (uint8, uint16 or float in 0..255).
         target: ``"lines"``, ``"chessboard"`` or ``"dots"``.
-        grid: (cols, rows) of inner corners, required for ``"chessboard"``; optional otherwise.
+        grid: (cols, rows) of inner corners, required for ``"chessboard"``; for ``"dots"``, the
+            dot grid's (cols, rows) lets ``cv2.findCirclesGrid`` label a whole symmetric grid
+            (our own labelling otherwise, or when it fails); ignored for ``"lines"``.
         min_points: fewer labelled points than this raises :class:`DetectionError`.
 
     Raises:
@@ -107,7 +112,7 @@ def detect(image, target="lines", *, grid=None, min_points=6) -> Detection:
     elif target == "lines":
         det = _lines(g)
     else:
-        det = _dots(g)
+        det = _dots(g, grid)
     if len(det.points) < min_points:
         raise DetectionError(f"only {len(det.points)} grid point(s) found (need {min_points})")
     return det
@@ -387,7 +392,46 @@ def _complete(g, pts, idx, cents, lw, polarity, spacing, typical):
 
 
 # -- dots --------------------------------------------------------------------------------------
-def _dots(g):
+def _circles_grid_indices(g, pts, grid, spacing):
+    """Labels of our blob centres from ``cv2.findCirclesGrid`` on a whole symmetric grid of
+    (cols, rows) dots, oriented i right and j down with (0, 0) nearest the image centre; None
+    when OpenCV does not find the grid or its centres do not match ours one to one."""
+    import cv2
+
+    cols, rows = grid
+    g8 = np.clip(g, 0, 255).astype(np.uint8)
+    found, centres = cv2.findCirclesGrid(g8, (cols, rows), flags=cv2.CALIB_CB_SYMMETRIC_GRID)
+    if not found and np.median(g8) < 128:  # light dots on dark
+        found, centres = cv2.findCirclesGrid(255 - g8, (cols, rows), flags=cv2.CALIB_CB_SYMMETRIC_GRID)
+    if not found:
+        return None
+    flat, idx = _oriented_grid(centres.reshape(rows, cols, 2), g.shape)
+    d = np.hypot(pts[:, None, 0] - flat[None, :, 0], pts[:, None, 1] - flat[None, :, 1])
+    nearest = d.argmin(axis=0)
+    if np.any(d[nearest, np.arange(len(flat))] > spacing / 3) or len(set(nearest.tolist())) != len(flat):
+        return None
+    return nearest, idx
+
+
+def _oriented_grid(c, shape):
+    """A (rows, cols, 2) grid of points in OpenCV's order -> (points (N, 2), indices (N, 2)) with i
+    growing to the right and j downwards in the image and (0, 0) the point nearest the centre
+    (OpenCV may start at any corner and run either way)."""
+    c = np.asarray(c, dtype=np.float64)
+    if abs(np.mean(c[:, -1, 0] - c[:, 0, 0])) < abs(np.mean(c[-1, :, 0] - c[0, :, 0])):
+        c = c.transpose(1, 0, 2)  # OpenCV's columns run down the image
+    if np.mean(c[:, -1, 0] - c[:, 0, 0]) < 0:
+        c = c[:, ::-1]
+    if np.mean(c[-1, :, 1] - c[0, :, 1]) < 0:
+        c = c[::-1]
+    jj, ii = np.mgrid[0:c.shape[0], 0:c.shape[1]]
+    flat = c.reshape(-1, 2)
+    h, w = shape
+    k0 = int(np.argmin(np.hypot(flat[:, 0] - (w - 1) / 2, flat[:, 1] - (h - 1) / 2)))
+    return flat, np.column_stack([ii.ravel() - ii.ravel()[k0], jj.ravel() - jj.ravel()[k0]])
+
+
+def _dots(g, grid=None):
     import cv2
 
     # the mask from a lightly smoothed image, so that noise does not break it into speckles
@@ -420,12 +464,18 @@ def _dots(g):
     pts = np.asarray(pts)
     if len(pts) < 5:
         raise DetectionError("no dot grid found")
-    try:
-        keep, idx = label_lattice(pts, (w, h))
-    except ValueError as exc:
-        raise DetectionError(str(exc)) from None
+    labelled = _circles_grid_indices(g, pts, grid, nearest_neighbour_spacing(pts)) if grid else None
+    labeller = "cv2.findCirclesGrid"
+    if labelled is not None:
+        keep, idx = labelled
+    else:
+        labeller = "compcal"
+        try:
+            keep, idx = label_lattice(pts, (w, h))
+        except ValueError as exc:
+            raise DetectionError(str(exc)) from None
     return Detection(pts[keep], idx, "dots", (w, h), np.full((len(keep), 2), np.nan), pts,
-                     nearest_neighbour_spacing(pts), polarity, float(np.median(radii)))
+                     nearest_neighbour_spacing(pts), polarity, float(np.median(radii)), labeller)
 
 
 # -- chessboards -------------------------------------------------------------------------------
@@ -437,23 +487,16 @@ def _chessboard(g, grid):
     cols, rows = int(grid[0]), int(grid[1])
     img = np.clip(g, 0, 255).astype(np.uint8)
     found, corners = cv2.findChessboardCornersSB(img, (cols, rows), flags=cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_EXHAUSTIVE)
+    labeller = "cv2.findChessboardCornersSB"
     if not found:
+        labeller = "cv2.findChessboardCorners+cornerSubPix"
         found, corners = cv2.findChessboardCorners(img, (cols, rows), flags=cv2.CALIB_CB_ADAPTIVE_THRESH
                                                    | cv2.CALIB_CB_NORMALIZE_IMAGE)
         if not found:
             raise DetectionError(f"no {cols}x{rows} chessboard found")
         corners = cv2.cornerSubPix(img, corners, (11, 11), (-1, -1),
                                    (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4))
-    pts = corners.reshape(-1, 2).astype(np.float64)
-    ii, jj = np.meshgrid(np.arange(cols), np.arange(rows))
-    idx = np.column_stack([ii.ravel(), jj.ravel()])
-    # orient: i grows to the right, j downwards
-    grid_pts = pts.reshape(rows, cols, 2)
-    if grid_pts[0, -1, 0] < grid_pts[0, 0, 0] and grid_pts[-1, 0, 1] < grid_pts[0, 0, 1]:
-        grid_pts = grid_pts[::-1, ::-1]  # OpenCV gave the board upside down
-    pts = grid_pts.reshape(-1, 2)
+    pts, idx = _oriented_grid(corners.reshape(rows, cols, 2), g.shape)
     h, w = g.shape
-    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-    c = int(np.argmin(np.hypot(*(pts - centre).T)))
-    idx = idx - idx[c]
-    return Detection(pts, idx, "chessboard", (w, h), np.full(pts.shape, np.nan), pts, float("nan"), "dark")
+    return Detection(pts, idx, "chessboard", (w, h), np.full(pts.shape, np.nan), pts, float("nan"), "dark",
+                     labeller=labeller)

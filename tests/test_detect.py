@@ -215,3 +215,16 @@ def test_noisy_dot_grid_is_detected(rng):
     det = detect(r.image, "dots")
     err, _, wrong, on_visible = match(det, r)
     assert wrong == 0 and on_visible >= 0.9 * r.visible.sum() and np.sqrt(np.mean(err ** 2)) < 0.1
+
+
+def test_dots_with_grid_size_use_find_circles_grid_labels(rng):
+    cal = random_cal(rng, 640, 480)
+    r = render(cal, RenderSpec("dots", (640, 480), 40.0, dot_radius=8, extent=(-5, 5, -3, 3), supersample=3))
+    own = detect(r.image, "dots")
+    ocv = detect(r.image, "dots", grid=(11, 7))
+    assert len(ocv.points) == 77 and ocv.labeller == "cv2.findCirclesGrid" and own.labeller == "compcal"
+    # the same points and the same labels as our own labelling, which found the same grid
+    a = {tuple(map(int, k)): p for k, p in zip(own.indices, own.points)}
+    b = {tuple(map(int, k)): p for k, p in zip(ocv.indices, ocv.points)}
+    assert a.keys() == b.keys()
+    assert max(np.hypot(*(a[k] - b[k])) for k in a) < 1e-9
