@@ -189,25 +189,34 @@ def _neighbour_dirs(points, indices):
     the neighbours along them; NaN where no direction can be had. The direction comes from the
     point's own neighbours along the line where they exist, else from the parallel line segment
     of a labelled neighbour row or column (a neighbour may be occluded or off the image)."""
-    lut = {(int(i), int(j)): k for k, (i, j) in enumerate(indices)}
+    idx = np.asarray(indices, dtype=np.int64)
     n = len(points)
     dirs = np.full((n, 2, 2), np.nan)
     reach = np.full((n, 2), np.nan)
-    for k, (i, j) in enumerate(indices):
-        i, j = int(i), int(j)
-        for a, (di, dj) in enumerate(((1, 0), (0, 1))):
-            oi, oj = dj, di  # the other lattice direction
-            pairs = [((i + di, j + dj), (i - di, j - dj), 0.25), ((i + di, j + dj), (i, j), 0.5),
-                     ((i, j), (i - di, j - dj), 0.5)]
-            for s in (1, -1):
-                ri, rj = i + s * oi, j + s * oj
-                pairs += [((ri + di, rj + dj), (ri, rj), 0.5), ((ri, rj), (ri - di, rj - dj), 0.5)]
-            for f, b, scale in pairs:
-                if f in lut and b in lut:
-                    v = points[lut[f]] - points[lut[b]]
-                    dirs[k, a] = v / np.hypot(*v)
-                    reach[k, a] = scale * np.hypot(*v)
-                    break
+    if n == 0:
+        return dirs, reach
+    lo = idx.min(axis=0) - 1
+    table = np.full(tuple(idx.max(axis=0) - lo + 2), -1, dtype=np.int64)  # lattice -> point, padded by 1
+    table[idx[:, 0] - lo[0], idx[:, 1] - lo[1]] = np.arange(n)
+
+    def at(off):
+        return table[idx[:, 0] - lo[0] + off[0], idx[:, 1] - lo[1] + off[1]]
+
+    for a, (di, dj) in enumerate(((1, 0), (0, 1))):
+        oi, oj = dj, di  # the other lattice direction
+        pairs = [((di, dj), (-di, -dj), 0.25), ((di, dj), (0, 0), 0.5), ((0, 0), (-di, -dj), 0.5)]
+        for s in (1, -1):
+            ri, rj = s * oi, s * oj
+            pairs += [((ri + di, rj + dj), (ri, rj), 0.5), ((ri, rj), (ri - di, rj - dj), 0.5)]
+        todo = np.ones(n, bool)
+        for f, b, scale in pairs:
+            kf, kb = at(f), at(b)
+            sel = todo & (kf >= 0) & (kb >= 0)
+            v = points[kf[sel]] - points[kb[sel]]
+            length = np.hypot(v[:, 0], v[:, 1])
+            dirs[sel, a] = v / length[:, None]
+            reach[sel, a] = scale * length
+            todo &= ~sel
     return dirs, reach
 
 

@@ -49,11 +49,13 @@ def nearest_neighbour_spacing(pts) -> float:
     if len(pts) < 2:
         raise ValueError("need at least 2 points to estimate the spacing")
     best = np.full(len(pts), np.inf)
-    for a in range(0, len(pts), 512):
-        d = np.hypot(pts[a:a + 512, None, 0] - pts[None, :, 0], pts[a:a + 512, None, 1] - pts[None, :, 1])
-        d[np.arange(d.shape[0]), np.arange(a, a + d.shape[0])] = np.inf
-        best[a:a + 512] = d.min(axis=1)
-    return float(np.median(best))
+    for a in range(0, len(pts), 512):  # squared distances, the root of the minima only
+        dx = pts[a:a + 512, None, 0] - pts[None, :, 0]
+        dy = pts[a:a + 512, None, 1] - pts[None, :, 1]
+        d2 = dx * dx + dy * dy
+        d2[np.arange(d2.shape[0]), np.arange(a, a + d2.shape[0])] = np.inf
+        best[a:a + 512] = d2.min(axis=1)
+    return float(np.sqrt(np.median(best)))
 
 
 def _seed_basis(pts, grid, seed, spacing):
