@@ -118,7 +118,7 @@ class _PassThrough:
 
     path, array_format = "yuv420", "yuv420p"
 
-    def __call__(self, frames):
+    def run(self, device, frames):
         return np.stack([f.to_ndarray(format=self.array_format) for f in frames])
 
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from .calibration import Calibration
 from .images import ImageError, image_extensions, read_image, write_image
+from .multi import DevicePool
 from .progress import Progress
 
 __all__ = ["Job", "PlanError", "BatchOptions", "BatchSummary", "plan_jobs", "correct_files", "stale_partials"]
@@ -42,7 +43,7 @@ class BatchOptions:
 
     batch: int = 8
     jobs: int = 0  # decode / encode threads each; 0: the host's cores
-    device: object = None
+    device: object = None  # a device, a list, "a,b" or "all" (see compcal_gpu.multi)
     interp: str = "bilinear"
     border: str = "constant"
     fill: float = 0.0
@@ -70,7 +71,7 @@ class BatchSummary:
     failed: list = field(default_factory=list)  # [{"file": ..., "error": ...}]
     wall_s: float = 0.0
     decode_s: float = 0.0  # summed over worker threads
-    kernel_s: float = 0.0  # GPU batches, upload and download included
+    kernel_s: float = 0.0  # GPU batches, submission to result (upload and download included)
     encode_s: float = 0.0  # summed over worker threads
     device: str = ""
 
@@ -187,32 +188,28 @@ def stale_partials(jobs, min_age_s=60.0):
 
 
 class _Kernels:
-    """One prepared Corrector per (shape, dtype), built on first use; channels beyond 4 in chunks."""
+    """One prepared Corrector per (device, shape, dtype), built on first use; channels beyond 4 in
+    chunks. ``run(device, batch)`` is what the device pool's workers call."""
 
     def __init__(self, calibration, opts: BatchOptions):
         self.cal, self.opts, self.cache = calibration, opts, {}
 
-    def corrector(self, shape, dtype):
+    def corrector(self, device, shape, dtype):
         from .correct import Corrector
 
-        key = (shape, np.dtype(dtype))
+        key = (str(device), shape, np.dtype(dtype))
         if key not in self.cache:
             o = self.opts
-            self.cache[key] = Corrector(self.cal, shape, dtype, o.device, o.interp, o.border, o.fill, o.what,
+            self.cache[key] = Corrector(self.cal, shape, dtype, device, o.interp, o.border, o.fill, o.what,
                                         mode=o.mode)
         return self.cache[key]
 
-    def __call__(self, batch: np.ndarray) -> np.ndarray:
+    def run(self, device, batch: np.ndarray) -> np.ndarray:
         n, h, w, c = batch.shape
         if c <= 4:
-            return self.corrector(batch.shape, batch.dtype)(batch)
-        parts = [self(np.ascontiguousarray(batch[..., i:i + 4])) for i in range(0, c, 4)]
+            return self.corrector(device, batch.shape, batch.dtype)(batch)
+        parts = [self.run(device, np.ascontiguousarray(batch[..., i:i + 4])) for i in range(0, c, 4)]
         return np.concatenate(parts, axis=-1)
-
-    def device_name(self):
-        from .correct import resolve_device
-
-        return str(resolve_device(self.opts.device))
 
 
 def _decode(job, size):
@@ -242,7 +239,6 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     summary = BatchSummary(total=len(jobs), skipped=len(jobs) - len(todo))
     progress = progress or Progress(len(todo), quiet=True)
     kernels = _Kernels(calibration, opts)
-    summary.device = kernels.device_name()
     t_start = time.perf_counter()
     window = max(2 * opts.batch, 2 * threads)
 
@@ -252,9 +248,11 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
         progress.update(1, failed=1)
 
     with ThreadPoolExecutor(threads, thread_name_prefix="decode") as dpool, \
-            ThreadPoolExecutor(threads, thread_name_prefix="encode") as epool:
+            ThreadPoolExecutor(threads, thread_name_prefix="encode") as epool, DevicePool(opts.device) as gpus:
+        summary.device = ",".join(str(d) for d in gpus.devices)
         decodes = collections.deque()
         encodes = collections.deque()
+        batches = collections.deque()  # (items, future, t0) on the devices, oldest first
         groups = collections.OrderedDict()  # (h, w, c, dtype) -> [(job, image)]
 
         def drain_encodes(limit):
@@ -267,19 +265,25 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                 except Exception as exc:  # noqa: BLE001 - reported per file, the batch goes on
                     fail(job, exc)
 
+        def finish_batches(limit):
+            while len(batches) > limit:
+                items, fut, t0 = batches.popleft()
+                try:
+                    out = fut.result()
+                except Exception as exc:  # noqa: BLE001 - the batch's files fail, the run goes on
+                    for job, _ in items:
+                        fail(job, f"correction failed: {exc}")
+                    continue
+                summary.kernel_s += time.perf_counter() - t0
+                for i, (job, img) in enumerate(items):
+                    encodes.append((job, epool.submit(_encode, job, out[i], img.spec, opts)))
+                drain_encodes(window)
+
         def run_group(key):
             items = groups.pop(key)
-            t0 = time.perf_counter()
-            try:
-                out = kernels(np.stack([img.pixels for _, img in items]))
-            except Exception as exc:  # noqa: BLE001
-                for job, _ in items:
-                    fail(job, f"correction failed: {exc}")
-                return
-            summary.kernel_s += time.perf_counter() - t0
-            for i, (job, img) in enumerate(items):
-                encodes.append((job, epool.submit(_encode, job, out[i], img.spec, opts)))
-            drain_encodes(window)
+            batches.append((items, gpus.submit(kernels.run, np.stack([img.pixels for _, img in items])),
+                            time.perf_counter()))
+            finish_batches(len(gpus.devices))  # one batch a device in flight while the next decode
 
         def take_decode():
             job, fut = decodes.popleft()
@@ -304,6 +308,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
             take_decode()
         for key in list(groups):
             run_group(key)
+        finish_batches(0)
         drain_encodes(0)
     summary.wall_s = time.perf_counter() - t_start
     progress.close()

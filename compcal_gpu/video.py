@@ -11,6 +11,7 @@ the frames done.
 """
 from __future__ import annotations
 
+import collections
 import os
 import queue
 import tempfile
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .calibration import Calibration
+from .multi import DevicePool
 from .progress import Progress
 
 __all__ = ["VideoError", "VideoOptions", "VideoSummary", "correct_video", "probe_frames", "ENCODERS"]
@@ -44,7 +46,7 @@ class VideoOptions:
     crf: float | None = None  # constant-rate factor for x264/x265/vp9/svtav1
     preset: str | None = None  # encoder preset (x264/x265)
     batch: int = 8
-    device: object = None
+    device: object = None  # a device, a list, "a,b" or "all": batches dealt over them, order kept
     interp: str = "bilinear"
     border: str = "constant"
     what: str = "all"
@@ -121,23 +123,25 @@ class _FrameCorrector:
             self.path, self.array_format = "rgb", ("rgb48le" if deep else "rgb24")
             self.dtype = np.uint16 if deep else np.uint8
 
-    def _corrector(self, n):
+    def _corrector(self, device, n):
         from .correct import Corrector, Yuv420Corrector
 
-        if n not in self.cache:
+        key = (str(device), n)
+        if key not in self.cache:
             o = self.opts
             if self.path == "yuv420":
-                self.cache[n] = Yuv420Corrector(self.cal, n, self.h, self.w, self.layout, self.dtype, self.bits,
-                                                o.device, o.interp, o.border, full_range=self.full_range,
-                                                what=o.what)
+                self.cache[key] = Yuv420Corrector(self.cal, n, self.h, self.w, self.layout, self.dtype, self.bits,
+                                                  device, o.interp, o.border, full_range=self.full_range,
+                                                  what=o.what)
             else:
-                self.cache[n] = Corrector(self.cal, (n, self.h, self.w, 3), self.dtype, o.device, o.interp, o.border,
-                                          0.0, o.what)
-        return self.cache[n]
+                self.cache[key] = Corrector(self.cal, (n, self.h, self.w, 3), self.dtype, device, o.interp,
+                                            o.border, 0.0, o.what)
+        return self.cache[key]
 
-    def __call__(self, frames):
+    def run(self, device, frames):
+        """Decoded frames -> corrected arrays, on ``device`` (called by a device pool worker)."""
         arrays = np.stack([f.to_ndarray(format=self.array_format) for f in frames])
-        return self._corrector(len(frames))(arrays)
+        return self._corrector(device, len(frames))(arrays)
 
 
 def _encoder_name(opts, in_codec):
@@ -331,10 +335,20 @@ def _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progres
             while encoded.get()[0] is not _END:
                 pass
 
+    pool = DevicePool(opts.device)
+    in_flight = collections.deque()  # (batch, future, t0), in frame order
+
     def flush(batch):
-        t0 = time.perf_counter()
-        arrays = corrector(batch)
-        summary.kernel_s += time.perf_counter() - t0
+        in_flight.append((batch, pool.submit(corrector.run, batch), time.perf_counter()))
+        complete(len(pool.devices))
+
+    def complete(limit):
+        while len(in_flight) > limit:
+            batch, fut, t0 = in_flight.popleft()
+            emit(batch, fut.result())
+            summary.kernel_s += time.perf_counter() - t0
+
+    def emit(batch, arrays):
         frames = []
         for f, a in zip(batch, arrays):
             g = av.VideoFrame.from_ndarray(a, format=corrector.array_format)
@@ -369,7 +383,9 @@ def _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progres
                 batch = []
         if batch and not stop.is_set():
             flush(batch)
+        complete(0)
     finally:
+        pool.close()
         encoded.put((_END, None))
         if not finished:  # an exception here: let the reader finish
             stop.set()

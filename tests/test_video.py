@@ -21,16 +21,18 @@ def calibration():
                                                  "a3": 1.2, "b3": -0.8, "c2": 1e-4}), (W, H))
 
 
-def frame_rgb(i):
-    y, x = np.mgrid[0:H, 0:W]
+def frame_rgb(i, w=W, h=H):
+    y, x = np.mgrid[0:h, 0:w]
     return np.stack([127 + 100 * np.sin((x + 2 * i) / 6.0), 127 + 100 * np.cos(y / 5.0 + i / 4),
-                     np.full((H, W), 40 + 4 * i)], axis=-1).astype(np.uint8)
+                     np.full((h, w), 40 + 4 * i)], axis=-1).astype(np.uint8)
 
 
-def make_clip(path, n=30, pix_fmt="yuv420p", audio=True, rotation=0, full_range=False, fmt=None, codec="libx264"):
+def make_clip(path, n=30, pix_fmt="yuv420p", audio=True, rotation=0, full_range=False, fmt=None, codec="libx264",
+              size=(W, H)):
+    """A generated clip (and a sine audio track): the test input."""
     with av.open(str(path), "w", format=fmt) as out:
         v = out.add_stream(codec, rate=24)
-        v.width, v.height, v.pix_fmt = W, H, pix_fmt
+        v.width, v.height, v.pix_fmt = size[0], size[1], pix_fmt
         v.codec_context.options = {"crf": "12"}
         if full_range:
             v.codec_context.color_range = 2
@@ -42,7 +44,7 @@ def make_clip(path, n=30, pix_fmt="yuv420p", audio=True, rotation=0, full_range=
             a = out.add_stream("aac", rate=48000)
             a.layout = "mono"
         for i in range(n):
-            f = av.VideoFrame.from_ndarray(frame_rgb(i), format="rgb24").reformat(format=pix_fmt)
+            f = av.VideoFrame.from_ndarray(frame_rgb(i, *size), format="rgb24").reformat(format=pix_fmt)
             if full_range:
                 f.color_range = 2
             f.pts = i

@@ -1,0 +1,85 @@
+"""Several devices: batches dealt round-robin over them, one worker thread per device, results
+taken back in submission order.
+
+``devices`` anywhere in the package accepts ``None`` (CUDA when present, else the CPU), a Warp
+device or name (``"cuda:1"``, ``"cpu"``), ``"all"`` (every CUDA device, or the CPU when there is
+none), a comma-separated string (``"cuda:0,cuda:1"``) or a list of any of these. The same device
+may appear twice (two workers share it; this is how one GPU, or the CPU in CI, runs the
+multi-device code path).
+"""
+from __future__ import annotations
+
+import collections
+import itertools
+from concurrent.futures import ThreadPoolExecutor
+
+__all__ = ["resolve_devices", "DevicePool", "correct_batches"]
+
+
+def resolve_devices(spec=None) -> list:
+    """A list of Warp devices from a device spec (see the module docstring)."""
+    from .correct import _wp, resolve_device
+
+    wp = _wp()
+    if spec is None or not isinstance(spec, (str, list, tuple)):
+        return [resolve_device(spec)]
+    if isinstance(spec, str):
+        if spec.strip() == "all":
+            cuda = [d for d in wp.get_devices() if d.is_cuda]
+            return cuda or [resolve_device("cpu")]
+        spec = [s.strip() for s in spec.split(",")]
+    if not spec or any(s in ("", None) for s in spec):
+        raise ValueError(f"devices must name at least one device, got {spec!r}")
+    out = []
+    for s in spec:
+        out += resolve_devices(s) if s == "all" else [resolve_device(s)]
+    return out
+
+
+class DevicePool:
+    """One worker thread per device entry; ``submit(fn, *args)`` runs ``fn(device, *args)`` on the
+    next device in turn and returns a future. Use as a context manager."""
+
+    def __init__(self, devices=None):
+        self.devices = resolve_devices(devices)
+        self._workers = [ThreadPoolExecutor(1, thread_name_prefix=f"compcal-{d}") for d in self.devices]
+        self._turn = itertools.cycle(range(len(self.devices)))
+
+    def submit(self, fn, *args):
+        k = next(self._turn)
+        return self._workers[k].submit(fn, self.devices[k], *args)
+
+    def close(self):
+        for w in self._workers:
+            w.shutdown(wait=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+def correct_batches(batches, calibration, devices=None, **options):
+    """Correct an iterable of numpy batches (N, H, W, C) over several devices; yields the
+    corrected batches in input order. ``options`` as for :class:`~compcal_gpu.correct.Corrector`;
+    at most two batches per device are in flight."""
+    from .correct import Corrector
+
+    cache = {}
+
+    def run(device, batch):
+        key = (str(device), batch.shape, batch.dtype.str)
+        if key not in cache:
+            cache[key] = Corrector(calibration, batch.shape, batch.dtype, device, **options)
+        return cache[key](batch)
+
+    with DevicePool(devices) as pool:
+        pending = collections.deque()
+        for b in batches:
+            pending.append(pool.submit(run, b))
+            if len(pending) > 2 * len(pool.devices):
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()

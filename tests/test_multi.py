@@ -1,0 +1,71 @@
+"""Several devices (issue 6) on what CI has: a list of one device and the same device twice take
+the multi-device code path and must give exactly the single-device results, in order."""
+import numpy as np
+import pytest
+
+import compcal_gpu as cc
+from compcal_gpu.cli import main
+from compcal_gpu.images import read_image, write_image
+from compcal_gpu.multi import DevicePool, correct_batches, resolve_devices
+from compcal_gpu.models import MODELS
+
+W, H = 64, 48
+
+
+def calibration():
+    m = MODELS["projective"]
+    return cc.Calibration("projective", m.pack({"k": -2e-5, "xc": 33.0, "yc": 23.0, "a3": 1.5, "c2": 1e-4}), (W, H))
+
+
+def test_resolve_devices():
+    assert [str(d) for d in resolve_devices("cpu")] == ["cpu"]
+    assert [str(d) for d in resolve_devices("cpu,cpu")] == ["cpu", "cpu"]
+    assert [str(d) for d in resolve_devices(["cpu", "cpu", "cpu"])] == ["cpu"] * 3
+    import warp
+
+    cuda = [str(d) for d in warp.get_devices() if d.is_cuda]
+    assert [str(d) for d in resolve_devices("all")] == (cuda or ["cpu"])
+    with pytest.raises(ValueError, match="not available"):
+        resolve_devices("nonsense:7")
+    with pytest.raises(ValueError, match="at least one device"):
+        resolve_devices("cpu,")
+
+
+def test_pool_deals_round_robin_and_keeps_order():
+    with DevicePool("cpu,cpu,cpu") as pool:
+        futs = [pool.submit(lambda dev, i: (str(dev), i), i) for i in range(7)]
+        assert [f.result() for f in futs] == [("cpu", i) for i in range(7)]
+
+
+def test_correct_batches_over_two_workers_equals_one_device(rng):
+    batches = [rng.integers(0, 256, (2, H, W, 3), dtype=np.uint8) for _ in range(6)]
+    cal = calibration()
+    got = list(correct_batches(iter(batches), cal, ["cpu", "cpu"], interp="bicubic"))
+    assert len(got) == 6
+    for b, g in zip(batches, got):
+        np.testing.assert_array_equal(g, cc.correct(b, cal, device="cpu", interp="bicubic"))
+
+
+def test_folder_and_video_on_the_same_device_twice(tmp_path, rng):
+    (tmp_path / "in").mkdir()
+    for i in range(7):
+        write_image(tmp_path / "in" / f"{i}.png", rng.integers(0, 256, (H, W, 3), dtype=np.uint8))
+    calibration().save(tmp_path / "c.json")
+    args = ["correct", str(tmp_path / "in"), "-c", str(tmp_path / "c.json"), "--batch", "2", "--quiet"]
+    assert main(args + ["-o", str(tmp_path / "one"), "--device", "cpu"]) == 0
+    assert main(args + ["-o", str(tmp_path / "two"), "--device", "cpu,cpu"]) == 0
+    for i in range(7):
+        np.testing.assert_array_equal(read_image(tmp_path / "one" / f"{i}.png").pixels,
+                                      read_image(tmp_path / "two" / f"{i}.png").pixels)
+    av = pytest.importorskip("av", reason="PyAV is needed for video")
+    from test_video import make_clip, video_frames  # the clip generator of the video tests
+
+    make_clip(tmp_path / "clip.mp4", n=13, audio=False, size=(W, H))
+    vargs = ["video", str(tmp_path / "clip.mp4"), "-c", str(tmp_path / "c.json"), "--batch", "2", "--quiet"]
+    assert main(vargs + ["-o", str(tmp_path / "v1.mp4"), "--device", "cpu"]) == 0
+    assert main(vargs + ["-o", str(tmp_path / "v2.mp4"), "--device", "cpu,cpu,cpu"]) == 0
+    a, b = video_frames(tmp_path / "v1.mp4"), video_frames(tmp_path / "v2.mp4")
+    assert [p for p, _ in a] == [p for p, _ in b] and len(a) == 13
+    for (_, x), (_, y) in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    assert av is not None
