@@ -167,7 +167,9 @@ def _cmd_demo(args) -> int:
 def _add_correction_options(p):
     """Options shared by ``correct`` and ``video``."""
     p.add_argument("-c", "--calibration", required=True, metavar="CALIB.json")
-    p.add_argument("--device", default=None, help="Warp device: cuda, cuda:1, cpu (default: CUDA if present)")
+    p.add_argument("--device", default=None,
+                   help="Warp device (cuda, cuda:1, cpu), a list (cuda:0,cuda:1) or 'all' to deal batches over "
+                        "several GPUs (default: CUDA if present, else cpu)")
     p.add_argument("--interp", choices=["bilinear", "bicubic"], default="bilinear")
     p.add_argument("--border", choices=["constant", "replicate", "reflect"], default="constant")
     p.add_argument("--what", choices=["all", "lens"], default="all",
