@@ -149,6 +149,13 @@ def main():
         t = gpu_time(lambda: corr.launch(src, dst), wp, device, a.reps)
         results["ours_4k"] = t
         row("compcal bilinear 4K RGB u8, 4 px/thread packed (default)", n, t, nbytes_4k, copy_gbs)
+        for g in (2, 4):
+            cg = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, groups=g)
+            t = gpu_time(lambda: cg.launch(src, dst), wp, device, a.reps)
+            row(f"compcal bilinear 4K RGB u8, {4 * g} px/thread packed", n, t, nbytes_4k, copy_gbs)
+        rep = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, border="replicate")
+        t = gpu_time(lambda: rep.launch(src, dst), wp, device, a.reps)
+        row("compcal bilinear 4K RGB u8, packed, replicate border", n, t, nbytes_4k, copy_gbs)
         pm = cc.Calibration("paper", MODELS["paper"].pack(dict(zip(MODELS["projective"].slots, cal.params))), (w, h))
         t = gpu_time(lambda: cc.Corrector(pm, (n, h, w, 3), np.uint8, device=device).launch(src, dst), wp, device, 5)
         row("compcal bilinear 4K RGB u8, paper model (incl. setup)", n, t, nbytes_4k, copy_gbs)

@@ -107,6 +107,8 @@ class Corrector:
         vectorize: use the four-pixels-a-thread uint8 bilinear kernel where it applies (output
             width a multiple of 4, an integer ``fill``): the same weights in fixed point, fewer
             instructions and wider stores.
+        groups: four-pixel groups per thread of that kernel (GPU tuning; the output width must be a
+            multiple of 4 * groups, else 1 is used).
     """
 
     calibration: object
@@ -122,6 +124,7 @@ class Corrector:
     scale: float | None = None
     origin: tuple | None = None
     vectorize: bool = True
+    groups: int = 1
 
     def __post_init__(self):
         wp = _wp()
@@ -170,7 +173,10 @@ class Corrector:
         self.packed = None
         if (self.vectorize and self.np_dtype == np.uint8 and self.interp == "bilinear" and wo % 4 == 0
                 and float(self.fill).is_integer()):
-            self.packed = kernels_module("remap").get_kernel_u8x4(ch, self.border)
+            if int(self.groups) < 1:
+                raise ValueError(f"groups must be at least 1, got {self.groups!r}")
+            self.groups = int(self.groups) if wo % (4 * int(self.groups)) == 0 else 1
+            self.packed = kernels_module("remap").get_kernel_u8x4(ch, self.border, self.groups)
 
     def empty_output(self):
         wp = _wp()
@@ -192,7 +198,7 @@ class Corrector:
             # packed 32-bit stores; rows and frames may be strided (planes of a YUV frame)
             span = (n - 1) * d_strides[0] // 4 + (ho - 1) * d_strides[1] // 4 + wo * ch // 4
             words = wp.array(ptr=dst.ptr, dtype=wp.uint32, shape=(span,), device=dst.device)
-            kernel, width = self.packed, wo // 4
+            kernel, width = self.packed, wo // (4 * self.groups)
             head = [s_flat, sp, words, d_strides[1] // 4, d_strides[0] // 4]
         else:
             d_flat, dp = flat_plane(dst)

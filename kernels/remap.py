@@ -295,7 +295,7 @@ def fixed_position(v: float):
 
 
 @functools.lru_cache(maxsize=None)
-def get_kernel_u8x4(channels: int, border: str):
+def get_kernel_u8x4(channels: int, border: str, groups: int = 1):
     """Bilinear uint8 kernel writing four adjacent output pixels per thread as ``channels`` packed
     32-bit words (for output rows whose width is a multiple of 4).
 
@@ -307,7 +307,8 @@ def get_kernel_u8x4(channels: int, border: str):
 
     Kernel arguments as :func:`get_kernel`, but ``dst`` is a flat ``uint32`` view of the uint8
     output, whose row and frame strides are ``row_words`` and ``frame_words`` 32-bit words, and
-    ``width`` counts groups of four pixels.
+    ``width`` counts threads a row, each writing ``groups`` consecutive groups of four pixels
+    (a build-time constant; 1 unless tuning).
     """
     nch = int(channels)
     tap_index, _, _, _ = border_funcs(border)
@@ -327,33 +328,35 @@ def get_kernel_u8x4(channels: int, border: str):
                    frame_words: int,
                    cf: wp.array2d(dtype=wp.float32), per_frame: int, fill: float, max_val: float, row0: int,
                    rows: int, width: int):
-        n, yo, q = unravel(wp.tid(), rows, width)
+        n, yo, t = unravel(wp.tid(), rows, width)
         yo = yo + row0
         h = sp.h
         w = sp.w
         fill_i = int(wp.clamp(wp.floor(fill + 0.5), 0.0, 255.0))
-        words = wp.vector(dtype=wp.uint32, length=wp.static(nch))
         co = load_coef(cf, n * per_frame)
         base = n * sp.sn
-        for p in range(4):
-            d = map_position(co, float(4 * q + p), float(yo))
-            x0, ax = fixed_position(d[0])
-            y0, ay = fixed_position(d[1])
-            ra = base + tap_index(y0, h) * sp.sy
-            rb = base + tap_index(y0 + 1, h) * sp.sy
-            xa = tap_index(x0, w) * sp.sx
-            xb = tap_index(x0 + 1, w) * sp.sx
-            for c in range(wp.static(nch)):
-                top = (texel(src, ra + c, xa, x0, y0, w, h, fill_i) * (wp.static(one) - ax)
-                       + texel(src, ra + c, xb, x0 + 1, y0, w, h, fill_i) * ax)
-                bot = (texel(src, rb + c, xa, x0, y0 + 1, w, h, fill_i) * (wp.static(one) - ax)
-                       + texel(src, rb + c, xb, x0 + 1, y0 + 1, w, h, fill_i) * ax)
-                b = wp.uint32((top * (wp.static(one) - ay) + bot * ay + wp.static(1 << (2 * FRAC_BITS - 1)))
-                              >> wp.static(2 * FRAC_BITS))
-                k = p * wp.static(nch) + c
-                words[k // 4] = words[k // 4] | (b << wp.uint32(8 * (k % 4)))
-        out = n * frame_words + yo * row_words + q * wp.static(nch)
-        for j in range(wp.static(nch)):
-            dst[out + j] = words[j]
+        for g in range(wp.static(groups)):
+            q = t * wp.static(groups) + g
+            words = wp.vector(dtype=wp.uint32, length=wp.static(nch))
+            for p in range(4):
+                d = map_position(co, float(4 * q + p), float(yo))
+                x0, ax = fixed_position(d[0])
+                y0, ay = fixed_position(d[1])
+                ra = base + tap_index(y0, h) * sp.sy
+                rb = base + tap_index(y0 + 1, h) * sp.sy
+                xa = tap_index(x0, w) * sp.sx
+                xb = tap_index(x0 + 1, w) * sp.sx
+                for c in range(wp.static(nch)):
+                    top = (texel(src, ra + c, xa, x0, y0, w, h, fill_i) * (wp.static(one) - ax)
+                           + texel(src, ra + c, xb, x0 + 1, y0, w, h, fill_i) * ax)
+                    bot = (texel(src, rb + c, xa, x0, y0 + 1, w, h, fill_i) * (wp.static(one) - ax)
+                           + texel(src, rb + c, xb, x0 + 1, y0 + 1, w, h, fill_i) * ax)
+                    b = wp.uint32((top * (wp.static(one) - ay) + bot * ay + wp.static(1 << (2 * FRAC_BITS - 1)))
+                                  >> wp.static(2 * FRAC_BITS))
+                    k = p * wp.static(nch) + c
+                    words[k // 4] = words[k // 4] | (b << wp.uint32(8 * (k % 4)))
+            out = n * frame_words + yo * row_words + q * wp.static(nch)
+            for j in range(wp.static(nch)):
+                dst[out + j] = words[j]
 
     return remap_u8x4

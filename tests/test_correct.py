@@ -299,3 +299,16 @@ def test_host_pipeline_yields_each_batch_in_order(rng):
     assert len(outs) == 5
     for b, o in zip(batches, outs):
         np.testing.assert_array_equal(o, cc.correct(b, cal, device="cpu"))
+
+
+@pytest.mark.parametrize("channels", [1, 3])
+def test_packed_kernel_groups_per_thread_change_nothing(channels, rng):
+    frames = np.stack([smooth_image(rng, 20, 48, channels, np.uint8) for _ in range(2)])
+    cal = random_calibration(rng, "projective", 48, 20)
+    one = cc.Corrector(cal, frames.shape, np.uint8, device="cpu")
+    three = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", groups=3)
+    odd = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", groups=5)  # 48 px is not 5 groups of 4
+    assert three.groups == 3 and odd.groups == 1
+    np.testing.assert_array_equal(three(frames), one(frames))
+    with pytest.raises(ValueError, match="groups must be at least 1"):
+        cc.Corrector(cal, frames.shape, np.uint8, device="cpu", groups=0)
