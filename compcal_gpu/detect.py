@@ -26,6 +26,7 @@ __all__ = ["Detection", "DetectionError", "detect", "TARGETS"]
 
 TARGETS = ("lines", "chessboard", "dots")
 HALO = 2.0  # across-line window beyond half the line width, px
+INNER_PAD = 2.0  # columns (rows) skipped at a crossing: 0.75 line widths plus this, px
 PASSES_W = 3  # iterations of the weighted centroid
 TWO_PASS = True  # refine again from the refined positions (windows centred on the lines)
 COMPLETE_ROUNDS = 4  # rings of crossings added by prediction (corners of strong distortion)
@@ -235,7 +236,7 @@ def _line_centres(g, p, t, reach, lw, polarity):
     pa = np.where(col, p[:, 0], p[:, 1])
     pc = np.where(col, p[:, 1], p[:, 0])
     slope = np.where(col, t[:, 1] / np.where(col, t[:, 0], 1.0), t[:, 0] / np.where(col, 1.0, t[:, 1]))
-    r_in = np.full(len(p), np.ceil(0.75 * lw + 2.0))
+    r_in = np.full(len(p), np.ceil(0.75 * lw + INNER_PAD))
     r_out = np.maximum(np.floor(reach * np.where(col, np.abs(t[:, 0]), np.abs(t[:, 1]))), r_in + 3)
     smax = int(r_out.max())
     steps = np.arange(-smax, smax + 1)
