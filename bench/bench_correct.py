@@ -153,6 +153,10 @@ def main():
             cg = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, groups=g)
             t = gpu_time(lambda: cg.launch(src, dst), wp, device, a.reps)
             row(f"compcal bilinear 4K RGB u8, {4 * g} px/thread packed", n, t, nbytes_4k, copy_gbs)
+        for bd in (128, 512):
+            cb = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, block_dim=bd)
+            t = gpu_time(lambda: cb.launch(src, dst), wp, device, a.reps)
+            row(f"compcal bilinear 4K RGB u8, packed, {bd} threads/block", n, t, nbytes_4k, copy_gbs)
         rep = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, border="replicate")
         t = gpu_time(lambda: rep.launch(src, dst), wp, device, a.reps)
         row("compcal bilinear 4K RGB u8, packed, replicate border", n, t, nbytes_4k, copy_gbs)

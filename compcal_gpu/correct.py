@@ -109,6 +109,7 @@ class Corrector:
             instructions and wider stores.
         groups: four-pixel groups per thread of that kernel (GPU tuning; the output width must be a
             multiple of 4 * groups, else 1 is used).
+        block_dim: CUDA threads per block (GPU tuning).
     """
 
     calibration: object
@@ -125,6 +126,7 @@ class Corrector:
     origin: tuple | None = None
     vectorize: bool = True
     groups: int = 1
+    block_dim: int = 256
 
     def __post_init__(self):
         wp = _wp()
@@ -208,7 +210,7 @@ class Corrector:
         def run(r0, r1):
             wp.launch(kernel, dim=n * (r1 - r0) * width,
                       inputs=head + [coef, self.per_frame, float(self.fill), float(self.max_val), r0, r1 - r0, width],
-                      device=self.device, stream=stream)
+                      device=self.device, stream=stream, block_dim=self.block_dim)
 
         chunks = _row_chunks(ho, self.device)
         if len(chunks) == 1:

@@ -61,10 +61,12 @@ def test_folder_and_video_on_the_same_device_twice(tmp_path, rng):
     from test_video import make_clip, video_frames  # the clip generator of the video tests
 
     make_clip(tmp_path / "clip.mp4", n=13, audio=False, size=(W, H))
-    vargs = ["video", str(tmp_path / "clip.mp4"), "-c", str(tmp_path / "c.json"), "--batch", "2", "--quiet"]
-    assert main(vargs + ["-o", str(tmp_path / "v1.mp4"), "--device", "cpu"]) == 0
-    assert main(vargs + ["-o", str(tmp_path / "v2.mp4"), "--device", "cpu,cpu,cpu"]) == 0
-    a, b = video_frames(tmp_path / "v1.mp4"), video_frames(tmp_path / "v2.mp4")
+    # lossless FFV1, so that the decoded outputs are exactly the corrected frames
+    vargs = ["video", str(tmp_path / "clip.mp4"), "-c", str(tmp_path / "c.json"), "--batch", "2", "--quiet",
+             "--codec", "ffv1"]
+    assert main(vargs + ["-o", str(tmp_path / "v1.mkv"), "--device", "cpu"]) == 0
+    assert main(vargs + ["-o", str(tmp_path / "v2.mkv"), "--device", "cpu,cpu,cpu"]) == 0
+    a, b = video_frames(tmp_path / "v1.mkv"), video_frames(tmp_path / "v2.mkv")
     assert [p for p, _ in a] == [p for p, _ in b] and len(a) == 13
     for (_, x), (_, y) in zip(a, b):
         np.testing.assert_array_equal(x, y)
