@@ -27,6 +27,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import compcal_gpu as cc  # noqa: E402
 from compcal_gpu.batch import BatchOptions, correct_files, plan_jobs  # noqa: E402
+from compcal_gpu.correct import resolve_device  # noqa: E402
 from compcal_gpu.demo import _distortion_maps, photograph, scene_image  # noqa: E402
 from compcal_gpu.models import MODELS  # noqa: E402
 from compcal_gpu.synthetic import camera_distortion  # noqa: E402
@@ -87,7 +88,7 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch):
     print(f"{label}: {n} files  compcal {s.files_per_s:8.1f} files/s ({s.wall_s:.2f} s)   cv2 imread+remap+imwrite "
           f"{n / t_cv:8.1f} files/s ({t_cv:.2f} s)   ratio {s.files_per_s / (n / t_cv):.2f}x", flush=True)
     print(f"    compcal on {s.device}, {threads} decode + {threads} encode threads, batch {batch}: thread-seconds "
-          f"decode {s.decode_s:.1f}, kernel (upload+kernel+download, main thread) {s.kernel_s:.2f}, encode "
+          f"decode {s.decode_s:.1f}, device batches (submission to result, upload and download included) {s.kernel_s:.2f}, encode "
           f"{s.encode_s:.1f}; per file decode {1e3 * s.decode_s / n:.1f} ms, encode {1e3 * s.encode_s / n:.1f} ms",
           flush=True)
     shutil.rmtree(ref, ignore_errors=True)
@@ -123,11 +124,15 @@ class _PassThrough:
 
 
 def ffmpeg_exe():
+    """FFmpeg from imageio-ffmpeg's wheel (made executable if unpacked without its mode), else PATH."""
     try:
         import imageio_ffmpeg
 
-        return imageio_ffmpeg.get_ffmpeg_exe()
-    except Exception:  # noqa: BLE001
+        exe = imageio_ffmpeg.get_ffmpeg_exe()
+        if not os.access(exe, os.X_OK):
+            os.chmod(exe, 0o755)
+        return exe
+    except Exception:  # noqa: BLE001 - any failure: fall back to PATH
         return shutil.which("ffmpeg")
 
 
@@ -174,8 +179,11 @@ def bench_video(work, cal, maps, frames, device, batch):
         for label, vf in (("ffmpeg decode + encode, no filter", []),
                           ("ffmpeg -vf perspective,lenscorrection", ["-vf", ffmpeg_chain(cal)])):
             t0 = time.perf_counter()
-            subprocess.run([exe, "-y", "-loglevel", "error", "-i", clip] + vf + enc + [os.path.join(work, "f.mp4")],
-                           check=True)
+            r = subprocess.run([exe, "-y", "-loglevel", "error", "-i", clip] + vf + enc + [os.path.join(work, "f.mp4")],
+                               capture_output=True, text=True)
+            if r.returncode:
+                print(f"    {label}: ffmpeg failed: {r.stderr.strip()[:300]}", flush=True)
+                continue
             rows[label] = time.perf_counter() - t0
     print(f"video 1920x1080 H.264, {frames} frames, libx264 crf {CRF} preset {PRESET} (compcal on {device}, "
           f"{s.path} planes, batch {batch}):", flush=True)
@@ -183,8 +191,8 @@ def bench_video(work, cal, maps, frames, device, batch):
         print(f"    {label:<55} {frames / t:8.1f} fps  ({t:.2f} s)", flush=True)
     plain = rows["PyAV decode + encode, same pipeline, no correction"]
     print(f"    correction adds {100 * (rows['compcal video'] / plain - 1):+.1f} % to plain decode + encode (same "
-          f"pipeline); correction thread time {s.kernel_s:.2f} s", flush=True)
-    if "ffmpeg -vf perspective,lenscorrection" in rows:
+          f"pipeline); batches on the device, submission to result: {s.kernel_s:.2f} s", flush=True)
+    if "ffmpeg -vf perspective,lenscorrection" in rows and "ffmpeg decode + encode, no filter" in rows:
         print(f"    compcal video vs ffmpeg filter chain: "
               f"{rows['ffmpeg -vf perspective,lenscorrection'] / rows['compcal video']:.2f}x faster; vs ffmpeg "
               f"without filter {rows['ffmpeg decode + encode, no filter'] / rows['compcal video']:.2f}x", flush=True)
@@ -200,7 +208,7 @@ def main():
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     args = ap.parse_args()
-    device = str(cc.correct.__globals__["resolve_device"](args.device))
+    device = str(resolve_device(args.device))
     shutil.rmtree(args.work, ignore_errors=True)
     os.makedirs(args.work)
     t0 = time.perf_counter()
