@@ -23,6 +23,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import compcal_gpu as cc  # noqa: E402
+from compcal_gpu._kernels import kernels_module  # noqa: E402
 from compcal_gpu.models import MODELS  # noqa: E402
 
 
@@ -153,6 +154,10 @@ def main():
             cg = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, groups=g)
             t = gpu_time(lambda: cg.launch(src, dst), wp, device, a.reps)
             row(f"compcal bilinear 4K RGB u8, {4 * g} px/thread packed", n, t, nbytes_4k, copy_gbs)
+        fm = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)
+        fm.packed = kernels_module("remap").get_kernel_u8x4(3, "constant", 1, fast_math=True)
+        t = gpu_time(lambda: fm.launch(src, dst), wp, device, a.reps)
+        row("compcal bilinear 4K RGB u8, packed, CUDA fast math", n, t, nbytes_4k, copy_gbs)
         for bd in (128, 512):
             cb = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, block_dim=bd)
             t = gpu_time(lambda: cb.launch(src, dst), wp, device, a.reps)

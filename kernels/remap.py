@@ -20,11 +20,16 @@ Coefficient rows (``wp.array2d(dtype=float32)``, one row per batch or per frame)
 """
 
 import functools
+import inspect
 from typing import Any
 
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
+
+#: Lean launches (no grid-stride loop: less per-thread overhead) where this Warp has the option;
+#: the kernels never cap their block count.
+LEAN = {"grid_stride": False} if "grid_stride" in inspect.signature(wp.kernel).parameters else {}
 
 #: Row layout of the coefficient array.
 COEF_LEN = 20
@@ -235,7 +240,7 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
         else:
             dst[i] = dtype(v)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", **LEAN)
     def remap(src: wp.array(dtype=dtype), sp: Plane, dst: wp.array(dtype=dtype), dp: Plane,
               cf: wp.array2d(dtype=wp.float32), per_frame: int, fill: float, max_val: float, row0: int,
               rows: int, width: int):
@@ -295,7 +300,7 @@ def fixed_position(v: float):
 
 
 @functools.lru_cache(maxsize=None)
-def get_kernel_u8x4(channels: int, border: str, groups: int = 1):
+def get_kernel_u8x4(channels: int, border: str, groups: int = 1, fast_math: bool = False):
     """Bilinear uint8 kernel writing four adjacent output pixels per thread as ``channels`` packed
     32-bit words (for output rows whose width is a multiple of 4).
 
@@ -308,7 +313,8 @@ def get_kernel_u8x4(channels: int, border: str, groups: int = 1):
     Kernel arguments as :func:`get_kernel`, but ``dst`` is a flat ``uint32`` view of the uint8
     output, whose row and frame strides are ``row_words`` and ``frame_words`` 32-bit words, and
     ``width`` counts threads a row, each writing ``groups`` consecutive groups of four pixels
-    (a build-time constant; 1 unless tuning).
+    (a build-time constant; 1 unless tuning). ``fast_math`` compiles it with CUDA fast math
+    (approximate division; a benchmark option).
     """
     nch = int(channels)
     tap_index, _, _, _ = border_funcs(border)
@@ -323,7 +329,7 @@ def get_kernel_u8x4(channels: int, border: str, groups: int = 1):
                 v = fill
         return v
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", module_options={"fast_math": bool(fast_math)}, **LEAN)
     def remap_u8x4(src: wp.array(dtype=wp.uint8), sp: Plane, dst: wp.array(dtype=wp.uint32), row_words: int,
                    frame_words: int,
                    cf: wp.array2d(dtype=wp.float32), per_frame: int, fill: float, max_val: float, row0: int,
