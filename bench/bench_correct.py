@@ -150,10 +150,10 @@ def main():
         t = gpu_time(lambda: corr.launch(src, dst), wp, device, a.reps)
         results["ours_4k"] = t
         row("compcal bilinear 4K RGB u8, 4 px/thread packed (default)", n, t, nbytes_4k, copy_gbs)
-        for g in (2, 4):
-            cg = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, groups=g)
+        for gr in (2, 4):
+            cg = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, groups=gr)
             t = gpu_time(lambda: cg.launch(src, dst), wp, device, a.reps)
-            row(f"compcal bilinear 4K RGB u8, {4 * g} px/thread packed", n, t, nbytes_4k, copy_gbs)
+            row(f"compcal bilinear 4K RGB u8, {4 * gr} px/thread packed", n, t, nbytes_4k, copy_gbs)
         fm = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)
         fm.packed = kernels_module("remap").get_kernel_u8x4(3, "constant", 1, fast_math=True)
         t = gpu_time(lambda: fm.launch(src, dst), wp, device, a.reps)
