@@ -240,7 +240,7 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
         else:
             dst[i] = dtype(v)
 
-    @wp.kernel(module="unique", **LEAN)
+    @wp.kernel(module="unique", module_options={"enable_backward": False}, **LEAN)
     def remap(src: wp.array(dtype=dtype), sp: Plane, dst: wp.array(dtype=dtype), dp: Plane,
               cf: wp.array2d(dtype=wp.float32), per_frame: int, fill: float, max_val: float, row0: int,
               rows: int, width: int):
@@ -329,7 +329,7 @@ def get_kernel_u8x4(channels: int, border: str, groups: int = 1, fast_math: bool
                 v = fill
         return v
 
-    @wp.kernel(module="unique", module_options={"fast_math": bool(fast_math)}, **LEAN)
+    @wp.kernel(module="unique", module_options={"enable_backward": False, "fast_math": bool(fast_math)}, **LEAN)
     def remap_u8x4(src: wp.array(dtype=wp.uint8), sp: Plane, dst: wp.array(dtype=wp.uint32), row_words: int,
                    frame_words: int,
                    cf: wp.array2d(dtype=wp.float32), per_frame: int, fill: float, max_val: float, row0: int,
