@@ -5,13 +5,19 @@ from . import geometry
 from .detect import Detection, DetectionError, detect
 from .correct import Corrector, Yuv420Corrector, correct, correct_yuv420
 from .fitting import FitResult, StageResult, fit
+from .batch import BatchOptions, BatchSummary, correct_files, plan_jobs
+from .images import ImageError, read_image, write_image
 from .maps import remap_maps, stmap, write_stmap
+from .multi import DevicePool, correct_batches, resolve_devices
+from .video import VideoError, VideoOptions, VideoSummary, correct_video
 from .models import MODELS, SLOT_ORDER, Model, get_model
 from .synthetic import PAPER_START, PAPER_TRUE, grid_points, paper_case, random_case
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "BatchOptions", "BatchSummary", "DevicePool", "ImageError", "VideoError", "VideoOptions", "VideoSummary",
+    "correct_batches", "correct_files", "correct_video", "plan_jobs", "read_image", "resolve_devices", "write_image",
     "Calibration", "CalibrationError", "Corrector", "Detection", "DetectionError", "FitResult", "Yuv420Corrector", "MODELS", "Model", "PAPER_START", "PAPER_TRUE", "SLOT_ORDER", "StageResult",
     "correct", "correct_yuv420", "detect", "fit", "geometry", "get_model", "grid_points", "paper_case", "random_case", "remap_maps", "stmap",
     "write_stmap",
