@@ -11,6 +11,7 @@ along its row and column are inconsistent is dropped: a point is never mislabell
 from __future__ import annotations
 
 import heapq
+import math
 
 import numpy as np
 
@@ -43,6 +44,11 @@ class _Hash:
         return out[keep][order], d[keep][order]
 
 
+def _norm(v) -> float:
+    """Length of a 2-vector (math.hypot: numpy's per-call overhead dominates for one vector)."""
+    return math.hypot(v[0], v[1])
+
+
 def nearest_neighbour_spacing(pts) -> float:
     """Median distance from each point to its nearest other point."""
     pts = np.asarray(pts, dtype=np.float64)
@@ -69,24 +75,24 @@ def _seed_basis(pts, grid, seed, spacing):
     for a in range(len(vecs)):
         for b in range(a + 1, len(vecs)):
             s = vecs[a] + vecs[b]
-            la, lb = np.hypot(*vecs[a]), np.hypot(*vecs[b])
-            if np.hypot(*s) < 0.15 * min(la, lb) and 0.75 < la / lb < 1.33:
+            la, lb = _norm(vecs[a]), _norm(vecs[b])
+            if _norm(s) < 0.15 * min(la, lb) and 0.75 < la / lb < 1.33:
                 pairs.append(0.5 * (vecs[a] - vecs[b]))
     if len(pairs) < 2:
         return None
-    pairs.sort(key=lambda v: np.hypot(*v))
+    pairs.sort(key=_norm)
     e1 = e2 = None
     base = pairs[0]
     for v in pairs[1:]:
-        cross = abs(base[0] * v[1] - base[1] * v[0]) / (np.hypot(*base) * np.hypot(*v))
-        if cross > 0.85 and np.hypot(*v) < 1.6 * np.hypot(*base):  # not the diagonal (cross 0.71)
+        cross = abs(base[0] * v[1] - base[1] * v[0]) / (_norm(base) * _norm(v))
+        if cross > 0.85 and _norm(v) < 1.6 * _norm(base):  # not the diagonal (cross 0.71)
             e1, e2 = base, v
             break
     if e1 is None:
         return None
     # Lagrange-Gauss reduction: the shortest basis, never a diagonal of the lattice
     for _ in range(8):
-        if np.hypot(*e2) < np.hypot(*e1):
+        if _norm(e2) < _norm(e1):
             e1, e2 = e2, e1
         m = np.round(float(e1 @ e2) / float(e1 @ e1))
         if m == 0:
@@ -97,12 +103,12 @@ def _seed_basis(pts, grid, seed, spacing):
     for h1, h2 in ((0.5 * (e1 + e2), 0.5 * (e1 - e2)),):
         hits = 0
         for hv in (h1, -h1, h2, -h2):
-            near, dist = grid.near(pts[seed] + hv, 0.2 * np.hypot(*hv))
+            near, dist = grid.near(pts[seed] + hv, 0.2 * _norm(hv))
             hits += int(len(near) > 0)
         if hits >= 2:
             e1, e2 = h1, h2
             break
-    if abs(e1[0]) / np.hypot(*e1) < abs(e2[0]) / np.hypot(*e2):
+    if abs(e1[0]) / _norm(e1) < abs(e2[0]) / _norm(e2):
         e1, e2 = e2, e1
     e1 = e1 if e1[0] > 0 else -e1
     e2 = e2 if e2[1] > 0 else -e2
@@ -117,11 +123,11 @@ def _residuals(pts, point_of, lab):
     for di, dj in ((1, 0), (0, 1)):
         a, b = point_of.get((i - di, j - dj)), point_of.get((i + di, j + dj))
         if a is not None and b is not None:
-            out.append(np.hypot(*(0.5 * (pts[a] + pts[b]) - p)))
+            out.append(_norm(0.5 * (pts[a] + pts[b]) - p))
         for s in (1, -1):
             n1, n2 = point_of.get((i - s * di, j - s * dj)), point_of.get((i - 2 * s * di, j - 2 * s * dj))
             if n1 is not None and n2 is not None:
-                out.append(np.hypot(*(2 * pts[n1] - pts[n2] - p)))
+                out.append(_norm(2 * pts[n1] - pts[n2] - p))
     return out
 
 
@@ -134,8 +140,8 @@ def _edge_ok(pts, point_of, a, b, d):
         if other is None:
             continue
         u = (pts[point_of[ref]] - pts[other]) if other == prev else (pts[other] - pts[point_of[ref]])
-        ratio = np.hypot(*v) / max(np.hypot(*u), 1e-9)
-        cos = float(v @ u) / max(np.hypot(*v) * np.hypot(*u), 1e-9)
+        ratio = _norm(v) / max(_norm(u), 1e-9)
+        cos = float(v @ u) / max(_norm(v) * _norm(u), 1e-9)
         if not (0.75 < ratio < 1.33 and cos > 0.95):
             return False
     return True
@@ -235,16 +241,16 @@ def _grow(pts, grid, seed, basis, spacing, tol):
             back = point_of.get((i - di, j - dj))
             step = e1 * di + e2 * dj
             q = 2 * p - pts[back] if back is not None else p + step
-            r = tol * np.hypot(*step)
+            r = tol * _norm(step)
             cand, dist = grid.near(q, 2.0 * r)
             cand = [c for c in cand if c not in bad_points]
             if not cand:
                 continue
             c0 = cand[0]
-            d0 = np.hypot(*(pts[c0] - q))
+            d0 = _norm(pts[c0] - q)
             if d0 > r:
                 continue
-            if len(cand) > 1 and np.hypot(*(pts[cand[1]] - q)) < 2.0 * d0 + 0.5:
+            if len(cand) > 1 and _norm(pts[cand[1]] - q) < 2.0 * d0 + 0.5:
                 bad_labels.add(lab)  # two candidates too close to tell apart
                 continue
             if c0 in label_of:
