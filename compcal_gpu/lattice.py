@@ -116,18 +116,21 @@ def _seed_basis(pts, grid, seed, spacing):
 
 
 def _residuals(pts, point_of, lab):
-    """Distances from a labelled point to the predictions of its row and column neighbours."""
+    """Distances from a labelled point to the predictions of its row and column neighbours
+    (scalar arithmetic: ``pts`` is indexed point by point; a list of (x, y) is fastest)."""
     i, j = lab
-    p = pts[point_of[lab]]
+    px, py = pts[point_of[lab]]
     out = []
     for di, dj in ((1, 0), (0, 1)):
         a, b = point_of.get((i - di, j - dj)), point_of.get((i + di, j + dj))
         if a is not None and b is not None:
-            out.append(_norm(0.5 * (pts[a] + pts[b]) - p))
+            (ax, ay), (bx, by) = pts[a], pts[b]
+            out.append(math.hypot(0.5 * (ax + bx) - px, 0.5 * (ay + by) - py))
         for s in (1, -1):
             n1, n2 = point_of.get((i - s * di, j - s * dj)), point_of.get((i - 2 * s * di, j - 2 * s * dj))
             if n1 is not None and n2 is not None:
-                out.append(_norm(2 * pts[n1] - pts[n2] - p))
+                (x1, y1), (x2, y2) = pts[n1], pts[n2]
+                out.append(math.hypot(2 * x1 - x2 - px, 2 * y1 - y2 - py))
     return out
 
 
@@ -151,9 +154,10 @@ def _verified(pts, point_of, spacing, seed=(0, 0), limit=0.05):
     """Labels that (1) agree with a prediction of their row or column neighbours within
     ``limit * spacing`` and (2) connect to the seed through geometrically continuous edges.
     Iterated until stable."""
+    flat = np.asarray(pts, dtype=np.float64).tolist()
     while True:
         bad = [lab for lab in point_of
-               if not (res := _residuals(pts, point_of, lab)) or min(res) > limit * spacing]
+               if not (res := _residuals(flat, point_of, lab)) or min(res) > limit * spacing]
         if not bad:
             break
         for lab in bad:
