@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .lattice import label_lattice, nearest_neighbour_spacing
+from .lattice import SpatialHash, label_lattice, nearest_neighbour_spacing
 
 __all__ = ["Detection", "DetectionError", "detect", "TARGETS"]
 
@@ -175,12 +175,14 @@ def _junctions(mask, lw):
     # fragments of one plateau (noise): merge centroids closer than k / 2, weighted by area
     order = np.argsort(-wgt, kind="stable")
     used = np.zeros(len(cand), bool)
+    buckets = SpatialHash(cand, 0.5 * k)
     out = []
     for c in order:
         if used[c]:
             continue
-        close = (~used) & (np.hypot(*(cand - cand[c]).T) < 0.5 * k)
-        used |= close
+        near, dist = buckets.near(cand[c], 0.5 * k)
+        close = near[(dist < 0.5 * k) & ~used[near]]
+        used[close] = True
         out.append((cand[close] * wgt[close, None]).sum(0) / wgt[close].sum())
     return np.asarray(out, dtype=np.float64).reshape(-1, 2)
 
@@ -246,22 +248,27 @@ def _line_centres(g, p, t, reach, lw, polarity):
     centre = pc[:, None] + slope[:, None] * rel  # predicted line position across
     half = int(np.ceil(0.5 * lw + HALO))
     offs = np.arange(-half, half + 1)
-    across = np.round(centre)[:, :, None] + offs[None, None, :]  # (P, S, O) integer
-    xs = np.where(col[:, None, None], along[:, :, None], across)
-    ys = np.where(col[:, None, None], across, along[:, :, None])
+    # (P, S, O) integer samples in 32 bits, the rest in float32: these arrays are the cost here
+    across_i = np.round(centre).astype(np.int32)[:, :, None] + offs.astype(np.int32)[None, None, :]
+    along_i = along.astype(np.int32)[:, :, None]
+    xs = np.where(col[:, None, None], along_i, across_i)
+    ys = np.where(col[:, None, None], across_i, along_i)
     inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
-    vals = g[np.clip(ys, 0, h - 1).astype(np.intp), np.clip(xs, 0, w - 1).astype(np.intp)].astype(np.float32)
-    across = across.astype(np.float32)
-    base = 0.5 * (vals[..., :2].mean(-1) + vals[..., -2:].mean(-1))
+    flat = np.clip(ys, 0, h - 1) * np.int32(w) + np.clip(xs, 0, w - 1)
+    vals = np.take(g.ravel(), flat).astype(np.float32, copy=False)
+    across = across_i.astype(np.float32)
+    base = np.float32(0.25) * (vals[..., 0] + vals[..., 1] + vals[..., -2] + vals[..., -1])
     ink = (base[..., None] - vals) if polarity == "dark" else (vals - base[..., None])
-    ink = np.where(inside, ink, 0.0)
+    ink *= inside
     strength = ink.sum(-1)
     pos = (ink * across).sum(-1) / np.where(np.abs(strength) > 1e-9, strength, 1.0)
     # iterated Gaussian-weighted centroid: less noise than the plain one, and unbiased for a
     # symmetric profile at its fixed point (the weights are wide enough to sum smoothly)
     sw = max(1.2, 0.45 * lw)
+    c2 = np.float32(-0.5 / sw ** 2)
     for _ in range(PASSES_W):
-        wts = ink * np.exp(-0.5 * ((across - pos[..., None]) / sw) ** 2)
+        d = across - pos[..., None]
+        wts = ink * np.exp(d * d * c2)
         den = wts.sum(-1)
         pos = np.where(np.abs(den) > 1e-9, (wts * across).sum(-1) / np.where(np.abs(den) > 1e-9, den, 1.0), pos)
     ok = use & inside.all(-1) & (strength > 0)

@@ -18,7 +18,7 @@ import numpy as np
 __all__ = ["label_lattice", "nearest_neighbour_spacing"]
 
 
-class _Hash:
+class SpatialHash:
     """Uniform-grid spatial hash for radius queries."""
 
     def __init__(self, pts, cell):
@@ -196,7 +196,7 @@ def label_lattice(points, image_size=None, tol=0.3, seed_point=None):
     if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 5:
         raise ValueError(f"need at least 5 candidate points of shape (K, 2), got {pts.shape}")
     spacing = nearest_neighbour_spacing(pts)
-    grid = _Hash(pts, spacing)
+    grid = SpatialHash(pts, spacing)
     if seed_point is None:
         seed_point = (0.5 * (pts.min(0) + pts.max(0)) if image_size is None
                       else np.array([(image_size[0] - 1) / 2.0, (image_size[1] - 1) / 2.0]))
