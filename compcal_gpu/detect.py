@@ -260,8 +260,9 @@ def _line_centres(g, p, t, reach, lw, polarity):
     base = np.float32(0.25) * (vals[..., 0] + vals[..., 1] + vals[..., -2] + vals[..., -1])
     ink = (base[..., None] - vals) if polarity == "dark" else (vals - base[..., None])
     ink *= inside
-    strength = ink.sum(-1)
-    pos = (ink * across).sum(-1) / np.where(np.abs(strength) > 1e-9, strength, 1.0)
+    one = np.ones(len(offs), np.float32)  # sums over the short last axis as matrix products (faster)
+    strength = ink @ one
+    pos = ((ink * across) @ one) / np.where(np.abs(strength) > 1e-9, strength, 1.0)
     # iterated Gaussian-weighted centroid: less noise than the plain one, and unbiased for a
     # symmetric profile at its fixed point (the weights are wide enough to sum smoothly)
     sw = max(1.2, 0.45 * lw)
@@ -269,8 +270,8 @@ def _line_centres(g, p, t, reach, lw, polarity):
     for _ in range(PASSES_W):
         d = across - pos[..., None]
         wts = ink * np.exp(d * d * c2)
-        den = wts.sum(-1)
-        pos = np.where(np.abs(den) > 1e-9, (wts * across).sum(-1) / np.where(np.abs(den) > 1e-9, den, 1.0), pos)
+        den = wts @ one
+        pos = np.where(np.abs(den) > 1e-9, ((wts * across) @ one) / np.where(np.abs(den) > 1e-9, den, 1.0), pos)
     ok = use & inside.all(-1) & (strength > 0)
     med = np.median(strength[ok]) if ok.any() else 1.0
     ok &= strength > 0.4 * med
