@@ -194,7 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "the calibration file. Exit 2 with a one-line reason when no grid is found.")
     c.add_argument("image")
     c.add_argument("--target", choices=["lines", "chessboard", "dots"], default="lines")
-    c.add_argument("--grid", type=_grid_arg, help="inner corners COLSxROWS (chessboard)")
+    c.add_argument("--grid", type=_grid_arg,
+                   help="inner corners COLSxROWS (chessboard, required); dots COLSxROWS (optional: lets "
+                        "cv2.findCirclesGrid label a whole symmetric grid)")
     c.add_argument("--spacing", type=float, help="ideal grid spacing in px (default: the photo's, near its centre)")
     c.add_argument("--model", choices=["projective", "paper", "radial"], default="projective")
     c.add_argument("-o", "--output", required=True, metavar="CALIB.json")
