@@ -4,7 +4,23 @@ from __future__ import annotations
 import os
 import tempfile
 
-__all__ = ["atomic_write_bytes", "atomic_output"]
+__all__ = ["atomic_write_bytes", "atomic_output", "atomic_imwrite", "partial_path", "is_partial_of"]
+
+
+def partial_path(path, suffix=None) -> str:
+    """Create and return an empty temporary file beside ``path``, named ``.NAME.XXXX.partEXT``
+    (hidden, and keeping the extension, which picks the format of image and video writers)."""
+    path = os.fspath(path)
+    ext = os.path.splitext(path)[1] if suffix is None else suffix
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".part" + ext,
+                               dir=os.path.dirname(os.path.abspath(path)))
+    os.close(fd)
+    return tmp
+
+
+def is_partial_of(entry: str, name: str | None = None) -> bool:
+    """Is the folder entry ``entry`` a :func:`partial_path` temporary file (of output ``name``)?"""
+    return entry.startswith("." + name + "." if name is not None else ".") and ".part" in entry
 
 
 def atomic_output(path, suffix=""):
@@ -19,10 +35,7 @@ class _AtomicOutput:
         self.suffix = suffix or os.path.splitext(path)[1]
 
     def __enter__(self):
-        folder = os.path.dirname(os.path.abspath(self.path))
-        fd, self.tmp = tempfile.mkstemp(prefix="." + os.path.basename(self.path) + ".", suffix=".part" + self.suffix,
-                                        dir=folder)
-        os.close(fd)
+        self.tmp = partial_path(self.path, self.suffix)
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb):
@@ -43,3 +56,12 @@ def atomic_write_bytes(path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+
+
+def atomic_imwrite(path, image) -> None:
+    """``cv2.imwrite`` to ``path`` atomically; ``OSError`` naming the file if OpenCV cannot."""
+    import cv2
+
+    with atomic_output(path) as tmp:
+        if not cv2.imwrite(tmp, image):
+            raise OSError(f"{path}: could not write the image")

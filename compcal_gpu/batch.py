@@ -18,9 +18,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from ._io import is_partial_of
 from .calibration import Calibration
 from .images import ImageError, image_extensions, read_image, write_image
-from .multi import DevicePool
+from .multi import CorrectorCache, DevicePool
 from .progress import Progress
 
 __all__ = ["Job", "PlanError", "BatchOptions", "BatchSummary", "plan_jobs", "correct_files", "stale_partials"]
@@ -85,11 +86,6 @@ class BatchSummary:
         return json.dumps(d, indent=2)
 
 
-def _is_partial(name: str) -> bool:
-    """A temporary name of :func:`compcal_gpu._io.atomic_output` (``.NAME.XXXX.partEXT``)."""
-    return name.startswith(".") and ".part" in name
-
-
 def _walk_images(folder, exclude):
     exts = image_extensions()
     found, ignored = [], 0
@@ -97,7 +93,7 @@ def _walk_images(folder, exclude):
         dirs[:] = sorted(d for d in dirs if not d.startswith(".")
                          and os.path.realpath(os.path.join(root, d)) not in exclude)
         for name in sorted(files):
-            if _is_partial(name) or name.startswith("."):
+            if is_partial_of(name) or name.startswith("."):
                 continue
             if os.path.splitext(name)[1].lower() in exts:
                 found.append(os.path.join(root, name))
@@ -180,7 +176,7 @@ def stale_partials(jobs, min_age_s=60.0):
         if not os.path.isdir(folder):
             continue
         for entry in os.listdir(folder):
-            if _is_partial(entry) and any(entry.startswith("." + n + ".") for n in names):
+            if any(is_partial_of(entry, n) for n in names):
                 p = os.path.join(folder, entry)
                 if now - os.path.getmtime(p) >= min_age_s:
                     found.append(p)
@@ -188,26 +184,17 @@ def stale_partials(jobs, min_age_s=60.0):
 
 
 class _Kernels:
-    """One prepared Corrector per (device, shape, dtype), built on first use; channels beyond 4 in
-    chunks. ``run(device, batch)`` is what the device pool's workers call."""
+    """The batch's correction: one prepared Corrector per (device, shape, dtype), channels beyond 4
+    in chunks. ``run(device, batch)`` is what the device pool's workers call."""
 
     def __init__(self, calibration, opts: BatchOptions):
-        self.cal, self.opts, self.cache = calibration, opts, {}
-
-    def corrector(self, device, shape, dtype):
-        from .correct import Corrector
-
-        key = (str(device), shape, np.dtype(dtype))
-        if key not in self.cache:
-            o = self.opts
-            self.cache[key] = Corrector(self.cal, shape, dtype, device, o.interp, o.border, o.fill, o.what,
-                                        mode=o.mode)
-        return self.cache[key]
+        self.correctors = CorrectorCache(calibration, interp=opts.interp, border=opts.border, fill=opts.fill,
+                                         what=opts.what, mode=opts.mode)
 
     def run(self, device, batch: np.ndarray) -> np.ndarray:
         n, h, w, c = batch.shape
         if c <= 4:
-            return self.corrector(device, batch.shape, batch.dtype)(batch)
+            return self.correctors.get(device, batch.shape, batch.dtype)(batch)
         parts = [self.run(device, np.ascontiguousarray(batch[..., i:i + 4])) for i in range(0, c, 4)]
         return np.concatenate(parts, axis=-1)
 

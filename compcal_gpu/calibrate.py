@@ -6,7 +6,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ._io import atomic_output
+from ._io import atomic_imwrite, atomic_output
 from .calibration import Calibration
 from .detect import Detection, detect
 from .fitting import FitResult, fit
@@ -167,9 +167,7 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     paths = []
     for name, pic in (("detected.png", overlay), ("residuals.png", resid), ("corrected.png", corrected)):
         path = os.path.join(out_dir, name)
-        with atomic_output(path) as tmp:
-            if not cv2.imwrite(tmp, pic):
-                raise OSError(f"{path}: could not write the PNG")
+        atomic_imwrite(path, pic)
         paths.append(path)
     path = os.path.join(out_dir, "summary.txt")
     with atomic_output(path) as tmp:

@@ -69,10 +69,7 @@ def _cmd_calibrate(args) -> int:
 
 
 def _cmd_synth(args) -> int:
-    import cv2
-    import numpy as np
-
-    from ._io import atomic_output, atomic_write_bytes
+    from ._io import atomic_imwrite, atomic_write_bytes
     from .calibration import Calibration
     from .models import MODELS
     from .render import RenderSpec, render
@@ -92,9 +89,7 @@ def _cmd_synth(args) -> int:
                       extent=None if args.target == "lines" else (-args.cells, args.cells, -args.cells * 3 // 4,
                                                                    args.cells * 3 // 4))
     out = render(cal, spec)
-    with atomic_output(args.output) as tmp:
-        if not cv2.imwrite(tmp, out.image):
-            raise OSError(f"{args.output}: could not write the image")
+    atomic_imwrite(args.output, out.image)
     truth = args.truth or os.path.splitext(args.output)[0] + ".truth.json"
     atomic_write_bytes(truth, out.truth_json().encode())
     print(f"wrote {args.output} ({out.image.shape[1]}x{out.image.shape[0]}, {int(out.visible.sum())} visible "

@@ -386,7 +386,6 @@ class Yuv420Corrector:
 
     def launch(self, src, dst, stream=None):
         """Correct packed Warp arrays ``src`` -> ``dst`` (both (N, H*3/2, W), contiguous, on the device)."""
-        wp = _wp()
         ys, cs = self.planes(src)
         yd, cd = self.planes(dst)
         self.luma.launch(ys, yd, stream=stream)

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from ._io import atomic_output
+from ._io import atomic_imwrite, atomic_output
 from .calibration import Calibration
 from .models import MODELS
 
@@ -82,14 +82,6 @@ def _psnr(a, b, mask):
     return float("inf") if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
 
 
-def _write_png(path, img):
-    import cv2
-
-    with atomic_output(path) as tmp:
-        if not cv2.imwrite(tmp, img):
-            raise OSError(f"{path}: could not write the PNG")
-
-
 def _side_by_side(a, b, labels):
     import cv2
 
@@ -147,7 +139,7 @@ def run_demo(out_dir, device=None, frames=36, log=print) -> dict:
     truth = Calibration(m, camera_distortion(m, w, h), SIZE)
     grid = os.path.join(out_dir, "grid.png")
     shot = render(truth, RenderSpec("lines", SIZE, SPACING, blur=1.0, noise=2.0, light=0.2, seed=1))
-    _write_png(grid, shot.image)
+    atomic_imwrite(grid, shot.image)
     log(f"1. rendered a line-grid photo through a compound distortion: {grid}")
 
     run = calibrate_image(grid, "lines", spacing=SPACING)
@@ -172,7 +164,7 @@ def run_demo(out_dir, device=None, frames=36, log=print) -> dict:
     psnr_before, psnr_after = _psnr(photo, scene, valid), _psnr(fixed, scene, valid)
     for name, img in (("scene_distorted.png", photo), ("scene_corrected.png", fixed),
                       ("before_after.png", _side_by_side(photo, fixed, ("before", "after")))):
-        _write_png(os.path.join(out_dir, name), img)
+        atomic_imwrite(os.path.join(out_dir, name), img)
     log(f"3. corrected a scene photo on {dev} in {1e3 * t_corr:.0f} ms: PSNR against the undistorted scene "
         f"{psnr_before:.1f} dB before, {psnr_after:.1f} dB after -> before_after.png")
 
@@ -193,7 +185,7 @@ def run_demo(out_dir, device=None, frames=36, log=print) -> dict:
             last = [f for f in c.decode(video=0)][-1].to_ndarray(format="bgr24")
         with av.open(clip) as c:
             first = [f for f in c.decode(video=0)][-1].to_ndarray(format="bgr24")
-        _write_png(os.path.join(out_dir, "clip_before_after.png"), _side_by_side(first, last, ("before", "after")))
+        atomic_imwrite(os.path.join(out_dir, "clip_before_after.png"), _side_by_side(first, last, ("before", "after")))
         log(f"4. corrected a {s.frames}-frame clip ({s.path} planes, audio copied) at {s.fps:.0f} fps -> "
             f"{fixed_clip}")
         result.update(clip_frames=s.frames, clip_fps=s.fps)

@@ -13,7 +13,9 @@ import collections
 import itertools
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["resolve_devices", "DevicePool", "correct_batches"]
+import numpy as np
+
+__all__ = ["resolve_devices", "DevicePool", "CorrectorCache", "correct_batches"]
 
 
 def resolve_devices(spec=None) -> list:
@@ -61,19 +63,30 @@ class DevicePool:
         return False
 
 
+class CorrectorCache:
+    """Prepared :class:`~compcal_gpu.correct.Corrector` objects by (device, batch shape, dtype),
+    built on first use, for the pool's workers. ``options`` as for the Corrector."""
+
+    def __init__(self, calibration, **options):
+        self.calibration, self.options, self.cache = calibration, options, {}
+
+    def get(self, device, shape, dtype):
+        from .correct import Corrector
+
+        key = (str(device), tuple(shape), np.dtype(dtype))
+        if key not in self.cache:
+            self.cache[key] = Corrector(self.calibration, tuple(shape), dtype, device, **self.options)
+        return self.cache[key]
+
+
 def correct_batches(batches, calibration, devices=None, **options):
     """Correct an iterable of numpy batches (N, H, W, C) over several devices; yields the
     corrected batches in input order. ``options`` as for :class:`~compcal_gpu.correct.Corrector`;
     at most two batches per device are in flight."""
-    from .correct import Corrector
-
-    cache = {}
+    cache = CorrectorCache(calibration, **options)
 
     def run(device, batch):
-        key = (str(device), batch.shape, batch.dtype.str)
-        if key not in cache:
-            cache[key] = Corrector(calibration, batch.shape, batch.dtype, device, **options)
-        return cache[key](batch)
+        return cache.get(device, batch.shape, batch.dtype)(batch)
 
     with DevicePool(devices) as pool:
         pending = collections.deque()

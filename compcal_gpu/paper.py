@@ -119,9 +119,7 @@ def _draw(title, points_sets, size=600, scale=1):
 
 def write_figures(run: PaperRun, out_dir) -> list:
     """Figs. 5-10 as PNG files in ``out_dir``; returns their paths. Each file is written atomically."""
-    import cv2
-
-    from ._io import atomic_output
+    from ._io import atomic_imwrite
 
     os.makedirs(out_dir, exist_ok=True)
     case = run.case
@@ -144,8 +142,6 @@ def write_figures(run: PaperRun, out_dir) -> list:
     paths = []
     for name, (title, sets) in figs.items():
         path = os.path.join(out_dir, name)
-        with atomic_output(path) as tmp:
-            if not cv2.imwrite(tmp, _draw(title, sets)):
-                raise OSError(f"{path}: could not write the PNG")
+        atomic_imwrite(path, _draw(title, sets))
         paths.append(path)
     return paths

@@ -14,13 +14,13 @@ from __future__ import annotations
 import collections
 import os
 import queue
-import tempfile
 import threading
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from ._io import partial_path
 from .calibration import Calibration
 from .multi import DevicePool
 from .progress import Progress
@@ -199,10 +199,7 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
                              f"{calibration.size[0]}x{calibration.size[1]}")
         summary.expected = _expected_frames(inp, vin)
         enc = _encoder_name(opts, cc_in.name)
-        folder = os.path.dirname(os.path.abspath(dst))
-        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(dst) + ".", suffix=".part" + os.path.splitext(dst)[1],
-                                   dir=folder)
-        os.close(fd)
+        tmp = partial_path(dst)  # renamed at the end, kept or removed by the rules above
         out = av.open(tmp, "w", format=inp.format.name.split(",")[0] if not os.path.splitext(dst)[1] else None)
         rate = vin.average_rate or vin.guessed_rate or 25
         vout = out.add_stream(enc, rate=rate)
