@@ -23,7 +23,6 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import compcal_gpu as cc  # noqa: E402
-from compcal_gpu._kernels import kernels_module  # noqa: E402
 from compcal_gpu.models import MODELS  # noqa: E402
 
 
@@ -149,25 +148,22 @@ def main():
         corr = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)
         t = gpu_time(lambda: corr.launch(src, dst), wp, device, a.reps)
         results["ours_4k"] = t
-        row("compcal bilinear 4K RGB u8, 4 px/thread packed (default)", n, t, nbytes_4k, copy_gbs)
-        for gr in (2, 4):
-            cg = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, groups=gr)
+        row("compcal bilinear 4K RGB u8, strip kernel, 4 px/thread (default)", n, t, nbytes_4k, copy_gbs)
+        for strip in (1, 2, 8):
+            cg = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, strip=strip)
             t = gpu_time(lambda: cg.launch(src, dst), wp, device, a.reps)
-            row(f"compcal bilinear 4K RGB u8, {4 * gr} px/thread packed", n, t, nbytes_4k, copy_gbs)
-        fm = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)
-        fm.packed = kernels_module("remap").get_kernel_u8x4(3, "constant", 1, fast_math=True)
-        t = gpu_time(lambda: fm.launch(src, dst), wp, device, a.reps)
-        row("compcal bilinear 4K RGB u8, packed, CUDA fast math", n, t, nbytes_4k, copy_gbs)
+            row(f"compcal bilinear 4K RGB u8, strip kernel, {strip} px/thread", n, t, nbytes_4k, copy_gbs)
         for bd in (128, 512):
             cb = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, block_dim=bd)
             t = gpu_time(lambda: cb.launch(src, dst), wp, device, a.reps)
-            row(f"compcal bilinear 4K RGB u8, packed, {bd} threads/block", n, t, nbytes_4k, copy_gbs)
-        rep = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, border="replicate")
-        t = gpu_time(lambda: rep.launch(src, dst), wp, device, a.reps)
-        row("compcal bilinear 4K RGB u8, packed, replicate border", n, t, nbytes_4k, copy_gbs)
+            row(f"compcal bilinear 4K RGB u8, strip kernel, {bd} threads/block", n, t, nbytes_4k, copy_gbs)
+        for border in ("replicate", "reflect"):
+            cb = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, border=border)
+            t = gpu_time(lambda: cb.launch(src, dst), wp, device, a.reps)
+            row(f"compcal bilinear 4K RGB u8, strip kernel, {border} border", n, t, nbytes_4k, copy_gbs)
         pm = cc.Calibration("paper", MODELS["paper"].pack(dict(zip(MODELS["projective"].slots, cal.params))), (w, h))
         t = gpu_time(lambda: cc.Corrector(pm, (n, h, w, 3), np.uint8, device=device).launch(src, dst), wp, device, 5)
-        row("compcal bilinear 4K RGB u8, paper model (incl. setup)", n, t, nbytes_4k, copy_gbs)
+        row("compcal bilinear 4K RGB u8, paper model (alpha terms; incl. setup)", n, t, nbytes_4k, copy_gbs)
 
     if "baselines" in sections:
         mx, my = cc.remap_maps(cal, (w, h))

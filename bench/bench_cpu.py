@@ -35,7 +35,10 @@ def main():
     w, h = (int(v) for v in a.size.split("x"))
     import warp as wp
 
-    wp.config.quiet = True
+    if hasattr(wp.config, "log_level"):
+        wp.config.log_level = 0
+    else:
+        wp.config.quiet = True
     wp.init()
     cal = demo_calibration(w, h)
     img = np.random.default_rng(0).integers(0, 256, (h, w, 3), dtype=np.uint8)
@@ -47,7 +50,8 @@ def main():
         corr = cc.Corrector(cal, (1, h, w, 3), np.uint8, device="cpu", vectorize=vec)
         src = wp.array(img[None], dtype=wp.uint8, device="cpu")
         dst = corr.empty_output()
-        rows[f"warp cpu, {'4 px/thread packed' if vec else '1 px/thread'} (kernel only)"] = median_time(
+        kind = f"strip kernel, {corr.strip} px/thread" if corr.fast is not None else "float kernel, 1 px/thread"
+        rows[f"warp cpu, {kind} (kernel only)"] = median_time(
             lambda: corr.launch(src, dst), a.reps)
     rows["cv2.remap float maps"] = median_time(lambda: cv2.remap(img, mx, my, cv2.INTER_LINEAR), a.reps)
     rows["cv2.remap fixed-point maps (CV_16SC2)"] = median_time(lambda: cv2.remap(img, m1, m2, cv2.INTER_LINEAR), a.reps)

@@ -23,6 +23,12 @@ BORDERS = ("constant", "replicate", "reflect")
 WHATS = ("all", "lens")
 
 
+#: Pixels a thread of the uint8 strip kernel: 4 on a GPU (bench/RESULTS.md), 16 on the CPU
+#: device, where each Warp thread is a loop iteration and longer strips amortise its set-up
+#: (1920x1080 RGB on the 2-core VM: 1 px 20.9, 4 px 33.2, 16 px 41.8 frames/s).
+STRIP_DEFAULT = {"cuda": 4, "cpu": 16}
+
+
 def _wp():
     import warp as wp
 
@@ -104,11 +110,10 @@ class Corrector:
         fill: the constant border value, in the dtype's units.
         what: ``"all"`` (the paper's full rectification) or ``"lens"`` (remove only the radial part).
         output_size, mode, scale, origin: see :mod:`compcal_gpu.geometry`.
-        vectorize: use the four-pixels-a-thread uint8 bilinear kernel where it applies (output
-            width a multiple of 4, an integer ``fill``): the same weights in fixed point, fewer
-            instructions and wider stores.
-        groups: four-pixel groups per thread of that kernel (GPU tuning; the output width must be a
-            multiple of 4 * groups, else 1 is used).
+        vectorize: use the uint8 bilinear fast path (:mod:`kernels.strip_u8`) where it applies
+            (an integer ``fill``, inputs up to 2^16 pixels a side): the same weights in fixed
+            point, several pixels a thread.
+        strip: pixels a thread of that kernel (tuning; None: :data:`STRIP_DEFAULT` of the device).
         block_dim: CUDA threads per block (GPU tuning).
     """
 
@@ -125,7 +130,7 @@ class Corrector:
     scale: float | None = None
     origin: tuple | None = None
     vectorize: bool = True
-    groups: int = 1
+    strip: int | None = None
     block_dim: int = 256
 
     def __post_init__(self):
@@ -171,14 +176,21 @@ class Corrector:
         self.kernel = get_kernel(self.wp_dtype, ch, self.interp, self.border)
         wo, ho = self.geometry.size
         self.output_shape = (n, ho, wo, ch)
-        # four pixels a thread, packed 32-bit stores: uint8 bilinear rows of a multiple of 4 pixels
-        self.packed = None
-        if (self.vectorize and self.np_dtype == np.uint8 and self.interp == "bilinear" and wo % 4 == 0
+        # the uint8 bilinear fast path
+        self.fast = None
+        if self.strip is None:
+            self.strip = STRIP_DEFAULT["cuda" if self.device.is_cuda else "cpu"]
+        if int(self.strip) < 1:
+            raise ValueError(f"strip must be at least 1, got {self.strip!r}")
+        strip_u8 = kernels_module("strip_u8")
+        frac = strip_u8.frac_bits(w, h)
+        if (self.vectorize and self.np_dtype == np.uint8 and self.interp == "bilinear" and frac is not None
                 and float(self.fill).is_integer()):
-            if int(self.groups) < 1:
-                raise ValueError(f"groups must be at least 1, got {self.groups!r}")
-            self.groups = int(self.groups) if wo % (4 * int(self.groups)) == 0 else 1
-            self.packed = kernels_module("remap").get_kernel_u8x4(ch, self.border, self.groups)
+            alpha = bool(np.any(rows[:, [0, 1, 2, 6, 7, 8]] != 0))
+            self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, int(self.strip))
+            self.fast_args = list(strip_u8.fixed_constants(w, frac) + strip_u8.fixed_constants(h, frac))
+            lanes = strip_u8.LANES
+            self.fast_width = lanes * -(-wo // (lanes * int(self.strip)))
 
     def empty_output(self):
         wp = _wp()
@@ -194,22 +206,17 @@ class Corrector:
         n, ho, wo, ch = dst.shape
         coef = self.coef if coef is None else coef
         s_flat, sp = flat_plane(src)
-        d_strides = tuple(int(v) for v in dst.strides)
-        if (self.packed is not None and dst.ptr % 4 == 0 and d_strides[0] % 4 == 0 and d_strides[1] % 4 == 0
-                and d_strides[2] == ch and (wo * ch) % 4 == 0):
-            # packed 32-bit stores; rows and frames may be strided (planes of a YUV frame)
-            span = (n - 1) * d_strides[0] // 4 + (ho - 1) * d_strides[1] // 4 + wo * ch // 4
-            words = wp.array(ptr=dst.ptr, dtype=wp.uint32, shape=(span,), device=dst.device)
-            kernel, width = self.packed, wo // (4 * self.groups)
-            head = [s_flat, sp, words, d_strides[1] // 4, d_strides[0] // 4]
+        d_flat, dp = flat_plane(dst)
+        head = [s_flat, sp, d_flat, dp]
+        if self.fast is not None:
+            kernel, width, tail = self.fast, self.fast_width, [wo] + self.fast_args
         else:
-            d_flat, dp = flat_plane(dst)
-            kernel, width = self.kernel, wo
-            head = [s_flat, sp, d_flat, dp]
+            kernel, width, tail = self.kernel, wo, []
 
         def run(r0, r1):
             wp.launch(kernel, dim=n * (r1 - r0) * width,
-                      inputs=head + [coef, self.per_frame, float(self.fill), float(self.max_val), r0, r1 - r0, width],
+                      inputs=head + [coef, self.per_frame, float(self.fill), float(self.max_val), r0, r1 - r0, width]
+                      + tail,
                       device=self.device, stream=stream, block_dim=self.block_dim)
 
         chunks = _row_chunks(ho, self.device)

@@ -86,6 +86,19 @@ def map_position(c: Coef, xo: float, yo: float) -> wp.vec2:
     return wp.vec2(c.cx + t * u, c.cy + t * v)
 
 
+#: Sample positions are clamped to +-POS_LIMIT pixels (NaN to -POS_LIMIT: outside) before their
+#: integer parts are taken, which keeps those in 32 bits.
+POS_LIMIT = 16777216.0
+
+
+@wp.func
+def finite_position(v: float) -> float:
+    """v clamped to [-POS_LIMIT, POS_LIMIT], NaN to -POS_LIMIT."""
+    if wp.isnan(v):
+        return -POS_LIMIT
+    return wp.clamp(v, -POS_LIMIT, POS_LIMIT)
+
+
 @wp.func
 def floor_frac(v: float):
     """(floor(v) as int, v - floor(v))."""
@@ -251,8 +264,8 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
         w = sp.w
         out = n * dp.sn + yo * dp.sy + xo * dp.sx
         d = map_position(load_coef(cf, r), float(xo), float(yo))
-        xs = d[0]
-        ys = d[1]
+        xs = finite_position(d[0])
+        ys = finite_position(d[1])
         if wp.static(not bicubic):
             # the paper's area weights d1..d4 of the four neighbours
             t = bilinear_taps(xs, ys, w, h)
@@ -280,89 +293,3 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
                 store(dst, out + c, acc, max_val)
 
     return remap
-
-
-#: Fixed-point bits of the packed uint8 kernel's sample positions (1/2048 pixel).
-FRAC_BITS = 11
-#: Sample positions are clamped to +-POS_LIMIT pixels before the fixed-point conversion.
-POS_LIMIT = 262144.0
-
-
-@wp.func
-def fixed_position(v: float):
-    """(tap index floor(v), fraction in 1/2048 units) of a position rounded to 1/2048 pixel.
-
-    NaN goes to -POS_LIMIT (outside); the clamp keeps ``v * 2048`` in 32 bits."""
-    if wp.isnan(v):
-        v = -POS_LIMIT
-    f = int(wp.floor(wp.clamp(v, -POS_LIMIT, POS_LIMIT) * float(1 << FRAC_BITS) + 0.5))
-    return f >> FRAC_BITS, f & ((1 << FRAC_BITS) - 1)
-
-
-@functools.lru_cache(maxsize=None)
-def get_kernel_u8x4(channels: int, border: str, groups: int = 1, fast_math: bool = False):
-    """Bilinear uint8 kernel writing four adjacent output pixels per thread as ``channels`` packed
-    32-bit words (for output rows whose width is a multiple of 4).
-
-    The same area weights as :func:`get_kernel` in fixed point: the sample position is rounded to
-    1/2048 pixel and the four products are summed in 32-bit integers (at most 0.13 code values
-    from the float formula before the one rounding), which avoids the int/float conversions that
-    limit the float kernel. Constant-border taps outside the image take the fill value
-    (``fill`` is rounded to an integer code value here).
-
-    Kernel arguments as :func:`get_kernel`, but ``dst`` is a flat ``uint32`` view of the uint8
-    output, whose row and frame strides are ``row_words`` and ``frame_words`` 32-bit words, and
-    ``width`` counts threads a row, each writing ``groups`` consecutive groups of four pixels
-    (a build-time constant; 1 unless tuning). ``fast_math`` compiles it with CUDA fast math
-    (approximate division; a benchmark option).
-    """
-    nch = int(channels)
-    tap_index, _, _, _ = border_funcs(border)
-    b_const = border == "constant"
-    one = 1 << FRAC_BITS
-
-    @wp.func
-    def texel(src: wp.array(dtype=wp.uint8), row: int, xa: int, x: int, y: int, w: int, h: int, fill: int) -> int:
-        v = int(src[row + xa])
-        if wp.static(b_const):
-            if x < 0 or x >= w or y < 0 or y >= h:
-                v = fill
-        return v
-
-    @wp.kernel(module="unique", module_options={"enable_backward": False, "fast_math": bool(fast_math)}, **LEAN)
-    def remap_u8x4(src: wp.array(dtype=wp.uint8), sp: Plane, dst: wp.array(dtype=wp.uint32), row_words: int,
-                   frame_words: int,
-                   cf: wp.array2d(dtype=wp.float32), per_frame: int, fill: float, max_val: float, row0: int,
-                   rows: int, width: int):
-        n, yo, t = unravel(wp.tid(), rows, width)
-        yo = yo + row0
-        h = sp.h
-        w = sp.w
-        fill_i = int(wp.clamp(wp.floor(fill + 0.5), 0.0, 255.0))
-        co = load_coef(cf, n * per_frame)
-        base = n * sp.sn
-        for g in range(wp.static(groups)):
-            q = t * wp.static(groups) + g
-            words = wp.vector(dtype=wp.uint32, length=wp.static(nch))
-            for p in range(4):
-                d = map_position(co, float(4 * q + p), float(yo))
-                x0, ax = fixed_position(d[0])
-                y0, ay = fixed_position(d[1])
-                ra = base + tap_index(y0, h) * sp.sy
-                rb = base + tap_index(y0 + 1, h) * sp.sy
-                xa = tap_index(x0, w) * sp.sx
-                xb = tap_index(x0 + 1, w) * sp.sx
-                for c in range(wp.static(nch)):
-                    top = (texel(src, ra + c, xa, x0, y0, w, h, fill_i) * (wp.static(one) - ax)
-                           + texel(src, ra + c, xb, x0 + 1, y0, w, h, fill_i) * ax)
-                    bot = (texel(src, rb + c, xa, x0, y0 + 1, w, h, fill_i) * (wp.static(one) - ax)
-                           + texel(src, rb + c, xb, x0 + 1, y0 + 1, w, h, fill_i) * ax)
-                    b = wp.uint32((top * (wp.static(one) - ay) + bot * ay + wp.static(1 << (2 * FRAC_BITS - 1)))
-                                  >> wp.static(2 * FRAC_BITS))
-                    k = p * wp.static(nch) + c
-                    words[k // 4] = words[k // 4] | (b << wp.uint32(8 * (k % 4)))
-            out = n * frame_words + yo * row_words + q * wp.static(nch)
-            for j in range(wp.static(nch)):
-                dst[out + j] = words[j]
-
-    return remap_u8x4

@@ -247,15 +247,15 @@ def test_yuv420_rejects_odd_sizes(rng):
 
 @pytest.mark.parametrize("channels", [1, 3, 4])
 @pytest.mark.parametrize("border", ["constant", "replicate", "reflect"])
-def test_packed_uint8_kernel_equals_the_plain_kernel(channels, border, rng):
-    # the four-pixels-a-thread kernel (fixed-point weights) against the one-pixel float kernel and
-    # the float64 reference: within one code value, and nearly always the same value
-    n, h, w = 2, 30, 44
+def test_strip_uint8_kernel_equals_the_plain_kernel(channels, border, rng):
+    # the strip kernel (fixed-point weights) against the one-pixel float kernel and the float64
+    # reference: within one code value, and nearly always the same value; 75 px: a partial strip
+    n, h, w = 2, 30, 75
     frames = np.stack([smooth_image(rng, h, w, channels, np.uint8) for _ in range(n)])
     cal = random_calibration(rng, "paper", w, h)
     fast = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0)
     slow = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0, vectorize=False)
-    assert fast.packed is not None and slow.packed is None
+    assert fast.fast is not None and slow.fast is None
     a, b = fast(frames).astype(int), slow(frames).astype(int)
     assert np.abs(a - b).max() <= 1 and np.mean(a == b) > 0.98
     for i in range(n):
@@ -263,22 +263,52 @@ def test_packed_uint8_kernel_equals_the_plain_kernel(channels, border, rng):
                                                               fill=40.0), np.uint8)
 
 
-def test_packed_uint8_kernel_is_exact_for_identity_and_integer_shifts(rng):
-    frames = smooth_image(rng, 24, 32, 3, np.uint8)[None]
-    for shift in [(0.0, 0.0), (3.0, -2.0)]:
+@pytest.mark.parametrize("w", [32, 4100])  # 4100 px: one fixed-point bit fewer
+def test_strip_uint8_kernel_is_exact_for_identity_and_integer_shifts(w, rng):
+    frames = smooth_image(rng, 24, w, 3, np.uint8)[None]
+    for shift in [(0.0, 0.0), (3.0, -2.0), (-w - 5.0, 0.0)]:
         cal = cc.Calibration("projective", MODELS["projective"].pack(
-            {"a3": shift[0], "b3": shift[1], "xc": 16, "yc": 12}), (32, 24))
-        corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border="replicate")
-        assert corr.packed is not None
-        dx, dy = int(shift[0]), int(shift[1])
-        idx_y = np.clip(np.arange(24) + dy, 0, 23)
-        idx_x = np.clip(np.arange(32) + dx, 0, 31)
-        np.testing.assert_array_equal(corr(frames)[0], frames[0][idx_y][:, idx_x])
+            {"a3": shift[0], "b3": shift[1], "xc": w / 2, "yc": 12}), (w, 24))
+        for border in ("replicate", "reflect"):
+            corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border)
+            assert corr.fast is not None
+            dx, dy = int(shift[0]), int(shift[1])
+            idx_y, idx_x = np.arange(24) + dy, np.arange(w) + dx
+            if border == "replicate":
+                idx_y, idx_x = np.clip(idx_y, 0, 23), np.clip(idx_x, 0, w - 1)
+            else:
+                idx_y, idx_x = reflect101(idx_y, 24), reflect101(idx_x, w)
+            np.testing.assert_array_equal(corr(frames)[0], frames[0][idx_y][:, idx_x])
 
 
-def test_packed_kernel_is_skipped_for_a_fractional_fill(rng):
+def reflect101(i, n):
+    """numpy reflect-101 indices (OpenCV's BORDER_REFLECT_101), as an independent reference."""
+    period = 2 * (n - 1)
+    j = np.abs(i) % period
+    return np.where(j >= n, period - j, j)
+
+
+def test_strip_kernel_is_skipped_for_a_fractional_fill(rng):
     cal = random_calibration(rng, "projective", 32, 24)
-    assert cc.Corrector(cal, (1, 24, 32, 3), np.uint8, device="cpu", fill=10.5).packed is None
+    assert cc.Corrector(cal, (1, 24, 32, 3), np.uint8, device="cpu", fill=10.5).fast is None
+
+
+@pytest.mark.parametrize("vectorize", [True, False])
+def test_far_outside_and_nan_positions_take_the_fill_value(vectorize, rng):
+    # maps that send pixels far outside, or through a zero denominator to inf/NaN positions:
+    # every pixel whose float64 position is not within one pixel of the image gets the fill value
+    frames = smooth_image(rng, 16, 40, 3, np.uint8)[None]
+    ys, xs = np.mgrid[0:16, 0:40].astype(float)
+    for params in ({"a3": 1e6, "xc": 20, "yc": 8}, {"a3": -3e5, "b3": 4e5, "xc": 20, "yc": 8},
+                   {"c1": -1.0 / 20, "xc": 20, "yc": 8}):
+        cal = cc.Calibration("projective", MODELS["projective"].pack(params), (40, 16))
+        corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=7.0, vectorize=vectorize)
+        assert (corr.fast is not None) == vectorize
+        with np.errstate(all="ignore"):
+            pos = MODELS["projective"].forward(cal.params, np.stack([xs.ravel(), ys.ravel()], 1))
+        far = ~((pos[:, 0] > -1) & (pos[:, 0] < 40) & (pos[:, 1] > -1) & (pos[:, 1] < 16)).reshape(16, 40)
+        assert far.sum() > 40
+        assert np.all(corr(frames)[0][far] == 7)
 
 
 def test_warp_array_input_returns_a_warp_array(rng):
@@ -302,13 +332,16 @@ def test_host_pipeline_yields_each_batch_in_order(rng):
 
 
 @pytest.mark.parametrize("channels", [1, 3])
-def test_packed_kernel_groups_per_thread_change_nothing(channels, rng):
-    frames = np.stack([smooth_image(rng, 20, 48, channels, np.uint8) for _ in range(2)])
-    cal = random_calibration(rng, "projective", 48, 20)
-    one = cc.Corrector(cal, frames.shape, np.uint8, device="cpu")
-    three = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", groups=3)
-    odd = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", groups=5)  # 48 px is not 5 groups of 4
-    assert three.groups == 3 and odd.groups == 1
-    np.testing.assert_array_equal(three(frames), one(frames))
-    with pytest.raises(ValueError, match="groups must be at least 1"):
-        cc.Corrector(cal, frames.shape, np.uint8, device="cpu", groups=0)
+def test_strip_kernel_pixels_per_thread_keep_the_accuracy(channels, rng):
+    # longer strips evaluate the map incrementally along the row: still within one code value of
+    # the float64 reference, and the same value nearly everywhere
+    frames = np.stack([smooth_image(rng, 20, 101, channels, np.uint8) for _ in range(2)])
+    cal = random_calibration(rng, "paper", 101, 20)
+    one = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", strip=1)(frames)
+    for strip in (3, 4, 8):
+        other = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", strip=strip)(frames)
+        assert np.mean(other == one) > 0.995
+        for i in range(len(frames)):
+            assert_close(other[i], reference_correct(frames[i], cal.model, cal.params), np.uint8)
+    with pytest.raises(ValueError, match="strip must be at least 1"):
+        cc.Corrector(cal, frames.shape, np.uint8, device="cpu", strip=0)

@@ -1,0 +1,217 @@
+"""The uint8 bilinear fast path: strips of pixels a thread, positions in fixed point by bit tricks.
+
+The same map and area weights as :func:`kernels.remap.get_kernel`, arranged for throughput:
+
+* A thread corrects ``STRIP`` pixels of one output row that lie ``LANES`` pixels apart, so the
+  32 lanes of a warp read and write 32 neighbouring pixels per instruction (coalesced), while the
+  coefficient row, the thread index arithmetic and the first map evaluation are paid once per
+  strip: the numerators and the denominator of the map are linear along a row, so each further
+  pixel adds a constant to them, and its reciprocal is a hardware approximation refined by one
+  Newton step.
+* The sample position is clamped to [-1, n] (NaN to -1: outside), which changes nothing for the
+  constant and replicate borders (for reflect-101 it is first folded into [0, n - 1]: bilinear
+  sampling commutes with that reflection about the edge pixels' centres), and rounded to 1/2^F pixel with one float addition of a magic
+  constant, whose bits then hold the fixed-point position (no float-to-int conversions, which run
+  at a quarter of the arithmetic rate). F = :func:`frac_bits` of the plane size: 11 (1/2048 px)
+  up to 4093 pixels, one less for each doubling.
+* The four area weights are the products of 1-D weights in 1/2^F units; under the constant border
+  a 1-D weight of a tap outside the image is 0 and the missing weight goes to the fill value, so
+  each channel costs four integer multiply-adds and a shift, with no per-channel selects.
+
+Bytes are read and written through small native helpers (no wrap-around of negative indices or
+64-bit stride products per access; read-only loads on CUDA).
+"""
+
+import functools
+
+import warp as wp
+
+from .remap import LEAN, Plane, load_coef, unravel
+
+wp.set_module_options({"enable_backward": False})
+
+#: Pixels a thread, and their spacing along the row (the warp width).
+STRIP = 4
+LANES = 32
+BORDERS = ("constant", "replicate", "reflect")
+
+
+def frac_bits(width: int, height: int) -> int | None:
+    """Fixed-point bits for a plane of this size, or None when it is too large for this path.
+
+    The magic-constant rounding needs ``|v - r0| < 2^(22-F)`` for every clamped position
+    ``v`` in [-1, n] with ``r0 = n // 2``, and the integer sums need ``F <= 11``."""
+    n = max(int(width), int(height))
+    for f in range(11, 5, -1):
+        if n // 2 + 2 < 2 ** (22 - f):
+            return f
+    return None
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return (int)__ldg(src.data + off);
+#else
+return (int)src.data[off];
+#endif
+""")
+def load_u8(src: wp.array(dtype=wp.uint8), off: int) -> int: ...
+
+
+@wp.func_native("dst.data[off] = (unsigned char)v;")
+def store_u8(dst: wp.array(dtype=wp.uint8), off: int, v: int): ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+float r;
+asm("rcp.approx.ftz.f32 %0, %1;" : "=f"(r) : "f"(x));
+return r * (2.0f - x * r);
+#else
+return 1.0f / x;
+#endif
+""")
+def reciprocal(x: float) -> float: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+float c = fminf(fmaxf(v, -1.0f), hi);
+return __float_as_int(c + magic) - bias;
+#else
+float c = v > -1.0f ? v : -1.0f;
+c = c < hi ? c : hi;
+union { float f; int i; } u;
+u.f = c + magic;
+return u.i - bias;
+#endif
+""")
+def fixed_relative(v: float, hi: float, magic: float, bias: int) -> int: ...
+
+
+# fixed_relative: ``round((clamp(v, -1, hi) - r0) * 2^F)`` for ``magic = 1.5 * 2^(23-F) - r0`` and
+# ``bias`` = the bits of 2^(23-F) plus 2^22 (see fixed_constants); NaN clamps to -1.
+
+
+def fixed_constants(n: int, f: int):
+    """Kernel arguments of one input axis of n pixels for F bits: (r0, magic, bias) of
+    :func:`fixed_relative`, then the reflect-101 period 2 (n - 1) and its inverse (0 for n = 1)."""
+    r0 = int(n) // 2
+    period = 2.0 * (int(n) - 1)
+    return (r0, float(1.5 * 2.0 ** (23 - f) - r0), int(((150 - f) << 23) + (1 << 22)), period,
+            1.0 / period if period else 0.0)
+
+
+@wp.func_native("return (unsigned)i < (unsigned)n ? v : 0;")
+def inside_or_zero(v: int, i: int, n: int) -> int: ...
+
+
+@functools.lru_cache(maxsize=None)
+def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP):
+    """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
+
+    Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
+    :func:`frac_bits` for the *input* plane, ``alpha`` False for coefficient rows whose alpha
+    terms are zero (the projective model: two additions a pixel fewer), ``strip`` pixels a thread
+    (tuning).
+
+    Kernel arguments as :func:`kernels.remap.get_kernel` (flat ``src``/``dst`` with their
+    :class:`~kernels.remap.Plane`, coefficient rows, ``per_frame``, ``fill``, ``max_val`` unused,
+    ``row0``, ``rows``), then ``width`` = threads a row (``LANES * ceil(Wo / (LANES * strip))``),
+    ``wo`` = output pixels a row, and :func:`fixed_constants` of the input's x then y axis.
+    """
+    if border not in BORDERS:
+        raise ValueError(f"no strip kernel for border={border!r}")
+    nch = int(channels)
+    b_const = border == "constant"
+    b_refl = border == "reflect"
+    one = 1 << int(frac)
+    mask = one - 1
+    shift = 2 * int(frac)
+    half = 1 << (shift - 1)
+    total = one * one
+
+    @wp.func
+    def weights(a: int, i0: int, n: int):
+        """1-D weights (tap i0, tap i0 + 1) in 1/2^F units; under the constant border a tap
+        outside [0, n) weighs 0."""
+        if wp.static(b_const):
+            return inside_or_zero(wp.static(one) - a, i0, n), inside_or_zero(a, i0 + 1, n)
+        return wp.static(one) - a, a
+
+    @wp.func
+    def fold(v: float, period: float, inv_period: float, last: float) -> float:
+        """Reflect-101 of a position into [0, last] (identity for the other borders)."""
+        if wp.static(b_refl):
+            m = v - period * wp.floor(v * inv_period)
+            return wp.where(m > last, period - m, m)
+        return v
+
+    @wp.kernel(module="unique", module_options={"enable_backward": False}, **LEAN)
+    def remap_strip(src: wp.array(dtype=wp.uint8), sp: Plane, dst: wp.array(dtype=wp.uint8), dp: Plane,
+                    cf: wp.array2d(dtype=wp.float32), per_frame: int, fill: float, max_val: float, row0: int,
+                    rows: int, width: int, wo: int, rx: int, mx: float, bx: int, px: float, ipx: float, ry: int,
+                    my: float, by: int, py: float, ipy: float):
+        n, yo, t = unravel(wp.tid(), rows, width)
+        yo = yo + row0
+        x = (t >> 5) * wp.static(LANES * strip) + (t & wp.static(LANES - 1))
+        h = sp.h
+        w = sp.w
+        hx = float(w)
+        hy = float(h)
+        fill_i = int(wp.clamp(wp.floor(fill + 0.5), 0.0, 255.0))
+        c = load_coef(cf, n * per_frame)
+        qk = c.q * c.k
+        xf = float(x)
+        yf = float(yo)
+        # map terms at the strip's first pixel; each later pixel adds LANES * (x coefficient)
+        nu = c.bu[0] * xf + c.bu[1] * yf + c.bu[2]
+        nv = c.bv[0] * xf + c.bv[1] * yf + c.bv[2]
+        de = c.g[0] * xf + c.g[1] * yf + c.g[2]
+        au = float(0.0)
+        av = float(0.0)
+        if wp.static(alpha):
+            au = c.au[0] * xf + c.au[1] * yf + c.au[2]
+            av = c.av[0] * xf + c.av[1] * yf + c.av[2]
+        s_base = n * sp.sn
+        d_base = n * dp.sn + yo * dp.sy
+        for p in range(wp.static(strip)):
+            if x < wo:
+                inv = reciprocal(de)
+                u = nu * inv
+                v = nv * inv
+                if wp.static(alpha):
+                    u = u + au
+                    v = v + av
+                tr = c.q + qk * (u * u + v * v)
+                fx = fixed_relative(fold(c.cx + tr * u, px, ipx, hx - 1.0), hx, mx, bx)
+                fy = fixed_relative(fold(c.cy + tr * v, py, ipy, hy - 1.0), hy, my, by)
+                x0 = (fx >> wp.static(frac)) + rx
+                y0 = (fy >> wp.static(frac)) + ry
+                wx0, wx1 = weights(fx & wp.static(mask), x0, w)
+                wy0, wy1 = weights(fy & wp.static(mask), y0, h)
+                w00 = wx0 * wy0
+                w10 = wx1 * wy0
+                w01 = wx0 * wy1
+                w11 = wx1 * wy1
+                rnd = wp.static(half)
+                if wp.static(b_const):
+                    rnd = rnd + fill_i * (wp.static(total) - (wx0 + wx1) * (wy0 + wy1))
+                ra = s_base + wp.clamp(y0, 0, h - 1) * sp.sy
+                rb = s_base + wp.min(y0 + 1, h - 1) * sp.sy
+                xa = wp.clamp(x0, 0, w - 1) * sp.sx
+                xb = wp.min(x0 + 1, w - 1) * sp.sx
+                o = d_base + x * dp.sx
+                for ch in range(wp.static(nch)):
+                    acc = (load_u8(src, ra + xa + ch) * w00 + load_u8(src, ra + xb + ch) * w10
+                           + load_u8(src, rb + xa + ch) * w01 + load_u8(src, rb + xb + ch) * w11 + rnd)
+                    store_u8(dst, o + ch, acc >> wp.static(shift))
+            x = x + wp.static(LANES)
+            nu = nu + wp.static(float(LANES)) * c.bu[0]
+            nv = nv + wp.static(float(LANES)) * c.bv[0]
+            de = de + wp.static(float(LANES)) * c.g[0]
+            if wp.static(alpha):
+                au = au + wp.static(float(LANES)) * c.au[0]
+                av = av + wp.static(float(LANES)) * c.av[0]
+
+    return remap_strip
