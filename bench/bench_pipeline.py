@@ -65,6 +65,11 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch):
     out = os.path.join(work, "out_" + os.path.basename(folder))
     shutil.rmtree(out, ignore_errors=True)
     jobs, _ = plan_jobs([folder], out, cal_path)
+    # warm-up (CUDA context, kernel build or cache load) on one batch, outside the timing
+    warm = os.path.join(work, "warm")
+    correct_files(cal, plan_jobs([os.path.join(folder, n) for n in sorted(os.listdir(folder))[:batch]], warm,
+                                 cal_path)[0], BatchOptions(batch=batch, jobs=threads, device=device))
+    shutil.rmtree(warm, ignore_errors=True)
     s = correct_files(cal, jobs, BatchOptions(batch=batch, jobs=threads, device=device))
     assert not s.failed, s.failed[:3]
     mx, my = cc.remap_maps(cal, (W, H))
@@ -154,6 +159,7 @@ def bench_video(work, cal, maps, frames, device, batch):
     clip = os.path.join(work, "clip.mp4")
     make_clip(clip, maps, frames)
     opts = VideoOptions(device=device, crf=float(CRF), preset=PRESET, batch=batch)
+    cc.correct_yuv420(np.zeros((batch, H * 3 // 2, W), np.uint8), cal, device=device)  # warm-up, untimed
     rows = {}
     out = os.path.join(work, "c.mp4")
     s = correct_video(clip, out, cal, opts)
