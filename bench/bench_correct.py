@@ -148,11 +148,14 @@ def main():
         corr = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)
         t = gpu_time(lambda: corr.launch(src, dst), wp, device, a.reps)
         results["ours_4k"] = t
-        row("compcal bilinear 4K RGB u8, strip kernel, 4 px/thread (default)", n, t, nbytes_4k, copy_gbs)
-        for strip in (1, 2, 8):
+        row(f"compcal bilinear 4K RGB u8, strip kernel, {corr.strip} px/thread (default)", n, t, nbytes_4k, copy_gbs)
+        for strip in sorted({2, 4, 8, 16} - {corr.strip}):
             cg = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, strip=strip)
             t = gpu_time(lambda: cg.launch(src, dst), wp, device, a.reps)
             row(f"compcal bilinear 4K RGB u8, strip kernel, {strip} px/thread", n, t, nbytes_4k, copy_gbs)
+        cpf = cc.Corrector([cal] * n, (n, h, w, 3), np.uint8, device=device)
+        t = gpu_time(lambda: cpf.launch(src, dst), wp, device, a.reps)
+        row("compcal bilinear 4K RGB u8, strip kernel, per-frame coefficient rows", n, t, nbytes_4k, copy_gbs)
         for bd in (128, 512):
             cb = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, block_dim=bd)
             t = gpu_time(lambda: cb.launch(src, dst), wp, device, a.reps)

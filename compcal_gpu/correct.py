@@ -134,7 +134,7 @@ class Corrector:
     block_dim: int = 256
 
     def __post_init__(self):
-        wp = _wp()
+        _wp()
         get_kernel = kernels_module("remap").get_kernel
 
         if self.interp not in INTERPS:
@@ -172,7 +172,7 @@ class Corrector:
         rows = kernel_rows(cals, self.geometry)
         self.device = resolve_device(self.device)
         self.per_frame = 1 if len(cals) > 1 else 0
-        self.coef = wp.array(rows, dtype=wp.float32, device=self.device)
+        self.set_rows(rows)
         self.kernel = get_kernel(self.wp_dtype, ch, self.interp, self.border)
         wo, ho = self.geometry.size
         self.output_shape = (n, ho, wo, ch)
@@ -187,16 +187,25 @@ class Corrector:
         if (self.vectorize and self.np_dtype == np.uint8 and self.interp == "bilinear" and frac is not None
                 and float(self.fill).is_integer()):
             alpha = bool(np.any(rows[:, [0, 1, 2, 6, 7, 8]] != 0))
-            self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, int(self.strip))
-            self.fast_args = list(strip_u8.fixed_constants(w, frac) + strip_u8.fixed_constants(h, frac))
+            self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, int(self.strip),
+                                                  bool(self.per_frame))
             lanes = strip_u8.LANES
             self.fast_width = lanes * -(-wo // (lanes * int(self.strip)))
+            self.fast_axes = functools.lru_cache(maxsize=64)(
+                lambda rows_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac))
+
+    def set_rows(self, rows: np.ndarray):
+        """Use these kernel coefficient rows ((1 or N, 20), see :func:`kernel_rows`) from now on."""
+        wp = _wp()
+        self.rows = np.asarray(rows, dtype=np.float32)
+        self.coef = wp.array(self.rows, dtype=wp.float32, device=self.device)
+        self.coef_row0 = kernels_module("strip_u8").coef_struct(self.rows[0])
 
     def empty_output(self):
         wp = _wp()
         return wp.empty(self.output_shape, dtype=self.wp_dtype, device=self.device)
 
-    def launch(self, src, dst, stream=None, coef=None):
+    def launch(self, src, dst, stream=None):
         """Launch on Warp arrays ``src`` (N, H, W, C) and ``dst`` (N, Ho, Wo, C) already on the device
         (any strides whose channels are consecutive).
 
@@ -204,20 +213,20 @@ class Corrector:
         one thread; the launches release the GIL)."""
         wp = _wp()
         n, ho, wo, ch = dst.shape
-        coef = self.coef if coef is None else coef
         s_flat, sp = flat_plane(src)
         d_flat, dp = flat_plane(dst)
-        head = [s_flat, sp, d_flat, dp]
-        if self.fast is not None:
-            kernel, width, tail = self.fast, self.fast_width, [wo] + self.fast_args
-        else:
-            kernel, width, tail = self.kernel, wo, []
+        fast = self.fast is not None and sp.sx == ch and dp.sx == ch
 
         def run(r0, r1):
-            wp.launch(kernel, dim=n * (r1 - r0) * width,
-                      inputs=head + [coef, self.per_frame, float(self.fill), float(self.max_val), r0, r1 - r0, width]
-                      + tail,
-                      device=self.device, stream=stream, block_dim=self.block_dim)
+            if fast:
+                kernel, dim = self.fast, n * (r1 - r0) * self.fast_width
+                inputs = [s_flat, sp, d_flat, dp, self.coef, self.coef_row0, float(self.fill), r0, wo,
+                          self.fast_axes(r1 - r0)]
+            else:
+                kernel, dim = self.kernel, n * (r1 - r0) * wo
+                inputs = [s_flat, sp, d_flat, dp, self.coef, self.per_frame, float(self.fill), float(self.max_val),
+                          r0, r1 - r0, wo]
+            wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=stream, block_dim=self.block_dim)
 
         chunks = _row_chunks(ho, self.device)
         if len(chunks) == 1:
@@ -346,7 +355,7 @@ class Yuv420Corrector:
     def __init__(self, calibration, n, height, width, layout="i420", dtype=np.uint8, bit_depth=None, device=None,
                  interp="bilinear", border="constant", siting="left", full_range=False, what="all",
                  scale=None, origin=None):
-        wp = _wp()
+        _wp()
         if layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
         if siting not in SITINGS:
@@ -370,8 +379,7 @@ class Yuv420Corrector:
         # the chroma planes: the same kernels with rows folded for their own sample sites
         self.chroma = Corrector(self.luma.calibrations, (n, height // 2, width // 2, 1 if layout == "i420" else 2),
                                 dt, self.device, interp, border, mid, "all", None, "same", 1.0, (0.0, 0.0))
-        self.chroma.coef = wp.array(kernel_rows(self.luma.calibrations, self.luma.geometry, sub=2, off=off),
-                                    dtype=wp.float32, device=self.device)
+        self.chroma.set_rows(kernel_rows(self.luma.calibrations, self.luma.geometry, sub=2, off=off))
         self.chroma.max_val = self.luma.max_val
         self.shape = (n, height * 3 // 2, width)
 

@@ -18,6 +18,13 @@ The same map and area weights as :func:`kernels.remap.get_kernel`, arranged for 
   a 1-D weight of a tap outside the image is 0 and the missing weight goes to the fill value, so
   each channel costs four integer multiply-adds and a shift, with no per-channel selects.
 
+* A pixel whose four taps are all inside the image (nearly all of them) takes a short path: no
+  border handling, and the twelve byte addresses of an RGB pixel are two row pointers plus
+  constant offsets (pixels are ``channels`` bytes apart, a build-time constant).
+* The coefficient row shared by a batch is a kernel argument (the constant bank), not twenty
+  global loads a thread, and the thread index is unravelled by multiply-high "magic number"
+  division (:func:`divisor_magic`) instead of integer division.
+
 Bytes are read and written through small native helpers (no wrap-around of negative indices or
 64-bit stride products per access; read-only loads on CUDA).
 """
@@ -26,7 +33,7 @@ import functools
 
 import warp as wp
 
-from .remap import LEAN, Plane, load_coef, unravel
+from .remap import LEAN, Coef, Plane, load_coef
 
 wp.set_module_options({"enable_backward": False})
 
@@ -106,19 +113,96 @@ def fixed_constants(n: int, f: int):
 def inside_or_zero(v: int, i: int, n: int) -> int: ...
 
 
+@wp.func_native("return ((unsigned)x < (unsigned)w) & ((unsigned)y < (unsigned)h);")
+def both_below(x: int, w: int, y: int, h: int) -> bool: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+unsigned t = __umulhi(m, (unsigned)i);
+return (int)((t + (((unsigned)i - t) >> s1)) >> s2);
+#else
+return i / d;
+#endif
+""")
+def divide(i: int, d: int, m: wp.uint32, s1: int, s2: int) -> int: ...
+
+
+def divisor_magic(d: int):
+    """(d, m, s1, s2) for :func:`divide`: ``i // d`` for 0 <= i < 2^32 as
+    ``(t + ((i - t) >> s1)) >> s2`` with ``t = mulhi32(m, i)`` (Granlund and Montgomery's
+    round-up method, branch-free form)."""
+    d = int(d)
+    if d < 1:
+        raise ValueError(f"divisor must be positive, got {d}")
+    ln = (d - 1).bit_length()  # ceil(log2 d)
+    m = ((1 << 32) * ((1 << ln) - d)) // d + 1
+    return d, m & 0xFFFFFFFF, min(ln, 1), max(ln - 1, 0)
+
+
+@wp.struct
+class Axes:
+    """Per-launch constants of the strip kernel: the thread-index divisors and, for each input axis,
+    :func:`fixed_constants`."""
+
+    wd: int  # threads a row and its magic-division constants
+    wm: wp.uint32
+    ws1: int
+    ws2: int
+    rd: int  # rows a launch and theirs
+    rm: wp.uint32
+    rs1: int
+    rs2: int
+    rx: int
+    mx: float
+    bx: int
+    px: float
+    ipx: float
+    ry: int
+    my: float
+    by: int
+    py: float
+    ipy: float
+
+
+def coef_struct(row) -> Coef:
+    """A :class:`~kernels.remap.Coef` kernel argument from one 20-float coefficient row (the
+    layout of :func:`kernels.remap.load_coef`)."""
+    r = [float(v) for v in row]
+    c = Coef()
+    c.au, c.bu, c.av = wp.vec3(*r[0:3]), wp.vec3(*r[3:6]), wp.vec3(*r[6:9])
+    c.bv, c.g = wp.vec3(*r[9:12]), wp.vec3(*r[12:15])
+    c.k, c.cx, c.cy, c.q = r[15], r[16], r[17], r[19]
+    return c
+
+
+def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int) -> Axes:
+    """The :class:`Axes` argument of one launch."""
+    a = Axes()
+    a.wd, a.wm, a.ws1, a.ws2 = divisor_magic(width_threads)
+    a.rd, a.rm, a.rs1, a.rs2 = divisor_magic(rows)
+    a.rx, a.mx, a.bx, a.px, a.ipx = fixed_constants(in_w, frac)
+    a.ry, a.my, a.by, a.py, a.ipy = fixed_constants(in_h, frac)
+    return a
+
+
 @functools.lru_cache(maxsize=None)
-def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP):
+def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP,
+                     per_frame: bool = False):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
     :func:`frac_bits` for the *input* plane, ``alpha`` False for coefficient rows whose alpha
     terms are zero (the projective model: two additions a pixel fewer), ``strip`` pixels a thread
-    (tuning).
+    (tuning), ``per_frame`` True to read row n of ``cf`` for frame n (else the ``co`` argument
+    serves every frame).
 
-    Kernel arguments as :func:`kernels.remap.get_kernel` (flat ``src``/``dst`` with their
-    :class:`~kernels.remap.Plane`, coefficient rows, ``per_frame``, ``fill``, ``max_val`` unused,
-    ``row0``, ``rows``), then ``width`` = threads a row (``LANES * ceil(Wo / (LANES * strip))``),
-    ``wo`` = output pixels a row, and :func:`fixed_constants` of the input's x then y axis.
+    Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
+    :class:`~kernels.remap.Plane` (pixels must be ``channels`` elements apart: ``sx`` is not
+    read), ``cf`` (rows, 20) coefficient rows and ``co`` one row as a :class:`~kernels.remap.Coef`,
+    ``fill``, ``row0`` (first output row of the launch), ``wo`` (output pixels a row) and
+    ``ax`` = :func:`make_axes` (threads a row = ``LANES * ceil(wo / (LANES * strip))``, rows a
+    launch, the input axes). The launch has frames * rows * threads-a-row threads.
     """
     if border not in BORDERS:
         raise ValueError(f"no strip kernel for border={border!r}")
@@ -147,20 +231,36 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
             return wp.where(m > last, period - m, m)
         return v
 
+    vec_c = wp.types.vector(length=nch, dtype=wp.int32)
+    mat_sc = wp.types.matrix(shape=(int(strip), nch), dtype=wp.int32)
+
+    @wp.func
+    def blend(src: wp.array(dtype=wp.uint8), a0: int, a1: int, b0: int, b1: int, w00: int, w10: int, w01: int,
+              w11: int, rnd: int) -> vec_c:
+        """Every channel of one output pixel from taps at a0, a1 (upper row) and b0, b1 (lower)."""
+        out = vec_c()
+        for ch in range(wp.static(nch)):
+            out[ch] = (load_u8(src, a0 + ch) * w00 + load_u8(src, a1 + ch) * w10
+                       + load_u8(src, b0 + ch) * w01 + load_u8(src, b1 + ch) * w11 + rnd) >> wp.static(shift)
+        return out
+
     @wp.kernel(module="unique", module_options={"enable_backward": False}, **LEAN)
     def remap_strip(src: wp.array(dtype=wp.uint8), sp: Plane, dst: wp.array(dtype=wp.uint8), dp: Plane,
-                    cf: wp.array2d(dtype=wp.float32), per_frame: int, fill: float, max_val: float, row0: int,
-                    rows: int, width: int, wo: int, rx: int, mx: float, bx: int, px: float, ipx: float, ry: int,
-                    my: float, by: int, py: float, ipy: float):
-        n, yo, t = unravel(wp.tid(), rows, width)
-        yo = yo + row0
+                    cf: wp.array2d(dtype=wp.float32), co: Coef, fill: float, row0: int, wo: int, ax: Axes):
+        i = wp.tid()
+        r = divide(i, ax.wd, ax.wm, ax.ws1, ax.ws2)
+        n = divide(r, ax.rd, ax.rm, ax.rs1, ax.rs2)
+        t = i - r * ax.wd
+        yo = r - n * ax.rd + row0
         x = (t >> 5) * wp.static(LANES * strip) + (t & wp.static(LANES - 1))
         h = sp.h
         w = sp.w
         hx = float(w)
         hy = float(h)
         fill_i = int(wp.clamp(wp.floor(fill + 0.5), 0.0, 255.0))
-        c = load_coef(cf, n * per_frame)
+        c = co
+        if wp.static(per_frame):
+            c = load_coef(cf, n)
         qk = c.q * c.k
         xf = float(x)
         yf = float(yo)
@@ -175,6 +275,9 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
             av = c.av[0] * xf + c.av[1] * yf + c.av[2]
         s_base = n * sp.sn
         d_base = n * dp.sn + yo * dp.sy
+        x_first = x
+        # every pixel's loads first, then every store (no load waits behind a store)
+        vals = mat_sc()
         for p in range(wp.static(strip)):
             if x < wo:
                 inv = reciprocal(de)
@@ -184,28 +287,32 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                     u = u + au
                     v = v + av
                 tr = c.q + qk * (u * u + v * v)
-                fx = fixed_relative(fold(c.cx + tr * u, px, ipx, hx - 1.0), hx, mx, bx)
-                fy = fixed_relative(fold(c.cy + tr * v, py, ipy, hy - 1.0), hy, my, by)
-                x0 = (fx >> wp.static(frac)) + rx
-                y0 = (fy >> wp.static(frac)) + ry
-                wx0, wx1 = weights(fx & wp.static(mask), x0, w)
-                wy0, wy1 = weights(fy & wp.static(mask), y0, h)
-                w00 = wx0 * wy0
-                w10 = wx1 * wy0
-                w01 = wx0 * wy1
-                w11 = wx1 * wy1
-                rnd = wp.static(half)
-                if wp.static(b_const):
-                    rnd = rnd + fill_i * (wp.static(total) - (wx0 + wx1) * (wy0 + wy1))
-                ra = s_base + wp.clamp(y0, 0, h - 1) * sp.sy
-                rb = s_base + wp.min(y0 + 1, h - 1) * sp.sy
-                xa = wp.clamp(x0, 0, w - 1) * sp.sx
-                xb = wp.min(x0 + 1, w - 1) * sp.sx
-                o = d_base + x * dp.sx
-                for ch in range(wp.static(nch)):
-                    acc = (load_u8(src, ra + xa + ch) * w00 + load_u8(src, ra + xb + ch) * w10
-                           + load_u8(src, rb + xa + ch) * w01 + load_u8(src, rb + xb + ch) * w11 + rnd)
-                    store_u8(dst, o + ch, acc >> wp.static(shift))
+                fx = fixed_relative(fold(c.cx + tr * u, ax.px, ax.ipx, hx - 1.0), hx, ax.mx, ax.bx)
+                fy = fixed_relative(fold(c.cy + tr * v, ax.py, ax.ipy, hy - 1.0), hy, ax.my, ax.by)
+                x0 = (fx >> wp.static(frac)) + ax.rx
+                y0 = (fy >> wp.static(frac)) + ax.ry
+                if both_below(x0, w - 1, y0, h - 1):
+                    # all four taps inside: row pointers plus constant offsets, no border
+                    ex = fx & wp.static(mask)
+                    ey = fy & wp.static(mask)
+                    ix = wp.static(one) - ex
+                    iy = wp.static(one) - ey
+                    a0 = s_base + y0 * sp.sy + x0 * wp.static(nch)
+                    b0 = a0 + sp.sy
+                    vals[p] = blend(src, a0, a0 + wp.static(nch), b0, b0 + wp.static(nch), ix * iy, ex * iy,
+                                    ix * ey, ex * ey, wp.static(half))
+                else:
+                    wx0, wx1 = weights(fx & wp.static(mask), x0, w)
+                    wy0, wy1 = weights(fy & wp.static(mask), y0, h)
+                    rnd = wp.static(half)
+                    if wp.static(b_const):
+                        rnd = rnd + fill_i * (wp.static(total) - (wx0 + wx1) * (wy0 + wy1))
+                    ra = s_base + wp.clamp(y0, 0, h - 1) * sp.sy
+                    rb = s_base + wp.min(y0 + 1, h - 1) * sp.sy
+                    xa = wp.clamp(x0, 0, w - 1) * wp.static(nch)
+                    xb = wp.min(x0 + 1, w - 1) * wp.static(nch)
+                    vals[p] = blend(src, ra + xa, ra + xb, rb + xa, rb + xb, wx0 * wy0, wx1 * wy0, wx0 * wy1,
+                                    wx1 * wy1, rnd)
             x = x + wp.static(LANES)
             nu = nu + wp.static(float(LANES)) * c.bu[0]
             nv = nv + wp.static(float(LANES)) * c.bv[0]
@@ -213,5 +320,12 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
             if wp.static(alpha):
                 au = au + wp.static(float(LANES)) * c.au[0]
                 av = av + wp.static(float(LANES)) * c.av[0]
+        x = x_first
+        for p in range(wp.static(strip)):
+            if x < wo:
+                o = d_base + x * wp.static(nch)
+                for ch in range(wp.static(nch)):
+                    store_u8(dst, o + ch, vals[p, ch])
+            x = x + wp.static(LANES)
 
     return remap_strip

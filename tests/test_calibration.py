@@ -10,7 +10,7 @@ from compcal_gpu.calibration import CalibrationError
 from compcal_gpu.inverse import invert_radial, radial_valid_radius
 from compcal_gpu.models import MODELS
 
-from conftest import random_params
+
 
 
 def calib(name="projective", **values):

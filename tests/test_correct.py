@@ -345,3 +345,20 @@ def test_strip_kernel_pixels_per_thread_keep_the_accuracy(channels, rng):
             assert_close(other[i], reference_correct(frames[i], cal.model, cal.params), np.uint8)
     with pytest.raises(ValueError, match="strip must be at least 1"):
         cc.Corrector(cal, frames.shape, np.uint8, device="cpu", strip=0)
+
+
+def test_magic_division_constants_divide_exactly(rng):
+    # the CUDA branch of kernels.strip_u8.divide, emulated with Python integers, against //
+    from compcal_gpu._kernels import kernels_module
+
+    divisor_magic = kernels_module("strip_u8").divisor_magic
+    divisors = [1, 2, 3, 5, 7, 30, 32, 960, 1080, 2160, 4095, 65537, 2 ** 31 - 1] + list(rng.integers(1, 2 ** 20, 40))
+    for d in divisors:
+        _, m, s1, s2 = divisor_magic(int(d))
+        i = np.concatenate([rng.integers(0, 2 ** 31, 2000), [0, 1, d - 1, d, d + 1, 2 ** 31 - 1]]).astype(object)
+        i = [int(v) for v in i if v >= 0]
+        for v in i:
+            t = (m * v) >> 32
+            assert (t + ((v - t) >> s1)) >> s2 == v // int(d), (d, v)
+    with pytest.raises(ValueError, match="divisor must be positive"):
+        divisor_magic(0)

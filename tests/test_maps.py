@@ -5,7 +5,6 @@ import compcal_gpu as cc
 from compcal_gpu._kernels import kernels_module
 from compcal_gpu.correct import kernel_rows
 from compcal_gpu.geometry import OutputGeometry
-from compcal_gpu.models import MODELS
 
 from test_correct import random_calibration
 
