@@ -148,25 +148,24 @@ def main():
         corr = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)
         t = gpu_time(lambda: corr.launch(src, dst), wp, device, a.reps)
         results["ours_4k"] = t
-        row(f"compcal bilinear 4K RGB u8, strip kernel, {corr.strip} px/thread (default)", n, t, nbytes_4k, copy_gbs)
-        for strip in sorted({2, 4, 8, 16} - {corr.strip}):
-            cg = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, strip=strip)
+        row(f"compcal bilinear 4K RGB u8, strip kernel, {corr.strip} px/thread, {corr.block_dim} threads/block "
+            "(default)", n, t, nbytes_4k, copy_gbs)
+        for strip, bd in ((2, 128), (8, 128), (16, 128), (2, 64), (4, 64), (4, 256), (2, 256)):
+            cg = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, strip=strip, block_dim=bd)
             t = gpu_time(lambda: cg.launch(src, dst), wp, device, a.reps)
-            row(f"compcal bilinear 4K RGB u8, strip kernel, {strip} px/thread", n, t, nbytes_4k, copy_gbs)
+            row(f"compcal bilinear 4K RGB u8, strip kernel, {strip} px/thread, {bd} threads/block", n, t, nbytes_4k,
+                copy_gbs)
         cpf = cc.Corrector([cal] * n, (n, h, w, 3), np.uint8, device=device)
         t = gpu_time(lambda: cpf.launch(src, dst), wp, device, a.reps)
         row("compcal bilinear 4K RGB u8, strip kernel, per-frame coefficient rows", n, t, nbytes_4k, copy_gbs)
-        for bd in (128, 512):
-            cb = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, block_dim=bd)
-            t = gpu_time(lambda: cb.launch(src, dst), wp, device, a.reps)
-            row(f"compcal bilinear 4K RGB u8, strip kernel, {bd} threads/block", n, t, nbytes_4k, copy_gbs)
         for border in ("replicate", "reflect"):
             cb = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, border=border)
             t = gpu_time(lambda: cb.launch(src, dst), wp, device, a.reps)
             row(f"compcal bilinear 4K RGB u8, strip kernel, {border} border", n, t, nbytes_4k, copy_gbs)
         pm = cc.Calibration("paper", MODELS["paper"].pack(dict(zip(MODELS["projective"].slots, cal.params))), (w, h))
-        t = gpu_time(lambda: cc.Corrector(pm, (n, h, w, 3), np.uint8, device=device).launch(src, dst), wp, device, 5)
-        row("compcal bilinear 4K RGB u8, paper model (alpha terms; incl. setup)", n, t, nbytes_4k, copy_gbs)
+        cpm = cc.Corrector(pm, (n, h, w, 3), np.uint8, device=device)
+        t = gpu_time(lambda: cpm.launch(src, dst), wp, device, a.reps)
+        row("compcal bilinear 4K RGB u8, paper model (alpha terms)", n, t, nbytes_4k, copy_gbs)
 
     if "baselines" in sections:
         mx, my = cc.remap_maps(cal, (w, h))

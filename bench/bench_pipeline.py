@@ -174,6 +174,8 @@ def bench_video(work, cal, maps, frames, device, batch):
         vout.width, vout.height, vout.pix_fmt = W, H, "yuv420p"
         vout.time_base = vout.codec_context.time_base = vin.time_base
         vout.codec_context.options = {"crf": CRF, "preset": PRESET}
+        vout.codec_context.thread_count = 0  # as compcal video sets them
+        vout.codec_context.thread_type = "AUTO"
         summ = VideoSummary(clip, "p.mp4")
         from compcal_gpu.progress import Progress
 

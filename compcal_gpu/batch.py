@@ -191,11 +191,13 @@ class _Kernels:
         self.correctors = CorrectorCache(calibration, interp=opts.interp, border=opts.border, fill=opts.fill,
                                          what=opts.what, mode=opts.mode)
 
-    def run(self, device, batch: np.ndarray) -> np.ndarray:
-        n, h, w, c = batch.shape
+    def run(self, device, images: list) -> np.ndarray:
+        """Correct same-shaped (H, W, C) images as one batch (N, H, W, C)."""
+        h, w, c = images[0].shape
         if c <= 4:
-            return self.correctors.get(device, batch.shape, batch.dtype)(batch)
-        parts = [self.run(device, np.ascontiguousarray(batch[..., i:i + 4])) for i in range(0, c, 4)]
+            return self.correctors.staged(device, (len(images), h, w, c), images[0].dtype)(images)
+        batch = np.stack(images)
+        parts = [self.run(device, list(batch[..., i:i + 4])) for i in range(0, c, 4)]
         return np.concatenate(parts, axis=-1)
 
 
@@ -235,7 +237,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
         progress.update(1, failed=1)
 
     with ThreadPoolExecutor(threads, thread_name_prefix="decode") as dpool, \
-            ThreadPoolExecutor(threads, thread_name_prefix="encode") as epool, DevicePool(opts.device) as gpus:
+            ThreadPoolExecutor(threads, thread_name_prefix="encode") as epool, DevicePool(opts.device, cuda_workers=2) as gpus:
         summary.device = ",".join(str(d) for d in gpus.devices)
         decodes = collections.deque()
         encodes = collections.deque()
@@ -268,9 +270,8 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
 
         def run_group(key):
             items = groups.pop(key)
-            batches.append((items, gpus.submit(kernels.run, np.stack([img.pixels for _, img in items])),
-                            time.perf_counter()))
-            finish_batches(len(gpus.devices))  # one batch a device in flight while the next decode
+            batches.append((items, gpus.submit(kernels.run, [img.pixels for _, img in items]), time.perf_counter()))
+            finish_batches(gpus.slots)  # a batch a worker in flight while the next decode
 
         def take_decode():
             job, fut = decodes.popleft()

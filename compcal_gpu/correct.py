@@ -114,7 +114,8 @@ class Corrector:
             (an integer ``fill``, inputs up to 2^16 pixels a side): the same weights in fixed
             point, several pixels a thread.
         strip: pixels a thread of that kernel (tuning; None: :data:`STRIP_DEFAULT` of the device).
-        block_dim: CUDA threads per block (GPU tuning).
+        block_dim: CUDA threads per block (GPU tuning; None: 128 for the strip kernel, which
+            measured fastest on an H200, and 256 for the others).
     """
 
     calibration: object
@@ -131,7 +132,7 @@ class Corrector:
     origin: tuple | None = None
     vectorize: bool = True
     strip: int | None = None
-    block_dim: int = 256
+    block_dim: int | None = None
 
     def __post_init__(self):
         _wp()
@@ -191,8 +192,11 @@ class Corrector:
                                                   bool(self.per_frame))
             lanes = strip_u8.LANES
             self.fast_width = lanes * -(-wo // (lanes * int(self.strip)))
+            self.block_dim = self.block_dim or 128
             self.fast_axes = functools.lru_cache(maxsize=64)(
                 lambda rows_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac))
+
+        self.block_dim = int(self.block_dim or 256)
 
     def set_rows(self, rows: np.ndarray):
         """Use these kernel coefficient rows ((1 or N, 20), see :func:`kernel_rows`) from now on."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import collections
 import itertools
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -39,17 +40,30 @@ def resolve_devices(spec=None) -> list:
 
 
 class DevicePool:
-    """One worker thread per device entry; ``submit(fn, *args)`` runs ``fn(device, *args)`` on the
-    next device in turn and returns a future. Use as a context manager."""
+    """Worker threads for the device entries; ``submit(fn, *args)`` runs ``fn(device, *args)`` on
+    the next worker in turn and returns a future. Use as a context manager.
 
-    def __init__(self, devices=None):
+    ``cuda_workers`` threads serve each CUDA entry (each with its own :class:`Stager` and stream
+    when used through :meth:`CorrectorCache.staged`, so that one batch's copies overlap another's);
+    the CPU device gets one. ``slots`` is the number of workers."""
+
+    def __init__(self, devices=None, cuda_workers=1):
         self.devices = resolve_devices(devices)
-        self._workers = [ThreadPoolExecutor(1, thread_name_prefix=f"compcal-{d}") for d in self.devices]
-        self._turn = itertools.cycle(range(len(self.devices)))
+        if int(cuda_workers) < 1:
+            raise ValueError(f"cuda_workers must be at least 1, got {cuda_workers!r}")
+        counts = [int(cuda_workers) if d.is_cuda else 1 for d in self.devices]
+        # round by round over the entries, so that consecutive batches go to different devices
+        self._slot_devices = [d for r in range(max(counts)) for d, k in zip(self.devices, counts) if r < k]
+        self._workers = [ThreadPoolExecutor(1, thread_name_prefix=f"compcal-{d}") for d in self._slot_devices]
+        self._turn = itertools.cycle(range(len(self._workers)))
+
+    @property
+    def slots(self) -> int:
+        return len(self._workers)
 
     def submit(self, fn, *args):
         k = next(self._turn)
-        return self._workers[k].submit(fn, self.devices[k], *args)
+        return self._workers[k].submit(fn, self._slot_devices[k], *args)
 
     def close(self):
         for w in self._workers:
@@ -69,14 +83,39 @@ class CorrectorCache:
 
     def __init__(self, calibration, **options):
         self.calibration, self.options, self.cache = calibration, options, {}
+        self._lock = threading.Lock()
+        self._local = threading.local()
 
     def get(self, device, shape, dtype):
         from .correct import Corrector
 
         key = (str(device), tuple(shape), np.dtype(dtype))
-        if key not in self.cache:
-            self.cache[key] = Corrector(self.calibration, tuple(shape), dtype, device, **self.options)
-        return self.cache[key]
+        with self._lock:
+            if key not in self.cache:
+                self.cache[key] = Corrector(self.calibration, tuple(shape), dtype, device, **self.options)
+            return self.cache[key]
+
+    def staged(self, device, shape, dtype):
+        """A callable correcting a numpy batch (or a list of its frames) of this shape: on CUDA the
+        calling thread's own :class:`~compcal_gpu.stream.Stager`, on the CPU the corrector."""
+        corr = self.get(device, shape, dtype)
+        return staged_call(self._local, (str(device), tuple(shape), np.dtype(dtype)), corr.device,
+                           lambda: (corr.launch, corr.input_shape, corr.output_shape, corr.wp_dtype),
+                           lambda b: corr(np.stack(b) if isinstance(b, list) else b))
+
+
+def staged_call(local, key, device, parts, cpu_call):
+    """The calling thread's :class:`~compcal_gpu.stream.Stager` for ``key`` (kept in the
+    ``threading.local`` ``local``), built from ``parts() = (launch, in_shape, out_shape, wp_dtype)``
+    on CUDA; ``cpu_call`` on the CPU device."""
+    if not device.is_cuda:
+        return cpu_call
+    from .stream import Stager
+
+    stagers = local.__dict__.setdefault("stagers", {})
+    if key not in stagers:
+        stagers[key] = Stager(*parts(), device)
+    return stagers[key]
 
 
 def correct_batches(batches, calibration, devices=None, **options):

@@ -9,7 +9,47 @@ import numpy as np
 
 from .correct import Corrector, _wp
 
-__all__ = ["HostPipeline"]
+__all__ = ["HostPipeline", "Stager"]
+
+
+class Stager:
+    """One batch at a time host -> device -> host through pinned buffers on a stream of its own
+    (for pipelines whose worker threads each own one: their copies and kernels then overlap).
+
+    Args:
+        launch: ``launch(src, dst, stream=...)`` of a prepared corrector.
+        in_shape, out_shape: the batch shapes; ``wp_dtype``: their Warp dtype; ``device``: the
+            Warp device (on the CPU device the same steps run with plain buffers and no stream,
+            which is how CI tests them).
+    """
+
+    def __init__(self, launch, in_shape, out_shape, wp_dtype, device):
+        wp = _wp()
+        cuda = bool(device.is_cuda)
+        self.launch = launch
+        self.stream = wp.Stream(device) if cuda else None
+        self.dev_in = wp.empty(in_shape, dtype=wp_dtype, device=device)
+        self.dev_out = wp.empty(out_shape, dtype=wp_dtype, device=device)
+        self.host_in = wp.empty(in_shape, dtype=wp_dtype, device="cpu", pinned=cuda)
+        self.host_out = wp.empty(out_shape, dtype=wp_dtype, device="cpu", pinned=cuda)
+        self.view_in = self.host_in.numpy()
+
+    def __call__(self, batch) -> np.ndarray:
+        """Correct ``batch``: an array of the input shape, or a list of its frames (stacked
+        straight into the pinned buffer). Returns a new numpy array."""
+        wp = _wp()
+        if isinstance(batch, np.ndarray):
+            if batch.shape != self.view_in.shape:
+                raise ValueError(f"batch must be {self.view_in.shape}, got {batch.shape}")
+            np.copyto(self.view_in, batch)
+        else:
+            np.stack(batch, out=self.view_in)
+        wp.copy(self.dev_in, self.host_in, stream=self.stream)
+        self.launch(self.dev_in, self.dev_out, stream=self.stream)
+        wp.copy(self.host_out, self.dev_out, stream=self.stream)
+        if self.stream is not None:
+            wp.synchronize_stream(self.stream)
+        return self.host_out.numpy().copy()
 
 
 class HostPipeline:

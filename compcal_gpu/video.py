@@ -115,6 +115,8 @@ class _FrameCorrector:
         self.cal, self.pix_fmt, self.w, self.h, self.opts = cal, pix_fmt, w, h, opts
         self.full_range = full_range
         self.cache = {}
+        self._lock = threading.Lock()
+        self._local = threading.local()
         if pix_fmt in YUV420:
             self.layout, self.dtype, self.bits = YUV420[pix_fmt]
             self.path, self.array_format = "yuv420", pix_fmt
@@ -127,7 +129,9 @@ class _FrameCorrector:
         from .correct import Corrector, Yuv420Corrector
 
         key = (str(device), n)
-        if key not in self.cache:
+        with self._lock:
+            if key in self.cache:
+                return self.cache[key]
             o = self.opts
             if self.path == "yuv420":
                 self.cache[key] = Yuv420Corrector(self.cal, n, self.h, self.w, self.layout, self.dtype, self.bits,
@@ -136,12 +140,21 @@ class _FrameCorrector:
             else:
                 self.cache[key] = Corrector(self.cal, (n, self.h, self.w, 3), self.dtype, device, o.interp,
                                             o.border, 0.0, o.what)
-        return self.cache[key]
+            return self.cache[key]
 
     def run(self, device, frames):
-        """Decoded frames -> corrected arrays, on ``device`` (called by a device pool worker)."""
-        arrays = np.stack([f.to_ndarray(format=self.array_format) for f in frames])
-        return self._corrector(device, len(frames))(arrays)
+        """Decoded frames -> corrected arrays, on ``device`` (called by a device pool worker; on
+        CUDA through the worker's own pinned buffers and stream)."""
+        from .multi import staged_call
+
+        arrays = [f.to_ndarray(format=self.array_format) for f in frames]
+        corr = self._corrector(device, len(frames))
+        if self.path == "yuv420":
+            parts = (lambda: (corr.launch, corr.shape, corr.shape, corr.luma.wp_dtype))
+        else:
+            parts = (lambda: (corr.launch, corr.input_shape, corr.output_shape, corr.wp_dtype))
+        return staged_call(self._local, (str(device), len(frames)), corr.device, parts,
+                           lambda b: corr(np.stack(b)))(arrays)
 
 
 def _encoder_name(opts, in_codec):
@@ -217,6 +230,10 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         if opts.preset and enc in ("libx264", "libx265"):
             options["preset"] = opts.preset
         vout.codec_context.options = options
+        # frame and slice threads on every core, as the ffmpeg tool sets them (PyAV's default is
+        # slice threads only: about 2x slower for libx264 on 16 cores)
+        vout.codec_context.thread_count = 0
+        vout.codec_context.thread_type = "AUTO"
         if vin.sample_aspect_ratio:
             vout.codec_context.sample_aspect_ratio = vin.sample_aspect_ratio
         copies = {}
@@ -332,12 +349,12 @@ def _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progres
             while encoded.get()[0] is not _END:
                 pass
 
-    pool = DevicePool(opts.device)
+    pool = DevicePool(opts.device, cuda_workers=2)
     in_flight = collections.deque()  # (batch, future, t0), in frame order
 
     def flush(batch):
         in_flight.append((batch, pool.submit(corrector.run, batch), time.perf_counter()))
-        complete(len(pool.devices))
+        complete(pool.slots)
 
     def complete(limit):
         while len(in_flight) > limit:

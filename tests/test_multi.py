@@ -71,3 +71,30 @@ def test_folder_and_video_on_the_same_device_twice(tmp_path, rng):
     for (_, x), (_, y) in zip(a, b):
         np.testing.assert_array_equal(x, y)
     assert av is not None
+
+
+def test_stager_runs_batches_and_frame_lists_like_correct(rng):
+    # the pinned-buffer path of the folder and video pipelines, on the CPU device (CUDA adds only
+    # the pinned flag and a stream); a frame list is stacked into the buffer
+    from compcal_gpu.correct import Corrector, resolve_device
+    from compcal_gpu.stream import Stager
+
+    cal = calibration()
+    corr = Corrector(cal, (3, H, W, 3), np.uint8, "cpu")
+    st = Stager(corr.launch, corr.input_shape, corr.output_shape, corr.wp_dtype, resolve_device("cpu"))
+    for _ in range(2):  # the buffers are reused; each result is a new array
+        b = rng.integers(0, 256, (3, H, W, 3), dtype=np.uint8)
+        ref = cc.correct(b, cal, device="cpu")
+        out = st(b)
+        np.testing.assert_array_equal(out, ref)
+        np.testing.assert_array_equal(st(list(b)), ref)
+        np.testing.assert_array_equal(out, ref)
+    with pytest.raises(ValueError, match="batch must be"):
+        st(b[:2])
+
+
+def test_pool_slots_and_worker_count_check():
+    with DevicePool("cpu,cpu", cuda_workers=2) as pool:
+        assert pool.slots == 2  # the CPU device gets one worker an entry
+    with pytest.raises(ValueError, match="cuda_workers must be at least 1"):
+        DevicePool("cpu", cuda_workers=0)
