@@ -107,8 +107,8 @@ class CorrectorCache:
 def staged_call(local, key, device, parts, cpu_call):
     """The calling thread's :class:`~compcal_gpu.stream.Stager` for ``key`` (kept in the
     ``threading.local`` ``local``), built from ``parts() = (launch, in_shape, out_shape, wp_dtype)``
-    on CUDA; ``cpu_call`` on the CPU device."""
-    if not device.is_cuda:
+    on CUDA; ``cpu_call`` on the CPU device (None: a Stager there too)."""
+    if not device.is_cuda and cpu_call is not None:
         return cpu_call
     from .stream import Stager
 

@@ -35,10 +35,13 @@ class Stager:
         self.view_in = self.host_in.numpy()
 
     def __call__(self, batch) -> np.ndarray:
-        """Correct ``batch``: an array of the input shape, or a list of its frames (stacked
-        straight into the pinned buffer). Returns a new numpy array."""
+        """Correct ``batch``: an array of the input shape, a list of its frames (stacked
+        straight into the pinned buffer), or a callable that fills the buffer (given as a numpy
+        array of the input shape). Returns a new numpy array."""
         wp = _wp()
-        if isinstance(batch, np.ndarray):
+        if callable(batch):
+            batch(self.view_in)
+        elif isinstance(batch, np.ndarray):
             if batch.shape != self.view_in.shape:
                 raise ValueError(f"batch must be {self.view_in.shape}, got {batch.shape}")
             np.copyto(self.view_in, batch)

@@ -143,18 +143,46 @@ class _FrameCorrector:
             return self.cache[key]
 
     def run(self, device, frames):
-        """Decoded frames -> corrected arrays, on ``device`` (called by a device pool worker; on
-        CUDA through the worker's own pinned buffers and stream)."""
+        """Decoded frames -> corrected arrays, on ``device`` (called by a device pool worker)
+        through the worker's own staging buffers (pinned, and a stream, on CUDA); 4:2:0 frames
+        in the corrector's layout are copied plane by plane straight into them."""
         from .multi import staged_call
 
-        arrays = [f.to_ndarray(format=self.array_format) for f in frames]
         corr = self._corrector(device, len(frames))
         if self.path == "yuv420":
             parts = (lambda: (corr.launch, corr.shape, corr.shape, corr.luma.wp_dtype))
         else:
             parts = (lambda: (corr.launch, corr.input_shape, corr.output_shape, corr.wp_dtype))
-        return staged_call(self._local, (str(device), len(frames)), corr.device, parts,
-                           lambda b: corr(np.stack(b)))(arrays)
+        stager = staged_call(self._local, (str(device), len(frames)), corr.device, parts, None)
+        if self.path == "yuv420" and all(f.format.name == self.pix_fmt for f in frames):
+            def fill(view):
+                for i, f in enumerate(frames):
+                    frame_into(f, view[i], self.layout)
+            return stager(fill)
+        return stager([f.to_ndarray(format=self.array_format) for f in frames])
+
+
+def frame_into(frame, out: np.ndarray, layout: str) -> None:
+    """Copy a decoded 4:2:0 frame's planes into ``out`` (H * 3 / 2, W) as FFmpeg packs them
+    (Y, then U and V for ``"i420"`` or interleaved UV for ``"nv12"``), skipping the planes' row
+    padding; ``out.dtype`` is the sample type (uint8, or uint16 for 10-bit)."""
+    h, w = frame.height, frame.width
+    if not out.flags.c_contiguous or out.shape != (h * 3 // 2, w):
+        raise ValueError(f"out must be a contiguous ({h * 3 // 2}, {w}) array, got {out.shape}")
+    es = out.dtype.itemsize
+
+    def plane(k, rows, cols):
+        p = frame.planes[k]
+        return np.frombuffer(p, dtype=out.dtype).reshape(rows, p.line_size // es)[:, :cols]
+
+    out[:h] = plane(0, h, w)
+    if layout == "nv12":
+        out[h:] = plane(1, h // 2, w)
+        return
+    q = (h // 2) * (w // 2)
+    flat = out[h:].reshape(-1)
+    flat[:q].reshape(h // 2, w // 2)[...] = plane(1, h // 2, w // 2)
+    flat[q:].reshape(h // 2, w // 2)[...] = plane(2, h // 2, w // 2)
 
 
 def _encoder_name(opts, in_codec):

@@ -166,3 +166,21 @@ def test_unreadable_or_mismatched_video_is_a_one_line_error(tmp_path, capsys):
     assert main(["video", str(tmp_path / "ok.mp4"), "-c", str(tmp_path / "c.json"), "-o",
                  str(tmp_path / "keep.mp4"), "--device", "cpu"]) == 2
     assert (tmp_path / "keep.mp4").read_bytes() == b"precious"
+
+
+@pytest.mark.parametrize("fmt, layout, dtype", [("yuv420p", "i420", np.uint8), ("nv12", "nv12", np.uint8),
+                                                ("yuv420p10le", "i420", np.uint16)])
+def test_frame_planes_copy_like_to_ndarray(fmt, layout, dtype, rng):
+    # 50 px wide: the planes' rows are padded (line_size > width), which the copy must skip
+    from compcal_gpu.video import frame_into
+
+    h, w = 36, 50
+    top = 1024 if dtype == np.uint16 else 256
+    arr = rng.integers(0, top, (h * 3 // 2, w)).astype(dtype)
+    frame = av.VideoFrame.from_ndarray(arr, format=fmt)
+    assert frame.planes[0].line_size > w * np.dtype(dtype).itemsize
+    out = np.full_like(arr, 7)
+    frame_into(frame, out, layout)
+    np.testing.assert_array_equal(out, frame.to_ndarray(format=fmt))
+    with pytest.raises(ValueError, match="contiguous"):
+        frame_into(frame, np.empty((h * 3 // 2, w + 2), dtype)[:, :w], layout)
