@@ -188,9 +188,9 @@ class Corrector:
         if (self.vectorize and self.np_dtype == np.uint8 and self.interp == "bilinear" and frac is not None
                 and float(self.fill).is_integer()):
             alpha = bool(np.any(rows[:, [0, 1, 2, 6, 7, 8]] != 0))
-            self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, int(self.strip),
-                                                  bool(self.per_frame))
             lanes = strip_u8.LANES
+            self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, int(self.strip),
+                                                  bool(self.per_frame), wo % (lanes * int(self.strip)) == 0)
             self.fast_width = lanes * -(-wo // (lanes * int(self.strip)))
             self.block_dim = self.block_dim or 128
             self.fast_axes = functools.lru_cache(maxsize=64)(

@@ -6,8 +6,9 @@ The same map and area weights as :func:`kernels.remap.get_kernel`, arranged for 
   32 lanes of a warp read and write 32 neighbouring pixels per instruction (coalesced), while the
   coefficient row, the thread index arithmetic and the first map evaluation are paid once per
   strip: the numerators and the denominator of the map are linear along a row, so each further
-  pixel adds a constant to them, and its reciprocal is a hardware approximation refined by one
-  Newton step.
+  pixel adds a constant to them, and its reciprocal is the hardware approximation (within 1 ulp;
+  the position error it adds, about 1e-7 of the distance from the centre, is far below the
+  1/2^F rounding).
 * The sample position is clamped to [-1, n] (NaN to -1: outside), which changes nothing for the
   constant and replicate borders (for reflect-101 it is first folded into [0, n - 1]: bilinear
   sampling commutes with that reflection about the edge pixels' centres), and rounded to 1/2^F pixel with one float addition of a magic
@@ -73,7 +74,7 @@ def store_u8(dst: wp.array(dtype=wp.uint8), off: int, v: int): ...
 #if defined(__CUDA_ARCH__)
 float r;
 asm("rcp.approx.ftz.f32 %0, %1;" : "=f"(r) : "f"(x));
-return r * (2.0f - x * r);
+return r;
 #else
 return 1.0f / x;
 #endif
@@ -93,19 +94,20 @@ u.f = c + magic;
 return u.i - bias;
 #endif
 """)
-def fixed_relative(v: float, hi: float, magic: float, bias: int) -> int: ...
+def fixed_position(v: float, hi: float, magic: float, bias: int) -> int: ...
 
 
-# fixed_relative: ``round((clamp(v, -1, hi) - r0) * 2^F)`` for ``magic = 1.5 * 2^(23-F) - r0`` and
-# ``bias`` = the bits of 2^(23-F) plus 2^22 (see fixed_constants); NaN clamps to -1.
+# fixed_position: ``round(clamp(v, -1, hi) * 2^F)`` for ``magic = 1.5 * 2^(23-F) - r0`` and ``bias`` =
+# the bits of 2^(23-F), plus 2^22, minus r0 * 2^F (see fixed_constants); NaN clamps to -1. The
+# addition rounds ``v - r0`` to 1/2^F (|v - r0| < 2^(22-F)); r0 * 2^F is added back exactly.
 
 
 def fixed_constants(n: int, f: int):
-    """Kernel arguments of one input axis of n pixels for F bits: (r0, magic, bias) of
-    :func:`fixed_relative`, then the reflect-101 period 2 (n - 1) and its inverse (0 for n = 1)."""
+    """Kernel arguments of one input axis of n pixels for F bits: (magic, bias) of
+    :func:`fixed_position`, then the reflect-101 period 2 (n - 1) and its inverse (0 for n = 1)."""
     r0 = int(n) // 2
     period = 2.0 * (int(n) - 1)
-    return (r0, float(1.5 * 2.0 ** (23 - f) - r0), int(((150 - f) << 23) + (1 << 22)), period,
+    return (float(1.5 * 2.0 ** (23 - f) - r0), int(((150 - f) << 23) + (1 << 22) - (r0 << f)), period,
             1.0 / period if period else 0.0)
 
 
@@ -153,12 +155,18 @@ class Axes:
     rm: wp.uint32
     rs1: int
     rs2: int
-    rx: int
+    w: int  # input width and height, as ints, less one, and as floats (constant-bank operands)
+    h: int
+    wl: int
+    hl: int
+    fw: float
+    fh: float
+    fwl: float
+    fhl: float
     mx: float
     bx: int
     px: float
     ipx: float
-    ry: int
     my: float
     by: int
     py: float
@@ -181,28 +189,31 @@ def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int) ->
     a = Axes()
     a.wd, a.wm, a.ws1, a.ws2 = divisor_magic(width_threads)
     a.rd, a.rm, a.rs1, a.rs2 = divisor_magic(rows)
-    a.rx, a.mx, a.bx, a.px, a.ipx = fixed_constants(in_w, frac)
-    a.ry, a.my, a.by, a.py, a.ipy = fixed_constants(in_h, frac)
+    a.w, a.h, a.wl, a.hl = int(in_w), int(in_h), int(in_w) - 1, int(in_h) - 1
+    a.fw, a.fh, a.fwl, a.fhl = float(in_w), float(in_h), float(in_w - 1), float(in_h - 1)
+    a.mx, a.bx, a.px, a.ipx = fixed_constants(in_w, frac)
+    a.my, a.by, a.py, a.ipy = fixed_constants(in_h, frac)
     return a
 
 
 @functools.lru_cache(maxsize=None)
 def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP,
-                     per_frame: bool = False):
+                     per_frame: bool = False, full: bool = False):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
     :func:`frac_bits` for the *input* plane, ``alpha`` False for coefficient rows whose alpha
     terms are zero (the projective model: two additions a pixel fewer), ``strip`` pixels a thread
     (tuning), ``per_frame`` True to read row n of ``cf`` for frame n (else the ``co`` argument
-    serves every frame).
+    serves every frame), ``full`` True when the output width is a multiple of ``LANES * strip``
+    (no per-pixel end-of-row test).
 
     Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
     :class:`~kernels.remap.Plane` (pixels must be ``channels`` elements apart: ``sx`` is not
     read), ``cf`` (rows, 20) coefficient rows and ``co`` one row as a :class:`~kernels.remap.Coef`,
     ``fill``, ``row0`` (first output row of the launch), ``wo`` (output pixels a row) and
     ``ax`` = :func:`make_axes` (threads a row = ``LANES * ceil(wo / (LANES * strip))``, rows a
-    launch, the input axes). The launch has frames * rows * threads-a-row threads.
+    launch, the input axes; the input's size is read from here, not from ``sp``). The launch has frames * rows * threads-a-row threads.
     """
     if border not in BORDERS:
         raise ValueError(f"no strip kernel for border={border!r}")
@@ -240,8 +251,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         """Every channel of one output pixel from taps at a0, a1 (upper row) and b0, b1 (lower)."""
         out = vec_c()
         for ch in range(wp.static(nch)):
-            out[ch] = (load_u8(src, a0 + ch) * w00 + load_u8(src, a1 + ch) * w10
-                       + load_u8(src, b0 + ch) * w01 + load_u8(src, b1 + ch) * w11 + rnd) >> wp.static(shift)
+            out[ch] = (rnd + load_u8(src, a0 + ch) * w00 + load_u8(src, a1 + ch) * w10
+                       + load_u8(src, b0 + ch) * w01 + load_u8(src, b1 + ch) * w11) >> wp.static(shift)
         return out
 
     @wp.kernel(module="unique", module_options={"enable_backward": False}, **LEAN)
@@ -253,10 +264,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         t = i - r * ax.wd
         yo = r - n * ax.rd + row0
         x = (t >> 5) * wp.static(LANES * strip) + (t & wp.static(LANES - 1))
-        h = sp.h
-        w = sp.w
-        hx = float(w)
-        hy = float(h)
+        h = ax.h
+        w = ax.w
         fill_i = int(wp.clamp(wp.floor(fill + 0.5), 0.0, 255.0))
         c = co
         if wp.static(per_frame):
@@ -274,12 +283,20 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
             au = c.au[0] * xf + c.au[1] * yf + c.au[2]
             av = c.av[0] * xf + c.av[1] * yf + c.av[2]
         s_base = n * sp.sn
-        d_base = n * dp.sn + yo * dp.sy
+        o_first = n * dp.sn + yo * dp.sy + x * wp.static(nch)
         x_first = x
+        step_nu = wp.static(float(LANES)) * c.bu[0]
+        step_nv = wp.static(float(LANES)) * c.bv[0]
+        step_de = wp.static(float(LANES)) * c.g[0]
+        step_au = wp.static(float(LANES)) * c.au[0]
+        step_av = wp.static(float(LANES)) * c.av[0]
         # every pixel's loads first, then every store (no load waits behind a store)
         vals = mat_sc()
         for p in range(wp.static(strip)):
-            if x < wo:
+            todo = True
+            if wp.static(not full):
+                todo = x < wo
+            if todo:
                 inv = reciprocal(de)
                 u = nu * inv
                 v = nv * inv
@@ -287,11 +304,11 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                     u = u + au
                     v = v + av
                 tr = c.q + qk * (u * u + v * v)
-                fx = fixed_relative(fold(c.cx + tr * u, ax.px, ax.ipx, hx - 1.0), hx, ax.mx, ax.bx)
-                fy = fixed_relative(fold(c.cy + tr * v, ax.py, ax.ipy, hy - 1.0), hy, ax.my, ax.by)
-                x0 = (fx >> wp.static(frac)) + ax.rx
-                y0 = (fy >> wp.static(frac)) + ax.ry
-                if both_below(x0, w - 1, y0, h - 1):
+                fx = fixed_position(fold(c.cx + tr * u, ax.px, ax.ipx, ax.fwl), ax.fw, ax.mx, ax.bx)
+                fy = fixed_position(fold(c.cy + tr * v, ax.py, ax.ipy, ax.fhl), ax.fh, ax.my, ax.by)
+                x0 = fx >> wp.static(frac)
+                y0 = fy >> wp.static(frac)
+                if both_below(x0, ax.wl, y0, ax.hl):
                     # all four taps inside: row pointers plus constant offsets, no border
                     ex = fx & wp.static(mask)
                     ey = fy & wp.static(mask)
@@ -307,23 +324,26 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                     rnd = wp.static(half)
                     if wp.static(b_const):
                         rnd = rnd + fill_i * (wp.static(total) - (wx0 + wx1) * (wy0 + wy1))
-                    ra = s_base + wp.clamp(y0, 0, h - 1) * sp.sy
-                    rb = s_base + wp.min(y0 + 1, h - 1) * sp.sy
-                    xa = wp.clamp(x0, 0, w - 1) * wp.static(nch)
-                    xb = wp.min(x0 + 1, w - 1) * wp.static(nch)
+                    ra = s_base + wp.clamp(y0, 0, ax.hl) * sp.sy
+                    rb = s_base + wp.min(y0 + 1, ax.hl) * sp.sy
+                    xa = wp.clamp(x0, 0, ax.wl) * wp.static(nch)
+                    xb = wp.min(x0 + 1, ax.wl) * wp.static(nch)
                     vals[p] = blend(src, ra + xa, ra + xb, rb + xa, rb + xb, wx0 * wy0, wx1 * wy0, wx0 * wy1,
                                     wx1 * wy1, rnd)
             x = x + wp.static(LANES)
-            nu = nu + wp.static(float(LANES)) * c.bu[0]
-            nv = nv + wp.static(float(LANES)) * c.bv[0]
-            de = de + wp.static(float(LANES)) * c.g[0]
+            nu = nu + step_nu
+            nv = nv + step_nv
+            de = de + step_de
             if wp.static(alpha):
-                au = au + wp.static(float(LANES)) * c.au[0]
-                av = av + wp.static(float(LANES)) * c.av[0]
+                au = au + step_au
+                av = av + step_av
         x = x_first
         for p in range(wp.static(strip)):
-            if x < wo:
-                o = d_base + x * wp.static(nch)
+            todo = True
+            if wp.static(not full):
+                todo = x < wo
+            if todo:
+                o = o_first + p * wp.static(LANES * nch)
                 for ch in range(wp.static(nch)):
                     store_u8(dst, o + ch, vals[p, ch])
             x = x + wp.static(LANES)

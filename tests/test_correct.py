@@ -332,13 +332,14 @@ def test_host_pipeline_yields_each_batch_in_order(rng):
 
 
 @pytest.mark.parametrize("channels", [1, 3])
-def test_strip_kernel_pixels_per_thread_keep_the_accuracy(channels, rng):
+@pytest.mark.parametrize("w", [101, 128])  # 128: whole strips for 1, 2 and 4 px a thread (no end test)
+def test_strip_kernel_pixels_per_thread_keep_the_accuracy(channels, w, rng):
     # longer strips evaluate the map incrementally along the row: still within one code value of
     # the float64 reference, and the same value nearly everywhere
-    frames = np.stack([smooth_image(rng, 20, 101, channels, np.uint8) for _ in range(2)])
-    cal = random_calibration(rng, "paper", 101, 20)
+    frames = np.stack([smooth_image(rng, 20, w, channels, np.uint8) for _ in range(2)])
+    cal = random_calibration(rng, "paper", w, 20)
     one = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", strip=1)(frames)
-    for strip in (3, 4, 8):
+    for strip in (2, 3, 4, 8):
         other = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", strip=strip)(frames)
         assert np.mean(other == one) > 0.995
         for i in range(len(frames)):
