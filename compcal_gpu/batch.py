@@ -93,7 +93,7 @@ def _walk_images(folder, exclude):
         dirs[:] = sorted(d for d in dirs if not d.startswith(".")
                          and os.path.realpath(os.path.join(root, d)) not in exclude)
         for name in sorted(files):
-            if is_partial_of(name) or name.startswith("."):
+            if name.startswith("."):  # hidden files, our temporary files among them
                 continue
             if os.path.splitext(name)[1].lower() in exts:
                 found.append(os.path.join(root, name))

@@ -203,7 +203,7 @@ class Corrector:
         wp = _wp()
         self.rows = np.asarray(rows, dtype=np.float32)
         self.coef = wp.array(self.rows, dtype=wp.float32, device=self.device)
-        self.coef_row0 = kernels_module("strip_u8").coef_struct(self.rows[0])
+        self.coef_row0 = kernels_module("remap").coef_struct(self.rows[0])
 
     def empty_output(self):
         wp = _wp()

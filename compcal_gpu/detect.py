@@ -271,7 +271,8 @@ def _line_centres(g, p, t, reach, lw, polarity):
         d = across - pos[..., None]
         wts = ink * np.exp(d * d * c2)
         den = wts @ one
-        pos = np.where(np.abs(den) > 1e-9, ((wts * across) @ one) / np.where(np.abs(den) > 1e-9, den, 1.0), pos)
+        some = np.abs(den) > 1e-9
+        pos = np.where(some, ((wts * across) @ one) / np.where(some, den, 1.0), pos)
     ok = use & inside.all(-1) & (strength > 0)
     med = np.median(strength[ok]) if ok.any() else 1.0
     ok &= strength > 0.4 * med

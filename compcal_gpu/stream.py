@@ -12,6 +12,34 @@ from .correct import Corrector, _wp
 __all__ = ["HostPipeline", "Stager"]
 
 
+class _Slot:
+    """One set of staging buffers: device input and output arrays and their host twins (pinned on
+    CUDA, plain on the CPU device)."""
+
+    def __init__(self, in_shape, out_shape, wp_dtype, device):
+        wp = _wp()
+        pinned = bool(device.is_cuda)
+        self.dev_in = wp.empty(in_shape, dtype=wp_dtype, device=device)
+        self.dev_out = wp.empty(out_shape, dtype=wp_dtype, device=device)
+        self.host_in = wp.empty(in_shape, dtype=wp_dtype, device="cpu", pinned=pinned)
+        self.host_out = wp.empty(out_shape, dtype=wp_dtype, device="cpu", pinned=pinned)
+        self.view_in = self.host_in.numpy()
+
+    def fill(self, batch):
+        """Put ``batch`` into the host input buffer: an array of its shape and dtype, a list of its
+        frames (stacked straight into the buffer), or a callable that fills the buffer (given as a
+        numpy array of the input shape)."""
+        view = self.view_in
+        if callable(batch):
+            batch(view)
+        elif isinstance(batch, np.ndarray):
+            if batch.shape != view.shape or batch.dtype != view.dtype:
+                raise ValueError(f"batch must be {view.shape} {view.dtype}, got {batch.shape} {batch.dtype}")
+            np.copyto(view, batch)
+        else:
+            np.stack(batch, out=view)
+
+
 class Stager:
     """One batch at a time host -> device -> host through pinned buffers on a stream of its own
     (for pipelines whose worker threads each own one: their copies and kernels then overlap).
@@ -25,34 +53,21 @@ class Stager:
 
     def __init__(self, launch, in_shape, out_shape, wp_dtype, device):
         wp = _wp()
-        cuda = bool(device.is_cuda)
         self.launch = launch
-        self.stream = wp.Stream(device) if cuda else None
-        self.dev_in = wp.empty(in_shape, dtype=wp_dtype, device=device)
-        self.dev_out = wp.empty(out_shape, dtype=wp_dtype, device=device)
-        self.host_in = wp.empty(in_shape, dtype=wp_dtype, device="cpu", pinned=cuda)
-        self.host_out = wp.empty(out_shape, dtype=wp_dtype, device="cpu", pinned=cuda)
-        self.view_in = self.host_in.numpy()
+        self.stream = wp.Stream(device) if device.is_cuda else None
+        self.slot = _Slot(in_shape, out_shape, wp_dtype, device)
 
     def __call__(self, batch) -> np.ndarray:
-        """Correct ``batch``: an array of the input shape, a list of its frames (stacked
-        straight into the pinned buffer), or a callable that fills the buffer (given as a numpy
-        array of the input shape). Returns a new numpy array."""
+        """Correct ``batch`` (anything :meth:`_Slot.fill` takes); returns a new numpy array."""
         wp = _wp()
-        if callable(batch):
-            batch(self.view_in)
-        elif isinstance(batch, np.ndarray):
-            if batch.shape != self.view_in.shape:
-                raise ValueError(f"batch must be {self.view_in.shape}, got {batch.shape}")
-            np.copyto(self.view_in, batch)
-        else:
-            np.stack(batch, out=self.view_in)
-        wp.copy(self.dev_in, self.host_in, stream=self.stream)
-        self.launch(self.dev_in, self.dev_out, stream=self.stream)
-        wp.copy(self.host_out, self.dev_out, stream=self.stream)
+        b = self.slot
+        b.fill(batch)
+        wp.copy(b.dev_in, b.host_in, stream=self.stream)
+        self.launch(b.dev_in, b.dev_out, stream=self.stream)
+        wp.copy(b.host_out, b.dev_out, stream=self.stream)
         if self.stream is not None:
             wp.synchronize_stream(self.stream)
-        return self.host_out.numpy().copy()
+        return b.host_out.numpy().copy()
 
 
 class HostPipeline:
@@ -76,13 +91,9 @@ class HostPipeline:
         self.device = corrector.device
         self.depth = depth
         self.cuda = bool(self.device.is_cuda)
-        dt = corrector.wp_dtype
         if self.cuda:
-            self.dev_in = [wp.empty(corrector.input_shape, dtype=dt, device=self.device) for _ in range(depth)]
-            self.dev_out = [corrector.empty_output() for _ in range(depth)]
-            self.host_in = [wp.empty(corrector.input_shape, dtype=dt, device="cpu", pinned=True) for _ in range(depth)]
-            self.host_out = [wp.empty(corrector.output_shape, dtype=dt, device="cpu", pinned=True)
-                             for _ in range(depth)]
+            self.slots = [_Slot(corrector.input_shape, corrector.output_shape, corrector.wp_dtype, self.device)
+                          for _ in range(depth)]
             self.s_up, self.s_k, self.s_down = (wp.Stream(self.device) for _ in range(3))
             self.done = [None] * depth
 
@@ -93,28 +104,25 @@ class HostPipeline:
 
     def _submit(self, slot, batch):
         wp = _wp()
-        hin = self.host_in[slot]
-        src = batch
+        b = self.slots[slot]
+        src = batch  # a pinned Warp array uploads as it is
         if isinstance(batch, np.ndarray):
-            view = hin.numpy()
-            if batch.shape != view.shape or batch.dtype != view.dtype:
-                raise ValueError(f"batch must be {view.shape} {view.dtype}, got {batch.shape} {batch.dtype}")
-            np.copyto(view, batch)
-            src = hin
-        wp.copy(self.dev_in[slot], src, stream=self.s_up)
+            b.fill(batch)
+            src = b.host_in
+        wp.copy(b.dev_in, src, stream=self.s_up)
         up = self.s_up.record_event()
         self.s_k.wait_event(up)
-        self.corr.launch(self.dev_in[slot], self.dev_out[slot], stream=self.s_k)
+        self.corr.launch(b.dev_in, b.dev_out, stream=self.s_k)
         k = self.s_k.record_event()
         self.s_down.wait_event(k)
-        wp.copy(self.host_out[slot], self.dev_out[slot], stream=self.s_down)
+        wp.copy(b.host_out, b.dev_out, stream=self.s_down)
         self.done[slot] = self.s_down.record_event()
 
     def _collect(self, slot, copy):
         wp = _wp()
         wp.synchronize_event(self.done[slot])
         self.done[slot] = None
-        out = self.host_out[slot].numpy()
+        out = self.slots[slot].host_out.numpy()
         return out.copy() if copy else out
 
     def run(self, batches, copy: bool = False):

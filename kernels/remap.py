@@ -68,6 +68,17 @@ def load_coef(cf: wp.array2d(dtype=wp.float32), r: int) -> Coef:
     return c
 
 
+def coef_struct(row) -> Coef:
+    """The :class:`Coef` of one 20-float coefficient row on the host (the layout :func:`load_coef`
+    reads), for kernels that take the row as an argument."""
+    r = [float(v) for v in row]
+    c = Coef()
+    c.au, c.bu, c.av = wp.vec3(*r[0:3]), wp.vec3(*r[3:6]), wp.vec3(*r[6:9])
+    c.bv, c.g = wp.vec3(*r[9:12]), wp.vec3(*r[12:15])
+    c.k, c.cx, c.cy, c.q = r[15], r[16], r[17], r[19]
+    return c
+
+
 @wp.func
 def map_position(c: Coef, xo: float, yo: float) -> wp.vec2:
     """Output plane pixel (xo, yo) -> input plane position, from a folded coefficient row.

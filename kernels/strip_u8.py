@@ -11,14 +11,13 @@ The same map and area weights as :func:`kernels.remap.get_kernel`, arranged for 
   1/2^F rounding).
 * The sample position is clamped to [-1, n] (NaN to -1: outside), which changes nothing for the
   constant and replicate borders (for reflect-101 it is first folded into [0, n - 1]: bilinear
-  sampling commutes with that reflection about the edge pixels' centres), and rounded to 1/2^F pixel with one float addition of a magic
-  constant, whose bits then hold the fixed-point position (no float-to-int conversions, which run
-  at a quarter of the arithmetic rate). F = :func:`frac_bits` of the plane size: 11 (1/2048 px)
+  sampling commutes with that reflection about the edge pixels' centres), and rounded to 1/2^F
+  pixel with one float addition of a magic constant, whose bits then hold the fixed-point
+  position (no float-to-int conversions, which run at a quarter of the arithmetic rate). F = :func:`frac_bits` of the plane size: 11 (1/2048 px)
   up to 4093 pixels, one less for each doubling.
 * The four area weights are the products of 1-D weights in 1/2^F units; under the constant border
   a 1-D weight of a tap outside the image is 0 and the missing weight goes to the fill value, so
   each channel costs four integer multiply-adds and a shift, with no per-channel selects.
-
 * A pixel whose four taps are all inside the image (nearly all of them) takes a short path: no
   border handling, and the twelve byte addresses of an RGB pixel are two row pointers plus
   constant offsets (pixels are ``channels`` bytes apart, a build-time constant).
@@ -155,9 +154,7 @@ class Axes:
     rm: wp.uint32
     rs1: int
     rs2: int
-    w: int  # input width and height, as ints, less one, and as floats (constant-bank operands)
-    h: int
-    wl: int
+    wl: int  # input width and height less one, and as floats (constant-bank operands)
     hl: int
     fw: float
     fh: float
@@ -173,23 +170,12 @@ class Axes:
     ipy: float
 
 
-def coef_struct(row) -> Coef:
-    """A :class:`~kernels.remap.Coef` kernel argument from one 20-float coefficient row (the
-    layout of :func:`kernels.remap.load_coef`)."""
-    r = [float(v) for v in row]
-    c = Coef()
-    c.au, c.bu, c.av = wp.vec3(*r[0:3]), wp.vec3(*r[3:6]), wp.vec3(*r[6:9])
-    c.bv, c.g = wp.vec3(*r[9:12]), wp.vec3(*r[12:15])
-    c.k, c.cx, c.cy, c.q = r[15], r[16], r[17], r[19]
-    return c
-
-
 def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int) -> Axes:
     """The :class:`Axes` argument of one launch."""
     a = Axes()
     a.wd, a.wm, a.ws1, a.ws2 = divisor_magic(width_threads)
     a.rd, a.rm, a.rs1, a.rs2 = divisor_magic(rows)
-    a.w, a.h, a.wl, a.hl = int(in_w), int(in_h), int(in_w) - 1, int(in_h) - 1
+    a.wl, a.hl = int(in_w) - 1, int(in_h) - 1
     a.fw, a.fh, a.fwl, a.fhl = float(in_w), float(in_h), float(in_w - 1), float(in_h - 1)
     a.mx, a.bx, a.px, a.ipx = fixed_constants(in_w, frac)
     a.my, a.by, a.py, a.ipy = fixed_constants(in_h, frac)
@@ -213,7 +199,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     read), ``cf`` (rows, 20) coefficient rows and ``co`` one row as a :class:`~kernels.remap.Coef`,
     ``fill``, ``row0`` (first output row of the launch), ``wo`` (output pixels a row) and
     ``ax`` = :func:`make_axes` (threads a row = ``LANES * ceil(wo / (LANES * strip))``, rows a
-    launch, the input axes; the input's size is read from here, not from ``sp``). The launch has frames * rows * threads-a-row threads.
+    launch, the input axes). The launch has frames * rows * threads-a-row threads.
     """
     if border not in BORDERS:
         raise ValueError(f"no strip kernel for border={border!r}")
@@ -264,8 +250,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         t = i - r * ax.wd
         yo = r - n * ax.rd + row0
         x = (t >> 5) * wp.static(LANES * strip) + (t & wp.static(LANES - 1))
-        h = ax.h
-        w = ax.w
+        h = sp.h
+        w = sp.w
         fill_i = int(wp.clamp(wp.floor(fill + 0.5), 0.0, 255.0))
         c = co
         if wp.static(per_frame):

@@ -91,6 +91,8 @@ def test_stager_runs_batches_and_frame_lists_like_correct(rng):
         np.testing.assert_array_equal(out, ref)
     with pytest.raises(ValueError, match="batch must be"):
         st(b[:2])
+    with pytest.raises(ValueError, match="batch must be"):
+        st(b.astype(np.uint16))  # no silent cast into the uint8 buffer
 
 
 def test_pool_slots_and_worker_count_check():
