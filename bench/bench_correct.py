@@ -166,6 +166,14 @@ def main():
         cpm = cc.Corrector(pm, (n, h, w, 3), np.uint8, device=device)
         t = gpu_time(lambda: cpm.launch(src, dst), wp, device, a.reps)
         row("compcal bilinear 4K RGB u8, paper model (alpha terms)", n, t, nbytes_4k, copy_gbs)
+        hom = cc.Calibration("perspective", MODELS["perspective"].pack(
+            {s_: v for s_, v in zip(MODELS["projective"].slots, cal.params) if s_ in MODELS["perspective"].slots}),
+            (w, h))
+        for strip in (4, 8):
+            ch_ = cc.Corrector(hom, (n, h, w, 3), np.uint8, device=device, strip=strip)
+            t = gpu_time(lambda: ch_.launch(src, dst), wp, device, a.reps)
+            row(f"compcal bilinear 4K RGB u8, homography only (no radial term), {strip} px/thread", n, t, nbytes_4k,
+                copy_gbs)
 
     if "baselines" in sections:
         mx, my = cc.remap_maps(cal, (w, h))

@@ -183,19 +183,13 @@ class Corrector:
             self.strip = STRIP_DEFAULT["cuda" if self.device.is_cuda else "cpu"]
         if int(self.strip) < 1:
             raise ValueError(f"strip must be at least 1, got {self.strip!r}")
-        strip_u8 = kernels_module("strip_u8")
-        frac = strip_u8.frac_bits(w, h)
+        frac = kernels_module("strip_u8").frac_bits(w, h)
         if (self.vectorize and self.np_dtype == np.uint8 and self.interp == "bilinear" and frac is not None
                 and float(self.fill).is_integer()):
-            alpha = bool(np.any(rows[:, [0, 1, 2, 6, 7, 8]] != 0))
-            lanes = strip_u8.LANES
-            self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, int(self.strip),
-                                                  bool(self.per_frame), wo % (lanes * int(self.strip)) == 0)
-            self.fast_width = lanes * -(-wo // (lanes * int(self.strip)))
+            self._fast_frac = frac
+            self.fast_fill = int(min(max(float(self.fill), 0.0), 255.0))
             self.block_dim = self.block_dim or 128
-            self.fast_axes = functools.lru_cache(maxsize=64)(
-                lambda rows_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac))
-
+            self._pick_fast()
         self.block_dim = int(self.block_dim or 256)
 
     def set_rows(self, rows: np.ndarray):
@@ -204,6 +198,23 @@ class Corrector:
         self.rows = np.asarray(rows, dtype=np.float32)
         self.coef = wp.array(self.rows, dtype=wp.float32, device=self.device)
         self.coef_row0 = kernels_module("remap").coef_struct(self.rows[0])
+        if getattr(self, "_fast_frac", None) is not None:
+            self._pick_fast()
+
+    def _pick_fast(self):
+        """The strip kernel for the current rows: without the alpha or radial terms where every
+        row's are zero."""
+        strip_u8 = kernels_module("strip_u8")
+        _, h, w, ch = self.input_shape
+        wo = self.geometry.size[0]
+        alpha = bool(np.any(self.rows[:, [0, 1, 2, 6, 7, 8]] != 0))
+        radial = bool(np.any(self.rows[:, 15] != 0))
+        lanes, strip, frac = strip_u8.LANES, int(self.strip), self._fast_frac
+        self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, strip, bool(self.per_frame),
+                                              wo % (lanes * strip) == 0, radial)
+        self.fast_width = lanes * -(-wo // (lanes * strip))
+        self.fast_axes = functools.lru_cache(maxsize=64)(
+            lambda rows_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac))
 
     def empty_output(self):
         wp = _wp()
@@ -224,7 +235,7 @@ class Corrector:
         def run(r0, r1):
             if fast:
                 kernel, dim = self.fast, n * (r1 - r0) * self.fast_width
-                inputs = [s_flat, sp, d_flat, dp, self.coef, self.coef_row0, float(self.fill), r0, wo,
+                inputs = [s_flat, sp, d_flat, dp, self.coef, self.coef_row0, self.fast_fill, r0, wo,
                           self.fast_axes(r1 - r0)]
             else:
                 kernel, dim = self.kernel, n * (r1 - r0) * wo

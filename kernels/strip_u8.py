@@ -96,9 +96,27 @@ return u.i - bias;
 def fixed_position(v: float, hi: float, magic: float, bias: int) -> int: ...
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return (int)((unsigned)__float_as_int(v + magic) - (unsigned)bias);
+#else
+union { float f; unsigned i; } u;
+u.f = v + magic;
+return (int)(u.i - (unsigned)bias);
+#endif
+""")
+def fixed_unclamped(v: float, magic: float, bias: int) -> int: ...
+
+
 # fixed_position: ``round(clamp(v, -1, hi) * 2^F)`` for ``magic = 1.5 * 2^(23-F) - r0`` and ``bias`` =
 # the bits of 2^(23-F), plus 2^22, minus r0 * 2^F (see fixed_constants); NaN clamps to -1. The
 # addition rounds ``v - r0`` to 1/2^F (|v - r0| < 2^(22-F)); r0 * 2^F is added back exactly.
+# fixed_unclamped is the same without the clamp. Its integer part ``>> F`` lies in [0, n - 1) only
+# when ``v + magic`` landed in the binade [2^(23-F), 2^(24-F)), where both give the same bits: a
+# sum above that binade (also +inf and NaN) gives an integer part above r0 + 2^(22-F) > n, one
+# below it a negative one, and a negative sum (sign bit set) a negative one or, where the 32-bit
+# subtraction wraps, one above 2^29 >> F > n. So the interior test runs on unclamped positions
+# and only the border path clamps (tests: far, infinite and NaN positions give the fill value).
 
 
 def fixed_constants(n: int, f: int):
@@ -184,12 +202,14 @@ def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int) ->
 
 @functools.lru_cache(maxsize=None)
 def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP,
-                     per_frame: bool = False, full: bool = False):
+                     per_frame: bool = False, full: bool = False, radial: bool = True):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
     :func:`frac_bits` for the *input* plane, ``alpha`` False for coefficient rows whose alpha
-    terms are zero (the projective model: two additions a pixel fewer), ``strip`` pixels a thread
+    terms are zero (the projective model: two additions a pixel fewer), ``radial`` False for rows
+    whose k is zero (no radial factor: the centre and q are folded into the numerators once a
+    thread, five operations a pixel fewer), ``strip`` pixels a thread
     (tuning), ``per_frame`` True to read row n of ``cf`` for frame n (else the ``co`` argument
     serves every frame), ``full`` True when the output width is a multiple of ``LANES * strip``
     (no per-pixel end-of-row test).
@@ -197,7 +217,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
     :class:`~kernels.remap.Plane` (pixels must be ``channels`` elements apart: ``sx`` is not
     read), ``cf`` (rows, 20) coefficient rows and ``co`` one row as a :class:`~kernels.remap.Coef`,
-    ``fill``, ``row0`` (first output row of the launch), ``wo`` (output pixels a row) and
+    ``fill`` (the constant border's code value, 0..255), ``row0`` (first output row of the launch), ``wo`` (output pixels a row) and
     ``ax`` = :func:`make_axes` (threads a row = ``LANES * ceil(wo / (LANES * strip))``, rows a
     launch, the input axes). The launch has frames * rows * threads-a-row threads.
     """
@@ -243,7 +263,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
 
     @wp.kernel(module="unique", module_options={"enable_backward": False}, **LEAN)
     def remap_strip(src: wp.array(dtype=wp.uint8), sp: Plane, dst: wp.array(dtype=wp.uint8), dp: Plane,
-                    cf: wp.array2d(dtype=wp.float32), co: Coef, fill: float, row0: int, wo: int, ax: Axes):
+                    cf: wp.array2d(dtype=wp.float32), co: Coef, fill: int, row0: int, wo: int, ax: Axes):
         i = wp.tid()
         r = divide(i, ax.wd, ax.wm, ax.ws1, ax.ws2)
         n = divide(r, ax.rd, ax.rm, ax.rs1, ax.rs2)
@@ -252,11 +272,9 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         x = (t >> 5) * wp.static(LANES * strip) + (t & wp.static(LANES - 1))
         h = sp.h
         w = sp.w
-        fill_i = int(wp.clamp(wp.floor(fill + 0.5), 0.0, 255.0))
         c = co
         if wp.static(per_frame):
             c = load_coef(cf, n)
-        qk = c.q * c.k
         xf = float(x)
         yf = float(yo)
         # map terms at the strip's first pixel; each later pixel adds LANES * (x coefficient)
@@ -268,6 +286,16 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         if wp.static(alpha):
             au = c.au[0] * xf + c.au[1] * yf + c.au[2]
             av = c.av[0] * xf + c.av[1] * yf + c.av[2]
+        if wp.static(not radial):
+            # position = centre + q u: fold q and the centre into the linear terms
+            if wp.static(alpha):
+                au = c.q * au + c.cx
+                av = c.q * av + c.cy
+                nu = c.q * nu
+                nv = c.q * nv
+            else:
+                nu = c.q * nu + c.cx * de
+                nv = c.q * nv + c.cy * de
         s_base = n * sp.sn
         o_first = n * dp.sn + yo * dp.sy + x * wp.static(nch)
         x_first = x
@@ -276,6 +304,15 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         step_de = wp.static(float(LANES)) * c.g[0]
         step_au = wp.static(float(LANES)) * c.au[0]
         step_av = wp.static(float(LANES)) * c.av[0]
+        if wp.static(not radial):
+            step_au = c.q * step_au
+            step_av = c.q * step_av
+            if wp.static(alpha):
+                step_nu = c.q * step_nu
+                step_nv = c.q * step_nv
+            else:
+                step_nu = c.q * step_nu + c.cx * step_de
+                step_nv = c.q * step_nv + c.cy * step_de
         # every pixel's loads first, then every store (no load waits behind a store)
         vals = mat_sc()
         for p in range(wp.static(strip)):
@@ -289,9 +326,15 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                 if wp.static(alpha):
                     u = u + au
                     v = v + av
-                tr = c.q + qk * (u * u + v * v)
-                fx = fixed_position(fold(c.cx + tr * u, ax.px, ax.ipx, ax.fwl), ax.fw, ax.mx, ax.bx)
-                fy = fixed_position(fold(c.cy + tr * v, ax.py, ax.ipy, ax.fhl), ax.fh, ax.my, ax.by)
+                if wp.static(radial):
+                    tr = c.q + c.q * c.k * (u * u + v * v)
+                    u = c.cx + tr * u
+                    v = c.cy + tr * v
+                u = fold(u, ax.px, ax.ipx, ax.fwl)
+                v = fold(v, ax.py, ax.ipy, ax.fhl)
+                # unclamped fixed point serves the interior test (see fixed_unclamped)
+                fx = fixed_unclamped(u, ax.mx, ax.bx)
+                fy = fixed_unclamped(v, ax.my, ax.by)
                 x0 = fx >> wp.static(frac)
                 y0 = fy >> wp.static(frac)
                 if both_below(x0, ax.wl, y0, ax.hl):
@@ -305,11 +348,15 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                     vals[p] = blend(src, a0, a0 + wp.static(nch), b0, b0 + wp.static(nch), ix * iy, ex * iy,
                                     ix * ey, ex * ey, wp.static(half))
                 else:
+                    fx = fixed_position(u, ax.fw, ax.mx, ax.bx)
+                    fy = fixed_position(v, ax.fh, ax.my, ax.by)
+                    x0 = fx >> wp.static(frac)
+                    y0 = fy >> wp.static(frac)
                     wx0, wx1 = weights(fx & wp.static(mask), x0, w)
                     wy0, wy1 = weights(fy & wp.static(mask), y0, h)
                     rnd = wp.static(half)
                     if wp.static(b_const):
-                        rnd = rnd + fill_i * (wp.static(total) - (wx0 + wx1) * (wy0 + wy1))
+                        rnd = rnd + fill * (wp.static(total) - (wx0 + wx1) * (wy0 + wy1))
                     ra = s_base + wp.clamp(y0, 0, ax.hl) * sp.sy
                     rb = s_base + wp.min(y0 + 1, ax.hl) * sp.sy
                     xa = wp.clamp(x0, 0, ax.wl) * wp.static(nch)

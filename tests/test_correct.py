@@ -247,13 +247,18 @@ def test_yuv420_rejects_odd_sizes(rng):
 
 @pytest.mark.parametrize("channels", [1, 3, 4])
 @pytest.mark.parametrize("border", ["constant", "replicate", "reflect"])
-def test_strip_uint8_kernel_equals_the_plain_kernel(channels, border, rng):
+@pytest.mark.parametrize("name", ["paper", "projective", "perspective"])
+def test_strip_uint8_kernel_equals_the_plain_kernel(channels, border, name, rng):
     # the strip kernel (fixed-point weights) against the one-pixel float kernel and the float64
-    # reference: within one code value, and nearly always the same value; 75 px: a partial strip
+    # reference: within one code value, and nearly always the same value; 75 px: a partial strip.
+    # The models build the kernel with and without its alpha and radial terms.
     n, h, w = 2, 30, 75
     frames = np.stack([smooth_image(rng, h, w, channels, np.uint8) for _ in range(n)])
-    cal = random_calibration(rng, "paper", w, h)
+    cal = random_calibration(rng, name, w, h)
     fast = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0)
+    rows = fast.rows
+    assert np.any(rows[:, [0, 1, 2, 6, 7, 8]] != 0) == (name == "paper")
+    assert np.any(rows[:, 15] != 0) == (name != "perspective")
     slow = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0, vectorize=False)
     assert fast.fast is not None and slow.fast is None
     a, b = fast(frames).astype(int), slow(frames).astype(int)
@@ -288,24 +293,40 @@ def reflect101(i, n):
     return np.where(j >= n, period - j, j)
 
 
+def test_set_rows_rebuilds_the_strip_kernel_for_new_terms(rng):
+    # a corrector built for perspective rows (no alpha, no radial terms) given paper rows later
+    frames = np.stack([smooth_image(rng, 20, 48, 3, np.uint8)])
+    simple, paper = random_calibration(rng, "perspective", 48, 20), random_calibration(rng, "paper", 48, 20)
+    corr = cc.Corrector(simple, frames.shape, np.uint8, device="cpu")
+    other = cc.Corrector(paper, frames.shape, np.uint8, device="cpu")
+    corr.set_rows(other.rows)
+    assert corr.fast is other.fast
+    np.testing.assert_array_equal(corr(frames), other(frames))
+
+
 def test_strip_kernel_is_skipped_for_a_fractional_fill(rng):
     cal = random_calibration(rng, "projective", 32, 24)
     assert cc.Corrector(cal, (1, 24, 32, 3), np.uint8, device="cpu", fill=10.5).fast is None
 
 
 @pytest.mark.parametrize("vectorize", [True, False])
-def test_far_outside_and_nan_positions_take_the_fill_value(vectorize, rng):
-    # maps that send pixels far outside, or through a zero denominator to inf/NaN positions:
-    # every pixel whose float64 position is not within one pixel of the image gets the fill value
+@pytest.mark.parametrize("k", [0.0, 1e-9])
+def test_far_outside_and_nan_positions_take_the_fill_value(vectorize, k, rng):
+    # maps that send pixels far outside (including past float32's range), or through a zero
+    # denominator to inf/NaN positions: every pixel whose float64 position is not within one pixel
+    # of the image gets the fill value (the strip kernel's interior test runs on unclamped
+    # positions; k = 0 builds it without the radial factor)
     frames = smooth_image(rng, 16, 40, 3, np.uint8)[None]
     ys, xs = np.mgrid[0:16, 0:40].astype(float)
+    model = MODELS["projective"]
     for params in ({"a3": 1e6, "xc": 20, "yc": 8}, {"a3": -3e5, "b3": 4e5, "xc": 20, "yc": 8},
+                   {"a3": -1e30, "b3": 3e38, "xc": 20, "yc": 8}, {"a3": -4100.0, "xc": 20, "yc": 8},
                    {"c1": -1.0 / 20, "xc": 20, "yc": 8}):
-        cal = cc.Calibration("projective", MODELS["projective"].pack(params), (40, 16))
+        cal = cc.Calibration("projective", model.pack({**params, "k": k}), (40, 16))
         corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=7.0, vectorize=vectorize)
         assert (corr.fast is not None) == vectorize
         with np.errstate(all="ignore"):
-            pos = MODELS["projective"].forward(cal.params, np.stack([xs.ravel(), ys.ravel()], 1))
+            pos = model.forward(cal.params, np.stack([xs.ravel(), ys.ravel()], 1))
         far = ~((pos[:, 0] > -1) & (pos[:, 0] < 40) & (pos[:, 1] > -1) & (pos[:, 1] < 16)).reshape(16, 40)
         assert far.sum() > 40
         assert np.all(corr(frames)[0][far] == 7)
