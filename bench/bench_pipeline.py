@@ -206,6 +206,62 @@ def bench_video(work, cal, maps, frames, device, batch):
               f"without filter {rows['ffmpeg decode + encode, no filter'] / rows['compcal video']:.2f}x", flush=True)
 
 
+def video_stages(work, frames):
+    """Where a plain PyAV decode + encode loses to the ffmpeg tool: each stage alone, both ways."""
+    import av
+
+    clip = os.path.join(work, "clip.mp4")
+    rows = {}
+    for label, ttype in (("PyAV decode only, thread_type AUTO", "AUTO"), ("PyAV decode only, default threads", None)):
+        t0 = time.perf_counter()
+        with av.open(clip) as inp:
+            vin = inp.streams.video[0]
+            if ttype:
+                vin.thread_type = ttype
+            n = sum(1 for _ in inp.decode(vin))
+        rows[label] = (n, time.perf_counter() - t0)
+    with av.open(clip) as inp:
+        vin = inp.streams.video[0]
+        vin.thread_type = "AUTO"
+        t0 = time.perf_counter()
+        planes = [f.to_ndarray(format="yuv420p") for f in inp.decode(vin)]
+        rows["PyAV decode + to_ndarray(yuv420p)"] = (len(planes), time.perf_counter() - t0)
+    for label, threads in (("PyAV encode only (from_ndarray + libx264, frame+slice threads)", "AUTO"),):
+        t0 = time.perf_counter()
+        with av.open(os.path.join(work, "e.mp4"), "w") as o:
+            v = o.add_stream("libx264", rate=30)
+            v.width, v.height, v.pix_fmt = W, H, "yuv420p"
+            v.codec_context.options = {"crf": CRF, "preset": PRESET}
+            v.codec_context.thread_count = 0
+            v.codec_context.thread_type = threads
+            for i, a in enumerate(planes):
+                f = av.VideoFrame.from_ndarray(a, format="yuv420p")
+                f.pts = i
+                for p in v.encode(f):
+                    o.mux(p)
+            for p in v.encode():
+                o.mux(p)
+        rows[label] = (len(planes), time.perf_counter() - t0)
+    exe = ffmpeg_exe()
+    if exe:
+        t0 = time.perf_counter()
+        subprocess.run([exe, "-loglevel", "error", "-i", clip, "-f", "null", "-"], check=True)
+        rows["ffmpeg decode only (-f null)"] = (frames, time.perf_counter() - t0)
+        raw = os.path.join(work, "raw.yuv")
+        with open(raw, "wb") as fh:
+            for a in planes:
+                fh.write(a.tobytes())
+        t0 = time.perf_counter()
+        subprocess.run([exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "yuv420p", "-s", f"{W}x{H}",
+                        "-r", "30", "-i", raw, "-c:v", "libx264", "-crf", CRF, "-preset", PRESET,
+                        os.path.join(work, "e2.mp4")], check=True)
+        rows["ffmpeg encode only (raw yuv420p file in)"] = (frames, time.perf_counter() - t0)
+        os.remove(raw)
+    print("video stages alone:", flush=True)
+    for label, (n, t) in rows.items():
+        print(f"    {label:<66} {n / t:8.1f} fps  ({t:.2f} s)", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--jpegs", type=int, default=500)
@@ -215,6 +271,7 @@ def main():
     ap.add_argument("--device", default=None)
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
+    ap.add_argument("--video-stages", action="store_true", help="also time each video stage alone")
     args = ap.parse_args()
     device = str(resolve_device(args.device))
     shutil.rmtree(args.work, ignore_errors=True)
@@ -231,6 +288,8 @@ def main():
         bench_folder("1920x1080 16-bit RGB TIFF (LZW)", tdir, cal, cal_path, args.work, device, args.threads, args.batch)
     if args.frames:
         bench_video(args.work, cal, maps, args.frames, device, args.batch)
+        if args.video_stages:
+            video_stages(args.work, args.frames)
     shutil.rmtree(args.work, ignore_errors=True)
 
 

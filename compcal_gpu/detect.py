@@ -32,7 +32,11 @@ TWO_PASS = True  # refine again from the refined positions (windows centred on t
 COMPLETE_ROUNDS = 4  # rings of crossings added by prediction (corners of strong distortion)
 COMPLETE_MARGIN = 2.0  # px from the border for a crossing found by prediction
 COMPLETE_SCATTER = 4.0  # a predicted crossing's line fits may scatter this many times the typical
-ALONG = 1.8  # along-line fit range, in half-spacings (up to the neighbouring crossings)
+ALONG = 3.8  # along-line fit range, in half-spacings (nearly two cells each side)
+SKIP_SLACK = 0.1  # samples skipped around the neighbouring crossings: r_in plus this many spacings
+DEG = 3  # degree of the polynomial fitted to a line's centres
+SE_K = 5.0  # a crossing whose standard error exceeds SE_K times the median and SE_FLOOR is dropped
+SE_FLOOR = 0.03  # px
 DOT_SMOOTH = 1.0  # Gaussian sigma (px) of the image the dot mask is thresholded from
 DOT_MIN_AREA = 12  # px; smaller components are speckle, left out of the typical dot size
 
@@ -59,6 +63,9 @@ class Detection:
             bias correction in :func:`compcal_gpu.calibrate.calibrate_image`).
         labeller: what labelled the points: ``"compcal"`` (our lattice labelling),
             ``"cv2.findCirclesGrid"``, ``"cv2.findChessboardCornersSB"`` or the classic detector.
+        stderr: lines only: (N,) each point's standard error from its two line fits (px): the
+            fits' residual scatter carried to the crossing through their covariance, so it grows
+            where a line's centres lie on one side only and the fit is extrapolated.
     """
 
     points: np.ndarray
@@ -71,6 +78,7 @@ class Detection:
     polarity: str = "dark"
     radius: float = float("nan")  # dots: median radius of the blobs from their second moments, px
     labeller: str = "compcal"  # what gave the lattice indices
+    stderr: np.ndarray = field(default_factory=lambda: np.empty(0))  # lines: (N,) px, see _refine_lines
 
 
 def _gray(image):
@@ -223,7 +231,28 @@ def _neighbour_dirs(points, indices):
     return dirs, reach
 
 
-def _line_centres(g, p, t, reach, lw, polarity):
+def _crossings_along(points, indices, dirs, reach):
+    """Offsets (N, 2, 4, 2) from each point to the crossings k = -2, -1, 1, 2 steps along each of
+    its two lattice lines: the labelled points where they exist, else ``k * 2 * reach * dir``
+    (NaN where the direction is). The line fits skip the samples near them."""
+    idx = np.asarray(indices, dtype=np.int64)
+    n = len(points)
+    out = np.full((n, 2, 4, 2), np.nan)
+    if n == 0:
+        return out
+    lo = idx.min(axis=0) - 2
+    table = np.full(tuple(idx.max(axis=0) - lo + 3), -1, dtype=np.int64)
+    table[idx[:, 0] - lo[0], idx[:, 1] - lo[1]] = np.arange(n)
+    for a, step in enumerate(((1, 0), (0, 1))):
+        for c, k in enumerate((-2, -1, 1, 2)):
+            j = table[idx[:, 0] - lo[0] + k * step[0], idx[:, 1] - lo[1] + k * step[1]]
+            guess = k * 2.0 * reach[:, a, None] * dirs[:, a]
+            # a lattice direction may run against the fitted direction: the sign comes from the guess
+            out[:, a, c] = np.where((j >= 0)[:, None], points[np.maximum(j, 0)] - points, guess)
+    return out
+
+
+def _line_centres(g, p, t, reach, lw, polarity, near=None):
     """Centres of one line through each point, on the pixel grid (no interpolation).
 
     For a line closer to horizontal, each pixel column near the point gives the darkness-weighted
@@ -239,12 +268,19 @@ def _line_centres(g, p, t, reach, lw, polarity):
     pc = np.where(col, p[:, 1], p[:, 0])
     slope = np.where(col, t[:, 1] / np.where(col, t[:, 0], 1.0), t[:, 0] / np.where(col, 1.0, t[:, 1]))
     r_in = np.full(len(p), np.ceil(0.75 * lw + INNER_PAD))
-    r_out = np.maximum(np.floor(reach * np.where(col, np.abs(t[:, 0]), np.abs(t[:, 1]))), r_in + 3)
+    proj = np.where(col, np.abs(t[:, 0]), np.abs(t[:, 1]))
+    r_out = np.maximum(np.floor(ALONG * reach * proj), r_in + 3)
     smax = int(r_out.max())
     steps = np.arange(-smax, smax + 1)
     along = np.round(pa)[:, None] + steps[None, :]  # integer columns (or rows)
     rel = along - pa[:, None]
     use = (np.abs(rel) >= r_in[:, None]) & (np.abs(rel) <= r_out[:, None])
+    if near is not None:  # skip the samples near the other crossings on this line
+        near_a = np.where(col[:, None], near[:, :, 0], near[:, :, 1])  # (P, K) along offsets
+        slack = r_in + SKIP_SLACK * 2.0 * reach * proj
+        for c in range(near_a.shape[1]):
+            d = np.abs(rel - near_a[:, c, None])
+            use &= ~(d < slack[:, None])
     centre = pc[:, None] + slope[:, None] * rel  # predicted line position across
     half = int(np.ceil(0.5 * lw + HALO))
     offs = np.arange(-half, half + 1)
@@ -279,14 +315,21 @@ def _line_centres(g, p, t, reach, lw, polarity):
     return rel, pos - pc[:, None], np.where(ok, 1.0, 0.0), col
 
 
-def _fit_quadratic(x, y, wgt):
-    """Weighted least squares ``y = q0 + q1 x + q2 x^2`` per row; (P, 3) and a validity mask."""
-    basis = np.stack([np.ones_like(x), x, x * x], axis=-1)
+def _fit_poly(x, y, wgt):
+    """Weighted least squares ``y = q0 + q1 x + ... + qD x^D`` (D = DEG) per row: coefficients
+    (P, D + 1), their unscaled covariance ``(A^T W A)^-1`` (P, D + 1, D + 1) and a validity mask."""
+    basis = _powers(x)
     ata = np.einsum("psi,ps,psj->pij", basis, wgt, basis)
     atb = np.einsum("psi,ps,ps->pi", basis, wgt, y)
-    good = np.count_nonzero(wgt > 0, axis=-1) >= 6
-    ata[~good] = np.eye(3)
-    return np.linalg.solve(ata + 1e-9 * np.eye(3), atb[..., None])[..., 0], good
+    good = np.count_nonzero(wgt > 0, axis=-1) >= 2 * (DEG + 1)
+    ata[~good] = np.eye(DEG + 1)
+    cov = np.linalg.inv(ata + 1e-9 * np.eye(DEG + 1))
+    return np.einsum("pij,pj->pi", cov, atb), cov, good
+
+
+def _powers(x):
+    """(..., DEG + 1) powers 0..DEG of x."""
+    return np.stack([x ** k for k in range(DEG + 1)], axis=-1)
 
 
 def _refine_lines(g, pts, indices, lw, polarity, only=None):
@@ -295,24 +338,28 @@ def _refine_lines(g, pts, indices, lw, polarity, only=None):
     ``only`` (N,) bool limits the work to some points (the others only lend their positions to
     the line directions); the rest come back unchanged with ok False."""
     dirs, reach = _neighbour_dirs(pts, indices)
+    near = _crossings_along(pts, indices, dirs, reach)
     ok = np.isfinite(dirs).all(axis=(1, 2)) & np.isfinite(reach).all(axis=1)
     if only is not None:
         ok &= only
     out = pts.copy()
     if not ok.any():
-        return out, ok, np.full(len(pts), np.inf)
+        return out, ok, np.full(len(pts), np.inf), np.full(len(pts), np.inf)
     p = pts[ok]
-    fits, modes = [], []
+    fits, modes, covs, sds = [], [], [], []
     good = np.ones(len(p), bool)
     scatter = np.zeros(len(p))
     for a in range(2):
-        rel, pos, wgt, col = _line_centres(g, p, dirs[ok, a], ALONG * reach[ok].min(axis=1), lw, polarity)
-        q, gd = _fit_quadratic(rel, pos, wgt)
+        rel, pos, wgt, col = _line_centres(g, p, dirs[ok, a], reach[ok].min(axis=1), lw, polarity, near[ok, a])
+        q, cov, gd = _fit_poly(rel, pos, wgt)
         fits.append(q)
         modes.append(col)
+        covs.append(cov)
         good &= gd
-        resid = pos - (q[:, :1] + q[:, 1:2] * rel + q[:, 2:3] * rel * rel)
-        scatter = np.maximum(scatter, np.sqrt((wgt * resid ** 2).sum(-1) / np.maximum(wgt.sum(-1), 1.0)))
+        resid = pos - np.einsum("psi,pi->ps", _powers(rel), q)
+        n_c = wgt.sum(-1)
+        sds.append(np.sqrt((wgt * resid ** 2).sum(-1) / np.maximum(n_c - DEG - 1.0, 1.0)))
+        scatter = np.maximum(scatter, np.sqrt((wgt * resid ** 2).sum(-1) / np.maximum(n_c, 1.0)))
     # a point is (X, Y) relative to p; a column-mode line says Y = f(X), a row-mode line X = f(Y)
     sol = np.zeros((len(p), 2))
     for _ in range(5):
@@ -322,8 +369,8 @@ def _refine_lines(g, pts, indices, lw, polarity, only=None):
             q, col = fits[a], modes[a]
             u = np.where(col, sol[:, 0], sol[:, 1])  # the along coordinate
             v = np.where(col, sol[:, 1], sol[:, 0])  # the across coordinate
-            fv = q[:, 0] + q[:, 1] * u + q[:, 2] * u * u
-            dv = q[:, 1] + 2 * q[:, 2] * u
+            fv = np.einsum("pi,pi->p", _powers(u), q)
+            dv = np.einsum("pi,pi->p", _powers(u)[:, :-1], q[:, 1:] * np.arange(1, DEG + 1))
             f[:, a] = v - fv
             jac[:, a, 0] = np.where(col, -dv, 1.0)
             jac[:, a, 1] = np.where(col, 1.0, -dv)
@@ -333,12 +380,26 @@ def _refine_lines(g, pts, indices, lw, polarity, only=None):
         sol -= np.stack([(jac[:, 1, 1] * f[:, 0] - jac[:, 0, 1] * f[:, 1]) / det,
                          (-jac[:, 1, 0] * f[:, 0] + jac[:, 0, 0] * f[:, 1]) / det], axis=1)
     good &= np.hypot(*sol.T) < 0.5 * lw + 2.0
+    # standard error of the crossing: each fit's value at the crossing varies by sd * sqrt(b^T C b)
+    # (b = the powers of u); the intersection carries it through the inverse Jacobian
+    var = np.empty((len(p), 2))
+    for a in range(2):
+        u = np.where(modes[a], sol[:, 0], sol[:, 1])
+        b = _powers(u)
+        var[:, a] = sds[a] ** 2 * np.einsum("pi,pij,pj->p", b, covs[a], b)
+    det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
+    det = np.where(np.abs(det) > 1e-12, det, 1.0)
+    # inverse Jacobian rows (j11, -j01; -j10, j00) / det; the variance of |delta sol|
+    se = np.sqrt(((jac[:, 1, 1] ** 2 + jac[:, 1, 0] ** 2) * var[:, 0]
+                  + (jac[:, 0, 1] ** 2 + jac[:, 0, 0] ** 2) * var[:, 1])) / np.abs(det)
     idx = np.flatnonzero(ok)
     out[idx[good]] = p[good] + sol[good]
     ok[idx[~good]] = False
     quality = np.full(len(pts), np.inf)
     quality[idx] = scatter
-    return out, ok, quality
+    stderr = np.full(len(pts), np.inf)
+    stderr[idx] = se
+    return out, ok, quality, stderr
 
 
 def _lines(g):
@@ -354,60 +415,64 @@ def _lines(g):
         raise DetectionError(str(exc)) from None
     cents = cand[keep]
     # two passes: refine, then refine again from the refined positions (better directions)
-    pts, ok, scatter = _refine_lines(g, cents, idx, lw, polarity)
+    pts, ok, scatter, se = _refine_lines(g, cents, idx, lw, polarity)
     if TWO_PASS:
-        pts2, ok2, scatter = _refine_lines(g, np.where(ok[:, None], pts, cents), idx, lw, polarity)
+        pts2, ok2, scatter, se = _refine_lines(g, np.where(ok[:, None], pts, cents), idx, lw, polarity)
         ok &= ok2
     else:
         pts2 = pts
     spacing = nearest_neighbour_spacing(cand)
     typical = float(np.median(scatter[ok])) if ok.any() else np.inf
-    pts, idx, cents = pts2[ok], idx[ok], cents[ok]
+    pts, idx, cents, se = pts2[ok], idx[ok], cents[ok], se[ok]
     for _ in range(COMPLETE_ROUNDS):
         n_before = len(pts)
-        pts, idx, cents = _complete(g, pts, idx, cents, lw, polarity, spacing, typical)
+        pts, idx, cents, se = _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical)
         if len(pts) == n_before:
             break
-    return Detection(pts, idx, "lines", (w, h), cents, cand, spacing, polarity)
+    # drop the crossings whose fits say they are far less certain than the rest (mostly at the
+    # border, where a line's centres lie on one side and its fit is extrapolated)
+    keep = se <= max(SE_K * float(np.median(se)), SE_FLOOR) if len(se) else np.ones(0, bool)
+    return Detection(pts[keep], idx[keep], "lines", (w, h), cents[keep], cand, spacing, polarity, stderr=se[keep])
 
 
-def _complete(g, pts, idx, cents, lw, polarity, spacing, typical):
+def _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical):
     """Crossings the candidate stage missed (cut by the image border, or next to an occlusion):
     predict each unlabelled 4-neighbour of a labelled crossing from a model fitted to the labelled
     ones, refine it like the others, and keep it if it is in the image and within 1 px of the
     prediction (0.5 px), at least COMPLETE_MARGIN px inside the image, and with line fits that
-    scatter at most COMPLETE_SCATTER times the ``typical`` scatter of the others. Returns the extended (points, indices, centroids); centroids NaN for the new ones."""
+    scatter at most COMPLETE_SCATTER times the ``typical`` scatter of the others. Returns the
+    extended (points, indices, centroids, standard errors); centroids NaN for the new ones."""
     from .fitting import fit
 
     if len(pts) < 12:
-        return pts, idx, cents
+        return pts, idx, cents, se
     have = {(int(i), int(j)) for i, j in idx}
     new = sorted({(i + a, j + b) for i, j in have for a, b in ((1, 0), (-1, 0), (0, 1), (0, -1))} - have)
     if not new:
-        return pts, idx, cents
+        return pts, idx, cents, se
     new = np.asarray(new, dtype=np.int64)
     try:
         res = fit(idx * spacing, pts, "projective")
     except ValueError:
-        return pts, idx, cents
+        return pts, idx, cents, se
     if not res.success:
-        return pts, idx, cents
+        return pts, idx, cents, se
     pred = res.model.forward(res.params, new * spacing)
     h, w = g.shape
     inside = (pred[:, 0] >= 1) & (pred[:, 0] <= w - 2) & (pred[:, 1] >= 1) & (pred[:, 1] <= h - 2)
     if not inside.any():
-        return pts, idx, cents
+        return pts, idx, cents, se
     all_pts = np.vstack([pts, pred[inside]])
     all_idx = np.vstack([idx, new[inside]])
     m = len(pts)
     only = np.arange(len(all_pts)) >= m  # refine the predicted ones; the others lend directions
-    out, ok, scatter = _refine_lines(g, all_pts, all_idx, lw, polarity, only)
+    out, ok, scatter, se_all = _refine_lines(g, all_pts, all_idx, lw, polarity, only)
     got = out[m:]
     margin = COMPLETE_MARGIN
     good = ok[m:] & (np.hypot(*(got - pred[inside]).T) < 0.5) & (got[:, 0] >= margin) & (got[:, 0] <= w - 1 - margin) \
         & (got[:, 1] >= margin) & (got[:, 1] <= h - 1 - margin) & (scatter[m:] <= COMPLETE_SCATTER * typical)
     return (np.vstack([pts, got[good]]), np.vstack([idx, new[inside][good]]),
-            np.vstack([cents, np.full((int(good.sum()), 2), np.nan)]))
+            np.vstack([cents, np.full((int(good.sum()), 2), np.nan)]), np.concatenate([se, se_all[m:][good]]))
 
 
 # -- dots --------------------------------------------------------------------------------------

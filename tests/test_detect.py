@@ -46,12 +46,40 @@ def test_line_grid_subpixel_accuracy(noise, blur, limit):
     assert centroid_rms > 2 * rms  # the paper's centroids are worse
 
 
-@pytest.mark.parametrize("noise, blur, limit", [(5, 1.0, 0.05), (5, 2.0, 0.07), (10, 1.0, 0.13)])
+@pytest.mark.parametrize("noise, blur, limit", [(5, 1.0, 0.05), (5, 2.0, 0.05), (10, 1.0, 0.10), (10, 2.0, 0.10)])
 def test_line_grid_under_the_papers_distortion(noise, blur, limit):
     # the paper's coefficients scaled to 1280x960 (14 % barrel at the corners, 42 px shift): the
-    # corner crossings are less accurate; the issue's 0.05 / 0.10 px goals are NOT met here for
-    # blur 2 and for noise 10 (see bench/RESULTS.md); these bounds guard what is achieved
+    # issue's goals, with the crossings whose fits are far less certain than the rest dropped
     check_render(paper_like(1280, 960), noise, blur, limit, seed=2)
+
+
+def test_line_fit_covariance_matches_numpy_polyfit(rng):
+    # the line fits' coefficients and unscaled covariance against numpy.polyfit (weights enter
+    # polyfit as the square roots: it weights residuals, we weight squared residuals)
+    D = sys.modules["compcal_gpu.detect"]
+    x = rng.uniform(-30, 30, (4, 40))
+    y = 0.3 + 0.02 * x - 1e-3 * x ** 2 + 2e-5 * x ** 3 + rng.normal(0, 0.1, x.shape)
+    wgt = (rng.uniform(size=x.shape) > 0.2).astype(float)
+    q, cov, good = D._fit_poly(x, y, wgt)
+    assert good.all()
+    for i in range(len(x)):
+        m = wgt[i] > 0
+        ref, ref_cov = np.polyfit(x[i][m], y[i][m], D.DEG, cov="unscaled")  # highest power first
+        np.testing.assert_allclose(q[i], ref[::-1], rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(cov[i], ref_cov[::-1, ::-1], rtol=1e-5, atol=1e-12)
+
+
+def test_uncertain_border_crossings_are_dropped():
+    # the standard error of each crossing comes from its line fits: with noise, every kept point's
+    # error stays within a few of its standard errors, and the kept ones exclude the most uncertain
+    r = render(paper_like(1280, 960), RenderSpec("lines", (1280, 960), 40.0, line_width=3.0, noise=10, blur=2.0,
+                                                 supersample=3, seed=3))
+    det = detect(r.image, "lines")
+    err, _, wrong, _ = match(det, r)
+    assert wrong == 0 and det.stderr.shape == (len(det.points),) and np.all(det.stderr > 0)
+    D = sys.modules["compcal_gpu.detect"]
+    assert det.stderr.max() <= max(D.SE_K * np.median(det.stderr), D.SE_FLOOR) + 1e-12
+    assert np.mean(err <= 4 * det.stderr) > 0.95
 
 
 def test_light_lines_on_dark(rng):
