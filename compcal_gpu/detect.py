@@ -281,46 +281,55 @@ def _line_centres(g, p, t, reach, lw, polarity, near=None):
         for c in range(near_a.shape[1]):
             d = np.abs(rel - near_a[:, c, None])
             use &= ~(d < slack[:, None])
-    centre = pc[:, None] + slope[:, None] * rel  # predicted line position across
+    # only the samples in use, as (N, O) arrays: integers in 32 bits, the rest in float32, across
+    # positions relative to each sample's rounded predicted centre (these arrays are the cost)
+    pi, si = np.nonzero(use)
+    centre = pc[pi] + slope[pi] * rel[pi, si]  # predicted line position across
+    c0 = np.round(centre).astype(np.int32)
     half = int(np.ceil(0.5 * lw + HALO))
-    offs = np.arange(-half, half + 1)
-    # (P, S, O) integer samples in 32 bits, the rest in float32: these arrays are the cost here
-    across_i = np.round(centre).astype(np.int32)[:, :, None] + offs.astype(np.int32)[None, None, :]
-    along_i = along.astype(np.int32)[:, :, None]
-    xs = np.where(col[:, None, None], along_i, across_i)
-    ys = np.where(col[:, None, None], across_i, along_i)
+    offs = np.arange(-half, half + 1, dtype=np.int32)
+    across_i = c0[:, None] + offs[None, :]
+    along_i = along[pi, si].astype(np.int32)[:, None]
+    cm = col[pi][:, None]
+    xs = np.where(cm, along_i, across_i)
+    ys = np.where(cm, across_i, along_i)
     inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
     flat = np.clip(ys, 0, h - 1) * np.int32(w) + np.clip(xs, 0, w - 1)
     vals = np.take(g.ravel(), flat).astype(np.float32, copy=False)
-    across = across_i.astype(np.float32)
-    base = np.float32(0.25) * (vals[..., 0] + vals[..., 1] + vals[..., -2] + vals[..., -1])
-    ink = (base[..., None] - vals) if polarity == "dark" else (vals - base[..., None])
+    offs_f = offs.astype(np.float32)
+    base = np.float32(0.25) * (vals[:, 0] + vals[:, 1] + vals[:, -2] + vals[:, -1])
+    ink = (base[:, None] - vals) if polarity == "dark" else (vals - base[:, None])
     ink *= inside
     one = np.ones(len(offs), np.float32)  # sums over the short last axis as matrix products (faster)
     strength = ink @ one
-    pos = ((ink * across) @ one) / np.where(np.abs(strength) > 1e-9, strength, 1.0)
+    pos = (ink @ offs_f) / np.where(np.abs(strength) > 1e-9, strength, 1.0)
     # iterated Gaussian-weighted centroid: less noise than the plain one, and unbiased for a
     # symmetric profile at its fixed point (the weights are wide enough to sum smoothly)
     sw = max(1.2, 0.45 * lw)
     c2 = np.float32(-0.5 / sw ** 2)
     for _ in range(PASSES_W):
-        d = across - pos[..., None]
+        d = offs_f[None, :] - pos[:, None]
         wts = ink * np.exp(d * d * c2)
         den = wts @ one
         some = np.abs(den) > 1e-9
-        pos = np.where(some, ((wts * across) @ one) / np.where(some, den, 1.0), pos)
-    ok = use & inside.all(-1) & (strength > 0)
+        pos = np.where(some, (wts @ offs_f) / np.where(some, den, 1.0), pos)
+    ok = inside.all(-1) & (strength > 0)
     med = np.median(strength[ok]) if ok.any() else 1.0
     ok &= strength > 0.4 * med
-    return rel, pos - pc[:, None], np.where(ok, 1.0, 0.0), col
+    across = np.zeros(use.shape)
+    across[pi, si] = pos + (c0 - pc[pi])
+    wgt = np.zeros(use.shape)
+    wgt[pi, si] = ok
+    return rel, across, wgt, col
 
 
 def _fit_poly(x, y, wgt):
     """Weighted least squares ``y = q0 + q1 x + ... + qD x^D`` (D = DEG) per row: coefficients
     (P, D + 1), their unscaled covariance ``(A^T W A)^-1`` (P, D + 1, D + 1) and a validity mask."""
     basis = _powers(x)
-    ata = np.einsum("psi,ps,psj->pij", basis, wgt, basis)
-    atb = np.einsum("psi,ps,ps->pi", basis, wgt, y)
+    bw = basis * wgt[..., None]
+    ata = np.swapaxes(bw, 1, 2) @ basis
+    atb = (np.swapaxes(bw, 1, 2) @ y[..., None])[..., 0]
     good = np.count_nonzero(wgt > 0, axis=-1) >= 2 * (DEG + 1)
     ata[~good] = np.eye(DEG + 1)
     cov = np.linalg.inv(ata + 1e-9 * np.eye(DEG + 1))
@@ -329,7 +338,11 @@ def _fit_poly(x, y, wgt):
 
 def _powers(x):
     """(..., DEG + 1) powers 0..DEG of x."""
-    return np.stack([x ** k for k in range(DEG + 1)], axis=-1)
+    out = np.empty(np.shape(x) + (DEG + 1,))
+    out[..., 0] = 1.0
+    for k in range(1, DEG + 1):
+        out[..., k] = out[..., k - 1] * x
+    return out
 
 
 def _refine_lines(g, pts, indices, lw, polarity, only=None):
