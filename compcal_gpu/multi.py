@@ -77,23 +77,36 @@ class DevicePool:
         return False
 
 
+class BuiltOnce:
+    """Objects built on first use, one per key, shared by worker threads (the build runs under a
+    lock, so two threads asking for the same key get the same object)."""
+
+    def __init__(self):
+        self.items = {}
+        self._lock = threading.Lock()
+
+    def get(self, key, build):
+        """The object for ``key``, from ``build()`` the first time."""
+        with self._lock:
+            if key not in self.items:
+                self.items[key] = build()
+            return self.items[key]
+
+
 class CorrectorCache:
     """Prepared :class:`~compcal_gpu.correct.Corrector` objects by (device, batch shape, dtype),
     built on first use, for the pool's workers. ``options`` as for the Corrector."""
 
     def __init__(self, calibration, **options):
-        self.calibration, self.options, self.cache = calibration, options, {}
-        self._lock = threading.Lock()
+        self.calibration, self.options = calibration, options
+        self.cache = BuiltOnce()
         self._local = threading.local()
 
     def get(self, device, shape, dtype):
         from .correct import Corrector
 
         key = (str(device), tuple(shape), np.dtype(dtype))
-        with self._lock:
-            if key not in self.cache:
-                self.cache[key] = Corrector(self.calibration, tuple(shape), dtype, device, **self.options)
-            return self.cache[key]
+        return self.cache.get(key, lambda: Corrector(self.calibration, tuple(shape), dtype, device, **self.options))
 
     def staged(self, device, shape, dtype):
         """A callable correcting a numpy batch (or a list of its frames) of this shape: on CUDA the

@@ -22,7 +22,7 @@ import numpy as np
 
 from ._io import partial_path
 from .calibration import Calibration
-from .multi import DevicePool
+from .multi import BuiltOnce, DevicePool
 from .progress import Progress
 
 __all__ = ["VideoError", "VideoOptions", "VideoSummary", "correct_video", "probe_frames", "ENCODERS"]
@@ -114,8 +114,7 @@ class _FrameCorrector:
     def __init__(self, cal, pix_fmt, w, h, opts: VideoOptions, full_range):
         self.cal, self.pix_fmt, self.w, self.h, self.opts = cal, pix_fmt, w, h, opts
         self.full_range = full_range
-        self.cache = {}
-        self._lock = threading.Lock()
+        self.cache = BuiltOnce()
         self._local = threading.local()
         if pix_fmt in YUV420:
             self.layout, self.dtype, self.bits = YUV420[pix_fmt]
@@ -128,19 +127,16 @@ class _FrameCorrector:
     def _corrector(self, device, n):
         from .correct import Corrector, Yuv420Corrector
 
-        key = (str(device), n)
-        with self._lock:
-            if key in self.cache:
-                return self.cache[key]
-            o = self.opts
-            if self.path == "yuv420":
-                self.cache[key] = Yuv420Corrector(self.cal, n, self.h, self.w, self.layout, self.dtype, self.bits,
-                                                  device, o.interp, o.border, full_range=self.full_range,
-                                                  what=o.what)
-            else:
-                self.cache[key] = Corrector(self.cal, (n, self.h, self.w, 3), self.dtype, device, o.interp,
-                                            o.border, 0.0, o.what)
-            return self.cache[key]
+        o = self.opts
+        if self.path == "yuv420":
+            def build():
+                return Yuv420Corrector(self.cal, n, self.h, self.w, self.layout, self.dtype, self.bits, device,
+                                       o.interp, o.border, full_range=self.full_range, what=o.what)
+        else:
+            def build():
+                return Corrector(self.cal, (n, self.h, self.w, 3), self.dtype, device, o.interp, o.border, 0.0,
+                                 o.what)
+        return self.cache.get((str(device), n), build)
 
     def run(self, device, frames):
         """Decoded frames -> corrected arrays, on ``device`` (called by a device pool worker)

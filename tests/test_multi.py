@@ -100,3 +100,30 @@ def test_pool_slots_and_worker_count_check():
         assert pool.slots == 2  # the CPU device gets one worker an entry
     with pytest.raises(ValueError, match="cuda_workers must be at least 1"):
         DevicePool("cpu", cuda_workers=0)
+
+
+def test_built_once_builds_each_key_once_across_threads():
+    import threading
+    import time
+
+    from compcal_gpu.multi import BuiltOnce
+
+    built = BuiltOnce()
+    calls = []
+
+    def build(key):
+        calls.append(key)
+        time.sleep(0.01)  # a slow build: the other threads must wait for it, not build again
+        return object()
+
+    got = [None] * 16
+    def worker(i):
+        got[i] = built.get(i % 2, lambda: build(i % 2))
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(16)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(calls) == [0, 1]
+    assert all(got[i] is got[i % 2] for i in range(16)) and got[0] is not got[1]
