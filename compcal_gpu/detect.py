@@ -4,10 +4,12 @@
   line mask counts about twice the ink at a crossing), connected-component labelling (the paper's
   centroids, kept as ``centroids``), lattice labelling, then sub-pixel refinement: each line of a
   crossing is located column by column (or row by row) on the pixel grid by iterated
-  Gaussian-weighted centroids of its darkness, over the whole cell on both sides of the crossing,
-  fitted with a quadratic; the two fits are intersected. Crossings the candidate stage missed
-  (cut by the border, beside an occlusion) are predicted from a model fitted to the others and
-  refined the same way.
+  Gaussian-weighted centroids of its darkness, over nearly two cells on both sides of the
+  crossing (skipping the other crossings on the line), fitted with a cubic; the two fits are
+  intersected, and the fits' covariance gives each crossing a standard error (``stderr``).
+  Crossings the candidate stage missed (cut by the border, beside an occlusion) are predicted
+  from a model fitted to the others and refined the same way. Crossings far less certain than
+  the rest (a line's centres on one side only, extrapolated) are dropped.
 - ``chessboard``: OpenCV's ``findChessboardCornersSB`` (accuracy flag), falling back to the
   classic detector plus ``cornerSubPix``.
 - ``dots``: blob centres by intensity-weighted centroids, lattice-labelled. A blob's centroid is
