@@ -210,8 +210,7 @@ class Corrector:
         alpha = bool(np.any(self.rows[:, [0, 1, 2, 6, 7, 8]] != 0))
         radial = bool(np.any(self.rows[:, 15] != 0))
         lanes, strip, frac = strip_u8.LANES, int(self.strip), self._fast_frac
-        self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, strip, bool(self.per_frame),
-                                              wo % (lanes * strip) == 0, radial)
+        self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, strip, bool(self.per_frame), radial)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(
             lambda rows_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac))

@@ -202,7 +202,7 @@ def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int) ->
 
 @functools.lru_cache(maxsize=None)
 def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP,
-                     per_frame: bool = False, full: bool = False, radial: bool = True):
+                     per_frame: bool = False, radial: bool = True):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
@@ -211,8 +211,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     whose k is zero (no radial factor: the centre and q are folded into the numerators once a
     thread, five operations a pixel fewer), ``strip`` pixels a thread
     (tuning), ``per_frame`` True to read row n of ``cf`` for frame n (else the ``co`` argument
-    serves every frame), ``full`` True when the output width is a multiple of ``LANES * strip``
-    (no per-pixel end-of-row test).
+    serves every frame).
 
     Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
     :class:`~kernels.remap.Plane` (pixels must be ``channels`` elements apart: ``sx`` is not
@@ -316,10 +315,9 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         # every pixel's loads first, then every store (no load waits behind a store)
         vals = mat_sc()
         for p in range(wp.static(strip)):
-            todo = True
-            if wp.static(not full):
-                todo = x < wo
-            if todo:
+            # (an end-of-row test even where the width is whole strips: without it this ran 11 %
+            # slower on an H100, bench/h100_run7_ab2.log)
+            if x < wo:
                 inv = reciprocal(de)
                 u = nu * inv
                 v = nv * inv
@@ -372,10 +370,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                 av = av + step_av
         x = x_first
         for p in range(wp.static(strip)):
-            todo = True
-            if wp.static(not full):
-                todo = x < wo
-            if todo:
+            if x < wo:
                 o = o_first + p * wp.static(LANES * nch)
                 for ch in range(wp.static(nch)):
                     store_u8(dst, o + ch, vals[p, ch])

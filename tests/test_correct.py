@@ -353,7 +353,7 @@ def test_host_pipeline_yields_each_batch_in_order(rng):
 
 
 @pytest.mark.parametrize("channels", [1, 3])
-@pytest.mark.parametrize("w", [101, 128])  # 128: whole strips for 1, 2 and 4 px a thread (no end test)
+@pytest.mark.parametrize("w", [101, 128])  # 128: whole strips for 1, 2 and 4 px a thread
 def test_strip_kernel_pixels_per_thread_keep_the_accuracy(channels, w, rng):
     # longer strips evaluate the map incrementally along the row: still within one code value of
     # the float64 reference, and the same value nearly everywhere
