@@ -249,7 +249,7 @@ def _crossings_along(points, indices, dirs, reach):
         for c, k in enumerate((-2, -1, 1, 2)):
             j = table[idx[:, 0] - lo[0] + k * step[0], idx[:, 1] - lo[1] + k * step[1]]
             guess = k * 2.0 * reach[:, a, None] * dirs[:, a]
-            # a lattice direction may run against the fitted direction: the sign comes from the guess
+            # dirs[:, a] points from the step -1 side to the step +1 side, so k * dir extrapolates
             out[:, a, c] = np.where((j >= 0)[:, None], points[np.maximum(j, 0)] - points, guess)
     return out
 
