@@ -197,24 +197,31 @@ def _junctions(mask, lw):
     return np.asarray(out, dtype=np.float64).reshape(-1, 2)
 
 
+def _lattice_lookup(indices, pad):
+    """``at(off)``: for each point (N,) the index of the point at its lattice index plus ``off``
+    (up to ``pad`` steps on each axis), -1 where there is none."""
+    idx = np.asarray(indices, dtype=np.int64)
+    lo = idx.min(axis=0) - pad
+    table = np.full(tuple(idx.max(axis=0) - lo + pad + 1), -1, dtype=np.int64)  # lattice -> point
+    table[idx[:, 0] - lo[0], idx[:, 1] - lo[1]] = np.arange(len(idx))
+
+    def at(off):
+        return table[idx[:, 0] - lo[0] + off[0], idx[:, 1] - lo[1] + off[1]]
+
+    return at
+
+
 def _neighbour_dirs(points, indices):
     """Unit directions of the two lattice lines through each point, and the half-distances to
     the neighbours along them; NaN where no direction can be had. The direction comes from the
     point's own neighbours along the line where they exist, else from the parallel line segment
     of a labelled neighbour row or column (a neighbour may be occluded or off the image)."""
-    idx = np.asarray(indices, dtype=np.int64)
     n = len(points)
     dirs = np.full((n, 2, 2), np.nan)
     reach = np.full((n, 2), np.nan)
     if n == 0:
         return dirs, reach
-    lo = idx.min(axis=0) - 1
-    table = np.full(tuple(idx.max(axis=0) - lo + 2), -1, dtype=np.int64)  # lattice -> point, padded by 1
-    table[idx[:, 0] - lo[0], idx[:, 1] - lo[1]] = np.arange(n)
-
-    def at(off):
-        return table[idx[:, 0] - lo[0] + off[0], idx[:, 1] - lo[1] + off[1]]
-
+    at = _lattice_lookup(indices, 1)
     for a, (di, dj) in enumerate(((1, 0), (0, 1))):
         oi, oj = dj, di  # the other lattice direction
         pairs = [((di, dj), (-di, -dj), 0.25), ((di, dj), (0, 0), 0.5), ((0, 0), (-di, -dj), 0.5)]
@@ -237,17 +244,14 @@ def _crossings_along(points, indices, dirs, reach):
     """Offsets (N, 2, 4, 2) from each point to the crossings k = -2, -1, 1, 2 steps along each of
     its two lattice lines: the labelled points where they exist, else ``k * 2 * reach * dir``
     (NaN where the direction is). The line fits skip the samples near them."""
-    idx = np.asarray(indices, dtype=np.int64)
     n = len(points)
     out = np.full((n, 2, 4, 2), np.nan)
     if n == 0:
         return out
-    lo = idx.min(axis=0) - 2
-    table = np.full(tuple(idx.max(axis=0) - lo + 3), -1, dtype=np.int64)
-    table[idx[:, 0] - lo[0], idx[:, 1] - lo[1]] = np.arange(n)
+    at = _lattice_lookup(indices, 2)
     for a, step in enumerate(((1, 0), (0, 1))):
         for c, k in enumerate((-2, -1, 1, 2)):
-            j = table[idx[:, 0] - lo[0] + k * step[0], idx[:, 1] - lo[1] + k * step[1]]
+            j = at((k * step[0], k * step[1]))
             guess = k * 2.0 * reach[:, a, None] * dirs[:, a]
             # dirs[:, a] points from the step -1 side to the step +1 side, so k * dir extrapolates
             out[:, a, c] = np.where((j >= 0)[:, None], points[np.maximum(j, 0)] - points, guess)
@@ -372,9 +376,9 @@ def _refine_lines(g, pts, indices, lw, polarity, only=None):
         covs.append(cov)
         good &= gd
         resid = pos - np.einsum("psi,pi->ps", _powers(rel), q)
-        n_c = wgt.sum(-1)
-        sds.append(np.sqrt((wgt * resid ** 2).sum(-1) / np.maximum(n_c - DEG - 1.0, 1.0)))
-        scatter = np.maximum(scatter, np.sqrt((wgt * resid ** 2).sum(-1) / np.maximum(n_c, 1.0)))
+        n_c, ss = wgt.sum(-1), (wgt * resid ** 2).sum(-1)
+        sds.append(np.sqrt(ss / np.maximum(n_c - DEG - 1.0, 1.0)))
+        scatter = np.maximum(scatter, np.sqrt(ss / np.maximum(n_c, 1.0)))
     # a point is (X, Y) relative to p; a column-mode line says Y = f(X), a row-mode line X = f(Y)
     sol = np.zeros((len(p), 2))
     for _ in range(5):
@@ -384,8 +388,9 @@ def _refine_lines(g, pts, indices, lw, polarity, only=None):
             q, col = fits[a], modes[a]
             u = np.where(col, sol[:, 0], sol[:, 1])  # the along coordinate
             v = np.where(col, sol[:, 1], sol[:, 0])  # the across coordinate
-            fv = np.einsum("pi,pi->p", _powers(u), q)
-            dv = np.einsum("pi,pi->p", _powers(u)[:, :-1], q[:, 1:] * np.arange(1, DEG + 1))
+            pw = _powers(u)
+            fv = np.einsum("pi,pi->p", pw, q)
+            dv = np.einsum("pi,pi->p", pw[:, :-1], q[:, 1:] * np.arange(1, DEG + 1))
             f[:, a] = v - fv
             jac[:, a, 0] = np.where(col, -dv, 1.0)
             jac[:, a, 1] = np.where(col, 1.0, -dv)
@@ -402,9 +407,8 @@ def _refine_lines(g, pts, indices, lw, polarity, only=None):
         u = np.where(modes[a], sol[:, 0], sol[:, 1])
         b = _powers(u)
         var[:, a] = sds[a] ** 2 * np.einsum("pi,pij,pj->p", b, covs[a], b)
-    det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
-    det = np.where(np.abs(det) > 1e-12, det, 1.0)
-    # inverse Jacobian rows (j11, -j01; -j10, j00) / det; the variance of |delta sol|
+    # the last Newton step's inverse Jacobian, rows (j11, -j01; -j10, j00) / det: the variance of
+    # |delta sol|
     se = np.sqrt(((jac[:, 1, 1] ** 2 + jac[:, 1, 0] ** 2) * var[:, 0]
                   + (jac[:, 0, 1] ** 2 + jac[:, 0, 0] ** 2) * var[:, 1])) / np.abs(det)
     idx = np.flatnonzero(ok)
