@@ -274,6 +274,16 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         c = co
         if wp.static(per_frame):
             c = load_coef(cf, n)
+        if wp.static(not radial):
+            # position = centre + q u: fold q and the centre into the linear terms, once
+            if wp.static(alpha):
+                c.au = c.q * c.au + wp.vec3(0.0, 0.0, c.cx)
+                c.av = c.q * c.av + wp.vec3(0.0, 0.0, c.cy)
+                c.bu = c.q * c.bu
+                c.bv = c.q * c.bv
+            else:
+                c.bu = c.q * c.bu + c.cx * c.g
+                c.bv = c.q * c.bv + c.cy * c.g
         xf = float(x)
         yf = float(yo)
         # map terms at the strip's first pixel; each later pixel adds LANES * (x coefficient)
@@ -285,16 +295,6 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         if wp.static(alpha):
             au = c.au[0] * xf + c.au[1] * yf + c.au[2]
             av = c.av[0] * xf + c.av[1] * yf + c.av[2]
-        if wp.static(not radial):
-            # position = centre + q u: fold q and the centre into the linear terms
-            if wp.static(alpha):
-                au = c.q * au + c.cx
-                av = c.q * av + c.cy
-                nu = c.q * nu
-                nv = c.q * nv
-            else:
-                nu = c.q * nu + c.cx * de
-                nv = c.q * nv + c.cy * de
         s_base = n * sp.sn
         o_first = n * dp.sn + yo * dp.sy + x * wp.static(nch)
         x_first = x
@@ -303,15 +303,6 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         step_de = wp.static(float(LANES)) * c.g[0]
         step_au = wp.static(float(LANES)) * c.au[0]
         step_av = wp.static(float(LANES)) * c.av[0]
-        if wp.static(not radial):
-            step_au = c.q * step_au
-            step_av = c.q * step_av
-            if wp.static(alpha):
-                step_nu = c.q * step_nu
-                step_nv = c.q * step_nv
-            else:
-                step_nu = c.q * step_nu + c.cx * step_de
-                step_nv = c.q * step_nv + c.cy * step_de
         # every pixel's loads first, then every store (no load waits behind a store)
         vals = mat_sc()
         for p in range(wp.static(strip)):
