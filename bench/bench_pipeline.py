@@ -152,6 +152,17 @@ def ffmpeg_chain(cal):
     return f"perspective={pers}:interpolation=linear,lenscorrection=cx={xc / W:.4f}:cy={yc / H:.4f}:k1={k * r2:.5f}:k2=0"
 
 
+def x264_stream(out, rate):
+    """A 1080p yuv420p libx264 stream on ``out`` with the benchmark's settings and, as compcal
+    video sets them, frame + slice threads on every core."""
+    v = out.add_stream("libx264", rate=rate)
+    v.width, v.height, v.pix_fmt = W, H, "yuv420p"
+    v.codec_context.options = {"crf": CRF, "preset": PRESET}
+    v.codec_context.thread_count = 0
+    v.codec_context.thread_type = "AUTO"
+    return v
+
+
 def bench_video(work, cal, maps, frames, device, batch):
     from compcal_gpu.video import VideoOptions, VideoSummary, _run_pipeline, correct_video  # noqa: F401
     import av
@@ -170,12 +181,8 @@ def bench_video(work, cal, maps, frames, device, batch):
     with av.open(clip) as inp, av.open(os.path.join(work, "p.mp4"), "w") as o:
         vin = inp.streams.video[0]
         vin.thread_type = "AUTO"
-        vout = o.add_stream("libx264", rate=vin.average_rate)
-        vout.width, vout.height, vout.pix_fmt = W, H, "yuv420p"
+        vout = x264_stream(o, vin.average_rate)
         vout.time_base = vout.codec_context.time_base = vin.time_base
-        vout.codec_context.options = {"crf": CRF, "preset": PRESET}
-        vout.codec_context.thread_count = 0  # as compcal video sets them
-        vout.codec_context.thread_type = "AUTO"
         summ = VideoSummary(clip, "p.mp4")
         from compcal_gpu.progress import Progress
 
@@ -226,22 +233,17 @@ def video_stages(work, frames):
         t0 = time.perf_counter()
         planes = [f.to_ndarray(format="yuv420p") for f in inp.decode(vin)]
         rows["PyAV decode + to_ndarray(yuv420p)"] = (len(planes), time.perf_counter() - t0)
-    for label, threads in (("PyAV encode only (from_ndarray + libx264, frame+slice threads)", "AUTO"),):
-        t0 = time.perf_counter()
-        with av.open(os.path.join(work, "e.mp4"), "w") as o:
-            v = o.add_stream("libx264", rate=30)
-            v.width, v.height, v.pix_fmt = W, H, "yuv420p"
-            v.codec_context.options = {"crf": CRF, "preset": PRESET}
-            v.codec_context.thread_count = 0
-            v.codec_context.thread_type = threads
-            for i, a in enumerate(planes):
-                f = av.VideoFrame.from_ndarray(a, format="yuv420p")
-                f.pts = i
-                for p in v.encode(f):
-                    o.mux(p)
-            for p in v.encode():
+    t0 = time.perf_counter()
+    with av.open(os.path.join(work, "e.mp4"), "w") as o:
+        v = x264_stream(o, 30)
+        for i, a in enumerate(planes):
+            f = av.VideoFrame.from_ndarray(a, format="yuv420p")
+            f.pts = i
+            for p in v.encode(f):
                 o.mux(p)
-        rows[label] = (len(planes), time.perf_counter() - t0)
+        for p in v.encode():
+            o.mux(p)
+    rows["PyAV encode only (from_ndarray + libx264, frame+slice threads)"] = (len(planes), time.perf_counter() - t0)
     exe = ffmpeg_exe()
     if exe:
         t0 = time.perf_counter()
