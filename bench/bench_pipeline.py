@@ -120,12 +120,18 @@ def make_clip(path, maps, frames):
 
 
 class _PassThrough:
-    """The video pipeline's corrector interface with the correction left out (plain decode + encode)."""
+    """The video pipeline's corrector interface with the correction left out (plain decode + encode):
+    the same host copies as compcal video's (planes into a buffer, then into new frames)."""
 
-    path, array_format = "yuv420", "yuv420p"
+    path = "yuv420"
 
     def run(self, device, frames):
-        return np.stack([f.to_ndarray(format=self.array_format) for f in frames])
+        from compcal_gpu.video import frame_from, frame_into
+
+        buf = np.empty((len(frames), H * 3 // 2, W), np.uint8)
+        for f, b in zip(frames, buf):
+            frame_into(f, b, "i420")
+        return [frame_from(b, "yuv420p", "i420") for b in buf]
 
 
 def ffmpeg_exe():
@@ -233,17 +239,42 @@ def video_stages(work, frames):
         t0 = time.perf_counter()
         planes = [f.to_ndarray(format="yuv420p") for f in inp.decode(vin)]
         rows["PyAV decode + to_ndarray(yuv420p)"] = (len(planes), time.perf_counter() - t0)
-    t0 = time.perf_counter()
-    with av.open(os.path.join(work, "e.mp4"), "w") as o:
-        v = x264_stream(o, 30)
-        for i, a in enumerate(planes):
-            f = av.VideoFrame.from_ndarray(a, format="yuv420p")
-            f.pts = i
-            for p in v.encode(f):
+    # the encoder alone under the thread settings compcal video uses (AUTO, 0) and others
+    for ttype, count in (("AUTO", 0), ("FRAME", 0), ("SLICE", 0), ("AUTO", os.cpu_count())):
+        t0 = time.perf_counter()
+        with av.open(os.path.join(work, "e.mp4"), "w") as o:
+            v = x264_stream(o, 30)
+            v.codec_context.thread_type, v.codec_context.thread_count = ttype, count
+            for i, a in enumerate(planes):
+                f = av.VideoFrame.from_ndarray(a, format="yuv420p")
+                f.pts = i
+                for p in v.encode(f):
+                    o.mux(p)
+            for p in v.encode():
                 o.mux(p)
-        for p in v.encode():
-            o.mux(p)
-    rows["PyAV encode only (from_ndarray + libx264, frame+slice threads)"] = (len(planes), time.perf_counter() - t0)
+        rows[f"PyAV encode only (from_ndarray + libx264, thread_type {ttype}, count {count})"] = (
+            len(planes), time.perf_counter() - t0)
+    # decode -> encode in one Python thread: decoded frames straight in, then through ndarrays
+    for label, via_array in (("PyAV decode -> encode, decoded frames straight in (one thread)", False),
+                             ("PyAV decode -> to_ndarray -> from_ndarray -> encode (one thread)", True)):
+        t0 = time.perf_counter()
+        n = 0
+        with av.open(clip) as inp, av.open(os.path.join(work, "s.mp4"), "w") as o:
+            vin = inp.streams.video[0]
+            vin.thread_type = "AUTO"
+            v = x264_stream(o, vin.average_rate)
+            v.time_base = v.codec_context.time_base = vin.time_base
+            for f in inp.decode(vin):
+                g = f
+                if via_array:
+                    g = av.VideoFrame.from_ndarray(f.to_ndarray(format="yuv420p"), format="yuv420p")
+                    g.pts, g.time_base = f.pts, f.time_base
+                for p in v.encode(g):
+                    o.mux(p)
+                n += 1
+            for p in v.encode():
+                o.mux(p)
+        rows[label] = (n, time.perf_counter() - t0)
     exe = ffmpeg_exe()
     if exe:
         t0 = time.perf_counter()

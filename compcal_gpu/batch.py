@@ -21,7 +21,7 @@ import numpy as np
 from ._io import is_partial_of
 from .calibration import Calibration
 from .images import ImageError, image_extensions, read_image, write_image
-from .multi import CorrectorCache, DevicePool
+from .multi import CorrectorCache, DevicePool, fast_switching
 from .progress import Progress
 
 __all__ = ["Job", "PlanError", "BatchOptions", "BatchSummary", "plan_jobs", "correct_files", "stale_partials"]
@@ -236,7 +236,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
         summary.failed.append({"file": job.src, "error": msg})
         progress.update(1, failed=1)
 
-    with ThreadPoolExecutor(threads, thread_name_prefix="decode") as dpool, \
+    with fast_switching(), ThreadPoolExecutor(threads, thread_name_prefix="decode") as dpool, \
             ThreadPoolExecutor(threads, thread_name_prefix="encode") as epool, DevicePool(opts.device, cuda_workers=2) as gpus:
         summary.device = ",".join(str(d) for d in gpus.devices)
         decodes = collections.deque()

@@ -10,13 +10,42 @@ multi-device code path).
 from __future__ import annotations
 
 import collections
+import contextlib
 import itertools
+import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 __all__ = ["resolve_devices", "DevicePool", "CorrectorCache", "correct_batches"]
+
+#: The interpreter's thread switch interval while a pipeline runs (seconds; Python's default is
+#: 0.005). The pipelines' threads spend most of their time in codec and copy calls that release
+#: the GIL; a thread back from one waits for the GIL until the holder yields it, at the latest
+#: after the switch interval. At 0.5 ms the video pipeline ran 3-7 % faster on a 16-core H100
+#: host (bench/h100_run8_video_ab.log).
+SWITCH_INTERVAL = 5e-4
+_switch = {"users": 0, "saved": None}
+_switch_lock = threading.Lock()
+
+
+@contextlib.contextmanager
+def fast_switching(interval: float = SWITCH_INTERVAL):
+    """Lower ``sys.setswitchinterval`` to ``interval`` for the duration (never raising it); nested
+    and concurrent uses share one saved value, restored when the last one ends."""
+    with _switch_lock:
+        if _switch["users"] == 0:
+            _switch["saved"] = sys.getswitchinterval()
+            sys.setswitchinterval(min(interval, _switch["saved"]))
+        _switch["users"] += 1
+    try:
+        yield
+    finally:
+        with _switch_lock:
+            _switch["users"] -= 1
+            if _switch["users"] == 0:
+                sys.setswitchinterval(_switch["saved"])
 
 
 def resolve_devices(spec=None) -> list:

@@ -57,8 +57,10 @@ class Stager:
         self.stream = wp.Stream(device) if device.is_cuda else None
         self.slot = _Slot(in_shape, out_shape, wp_dtype, device)
 
-    def __call__(self, batch) -> np.ndarray:
-        """Correct ``batch`` (anything :meth:`_Slot.fill` takes); returns a new numpy array."""
+    def __call__(self, batch, drain=None):
+        """Correct ``batch`` (anything :meth:`_Slot.fill` takes); returns a new numpy array, or
+        ``drain(view)`` of the host output buffer (a numpy view, valid only during the call) when
+        ``drain`` is given, for callers that copy the result straight into their own buffers."""
         wp = _wp()
         b = self.slot
         b.fill(batch)
@@ -67,7 +69,8 @@ class Stager:
         wp.copy(b.host_out, b.dev_out, stream=self.stream)
         if self.stream is not None:
             wp.synchronize_stream(self.stream)
-        return b.host_out.numpy().copy()
+        view = b.host_out.numpy()
+        return view.copy() if drain is None else drain(view)
 
 
 class HostPipeline:

@@ -22,7 +22,7 @@ import numpy as np
 
 from ._io import partial_path
 from .calibration import Calibration
-from .multi import BuiltOnce, DevicePool
+from .multi import BuiltOnce, DevicePool, fast_switching
 from .progress import Progress
 
 __all__ = ["VideoError", "VideoOptions", "VideoSummary", "correct_video", "probe_frames", "ENCODERS"]
@@ -108,11 +108,12 @@ def probe_frames(path):
 
 
 class _FrameCorrector:
-    """Batches of decoded frames -> corrected ndarrays, as planes (4:2:0) or RGB; one prepared
-    corrector per batch length."""
+    """Batches of decoded frames -> corrected frames, through the kernels as planes (4:2:0) or RGB
+    (then converted to the encoder's ``out_fmt``); one prepared corrector per batch length."""
 
-    def __init__(self, cal, pix_fmt, w, h, opts: VideoOptions, full_range):
+    def __init__(self, cal, pix_fmt, w, h, opts: VideoOptions, full_range, out_fmt):
         self.cal, self.pix_fmt, self.w, self.h, self.opts = cal, pix_fmt, w, h, opts
+        self.out_fmt = out_fmt
         self.full_range = full_range
         self.cache = BuiltOnce()
         self._local = threading.local()
@@ -139,9 +140,11 @@ class _FrameCorrector:
         return self.cache.get((str(device), n), build)
 
     def run(self, device, frames):
-        """Decoded frames -> corrected arrays, on ``device`` (called by a device pool worker)
-        through the worker's own staging buffers (pinned, and a stream, on CUDA); 4:2:0 frames
-        in the corrector's layout are copied plane by plane straight into them."""
+        """Decoded frames -> corrected frames ready for the encoder (without time stamps), on
+        ``device`` (called by a device pool worker) through the worker's own staging buffers
+        (pinned, and a stream, on CUDA). 4:2:0 frames in the corrector's layout are copied plane
+        by plane straight into them and the results straight out of them into new frames, all by
+        numpy copies in this worker thread, which leave the GIL to the decoder and the encoder."""
         from .multi import staged_call
 
         corr = self._corrector(device, len(frames))
@@ -150,35 +153,57 @@ class _FrameCorrector:
         else:
             parts = (lambda: (corr.launch, corr.input_shape, corr.output_shape, corr.wp_dtype))
         stager = staged_call(self._local, (str(device), len(frames)), corr.device, parts, None)
-        if self.path == "yuv420" and all(f.format.name == self.pix_fmt for f in frames):
-            def fill(view):
-                for i, f in enumerate(frames):
-                    frame_into(f, view[i], self.layout)
-            return stager(fill)
-        return stager([f.to_ndarray(format=self.array_format) for f in frames])
+        if self.path == "yuv420":
+            def drain(view):
+                return [frame_from(a, self.pix_fmt, self.layout) for a in view]
+            if all(f.format.name == self.pix_fmt for f in frames):
+                def fill(view):
+                    for i, f in enumerate(frames):
+                        frame_into(f, view[i], self.layout)
+                return stager(fill, drain)
+            return stager([f.to_ndarray(format=self.array_format) for f in frames], drain)
+        av = _av()
+        out = stager([f.to_ndarray(format=self.array_format) for f in frames])
+        return [av.VideoFrame.from_ndarray(a, format=self.array_format).reformat(format=self.out_fmt) for a in out]
+
+
+def _plane_pairs(frame, arr: np.ndarray, layout: str):
+    """(frame plane view, packed array view) pairs of a 4:2:0 frame and its packed (H * 3 / 2, W)
+    array (Y, then U and V for ``"i420"`` or interleaved UV for ``"nv12"``), the frame's views
+    without the planes' row padding."""
+    h, w = frame.height, frame.width
+    if not arr.flags.c_contiguous or arr.shape != (h * 3 // 2, w):
+        raise ValueError(f"the packed array must be a contiguous ({h * 3 // 2}, {w}) array, got {arr.shape}")
+    es = arr.dtype.itemsize
+
+    def plane(k, rows, cols):
+        p = frame.planes[k]
+        return np.frombuffer(p, dtype=arr.dtype).reshape(rows, p.line_size // es)[:, :cols]
+
+    if layout == "nv12":
+        return [(plane(0, h, w), arr[:h]), (plane(1, h // 2, w), arr[h:])]
+    q = (h // 2) * (w // 2)
+    flat = arr[h:].reshape(-1)
+    return [(plane(0, h, w), arr[:h]), (plane(1, h // 2, w // 2), flat[:q].reshape(h // 2, w // 2)),
+            (plane(2, h // 2, w // 2), flat[q:].reshape(h // 2, w // 2))]
 
 
 def frame_into(frame, out: np.ndarray, layout: str) -> None:
     """Copy a decoded 4:2:0 frame's planes into ``out`` (H * 3 / 2, W) as FFmpeg packs them
     (Y, then U and V for ``"i420"`` or interleaved UV for ``"nv12"``), skipping the planes' row
-    padding; ``out.dtype`` is the sample type (uint8, or uint16 for 10-bit)."""
-    h, w = frame.height, frame.width
-    if not out.flags.c_contiguous or out.shape != (h * 3 // 2, w):
-        raise ValueError(f"out must be a contiguous ({h * 3 // 2}, {w}) array, got {out.shape}")
-    es = out.dtype.itemsize
+    padding; ``out.dtype`` is the sample type (uint8, or uint16 for 10-bit). (numpy copies, which
+    leave the GIL to the pipeline's other threads, unlike ``to_ndarray``.)"""
+    for fp, ap in _plane_pairs(frame, out, layout):
+        ap[...] = fp
 
-    def plane(k, rows, cols):
-        p = frame.planes[k]
-        return np.frombuffer(p, dtype=out.dtype).reshape(rows, p.line_size // es)[:, :cols]
 
-    out[:h] = plane(0, h, w)
-    if layout == "nv12":
-        out[h:] = plane(1, h // 2, w)
-        return
-    q = (h // 2) * (w // 2)
-    flat = out[h:].reshape(-1)
-    flat[:q].reshape(h // 2, w // 2)[...] = plane(1, h // 2, w // 2)
-    flat[q:].reshape(h // 2, w // 2)[...] = plane(2, h // 2, w // 2)
+def frame_from(arr: np.ndarray, pix_fmt: str, layout: str):
+    """A new 4:2:0 ``pix_fmt`` VideoFrame holding ``arr`` (H * 3 / 2, W), packed as for
+    :func:`frame_into` (its inverse; like ``VideoFrame.from_ndarray`` but by numpy copies)."""
+    g = _av().VideoFrame(arr.shape[1], arr.shape[0] * 2 // 3, pix_fmt)
+    for fp, ap in _plane_pairs(g, arr, layout):
+        fp[...] = ap
+    return g
 
 
 def _encoder_name(opts, in_codec):
@@ -268,7 +293,7 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
                 except (ValueError, av.error.FFmpegError):
                     pass  # a stream the output container cannot hold
         full_range = cc_in.color_range == 2 or pix_fmt == "yuvj420p"
-        corrector = _FrameCorrector(calibration, pix_fmt, w, h, opts, full_range)
+        corrector = _FrameCorrector(calibration, pix_fmt, w, h, opts, full_range, vout.pix_fmt)
         summary.path, summary.pix_fmt, summary.codec = corrector.path, vout.pix_fmt, enc
         progress = progress or Progress(summary.expected, "frames", quiet=True)
         _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress)
@@ -305,7 +330,13 @@ _END = object()
 
 
 def _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress):
-    """Decode (thread) -> correct in batches (this thread) -> encode and mux (thread)."""
+    """Decode (thread) -> correct in batches (this thread) -> encode and mux (thread), with the
+    interpreter's thread switch interval lowered meanwhile (:func:`~compcal_gpu.multi.fast_switching`)."""
+    with fast_switching():
+        _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress)
+
+
+def _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress):
     av = _av()
     decoded = queue.Queue(maxsize=4 * opts.batch)
     encoded = queue.Queue(maxsize=4)
@@ -386,12 +417,9 @@ def _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progres
             emit(batch, fut.result())
             summary.kernel_s += time.perf_counter() - t0
 
-    def emit(batch, arrays):
+    def emit(batch, corrected):
         frames = []
-        for f, a in zip(batch, arrays):
-            g = av.VideoFrame.from_ndarray(a, format=corrector.array_format)
-            if corrector.path == "rgb":
-                g = g.reformat(format=vout.pix_fmt)
+        for f, g in zip(batch, corrected):
             g.pts, g.time_base = f.pts, f.time_base
             _copy_color_tags(g, f)
             frames.append(g)

@@ -127,3 +127,21 @@ def test_built_once_builds_each_key_once_across_threads():
         t.join()
     assert sorted(calls) == [0, 1]
     assert all(got[i] is got[i % 2] for i in range(16)) and got[0] is not got[1]
+
+
+def test_fast_switching_lowers_and_restores_the_switch_interval():
+    import sys
+
+    from compcal_gpu.multi import fast_switching
+
+    before = sys.getswitchinterval()
+    with fast_switching(1e-4):
+        assert sys.getswitchinterval() == pytest.approx(min(1e-4, before))
+        with fast_switching(1e-4):  # nested: one saved value
+            pass
+        assert sys.getswitchinterval() == pytest.approx(min(1e-4, before))
+    assert sys.getswitchinterval() == before
+    # never raised above the current value
+    with fast_switching(10.0):
+        assert sys.getswitchinterval() == before
+    assert sys.getswitchinterval() == before

@@ -184,3 +184,11 @@ def test_frame_planes_copy_like_to_ndarray(fmt, layout, dtype, rng):
     np.testing.assert_array_equal(out, frame.to_ndarray(format=fmt))
     with pytest.raises(ValueError, match="contiguous"):
         frame_into(frame, np.empty((h * 3 // 2, w + 2), dtype)[:, :w], layout)
+    # and back: frame_from packs the array into a new frame like from_ndarray
+    from compcal_gpu.video import frame_from
+
+    g = frame_from(arr, fmt, layout)
+    assert (g.format.name, g.width, g.height) == (fmt, w, h)
+    np.testing.assert_array_equal(g.to_ndarray(format=fmt), arr)
+    with pytest.raises(ValueError, match="contiguous"):
+        frame_from(np.empty((h * 3 // 2, w + 2), dtype)[:, :w], fmt, layout)
