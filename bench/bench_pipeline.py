@@ -59,19 +59,10 @@ def make_inputs(work, n_jpeg, n_tiff, threads):
     return truth, maps, jdir, tdir
 
 
-def bench_folder(label, folder, cal, cal_path, work, device, threads, batch):
+def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, variants):
+    """cv2's job once, then compcal under each of ``variants`` ((name, BatchOptions fields) pairs)."""
     import cv2
 
-    out = os.path.join(work, "out_" + os.path.basename(folder))
-    shutil.rmtree(out, ignore_errors=True)
-    jobs, _ = plan_jobs([folder], out, cal_path)
-    # warm-up (CUDA context, kernel build or cache load) on one batch, outside the timing
-    warm = os.path.join(work, "warm")
-    correct_files(cal, plan_jobs([os.path.join(folder, n) for n in sorted(os.listdir(folder))[:batch]], warm,
-                                 cal_path)[0], BatchOptions(batch=batch, jobs=threads, device=device))
-    shutil.rmtree(warm, ignore_errors=True)
-    s = correct_files(cal, jobs, BatchOptions(batch=batch, jobs=threads, device=device))
-    assert not s.failed, s.failed[:3]
     mx, my = cc.remap_maps(cal, (W, H))
     ref = os.path.join(work, "ref_" + os.path.basename(folder))
     os.makedirs(ref, exist_ok=True)
@@ -89,15 +80,27 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch):
         list(pool.map(one, names))
     t_cv = time.perf_counter() - t0
     cv2.setNumThreads(-1)
-    n = len(names)
-    print(f"{label}: {n} files  compcal {s.files_per_s:8.1f} files/s ({s.wall_s:.2f} s)   cv2 imread+remap+imwrite "
-          f"{n / t_cv:8.1f} files/s ({t_cv:.2f} s)   ratio {s.files_per_s / (n / t_cv):.2f}x", flush=True)
-    print(f"    compcal on {s.device}, {threads} decode + {threads} encode threads, batch {batch}: thread-seconds "
-          f"decode {s.decode_s:.1f}, device batches (submission to result, upload and download included) {s.kernel_s:.2f}, encode "
-          f"{s.encode_s:.1f}; per file decode {1e3 * s.decode_s / n:.1f} ms, encode {1e3 * s.encode_s / n:.1f} ms",
-          flush=True)
     shutil.rmtree(ref, ignore_errors=True)
-    shutil.rmtree(out, ignore_errors=True)
+    n = len(names)
+    print(f"{label}: {n} files; cv2 imread+remap+imwrite on {threads} threads {n / t_cv:8.1f} files/s ({t_cv:.2f} s)",
+          flush=True)
+    out = os.path.join(work, "out_" + os.path.basename(folder))
+    jobs, _ = plan_jobs([folder], out, cal_path)
+    for vname, fields in variants:
+        o = BatchOptions(**{"batch": batch, "jobs": threads, "device": device, **fields})
+        # warm-up (CUDA context, kernel build or cache load, codec set-up) on one batch, untimed
+        warm = os.path.join(work, "warm")
+        correct_files(cal, plan_jobs([os.path.join(folder, nm) for nm in names[:o.batch]], warm, cal_path)[0], o)
+        shutil.rmtree(warm, ignore_errors=True)
+        shutil.rmtree(out, ignore_errors=True)
+        s = correct_files(cal, jobs, o)
+        assert not s.failed, s.failed[:3]
+        print(f"    compcal, {vname:<42} {s.files_per_s:8.1f} files/s ({s.wall_s:.2f} s)   ratio to cv2 "
+              f"{s.files_per_s / (n / t_cv):.2f}x", flush=True)
+        print(f"        on {s.device}, {threads} read + {threads} write threads, batch {o.batch}: thread-seconds "
+              f"decode/read {s.decode_s:.1f}, device batches (submission to result) {s.kernel_s:.2f}, encode/write "
+              f"{s.encode_s:.1f}; per file {1e3 * s.decode_s / n:.1f} / {1e3 * s.encode_s / n:.1f} ms", flush=True)
+        shutil.rmtree(out, ignore_errors=True)
 
 
 def make_clip(path, maps, frames):
@@ -316,9 +319,18 @@ def main():
     cal_path = os.path.join(args.work, "calib.json")
     cal.save(cal_path)
     if args.jpegs:
-        bench_folder("1920x1080 JPEG (q90 in, q95 out)", jdir, cal, cal_path, args.work, device, args.threads, args.batch)
+        from compcal_gpu.gpu_jpeg import available
+
+        variants = [("host codecs (OpenImageIO), 2 workers a GPU", {"codecs": "cpu"})]
+        if available() and device.startswith("cuda"):
+            variants += [("GPU codecs (nvImageCodec), 2 workers a GPU", {"codecs": "gpu"}),
+                         ("GPU codecs, 4 workers a GPU", {"codecs": "gpu", "gpu_workers": 4}),
+                         ("GPU codecs, 4 workers, batch 32", {"codecs": "gpu", "gpu_workers": 4, "batch": 32})]
+        bench_folder("1920x1080 JPEG (q90 in, q95 out)", jdir, cal, cal_path, args.work, device, args.threads,
+                     args.batch, variants)
     if args.tiffs:
-        bench_folder("1920x1080 16-bit RGB TIFF (LZW)", tdir, cal, cal_path, args.work, device, args.threads, args.batch)
+        bench_folder("1920x1080 16-bit RGB TIFF (LZW)", tdir, cal, cal_path, args.work, device, args.threads, args.batch,
+                     [("host codecs (OpenImageIO), 2 workers a GPU", {})])
     if args.frames:
         bench_video(args.work, cal, maps, args.frames, device, args.batch)
         if args.video_stages:

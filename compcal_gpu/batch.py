@@ -12,13 +12,15 @@ from __future__ import annotations
 import collections
 import json
 import os
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ._io import is_partial_of
+from ._io import atomic_write_bytes, is_partial_of
+from .gpu_jpeg import JPEG_EXTENSIONS, JpegCodec, app_segments, available, with_segments
 from .calibration import Calibration
 from .images import ImageError, image_extensions, read_image, write_image
 from .multi import CorrectorCache, DevicePool, fast_switching
@@ -38,6 +40,10 @@ class Job:
     action: str = "correct"  # "correct" or "skip" (resume: output up to date)
 
 
+#: ``BatchOptions.codecs``: where JPEG inputs with JPEG outputs are decoded and encoded.
+CODECS = ("auto", "gpu", "cpu")
+
+
 @dataclass
 class BatchOptions:
     """Options of :func:`correct_files` (see ``compcal correct --help``)."""
@@ -52,8 +58,14 @@ class BatchOptions:
     mode: str = "same"
     quality: int = 95
     metadata: bool = True
+    codecs: str = "auto"  # JPEG -> JPEG codecs: "auto" (GPU when nvImageCodec and CUDA), "gpu", "cpu"
+    gpu_workers: int = 2  # worker threads a CUDA device (each with its own stream and staging)
 
     def __post_init__(self):
+        if self.codecs not in CODECS:
+            raise ValueError(f"codecs must be one of {', '.join(CODECS)}, got {self.codecs!r}")
+        if int(self.gpu_workers) < 1:
+            raise ValueError(f"gpu_workers must be at least 1, got {self.gpu_workers!r}")
         if int(self.batch) < 1:
             raise ValueError(f"batch must be at least 1, got {self.batch!r}")
         if int(self.jobs) < 0:
@@ -190,6 +202,18 @@ class _Kernels:
     def __init__(self, calibration, opts: BatchOptions):
         self.correctors = CorrectorCache(calibration, interp=opts.interp, border=opts.border, fill=opts.fill,
                                          what=opts.what, mode=opts.mode)
+        self.quality = int(opts.quality)
+        self._local = threading.local()
+
+    def run_jpeg(self, device, items: list) -> list:
+        """Same-sized :class:`_Jpeg` items through the calling worker's own :class:`JpegCodec`:
+        encoded bytes (without metadata) each, None where nvImageCodec could not decode one."""
+        codecs = self._local.__dict__.setdefault("codecs", {})
+        codec = codecs.get(str(device))
+        if codec is None:
+            codec = codecs[str(device)] = JpegCodec(device, self.correctors)
+        return codec.run([it.data for it in items], self.quality,
+                         [it.spec.get_string_attribute("jpeg:subsampling", "") or None for it in items])
 
     def run(self, device, images: list) -> np.ndarray:
         """Correct same-shaped (H, W, C) images as one batch (N, H, W, C)."""
@@ -208,6 +232,55 @@ def _decode(job, size):
     if (w, h) != tuple(size):
         raise ImageError(f"{job.src}: image is {w}x{h}, the calibration is for {size[0]}x{size[1]}")
     return img, time.perf_counter() - t0
+
+
+@dataclass
+class _Jpeg:
+    """A JPEG read for the GPU codec path: its bytes, header spec and metadata segments."""
+
+    data: bytes
+    spec: object
+    segments: list
+    shape: tuple
+
+
+def _gpu_jpeg_job(job) -> bool:
+    return (os.path.splitext(job.src)[1].lower() in JPEG_EXTENSIONS
+            and os.path.splitext(job.dst)[1].lower() in JPEG_EXTENSIONS)
+
+
+def _read_jpeg(job, size):
+    """The GPU codec path's decode stage on the host: the file's bytes and header. A JPEG that is
+    not 3-channel 8-bit is decoded here by OpenImageIO instead (an ImageData)."""
+    from .images import _oiio, _reason
+
+    t0 = time.perf_counter()
+    if not os.path.isfile(job.src):
+        raise ImageError(f"{job.src}: no such file")
+    oiio = _oiio()
+    inp = oiio.ImageInput.open(job.src)
+    if inp is None:
+        raise ImageError(f"{job.src}: not a readable image ({_reason(oiio.geterror(), 'unknown format')})")
+    spec = inp.spec()
+    inp.close()
+    if (spec.width, spec.height) != tuple(size):
+        raise ImageError(f"{job.src}: image is {spec.width}x{spec.height}, the calibration is for {size[0]}x{size[1]}")
+    if spec.nchannels != 3 or str(spec.format) != "uint8":
+        return _decode(job, size)
+    with open(job.src, "rb") as f:
+        data = f.read()
+    try:
+        segments = app_segments(data)
+    except ValueError as exc:
+        raise ImageError(f"{job.src}: {exc}") from None
+    return _Jpeg(data, spec, segments, (spec.height, spec.width, 3)), time.perf_counter() - t0
+
+
+def _write_jpeg(job, data, segments):
+    t0 = time.perf_counter()
+    os.makedirs(os.path.dirname(job.dst), exist_ok=True)
+    atomic_write_bytes(job.dst, with_segments(data, segments))
+    return time.perf_counter() - t0
 
 
 def _encode(job, pixels, spec, opts):
@@ -230,6 +303,8 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     kernels = _Kernels(calibration, opts)
     t_start = time.perf_counter()
     window = max(2 * opts.batch, 2 * threads)
+    if opts.codecs == "gpu" and not available():
+        raise ValueError("codecs='gpu' needs nvImageCodec (pip install compcal-gpu[nvimgcodec])")
 
     def fail(job, exc):
         msg = str(exc) if str(exc).startswith(job.src) or str(exc).startswith(job.dst) else f"{job.src}: {exc}"
@@ -237,8 +312,11 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
         progress.update(1, failed=1)
 
     with fast_switching(), ThreadPoolExecutor(threads, thread_name_prefix="decode") as dpool, \
-            ThreadPoolExecutor(threads, thread_name_prefix="encode") as epool, DevicePool(opts.device, cuda_workers=2) as gpus:
+            ThreadPoolExecutor(threads, thread_name_prefix="encode") as epool, \
+            DevicePool(opts.device, cuda_workers=opts.gpu_workers) as gpus:
         summary.device = ",".join(str(d) for d in gpus.devices)
+        gpu_jpeg = opts.codecs == "gpu" or (opts.codecs == "auto" and available()
+                                            and all(d.is_cuda for d in gpus.devices))
         decodes = collections.deque()
         encodes = collections.deque()
         batches = collections.deque()  # (items, future, t0) on the devices, oldest first
@@ -265,12 +343,22 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                     continue
                 summary.kernel_s += time.perf_counter() - t0
                 for i, (job, img) in enumerate(items):
-                    encodes.append((job, epool.submit(_encode, job, out[i], img.spec, opts)))
+                    if not isinstance(img, _Jpeg):
+                        encodes.append((job, epool.submit(_encode, job, out[i], img.spec, opts)))
+                    elif out[i] is None:
+                        fail(job, ImageError(f"{job.src}: corrupt JPEG data (the GPU decoder could not decode it)"))
+                    else:
+                        segs = img.segments if opts.metadata else []
+                        encodes.append((job, epool.submit(_write_jpeg, job, out[i], segs)))
                 drain_encodes(window)
 
         def run_group(key):
             items = groups.pop(key)
-            batches.append((items, gpus.submit(kernels.run, [img.pixels for _, img in items]), time.perf_counter()))
+            if key[0] == "jpeg":
+                fut = gpus.submit(kernels.run_jpeg, [img for _, img in items])
+            else:
+                fut = gpus.submit(kernels.run, [img.pixels for _, img in items])
+            batches.append((items, fut, time.perf_counter()))
             finish_batches(gpus.slots)  # a batch a worker in flight while the next decode
 
         def take_decode():
@@ -281,7 +369,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                 fail(job, exc)
                 return
             summary.decode_s += dt
-            key = img.pixels.shape + (img.pixels.dtype.str,)
+            key = ("jpeg",) + img.shape if isinstance(img, _Jpeg) else img.pixels.shape + (img.pixels.dtype.str,)
             groups.setdefault(key, []).append((job, img))
             if len(groups[key]) >= opts.batch:
                 run_group(key)
@@ -289,7 +377,8 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                 run_group(next(iter(groups)))  # many shapes: do not hold images forever
 
         for job in todo:
-            decodes.append((job, dpool.submit(_decode, job, calibration.size)))
+            read = _read_jpeg if gpu_jpeg and _gpu_jpeg_job(job) else _decode
+            decodes.append((job, dpool.submit(read, job, calibration.size)))
             while len(decodes) > window:
                 take_decode()
         while decodes:

@@ -245,3 +245,126 @@ def test_kill_9_leaves_no_partial_file_and_resume_completes(tmp_path, rng):
     assert s["skipped"] >= len(finals) and s["done"] + s["skipped"] == n
     assert sorted(f for f in os.listdir(out) if not f.startswith(".")) == sorted(os.listdir(src))
     assert not stale.exists()
+
+
+# -- the GPU codec path (nvImageCodec), run here with its CPU codecs -----------------------------
+def _jpeg_with_metadata(path, pixels, subsampling="4:2:0"):
+    import OpenImageIO as oiio
+
+    spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], 3, "uint8")
+    spec.attribute("Orientation", 6)
+    spec.attribute("Make", "Acme")
+    spec.attribute("ImageDescription", "line 7")
+    spec.attribute("ICCProfile", oiio.TypeDesc("uint8[64]"), np.arange(64, dtype=np.uint8))
+    spec.attribute("jpeg:subsampling", subsampling)
+    write_image(path, pixels, spec)
+
+
+def test_jpeg_segments_splice_keeps_the_inputs_metadata_byte_for_byte(tmp_path, rng):
+    import cv2
+
+    from compcal_gpu.gpu_jpeg import app_segments, with_segments
+
+    _jpeg_with_metadata(tmp_path / "a.jpg", smooth(rng, H, W, 3, np.uint8))
+    src = (tmp_path / "a.jpg").read_bytes()
+    segs = app_segments(src)
+    assert [s[1] for s in segs][:1] == [0xE0] and any(s[1] == 0xE1 and s[4:10] == b"Exif\0\0" for s in segs)
+    assert any(s[1] == 0xE2 and s[4:16] == b"ICC_PROFILE\0" for s in segs)
+    # another encoder's stream (cv2's, with its own JFIF APP0) takes the input's segments instead
+    ok, other = cv2.imencode(".jpg", smooth(rng, H, W, 3, np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 90])
+    other = other.tobytes()
+    spliced = with_segments(other, segs)
+    assert app_segments(spliced) == segs
+    assert spliced.endswith(other[other.index(b"\xff\xda"):])  # the entropy-coded data untouched
+    np.testing.assert_array_equal(cv2.imdecode(np.frombuffer(spliced, np.uint8), cv2.IMREAD_UNCHANGED),
+                                  cv2.imdecode(np.frombuffer(other, np.uint8), cv2.IMREAD_UNCHANGED))
+    s = read_image_spec(tmp_path, spliced)
+    assert s.get_int_attribute("Orientation") == 6 and s.get_string_attribute("Make") == "Acme"
+    with pytest.raises(ValueError, match="not a JPEG"):
+        app_segments(b"\x89PNG....")
+    with pytest.raises(ValueError, match="runs past the end|cut short"):
+        app_segments(src[:30])
+
+
+def read_image_spec(tmp_path, data):
+    p = tmp_path / "probe.jpg"
+    p.write_bytes(data)
+    return read_image(p).spec
+
+
+def test_gpu_codec_path_matches_the_host_path(tmp_path, rng):
+    pytest.importorskip("nvidia.nvimgcodec", reason="nvImageCodec is not installed (pip install .[nvimgcodec])")
+    from compcal_gpu.batch import BatchOptions, correct_files
+    from compcal_gpu.gpu_jpeg import app_segments
+
+    (tmp_path / "in").mkdir()
+    imgs = {}
+    for i, sub in enumerate(("4:2:0", "4:4:4", "4:2:0")):
+        imgs[i] = smooth(rng, H, W, 3, np.uint8)
+        _jpeg_with_metadata(tmp_path / "in" / f"{i}.jpg", imgs[i], sub)
+    write_image(tmp_path / "in" / "grey.jpg", smooth(rng, H, W, 1, np.uint8))  # one channel: the host path
+    (tmp_path / "in" / "bad.jpg").write_bytes((tmp_path / "in" / "0.jpg").read_bytes()[:-300] + b"\x00" * 10)
+    cal = calibration()
+    cal.save(tmp_path / "c.json")
+    outs = {}
+    for codecs in ("gpu", "cpu"):
+        jobs, _ = plan_jobs([str(tmp_path / "in")], str(tmp_path / codecs), str(tmp_path / "c.json"))
+        s = correct_files(cal, jobs, BatchOptions(device="cpu", codecs=codecs, batch=2, jobs=2))
+        outs[codecs] = s
+    g, c = outs["gpu"], outs["cpu"]
+    assert g.done == 4 and c.done == 4, (g.failed, c.failed)
+    for r in (g, c):  # the truncated file fails in both, by name, on one line
+        assert [os.path.basename(f["file"]) for f in r.failed] == ["bad.jpg"]
+        assert "bad.jpg" in r.failed[0]["error"] and "\n" not in r.failed[0]["error"]
+    for i, sub in enumerate(("4:2:0", "4:4:4", "4:2:0")):
+        a = read_image(tmp_path / "gpu" / f"{i}.jpg")
+        b = read_image(tmp_path / "cpu" / f"{i}.jpg")
+        # two JPEG encoders (and decoders) of the same corrected pixels: a few code values apart
+        d = np.abs(a.pixels.astype(int) - b.pixels.astype(int))
+        assert d.mean() < 1.5 and np.percentile(d, 99) <= 8, (d.mean(), d.max())
+        assert a.spec.get_int_attribute("Orientation") == 6 and a.spec.get_string_attribute("Make") == "Acme"
+        assert a.spec.get_string_attribute("ImageDescription") == "line 7"
+        np.testing.assert_array_equal(np.asarray(a.spec.getattribute("ICCProfile"), np.uint8), np.arange(64))
+        assert a.spec.get_string_attribute("jpeg:subsampling") == sub
+        # the GPU codec path copies the input's application segments byte for byte (OpenImageIO
+        # re-serialises them): so these files did take it
+        assert app_segments((tmp_path / "gpu" / f"{i}.jpg").read_bytes()) == app_segments(
+            (tmp_path / "in" / f"{i}.jpg").read_bytes())
+    # the corrected content itself, against the correction of the decoded input (same decoder)
+    # (4:4:4, quality 95: the re-encoding's loss), no worse than the host path's, and far below
+    # the uncorrected input's distance
+    src = read_image(tmp_path / "in" / "1.jpg").pixels
+    ref = cc.correct(src, cal, device="cpu").astype(int)
+    err = {k: np.abs(read_image(tmp_path / k / "1.jpg").pixels.astype(int) - ref).mean() for k in ("gpu", "cpu")}
+    assert err["gpu"] <= 1.25 * err["cpu"] + 0.25, err
+    assert err["gpu"] < 0.3 * np.abs(src.astype(int) - ref).mean(), err
+    assert read_image(tmp_path / "gpu" / "grey.jpg").pixels.shape == (H, W, 1)
+    assert not (tmp_path / "gpu" / "bad.jpg").exists()
+
+
+def test_gpu_codec_path_reports_undecodable_files_and_goes_on(tmp_path, rng):
+    pytest.importorskip("nvidia.nvimgcodec", reason="nvImageCodec is not installed (pip install .[nvimgcodec])")
+    from compcal_gpu.batch import BatchOptions, correct_files
+
+    (tmp_path / "in").mkdir()
+    _jpeg_with_metadata(tmp_path / "in" / "ok.jpg", smooth(rng, H, W, 3, np.uint8))
+    src = (tmp_path / "in" / "ok.jpg").read_bytes()
+    sos = src.index(b"\xff\xda")
+    (tmp_path / "in" / "garbage.jpg").write_bytes(src[:sos + 2] + b"\x00\x01" + rng.bytes(200))
+    cal = calibration()
+    cal.save(tmp_path / "c.json")
+    jobs, _ = plan_jobs([str(tmp_path / "in")], str(tmp_path / "out"), str(tmp_path / "c.json"))
+    s = correct_files(cal, jobs, BatchOptions(device="cpu", codecs="gpu", batch=4, jobs=1))
+    assert s.done + len(s.failed) == 2 and (tmp_path / "out" / "ok.jpg").exists()
+    for f in s.failed:
+        assert "garbage.jpg" in f["error"] and "\n" not in f["error"]
+        assert not (tmp_path / "out" / "garbage.jpg").exists()
+
+
+def test_codecs_option_is_validated():
+    from compcal_gpu.batch import BatchOptions
+
+    with pytest.raises(ValueError, match="codecs must be one of auto, gpu, cpu, got 'nv'"):
+        BatchOptions(codecs="nv")
+    with pytest.raises(ValueError, match="gpu_workers must be at least 1, got 0"):
+        BatchOptions(gpu_workers=0)

@@ -1,0 +1,183 @@
+"""JPEG in, JPEG out on the GPU: nvImageCodec decodes a batch (the hardware JPEG decoder where the
+card has one), the kernels correct it in device memory and nvImageCodec encodes it, so the pixels
+never cross PCIe and the host cores only read and write bytes.
+
+Optional: ``pip install compcal-gpu[nvimgcodec]`` (NVIDIA's nvImageCodec with nvJPEG). Without it,
+or for any file this path does not take (not a 3-channel 8-bit JPEG, or another output format),
+``compcal correct`` uses OpenImageIO on the host cores as before. On Warp's CPU device the same
+steps run with nvImageCodec's CPU codecs (how CI tests this path).
+
+Metadata: the output keeps every application and comment segment of the input (APP0 JFIF
+density, APP1 EXIF and XMP, APP2 ICC profile, APP13 IPTC, COM, ...) byte for byte, in their
+order, in place of the encoder's own; the pixels are not rotated, so the EXIF orientation stays
+true. Chroma subsampling is the input's (as OpenImageIO's writer keeps it), quality the batch's.
+"""
+from __future__ import annotations
+
+import os
+import threading
+
+import numpy as np
+
+__all__ = ["available", "app_segments", "with_segments", "JpegCodec", "JPEG_EXTENSIONS"]
+
+JPEG_EXTENSIONS = (".jpg", ".jpeg", ".jpe", ".jfif", ".jif", ".jfi")
+_SOI, _SOS, _EOI = 0xD8, 0xDA, 0xD9
+_STANDALONE = {0x01} | set(range(0xD0, 0xD8))  # TEM, RSTn: no length field
+_module = {}
+_import_lock = threading.Lock()
+
+
+def _nv():
+    """nvImageCodec's module, or None when it is not installed. Its import reports codec libraries
+    it cannot load (JPEG 2000, TIFF) on the C-level stderr; that noise is kept off the terminal."""
+    with _import_lock:
+        if "nv" not in _module:
+            saved = os.dup(2)
+            try:
+                with open(os.devnull, "w") as null:
+                    os.dup2(null.fileno(), 2)
+                    try:
+                        from nvidia import nvimgcodec as nv
+                    except ImportError:
+                        nv = None
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+            _module["nv"] = nv
+        return _module["nv"]
+
+
+def available() -> bool:
+    """Whether nvImageCodec is installed."""
+    return _nv() is not None
+
+
+def _segments(data: bytes):
+    """(marker, start, end) of each marker segment from SOI up to (not including) SOS.
+
+    Raises ``ValueError`` for data that is not a JPEG stream or whose header is cut short."""
+    if len(data) < 4 or data[0] != 0xFF or data[1] != _SOI:
+        raise ValueError("not a JPEG stream (no SOI marker)")
+    out, i, n = [], 2, len(data)
+    while True:
+        while i < n and data[i] == 0xFF and i + 1 < n and data[i + 1] == 0xFF:
+            i += 1  # fill bytes
+        if i + 1 >= n or data[i] != 0xFF:
+            raise ValueError(f"JPEG header is corrupt at byte {i}")
+        m = data[i + 1]
+        if m == _SOS or m == _EOI:
+            return out, i
+        if m in _STANDALONE:
+            out.append((m, i, i + 2))
+            i += 2
+            continue
+        if i + 4 > n:
+            raise ValueError("JPEG header is cut short")
+        end = i + 2 + int.from_bytes(data[i + 2:i + 4], "big")
+        if end > n or end < i + 4:
+            raise ValueError(f"JPEG segment at byte {i} runs past the end")
+        out.append((m, i, end))
+        i = end
+
+
+def _is_meta(marker: int) -> bool:
+    return 0xE0 <= marker <= 0xEF or marker == 0xFE  # APP0..APP15, COM
+
+
+def app_segments(data: bytes) -> list[bytes]:
+    """The application (APP0..APP15) and comment segments of a JPEG stream's header, each with its
+    marker and length, in file order.
+
+    Raises:
+        ValueError: ``data`` is not a JPEG stream or its header is corrupt."""
+    segs, _ = _segments(data)
+    return [bytes(data[s:e]) for m, s, e in segs if _is_meta(m)]
+
+
+def with_segments(encoded: bytes, segments) -> bytes:
+    """``encoded`` (a JPEG stream) with its own application and comment segments replaced by
+    ``segments`` (as :func:`app_segments` returns them), placed right after SOI.
+
+    Raises:
+        ValueError: ``encoded`` is not a JPEG stream."""
+    segs, sos = _segments(encoded)
+    keep = [bytes(encoded[s:e]) for m, s, e in segs if not _is_meta(m)]
+    return b"".join([b"\xff\xd8", *segments, *keep, bytes(encoded[sos:])])
+
+
+class JpegCodec:
+    """Batched decode -> correct -> encode of same-sized JPEGs on one device; one per worker
+    thread (each has its own decoder, encoder and, on CUDA, stream).
+
+    Args:
+        device: the Warp device (CUDA: nvImageCodec on that card; CPU: its CPU codecs).
+        correctors: a :class:`~compcal_gpu.multi.CorrectorCache` (its Correctors for (1, H, W, 3)
+            uint8 images).
+    """
+
+    def __init__(self, device, correctors):
+        from .correct import _wp
+
+        nv = _nv()
+        if nv is None:
+            raise RuntimeError("nvImageCodec is not installed (pip install compcal-gpu[nvimgcodec])")
+        self.nv, self.wp, self.device, self.correctors = nv, _wp(), device, correctors
+        if device.is_cuda:
+            dev_id = int(device.ordinal)
+            self.decoder = nv.Decoder(device_id=dev_id)
+            self.encoder = nv.Encoder(device_id=dev_id)
+            self.stream = self.wp.Stream(device)
+        else:
+            cpu = [nv.Backend(nv.CPU_ONLY)]
+            self.decoder = nv.Decoder(device_id=nv.NVIMGCODEC_DEVICE_CPU_ONLY, backends=cpu)
+            self.encoder = nv.Encoder(device_id=nv.NVIMGCODEC_DEVICE_CPU_ONLY, backends=cpu)
+            self.stream = None
+        self.dparams = nv.DecodeParams(apply_exif_orientation=False, color_spec=nv.ColorSpec.SRGB)
+        self._out = {}
+
+    def _eparams(self, quality, subsampling):
+        nv = self.nv
+        css = {"4:4:4": nv.ChromaSubsampling.CSS_444, "4:2:2": nv.ChromaSubsampling.CSS_422,
+               "4:4:0": nv.ChromaSubsampling.CSS_440, "4:1:1": nv.ChromaSubsampling.CSS_411}
+        return nv.EncodeParams(quality_type=nv.QualityType.QUALITY, quality_value=float(quality),
+                               chroma_subsampling=css.get(subsampling, nv.ChromaSubsampling.CSS_420))
+
+    def run(self, data: list, quality: int, subsampling: list) -> list:
+        """Correct a batch of JPEG streams of one size: ``data`` (N,) bytes, ``subsampling`` (N,)
+        OpenImageIO's ``jpeg:subsampling`` of each (or None). Returns (N,) encoded JPEG bytes
+        (without the input's metadata: see :func:`with_segments`), None where a stream could
+        not be decoded."""
+        nv, wp = self.nv, self.wp
+        cs = self.stream.cuda_stream if self.stream is not None else 0
+        imgs = self.decoder.decode([nv.CodeStream(d) for d in data], params=self.dparams, cuda_stream=cs)
+        out = [None] * len(data)
+        done = [(i, im) for i, im in enumerate(imgs) if im is not None and len(im.shape) == 3 and im.shape[2] == 3]
+        if not done:
+            return out
+        corrected = []
+        for i, im in done:
+            h, w, c = im.shape
+            corr = self.correctors.get(self.device, (1, h, w, c), np.uint8)
+            if self.device.is_cuda:
+                cai = im.__cuda_array_interface__
+                strides = cai.get("strides") or (w * c, c, 1)
+                src = wp.array(ptr=int(cai["data"][0]), dtype=wp.uint8, shape=(1, h, w, c),
+                               strides=(h * strides[0],) + tuple(strides), device=self.device)
+                key = (i, corr.output_shape)
+                dst = self._out.get(key)
+                if dst is None:
+                    dst = self._out[key] = corr.empty_output()
+                corr.launch(src, dst, stream=self.stream)
+                corrected.append(nv.as_image(dst[0], cuda_stream=cs))
+            else:
+                corrected.append(corr(np.ascontiguousarray(np.asarray(im))[None])[0])
+        params = {}
+        for (i, _), img in zip(done, corrected):
+            params.setdefault(subsampling[i], []).append((i, img))
+        for sub, group in params.items():
+            enc = self.encoder.encode([img for _, img in group], "jpeg", params=self._eparams(quality, sub),
+                                      cuda_stream=cs)
+            for (i, _), e in zip(group, enc):
+                out[i] = bytes(e) if e is not None else None
+        return out
