@@ -86,6 +86,7 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
           flush=True)
     out = os.path.join(work, "out_" + os.path.basename(folder))
     jobs, _ = plan_jobs([folder], out, cal_path)
+    first = None
     for vname, fields in variants:
         o = BatchOptions(**{"batch": batch, "jobs": threads, "device": device, **fields})
         # warm-up (CUDA context, kernel build or cache load, codec set-up) on one batch, untimed
@@ -100,6 +101,14 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
         print(f"        on {s.device}, {threads} read + {threads} write threads, batch {o.batch}: thread-seconds "
               f"decode/read {s.decode_s:.1f}, device batches (submission to result) {s.kernel_s:.2f}, encode/write "
               f"{s.encode_s:.1f}; per file {1e3 * s.decode_s / n:.1f} / {1e3 * s.encode_s / n:.1f} ms", flush=True)
+        # the outputs against the first variant's (a check that every path corrects the same way)
+        got = [cv2.imread(os.path.join(out, nm), cv2.IMREAD_UNCHANGED).astype(np.int32) for nm in (names[0], names[-1])]
+        if first is None:
+            first = got
+        else:
+            d = [np.abs(a - b) for a, b in zip(got, first)]
+            print(f"        outputs vs the first variant's (2 files): mean |d| {np.mean([x.mean() for x in d]):.3f}, "
+                  f"99th percentile {max(np.percentile(x, 99) for x in d):.0f}, max {max(x.max() for x in d)}", flush=True)
         shutil.rmtree(out, ignore_errors=True)
 
 
