@@ -12,7 +12,6 @@ from __future__ import annotations
 import collections
 import json
 import os
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -20,7 +19,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ._io import atomic_write_bytes, is_partial_of
-from .gpu_jpeg import JPEG_EXTENSIONS, JpegCodec, app_segments, available, with_segments
+from .gpu_jpeg import JPEG_EXTENSIONS, app_segments, available, give_codec, take_codec, with_segments
 from .calibration import Calibration
 from .images import ImageError, image_extensions, read_image, write_image
 from .multi import CorrectorCache, DevicePool, fast_switching
@@ -203,17 +202,16 @@ class _Kernels:
         self.correctors = CorrectorCache(calibration, interp=opts.interp, border=opts.border, fill=opts.fill,
                                          what=opts.what, mode=opts.mode)
         self.quality = int(opts.quality)
-        self._local = threading.local()
 
     def run_jpeg(self, device, items: list) -> list:
         """Same-sized :class:`_Jpeg` items through the calling worker's own :class:`JpegCodec`:
         encoded bytes (without metadata) each, None where nvImageCodec could not decode one."""
-        codecs = self._local.__dict__.setdefault("codecs", {})
-        codec = codecs.get(str(device))
-        if codec is None:
-            codec = codecs[str(device)] = JpegCodec(device, self.correctors)
-        return codec.run([it.data for it in items], self.quality,
-                         [it.spec.get_string_attribute("jpeg:subsampling", "") or None for it in items])
+        codec = take_codec(device)
+        try:
+            return codec.run(self.correctors, [it.data for it in items], self.quality,
+                             [it.spec.get_string_attribute("jpeg:subsampling", "") or None for it in items])
+        finally:
+            give_codec(codec)
 
     def run(self, device, images: list) -> np.ndarray:
         """Correct same-shaped (H, W, C) images as one batch (N, H, W, C)."""

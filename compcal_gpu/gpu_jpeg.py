@@ -16,10 +16,11 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 
 import numpy as np
 
-__all__ = ["available", "app_segments", "with_segments", "JpegCodec", "JPEG_EXTENSIONS"]
+__all__ = ["available", "app_segments", "with_segments", "JpegCodec", "take_codec", "give_codec", "JPEG_EXTENSIONS"]
 
 JPEG_EXTENSIONS = (".jpg", ".jpeg", ".jpe", ".jfif", ".jif", ".jfi")
 _SOI, _SOS, _EOI = 0xD8, 0xDA, 0xD9
@@ -106,23 +107,40 @@ def with_segments(encoded: bytes, segments) -> bytes:
     return b"".join([b"\xff\xd8", *segments, *keep, bytes(encoded[sos:])])
 
 
+_pool: dict = {}  # device -> idle JpegCodec objects (their set-up costs tens of ms to seconds)
+_pool_lock = threading.Lock()
+
+
+def take_codec(device) -> "JpegCodec":
+    """An idle :class:`JpegCodec` for ``device`` from the process-wide pool (a new one if none is
+    idle); give it back with :func:`give_codec`."""
+    with _pool_lock:
+        idle = _pool.setdefault(str(device), [])
+        if idle:
+            return idle.pop()
+    return JpegCodec(device)
+
+
+def give_codec(codec: "JpegCodec") -> None:
+    with _pool_lock:
+        _pool.setdefault(str(codec.device), []).append(codec)
+
+
 class JpegCodec:
-    """Batched decode -> correct -> encode of same-sized JPEGs on one device; one per worker
-    thread (each has its own decoder, encoder and, on CUDA, stream).
+    """Batched decode -> correct -> encode of same-sized JPEGs on one device, for one thread at a
+    time (its own decoder, encoder and, on CUDA, stream; see :func:`take_codec`).
 
     Args:
         device: the Warp device (CUDA: nvImageCodec on that card; CPU: its CPU codecs).
-        correctors: a :class:`~compcal_gpu.multi.CorrectorCache` (its Correctors for (1, H, W, 3)
-            uint8 images).
     """
 
-    def __init__(self, device, correctors):
+    def __init__(self, device):
         from .correct import _wp
 
         nv = _nv()
         if nv is None:
             raise RuntimeError("nvImageCodec is not installed (pip install compcal-gpu[nvimgcodec])")
-        self.nv, self.wp, self.device, self.correctors = nv, _wp(), device, correctors
+        self.nv, self.wp, self.device = nv, _wp(), device
         if device.is_cuda:
             dev_id = int(device.ordinal)
             self.decoder = nv.Decoder(device_id=dev_id)
@@ -135,6 +153,7 @@ class JpegCodec:
             self.stream = None
         self.dparams = nv.DecodeParams(apply_exif_orientation=False, color_spec=nv.ColorSpec.SRGB)
         self._out = {}
+        self.stage_s = {"decode": 0.0, "correct": 0.0, "encode": 0.0}  # seconds in each stage of run
 
     def _eparams(self, quality, subsampling):
         nv = self.nv
@@ -143,14 +162,18 @@ class JpegCodec:
         return nv.EncodeParams(quality_type=nv.QualityType.QUALITY, quality_value=float(quality),
                                chroma_subsampling=css.get(subsampling, nv.ChromaSubsampling.CSS_420))
 
-    def run(self, data: list, quality: int, subsampling: list) -> list:
-        """Correct a batch of JPEG streams of one size: ``data`` (N,) bytes, ``subsampling`` (N,)
-        OpenImageIO's ``jpeg:subsampling`` of each (or None). Returns (N,) encoded JPEG bytes
-        (without the input's metadata: see :func:`with_segments`), None where a stream could
-        not be decoded."""
+    def run(self, correctors, data: list, quality: int, subsampling: list) -> list:
+        """Correct a batch of JPEG streams of one size with ``correctors`` (a
+        :class:`~compcal_gpu.multi.CorrectorCache`; its Correctors for (1, H, W, 3) uint8):
+        ``data`` (N,) bytes, ``subsampling`` (N,) OpenImageIO's ``jpeg:subsampling`` of each (or
+        None). Returns (N,) encoded JPEG bytes (without the input's metadata: see
+        :func:`with_segments`), None where a stream could not be decoded."""
         nv, wp = self.nv, self.wp
         cs = self.stream.cuda_stream if self.stream is not None else 0
+        t0 = time.perf_counter()
         imgs = self.decoder.decode([nv.CodeStream(d) for d in data], params=self.dparams, cuda_stream=cs)
+        t1 = time.perf_counter()
+        self.stage_s["decode"] += t1 - t0
         out = [None] * len(data)
         done = [(i, im) for i, im in enumerate(imgs) if im is not None and len(im.shape) == 3 and im.shape[2] == 3]
         if not done:
@@ -158,7 +181,7 @@ class JpegCodec:
         corrected = []
         for i, im in done:
             h, w, c = im.shape
-            corr = self.correctors.get(self.device, (1, h, w, c), np.uint8)
+            corr = correctors.get(self.device, (1, h, w, c), np.uint8)
             if self.device.is_cuda:
                 cai = im.__cuda_array_interface__
                 strides = cai.get("strides") or (w * c, c, 1)
@@ -172,6 +195,8 @@ class JpegCodec:
                 corrected.append(nv.as_image(dst[0], cuda_stream=cs))
             else:
                 corrected.append(corr(np.ascontiguousarray(np.asarray(im))[None])[0])
+        t2 = time.perf_counter()
+        self.stage_s["correct"] += t2 - t1
         params = {}
         for (i, _), img in zip(done, corrected):
             params.setdefault(subsampling[i], []).append((i, img))
@@ -180,4 +205,5 @@ class JpegCodec:
                                       cuda_stream=cs)
             for (i, _), e in zip(group, enc):
                 out[i] = bytes(e) if e is not None else None
+        self.stage_s["encode"] += time.perf_counter() - t2
         return out
