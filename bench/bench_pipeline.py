@@ -91,14 +91,15 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
         o = BatchOptions(**{"batch": batch, "jobs": threads, "device": device, **fields})
         # warm-up (CUDA context, kernel build or cache load, codec set-up) on one batch, untimed
         warm = os.path.join(work, "warm")
-        correct_files(cal, plan_jobs([os.path.join(folder, nm) for nm in names[:o.batch]], warm, cal_path)[0], o)
+        correct_files(cal, plan_jobs([os.path.join(folder, nm) for nm in names[:max(o.batch, o.jpeg_batch)]], warm,
+                                     cal_path)[0], o)
         shutil.rmtree(warm, ignore_errors=True)
         shutil.rmtree(out, ignore_errors=True)
         s = correct_files(cal, jobs, o)
         assert not s.failed, s.failed[:3]
         print(f"    compcal, {vname:<42} {s.files_per_s:8.1f} files/s ({s.wall_s:.2f} s)   ratio to cv2 "
               f"{s.files_per_s / (n / t_cv):.2f}x", flush=True)
-        print(f"        on {s.device}, {threads} read + {threads} write threads, batch {o.batch}: thread-seconds "
+        print(f"        on {s.device}, {threads} read + {threads} write threads: thread-seconds "
               f"decode/read {s.decode_s:.1f}, device batches (submission to result) {s.kernel_s:.2f}, encode/write "
               f"{s.encode_s:.1f}; per file {1e3 * s.decode_s / n:.1f} / {1e3 * s.encode_s / n:.1f} ms", flush=True)
         # the outputs against the first variant's (a check that every path corrects the same way)
@@ -332,9 +333,10 @@ def main():
 
         variants = [("host codecs (OpenImageIO), 2 workers a GPU", {"codecs": "cpu"})]
         if available() and device.startswith("cuda"):
-            variants += [("GPU codecs (nvImageCodec), 2 workers a GPU", {"codecs": "gpu"}),
-                         ("GPU codecs, 4 workers a GPU", {"codecs": "gpu", "gpu_workers": 4}),
-                         ("GPU codecs, 4 workers, batch 32", {"codecs": "gpu", "gpu_workers": 4, "batch": 32})]
+            variants += [("GPU codecs (nvImageCodec), defaults: batch 32, 2 workers", {"codecs": "gpu"}),
+                         ("GPU codecs, batch 8, 2 workers", {"codecs": "gpu", "jpeg_batch": 8}),
+                         ("GPU codecs, batch 32, 4 workers", {"codecs": "gpu", "gpu_workers": 4}),
+                         ("GPU codecs, batch 64, 2 workers", {"codecs": "gpu", "jpeg_batch": 64})]
         bench_folder("1920x1080 JPEG (q90 in, q95 out)", jdir, cal, cal_path, args.work, device, args.threads,
                      args.batch, variants)
     if args.tiffs:

@@ -59,10 +59,13 @@ class BatchOptions:
     metadata: bool = True
     codecs: str = "auto"  # JPEG -> JPEG codecs: "auto" (GPU when nvImageCodec and CUDA), "gpu", "cpu"
     gpu_workers: int = 2  # worker threads a CUDA device (each with its own stream and staging)
+    jpeg_batch: int = 32  # JPEGs per batch on the GPU codec path (nvImageCodec gains from large ones)
 
     def __post_init__(self):
         if self.codecs not in CODECS:
             raise ValueError(f"codecs must be one of {', '.join(CODECS)}, got {self.codecs!r}")
+        if int(self.jpeg_batch) < 1:
+            raise ValueError(f"jpeg_batch must be at least 1, got {self.jpeg_batch!r}")
         if int(self.gpu_workers) < 1:
             raise ValueError(f"gpu_workers must be at least 1, got {self.gpu_workers!r}")
         if int(self.batch) < 1:
@@ -300,7 +303,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     progress = progress or Progress(len(todo), quiet=True)
     kernels = _Kernels(calibration, opts)
     t_start = time.perf_counter()
-    window = max(2 * opts.batch, 2 * threads)
+    window = max(2 * opts.batch, 2 * threads, 2 * opts.jpeg_batch if opts.codecs != "cpu" else 0)
     if opts.codecs == "gpu" and not available():
         raise ValueError("codecs='gpu' needs nvImageCodec (pip install compcal-gpu[nvimgcodec])")
 
@@ -369,7 +372,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
             summary.decode_s += dt
             key = ("jpeg",) + img.shape if isinstance(img, _Jpeg) else img.pixels.shape + (img.pixels.dtype.str,)
             groups.setdefault(key, []).append((job, img))
-            if len(groups[key]) >= opts.batch:
+            if len(groups[key]) >= (opts.jpeg_batch if key[0] == "jpeg" else opts.batch):
                 run_group(key)
             elif sum(len(v) for v in groups.values()) > window:
                 run_group(next(iter(groups)))  # many shapes: do not hold images forever

@@ -309,7 +309,7 @@ def test_gpu_codec_path_matches_the_host_path(tmp_path, rng):
     outs = {}
     for codecs in ("gpu", "cpu"):
         jobs, _ = plan_jobs([str(tmp_path / "in")], str(tmp_path / codecs), str(tmp_path / "c.json"))
-        s = correct_files(cal, jobs, BatchOptions(device="cpu", codecs=codecs, batch=2, jobs=2))
+        s = correct_files(cal, jobs, BatchOptions(device="cpu", codecs=codecs, batch=2, jobs=2, jpeg_batch=2))
         outs[codecs] = s
     g, c = outs["gpu"], outs["cpu"]
     assert g.done == 4 and c.done == 4, (g.failed, c.failed)
@@ -368,3 +368,5 @@ def test_codecs_option_is_validated():
         BatchOptions(codecs="nv")
     with pytest.raises(ValueError, match="gpu_workers must be at least 1, got 0"):
         BatchOptions(gpu_workers=0)
+    with pytest.raises(ValueError, match="jpeg_batch must be at least 1, got 0"):
+        BatchOptions(jpeg_batch=0)
