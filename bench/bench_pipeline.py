@@ -333,10 +333,11 @@ def main():
 
         variants = [("host codecs (OpenImageIO), 2 workers a GPU", {"codecs": "cpu"})]
         if available() and device.startswith("cuda"):
-            variants += [("GPU codecs (nvImageCodec), defaults: batch 32, 2 workers", {"codecs": "gpu"}),
-                         ("GPU codecs, batch 8, 2 workers", {"codecs": "gpu", "jpeg_batch": 8}),
-                         ("GPU codecs, batch 32, 4 workers", {"codecs": "gpu", "gpu_workers": 4}),
-                         ("GPU codecs, batch 64, 2 workers", {"codecs": "gpu", "jpeg_batch": 64})]
+            variants += [("GPU codecs (nvImageCodec), defaults: batch 64, 2 workers", {"codecs": "gpu"}),
+                         ("GPU codecs, batch 32, 2 workers", {"codecs": "gpu", "jpeg_batch": 32}),
+                         ("GPU codecs, batch 64, 4 workers", {"codecs": "gpu", "gpu_workers": 4}),
+                         ("GPU codecs, batch 128, 2 workers", {"codecs": "gpu", "jpeg_batch": 128}),
+                         ("GPU codecs (nvImageCodec), defaults again", {"codecs": "gpu"})]
         bench_folder("1920x1080 JPEG (q90 in, q95 out)", jdir, cal, cal_path, args.work, device, args.threads,
                      args.batch, variants)
     if args.tiffs:

@@ -59,7 +59,7 @@ class BatchOptions:
     metadata: bool = True
     codecs: str = "auto"  # JPEG -> JPEG codecs: "auto" (GPU when nvImageCodec and CUDA), "gpu", "cpu"
     gpu_workers: int = 2  # worker threads a CUDA device (each with its own stream and staging)
-    jpeg_batch: int = 32  # JPEGs per batch on the GPU codec path (nvImageCodec gains from large ones)
+    jpeg_batch: int = 64  # JPEGs per batch on the GPU codec path (nvImageCodec gains from large ones)
 
     def __post_init__(self):
         if self.codecs not in CODECS:
