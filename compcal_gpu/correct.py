@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import functools
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -133,6 +133,9 @@ class Corrector:
     vectorize: bool = True
     strip: int | None = None
     block_dim: int | None = None
+    #: fixed-point bits of the strip kernel's input plane, None where the fast path does not apply
+    #: (set in __post_init__; set_rows re-picks the strip kernel when it is not None)
+    fast_frac: int | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self):
         _wp()
@@ -186,7 +189,7 @@ class Corrector:
         frac = kernels_module("strip_u8").frac_bits(w, h)
         if (self.vectorize and self.np_dtype == np.uint8 and self.interp == "bilinear" and frac is not None
                 and float(self.fill).is_integer()):
-            self._fast_frac = frac
+            self.fast_frac = frac
             self.fast_fill = int(min(max(float(self.fill), 0.0), 255.0))
             self.block_dim = self.block_dim or 128
             self._pick_fast()
@@ -198,7 +201,7 @@ class Corrector:
         self.rows = np.asarray(rows, dtype=np.float32)
         self.coef = wp.array(self.rows, dtype=wp.float32, device=self.device)
         self.coef_row0 = kernels_module("remap").coef_struct(self.rows[0])
-        if getattr(self, "_fast_frac", None) is not None:
+        if self.fast_frac is not None:
             self._pick_fast()
 
     def _pick_fast(self):
@@ -209,7 +212,7 @@ class Corrector:
         wo = self.geometry.size[0]
         alpha = bool(np.any(self.rows[:, [0, 1, 2, 6, 7, 8]] != 0))
         radial = bool(np.any(self.rows[:, 15] != 0))
-        lanes, strip, frac = strip_u8.LANES, int(self.strip), self._fast_frac
+        lanes, strip, frac = strip_u8.LANES, int(self.strip), self.fast_frac
         self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, strip, bool(self.per_frame), radial)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(
