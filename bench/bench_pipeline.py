@@ -99,7 +99,7 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
         assert not s.failed, s.failed[:3]
         print(f"    compcal, {vname:<42} {s.files_per_s:8.1f} files/s ({s.wall_s:.2f} s)   ratio to cv2 "
               f"{s.files_per_s / (n / t_cv):.2f}x", flush=True)
-        print(f"        on {s.device}, {threads} read + {threads} write threads: thread-seconds "
+        print(f"        on {s.device}, {o.jobs} read + {o.jobs} write threads: thread-seconds "
               f"decode/read {s.decode_s:.1f}, device batches (submission to result) {s.kernel_s:.2f}, encode/write "
               f"{s.encode_s:.1f}; per file {1e3 * s.decode_s / n:.1f} / {1e3 * s.encode_s / n:.1f} ms", flush=True)
         # the outputs against the first variant's (a check that every path corrects the same way)
@@ -337,6 +337,8 @@ def main():
                          ("GPU codecs, batch 32, 2 workers", {"codecs": "gpu", "jpeg_batch": 32}),
                          ("GPU codecs, batch 64, 4 workers", {"codecs": "gpu", "gpu_workers": 4}),
                          ("GPU codecs, batch 128, 2 workers", {"codecs": "gpu", "jpeg_batch": 128}),
+                         ("GPU codecs, defaults, 4 read + 4 write threads", {"codecs": "gpu", "jobs": 4}),
+                         ("GPU codecs, defaults, 8 read + 8 write threads", {"codecs": "gpu", "jobs": 8}),
                          ("GPU codecs (nvImageCodec), defaults again", {"codecs": "gpu"})]
         bench_folder("1920x1080 JPEG (q90 in, q95 out)", jdir, cal, cal_path, args.work, device, args.threads,
                      args.batch, variants)
