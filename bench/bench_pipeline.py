@@ -337,7 +337,11 @@ def main():
                          ("GPU codecs, batch 32, 2 workers", {"codecs": "gpu", "jpeg_batch": 32}),
                          ("GPU codecs, batch 64, 4 workers", {"codecs": "gpu", "gpu_workers": 4}),
                          ("GPU codecs, batch 128, 2 workers", {"codecs": "gpu", "jpeg_batch": 128}),
+                         ("GPU codecs, defaults, 2 read + 2 write threads", {"codecs": "gpu", "jobs": 2}),
+                         ("GPU codecs, defaults, 3 read + 3 write threads", {"codecs": "gpu", "jobs": 3}),
                          ("GPU codecs, defaults, 4 read + 4 write threads", {"codecs": "gpu", "jobs": 4}),
+                         ("GPU codecs, batch 32, 4 read + 4 write threads", {"codecs": "gpu", "jobs": 4, "jpeg_batch": 32}),
+                         ("GPU codecs, defaults, 6 read + 6 write threads", {"codecs": "gpu", "jobs": 6}),
                          ("GPU codecs, defaults, 8 read + 8 write threads", {"codecs": "gpu", "jobs": 8}),
                          ("GPU codecs (nvImageCodec), defaults again", {"codecs": "gpu"})]
         bench_folder("1920x1080 JPEG (q90 in, q95 out)", jdir, cal, cal_path, args.work, device, args.threads,
