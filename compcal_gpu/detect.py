@@ -182,19 +182,33 @@ def _junctions(mask, lw):
     area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
     keep = area >= max(2.0, 0.25 * np.median(area))
     cand, wgt = cents[1:][keep].astype(np.float64), area[keep]
-    # fragments of one plateau (noise): merge centroids closer than k / 2, weighted by area
+    # fragments of one plateau (noise): merge centroids closer than k / 2, weighted by area, the
+    # heaviest first; a centroid with no other that close (nearly all) stays as it is
     order = np.argsort(-wgt, kind="stable")
-    used = np.zeros(len(cand), bool)
-    buckets = SpatialHash(cand, 0.5 * k)
-    out = []
-    for c in order:
+    alone = _nearest_other(cand) >= 0.5 * k
+    out = (cand * wgt[:, None]) / wgt[:, None]  # (what the merge gives a lone centroid, to the bit)
+    keep = alone.copy()
+    used = alone.copy()
+    buckets = SpatialHash(cand, 0.5 * k) if not alone.all() else None
+    for c in order[~alone[order]]:
         if used[c]:
             continue
         near, dist = buckets.near(cand[c], 0.5 * k)
         close = near[(dist < 0.5 * k) & ~used[near]]
         used[close] = True
-        out.append((cand[close] * wgt[close, None]).sum(0) / wgt[close].sum())
-    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+        out[c] = (cand[close] * wgt[close, None]).sum(0) / wgt[close].sum()
+        keep[c] = True
+    return out[order[keep[order]]].reshape(-1, 2)
+
+
+def _nearest_other(pts):
+    """(N,) distance from each point to the nearest other one (inf for a single point)."""
+    best = np.full(len(pts), np.inf)
+    for a in range(0, len(pts), 512):
+        d2 = (pts[a:a + 512, None, 0] - pts[None, :, 0]) ** 2 + (pts[a:a + 512, None, 1] - pts[None, :, 1]) ** 2
+        d2[np.arange(d2.shape[0]), np.arange(a, a + d2.shape[0])] = np.inf
+        best[a:a + 512] = d2.min(axis=1)
+    return np.sqrt(best)
 
 
 def _lattice_lookup(indices, pad):
@@ -443,9 +457,10 @@ def _lines(g):
     spacing = nearest_neighbour_spacing(cand)
     typical = float(np.median(scatter[ok])) if ok.any() else np.inf
     pts, idx, cents, se = pts2[ok], idx[ok], cents[ok], se[ok]
+    params = None
     for _ in range(COMPLETE_ROUNDS):
         n_before = len(pts)
-        pts, idx, cents, se = _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical)
+        pts, idx, cents, se, params = _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical, params)
         if len(pts) == n_before:
             break
     # drop the crossings whose fits say they are far less certain than the rest (mostly at the
@@ -454,33 +469,37 @@ def _lines(g):
     return Detection(pts[keep], idx[keep], "lines", (w, h), cents[keep], cand, spacing, polarity, stderr=se[keep])
 
 
-def _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical):
+def _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical, x0=None):
     """Crossings the candidate stage missed (cut by the image border, or next to an occlusion):
     predict each unlabelled 4-neighbour of a labelled crossing from a model fitted to the labelled
     ones, refine it like the others, and keep it if it is in the image and within 1 px of the
     prediction (0.5 px), at least COMPLETE_MARGIN px inside the image, and with line fits that
-    scatter at most COMPLETE_SCATTER times the ``typical`` scatter of the others. Returns the
-    extended (points, indices, centroids, standard errors); centroids NaN for the new ones."""
+    scatter at most COMPLETE_SCATTER times the ``typical`` scatter of the others. The model fit
+    starts from ``x0`` (the previous round's parameters) when given. Returns the extended
+    (points, indices, centroids, standard errors; centroids NaN for the new ones) and the fitted
+    parameters (None if there was no fit)."""
     from .fitting import fit
 
     if len(pts) < 12:
-        return pts, idx, cents, se
+        return pts, idx, cents, se, None
     have = {(int(i), int(j)) for i, j in idx}
     new = sorted({(i + a, j + b) for i, j in have for a, b in ((1, 0), (-1, 0), (0, 1), (0, -1))} - have)
     if not new:
-        return pts, idx, cents, se
+        return pts, idx, cents, se, x0
     new = np.asarray(new, dtype=np.int64)
     try:
-        res = fit(idx * spacing, pts, "projective")
+        res = fit(idx * spacing, pts, "projective", x0=x0)
+        if x0 is not None and not res.success:
+            res = fit(idx * spacing, pts, "projective")
     except ValueError:
-        return pts, idx, cents, se
+        return pts, idx, cents, se, None
     if not res.success:
-        return pts, idx, cents, se
+        return pts, idx, cents, se, None
     pred = res.model.forward(res.params, new * spacing)
     h, w = g.shape
     inside = (pred[:, 0] >= 1) & (pred[:, 0] <= w - 2) & (pred[:, 1] >= 1) & (pred[:, 1] <= h - 2)
     if not inside.any():
-        return pts, idx, cents, se
+        return pts, idx, cents, se, res.params
     all_pts = np.vstack([pts, pred[inside]])
     all_idx = np.vstack([idx, new[inside]])
     m = len(pts)
@@ -491,7 +510,8 @@ def _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical):
     good = ok[m:] & (np.hypot(*(got - pred[inside]).T) < 0.5) & (got[:, 0] >= margin) & (got[:, 0] <= w - 1 - margin) \
         & (got[:, 1] >= margin) & (got[:, 1] <= h - 1 - margin) & (scatter[m:] <= COMPLETE_SCATTER * typical)
     return (np.vstack([pts, got[good]]), np.vstack([idx, new[inside][good]]),
-            np.vstack([cents, np.full((int(good.sum()), 2), np.nan)]), np.concatenate([se, se_all[m:][good]]))
+            np.vstack([cents, np.full((int(good.sum()), 2), np.nan)]), np.concatenate([se, se_all[m:][good]]),
+            res.params)
 
 
 # -- dots --------------------------------------------------------------------------------------

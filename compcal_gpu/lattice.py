@@ -43,6 +43,24 @@ class SpatialHash:
         order = np.argsort(d[keep])
         return out[keep][order], d[keep][order]
 
+    def near_list(self, q, r, flat):
+        """The indices of the points within ``r`` of ``q``, nearest first, as a list (scalar
+        arithmetic on ``flat``, the points as a list of (x, y): faster than :meth:`near` for the
+        few points a query finds)."""
+        qx, qy = q
+        cx, cy = int(qx // self.cell), int(qy // self.cell)
+        span = int(math.ceil(r / self.cell))
+        found = []
+        for gx in range(cx - span, cx + span + 1):
+            for gy in range(cy - span, cy + span + 1):
+                for k in self.buckets.get((gx, gy), ()):
+                    x, y = flat[k]
+                    d = math.hypot(x - qx, y - qy)
+                    if d <= r:
+                        found.append((d, k))
+        found.sort()
+        return [k for _, k in found]
+
 
 def _norm(v) -> float:
     """Length of a 2-vector (math.hypot: numpy's per-call overhead dominates for one vector)."""
@@ -135,16 +153,21 @@ def _residuals(pts, point_of, lab):
 
 
 def _edge_ok(pts, point_of, a, b, d):
-    """Is the lattice edge a -> b (direction d) continuous with the edge behind a?"""
-    v = pts[point_of[b]] - pts[point_of[a]]
+    """Is the lattice edge a -> b (direction d) continuous with the edges before and after it?
+    (``pts``: a list of (x, y).)"""
+    (ax, ay), (bx, by) = pts[point_of[a]], pts[point_of[b]]
+    vx, vy = bx - ax, by - ay
+    nv = math.hypot(vx, vy)
     prev = point_of.get((a[0] - d[0], a[1] - d[1]))
     nxt = point_of.get((b[0] + d[0], b[1] + d[1]))
-    for other, ref in ((prev, a), (nxt, b)):
+    for other, before in ((prev, True), (nxt, False)):
         if other is None:
             continue
-        u = (pts[point_of[ref]] - pts[other]) if other == prev else (pts[other] - pts[point_of[ref]])
-        ratio = _norm(v) / max(_norm(u), 1e-9)
-        cos = float(v @ u) / max(_norm(v) * _norm(u), 1e-9)
+        ox, oy = pts[other]
+        ux, uy = (ax - ox, ay - oy) if before else (ox - bx, oy - by)
+        nu = math.hypot(ux, uy)
+        ratio = nv / max(nu, 1e-9)
+        cos = (vx * ux + vy * uy) / max(nv * nu, 1e-9)
         if not (0.75 < ratio < 1.33 and cos > 0.95):
             return False
     return True
@@ -155,13 +178,15 @@ def _verified(pts, point_of, spacing, seed=(0, 0), limit=0.05):
     ``limit * spacing`` and (2) connect to the seed through geometrically continuous edges.
     Iterated until stable."""
     flat = np.asarray(pts, dtype=np.float64).tolist()
-    while True:
-        bad = [lab for lab in point_of
+    todo = list(point_of)
+    while todo:
+        bad = [lab for lab in todo
                if not (res := _residuals(flat, point_of, lab)) or min(res) > limit * spacing]
-        if not bad:
-            break
         for lab in bad:
             point_of.pop(lab)
+        # only labels within two steps of a dropped one along a row or column can change
+        todo = [lab for lab in {(i + a * di, j + a * dj) for i, j in bad for di, dj in ((1, 0), (0, 1))
+                                for a in (-2, -1, 1, 2)} if lab in point_of]
     if seed not in point_of:
         return [], []
     seen, stack = {seed}, [seed]
@@ -169,7 +194,7 @@ def _verified(pts, point_of, spacing, seed=(0, 0), limit=0.05):
         lab = stack.pop()
         for d in ((1, 0), (-1, 0), (0, 1), (0, -1)):
             nb = (lab[0] + d[0], lab[1] + d[1])
-            if nb in point_of and nb not in seen and _edge_ok(pts, point_of, lab, nb, d):
+            if nb in point_of and nb not in seen and _edge_ok(flat, point_of, lab, nb, d):
                 seen.add(nb)
                 stack.append(nb)
     keep = [point_of[lab] for lab in seen]
@@ -226,9 +251,11 @@ def label_lattice(points, image_size=None, tol=0.3, seed_point=None):
 
 def _grow(pts, grid, seed, basis, spacing, tol):
     """Region growing from ``seed`` with local ``basis``; returns verified (keep, labels)."""
+    # scalar arithmetic on a list of (x, y) throughout: numpy's per-call cost dominates here
+    flat = np.asarray(pts, dtype=np.float64).tolist()
     label_of = {int(seed): (0, 0)}
     point_of = {(0, 0): int(seed)}
-    local = {(0, 0): basis}
+    local = {(0, 0): tuple(tuple(float(c) for c in e) for e in basis)}
     bad_points, bad_labels = set(), set()
     heap = [(0.0, 0, 0)]
     steps = ((1, 0), (-1, 0), (0, 1), (0, -1))
@@ -236,25 +263,28 @@ def _grow(pts, grid, seed, basis, spacing, tol):
         _, i, j = heapq.heappop(heap)
         if (i, j) in bad_labels or (i, j) not in point_of:
             continue
-        p = pts[point_of[(i, j)]]
-        e1, e2 = local[(i, j)]
+        px, py = flat[point_of[(i, j)]]
+        (e1x, e1y), (e2x, e2y) = local[(i, j)]
         for di, dj in steps:
             lab = (i + di, j + dj)
             if lab in point_of or lab in bad_labels:
                 continue
             back = point_of.get((i - di, j - dj))
-            step = e1 * di + e2 * dj
-            q = 2 * p - pts[back] if back is not None else p + step
-            r = tol * _norm(step)
-            cand, dist = grid.near(q, 2.0 * r)
-            cand = [c for c in cand if c not in bad_points]
+            sx, sy = e1x * di + e2x * dj, e1y * di + e2y * dj
+            if back is not None:
+                bx, by = flat[back]
+                qx, qy = 2 * px - bx, 2 * py - by
+            else:
+                qx, qy = px + sx, py + sy
+            r = tol * math.hypot(sx, sy)
+            cand = [c for c in grid.near_list((qx, qy), 2.0 * r, flat) if c not in bad_points]
             if not cand:
                 continue
             c0 = cand[0]
-            d0 = _norm(pts[c0] - q)
+            d0 = math.hypot(flat[c0][0] - qx, flat[c0][1] - qy)
             if d0 > r:
                 continue
-            if len(cand) > 1 and _norm(pts[cand[1]] - q) < 2.0 * d0 + 0.5:
+            if len(cand) > 1 and math.hypot(flat[cand[1]][0] - qx, flat[cand[1]][1] - qy) < 2.0 * d0 + 0.5:
                 bad_labels.add(lab)  # two candidates too close to tell apart
                 continue
             if c0 in label_of:
@@ -266,9 +296,8 @@ def _grow(pts, grid, seed, basis, spacing, tol):
                 continue
             label_of[c0] = lab
             point_of[lab] = c0
-            v = pts[c0] - p
-            ne1, ne2 = (v * di, e2) if di else (e1, v * dj)
-            local[lab] = (ne1, ne2)
+            vx, vy = flat[c0][0] - px, flat[c0][1] - py
+            local[lab] = ((vx * di, vy * di), (e2x, e2y)) if di else ((e1x, e1y), (vx * dj, vy * dj))
             heapq.heappush(heap, (float(abs(lab[0]) + abs(lab[1])), lab[0], lab[1]))
     # consistency: each point must agree with what its row and column neighbours predict
     # (interpolation from both sides, or extrapolation from two on one side); clutter accepted
