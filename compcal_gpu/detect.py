@@ -309,12 +309,15 @@ def _line_centres(g, p, t, reach, lw, polarity, near=None):
     half = int(np.ceil(0.5 * lw + HALO))
     offs = np.arange(-half, half + 1, dtype=np.int32)
     across_i = c0[:, None] + offs[None, :]
-    along_i = along[pi, si].astype(np.int32)[:, None]
-    cm = col[pi][:, None]
-    xs = np.where(cm, along_i, across_i)
-    ys = np.where(cm, across_i, along_i)
-    inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
-    flat = np.clip(ys, 0, h - 1) * np.int32(w) + np.clip(xs, 0, w - 1)
+    along_i = along[pi, si].astype(np.int32)
+    # column mode: x = along, y = across; row mode the other way round. The flat index is
+    # across * stride_across + along * stride_along with each coordinate clamped to its axis
+    cm = col[pi]
+    n_across = np.where(cm, h, w).astype(np.int32)[:, None]
+    n_along = np.where(cm, w, h).astype(np.int32)
+    inside = (across_i >= 0) & (across_i < n_across) & ((along_i >= 0) & (along_i < n_along))[:, None]
+    base_i = np.clip(along_i, 0, n_along - 1) * np.where(cm, 1, w).astype(np.int32)
+    flat = np.clip(across_i, 0, n_across - 1) * np.where(cm, w, 1).astype(np.int32)[:, None] + base_i[:, None]
     vals = np.take(g.ravel(), flat).astype(np.float32, copy=False)
     offs_f = offs.astype(np.float32)
     base = np.float32(0.25) * (vals[:, 0] + vals[:, 1] + vals[:, -2] + vals[:, -1])
