@@ -89,9 +89,11 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
     first = None
     for vname, fields in variants:
         o = BatchOptions(**{"batch": batch, "jobs": threads, "device": device, **fields})
-        # warm-up (CUDA context, kernel build or cache load, codec set-up) on one batch, untimed
+        # warm-up (CUDA context, kernel build or cache load, codec set-up) on a batch for each
+        # GPU worker, untimed: each worker's first batch sets up its codecs (about 0.17 s each)
         warm = os.path.join(work, "warm")
-        correct_files(cal, plan_jobs([os.path.join(folder, nm) for nm in names[:max(o.batch, o.jpeg_batch)]], warm,
+        per = max(o.batch, o.jpeg_batch if o.codecs != "cpu" else 0)
+        correct_files(cal, plan_jobs([os.path.join(folder, nm) for nm in names[:per * o.gpu_workers]], warm,
                                      cal_path)[0], o)
         shutil.rmtree(warm, ignore_errors=True)
         shutil.rmtree(out, ignore_errors=True)
@@ -336,13 +338,9 @@ def main():
             variants += [("GPU codecs (nvImageCodec), defaults: batch 64, 2 workers", {"codecs": "gpu"}),
                          ("GPU codecs, batch 32, 2 workers", {"codecs": "gpu", "jpeg_batch": 32}),
                          ("GPU codecs, batch 64, 4 workers", {"codecs": "gpu", "gpu_workers": 4}),
+                         ("GPU codecs, batch 32, 4 workers", {"codecs": "gpu", "gpu_workers": 4, "jpeg_batch": 32}),
                          ("GPU codecs, batch 128, 2 workers", {"codecs": "gpu", "jpeg_batch": 128}),
-                         ("GPU codecs, defaults, 2 read + 2 write threads", {"codecs": "gpu", "jobs": 2}),
-                         ("GPU codecs, defaults, 3 read + 3 write threads", {"codecs": "gpu", "jobs": 3}),
                          ("GPU codecs, defaults, 4 read + 4 write threads", {"codecs": "gpu", "jobs": 4}),
-                         ("GPU codecs, batch 32, 4 read + 4 write threads", {"codecs": "gpu", "jobs": 4, "jpeg_batch": 32}),
-                         ("GPU codecs, defaults, 6 read + 6 write threads", {"codecs": "gpu", "jobs": 6}),
-                         ("GPU codecs, defaults, 8 read + 8 write threads", {"codecs": "gpu", "jobs": 8}),
                          ("GPU codecs (nvImageCodec), defaults again", {"codecs": "gpu"})]
         bench_folder("1920x1080 JPEG (q90 in, q95 out)", jdir, cal, cal_path, args.work, device, args.threads,
                      args.batch, variants)
