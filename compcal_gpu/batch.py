@@ -22,7 +22,7 @@ from ._io import atomic_write_bytes, is_partial_of
 from .gpu_jpeg import JPEG_EXTENSIONS, app_segments, available, give_codec, take_codec, with_segments
 from .calibration import Calibration
 from .images import ImageError, image_extensions, read_image, write_image
-from .multi import CorrectorCache, DevicePool, fast_switching
+from .multi import CorrectorCache, DevicePool, fast_switching, resolve_devices
 from .progress import Progress
 
 __all__ = ["Job", "PlanError", "BatchOptions", "BatchSummary", "plan_jobs", "correct_files", "stale_partials"]
@@ -41,6 +41,8 @@ class Job:
 
 #: ``BatchOptions.codecs``: where JPEG inputs with JPEG outputs are decoded and encoded.
 CODECS = ("auto", "gpu", "cpu")
+#: Host read and write threads each (``jobs=0``) when every file takes the GPU codec path.
+GPU_JPEG_THREADS = 4
 
 
 @dataclass
@@ -48,7 +50,7 @@ class BatchOptions:
     """Options of :func:`correct_files` (see ``compcal correct --help``)."""
 
     batch: int = 8
-    jobs: int = 0  # decode / encode threads each; 0: the host's cores
+    jobs: int = 0  # decode / encode threads each; 0: the host's cores (GPU_JPEG_THREADS for GPU-codec JPEGs)
     device: object = None  # a device, a list, "a,b" or "all" (see compcal_gpu.multi)
     interp: str = "bilinear"
     border: str = "constant"
@@ -297,8 +299,14 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     threads each, feeding GPU batches of up to ``opts.batch`` same-shaped images; at most a few
     batches are in memory at once. Failures are collected, never raised."""
     opts = opts or BatchOptions()
-    threads = opts.jobs or os.cpu_count() or 1
     todo = [j for j in jobs if j.action == "correct"]
+    devices = resolve_devices(opts.device)
+    gpu_jpeg = opts.codecs == "gpu" or (opts.codecs == "auto" and available() and all(d.is_cuda for d in devices))
+    threads = opts.jobs or os.cpu_count() or 1
+    if not opts.jobs and gpu_jpeg and todo and all(_gpu_jpeg_job(j) for j in todo):
+        # only bytes to read and write on the host: a few threads, which leave the GIL to the
+        # codec workers (H200 runs 13 and 15: 4 + 4 threads beat 16 + 16 in 3 of 4 runs)
+        threads = min(threads, GPU_JPEG_THREADS)
     summary = BatchSummary(total=len(jobs), skipped=len(jobs) - len(todo))
     progress = progress or Progress(len(todo), quiet=True)
     kernels = _Kernels(calibration, opts)
@@ -314,10 +322,8 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
 
     with fast_switching(), ThreadPoolExecutor(threads, thread_name_prefix="decode") as dpool, \
             ThreadPoolExecutor(threads, thread_name_prefix="encode") as epool, \
-            DevicePool(opts.device, cuda_workers=opts.gpu_workers) as gpus:
+            DevicePool(devices, cuda_workers=opts.gpu_workers) as gpus:
         summary.device = ",".join(str(d) for d in gpus.devices)
-        gpu_jpeg = opts.codecs == "gpu" or (opts.codecs == "auto" and available()
-                                            and all(d.is_cuda for d in gpus.devices))
         decodes = collections.deque()
         encodes = collections.deque()
         batches = collections.deque()  # (items, future, t0) on the devices, oldest first

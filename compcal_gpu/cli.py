@@ -232,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--mode", choices=["same", "full", "crop"], default="same",
                    help="output geometry: the input's size, the whole corrected field, or the largest valid rectangle")
     k.add_argument("--batch", type=int, default=8, help="images per GPU batch")
-    k.add_argument("--jobs", type=int, default=0, help="decode and encode threads (default: all cores)")
+    k.add_argument("--jobs", type=int, default=0, help="decode and encode threads (default: all cores; 4 when every file takes the GPU JPEG path)")
     g = k.add_mutually_exclusive_group()
     g.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     g.add_argument("--resume", action="store_true", help="skip outputs newer than their input and the calibration")
