@@ -305,14 +305,18 @@ def _line_centres(g, p, t, reach, lw, polarity, near=None):
     # positions relative to each sample's rounded predicted centre (these arrays are the cost)
     pi, si = np.nonzero(use)
     centre = pc[pi] + slope[pi] * rel[pi, si]  # predicted line position across
-    c0 = np.round(centre).astype(np.int32)
+    c0_all = np.round(centre).astype(np.int32)
+    along_all = along[pi, si].astype(np.int32)
+    # a window is fixed by (mode, along, c0): neighbouring crossings' fits along one line share
+    # most of their windows (about 2.5 times over), so each distinct one is computed once
+    key = ((col[pi].astype(np.int64) << 21) + along_all + (1 << 20) << 23) + c0_all + (1 << 22)
+    _, first, inv = np.unique(key, return_index=True, return_inverse=True)
+    c0, along_i, cm = c0_all[first], along_all[first], col[pi][first]
     half = int(np.ceil(0.5 * lw + HALO))
     offs = np.arange(-half, half + 1, dtype=np.int32)
     across_i = c0[:, None] + offs[None, :]
-    along_i = along[pi, si].astype(np.int32)
     # column mode: x = along, y = across; row mode the other way round. The flat index is
     # across * stride_across + along * stride_along with each coordinate clamped to its axis
-    cm = col[pi]
     n_across = np.where(cm, h, w).astype(np.int32)[:, None]
     n_along = np.where(cm, w, h).astype(np.int32)
     inside = (across_i >= 0) & (across_i < n_across) & ((along_i >= 0) & (along_i < n_along))[:, None]
@@ -336,11 +340,12 @@ def _line_centres(g, p, t, reach, lw, polarity, near=None):
         den = wts @ one
         some = np.abs(den) > 1e-9
         pos = np.where(some, (wts @ offs_f) / np.where(some, den, 1.0), pos)
-    ok = inside.all(-1) & (strength > 0)
+    pos, strength, allin = pos[inv], strength[inv], inside.all(-1)[inv]  # back to every sample
+    ok = allin & (strength > 0)
     med = np.median(strength[ok]) if ok.any() else 1.0
     ok &= strength > 0.4 * med
     across = np.zeros(use.shape)
-    across[pi, si] = pos + (c0 - pc[pi])
+    across[pi, si] = pos + (c0_all - pc[pi])
     wgt = np.zeros(use.shape)
     wgt[pi, si] = ok
     return rel, across, wgt, col
