@@ -354,14 +354,33 @@ def _line_centres(g, p, t, reach, lw, polarity, near=None):
 def _fit_poly(x, y, wgt):
     """Weighted least squares ``y = q0 + q1 x + ... + qD x^D`` (D = DEG) per row: coefficients
     (P, D + 1), their unscaled covariance ``(A^T W A)^-1`` (P, D + 1, D + 1) and a validity mask."""
-    basis = _powers(x)
-    bw = basis * wgt[..., None]
-    ata = np.swapaxes(bw, 1, 2) @ basis
-    atb = (np.swapaxes(bw, 1, 2) @ y[..., None])[..., 0]
+    # the normal equations from weighted power sums: (A^T W A)_ij = sum w x^(i+j) (a Hankel
+    # matrix), (A^T W y)_i = sum w y x^i; 2 D + 1 passes over (P, S) instead of (P, S, D + 1) arrays
+    m = np.empty(x.shape[:-1] + (2 * DEG + 1,))
+    atb = np.empty(x.shape[:-1] + (DEG + 1,))
+    wk = np.array(wgt, dtype=np.float64)
+    wy = wk * y
+    for k in range(2 * DEG + 1):
+        m[..., k] = wk.sum(-1)
+        if k <= DEG:
+            atb[..., k] = wy.sum(-1)
+            wy *= x
+        wk *= x
+    ata = m[..., np.add.outer(np.arange(DEG + 1), np.arange(DEG + 1))]
     good = np.count_nonzero(wgt > 0, axis=-1) >= 2 * (DEG + 1)
     ata[~good] = np.eye(DEG + 1)
     cov = np.linalg.inv(ata + 1e-9 * np.eye(DEG + 1))
     return np.einsum("pij,pj->pi", cov, atb), cov, good
+
+
+def _polyval(q, x):
+    """(P, S) values at x (P, S) of the polynomials with coefficients q (P, D + 1), lowest first
+    (Horner)."""
+    v = np.repeat(q[:, DEG, None], x.shape[-1], axis=-1)
+    for k in range(DEG - 1, -1, -1):
+        v *= x
+        v += q[:, k, None]
+    return v
 
 
 def _powers(x):
@@ -397,7 +416,7 @@ def _refine_lines(g, pts, indices, lw, polarity, only=None):
         modes.append(col)
         covs.append(cov)
         good &= gd
-        resid = pos - np.einsum("psi,pi->ps", _powers(rel), q)
+        resid = pos - _polyval(q, rel)
         n_c, ss = wgt.sum(-1), (wgt * resid ** 2).sum(-1)
         sds.append(np.sqrt(ss / np.maximum(n_c - DEG - 1.0, 1.0)))
         scatter = np.maximum(scatter, np.sqrt(ss / np.maximum(n_c, 1.0)))
