@@ -48,12 +48,13 @@ class SpatialHash:
         arithmetic on ``flat``, the points as a list of (x, y): faster than :meth:`near` for the
         few points a query finds)."""
         qx, qy = q
-        cx, cy = int(qx // self.cell), int(qy // self.cell)
-        span = int(math.ceil(r / self.cell))
+        c = self.cell
         found = []
-        for gx in range(cx - span, cx + span + 1):
-            for gy in range(cy - span, cy + span + 1):
-                for k in self.buckets.get((gx, gy), ()):
+        get = self.buckets.get
+        ys = range(int((qy - r) // c), int((qy + r) // c) + 1)  # only the cells the disc touches
+        for gx in range(int((qx - r) // c), int((qx + r) // c) + 1):
+            for gy in ys:
+                for k in get((gx, gy), ()):
                     x, y = flat[k]
                     d = math.hypot(x - qx, y - qy)
                     if d <= r:
