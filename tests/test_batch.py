@@ -370,3 +370,21 @@ def test_codecs_option_is_validated():
         BatchOptions(gpu_workers=0)
     with pytest.raises(ValueError, match="jpeg_batch must be at least 1, got 0"):
         BatchOptions(jpeg_batch=0)
+
+
+def test_gpu_codec_path_over_a_device_list(tmp_path, rng):
+    # the multi-device code path (the same device twice, as CI can run it) gives the same files
+    pytest.importorskip("nvidia.nvimgcodec", reason="nvImageCodec is not installed (pip install .[nvimgcodec])")
+    from compcal_gpu.batch import BatchOptions, correct_files
+
+    (tmp_path / "in").mkdir()
+    for i in range(6):
+        _jpeg_with_metadata(tmp_path / "in" / f"{i}.jpg", smooth(rng, H, W, 3, np.uint8))
+    cal = calibration()
+    cal.save(tmp_path / "c.json")
+    for name, devices in (("one", "cpu"), ("two", "cpu,cpu")):
+        jobs, _ = plan_jobs([str(tmp_path / "in")], str(tmp_path / name), str(tmp_path / "c.json"))
+        s = correct_files(cal, jobs, BatchOptions(device=devices, codecs="gpu", jpeg_batch=2, jobs=2))
+        assert s.done == 6 and not s.failed
+    for i in range(6):
+        assert (tmp_path / "one" / f"{i}.jpg").read_bytes() == (tmp_path / "two" / f"{i}.jpg").read_bytes()
