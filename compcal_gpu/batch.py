@@ -274,8 +274,8 @@ def _read_jpeg(job, size):
         data = f.read()
     try:
         segments = app_segments(data)
-    except ValueError as exc:
-        raise ImageError(f"{job.src}: {exc}") from None
+    except ValueError:  # a header our parser does not follow: OpenImageIO's path decides
+        return _decode(job, size)
     return _Jpeg(data, spec, segments, (spec.height, spec.width, 3)), time.perf_counter() - t0
 
 
@@ -352,8 +352,8 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                 for i, (job, img) in enumerate(items):
                     if not isinstance(img, _Jpeg):
                         encodes.append((job, epool.submit(_encode, job, out[i], img.spec, opts)))
-                    elif out[i] is None:
-                        fail(job, ImageError(f"{job.src}: corrupt JPEG data (the GPU decoder could not decode it)"))
+                    elif out[i] is None:  # nvImageCodec could not decode it: OpenImageIO's turn
+                        decodes.append((job, dpool.submit(_decode, job, calibration.size)))
                     else:
                         segs = img.segments if opts.metadata else []
                         encodes.append((job, epool.submit(_write_jpeg, job, out[i], segs)))
@@ -388,11 +388,12 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
             decodes.append((job, dpool.submit(read, job, calibration.size)))
             while len(decodes) > window:
                 take_decode()
-        while decodes:
-            take_decode()
-        for key in list(groups):
-            run_group(key)
-        finish_batches(0)
+        for _ in range(2):  # the second round: files the GPU decoder gave back to OpenImageIO
+            while decodes:
+                take_decode()
+            for key in list(groups):
+                run_group(key)
+            finish_batches(0)
         drain_encodes(0)
     summary.wall_s = time.perf_counter() - t_start
     progress.close()
