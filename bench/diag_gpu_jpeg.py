@@ -11,7 +11,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from bench_pipeline import make_inputs  # noqa: E402
+from bench_pipeline import H, W, make_inputs  # noqa: E402
 from compcal_gpu.correct import resolve_device  # noqa: E402
 from compcal_gpu.gpu_jpeg import JpegCodec  # noqa: E402
 from compcal_gpu.multi import CorrectorCache  # noqa: E402
@@ -34,11 +34,11 @@ def main():
         for workers in (1, 2, 4):
             chunks = [data[i:i + batch] for i in range(0, len(data), batch)]
             for c in codecs:
-                c.run(cache, chunks[0], 95, [None] * len(chunks[0]))  # warm
+                c.run(cache, chunks[0], 95, [None] * len(chunks[0]), (H, W, 3))  # warm
                 c.stage_s = dict.fromkeys(c.stage_s, 0.0)
             t0 = time.perf_counter()
             with ThreadPoolExecutor(workers) as pool:
-                list(pool.map(lambda k: codecs[k % workers].run(cache, chunks[k], 95, [None] * len(chunks[k])),
+                list(pool.map(lambda k: codecs[k % workers].run(cache, chunks[k], 95, [None] * len(chunks[k]), (H, W, 3)),
                               range(len(chunks))))
             t = time.perf_counter() - t0
             st = {k: sum(c.stage_s[k] for c in codecs[:workers]) for k in codecs[0].stage_s}

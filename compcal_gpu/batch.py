@@ -214,7 +214,8 @@ class _Kernels:
         codec = take_codec(device)
         try:
             return codec.run(self.correctors, [it.data for it in items], self.quality,
-                             [it.spec.get_string_attribute("jpeg:subsampling", "") or None for it in items])
+                             [it.spec.get_string_attribute("jpeg:subsampling", "") or None for it in items],
+                             items[0].shape)
         finally:
             give_codec(codec)
 

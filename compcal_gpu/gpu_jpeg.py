@@ -162,12 +162,13 @@ class JpegCodec:
         return nv.EncodeParams(quality_type=nv.QualityType.QUALITY, quality_value=float(quality),
                                chroma_subsampling=css.get(subsampling, nv.ChromaSubsampling.CSS_420))
 
-    def run(self, correctors, data: list, quality: int, subsampling: list) -> list:
+    def run(self, correctors, data: list, quality: int, subsampling: list, shape: tuple) -> list:
         """Correct a batch of JPEG streams of one size with ``correctors`` (a
         :class:`~compcal_gpu.multi.CorrectorCache`; its Correctors for (1, H, W, 3) uint8):
         ``data`` (N,) bytes, ``subsampling`` (N,) OpenImageIO's ``jpeg:subsampling`` of each (or
-        None). Returns (N,) encoded JPEG bytes (without the input's metadata: see
-        :func:`with_segments`), None where a stream could not be decoded."""
+        None), ``shape`` the (H, W, 3) their headers declare. Returns (N,) encoded JPEG bytes
+        (without the input's metadata: see :func:`with_segments`), None where a stream could not
+        be decoded to that shape."""
         nv, wp = self.nv, self.wp
         cs = self.stream.cuda_stream if self.stream is not None else 0
         t0 = time.perf_counter()
@@ -175,7 +176,7 @@ class JpegCodec:
         t1 = time.perf_counter()
         self.stage_s["decode"] += t1 - t0
         out = [None] * len(data)
-        done = [(i, im) for i, im in enumerate(imgs) if im is not None and len(im.shape) == 3 and im.shape[2] == 3]
+        done = [(i, im) for i, im in enumerate(imgs) if im is not None and tuple(im.shape) == tuple(shape)]
         if not done:
             return out
         corrected = []
@@ -197,10 +198,10 @@ class JpegCodec:
                 corrected.append(corr(np.ascontiguousarray(np.asarray(im))[None])[0])
         t2 = time.perf_counter()
         self.stage_s["correct"] += t2 - t1
-        params = {}
+        by_sub = {}  # one encode call for each chroma subsampling in the batch
         for (i, _), img in zip(done, corrected):
-            params.setdefault(subsampling[i], []).append((i, img))
-        for sub, group in params.items():
+            by_sub.setdefault(subsampling[i], []).append((i, img))
+        for sub, group in by_sub.items():
             enc = self.encoder.encode([img for _, img in group], "jpeg", params=self._eparams(quality, sub),
                                       cuda_stream=cs)
             for (i, _), e in zip(group, enc):
