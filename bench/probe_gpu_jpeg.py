@@ -5,11 +5,14 @@ cv2.imdecode/imencode on one core, and compares the GPU-decoded pixels with libj
 Usage: python bench/probe_gpu_jpeg.py [--n 64] [--reps 5]
 """
 import argparse
-import statistics
-import time
+import os
+import sys
 
 import cv2
 import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_cpu import median_time  # noqa: E402
 
 
 def jpegs(n, w=1920, h=1080, q=90):
@@ -23,16 +26,6 @@ def jpegs(n, w=1920, h=1080, q=90):
     return out
 
 
-def timed(fn, reps):
-    fn()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
-
-
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=64)
@@ -43,9 +36,9 @@ def main():
     data = jpegs(a.n)
     print(f"{a.n} 1920x1080 JPEGs q90, {sum(map(len, data)) / a.n / 1e3:.0f} kB each", flush=True)
     ref = [cv2.cvtColor(cv2.imdecode(np.frombuffer(d, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for d in data[:4]]
-    t = timed(lambda: [cv2.imdecode(np.frombuffer(d, np.uint8), cv2.IMREAD_COLOR) for d in data[:16]], a.reps) / 16
+    t = median_time(lambda: [cv2.imdecode(np.frombuffer(d, np.uint8), cv2.IMREAD_COLOR) for d in data[:16]], a.reps) / 16
     print(f"  cv2.imdecode one core: {1 / t:8.1f} img/s", flush=True)
-    t = timed(lambda: [cv2.imencode(".jpg", r, [cv2.IMWRITE_JPEG_QUALITY, 95]) for r in ref * 4], a.reps) / 16
+    t = median_time(lambda: [cv2.imencode(".jpg", r, [cv2.IMWRITE_JPEG_QUALITY, 95]) for r in ref * 4], a.reps) / 16
     print(f"  cv2.imencode q95 one core: {1 / t:8.1f} img/s", flush=True)
     params = nv.DecodeParams(apply_exif_orientation=False, color_spec=nv.ColorSpec.SRGB)
     imgs = None
@@ -58,7 +51,7 @@ def main():
             if out is None or any(o is None for o in out):
                 print(f"  decode {label}: failed", flush=True)
                 continue
-            t = timed(lambda: dec.decode(streams, params=params), a.reps)
+            t = median_time(lambda: dec.decode(streams, params=params), a.reps)
             got = [np.asarray(o.cpu()) for o in out[:4]]
             diff = max(int(np.abs(g.astype(int) - r.astype(int)).max()) for g, r in zip(got, ref))
             mean = np.mean([np.abs(g.astype(int) - r.astype(int)).mean() for g, r in zip(got, ref)])
@@ -75,7 +68,7 @@ def main():
             ep = nv.EncodeParams(quality_type=nv.QualityType.QUALITY, quality_value=95,
                                  chroma_subsampling=nv.ChromaSubsampling.CSS_420)
             out = enc.encode(imgs, "jpeg", params=ep)
-            t = timed(lambda: enc.encode(imgs, "jpeg", params=ep), a.reps)
+            t = median_time(lambda: enc.encode(imgs, "jpeg", params=ep), a.reps)
             back = cv2.imdecode(np.frombuffer(bytes(out[0]), np.uint8), cv2.IMREAD_COLOR)
             print(f"  encode {label} q95 4:2:0: {a.n / t:8.1f} img/s; {len(bytes(out[0])) / 1e3:.0f} kB; "
                   f"re-decoded by cv2 {back.shape}", flush=True)

@@ -21,7 +21,7 @@ import numpy as np
 from ._io import atomic_write_bytes, is_partial_of
 from .gpu_jpeg import JPEG_EXTENSIONS, app_segments, available, give_codec, take_codec, with_segments
 from .calibration import Calibration
-from .images import ImageError, image_extensions, read_image, write_image
+from .images import ImageError, image_extensions, open_image, read_image, write_image
 from .multi import CorrectorCache, DevicePool, fast_switching, resolve_devices
 from .progress import Progress
 
@@ -229,12 +229,16 @@ class _Kernels:
         return np.concatenate(parts, axis=-1)
 
 
+def _check_size(job, w, h, size):
+    if (w, h) != tuple(size):
+        raise ImageError(f"{job.src}: image is {w}x{h}, the calibration is for {size[0]}x{size[1]}")
+
+
 def _decode(job, size):
     t0 = time.perf_counter()
     img = read_image(job.src)
     h, w = img.pixels.shape[:2]
-    if (w, h) != tuple(size):
-        raise ImageError(f"{job.src}: image is {w}x{h}, the calibration is for {size[0]}x{size[1]}")
+    _check_size(job, w, h, size)
     return img, time.perf_counter() - t0
 
 
@@ -256,19 +260,11 @@ def _gpu_jpeg_job(job) -> bool:
 def _read_jpeg(job, size):
     """The GPU codec path's decode stage on the host: the file's bytes and header. A JPEG that is
     not 3-channel 8-bit is decoded here by OpenImageIO instead (an ImageData)."""
-    from .images import _oiio, _reason
-
     t0 = time.perf_counter()
-    if not os.path.isfile(job.src):
-        raise ImageError(f"{job.src}: no such file")
-    oiio = _oiio()
-    inp = oiio.ImageInput.open(job.src)
-    if inp is None:
-        raise ImageError(f"{job.src}: not a readable image ({_reason(oiio.geterror(), 'unknown format')})")
+    inp = open_image(job.src)
     spec = inp.spec()
     inp.close()
-    if (spec.width, spec.height) != tuple(size):
-        raise ImageError(f"{job.src}: image is {spec.width}x{spec.height}, the calibration is for {size[0]}x{size[1]}")
+    _check_size(job, spec.width, spec.height, size)
     if spec.nchannels != 3 or str(spec.format) != "uint8":
         return _decode(job, size)
     with open(job.src, "rb") as f:
@@ -301,6 +297,8 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     batches are in memory at once. Failures are collected, never raised."""
     opts = opts or BatchOptions()
     todo = [j for j in jobs if j.action == "correct"]
+    if opts.codecs == "gpu" and not available():
+        raise ValueError("codecs='gpu' needs nvImageCodec (pip install compcal-gpu[nvimgcodec])")
     devices = resolve_devices(opts.device)
     gpu_jpeg = opts.codecs == "gpu" or (opts.codecs == "auto" and available() and all(d.is_cuda for d in devices))
     threads = opts.jobs or os.cpu_count() or 1
@@ -312,9 +310,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     progress = progress or Progress(len(todo), quiet=True)
     kernels = _Kernels(calibration, opts)
     t_start = time.perf_counter()
-    window = max(2 * opts.batch, 2 * threads, 2 * opts.jpeg_batch if opts.codecs != "cpu" else 0)
-    if opts.codecs == "gpu" and not available():
-        raise ValueError("codecs='gpu' needs nvImageCodec (pip install compcal-gpu[nvimgcodec])")
+    window = max(2 * opts.batch, 2 * threads, 2 * opts.jpeg_batch if gpu_jpeg else 0)
 
     def fail(job, exc):
         msg = str(exc) if str(exc).startswith(job.src) or str(exc).startswith(job.dst) else f"{job.src}: {exc}"

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .lattice import SpatialHash, label_lattice, nearest_neighbour_spacing
+from .lattice import SpatialHash, label_lattice, nearest_neighbour_spacing, nearest_other_sq
 
 __all__ = ["Detection", "DetectionError", "detect", "TARGETS"]
 
@@ -185,7 +185,7 @@ def _junctions(mask, lw):
     # fragments of one plateau (noise): merge centroids closer than k / 2, weighted by area, the
     # heaviest first; a centroid with no other that close (nearly all) stays as it is
     order = np.argsort(-wgt, kind="stable")
-    alone = _nearest_other(cand) >= 0.5 * k
+    alone = np.sqrt(nearest_other_sq(cand)) >= 0.5 * k
     out = (cand * wgt[:, None]) / wgt[:, None]  # (what the merge gives a lone centroid, to the bit)
     keep = alone.copy()
     used = alone.copy()
@@ -199,16 +199,6 @@ def _junctions(mask, lw):
         out[c] = (cand[close] * wgt[close, None]).sum(0) / wgt[close].sum()
         keep[c] = True
     return out[order[keep[order]]].reshape(-1, 2)
-
-
-def _nearest_other(pts):
-    """(N,) distance from each point to the nearest other one (inf for a single point)."""
-    best = np.full(len(pts), np.inf)
-    for a in range(0, len(pts), 512):
-        d2 = (pts[a:a + 512, None, 0] - pts[None, :, 0]) ** 2 + (pts[a:a + 512, None, 1] - pts[None, :, 1]) ** 2
-        d2[np.arange(d2.shape[0]), np.arange(a, a + d2.shape[0])] = np.inf
-        best[a:a + 512] = d2.min(axis=1)
-    return np.sqrt(best)
 
 
 def _lattice_lookup(indices, pad):

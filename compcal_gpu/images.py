@@ -58,6 +58,20 @@ def image_extensions() -> frozenset:
     return frozenset(exts)
 
 
+def open_image(path):
+    """An OpenImageIO ImageInput on ``path`` (its header read; close it when done).
+
+    Raises:
+        ImageError: missing file, or not an image OpenImageIO can read."""
+    oiio = _oiio()
+    if not os.path.isfile(path):
+        raise ImageError(f"{path}: no such file")
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise ImageError(f"{path}: not a readable image ({_reason(oiio.geterror(), 'unknown format')})")
+    return inp
+
+
 def read_image(path) -> ImageData:
     """Read subimage 0 of an image file in its own pixel type (uint8, uint16, half or float).
 
@@ -66,11 +80,7 @@ def read_image(path) -> ImageData:
     """
     oiio = _oiio()
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise ImageError(f"{path}: no such file")
-    inp = oiio.ImageInput.open(path)
-    if inp is None:
-        raise ImageError(f"{path}: not a readable image ({_reason(oiio.geterror(), 'unknown format')})")
+    inp = open_image(path)
     try:
         spec = inp.spec()
         fmt = str(spec.format)

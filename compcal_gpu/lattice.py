@@ -68,19 +68,25 @@ def _norm(v) -> float:
     return math.hypot(v[0], v[1])
 
 
-def nearest_neighbour_spacing(pts) -> float:
-    """Median distance from each point to its nearest other point."""
+def nearest_other_sq(pts) -> np.ndarray:
+    """(N,) squared distance from each point (N, 2) to its nearest other one (inf for a lone
+    point), in blocks of 512 rows."""
     pts = np.asarray(pts, dtype=np.float64)
-    if len(pts) < 2:
-        raise ValueError("need at least 2 points to estimate the spacing")
     best = np.full(len(pts), np.inf)
-    for a in range(0, len(pts), 512):  # squared distances, the root of the minima only
+    for a in range(0, len(pts), 512):
         dx = pts[a:a + 512, None, 0] - pts[None, :, 0]
         dy = pts[a:a + 512, None, 1] - pts[None, :, 1]
         d2 = dx * dx + dy * dy
         d2[np.arange(d2.shape[0]), np.arange(a, a + d2.shape[0])] = np.inf
         best[a:a + 512] = d2.min(axis=1)
-    return float(np.sqrt(np.median(best)))
+    return best
+
+
+def nearest_neighbour_spacing(pts) -> float:
+    """Median distance from each point to its nearest other point."""
+    if len(pts) < 2:
+        raise ValueError("need at least 2 points to estimate the spacing")
+    return float(np.sqrt(np.median(nearest_other_sq(pts))))  # the root of the minima only
 
 
 def _seed_basis(pts, grid, seed, spacing):
