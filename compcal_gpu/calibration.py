@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._io import atomic_write_bytes
-from .inverse import radial_valid_radius, undistort_points
+from .inverse import radial_limit, undistort_points
 from .models import Model, get_model
 
 __all__ = ["Calibration", "CalibrationError", "FORMAT", "file_sha256"]
@@ -129,15 +129,14 @@ class Calibration:
         """The same calibration with the planar part dropped: correcting with it removes only the
         radial (lens) part and keeps the perspective."""
         full = self.model.expand(self.params)
-        full[3:] = 0.0
+        full[3:11] = 0.0  # a1..c2
         return Calibration(self.model, self.model.restrict(full), self.size, self.spacing, self.origin,
                            dict(self.fit), self.source)
 
     @property
     def valid_radius(self) -> float:
         """Distorted-image radius around (xc, yc) inside which :meth:`undistort` is defined."""
-        c = self.coefficients
-        return radial_valid_radius(c["k"]) if "k" in c else math.inf
+        return float(radial_limit(self.model, self.params)[1])
 
     # -- files ------------------------------------------------------------------------------
     def to_dict(self) -> dict:

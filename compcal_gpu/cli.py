@@ -12,6 +12,8 @@ import os
 import sys
 
 EXIT_OK, EXIT_PARTIAL, EXIT_USAGE = 0, 1, 2
+#: The models `calibrate` and `synth` offer (the stage models are internal to a fit).
+FIT_MODELS = ["projective", "projective+k2", "paper", "radial", "radial+k2"]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -193,7 +195,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="inner corners COLSxROWS (chessboard, required); dots COLSxROWS (optional: lets "
                         "cv2.findCirclesGrid label a whole symmetric grid)")
     c.add_argument("--spacing", type=float, help="ideal grid spacing in px (default: the photo's, near its centre)")
-    c.add_argument("--model", choices=["projective", "paper", "radial"], default="projective")
+    c.add_argument("--model", choices=FIT_MODELS, default="projective",
+                   help="projective (default), projective+k2 (adds the r^4 lens term), paper, radial, radial+k2")
     c.add_argument("-o", "--output", required=True, metavar="CALIB.json")
     c.add_argument("--report", metavar="DIR", help="write detected points, residuals, corrected preview, summary")
     c.add_argument("--device", default=None, help="Warp device for the preview (default: CUDA if present, else cpu)")
@@ -209,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--spacing", type=float, default=40.0)
     y.add_argument("--line-width", type=float, default=3.0)
     y.add_argument("--cells", type=int, default=8, help="half-extent of chessboards and dot grids, in cells")
-    y.add_argument("--model", choices=["projective", "paper", "radial"], default="projective")
+    y.add_argument("--model", choices=FIT_MODELS, default="projective")
     y.add_argument("--distortion", choices=["preset", "random", "none"], default="preset")
     y.add_argument("--seed", type=int, default=0)
     y.add_argument("--blur", type=float, default=0.0)

@@ -15,6 +15,7 @@ import numpy as np
 from ._kernels import kernels_module
 from .calibration import Calibration
 from .geometry import MODES, OutputGeometry, output_geometry
+from .models import K2
 
 __all__ = ["Corrector", "Yuv420Corrector", "correct", "correct_yuv420", "resolve_device", "kernel_rows", "INTERPS", "BORDERS", "WHATS"]
 
@@ -76,8 +77,8 @@ def kernel_rows(calibrations, geometry: OutputGeometry, sub=1, off=(0.0, 0.0)) -
     rows = []
     for cal in calibrations:
         full = cal.model.expand(cal.params)
-        k, xc, yc = full[0], full[1], full[2]
-        a1, a2, a3, b1, b2, b3, c1, c2 = full[3:]
+        k, xc, yc, k2 = full[0], full[1], full[2], full[K2]
+        a1, a2, a3, b1, b2, b3, c1, c2 = full[3:11]
         gamma = np.array([c1, c2, 1.0]) @ t
         if cal.model.family == "projective":
             h = np.array([[1.0 + a1, a2, a3], [b1, 1.0 + b2, b3]]) @ t
@@ -90,9 +91,9 @@ def kernel_rows(calibrations, geometry: OutputGeometry, sub=1, off=(0.0, 0.0)) -
             beta_u = np.array([a1, a2, a3]) @ t
             beta_v = np.array([b1, b2, b3]) @ t
         if not cal.model.has_radial:
-            k = 0.0
+            k = k2 = 0.0
         rows.append(np.concatenate([alpha_u, beta_u, alpha_v, beta_v, gamma,
-                                    [k, (xc - off[0]) / sub, (yc - off[1]) / sub, 0.0, 1.0 / sub]]))
+                                    [k, (xc - off[0]) / sub, (yc - off[1]) / sub, k2, 1.0 / sub]]))
     return np.asarray(rows, dtype=np.float32)
 
 
@@ -205,15 +206,17 @@ class Corrector:
             self._pick_fast()
 
     def _pick_fast(self):
-        """The strip kernel for the current rows: without the alpha or radial terms where every
+        """The strip kernel for the current rows: without the alpha, radial or k2 terms where every
         row's are zero."""
         strip_u8 = kernels_module("strip_u8")
         _, h, w, ch = self.input_shape
         wo = self.geometry.size[0]
         alpha = bool(np.any(self.rows[:, [0, 1, 2, 6, 7, 8]] != 0))
-        radial = bool(np.any(self.rows[:, 15] != 0))
+        quartic = bool(np.any(self.rows[:, 18] != 0))
+        radial = quartic or bool(np.any(self.rows[:, 15] != 0))
         lanes, strip, frac = strip_u8.LANES, int(self.strip), self.fast_frac
-        self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, strip, bool(self.per_frame), radial)
+        self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, strip, bool(self.per_frame), radial,
+                                              quartic)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(
             lambda rows_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac))

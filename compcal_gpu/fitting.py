@@ -8,7 +8,7 @@ import numpy as np
 
 from .homography import dlt_homography, homography_to_params
 from .lm import LMResult, levenberg_marquardt, paper_algorithm1
-from .models import MODELS, SLOT_ORDER, Model, get_model
+from .models import MODELS, SLOT_ORDER, Model, get_model, planar_only
 
 __all__ = ["FitResult", "StageResult", "fit", "validate_points"]
 
@@ -24,7 +24,7 @@ class StageResult:
     """One stage of the staged fit (a row of the paper's Table 1).
 
     Attributes:
-        stage: ``"translation"``, ``"affine"``, ``"perspective"`` or ``"compound"``.
+        stage: ``"translation"``, ``"affine"``, ``"perspective"`` or ``"compound"`` or ``"extension"`` (the extension slots, last).
         model: the model fitted in this stage.
         params: (P,) fitted pixel-space parameters.
         n_points: points in the stage's zone.
@@ -69,7 +69,8 @@ class FitResult:
             the Jacobian is rank deficient; then ``covariance_rank < P``).
         sigma: estimated noise per coordinate, ``sqrt(sum r^2 / (2N - P))`` px.
         stages: the per-stage results (the paper's Table 1), the last being the final fit.
-        start: which start gave the final fit (``"staged"``, ``"staged+k"``, ``"dlt"``, ``"x0"``).
+        start: which start gave the final fit (``"staged"``, ``"staged+k"``, ``"dlt"``, ``"x0"``; for a model
+            with extension slots the base model's start, then the model name).
     """
 
     model: Model
@@ -233,7 +234,7 @@ def _lift(target: Model, source: Model, params, extra=None) -> np.ndarray:
 def _linear_k(model: Model, params, ideal, observed) -> float:
     """Least-squares k for fixed planar part and centre (the residual is linear in k)."""
     full = model.expand(params)
-    probe = model.restrict(np.concatenate([[0.0], full[1:]]))
+    probe = model.restrict(planar_only(full))
     p = model.forward(probe, ideal)
     u = p - full[1:3]
     basis = u * np.sum(u * u, axis=1, keepdims=True)
@@ -329,6 +330,15 @@ def fit(ideal, observed, model="projective", *, method="lm", center=None, image_
             raise ValueError(f"x0 must be {model.n_params} finite numbers for model {model.name!r}, got {x0!r}")
         st = prob.stage("compound", model, x0, all_idx)
         return _finish(prob, model, st.params, [st], st, "x0")
+
+    if model.base is not None:
+        # extension slots (k2): the base model's whole fit, then one more stage from its optimum
+        # with the extensions at zero (so this fit's cost is never above the base model's)
+        first = fit(ideal, observed, model.base, method=method, center=center, ideal_center=ideal_center,
+                    multistart=multistart, max_iter=max_iter)
+        prob.nfev = first.nfev
+        st = prob.stage("extension", model, _lift(model, first.model, first.params), all_idx)
+        return _finish(prob, model, st.params, list(first.stages) + [st], st, f"{first.start}, then {model.name}")
 
     prev_model, prev, affine = None, None, None
     for name in _planar_chain(model):

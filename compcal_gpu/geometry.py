@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .inverse import before_fold, radial_valid_radius, undistort_points
+from .inverse import before_fold, radial_limit, undistort_points
 
 __all__ = ["OutputGeometry", "output_geometry", "MODES"]
 
@@ -49,10 +49,9 @@ def _valid_forward(model, params, ideal, w, h):
 def _field_points(model, params, w, h):
     """Ideal positions of the input border (those that have an inverse)."""
     pts = _border_points(w, h)
-    full = model.expand(params)
-    if model.has_radial:
-        lim = radial_valid_radius(full[0])
-        pts = pts[np.hypot(pts[:, 0] - full[1], pts[:, 1] - full[2]) < 0.999 * lim]
+    centre, lim = radial_limit(model, params)
+    if np.isfinite(lim):
+        pts = pts[np.hypot(pts[:, 0] - centre[0], pts[:, 1] - centre[1]) < 0.999 * lim]
     if len(pts) == 0:
         raise ValueError("no point of the input border has an ideal position (distortion too strong)")
     return undistort_points(model, params, pts)

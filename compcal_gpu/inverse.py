@@ -1,27 +1,56 @@
 """Inverse maps: distorted -> ideal points.
 
 - radial part, one coefficient: closed form (Cardano / trigonometric root of the cubic
-  ``k r^3 + r - r_d = 0``), polished by two Newton steps;
+  ``k r^3 + r - r_d = 0``), polished by two Newton steps; with ``k2``: Newton's method on
+  ``r (1 + k r^2 + k2 r^4) = r_d``, kept inside a bisection bracket;
 - ``projective`` planar part: the inverse homography;
 - ``paper`` planar part (Eq. 1 is not projective): Newton's method on the 2x2 system.
 
-The radial map ``r -> r (1 + k r^2)`` is monotonic only for ``r < 1 / sqrt(-3 k)`` when ``k < 0``;
-its image there is ``r_d < (2/3) / sqrt(-3 k)``, the *valid radius*. Points beyond it have no
-inverse, and asking for one raises ``ValueError``.
+The radial map ``g(r) = r (1 + k r^2 + k2 r^4)`` is monotonic only up to its first *fold*, the
+smallest positive root of ``g'(r) = 1 + 3 k r^2 + 5 k2 r^4`` (``1 / sqrt(-3 k)`` when ``k2 = 0``
+and ``k < 0``; none, i.e. infinite, when g' has no positive root); the image of [0, fold) is the
+*valid radius* ``g(fold)``. Points beyond it have no inverse, and asking for one raises
+``ValueError``.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from .homography import params_to_homography
-from .models import MODELS, Model
+from .models import K2, MODELS, Model, planar_only
 
-__all__ = ["before_fold", "radial_valid_radius", "invert_radial", "undistort_points"]
+__all__ = ["before_fold", "radial_fold", "radial_limit", "radial_valid_radius", "invert_radial",
+           "undistort_points"]
 
 
-def radial_valid_radius(k: float) -> float:
-    """Largest distorted radius (px from the centre) that has an inverse: ``inf`` for k >= 0."""
-    return np.inf if k >= 0 else (2.0 / 3.0) / np.sqrt(-3.0 * k)
+def radial_fold(k: float, k2: float = 0.0) -> float:
+    """Undistorted radius (px) of the radial map's first fold, ``inf`` if it never folds."""
+    k, k2 = float(k), float(k2)
+    if k2 == 0.0:
+        return np.inf if k >= 0 else 1.0 / np.sqrt(-3.0 * k)
+    # 5 k2 x^2 + 3 k x + 1 = 0 in x = r^2: the smallest positive real root
+    disc = 9.0 * k * k - 20.0 * k2
+    if disc < 0:
+        return np.inf
+    sq = np.sqrt(disc)
+    q = -0.5 * (3.0 * k + np.copysign(sq, k))  # stable quadratic roots: q / (5 k2) and 1 / q
+    roots = [x for x in ((q / (5.0 * k2)) if q != 0 else np.inf, (1.0 / q) if q != 0 else np.inf) if x > 0]
+    return float(np.sqrt(min(roots))) if roots else np.inf
+
+
+def radial_valid_radius(k: float, k2: float = 0.0) -> float:
+    """Largest distorted radius (px from the centre) that has an inverse: ``inf`` when the radial
+    map never folds (k >= 0 and k2 = 0, for example)."""
+    r = radial_fold(k, k2)
+    return np.inf if not np.isfinite(r) else r * (1.0 + (k + k2 * r * r) * r * r)
+
+
+def radial_limit(model: Model, params):
+    """(centre (2,), valid radius) of a model's radial part; the radius is ``inf`` without one."""
+    full = model.expand(params)
+    if not model.has_radial:
+        return full[1:3], np.inf
+    return full[1:3], radial_valid_radius(full[0], full[K2])
 
 
 def _radial_scale(w):
@@ -63,34 +92,73 @@ def before_fold(model: Model, params, ideal, margin: float = 1.0) -> np.ndarray:
     Beyond the fold, barrel distortion maps far points back into the picture."""
     full = model.expand(params)
     ideal = np.asarray(ideal, dtype=np.float64)
-    if not model.has_radial or full[0] >= 0:
+    fold = radial_fold(full[0], full[K2]) if model.has_radial else np.inf
+    if not np.isfinite(fold):
         return np.ones(len(ideal), bool)
-    p = model.forward(model.restrict(np.concatenate([[0.0], full[1:]])), ideal)
-    return np.hypot(p[:, 0] - full[1], p[:, 1] - full[2]) < margin / np.sqrt(-3.0 * full[0])
+    p = model.forward(model.restrict(planar_only(full)), ideal)
+    return np.hypot(p[:, 0] - full[1], p[:, 1] - full[2]) < margin * fold
 
 
-def invert_radial(points, k: float, center) -> np.ndarray:
-    """Undo ``d = p + k (p - c) |p - c|^2``.
+def _radial_root(rd, k, k2, fold):
+    """r in [0, fold) with ``r (1 + k r^2 + k2 r^4) = rd`` (rd (N,) below the valid radius): Newton
+    steps, each kept inside a shrinking bracket (bisection where a step would leave it)."""
+    lo = np.zeros_like(rd)
+    if np.isfinite(fold):
+        hi = np.full_like(rd, fold)
+    else:  # no fold (g grows without bound): double an upper bound until g(hi) >= rd
+        hi = np.maximum(rd, 1.0)
+        for _ in range(200):
+            short = hi * (1.0 + (k + k2 * hi * hi) * hi * hi) < rd
+            if not short.any():
+                break
+            hi = np.where(short, 2.0 * hi, hi)
+    r = np.clip(rd, lo, hi)
+    for _ in range(100):
+        r2 = r * r
+        g = r * (1.0 + (k + k2 * r2) * r2) - rd
+        lo = np.where(g < 0, r, lo)
+        hi = np.where(g > 0, r, hi)
+        dg = 1.0 + (3.0 * k + 5.0 * k2 * r2) * r2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            nxt = r - g / dg
+        bad = ~((nxt > lo) & (nxt < hi))
+        nxt = np.where(bad, 0.5 * (lo + hi), nxt)
+        step = np.abs(nxt - r)
+        r = nxt
+        if np.all(step <= 1e-15 * np.maximum(r, 1.0)):
+            break
+    return r
+
+
+def invert_radial(points, k: float, center, k2: float = 0.0) -> np.ndarray:
+    """Undo ``d = p + (k r2 + k2 r2^2) (p - c)`` with ``r2 = |p - c|^2``.
 
     Args:
         points: (N, 2) distorted points.
-        k: radial coefficient.
+        k: radial coefficient (px^-2).
         center: (2,) distortion centre.
+        k2: the r^4 coefficient (px^-4).
 
     Raises:
         ValueError: a point lies beyond :func:`radial_valid_radius`.
     """
     d = np.asarray(points, dtype=np.float64) - np.asarray(center, dtype=np.float64)
     rd2 = np.einsum("ij,ij->i", d, d)
-    w = k * rd2
-    limit = radial_valid_radius(k)
+    limit = radial_valid_radius(k, k2)
     bad = rd2 > limit * limit
     if bad.any():
         i = int(np.argmax(bad))
         x, y = np.asarray(points, dtype=np.float64)[i]
+        terms = f"k={k:.6g}" + (f", k2={k2:.6g}" if k2 else "")
         raise ValueError(f"{int(bad.sum())} point(s) lie outside the valid radius {limit:.6g} px of the radial "
-                         f"model (k={k:.6g}); first: ({x:.6g}, {y:.6g}) at {np.sqrt(rd2[i]):.6g} px")
-    return d * _radial_scale(w)[:, None] + center
+                         f"model ({terms}); first: ({x:.6g}, {y:.6g}) at {np.sqrt(rd2[i]):.6g} px")
+    if k2 == 0.0:
+        return d * _radial_scale(k * rd2)[:, None] + center
+    rd = np.sqrt(rd2)
+    r = _radial_root(rd, float(k), float(k2), radial_fold(k, k2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(rd > 0, r / rd, 1.0)
+    return d * scale[:, None] + center
 
 
 def _invert_paper_planar(model: Model, full, p):
@@ -114,9 +182,10 @@ def undistort_points(model: Model, params, points) -> np.ndarray:
     """Distorted -> ideal for ``model`` at ``params`` (P,); points (N, 2)."""
     pts = np.asarray(points, dtype=np.float64)
     full = model.expand(params)
-    p = invert_radial(pts, full[0], full[1:3]) if model.has_radial and full[0] != 0.0 else pts
+    radial = model.has_radial and (full[0] != 0.0 or full[K2] != 0.0)
+    p = invert_radial(pts, full[0], full[1:3], full[K2]) if radial else pts
     if model.family == "projective":
-        hinv = np.linalg.inv(params_to_homography(full[3:]))
+        hinv = np.linalg.inv(params_to_homography(full[3:11]))
         xh = np.column_stack([p, np.ones(len(p))]) @ hinv.T
         x = xh[:, :2] / xh[:, 2:3]
     else:

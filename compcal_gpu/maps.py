@@ -62,15 +62,13 @@ def stmap(cal: Calibration, input_size, direction="forward", output_size=None, m
         uv = np.column_stack([(d[:, 0] + 0.5) / w, 1.0 - (d[:, 1] + 0.5) / h])
         shape = (ho, wo)
     elif direction == "backward":
-        from .inverse import radial_valid_radius, undistort_points
+        from .inverse import radial_limit, undistort_points
 
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
         pts = np.column_stack([xx.ravel(), yy.ravel()])
         uv = np.full((pts.shape[0], 2), -1.0)
-        ok = np.ones(pts.shape[0], bool)
-        full = model.expand(params)
-        if model.has_radial:
-            ok = np.hypot(pts[:, 0] - full[1], pts[:, 1] - full[2]) < radial_valid_radius(full[0])
+        centre, lim = radial_limit(model, params)
+        ok = np.hypot(pts[:, 0] - centre[0], pts[:, 1] - centre[1]) < lim
         ideal = undistort_points(model, params, pts[ok])
         o = (ideal - np.asarray(geom.origin)) / geom.scale
         uv[ok] = np.column_stack([(o[:, 0] + 0.5) / wo, 1.0 - (o[:, 1] + 0.5) / ho])

@@ -19,14 +19,16 @@ pixel coordinates (xd, yd) (pixels of the captured image), in two steps (SPEC.md
    With c1 = c2 = 0 both are the same affine map, so the translation and affine stage models are
    shared by the two families.
 
-2. a radial part with one coefficient and a free centre (the paper's Eq. 2-3)::
+2. a radial part with a free centre: the paper's Eq. 2-3 (one coefficient ``k``), optionally with
+   the r^4 extension ``k2`` (models ``projective+k2``, ``radial+k2``)::
 
        u = xp - xc,  v = yp - yc,  r2 = u**2 + v**2
-       xd = xp + k u r2,  yd = yp + k v r2
+       xd = xp + (k r2 + k2 r2**2) u,  yd = yp + (k r2 + k2 r2**2) v
 
-Parameter vectors follow the paper's Table 2 order ``[k, xc, yc, a1, a2, a3, b1, b2, b3, c1, c2]``
-restricted to the slots a model uses (:data:`SLOT_ORDER`). Identity parameters are all zero except
-``xc, yc`` (which do nothing while ``k = 0``).
+Parameter vectors follow the paper's Table 2 order ``[k, xc, yc, a1, a2, a3, b1, b2, b3, c1, c2]``,
+then SPEC's extension ``k2``, restricted to the slots a model uses (:data:`SLOT_ORDER`). Identity
+parameters are all zero except ``xc, yc`` (which do nothing while ``k = k2 = 0``). ``k`` has units
+px^-2 and ``k2`` px^-4 (OpenCV's k1, k2 for a focal length f are ``k f^2`` and ``k2 f^4``).
 
 Coordinates follow OpenCV: x to the right, y down, (0, 0) the centre of the top-left pixel.
 """
@@ -37,12 +39,15 @@ from functools import cached_property
 
 import numpy as np
 
-#: Every slot a model may use, in the paper's Table 2 order.
-SLOT_ORDER = ("k", "xc", "yc", "a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2")
+#: Every slot a model may use: the paper's Table 2 order, then SPEC's extension slot k2.
+SLOT_ORDER = ("k", "xc", "yc", "a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2", "k2")
+#: Slots of the paper's Table 2 (the extension slots follow them).
+PAPER_SLOTS = SLOT_ORDER[:11]
+K2 = SLOT_ORDER.index("k2")
 _INDEX = {name: i for i, name in enumerate(SLOT_ORDER)}
 _PLANAR = ("a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2")
 
-__all__ = ["Model", "MODELS", "SLOT_ORDER", "get_model"]
+__all__ = ["Model", "MODELS", "SLOT_ORDER", "get_model", "planar_only"]
 
 
 @dataclass(frozen=True)
@@ -54,12 +59,15 @@ class Model:
         family: ``"projective"`` (homography planar part) or ``"paper"`` (Eq. 1 planar part).
         slots: the parameter names, in :data:`SLOT_ORDER` order.
         description: one line for humans.
+        base: for a model with extension slots (``k2``), the model without them: its fit is the
+            start of this model's fit.
     """
 
     name: str
     family: str
     slots: tuple
     description: str = ""
+    base: str | None = None
 
     @property
     def n_params(self) -> int:
@@ -67,7 +75,7 @@ class Model:
 
     @property
     def has_radial(self) -> bool:
-        return "k" in self.slots
+        return "k" in self.slots or "k2" in self.slots
 
     @cached_property
     def _cols(self) -> np.ndarray:
@@ -98,13 +106,13 @@ class Model:
         return {s: float(v) for s, v in zip(self.slots, params)}
 
     def expand(self, params) -> np.ndarray:
-        """Full 11-slot vector (11,) in :data:`SLOT_ORDER`; absent slots are zero."""
+        """Full vector (12,) in :data:`SLOT_ORDER`; absent slots are zero."""
         full = np.zeros(len(SLOT_ORDER))
         full[self._cols] = np.asarray(params, dtype=np.float64)
         return full
 
     def restrict(self, full) -> np.ndarray:
-        """This model's vector (P,) taken from a full 11-slot vector (11,)."""
+        """This model's vector (P,) taken from a full vector (12,)."""
         return np.asarray(full, dtype=np.float64)[self._cols].copy()
 
     # -- the map ------------------------------------------------------------------------------
@@ -157,10 +165,17 @@ class Model:
 _EYE2 = np.eye(2)
 
 
+def planar_only(full) -> np.ndarray:
+    """A copy of the full vector (12,) with the radial coefficients (k, k2) zeroed: the planar part."""
+    out = np.array(full, dtype=np.float64)
+    out[0] = out[K2] = 0.0
+    return out
+
+
 def _forward_full(family, full, pts, jac, radial):
-    """Forward map with the full 11-slot vector. Returns (dist (N,2), J_params (N,2,11) or None,
+    """Forward map with the full vector (12,). Returns (dist (N,2), J_params (N,2,12) or None,
     J_points (N,2,2) or None)."""
-    k = full[0]
+    k, k2 = full[0], full[K2]
     centre = full[1:3]
     a0 = np.array([[full[3], full[4]], [full[6], full[7]]])  # [[a1, a2], [b1, b2]]
     t = np.array([full[5], full[8]])
@@ -181,7 +196,7 @@ def _forward_full(family, full, pts, jac, radial):
     if radial:
         u = p - centre
         r2 = np.einsum("ij,ij->i", u, u)
-        dist = p + (k * r2)[:, None] * u
+        dist = p + ((k + k2 * r2) * r2)[:, None] * u
     else:
         dist = p
     if not jac:
@@ -192,17 +207,20 @@ def _forward_full(family, full, pts, jac, radial):
     b = np.empty((n, 3))
     b[:, :2] = pts * inv_d[:, None]
     b[:, 2] = inv_d
-    jfull = np.empty((n, 2, 11))
+    jfull = np.empty((n, 2, len(SLOT_ORDER)))
     if radial:
-        # m = d dist / d p = (1 + k r2) I + 2 k u u^T
-        m = (2.0 * k) * u[:, :, None] * u[:, None, :]
-        m[:, 0, 0] += 1.0 + k * r2
-        m[:, 1, 1] += 1.0 + k * r2
+        # m = d dist / d p = (1 + k r2 + k2 r2^2) I + (2 k + 4 k2 r2) u u^T
+        m = (2.0 * k + 4.0 * k2 * r2)[:, None, None] * u[:, :, None] * u[:, None, :]
+        f = 1.0 + (k + k2 * r2) * r2
+        m[:, 0, 0] += f
+        m[:, 1, 1] += f
         jfull[:, :, 0] = u * r2[:, None]
         jfull[:, :, 1:3] = _EYE2 - m  # d/d(xc, yc)
+        jfull[:, :, K2] = u * (r2 * r2)[:, None]
     else:
         m = np.broadcast_to(_EYE2, (n, 2, 2))
         jfull[:, :, 0:3] = 0.0
+        jfull[:, :, K2] = 0.0
     jfull[:, :, 3:6] = m[:, :, 0:1] * b[:, None, :]
     jfull[:, :, 6:9] = m[:, :, 1:2] * b[:, None, :]
     jfull[:, :, 9:11] = -(m @ q[:, :, None]) * b[:, None, :2]
@@ -216,9 +234,10 @@ def _forward_full(family, full, pts, jac, radial):
 
 def _conjugate(family, full, c0, s):
     """Full parameters of the map x_n -> (F(s x_n + c0) - c0) / s."""
-    k, xc, yc, a1, a2, a3, b1, b2, b3, c1, c2 = full
-    out = np.empty(11)
+    k, xc, yc, a1, a2, a3, b1, b2, b3, c1, c2, k2 = full
+    out = np.empty(len(SLOT_ORDER))
     out[0] = k * s * s
+    out[K2] = k2 * s ** 4
     out[1] = (xc - c0[0]) / s
     out[2] = (yc - c0[1]) / s
     if family == "projective":
@@ -227,7 +246,7 @@ def _conjugate(family, full, c0, s):
         t_inv = np.array([[1.0 / s, 0.0, -c0[0] / s], [0.0, 1.0 / s, -c0[1] / s], [0.0, 0.0, 1.0]])
         hn = t_inv @ h @ t
         hn /= hn[2, 2]
-        out[3:] = [hn[0, 0] - 1.0, hn[0, 1], hn[0, 2], hn[1, 0], hn[1, 1] - 1.0, hn[1, 2], hn[2, 0], hn[2, 1]]
+        out[3:11] = [hn[0, 0] - 1.0, hn[0, 1], hn[0, 2], hn[1, 0], hn[1, 1] - 1.0, hn[1, 2], hn[2, 0], hn[2, 1]]
     else:
         d0 = 1.0 + c1 * c0[0] + c2 * c0[1]
         out[3] = a1 / d0
@@ -242,17 +261,21 @@ def _conjugate(family, full, c0, s):
 
 
 _RADIAL = ("k", "xc", "yc")
+_CORE = _RADIAL + _PLANAR
 
 #: The registry of models, by name.
 MODELS = {
     m.name: m
     for m in (
-        Model("projective", "projective", _RADIAL + _PLANAR,
+        Model("projective", "projective", _CORE,
               "true homography followed by one radial coefficient with a free centre (default)"),
-        Model("paper", "paper", _RADIAL + _PLANAR,
+        Model("projective+k2", "projective", _CORE + ("k2",),
+              "'projective' with the r^4 radial term k2 (lenses one coefficient cannot follow)", base="projective"),
+        Model("paper", "paper", _CORE,
               "Han & Kim 2001 Eq. 1-3 exactly as printed (planar part is not projective)"),
         Model("radial", "projective", _RADIAL,
               "traditional radial-only model (k, xc, yc), the paper's comparison baseline"),
+        Model("radial+k2", "projective", _RADIAL + ("k2",), "radial-only with the r^4 term k2", base="radial"),
         Model("translation", "projective", ("a3", "b3"), "stage 1: translation"),
         Model("affine", "projective", ("a1", "a2", "a3", "b1", "b2", "b3"), "stage 2: affine"),
         Model("perspective", "projective", _PLANAR, "stage 3 of 'projective': homography"),

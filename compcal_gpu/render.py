@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .calibration import Calibration
-from .inverse import before_fold, radial_valid_radius
+from .inverse import before_fold, radial_limit
 
 __all__ = ["RenderSpec", "Rendered", "render"]
 
@@ -140,14 +140,12 @@ def render(cal: Calibration, spec: RenderSpec) -> Rendered:
     offs = (np.arange(ss) + 0.5) / ss - 0.5
     acc = np.zeros((h, w), np.float32)
     model, params = cal.model, cal.params
-    full = model.expand(params)
-    lim = radial_valid_radius(full[0]) if model.has_radial else np.inf
+    centre, lim = radial_limit(model, params)
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
     for oy in offs:
         for ox in offs:
             pts = np.column_stack([(xs + ox).ravel(), (ys + oy).ravel()])
-            valid = np.hypot(pts[:, 0] - full[1], pts[:, 1] - full[2]) < 0.999 * lim if model.has_radial \
-                else np.ones(len(pts), bool)
+            valid = np.hypot(pts[:, 0] - centre[0], pts[:, 1] - centre[1]) < 0.999 * lim
             ideal = np.full_like(pts, np.nan)
             ideal[valid] = cal.undistort(pts[valid])
             u = (ideal[:, 0] - spec.origin[0]) / spec.spacing

@@ -15,7 +15,7 @@ No per-pixel map is stored. Kernels are specialised at build time (dtype, channe
 interpolation, border) by :func:`get_kernel`, so the inner loops carry no run-time branches.
 
 Coefficient rows (``wp.array2d(dtype=float32)``, one row per batch or per frame), 20 floats:
-``[alpha_u(3), beta_u(3), alpha_v(3), beta_v(3), gamma(3), k, xc', yc', 0, q]`` (see
+``[alpha_u(3), beta_u(3), alpha_v(3), beta_v(3), gamma(3), k, xc', yc', k2, q]`` (see
 :func:`map_position`).
 """
 
@@ -49,6 +49,7 @@ class Coef:
     k: float
     cx: float
     cy: float
+    k2: float
     q: float
 
 
@@ -64,6 +65,7 @@ def load_coef(cf: wp.array2d(dtype=wp.float32), r: int) -> Coef:
     c.k = cf[r, 15]
     c.cx = cf[r, 16]
     c.cy = cf[r, 17]
+    c.k2 = cf[r, 18]
     c.q = cf[r, 19]
     return c
 
@@ -75,7 +77,7 @@ def coef_struct(row) -> Coef:
     c = Coef()
     c.au, c.bu, c.av = wp.vec3(*r[0:3]), wp.vec3(*r[3:6]), wp.vec3(*r[6:9])
     c.bv, c.g = wp.vec3(*r[9:12]), wp.vec3(*r[12:15])
-    c.k, c.cx, c.cy, c.q = r[15], r[16], r[17], r[19]
+    c.k, c.cx, c.cy, c.k2, c.q = r[15], r[16], r[17], r[18], r[19]
     return c
 
 
@@ -84,8 +86,8 @@ def map_position(c: Coef, xo: float, yo: float) -> wp.vec2:
     """Output plane pixel (xo, yo) -> input plane position, from a folded coefficient row.
 
     With X = (xo, yo, 1): ``u = alpha_u.X + beta_u.X / gamma.X`` (likewise v) is the planar
-    position relative to the distortion centre, then ``s = k (u^2 + v^2)`` and the input
-    position is ``centre' + q u (1 + s)``. :func:`compcal_gpu.correct.kernel_rows` folds each
+    position relative to the distortion centre, then the radial factor and the input
+    position is ``centre' + q u (1 + s)`` with ``s = (k + k2 r2) r2``, ``r2 = u^2 + v^2``. :func:`compcal_gpu.correct.kernel_rows` folds each
     model (``projective``: alpha = 0; ``paper``: alpha carries Eq. 1's ``+ x``), the output
     geometry and the chroma-plane subsampling into the row, in float64 on the host.
     """
@@ -93,7 +95,8 @@ def map_position(c: Coef, xo: float, yo: float) -> wp.vec2:
     inv = 1.0 / wp.dot(c.g, x)
     u = wp.dot(c.au, x) + wp.dot(c.bu, x) * inv
     v = wp.dot(c.av, x) + wp.dot(c.bv, x) * inv
-    t = c.q * (1.0 + c.k * (u * u + v * v))
+    r2 = u * u + v * v
+    t = c.q * (1.0 + (c.k + c.k2 * r2) * r2)
     return wp.vec2(c.cx + t * u, c.cy + t * v)
 
 

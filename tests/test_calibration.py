@@ -15,7 +15,7 @@ from compcal_gpu.models import MODELS
 
 def calib(name="projective", **values):
     m = MODELS[name]
-    base = {s: cc.PAPER_TRUE[s] for s in m.slots}
+    base = {s: cc.PAPER_TRUE.get(s, 0.0) for s in m.slots}
     base.update(values)
     return cc.Calibration(name, m.pack(base), (600, 600), 50.0, (300.0, 300.0))
 
@@ -73,6 +73,40 @@ def test_radial_inverse_closed_form_across_the_whole_range():
         np.testing.assert_allclose(p[:, 0] * (1 + k * p[:, 0] ** 2), r, rtol=1e-12, atol=1e-9)
 
 
+@pytest.mark.parametrize("k, k2", [(-1e-6, 2e-12), (-1e-6, -1e-12), (1e-6, -3e-12), (0.0, -2e-12), (2e-6, 1e-12)])
+def test_k2_round_trip_and_valid_radius(k, k2, rng):
+    cal = calib("projective+k2", k=k, k2=k2)
+    c = cal.coefficients
+    # the fold by brute force: the first r where g(r) = r (1 + k r^2 + k2 r^4) stops growing
+    r = np.linspace(0, 5000, 2_000_001)
+    dg = 1 + 3 * k * r ** 2 + 5 * k2 * r ** 4
+    fold = r[np.argmax(dg <= 0)] if np.any(dg <= 0) else np.inf
+    g = lambda x: x * (1 + k * x ** 2 + k2 * x ** 4)  # noqa: E731
+    assert cal.valid_radius == pytest.approx(g(fold) if np.isfinite(fold) else np.inf, rel=1e-5)
+    dd = np.array([c["xc"], c["yc"]]) + rng.uniform(-700, 700, (3000, 2))
+    ok = np.hypot(dd[:, 0] - c["xc"], dd[:, 1] - c["yc"]) < 0.999 * cal.valid_radius
+    assert ok.sum() > 500
+    np.testing.assert_allclose(cal.distort(cal.undistort(dd[ok])), dd[ok], atol=1e-6)
+    if np.isfinite(cal.valid_radius):
+        with pytest.raises(ValueError, match="outside the valid radius .* k2="):
+            cal.undistort([[c["xc"] + 1.01 * cal.valid_radius, c["yc"]]])
+
+
+def test_k2_radial_inverse_matches_opencv_undistort_points(rng):
+    # OpenCV's k1, k2 model with focal f equals ours with k = k1 / f^2, k2 = k2' / f^4
+    k, k2, c, f = -9e-7, 2e-12, np.array([320.0, 240.0]), 500.0
+    d = c + rng.uniform(-250, 250, (300, 2))
+    cam = np.array([[f, 0, c[0]], [0, f, c[1]], [0, 0, 1.0]])
+    # reference: cv2.undistortPointsIter(d, cam, [k f^2, k2 f^4, 0, 0], None, cam, (COUNT + EPS, 200, 1e-14))
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-14)
+    dist = np.array([k * f ** 2, k2 * f ** 4, 0, 0.0])
+    if hasattr(cv2, "undistortPointsIter"):
+        ref = cv2.undistortPointsIter(d[:, None], cam, dist, None, cam, crit)[:, 0]
+    else:
+        ref = cv2.undistortPoints(d[:, None], cam, dist, R=None, P=cam, criteria=crit)[:, 0]
+    np.testing.assert_allclose(invert_radial(d, k, c, k2), ref, atol=1e-6)
+
+
 def test_homography_inverse_matches_opencv(rng):
     cal = calib("projective", k=0.0)
     c = cal.coefficients
@@ -99,6 +133,19 @@ def test_save_load_round_trip(tmp_path, rng):
     np.testing.assert_array_equal(back.params, cal.params)
     assert back.size == (600, 600) and back.spacing == 50.0 and back.origin == (300.0, 300.0)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["calib.json", "grid.png"]  # no temporaries left
+
+
+def test_k2_calibration_file_round_trip(tmp_path, rng):
+    case = cc.random_case(rng, "projective+k2", sigma=0.1)
+    res = cc.fit(case.ideal, case.observed, "projective+k2", image_size=case.image_size)
+    cal = cc.Calibration.from_fit(res, case.image_size, 50.0, (300.0, 300.0))
+    cal.save(tmp_path / "calib.json")
+    d = json.loads((tmp_path / "calib.json").read_text())
+    assert d["model"] == "projective+k2" and set(d["coefficients"]) == set(MODELS["projective+k2"].slots)
+    assert np.array(d["fit"]["covariance"]).shape == (12, 12)
+    back = cc.Calibration.load(tmp_path / "calib.json")
+    np.testing.assert_array_equal(back.params, cal.params)
+    assert back.model.name == "projective+k2"
 
 
 def test_from_fit_refuses_a_failed_fit():

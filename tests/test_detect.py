@@ -1,5 +1,6 @@
 """Grid detection against rendered truth and real photos (issue 3)."""
 import glob
+import json
 import os
 import subprocess
 import sys
@@ -158,9 +159,29 @@ def test_opencv_sample_chessboards(shared_data):
         run = calibrate_image(f, "chessboard", (9, 6))
         assert len(run.detection.points) == 54
         rms.append(run.fit.rms)
-    # issue 3 asks for <= 0.25 px in every view; today 20 of 26 views meet it, the worst is 0.31 px
+    # issue 3 asks for <= 0.25 px in every view; with one radial term 21 of 26 views meet it, the
+    # worst is 0.31 px
     assert max(rms) < 0.35
     assert sum(r <= 0.25 for r in rms) >= 20
+
+
+def test_opencv_sample_chessboards_with_k2(shared_data):
+    # the right camera's lens has a strong r^4 term: projective+k2 takes 24 of 26 views to <= 0.25 px
+    # and is never worse than projective; the two others (left13, right13) hold the board bent along
+    # its last line of corners: that line's residuals are several times the others'
+    files = sorted(glob.glob(str(shared_data / "opencv-samples" / "*.jpg")))
+    worse = []
+    for f in files:
+        base = calibrate_image(f, "chessboard", (9, 6))
+        run = calibrate_image(f, "chessboard", (9, 6), model="projective+k2")
+        assert run.fit.success and run.fit.rms <= base.fit.rms + 1e-9
+        if run.fit.rms > 0.25:
+            d = np.hypot(*run.fit.residuals.T)
+            j = run.detection.indices[:, 1]
+            line = [np.sqrt(np.mean(d[j == v] ** 2)) for v in np.unique(j)]
+            worse.append((os.path.basename(f), max(line) / np.median(line)))
+    assert len(worse) <= 2, worse
+    assert all(ratio > 3 for _, ratio in worse), worse
 
 
 def test_discorpy_line_grid(shared_data):
@@ -188,6 +209,26 @@ def test_synth_then_calibrate_with_report(tmp_path):
     assert cal.fit["rms"] < 0.1 and cal.source["name"] == "grid.png"
     assert sorted(f.name for f in (tmp_path / "rep").iterdir()) == ["corrected.png", "detected.png", "residuals.png",
                                                                     "summary.txt"]
+
+
+def test_synth_and_calibrate_with_k2(tmp_path):
+    # a lens with an r^4 term: synth renders it, calibrate --model projective+k2 recovers the truth
+    img = tmp_path / "grid.png"
+    p = compcal("synth", str(img), "--size", "640x480", "--spacing", "32", "--model", "projective+k2")
+    assert p.returncode == 0, p.stderr
+    truth = json.loads((tmp_path / "grid.truth.json").read_text())
+    out = tmp_path / "calib.json"
+    p = compcal("calibrate", str(img), "-o", str(out), "--model", "projective+k2")
+    assert p.returncode == 0, p.stderr
+    cal = cc.Calibration.load(out)
+    assert cal.model.name == "projective+k2" and cal.fit["rms"] < 0.05
+    true = cc.Calibration.from_dict(truth["calibration"])
+    assert true.coefficients["k2"] != 0
+    # the radial part acts in image pixels after the planar part, so k, k2 and the centre do not
+    # depend on the ideal frame the calibration chose
+    c, t = cal.coefficients, true.coefficients
+    assert abs(c["k2"] - t["k2"]) < 0.05 * abs(t["k2"]) and abs(c["k"] - t["k"]) < 0.02 * abs(t["k"])
+    assert np.hypot(c["xc"] - t["xc"], c["yc"] - t["yc"]) < 1.0
 
 
 def test_calibrate_unreadable_and_gridless_images_exit_2(tmp_path):

@@ -44,6 +44,33 @@ def test_noise_free_projective_case_recovers_every_coefficient():
         assert (abs(est) <= 1e-12) if true == 0 else (abs(est - true) <= 1e-9 * abs(true)), name
 
 
+def test_noise_free_k2_case_recovers_every_coefficient():
+    m = MODELS["projective+k2"]
+    th = m.pack(dict(cc.PAPER_TRUE, k2=2e-12))
+    ideal = cc.grid_points(11, 11, 50.0, (300.0, 300.0))
+    res = cc.fit(ideal, m.forward(th, ideal), m.name, image_size=(600, 600))
+    assert res.success, res.message
+    assert [s.stage for s in res.stages][-2:] == ["compound", "extension"]
+    assert res.rms < 1e-9
+    for name, est, true in zip(m.slots, res.params, th):
+        assert (abs(est) <= 1e-11) if true == 0 else (abs(est - true) <= 1e-7 * abs(true)), name
+
+
+def test_k2_fit_is_never_worse_than_its_base_and_helps_where_k2_is_real(rng):
+    m = MODELS["projective+k2"]
+    ideal = cc.grid_points(11, 9, 50.0, (300.0, 250.0))
+    for k2 in (0.0, 3e-12):
+        obs = m.forward(m.pack(dict(cc.PAPER_TRUE, k2=k2)), ideal) + rng.normal(0, 0.05, ideal.shape)
+        base = cc.fit(ideal, obs, "projective", image_size=(600, 500))
+        ext = cc.fit(ideal, obs, "projective+k2", image_size=(600, 500))
+        assert ext.success and ext.cost <= base.cost * (1 + 1e-12)
+        # with k2 the extension finds the noise floor (0.05 px a coordinate); without, it changes little
+        assert ext.rms < 0.05 * np.sqrt(2) * 1.2
+        if k2:
+            assert base.rms > 2 * ext.rms
+            assert abs(ext.coefficients["k2"] - k2) < 5 * ext.stderr[-1]
+
+
 def test_affine_and_translation_models_stop_at_their_stage(rng):
     m = MODELS["affine"]
     th = m.pack({"a1": 0.02, "a2": -0.01, "a3": 5.0, "b1": 0.03, "b2": 0.01, "b3": -7.0})

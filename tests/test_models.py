@@ -12,7 +12,7 @@ ALL = sorted(MODELS)
 
 def _step(name, value):
     # central-difference steps matched to each slot's scale
-    return {"k": 1e-12, "c1": 1e-9, "c2": 1e-9}.get(name, 1e-6 * max(1.0, abs(value)))
+    return {"k": 1e-12, "k2": 1e-18, "c1": 1e-9, "c2": 1e-9}.get(name, 1e-6 * max(1.0, abs(value)))
 
 
 @pytest.mark.parametrize("name", ALL)
@@ -97,6 +97,18 @@ def test_radial_part_matches_opencv_project_points(rng):
     np.testing.assert_allclose(m.forward(m.pack({"k": k, "xc": xc, "yc": yc}), pts), ref[:, 0], atol=1e-9)
 
 
+def test_k2_radial_part_matches_opencv_project_points(rng):
+    # d = p + (k r2 + k2 r2^2) (p - c) is OpenCV's k1, k2 model with focal f: k1 = k f^2, k2' = k2 f^4
+    m = MODELS["radial+k2"]
+    k, k2, xc, yc, f = -8e-7, 3e-12, 310.0, 290.0, 400.0
+    pts = rng.uniform(0, 600, (100, 2))
+    obj = np.column_stack([(pts - [xc, yc]) / f, np.ones(len(pts))])
+    cam = np.array([[f, 0, xc], [0, f, yc], [0, 0, 1.0]])
+    # reference: cv2.projectPoints(obj, rvec=0, tvec=0, cam, [k1, k2, 0, 0, 0])
+    ref, _ = cv2.projectPoints(obj, np.zeros(3), np.zeros(3), cam, np.array([k * f ** 2, k2 * f ** 4, 0, 0, 0.0]))
+    np.testing.assert_allclose(m.forward(m.pack({"k": k, "k2": k2, "xc": xc, "yc": yc}), pts), ref[:, 0], atol=1e-9)
+
+
 def test_paper_model_is_eq1_as_printed():
     m = MODELS["paper"]
     th = m.pack(cc.PAPER_TRUE)
@@ -111,8 +123,10 @@ def test_paper_model_is_eq1_as_printed():
 
 
 def test_slot_order_is_the_papers_table2_order():
-    assert SLOT_ORDER == ("k", "xc", "yc", "a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2")
-    assert MODELS["projective"].slots == SLOT_ORDER
+    # Table 2's order, then SPEC's extension slot k2
+    assert SLOT_ORDER == ("k", "xc", "yc", "a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2", "k2")
+    assert MODELS["projective"].slots == SLOT_ORDER[:11]
+    assert MODELS["projective+k2"].slots == SLOT_ORDER
     assert MODELS["radial"].slots == ("k", "xc", "yc")
 
 
