@@ -26,13 +26,14 @@ import compcal_gpu as cc  # noqa: E402
 from compcal_gpu.models import MODELS  # noqa: E402
 
 
-def demo_calibration(w, h):
-    """A realistic compound distortion for a w x h camera: 8 % barrel at the corners, a tilt."""
-    m = MODELS["projective"]
+def demo_calibration(w, h, model="projective"):
+    """A realistic compound distortion for a w x h camera: 8 % barrel at the corners, a tilt
+    (``projective+k2``: and a 2 % r^4 term)."""
+    m = MODELS[model]
     r = 0.5 * np.hypot(w, h)
-    return cc.Calibration("projective", m.pack({
-        "k": -0.08 / r ** 2, "xc": w / 2 + 7.0, "yc": h / 2 - 5.0, "a1": 0.02, "a2": -0.015, "a3": 12.0,
-        "b1": 0.01, "b2": 0.025, "b3": -9.0, "c1": 2e-5 * 1920 / w, "c2": -1.5e-5 * 1080 / h}), (w, h))
+    vals = {"k": -0.08 / r ** 2, "xc": w / 2 + 7.0, "yc": h / 2 - 5.0, "a1": 0.02, "a2": -0.015, "a3": 12.0,
+            "b1": 0.01, "b2": 0.025, "b3": -9.0, "c1": 2e-5 * 1920 / w, "c2": -1.5e-5 * 1080 / h, "k2": 0.02 / r ** 4}
+    return cc.Calibration(model, m.pack({s_: vals[s_] for s_ in m.slots}), (w, h))
 
 
 def gpu_time(fn, wp, device, reps=30, warm=5):
@@ -127,11 +128,13 @@ def main():
 
         rng = np.random.default_rng(1)
         small = rng.integers(0, 256, (97, 131, 3), dtype=np.uint8)
-        scal = demo_calibration(131, 97)
-        for interp in ("bilinear", "bicubic"):
-            out = cc.correct(small, scal, device=device, interp=interp)
-            ref = to_dtype(reference_correct(small, scal.model, scal.params, interp=interp), np.uint8)
-            print(f"check {interp}: max |gpu - float64 ref| = {np.abs(out.astype(int) - ref.astype(int)).max()} code values")
+        for model in ("projective", "projective+k2"):
+            scal = demo_calibration(131, 97, model)
+            for interp in ("bilinear", "bicubic"):
+                out = cc.correct(small, scal, device=device, interp=interp)
+                ref = to_dtype(reference_correct(small, scal.model, scal.params, interp=interp), np.uint8)
+                print(f"check {model} {interp}: max |gpu - float64 ref| = "
+                      f"{np.abs(out.astype(int) - ref.astype(int)).max()} code values")
 
     nbytes_4k = 2 * n * h * w * 3
     copy_gbs = None
@@ -155,6 +158,9 @@ def main():
             t = gpu_time(lambda: cg.launch(src, dst), wp, device, a.reps)
             row(f"compcal bilinear 4K RGB u8, strip kernel, {strip} px/thread, {bd} threads/block", n, t, nbytes_4k,
                 copy_gbs)
+        ck2 = cc.Corrector(demo_calibration(w, h, "projective+k2"), (n, h, w, 3), np.uint8, device=device)
+        t = gpu_time(lambda: ck2.launch(src, dst), wp, device, a.reps)
+        row("compcal bilinear 4K RGB u8, strip kernel, projective+k2 model", n, t, nbytes_4k, copy_gbs)
         cpf = cc.Corrector([cal] * n, (n, h, w, 3), np.uint8, device=device)
         t = gpu_time(lambda: cpf.launch(src, dst), wp, device, a.reps)
         row("compcal bilinear 4K RGB u8, strip kernel, per-frame coefficient rows", n, t, nbytes_4k, copy_gbs)
