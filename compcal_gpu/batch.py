@@ -19,7 +19,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ._io import atomic_write_bytes, is_partial_of
-from .gpu_jpeg import JPEG_EXTENSIONS, app_segments, available, give_codec, take_codec, with_segments
+from .gpu_jpeg import (JPEG_EXTENSIONS, HostShare, app_segments, available, encode_on_host, give_codec, take_codec,
+                       with_segments)
 from .calibration import Calibration
 from .images import ImageError, image_extensions, open_image, read_image, write_image
 from .multi import CorrectorCache, DevicePool, fast_switching, resolve_devices
@@ -62,6 +63,7 @@ class BatchOptions:
     codecs: str = "auto"  # JPEG -> JPEG codecs: "auto" (GPU when nvImageCodec and CUDA), "gpu", "cpu"
     gpu_workers: int = 2  # worker threads a CUDA device (each with its own stream and staging)
     jpeg_batch: int = 64  # JPEGs per batch on the GPU codec path (nvImageCodec gains from large ones)
+    host_encode: bool = True  # GPU codec path: the host's write threads encode part of each batch
 
     def __post_init__(self):
         if self.codecs not in CODECS:
@@ -91,6 +93,7 @@ class BatchSummary:
     kernel_s: float = 0.0  # GPU batches, submission to result (upload and download included)
     encode_s: float = 0.0  # summed over worker threads
     device: str = ""
+    host_encoded: int = 0  # GPU codec path: JPEGs encoded by the host's threads instead of the GPU
 
     @property
     def files_per_s(self) -> float:
@@ -208,14 +211,15 @@ class _Kernels:
                                          what=opts.what, mode=opts.mode)
         self.quality = int(opts.quality)
 
-    def run_jpeg(self, device, items: list) -> list:
+    def run_jpeg(self, device, items: list, share=None) -> list:
         """Same-sized :class:`_Jpeg` items through the calling worker's own :class:`JpegCodec`:
-        encoded bytes (without metadata) each, None where nvImageCodec could not decode one."""
+        encoded bytes (without metadata) each, an RGB array for one left to the host's encoder
+        (``share``, a :class:`~compcal_gpu.gpu_jpeg.HostShare`), None where nvImageCodec could
+        not decode one."""
         codec = take_codec(device)
         try:
             return codec.run(self.correctors, [it.data for it in items], self.quality,
-                             [it.spec.get_string_attribute("jpeg:subsampling", "") or None for it in items],
-                             items[0].shape)
+                             [_subsampling(it) for it in items], items[0].shape, share)
         finally:
             give_codec(codec)
 
@@ -276,8 +280,20 @@ def _read_jpeg(job, size):
     return _Jpeg(data, spec, segments, (spec.height, spec.width, 3)), time.perf_counter() - t0
 
 
-def _write_jpeg(job, data, segments):
+def _subsampling(item: _Jpeg):
+    return item.spec.get_string_attribute("jpeg:subsampling", "") or None
+
+
+def _write_jpeg(job, data, segments, quality=None, subsampling=None, share=None):
+    """Write a corrected JPEG: ``data`` its encoded bytes, or an RGB array to encode here first
+    (then ``share.done()`` when that is over)."""
     t0 = time.perf_counter()
+    try:
+        if isinstance(data, np.ndarray):
+            data = encode_on_host(data, quality, subsampling)
+    finally:
+        if share is not None:
+            share.done()
     os.makedirs(os.path.dirname(job.dst), exist_ok=True)
     atomic_write_bytes(job.dst, with_segments(data, segments))
     return time.perf_counter() - t0
@@ -301,16 +317,20 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
         raise ValueError("codecs='gpu' needs nvImageCodec (pip install compcal-gpu[nvimgcodec])")
     devices = resolve_devices(opts.device)
     gpu_jpeg = opts.codecs == "gpu" or (opts.codecs == "auto" and available() and all(d.is_cuda for d in devices))
-    threads = opts.jobs or os.cpu_count() or 1
+    threads = write_threads = opts.jobs or os.cpu_count() or 1
     if not opts.jobs and gpu_jpeg and todo and all(_gpu_jpeg_job(j) for j in todo):
-        # only bytes to read and write on the host: a few threads, which leave the GIL to the
-        # codec workers (H200 runs 13 and 15: 4 + 4 threads beat 16 + 16 in 3 of 4 runs)
+        # only bytes to read on the host: a few threads, which leave the GIL to the codec workers
+        # (H200 runs 13 and 15: 4 + 4 threads beat 16 + 16 in 3 of 4 runs); every core writes
+        # where the host encodes part of the batches (libjpeg-turbo releases the GIL)
         threads = min(threads, GPU_JPEG_THREADS)
+        write_threads = write_threads if opts.host_encode else threads
+    # host encodes kept in flight on the GPU codec path: two a write thread
+    share = HostShare(2 * write_threads if gpu_jpeg and opts.host_encode else 0)
     summary = BatchSummary(total=len(jobs), skipped=len(jobs) - len(todo))
     progress = progress or Progress(len(todo), quiet=True)
     kernels = _Kernels(calibration, opts)
     t_start = time.perf_counter()
-    window = max(2 * opts.batch, 2 * threads, 2 * opts.jpeg_batch if gpu_jpeg else 0)
+    window = max(2 * opts.batch, 2 * threads, 2 * write_threads, 2 * opts.jpeg_batch if gpu_jpeg else 0)
 
     def fail(job, exc):
         msg = str(exc) if str(exc).startswith(job.src) or str(exc).startswith(job.dst) else f"{job.src}: {exc}"
@@ -318,7 +338,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
         progress.update(1, failed=1)
 
     with fast_switching(), ThreadPoolExecutor(threads, thread_name_prefix="decode") as dpool, \
-            ThreadPoolExecutor(threads, thread_name_prefix="encode") as epool, \
+            ThreadPoolExecutor(write_threads, thread_name_prefix="encode") as epool, \
             DevicePool(devices, cuda_workers=opts.gpu_workers) as gpus:
         summary.device = ",".join(str(d) for d in gpus.devices)
         decodes = collections.deque()
@@ -353,13 +373,15 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                         decodes.append((job, dpool.submit(_decode, job, calibration.size)))
                     else:
                         segs = img.segments if opts.metadata else []
-                        encodes.append((job, epool.submit(_write_jpeg, job, out[i], segs)))
+                        host = isinstance(out[i], np.ndarray)
+                        encodes.append((job, epool.submit(_write_jpeg, job, out[i], segs, opts.quality,
+                                                          _subsampling(img), share if host else None)))
                 drain_encodes(window)
 
         def run_group(key):
             items = groups.pop(key)
             if key[0] == "jpeg":
-                fut = gpus.submit(kernels.run_jpeg, [img for _, img in items])
+                fut = gpus.submit(kernels.run_jpeg, [img for _, img in items], share)
             else:
                 fut = gpus.submit(kernels.run, [img.pixels for _, img in items])
             batches.append((items, fut, time.perf_counter()))
@@ -393,5 +415,6 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
             finish_batches(0)
         drain_encodes(0)
     summary.wall_s = time.perf_counter() - t_start
+    summary.host_encoded = share.taken
     progress.close()
     return summary

@@ -11,6 +11,13 @@ Metadata: the output keeps every application and comment segment of the input (A
 density, APP1 EXIF and XMP, APP2 ICC profile, APP13 IPTC, COM, ...) byte for byte, in their
 order, in place of the encoder's own; the pixels are not rotated, so the EXIF orientation stays
 true. Chroma subsampling is the input's (as OpenImageIO's writer keeps it), quality the batch's.
+
+Split encoding: nvImageCodec's GPU encoder serialises at about 1,000 1080p images/s, while the
+host's cores sit nearly idle on this path. So a batch may hand some of its corrected images back
+as host arrays (downloaded from the card) instead of encoding them on the GPU: the host's write
+threads encode those with libjpeg-turbo through :func:`encode_on_host` (same quality and chroma
+subsampling, the same metadata segments), while the GPU encodes the rest. :class:`HostShare`
+decides how many images of each batch go to the host: as many as keep the host encoders busy.
 """
 from __future__ import annotations
 
@@ -20,7 +27,8 @@ import time
 
 import numpy as np
 
-__all__ = ["available", "app_segments", "with_segments", "JpegCodec", "take_codec", "give_codec", "JPEG_EXTENSIONS"]
+__all__ = ["available", "app_segments", "with_segments", "encode_on_host", "HostShare", "JpegCodec", "take_codec",
+           "give_codec", "JPEG_EXTENSIONS"]
 
 JPEG_EXTENSIONS = (".jpg", ".jpeg", ".jpe", ".jfif", ".jif", ".jfi")
 _SOI, _SOS, _EOI = 0xD8, 0xDA, 0xD9
@@ -107,6 +115,51 @@ def with_segments(encoded: bytes, segments) -> bytes:
     return b"".join([b"\xff\xd8", *segments, *keep, bytes(encoded[sos:])])
 
 
+#: OpenImageIO's ``jpeg:subsampling`` -> OpenCV's sampling-factor constant (4:2:0 otherwise).
+_CV_SAMPLING = {"4:4:4": "444", "4:2:2": "422", "4:4:0": "440", "4:1:1": "411", "4:2:0": "420"}
+
+
+def encode_on_host(rgb: np.ndarray, quality: int, subsampling=None) -> bytes:
+    """One (H, W, 3) uint8 RGB image as a baseline JPEG by libjpeg-turbo (OpenCV), with
+    ``quality`` and ``subsampling`` (OpenImageIO's ``jpeg:subsampling`` string, None for 4:2:0).
+    The stream carries OpenCV's JFIF segment: :func:`with_segments` replaces it."""
+    import cv2
+
+    factor = getattr(cv2, "IMWRITE_JPEG_SAMPLING_FACTOR_" + _CV_SAMPLING.get(subsampling, "420"))
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, int(quality), cv2.IMWRITE_JPEG_SAMPLING_FACTOR, factor])
+    if not ok:
+        raise RuntimeError("libjpeg-turbo could not encode the corrected image")
+    return buf.tobytes()
+
+
+class HostShare:
+    """How many images of a batch the host encodes (see the module text): enough to keep
+    ``target`` host encodes queued or running. Thread-safe; the batch calls :meth:`take` as a
+    batch is encoded and :meth:`done` as each host encode ends.
+
+    Args:
+        target: host encodes to keep in flight (0: every image is encoded on the GPU).
+    """
+
+    def __init__(self, target: int):
+        self.target = max(0, int(target))
+        self.pending = 0
+        self.taken = 0
+        self._lock = threading.Lock()
+
+    def take(self, n: int) -> int:
+        with self._lock:
+            k = max(0, min(int(n), self.target - self.pending))
+            self.pending += k
+            self.taken += k
+            return k
+
+    def done(self) -> None:
+        with self._lock:
+            self.pending -= 1
+
+
 _pool: dict = {}  # device -> idle JpegCodec objects (their set-up costs tens of ms to seconds)
 _pool_lock = threading.Lock()
 
@@ -153,7 +206,8 @@ class JpegCodec:
             self.stream = None
         self.dparams = nv.DecodeParams(apply_exif_orientation=False, color_spec=nv.ColorSpec.SRGB)
         self._out = {}
-        self.stage_s = {"decode": 0.0, "correct": 0.0, "encode": 0.0}  # seconds in each stage of run
+        # seconds in each stage of run (download: images handed to the host's encoder)
+        self.stage_s = {"decode": 0.0, "correct": 0.0, "download": 0.0, "encode": 0.0}
 
     def _eparams(self, quality, subsampling):
         nv = self.nv
@@ -162,13 +216,15 @@ class JpegCodec:
         return nv.EncodeParams(quality_type=nv.QualityType.QUALITY, quality_value=float(quality),
                                chroma_subsampling=css.get(subsampling, nv.ChromaSubsampling.CSS_420))
 
-    def run(self, correctors, data: list, quality: int, subsampling: list, shape: tuple) -> list:
+    def run(self, correctors, data: list, quality: int, subsampling: list, shape: tuple, share=None) -> list:
         """Correct a batch of JPEG streams of one size with ``correctors`` (a
         :class:`~compcal_gpu.multi.CorrectorCache`; its Correctors for (1, H, W, 3) uint8):
         ``data`` (N,) bytes, ``subsampling`` (N,) OpenImageIO's ``jpeg:subsampling`` of each (or
-        None), ``shape`` the (H, W, 3) their headers declare. Returns (N,) encoded JPEG bytes
-        (without the input's metadata: see :func:`with_segments`), None where a stream could not
-        be decoded to that shape."""
+        None), ``shape`` the (H, W, 3) their headers declare, ``share`` a :class:`HostShare` (None:
+        the GPU encodes all). Returns (N,) items: encoded JPEG bytes (without the input's
+        metadata: see :func:`with_segments`), an (H, W, 3) uint8 RGB array for an image left to
+        the host's encoder (:func:`encode_on_host`; ``share.done()`` is the caller's once it is
+        encoded), or None where a stream could not be decoded to that shape."""
         nv, wp = self.nv, self.wp
         cs = self.stream.cuda_stream if self.stream is not None else 0
         t0 = time.perf_counter()
@@ -179,7 +235,7 @@ class JpegCodec:
         done = [(i, im) for i, im in enumerate(imgs) if im is not None and tuple(im.shape) == tuple(shape)]
         if not done:
             return out
-        corrected = []
+        corrected, hosted = [], []  # per image: what the GPU encoder takes, and its host copy's source
         for i, im in done:
             h, w, c = im.shape
             corr = correctors.get(self.device, (1, h, w, c), np.uint8)
@@ -194,17 +250,32 @@ class JpegCodec:
                     dst = self._out[key] = corr.empty_output()
                 corr.launch(src, dst, stream=self.stream)
                 corrected.append(nv.as_image(dst[0], cuda_stream=cs))
+                hosted.append(dst)
             else:
                 corrected.append(corr(np.ascontiguousarray(np.asarray(im))[None])[0])
+                hosted.append(corrected[-1])
         t2 = time.perf_counter()
         self.stage_s["correct"] += t2 - t1
-        by_sub = {}  # one encode call for each chroma subsampling in the batch
-        for (i, _), img in zip(done, corrected):
-            by_sub.setdefault(subsampling[i], []).append((i, img))
-        for sub, group in by_sub.items():
-            enc = self.encoder.encode([img for _, img in group], "jpeg", params=self._eparams(quality, sub),
-                                      cuda_stream=cs)
-            for (i, _), e in zip(group, enc):
-                out[i] = bytes(e) if e is not None else None
-        self.stage_s["encode"] += time.perf_counter() - t2
+        n_host = share.take(len(done)) if share is not None else 0
+        try:
+            gpu_part = len(done) - n_host
+            if n_host and self.device.is_cuda:
+                wp.synchronize_stream(self.stream)
+            for (i, _), src in zip(done[gpu_part:], hosted[gpu_part:]):  # the host encodes these
+                out[i] = src.numpy()[0] if self.device.is_cuda else src
+            t3 = time.perf_counter()
+            self.stage_s["download"] += t3 - t2
+            by_sub = {}  # one encode call for each chroma subsampling in the batch
+            for (i, _), img in zip(done[:gpu_part], corrected[:gpu_part]):
+                by_sub.setdefault(subsampling[i], []).append((i, img))
+            for sub, group in by_sub.items():
+                enc = self.encoder.encode([img for _, img in group], "jpeg", params=self._eparams(quality, sub),
+                                          cuda_stream=cs)
+                for (i, _), e in zip(group, enc):
+                    out[i] = bytes(e) if e is not None else None
+            self.stage_s["encode"] += time.perf_counter() - t3
+        except BaseException:
+            for _ in range(n_host):  # the caller gets none of them
+                share.done()
+            raise
         return out

@@ -292,7 +292,10 @@ def read_image_spec(tmp_path, data):
     return read_image(p).spec
 
 
-def test_gpu_codec_path_matches_the_host_path(tmp_path, rng):
+@pytest.mark.parametrize("host_encode", [False, True])
+def test_gpu_codec_path_matches_the_host_path(tmp_path, rng, host_encode):
+    # host_encode: the GPU codec path's split encode, here every image (two write threads keep up
+    # to four host encodes in flight, more than the three images) by libjpeg-turbo through OpenCV
     pytest.importorskip("nvidia.nvimgcodec", reason="nvImageCodec is not installed (pip install .[nvimgcodec])")
     from compcal_gpu.batch import BatchOptions, correct_files
     from compcal_gpu.gpu_jpeg import app_segments
@@ -309,10 +312,12 @@ def test_gpu_codec_path_matches_the_host_path(tmp_path, rng):
     outs = {}
     for codecs in ("gpu", "cpu"):
         jobs, _ = plan_jobs([str(tmp_path / "in")], str(tmp_path / codecs), str(tmp_path / "c.json"))
-        s = correct_files(cal, jobs, BatchOptions(device="cpu", codecs=codecs, batch=2, jobs=2, jpeg_batch=2))
+        s = correct_files(cal, jobs, BatchOptions(device="cpu", codecs=codecs, batch=2, jobs=2, jpeg_batch=2,
+                                                  host_encode=host_encode))
         outs[codecs] = s
     g, c = outs["gpu"], outs["cpu"]
     assert g.done == 4 and c.done == 4, (g.failed, c.failed)
+    assert g.host_encoded == (3 if host_encode else 0) and c.host_encoded == 0
     for r in (g, c):  # the truncated file fails in both, by name, on one line
         assert [os.path.basename(f["file"]) for f in r.failed] == ["bad.jpg"]
         assert "bad.jpg" in r.failed[0]["error"] and "\n" not in r.failed[0]["error"]
@@ -361,6 +366,17 @@ def test_gpu_codec_path_reports_undecodable_files_and_goes_on(tmp_path, rng):
         assert not (tmp_path / "out" / "garbage.jpg").exists()
 
 
+def test_host_share_keeps_its_target_in_flight():
+    from compcal_gpu.gpu_jpeg import HostShare
+
+    share = HostShare(4)
+    assert share.take(5) == 4 and share.take(3) == 0
+    share.done()
+    share.done()
+    assert share.take(3) == 2 and share.pending == 4 and share.taken == 6
+    assert HostShare(0).take(10) == 0 and HostShare(-3).take(1) == 0
+
+
 def test_codecs_option_is_validated():
     from compcal_gpu.batch import BatchOptions
 
@@ -384,7 +400,9 @@ def test_gpu_codec_path_over_a_device_list(tmp_path, rng):
     cal.save(tmp_path / "c.json")
     for name, devices in (("one", "cpu"), ("two", "cpu,cpu")):
         jobs, _ = plan_jobs([str(tmp_path / "in")], str(tmp_path / name), str(tmp_path / "c.json"))
-        s = correct_files(cal, jobs, BatchOptions(device=devices, codecs="gpu", jpeg_batch=2, jobs=2))
+        # (every image on one encoder: with the split, which one encodes an image depends on timing)
+        s = correct_files(cal, jobs, BatchOptions(device=devices, codecs="gpu", jpeg_batch=2, jobs=2,
+                                                  host_encode=False))
         assert s.done == 6 and not s.failed
     for i in range(6):
         assert (tmp_path / "one" / f"{i}.jpg").read_bytes() == (tmp_path / "two" / f"{i}.jpg").read_bytes()
