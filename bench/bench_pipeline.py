@@ -101,7 +101,7 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
         assert not s.failed, s.failed[:3]
         print(f"    compcal, {vname:<42} {s.files_per_s:8.1f} files/s ({s.wall_s:.2f} s)   ratio to cv2 "
               f"{s.files_per_s / (n / t_cv):.2f}x", flush=True)
-        print(f"        on {s.device}, {o.jobs} read + {o.jobs} write threads: thread-seconds "
+        print(f"        on {s.device}, jobs={o.jobs}, {s.host_encoded} encoded on the host: thread-seconds "
               f"decode/read {s.decode_s:.1f}, device batches (submission to result) {s.kernel_s:.2f}, encode/write "
               f"{s.encode_s:.1f}; per file {1e3 * s.decode_s / n:.1f} / {1e3 * s.encode_s / n:.1f} ms", flush=True)
         # the outputs against the first variant's (a check that every path corrects the same way)
@@ -335,13 +335,15 @@ def main():
 
         variants = [("host codecs (OpenImageIO), 2 workers a GPU", {"codecs": "cpu"})]
         if available() and device.startswith("cuda"):
-            variants += [("GPU codecs (nvImageCodec), defaults: batch 64, 2 workers", {"codecs": "gpu"}),
-                         ("GPU codecs, batch 32, 2 workers", {"codecs": "gpu", "jpeg_batch": 32}),
-                         ("GPU codecs, batch 64, 4 workers", {"codecs": "gpu", "gpu_workers": 4}),
-                         ("GPU codecs, batch 32, 4 workers", {"codecs": "gpu", "gpu_workers": 4, "jpeg_batch": 32}),
-                         ("GPU codecs, batch 128, 2 workers", {"codecs": "gpu", "jpeg_batch": 128}),
-                         ("GPU codecs, defaults, 4 read + 4 write threads", {"codecs": "gpu", "jobs": 4}),
-                         ("GPU codecs (nvImageCodec), defaults again", {"codecs": "gpu"})]
+            # jobs 0: compcal's own default threads (4 read, every core writing with the split)
+            variants += [("GPU codecs, GPU encode only, 16+16 threads", {"codecs": "gpu", "host_encode": False}),
+                         ("GPU codecs, GPU encode only, 4+4 threads", {"codecs": "gpu", "host_encode": False,
+                                                                       "jobs": 4}),
+                         ("GPU codecs + host encode split, defaults", {"codecs": "gpu", "jobs": 0}),
+                         ("split, 16 read + 16 write threads", {"codecs": "gpu"}),
+                         ("split, batch 32", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 32}),
+                         ("split, 4 workers", {"codecs": "gpu", "jobs": 0, "gpu_workers": 4}),
+                         ("GPU codecs + host encode split, defaults again", {"codecs": "gpu", "jobs": 0})]
         bench_folder("1920x1080 JPEG (q90 in, q95 out)", jdir, cal, cal_path, args.work, device, args.threads,
                      args.batch, variants)
     if args.tiffs:
