@@ -26,11 +26,16 @@ def jpegs(n, w=1920, h=1080, q=90):
     return out
 
 
-def main():
+def probe_args():
+    """The probes' options: --n JPEGs, --reps repetitions."""
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=64)
     ap.add_argument("--reps", type=int, default=5)
-    a = ap.parse_args()
+    return ap.parse_args()
+
+
+def main():
+    a = probe_args()
     from nvidia import nvimgcodec as nv
 
     data = jpegs(a.n)

@@ -8,7 +8,6 @@
 
 Usage: python bench/probe_jpeg_split.py [--n 64] [--reps 5]
 """
-import argparse
 import multiprocessing as mp
 import os
 import sys
@@ -20,7 +19,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_cpu import median_time  # noqa: E402
-from probe_gpu_jpeg import jpegs  # noqa: E402
+from probe_gpu_jpeg import jpegs, probe_args  # noqa: E402
 
 
 def _encode_params(nv):
@@ -60,10 +59,7 @@ def gpu_encode_processes(k, n, reps):
 
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--n", type=int, default=64)
-    ap.add_argument("--reps", type=int, default=5)
-    a = ap.parse_args()
+    a = probe_args()
     from nvidia import nvimgcodec as nv
 
     data = jpegs(a.n)
