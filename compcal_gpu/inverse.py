@@ -100,8 +100,10 @@ def before_fold(model: Model, params, ideal, margin: float = 1.0) -> np.ndarray:
 
 
 def _radial_root(rd, k, k2, fold):
-    """r in [0, fold) with ``r (1 + k r^2 + k2 r^4) = rd`` (rd (N,) below the valid radius): Newton
-    steps, each kept inside a shrinking bracket (bisection where a step would leave it)."""
+    """r in [0, fold) with ``r (1 + k r^2 + k2 r^4) = rd`` (rd (N,) below the valid radius):
+    Newton's method from the one-coefficient root (closed form), each step kept inside a
+    bracket that shrinks around the root (bisection where a step would leave it); points leave
+    the loop as they converge."""
     lo = np.zeros_like(rd)
     if np.isfinite(fold):
         hi = np.full_like(rd, fold)
@@ -112,21 +114,35 @@ def _radial_root(rd, k, k2, fold):
             if not short.any():
                 break
             hi = np.where(short, 2.0 * hi, hi)
-    r = np.clip(rd, lo, hi)
-    for _ in range(100):
-        r2 = r * r
-        g = r * (1.0 + (k + k2 * r2) * r2) - rd
-        lo = np.where(g < 0, r, lo)
-        hi = np.where(g > 0, r, hi)
+    # start: the root without k2 where it exists, else rd itself
+    start = rd.copy()
+    if k != 0.0:
+        w = k * rd * rd
+        fine = (w >= -4.0 / 27.0) if k < 0 else np.ones(rd.shape, bool)
+        start[fine] = rd[fine] * _radial_scale(w[fine])
+    r = np.clip(start, lo, hi)
+
+    def step(ra, la, ha, da):
+        r2 = ra * ra
+        g = ra * (1.0 + (k + k2 * r2) * r2) - da
+        la = np.where(g < 0, ra, la)
+        ha = np.where(g > 0, ra, ha)
         dg = 1.0 + (3.0 * k + 5.0 * k2 * r2) * r2
         with np.errstate(divide="ignore", invalid="ignore"):
-            nxt = r - g / dg
-        bad = ~((nxt > lo) & (nxt < hi))
-        nxt = np.where(bad, 0.5 * (lo + hi), nxt)
-        step = np.abs(nxt - r)
-        r = nxt
-        if np.all(step <= 1e-15 * np.maximum(r, 1.0)):
+            nxt = ra - g / dg
+        nxt = np.where((nxt >= la) & (nxt <= ha), nxt, 0.5 * (la + ha))
+        return nxt, la, ha, (np.abs(nxt - ra) > 4e-16 * np.maximum(nxt, 1.0)) & (g != 0)
+
+    # a few steps over every point (from that start Newton needs two or three), then only over
+    # the points still moving
+    for _ in range(4):
+        r, lo, hi, moving = step(r, lo, hi, rd)
+    active = np.flatnonzero(moving)
+    for _ in range(100):
+        if not active.size:
             break
+        r[active], lo[active], hi[active], moving = step(r[active], lo[active], hi[active], rd[active])
+        active = active[moving]
     return r
 
 
