@@ -8,8 +8,8 @@ step() {  # step NAME SECONDS COMMAND...
   timeout "$secs" "$@" 2>&1 | filter | tee "$OUT/$name.log"
 }
 nvidia-smi --query-gpu=name,clocks.max.sm --format=csv,noheader
-step pipeline_jpeg 220 python3 bench/bench_pipeline.py --device cuda --jpegs 500 --tiffs 0 --frames 0 --work /tmp/pipe
-step probe_jpeg_split 100 python3 bench/probe_jpeg_split.py --n 64 --reps 5
-step correct_check 60 python3 bench/bench_correct.py --sections check --frames 8 --reps 20
-step diag_texture 60 python3 bench/diag_texture.py --frames 8 --reps 20
-step correct_resident 120 python3 bench/bench_correct.py --sections resident,baselines --frames 8 --reps 20
+step pipeline_jpeg 200 python3 bench/bench_pipeline.py --device cuda --jpegs 500 --tiffs 0 --frames 0 --work /tmp/pipe
+step probe_jpeg_split 80 python3 bench/probe_jpeg_split.py --n 64 --reps 5
+step correct_check 50 python3 bench/bench_correct.py --sections check --frames 8 --reps 20
+step diag_texture 50 python3 bench/diag_texture.py --frames 8 --reps 20
+step correct_resident 100 python3 bench/bench_correct.py --sections resident,baselines --frames 8 --reps 20
