@@ -52,10 +52,17 @@ _grid_arg = _pair_arg("grid", "COLSxROWS (e.g. 9x6)", 2)
 _size_arg = _pair_arg("size", "WIDTHxHEIGHT", 8)
 
 
+def _parent(path):
+    """Create the folder an output file goes in (like ``correct`` creates OUTDIR)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+
+
 def _cmd_calibrate(args) -> int:
     from .calibrate import calibrate_image, write_report
 
     run = calibrate_image(args.image, args.target, args.grid, args.spacing, args.model)
+    _parent(args.output)
     run.calibration.save(args.output)
     r, t3 = run.fit, run.table3
     print(f"{args.image}: {len(run.detection.points)} points, model {r.model.name}, rms {r.rms:.4f} px, "
@@ -91,8 +98,10 @@ def _cmd_synth(args) -> int:
                       extent=None if args.target == "lines" else (-args.cells, args.cells, -args.cells * 3 // 4,
                                                                    args.cells * 3 // 4))
     out = render(cal, spec)
+    _parent(args.output)
     atomic_imwrite(args.output, out.image)
     truth = args.truth or os.path.splitext(args.output)[0] + ".truth.json"
+    _parent(truth)
     atomic_write_bytes(truth, out.truth_json().encode())
     print(f"wrote {args.output} ({out.image.shape[1]}x{out.image.shape[0]}, {int(out.visible.sum())} visible "
           f"points) and {truth}")

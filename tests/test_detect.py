@@ -217,7 +217,7 @@ def test_synth_and_calibrate_with_k2(tmp_path):
     p = compcal("synth", str(img), "--size", "640x480", "--spacing", "32", "--model", "projective+k2")
     assert p.returncode == 0, p.stderr
     truth = json.loads((tmp_path / "grid.truth.json").read_text())
-    out = tmp_path / "calib.json"
+    out = tmp_path / "new" / "calib.json"  # a folder that does not exist yet: created
     p = compcal("calibrate", str(img), "-o", str(out), "--model", "projective+k2")
     assert p.returncode == 0, p.stderr
     cal = cc.Calibration.load(out)
