@@ -11,10 +11,13 @@ from .calibration import Calibration
 from .detect import Detection, detect
 from .fitting import FitResult, fit
 
-__all__ = ["CalibrationRun", "calibrate_image", "dot_centre_bias", "read_image", "table3", "write_report"]
+__all__ = ["CalibrationRun", "auto_model", "calibrate_image", "dot_centre_bias", "read_image", "table3", "write_report"]
 
 #: Fit / bias-correction rounds for dot grids (the bias changes little once the model is close).
 DOT_ROUNDS = 3
+#: ``model="auto"``: take ``projective+k2`` when its k2 is at least this many standard errors from
+#: zero, else ``projective``.
+AUTO_K2_T = 3.0
 
 
 def read_image(path) -> np.ndarray:
@@ -93,8 +96,19 @@ def dot_centre_bias(cal: Calibration, centres, radius, n=128) -> np.ndarray:
     return np.column_stack([cx, cy]) - cal.distort(c)
 
 
+def auto_model(ideal, observed, image_size, ideal_center) -> str:
+    """``"projective+k2"`` where the photo's points call for the r^4 term (its fitted k2 at least
+    :data:`AUTO_K2_T` standard errors from zero), else ``"projective"``."""
+    ext = fit(ideal, observed, "projective+k2", image_size=image_size, ideal_center=ideal_center)
+    se = float(ext.stderr[-1])
+    if ext.success and se > 0 and abs(float(ext.params[-1])) >= AUTO_K2_T * se:
+        return "projective+k2"
+    return "projective"
+
+
 def calibrate_image(path, target="lines", grid=None, spacing=None, model="projective") -> CalibrationRun:
-    """Detect the target in the photo at ``path`` and fit ``model``.
+    """Detect the target in the photo at ``path`` and fit ``model`` (a model name, or ``"auto"``:
+    :func:`auto_model` chooses from the detected points).
 
     The ideal grid has spacing ``spacing`` (default: the photo's own spacing near its centre) and
     lattice index (0, 0) (the point nearest the image centre) at the image centre. For dot grids
@@ -115,6 +129,8 @@ def calibrate_image(path, target="lines", grid=None, spacing=None, model="projec
     ideal = det.indices * s + np.asarray(origin)
     observed = det.points
     rounds = DOT_ROUNDS if det.target == "dots" and np.isfinite(det.radius) else 1
+    if model == "auto":
+        model = auto_model(ideal, observed, (w, h), origin)
     for r in range(rounds):
         res = fit(ideal, observed, model, image_size=(w, h), ideal_center=origin)
         if not res.success:

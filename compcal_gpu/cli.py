@@ -204,8 +204,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="inner corners COLSxROWS (chessboard, required); dots COLSxROWS (optional: lets "
                         "cv2.findCirclesGrid label a whole symmetric grid)")
     c.add_argument("--spacing", type=float, help="ideal grid spacing in px (default: the photo's, near its centre)")
-    c.add_argument("--model", choices=FIT_MODELS, default="projective",
-                   help="projective (default), projective+k2 (adds the r^4 lens term), paper, radial, radial+k2")
+    c.add_argument("--model", choices=FIT_MODELS + ["auto"], default="projective",
+                   help="projective (default), projective+k2 (adds the r^4 lens term), paper, radial, radial+k2, "
+                        "or auto (projective+k2 where its k2 is significant, else projective)")
     c.add_argument("-o", "--output", required=True, metavar="CALIB.json")
     c.add_argument("--report", metavar="DIR", help="write detected points, residuals, corrected preview, summary")
     c.add_argument("--device", default=None, help="Warp device for the preview (default: CUDA if present, else cpu)")

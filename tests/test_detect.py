@@ -229,6 +229,15 @@ def test_synth_and_calibrate_with_k2(tmp_path):
     c, t = cal.coefficients, true.coefficients
     assert abs(c["k2"] - t["k2"]) < 0.05 * abs(t["k2"]) and abs(c["k"] - t["k"]) < 0.02 * abs(t["k"])
     assert np.hypot(c["xc"] - t["xc"], c["yc"] - t["yc"]) < 1.0
+    # --model auto takes the k2 model here, and plain projective for a lens without the r^4 term
+    p = compcal("calibrate", str(img), "-o", str(tmp_path / "auto.json"), "--model", "auto")
+    assert p.returncode == 0, p.stderr
+    assert cc.Calibration.load(tmp_path / "auto.json").model.name == "projective+k2"
+    plain = tmp_path / "plain.png"
+    assert compcal("synth", str(plain), "--size", "640x480", "--spacing", "32", "--noise", "2").returncode == 0
+    p = compcal("calibrate", str(plain), "-o", str(tmp_path / "auto2.json"), "--model", "auto")
+    assert p.returncode == 0, p.stderr
+    assert cc.Calibration.load(tmp_path / "auto2.json").model.name == "projective"
 
 
 def test_calibrate_unreadable_and_gridless_images_exit_2(tmp_path):
