@@ -13,7 +13,7 @@ import sys
 
 EXIT_OK, EXIT_PARTIAL, EXIT_USAGE = 0, 1, 2
 #: The models `calibrate` and `synth` offer (the stage models are internal to a fit).
-FIT_MODELS = ["projective", "projective+k2", "paper", "radial", "radial+k2"]
+FIT_MODELS = ["projective", "projective+k2", "projective+k2+k3", "paper", "radial", "radial+k2", "radial+k2+k3"]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -205,8 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "cv2.findCirclesGrid label a whole symmetric grid)")
     c.add_argument("--spacing", type=float, help="ideal grid spacing in px (default: the photo's, near its centre)")
     c.add_argument("--model", choices=FIT_MODELS + ["auto"], default="projective",
-                   help="projective (default), projective+k2 (adds the r^4 lens term), paper, radial, radial+k2, "
-                        "or auto (projective+k2 where its k2 is significant, else projective)")
+                   help="projective (default), projective+k2 (adds the r^4 lens term), projective+k2+k3 (and "
+                        "r^6), paper, radial, radial+k2, radial+k2+k3, or auto (projective+k2 where its k2 is "
+                        "significant, else projective)")
     c.add_argument("-o", "--output", required=True, metavar="CALIB.json")
     c.add_argument("--report", metavar="DIR", help="write detected points, residuals, corrected preview, summary")
     c.add_argument("--device", default=None, help="Warp device for the preview (default: CUDA if present, else cpu)")

@@ -15,7 +15,7 @@ import numpy as np
 from ._kernels import kernels_module
 from .calibration import Calibration
 from .geometry import MODES, OutputGeometry, output_geometry
-from .models import K2
+from .models import K2, K3
 
 __all__ = ["Corrector", "Yuv420Corrector", "correct", "correct_yuv420", "resolve_device", "kernel_rows", "INTERPS", "BORDERS", "WHATS"]
 
@@ -59,7 +59,7 @@ def _dtypes():
 
 
 def kernel_rows(calibrations, geometry: OutputGeometry, sub=1, off=(0.0, 0.0)) -> np.ndarray:
-    """Folded coefficient rows (M, 20) float32 for :func:`kernels.remap.map_position`.
+    """Folded coefficient rows (M, 21) float32 for :func:`kernels.remap.map_position`.
 
     Folds, in float64, the output geometry (output pixel -> ideal point), the plane subsampling
     (plane pixel x -> luma pixel ``x * sub + off``, and back) and each model's planar part into
@@ -77,7 +77,7 @@ def kernel_rows(calibrations, geometry: OutputGeometry, sub=1, off=(0.0, 0.0)) -
     rows = []
     for cal in calibrations:
         full = cal.model.expand(cal.params)
-        k, xc, yc, k2 = full[0], full[1], full[2], full[K2]
+        k, xc, yc, k2, k3 = full[0], full[1], full[2], full[K2], full[K3]
         a1, a2, a3, b1, b2, b3, c1, c2 = full[3:11]
         gamma = np.array([c1, c2, 1.0]) @ t
         if cal.model.family == "projective":
@@ -91,9 +91,9 @@ def kernel_rows(calibrations, geometry: OutputGeometry, sub=1, off=(0.0, 0.0)) -
             beta_u = np.array([a1, a2, a3]) @ t
             beta_v = np.array([b1, b2, b3]) @ t
         if not cal.model.has_radial:
-            k = k2 = 0.0
+            k = k2 = k3 = 0.0
         rows.append(np.concatenate([alpha_u, beta_u, alpha_v, beta_v, gamma,
-                                    [k, (xc - off[0]) / sub, (yc - off[1]) / sub, k2, 1.0 / sub]]))
+                                    [k, (xc - off[0]) / sub, (yc - off[1]) / sub, k2, 1.0 / sub, k3]]))
     return np.asarray(rows, dtype=np.float32)
 
 
@@ -197,7 +197,7 @@ class Corrector:
         self.block_dim = int(self.block_dim or 256)
 
     def set_rows(self, rows: np.ndarray):
-        """Use these kernel coefficient rows ((1 or N, 20), see :func:`kernel_rows`) from now on."""
+        """Use these kernel coefficient rows ((1 or N, 21), see :func:`kernel_rows`) from now on."""
         wp = _wp()
         self.rows = np.asarray(rows, dtype=np.float32)
         self.coef = wp.array(self.rows, dtype=wp.float32, device=self.device)
@@ -206,13 +206,13 @@ class Corrector:
             self._pick_fast()
 
     def _pick_fast(self):
-        """The strip kernel for the current rows: without the alpha, radial or k2 terms where every
-        row's are zero."""
+        """The strip kernel for the current rows: without the alpha, radial or k2/k3 terms where
+        every row's are zero."""
         strip_u8 = kernels_module("strip_u8")
         _, h, w, ch = self.input_shape
         wo = self.geometry.size[0]
         alpha = bool(np.any(self.rows[:, [0, 1, 2, 6, 7, 8]] != 0))
-        quartic = bool(np.any(self.rows[:, 18] != 0))
+        quartic = bool(np.any(self.rows[:, [18, 20]] != 0))
         radial = quartic or bool(np.any(self.rows[:, 15] != 0))
         lanes, strip, frac = strip_u8.LANES, int(self.strip), self.fast_frac
         self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, strip, bool(self.per_frame), radial,

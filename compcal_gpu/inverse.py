@@ -1,14 +1,15 @@
 """Inverse maps: distorted -> ideal points.
 
 - radial part, one coefficient: closed form (Cardano / trigonometric root of the cubic
-  ``k r^3 + r - r_d = 0``), polished by two Newton steps; with ``k2``: Newton's method on
-  ``r (1 + k r^2 + k2 r^4) = r_d``, kept inside a bisection bracket;
+  ``k r^3 + r - r_d = 0``), polished by two Newton steps; with ``k2`` (and ``k3``): Newton's
+  method on ``r (1 + k r^2 + k2 r^4 + k3 r^6) = r_d``, kept inside a bisection bracket;
 - ``projective`` planar part: the inverse homography;
 - ``paper`` planar part (Eq. 1 is not projective): Newton's method on the 2x2 system.
 
-The radial map ``g(r) = r (1 + k r^2 + k2 r^4)`` is monotonic only up to its first *fold*, the
-smallest positive root of ``g'(r) = 1 + 3 k r^2 + 5 k2 r^4`` (``1 / sqrt(-3 k)`` when ``k2 = 0``
-and ``k < 0``; none, i.e. infinite, when g' has no positive root); the image of [0, fold) is the
+The radial map ``g(r) = r (1 + k r^2 + k2 r^4 + k3 r^6)`` is monotonic only up to its first
+*fold*, the smallest positive root of ``g'(r) = 1 + 3 k r^2 + 5 k2 r^4 + 7 k3 r^6`` (``1 /
+sqrt(-3 k)`` when ``k2 = k3 = 0`` and ``k < 0``; none, i.e. infinite, when g' has no positive
+root); the image of [0, fold) is the
 *valid radius* ``g(fold)``. Points beyond it have no inverse, and asking for one raises
 ``ValueError``.
 """
@@ -17,32 +18,38 @@ from __future__ import annotations
 import numpy as np
 
 from .homography import params_to_homography
-from .models import K2, MODELS, Model, planar_only
+from .models import K2, K3, MODELS, Model, planar_only
 
 __all__ = ["before_fold", "radial_fold", "radial_limit", "radial_valid_radius", "invert_radial",
            "undistort_points"]
 
 
-def radial_fold(k: float, k2: float = 0.0) -> float:
+def radial_fold(k: float, k2: float = 0.0, k3: float = 0.0) -> float:
     """Undistorted radius (px) of the radial map's first fold, ``inf`` if it never folds."""
-    k, k2 = float(k), float(k2)
-    if k2 == 0.0:
+    k, k2, k3 = float(k), float(k2), float(k3)
+    if k2 == 0.0 and k3 == 0.0:
         return np.inf if k >= 0 else 1.0 / np.sqrt(-3.0 * k)
-    # 5 k2 x^2 + 3 k x + 1 = 0 in x = r^2: the smallest positive real root
-    disc = 9.0 * k * k - 20.0 * k2
-    if disc < 0:
-        return np.inf
-    sq = np.sqrt(disc)
-    q = -0.5 * (3.0 * k + np.copysign(sq, k))  # stable quadratic roots: q / (5 k2) and 1 / q
-    roots = [x for x in ((q / (5.0 * k2)) if q != 0 else np.inf, (1.0 / q) if q != 0 else np.inf) if x > 0]
-    return float(np.sqrt(min(roots))) if roots else np.inf
+    # 7 k3 x^3 + 5 k2 x^2 + 3 k x + 1 = 0 in x = r^2: the smallest positive real root. Scaled by
+    # a typical x (so that the coefficients are of order one) for the eigenvalue solver
+    x0 = 1.0 / max(abs(k), np.sqrt(abs(k2)), np.cbrt(abs(k3)))
+    c = [7.0 * k3 * x0 ** 3, 5.0 * k2 * x0 ** 2, 3.0 * k * x0, 1.0]
+    while c and c[0] == 0.0:
+        c.pop(0)
+    roots = np.roots(c) * x0
+    real = roots[(np.abs(roots.imag) <= 1e-9 * np.abs(roots)) & (roots.real > 0)].real
+    return float(np.sqrt(real.min())) if real.size else np.inf
 
 
-def radial_valid_radius(k: float, k2: float = 0.0) -> float:
+def _radial_g(r, k, k2, k3):
+    r2 = r * r
+    return r * (1.0 + (k + (k2 + k3 * r2) * r2) * r2)
+
+
+def radial_valid_radius(k: float, k2: float = 0.0, k3: float = 0.0) -> float:
     """Largest distorted radius (px from the centre) that has an inverse: ``inf`` when the radial
-    map never folds (k >= 0 and k2 = 0, for example)."""
-    r = radial_fold(k, k2)
-    return np.inf if not np.isfinite(r) else r * (1.0 + (k + k2 * r * r) * r * r)
+    map never folds (k >= 0 and k2 = k3 = 0, for example)."""
+    r = radial_fold(k, k2, k3)
+    return np.inf if not np.isfinite(r) else float(_radial_g(r, k, k2, k3))
 
 
 def radial_limit(model: Model, params):
@@ -50,7 +57,7 @@ def radial_limit(model: Model, params):
     full = model.expand(params)
     if not model.has_radial:
         return full[1:3], np.inf
-    return full[1:3], radial_valid_radius(full[0], full[K2])
+    return full[1:3], radial_valid_radius(full[0], full[K2], full[K3])
 
 
 def _radial_scale(w):
@@ -92,15 +99,15 @@ def before_fold(model: Model, params, ideal, margin: float = 1.0) -> np.ndarray:
     Beyond the fold, barrel distortion maps far points back into the picture."""
     full = model.expand(params)
     ideal = np.asarray(ideal, dtype=np.float64)
-    fold = radial_fold(full[0], full[K2]) if model.has_radial else np.inf
+    fold = radial_fold(full[0], full[K2], full[K3]) if model.has_radial else np.inf
     if not np.isfinite(fold):
         return np.ones(len(ideal), bool)
     p = model.forward(model.restrict(planar_only(full)), ideal)
     return np.hypot(p[:, 0] - full[1], p[:, 1] - full[2]) < margin * fold
 
 
-def _radial_root(rd, k, k2, fold):
-    """r in [0, fold) with ``r (1 + k r^2 + k2 r^4) = rd`` (rd (N,) below the valid radius):
+def _radial_root(rd, k, k2, k3, fold):
+    """r in [0, fold) with ``r (1 + k r^2 + k2 r^4 + k3 r^6) = rd`` (rd (N,) below the valid radius):
     Newton's method from the one-coefficient root (closed form), each step kept inside a
     bracket that shrinks around the root (bisection where a step would leave it); points leave
     the loop as they converge."""
@@ -110,11 +117,11 @@ def _radial_root(rd, k, k2, fold):
     else:  # no fold (g grows without bound): double an upper bound until g(hi) >= rd
         hi = np.maximum(rd, 1.0)
         for _ in range(200):
-            short = hi * (1.0 + (k + k2 * hi * hi) * hi * hi) < rd
+            short = _radial_g(hi, k, k2, k3) < rd
             if not short.any():
                 break
             hi = np.where(short, 2.0 * hi, hi)
-    # start: the root without k2 where it exists, else rd itself
+    # start: the root with k alone where it exists, else rd itself
     start = rd.copy()
     if k != 0.0:
         w = k * rd * rd
@@ -124,10 +131,10 @@ def _radial_root(rd, k, k2, fold):
 
     def step(ra, la, ha, da):
         r2 = ra * ra
-        g = ra * (1.0 + (k + k2 * r2) * r2) - da
+        g = _radial_g(ra, k, k2, k3) - da
         la = np.where(g < 0, ra, la)
         ha = np.where(g > 0, ra, ha)
-        dg = 1.0 + (3.0 * k + 5.0 * k2 * r2) * r2
+        dg = 1.0 + (3.0 * k + (5.0 * k2 + 7.0 * k3 * r2) * r2) * r2
         with np.errstate(divide="ignore", invalid="ignore"):
             nxt = ra - g / dg
         nxt = np.where((nxt >= la) & (nxt <= ha), nxt, 0.5 * (la + ha))
@@ -146,32 +153,32 @@ def _radial_root(rd, k, k2, fold):
     return r
 
 
-def invert_radial(points, k: float, center, k2: float = 0.0) -> np.ndarray:
-    """Undo ``d = p + (k r2 + k2 r2^2) (p - c)`` with ``r2 = |p - c|^2``.
+def invert_radial(points, k: float, center, k2: float = 0.0, k3: float = 0.0) -> np.ndarray:
+    """Undo ``d = p + (k r2 + k2 r2^2 + k3 r2^3) (p - c)`` with ``r2 = |p - c|^2``.
 
     Args:
         points: (N, 2) distorted points.
         k: radial coefficient (px^-2).
         center: (2,) distortion centre.
-        k2: the r^4 coefficient (px^-4).
+        k2, k3: the r^4 and r^6 coefficients (px^-4, px^-6).
 
     Raises:
         ValueError: a point lies beyond :func:`radial_valid_radius`.
     """
     d = np.asarray(points, dtype=np.float64) - np.asarray(center, dtype=np.float64)
     rd2 = np.einsum("ij,ij->i", d, d)
-    limit = radial_valid_radius(k, k2)
+    limit = radial_valid_radius(k, k2, k3)
     bad = rd2 > limit * limit
     if bad.any():
         i = int(np.argmax(bad))
         x, y = np.asarray(points, dtype=np.float64)[i]
-        terms = f"k={k:.6g}" + (f", k2={k2:.6g}" if k2 else "")
+        terms = f"k={k:.6g}" + (f", k2={k2:.6g}" if k2 else "") + (f", k3={k3:.6g}" if k3 else "")
         raise ValueError(f"{int(bad.sum())} point(s) lie outside the valid radius {limit:.6g} px of the radial "
                          f"model ({terms}); first: ({x:.6g}, {y:.6g}) at {np.sqrt(rd2[i]):.6g} px")
-    if k2 == 0.0:
+    if k2 == 0.0 and k3 == 0.0:
         return d * _radial_scale(k * rd2)[:, None] + center
     rd = np.sqrt(rd2)
-    r = _radial_root(rd, float(k), float(k2), radial_fold(k, k2))
+    r = _radial_root(rd, float(k), float(k2), float(k3), radial_fold(k, k2, k3))
     with np.errstate(divide="ignore", invalid="ignore"):
         scale = np.where(rd > 0, r / rd, 1.0)
     return d * scale[:, None] + center
@@ -198,8 +205,8 @@ def undistort_points(model: Model, params, points) -> np.ndarray:
     """Distorted -> ideal for ``model`` at ``params`` (P,); points (N, 2)."""
     pts = np.asarray(points, dtype=np.float64)
     full = model.expand(params)
-    radial = model.has_radial and (full[0] != 0.0 or full[K2] != 0.0)
-    p = invert_radial(pts, full[0], full[1:3], full[K2]) if radial else pts
+    radial = model.has_radial and bool(np.any(full[[0, K2, K3]] != 0.0))
+    p = invert_radial(pts, full[0], full[1:3], full[K2], full[K3]) if radial else pts
     if model.family == "projective":
         hinv = np.linalg.inv(params_to_homography(full[3:11]))
         xh = np.column_stack([p, np.ones(len(p))]) @ hinv.T

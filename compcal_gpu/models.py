@@ -20,15 +20,17 @@ pixel coordinates (xd, yd) (pixels of the captured image), in two steps (SPEC.md
    shared by the two families.
 
 2. a radial part with a free centre: the paper's Eq. 2-3 (one coefficient ``k``), optionally with
-   the r^4 extension ``k2`` (models ``projective+k2``, ``radial+k2``)::
+   the r^4 and r^6 extensions ``k2``, ``k3`` (models ``projective+k2``, ``radial+k2``,
+   ``projective+k2+k3``, ``radial+k2+k3``)::
 
-       u = xp - xc,  v = yp - yc,  r2 = u**2 + v**2
-       xd = xp + (k r2 + k2 r2**2) u,  yd = yp + (k r2 + k2 r2**2) v
+       u = xp - xc,  v = yp - yc,  r2 = u**2 + v**2,  s = k r2 + k2 r2**2 + k3 r2**3
+       xd = xp + s u,  yd = yp + s v
 
 Parameter vectors follow the paper's Table 2 order ``[k, xc, yc, a1, a2, a3, b1, b2, b3, c1, c2]``,
-then SPEC's extension ``k2``, restricted to the slots a model uses (:data:`SLOT_ORDER`). Identity
-parameters are all zero except ``xc, yc`` (which do nothing while ``k = k2 = 0``). ``k`` has units
-px^-2 and ``k2`` px^-4 (OpenCV's k1, k2 for a focal length f are ``k f^2`` and ``k2 f^4``).
+then SPEC's extensions ``k2, k3``, restricted to the slots a model uses (:data:`SLOT_ORDER`). Identity
+parameters are all zero except ``xc, yc`` (which do nothing while ``k = k2 = k3 = 0``). ``k`` has
+units px^-2, ``k2`` px^-4 and ``k3`` px^-6 (OpenCV's k1, k2, k3 for a focal length f are ``k f^2``,
+``k2 f^4`` and ``k3 f^6``).
 
 Coordinates follow OpenCV: x to the right, y down, (0, 0) the centre of the top-left pixel.
 """
@@ -39,11 +41,11 @@ from functools import cached_property
 
 import numpy as np
 
-#: Every slot a model may use: the paper's Table 2 order, then SPEC's extension slot k2.
-SLOT_ORDER = ("k", "xc", "yc", "a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2", "k2")
+#: Every slot a model may use: the paper's Table 2 order, then SPEC's extension slots k2, k3.
+SLOT_ORDER = ("k", "xc", "yc", "a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2", "k2", "k3")
 #: Slots of the paper's Table 2 (the extension slots follow them).
 PAPER_SLOTS = SLOT_ORDER[:11]
-K2 = SLOT_ORDER.index("k2")
+K2, K3 = SLOT_ORDER.index("k2"), SLOT_ORDER.index("k3")
 _INDEX = {name: i for i, name in enumerate(SLOT_ORDER)}
 _PLANAR = ("a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2")
 
@@ -59,8 +61,8 @@ class Model:
         family: ``"projective"`` (homography planar part) or ``"paper"`` (Eq. 1 planar part).
         slots: the parameter names, in :data:`SLOT_ORDER` order.
         description: one line for humans.
-        base: for a model with extension slots (``k2``), the model without them: its fit is the
-            start of this model's fit.
+        base: for a model with extension slots (``k2``, ``k3``), the model with one fewer: its
+            fit is the start of this model's fit.
     """
 
     name: str
@@ -75,7 +77,7 @@ class Model:
 
     @property
     def has_radial(self) -> bool:
-        return "k" in self.slots or "k2" in self.slots
+        return "k" in self.slots or "k2" in self.slots or "k3" in self.slots
 
     @cached_property
     def _cols(self) -> np.ndarray:
@@ -106,13 +108,13 @@ class Model:
         return {s: float(v) for s, v in zip(self.slots, params)}
 
     def expand(self, params) -> np.ndarray:
-        """Full vector (12,) in :data:`SLOT_ORDER`; absent slots are zero."""
+        """Full vector (13,) in :data:`SLOT_ORDER`; absent slots are zero."""
         full = np.zeros(len(SLOT_ORDER))
         full[self._cols] = np.asarray(params, dtype=np.float64)
         return full
 
     def restrict(self, full) -> np.ndarray:
-        """This model's vector (P,) taken from a full vector (12,)."""
+        """This model's vector (P,) taken from a full vector (13,)."""
         return np.asarray(full, dtype=np.float64)[self._cols].copy()
 
     # -- the map ------------------------------------------------------------------------------
@@ -166,16 +168,16 @@ _EYE2 = np.eye(2)
 
 
 def planar_only(full) -> np.ndarray:
-    """A copy of the full vector (12,) with the radial coefficients (k, k2) zeroed: the planar part."""
+    """A copy of the full vector (13,) with the radial coefficients (k, k2, k3) zeroed: the planar part."""
     out = np.array(full, dtype=np.float64)
-    out[0] = out[K2] = 0.0
+    out[0] = out[K2] = out[K3] = 0.0
     return out
 
 
 def _forward_full(family, full, pts, jac, radial):
-    """Forward map with the full vector (12,). Returns (dist (N,2), J_params (N,2,12) or None,
+    """Forward map with the full vector (13,). Returns (dist (N,2), J_params (N,2,13) or None,
     J_points (N,2,2) or None)."""
-    k, k2 = full[0], full[K2]
+    k, k2, k3 = full[0], full[K2], full[K3]
     centre = full[1:3]
     a0 = np.array([[full[3], full[4]], [full[6], full[7]]])  # [[a1, a2], [b1, b2]]
     t = np.array([full[5], full[8]])
@@ -196,7 +198,7 @@ def _forward_full(family, full, pts, jac, radial):
     if radial:
         u = p - centre
         r2 = np.einsum("ij,ij->i", u, u)
-        dist = p + ((k + k2 * r2) * r2)[:, None] * u
+        dist = p + ((k + (k2 + k3 * r2) * r2) * r2)[:, None] * u
     else:
         dist = p
     if not jac:
@@ -209,18 +211,19 @@ def _forward_full(family, full, pts, jac, radial):
     b[:, 2] = inv_d
     jfull = np.empty((n, 2, len(SLOT_ORDER)))
     if radial:
-        # m = d dist / d p = (1 + k r2 + k2 r2^2) I + (2 k + 4 k2 r2) u u^T
-        m = (2.0 * k + 4.0 * k2 * r2)[:, None, None] * u[:, :, None] * u[:, None, :]
-        f = 1.0 + (k + k2 * r2) * r2
+        # m = d dist / d p = (1 + s) I + 2 s' u u^T, s = k r2 + k2 r2^2 + k3 r2^3, s' = ds / dr2
+        m = (2.0 * (k + (2.0 * k2 + 3.0 * k3 * r2) * r2))[:, None, None] * u[:, :, None] * u[:, None, :]
+        f = 1.0 + (k + (k2 + k3 * r2) * r2) * r2
         m[:, 0, 0] += f
         m[:, 1, 1] += f
         jfull[:, :, 0] = u * r2[:, None]
         jfull[:, :, 1:3] = _EYE2 - m  # d/d(xc, yc)
         jfull[:, :, K2] = u * (r2 * r2)[:, None]
+        jfull[:, :, K3] = u * (r2 * r2 * r2)[:, None]
     else:
         m = np.broadcast_to(_EYE2, (n, 2, 2))
         jfull[:, :, 0:3] = 0.0
-        jfull[:, :, K2] = 0.0
+        jfull[:, :, K2:] = 0.0
     jfull[:, :, 3:6] = m[:, :, 0:1] * b[:, None, :]
     jfull[:, :, 6:9] = m[:, :, 1:2] * b[:, None, :]
     jfull[:, :, 9:11] = -(m @ q[:, :, None]) * b[:, None, :2]
@@ -234,10 +237,11 @@ def _forward_full(family, full, pts, jac, radial):
 
 def _conjugate(family, full, c0, s):
     """Full parameters of the map x_n -> (F(s x_n + c0) - c0) / s."""
-    k, xc, yc, a1, a2, a3, b1, b2, b3, c1, c2, k2 = full
+    k, xc, yc, a1, a2, a3, b1, b2, b3, c1, c2, k2, k3 = full
     out = np.empty(len(SLOT_ORDER))
     out[0] = k * s * s
     out[K2] = k2 * s ** 4
+    out[K3] = k3 * s ** 6
     out[1] = (xc - c0[0]) / s
     out[2] = (yc - c0[1]) / s
     if family == "projective":
@@ -275,7 +279,11 @@ MODELS = {
               "Han & Kim 2001 Eq. 1-3 exactly as printed (planar part is not projective)"),
         Model("radial", "projective", _RADIAL,
               "traditional radial-only model (k, xc, yc), the paper's comparison baseline"),
+        Model("projective+k2+k3", "projective", _CORE + ("k2", "k3"),
+              "'projective+k2' with the r^6 term k3 (wide-angle lenses)", base="projective+k2"),
         Model("radial+k2", "projective", _RADIAL + ("k2",), "radial-only with the r^4 term k2", base="radial"),
+        Model("radial+k2+k3", "projective", _RADIAL + ("k2", "k3"), "radial-only with the r^4 and r^6 terms",
+              base="radial+k2"),
         Model("translation", "projective", ("a3", "b3"), "stage 1: translation"),
         Model("affine", "projective", ("a1", "a2", "a3", "b1", "b2", "b3"), "stage 2: affine"),
         Model("perspective", "projective", _PLANAR, "stage 3 of 'projective': homography"),

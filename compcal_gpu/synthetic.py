@@ -80,6 +80,8 @@ def random_case(rng, model="projective", grid=(9, 9), sigma: float = 0.3) -> Syn
     }
     if "k2" in model.slots:  # drawn only here, so the other models' cases stay as they were
         values["k2"] = rng.uniform(-0.03, 0.03) / r_max ** 4
+    if "k3" in model.slots:
+        values["k3"] = rng.uniform(-0.01, 0.01) / r_max ** 6
     params = model.pack({s: values[s] for s in model.slots})
     truth = model.forward(params, ideal)
     observed = truth + rng.normal(0.0, sigma, truth.shape)
@@ -96,12 +98,14 @@ def camera_distortion(model, w, h, seed=None):
     r = 0.5 * np.hypot(w, h)
     if seed is None:
         vals = {"k": -0.08 / r ** 2, "xc": w / 2, "yc": h / 2, "a1": 0.02, "a2": -0.03, "a3": 8.0, "b1": 0.02,
-                "b2": 0.01, "b3": -6.0, "c1": 4e-5 * 1280 / w, "c2": 3e-5 * 960 / h, "k2": 0.02 / r ** 4}
+                "b2": 0.01, "b3": -6.0, "c1": 4e-5 * 1280 / w, "c2": 3e-5 * 960 / h, "k2": 0.02 / r ** 4,
+                "k3": -0.01 / r ** 6}
     else:
         rng = np.random.default_rng(seed)
         vals = {"k": rng.uniform(-0.12, 0.12) / r ** 2, "xc": w / 2 + rng.uniform(-20, 20),
                 "yc": h / 2 + rng.uniform(-20, 20), "a1": rng.uniform(-0.05, 0.05), "a2": rng.uniform(-0.05, 0.05),
                 "a3": rng.uniform(-10, 10), "b1": rng.uniform(-0.05, 0.05), "b2": rng.uniform(-0.05, 0.05),
                 "b3": rng.uniform(-10, 10), "c1": rng.uniform(-1e-4, 1e-4) * 1280 / w,
-                "c2": rng.uniform(-1e-4, 1e-4) * 960 / h, "k2": rng.uniform(-0.03, 0.03) / r ** 4}
+                "c2": rng.uniform(-1e-4, 1e-4) * 960 / h, "k2": rng.uniform(-0.03, 0.03) / r ** 4,
+                "k3": rng.uniform(-0.01, 0.01) / r ** 6}
     return m.pack({k: vals[k] for k in m.slots})

@@ -14,8 +14,8 @@ For every output pixel (xo, yo) of every frame n the kernel
 No per-pixel map is stored. Kernels are specialised at build time (dtype, channels,
 interpolation, border) by :func:`get_kernel`, so the inner loops carry no run-time branches.
 
-Coefficient rows (``wp.array2d(dtype=float32)``, one row per batch or per frame), 20 floats:
-``[alpha_u(3), beta_u(3), alpha_v(3), beta_v(3), gamma(3), k, xc', yc', k2, q]`` (see
+Coefficient rows (``wp.array2d(dtype=float32)``, one row per batch or per frame), 21 floats:
+``[alpha_u(3), beta_u(3), alpha_v(3), beta_v(3), gamma(3), k, xc', yc', k2, q, k3]`` (see
 :func:`map_position`).
 """
 
@@ -32,7 +32,7 @@ wp.set_module_options({"enable_backward": False})
 LEAN = {"grid_stride": False} if "grid_stride" in inspect.signature(wp.kernel).parameters else {}
 
 #: Row layout of the coefficient array.
-COEF_LEN = 20
+COEF_LEN = 21
 INTERPS = ("bilinear", "bicubic")
 BORDERS = ("constant", "replicate", "reflect")
 
@@ -51,6 +51,7 @@ class Coef:
     cy: float
     k2: float
     q: float
+    k3: float
 
 
 @wp.func
@@ -67,17 +68,18 @@ def load_coef(cf: wp.array2d(dtype=wp.float32), r: int) -> Coef:
     c.cy = cf[r, 17]
     c.k2 = cf[r, 18]
     c.q = cf[r, 19]
+    c.k3 = cf[r, 20]
     return c
 
 
 def coef_struct(row) -> Coef:
-    """The :class:`Coef` of one 20-float coefficient row on the host (the layout :func:`load_coef`
+    """The :class:`Coef` of one 21-float coefficient row on the host (the layout :func:`load_coef`
     reads), for kernels that take the row as an argument."""
     r = [float(v) for v in row]
     c = Coef()
     c.au, c.bu, c.av = wp.vec3(*r[0:3]), wp.vec3(*r[3:6]), wp.vec3(*r[6:9])
     c.bv, c.g = wp.vec3(*r[9:12]), wp.vec3(*r[12:15])
-    c.k, c.cx, c.cy, c.k2, c.q = r[15], r[16], r[17], r[18], r[19]
+    c.k, c.cx, c.cy, c.k2, c.q, c.k3 = r[15], r[16], r[17], r[18], r[19], r[20]
     return c
 
 
@@ -87,7 +89,7 @@ def map_position(c: Coef, xo: float, yo: float) -> wp.vec2:
 
     With X = (xo, yo, 1): ``u = alpha_u.X + beta_u.X / gamma.X`` (likewise v) is the planar
     position relative to the distortion centre, then the radial factor and the input
-    position is ``centre' + q u (1 + s)`` with ``s = (k + k2 r2) r2``, ``r2 = u^2 + v^2``. :func:`compcal_gpu.correct.kernel_rows` folds each
+    position is ``centre' + q u (1 + s)`` with ``s = (k + (k2 + k3 r2) r2) r2``, ``r2 = u^2 + v^2``. :func:`compcal_gpu.correct.kernel_rows` folds each
     model (``projective``: alpha = 0; ``paper``: alpha carries Eq. 1's ``+ x``), the output
     geometry and the chroma-plane subsampling into the row, in float64 on the host.
     """
@@ -96,7 +98,7 @@ def map_position(c: Coef, xo: float, yo: float) -> wp.vec2:
     u = wp.dot(c.au, x) + wp.dot(c.bu, x) * inv
     v = wp.dot(c.av, x) + wp.dot(c.bv, x) * inv
     r2 = u * u + v * v
-    t = c.q * (1.0 + (c.k + c.k2 * r2) * r2)
+    t = c.q * (1.0 + (c.k + (c.k2 + c.k3 * r2) * r2) * r2)
     return wp.vec2(c.cx + t * u, c.cy + t * v)
 
 
@@ -243,7 +245,7 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
     Kernel arguments:
         src, sp: the flat input array and its :class:`Plane` (N, H, W, C with element strides).
         dst, dp: the flat output array and its plane; every output element is written.
-        cf: ``wp.array2d(float32)`` (1 or N, 20) coefficient rows.
+        cf: ``wp.array2d(float32)`` (1 or N, 21) coefficient rows.
         per_frame: 1 to use row n for frame n, 0 to use row 0 for all.
         fill: the constant border value.
         max_val: the largest output value (integer dtypes), unused for floats.

@@ -209,14 +209,14 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     :func:`frac_bits` for the *input* plane, ``alpha`` False for coefficient rows whose alpha
     terms are zero (the projective model: two additions a pixel fewer), ``radial`` False for rows
     whose k and k2 are zero (no radial factor: the centre and q are folded into the numerators once
-    a thread, five operations a pixel fewer), ``quartic`` True for rows with a k2 term (one
-    multiply-add a pixel more), ``strip`` pixels a thread
+    a thread, five operations a pixel fewer), ``quartic`` True for rows with a k2 or k3 term
+    (two multiply-adds a pixel more), ``strip`` pixels a thread
     (tuning), ``per_frame`` True to read row n of ``cf`` for frame n (else the ``co`` argument
     serves every frame).
 
     Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
     :class:`~kernels.remap.Plane` (pixels must be ``channels`` elements apart: ``sx`` is not
-    read), ``cf`` (rows, 20) coefficient rows and ``co`` one row as a :class:`~kernels.remap.Coef`,
+    read), ``cf`` (rows, 21) coefficient rows and ``co`` one row as a :class:`~kernels.remap.Coef`,
     ``fill`` (the constant border's code value, 0..255), ``row0`` (first output row of the launch), ``wo`` (output pixels a row) and
     ``ax`` = :func:`make_axes` (threads a row = ``LANES * ceil(wo / (LANES * strip))``, rows a
     launch, the input axes). The launch has frames * rows * threads-a-row threads.
@@ -320,7 +320,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                     r2 = u * u + v * v
                     kr = c.k
                     if wp.static(quartic):
-                        kr = c.k + c.k2 * r2
+                        kr = c.k + (c.k2 + c.k3 * r2) * r2
                     tr = c.q + c.q * kr * r2
                     u = c.cx + tr * u
                     v = c.cy + tr * v

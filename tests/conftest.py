@@ -25,5 +25,6 @@ def random_params(rng, model):
         "a1": rng.uniform(-0.1, 0.1), "a2": rng.uniform(-0.1, 0.1), "a3": rng.uniform(-30, 30),
         "b1": rng.uniform(-0.1, 0.1), "b2": rng.uniform(-0.1, 0.1), "b3": rng.uniform(-30, 30),
         "c1": rng.uniform(-2e-4, 2e-4), "c2": rng.uniform(-2e-4, 2e-4), "k2": rng.uniform(-4e-12, 4e-12),
+        "k3": rng.uniform(-4e-18, 4e-18),
     }
     return model.pack({s: full[s] for s in model.slots})

@@ -73,22 +73,24 @@ def test_radial_inverse_closed_form_across_the_whole_range():
         np.testing.assert_allclose(p[:, 0] * (1 + k * p[:, 0] ** 2), r, rtol=1e-12, atol=1e-9)
 
 
-@pytest.mark.parametrize("k, k2", [(-1e-6, 2e-12), (-1e-6, -1e-12), (1e-6, -3e-12), (0.0, -2e-12), (2e-6, 1e-12)])
-def test_k2_round_trip_and_valid_radius(k, k2, rng):
-    cal = calib("projective+k2", k=k, k2=k2)
+@pytest.mark.parametrize("k, k2, k3", [(-1e-6, 2e-12, 0.0), (-1e-6, -1e-12, 0.0), (1e-6, -3e-12, 0.0),
+                                       (0.0, -2e-12, 0.0), (2e-6, 1e-12, 0.0), (-1e-6, 2e-12, -2e-18),
+                                       (-1e-6, 1e-12, 3e-18), (1e-6, 0.0, -2e-18)])
+def test_k2_round_trip_and_valid_radius(k, k2, k3, rng):
+    cal = calib("projective+k2+k3" if k3 else "projective+k2", k=k, k2=k2, **({"k3": k3} if k3 else {}))
     c = cal.coefficients
-    # the fold by brute force: the first r where g(r) = r (1 + k r^2 + k2 r^4) stops growing
+    # the fold by brute force: the first r where g(r) = r (1 + k r^2 + k2 r^4 + k3 r^6) stops growing
     r = np.linspace(0, 5000, 2_000_001)
-    dg = 1 + 3 * k * r ** 2 + 5 * k2 * r ** 4
+    dg = 1 + 3 * k * r ** 2 + 5 * k2 * r ** 4 + 7 * k3 * r ** 6
     fold = r[np.argmax(dg <= 0)] if np.any(dg <= 0) else np.inf
-    g = lambda x: x * (1 + k * x ** 2 + k2 * x ** 4)  # noqa: E731
+    g = lambda x: x * (1 + k * x ** 2 + k2 * x ** 4 + k3 * x ** 6)  # noqa: E731
     assert cal.valid_radius == pytest.approx(g(fold) if np.isfinite(fold) else np.inf, rel=1e-5)
     dd = np.array([c["xc"], c["yc"]]) + rng.uniform(-700, 700, (3000, 2))
     ok = np.hypot(dd[:, 0] - c["xc"], dd[:, 1] - c["yc"]) < 0.999 * cal.valid_radius
     assert ok.sum() > 500
     np.testing.assert_allclose(cal.distort(cal.undistort(dd[ok])), dd[ok], atol=1e-6)
     if np.isfinite(cal.valid_radius):
-        with pytest.raises(ValueError, match="outside the valid radius .* k2="):
+        with pytest.raises(ValueError, match="outside the valid radius .* k2=" if k2 else "outside the valid radius"):
             cal.undistort([[c["xc"] + 1.01 * cal.valid_radius, c["yc"]]])
 
 
@@ -105,6 +107,14 @@ def test_k2_radial_inverse_matches_opencv_undistort_points(rng):
     else:
         ref = cv2.undistortPoints(d[:, None], cam, dist, R=None, P=cam, criteria=crit)[:, 0]
     np.testing.assert_allclose(invert_radial(d, k, c, k2), ref, atol=1e-6)
+    # and with k3 (OpenCV's fifth distortion coefficient)
+    k3 = -3e-18
+    dist = np.array([k * f ** 2, k2 * f ** 4, 0, 0, k3 * f ** 6])
+    if hasattr(cv2, "undistortPointsIter"):
+        ref = cv2.undistortPointsIter(d[:, None], cam, dist, None, cam, crit)[:, 0]
+    else:
+        ref = cv2.undistortPoints(d[:, None], cam, dist, R=None, P=cam, criteria=crit)[:, 0]
+    np.testing.assert_allclose(invert_radial(d, k, c, k2, k3), ref, atol=1e-6)
 
 
 def test_homography_inverse_matches_opencv(rng):

@@ -28,7 +28,7 @@ def random_calibration(rng, name, w, h):
             "a1": rng.uniform(-0.05, 0.05), "a2": rng.uniform(-0.05, 0.05), "a3": rng.uniform(-3, 3),
             "b1": rng.uniform(-0.05, 0.05), "b2": rng.uniform(-0.05, 0.05), "b3": rng.uniform(-3, 3),
             "c1": rng.uniform(-1e-3, 1e-3) * 40 / w, "c2": rng.uniform(-1e-3, 1e-3) * 40 / h,
-            "k2": rng.uniform(-0.05, 0.05) / r ** 4}
+            "k2": rng.uniform(-0.05, 0.05) / r ** 4, "k3": rng.uniform(-0.02, 0.02) / r ** 6}
     return cc.Calibration(name, m.pack({s: full[s] for s in m.slots}), (w, h))
 
 
@@ -46,7 +46,7 @@ def assert_close(out, ref, dtype):
 @pytest.mark.parametrize("interp", ["bilinear", "bicubic"])
 @pytest.mark.parametrize("border", ["constant", "replicate", "reflect"])
 def test_matches_float64_reference(dtype, channels, interp, border, rng):
-    name = ["projective", "paper", "radial", "projective+k2"][rng.integers(4)]
+    name = ["projective", "paper", "radial", "projective+k2", "projective+k2+k3"][rng.integers(5)]
     h, w = int(rng.integers(1, 60)), int(rng.integers(1, 70))  # odd sizes and 1-pixel images included
     cal = random_calibration(rng, name, w, h)
     img = smooth_image(rng, h, w, channels, dtype)
@@ -91,7 +91,7 @@ def test_integer_translation_returns_the_shifted_input_exactly(shift, rng):
 def test_batches_and_per_frame_coefficients(rng):
     n, h, w = 4, 31, 45
     frames = np.stack([smooth_image(rng, h, w, 3, np.uint8) for _ in range(n)])
-    cals = [random_calibration(rng, name, w, h) for name in ("projective", "paper", "radial", "radial+k2")]
+    cals = [random_calibration(rng, name, w, h) for name in ("projective", "paper", "radial", "radial+k2+k3")]
     out = cc.correct(frames, cals, device="cpu")
     for i in range(n):
         assert_close(out[i], reference_correct(frames[i], cals[i].model, cals[i].params), np.uint8)
@@ -248,11 +248,11 @@ def test_yuv420_rejects_odd_sizes(rng):
 
 @pytest.mark.parametrize("channels", [1, 3, 4])
 @pytest.mark.parametrize("border", ["constant", "replicate", "reflect"])
-@pytest.mark.parametrize("name", ["paper", "projective", "perspective", "projective+k2"])
+@pytest.mark.parametrize("name", ["paper", "projective", "perspective", "projective+k2", "projective+k2+k3"])
 def test_strip_uint8_kernel_equals_the_plain_kernel(channels, border, name, rng):
     # the strip kernel (fixed-point weights) against the one-pixel float kernel and the float64
     # reference: within one code value, and nearly always the same value; 75 px: a partial strip.
-    # The models build the kernel with and without its alpha, radial and k2 terms.
+    # The models build the kernel with and without its alpha, radial and k2/k3 terms.
     n, h, w = 2, 30, 75
     frames = np.stack([smooth_image(rng, h, w, channels, np.uint8) for _ in range(n)])
     cal = random_calibration(rng, name, w, h)
@@ -260,7 +260,8 @@ def test_strip_uint8_kernel_equals_the_plain_kernel(channels, border, name, rng)
     rows = fast.rows
     assert np.any(rows[:, [0, 1, 2, 6, 7, 8]] != 0) == (name == "paper")
     assert np.any(rows[:, 15] != 0) == (name != "perspective")
-    assert np.any(rows[:, 18] != 0) == (name == "projective+k2")
+    assert np.any(rows[:, [18, 20]] != 0) == name.startswith("projective+k2")
+    assert np.any(rows[:, 20] != 0) == (name == "projective+k2+k3")
     slow = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0, vectorize=False)
     assert fast.fast is not None and slow.fast is None
     a, b = fast(frames).astype(int), slow(frames).astype(int)

@@ -56,6 +56,19 @@ def test_noise_free_k2_case_recovers_every_coefficient():
         assert (abs(est) <= 1e-11) if true == 0 else (abs(est - true) <= 1e-7 * abs(true)), name
 
 
+def test_noise_free_k3_case_recovers_every_coefficient():
+    # two extension stages: projective, then k2, then k3
+    m = MODELS["projective+k2+k3"]
+    th = m.pack(dict(cc.PAPER_TRUE, k2=2e-12, k3=-4e-18))
+    ideal = cc.grid_points(13, 13, 40.0, (300.0, 300.0))
+    res = cc.fit(ideal, m.forward(th, ideal), m.name, image_size=(600, 600))
+    assert res.success, res.message
+    assert [s.stage for s in res.stages][-3:] == ["compound", "extension", "extension"]
+    assert res.rms < 1e-8
+    for name, est, true in zip(m.slots, res.params, th):
+        assert (abs(est) <= 1e-10) if true == 0 else (abs(est - true) <= 1e-5 * abs(true)), name
+
+
 def test_k2_fit_is_never_worse_than_its_base_and_helps_where_k2_is_real(rng):
     m = MODELS["projective+k2"]
     ideal = cc.grid_points(11, 9, 50.0, (300.0, 250.0))

@@ -12,7 +12,7 @@ ALL = sorted(MODELS)
 
 def _step(name, value):
     # central-difference steps matched to each slot's scale
-    return {"k": 1e-12, "k2": 1e-18, "c1": 1e-9, "c2": 1e-9}.get(name, 1e-6 * max(1.0, abs(value)))
+    return {"k": 1e-12, "k2": 1e-18, "k3": 1e-24, "c1": 1e-9, "c2": 1e-9}.get(name, 1e-6 * max(1.0, abs(value)))
 
 
 @pytest.mark.parametrize("name", ALL)
@@ -109,6 +109,20 @@ def test_k2_radial_part_matches_opencv_project_points(rng):
     np.testing.assert_allclose(m.forward(m.pack({"k": k, "k2": k2, "xc": xc, "yc": yc}), pts), ref[:, 0], atol=1e-9)
 
 
+def test_k3_radial_part_matches_opencv_project_points(rng):
+    # OpenCV's k1, k2, k3 with focal f: k1 = k f^2, k2' = k2 f^4, k3' = k3 f^6
+    m = MODELS["radial+k2+k3"]
+    k, k2, k3, xc, yc, f = -8e-7, 3e-12, -4e-18, 310.0, 290.0, 400.0
+    pts = rng.uniform(0, 600, (100, 2))
+    obj = np.column_stack([(pts - [xc, yc]) / f, np.ones(len(pts))])
+    cam = np.array([[f, 0, xc], [0, f, yc], [0, 0, 1.0]])
+    # reference: cv2.projectPoints(obj, rvec=0, tvec=0, cam, [k1, k2, 0, 0, k3])
+    ref, _ = cv2.projectPoints(obj, np.zeros(3), np.zeros(3), cam,
+                               np.array([k * f ** 2, k2 * f ** 4, 0, 0, k3 * f ** 6]))
+    got = m.forward(m.pack({"k": k, "k2": k2, "k3": k3, "xc": xc, "yc": yc}), pts)
+    np.testing.assert_allclose(got, ref[:, 0], atol=1e-9)
+
+
 def test_paper_model_is_eq1_as_printed():
     m = MODELS["paper"]
     th = m.pack(cc.PAPER_TRUE)
@@ -123,10 +137,11 @@ def test_paper_model_is_eq1_as_printed():
 
 
 def test_slot_order_is_the_papers_table2_order():
-    # Table 2's order, then SPEC's extension slot k2
-    assert SLOT_ORDER == ("k", "xc", "yc", "a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2", "k2")
+    # Table 2's order, then SPEC's extension slots k2, k3
+    assert SLOT_ORDER == ("k", "xc", "yc", "a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2", "k2", "k3")
     assert MODELS["projective"].slots == SLOT_ORDER[:11]
-    assert MODELS["projective+k2"].slots == SLOT_ORDER
+    assert MODELS["projective+k2"].slots == SLOT_ORDER[:12]
+    assert MODELS["projective+k2+k3"].slots == SLOT_ORDER
     assert MODELS["radial"].slots == ("k", "xc", "yc")
 
 
