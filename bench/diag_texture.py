@@ -122,7 +122,7 @@ def remap_tex(tex: wp.array(dtype=wp.uint64), dst: wp.array(dtype=wp.uint8), c: 
             u = nu * inv
             v = nv * inv
             r2 = u * u + v * v
-            tr = c.q + c.q * (c.k + c.k2 * r2) * r2
+            tr = c.q + c.q * (c.k + (c.k2 + c.k3 * r2) * r2) * r2
             val = tex_bilinear(h, c.cx + tr * u + 0.5, c.cy + tr * v + 0.5)
             store_u8(dst, o, int(val * 255.0 + 0.5))
         x = x + 32
