@@ -96,14 +96,14 @@ def dot_centre_bias(cal: Calibration, centres, radius, n=128) -> np.ndarray:
     return np.column_stack([cx, cy]) - cal.distort(c)
 
 
-def auto_model(ideal, observed, image_size, ideal_center) -> str:
-    """``"projective+k2"`` where the photo's points call for the r^4 term (its fitted k2 at least
-    :data:`AUTO_K2_T` standard errors from zero), else ``"projective"``."""
+def auto_model(ideal, observed, image_size, ideal_center):
+    """``("projective+k2", its fit)`` where the photo's points call for the r^4 term (its fitted
+    k2 at least :data:`AUTO_K2_T` standard errors from zero), else ``("projective", None)``."""
     ext = fit(ideal, observed, "projective+k2", image_size=image_size, ideal_center=ideal_center)
     se = float(ext.stderr[-1])
     if ext.success and se > 0 and abs(float(ext.params[-1])) >= AUTO_K2_T * se:
-        return "projective+k2"
-    return "projective"
+        return "projective+k2", ext
+    return "projective", None
 
 
 def calibrate_image(path, target="lines", grid=None, spacing=None, model="projective") -> CalibrationRun:
@@ -129,10 +129,12 @@ def calibrate_image(path, target="lines", grid=None, spacing=None, model="projec
     ideal = det.indices * s + np.asarray(origin)
     observed = det.points
     rounds = DOT_ROUNDS if det.target == "dots" and np.isfinite(det.radius) else 1
+    res = None
     if model == "auto":
-        model = auto_model(ideal, observed, (w, h), origin)
+        model, res = auto_model(ideal, observed, (w, h), origin)  # res: the first round's fit, if made
     for r in range(rounds):
-        res = fit(ideal, observed, model, image_size=(w, h), ideal_center=origin)
+        if r or res is None:
+            res = fit(ideal, observed, model, image_size=(w, h), ideal_center=origin)
         if not res.success:
             raise ValueError(f"{path}: the fit did not converge ({res.message})")
         cal = Calibration.from_fit(res, (w, h), s, origin, source_path=path)

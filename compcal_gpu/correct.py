@@ -212,11 +212,11 @@ class Corrector:
         _, h, w, ch = self.input_shape
         wo = self.geometry.size[0]
         alpha = bool(np.any(self.rows[:, [0, 1, 2, 6, 7, 8]] != 0))
-        quartic = bool(np.any(self.rows[:, [18, 20]] != 0))
-        radial = quartic or bool(np.any(self.rows[:, 15] != 0))
+        extended = bool(np.any(self.rows[:, [18, 20]] != 0))
+        radial = extended or bool(np.any(self.rows[:, 15] != 0))
         lanes, strip, frac = strip_u8.LANES, int(self.strip), self.fast_frac
         self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, strip, bool(self.per_frame), radial,
-                                              quartic)
+                                              extended)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(
             lambda rows_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac))

@@ -332,7 +332,7 @@ def fit(ideal, observed, model="projective", *, method="lm", center=None, image_
         return _finish(prob, model, st.params, [st], st, "x0")
 
     if model.base is not None:
-        # extension slots (k2): the base model's whole fit, then one more stage from its optimum
+        # extension slots (k2, k3): the base model's whole fit, then one more stage from its optimum
         # with the extensions at zero (so this fit's cost is never above the base model's)
         first = fit(ideal, observed, model.base, method=method, center=center, ideal_center=ideal_center,
                     multistart=multistart, max_iter=max_iter)

@@ -115,8 +115,9 @@ def with_segments(encoded: bytes, segments) -> bytes:
     return b"".join([b"\xff\xd8", *segments, *keep, bytes(encoded[sos:])])
 
 
-#: OpenImageIO's ``jpeg:subsampling`` -> OpenCV's sampling-factor constant (4:2:0 otherwise).
-_CV_SAMPLING = {"4:4:4": "444", "4:2:2": "422", "4:4:0": "440", "4:1:1": "411", "4:2:0": "420"}
+#: OpenImageIO's ``jpeg:subsampling`` -> the suffix of OpenCV's sampling-factor and
+#: nvImageCodec's chroma-subsampling constants (4:2:0 for anything else).
+_SUBSAMPLING = {"4:4:4": "444", "4:2:2": "422", "4:4:0": "440", "4:1:1": "411", "4:2:0": "420"}
 
 
 def encode_on_host(rgb: np.ndarray, quality: int, subsampling=None) -> bytes:
@@ -125,7 +126,7 @@ def encode_on_host(rgb: np.ndarray, quality: int, subsampling=None) -> bytes:
     The stream carries OpenCV's JFIF segment: :func:`with_segments` replaces it."""
     import cv2
 
-    factor = getattr(cv2, "IMWRITE_JPEG_SAMPLING_FACTOR_" + _CV_SAMPLING.get(subsampling, "420"))
+    factor = getattr(cv2, "IMWRITE_JPEG_SAMPLING_FACTOR_" + _SUBSAMPLING.get(subsampling, "420"))
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                            [cv2.IMWRITE_JPEG_QUALITY, int(quality), cv2.IMWRITE_JPEG_SAMPLING_FACTOR, factor])
     if not ok:
@@ -211,10 +212,9 @@ class JpegCodec:
 
     def _eparams(self, quality, subsampling):
         nv = self.nv
-        css = {"4:4:4": nv.ChromaSubsampling.CSS_444, "4:2:2": nv.ChromaSubsampling.CSS_422,
-               "4:4:0": nv.ChromaSubsampling.CSS_440, "4:1:1": nv.ChromaSubsampling.CSS_411}
+        css = getattr(nv.ChromaSubsampling, "CSS_" + _SUBSAMPLING.get(subsampling, "420"))
         return nv.EncodeParams(quality_type=nv.QualityType.QUALITY, quality_value=float(quality),
-                               chroma_subsampling=css.get(subsampling, nv.ChromaSubsampling.CSS_420))
+                               chroma_subsampling=css)
 
     def run(self, correctors, data: list, quality: int, subsampling: list, shape: tuple, share=None) -> list:
         """Correct a batch of JPEG streams of one size with ``correctors`` (a

@@ -180,11 +180,10 @@ def _edge_ok(pts, point_of, a, b, d):
     return True
 
 
-def _verified(pts, point_of, spacing, seed=(0, 0), limit=0.05):
+def _verified(flat, point_of, spacing, seed=(0, 0), limit=0.05):
     """Labels that (1) agree with a prediction of their row or column neighbours within
     ``limit * spacing`` and (2) connect to the seed through geometrically continuous edges.
-    Iterated until stable."""
-    flat = np.asarray(pts, dtype=np.float64).tolist()
+    Iterated until stable. ``flat``: the points as a list of (x, y)."""
     todo = list(point_of)
     while todo:
         bad = [lab for lab in todo
@@ -309,4 +308,4 @@ def _grow(pts, grid, seed, basis, spacing, tol):
     # consistency: each point must agree with what its row and column neighbours predict
     # (interpolation from both sides, or extrapolation from two on one side); clutter accepted
     # in place of a missing point fails this, true points pass with noise-level residuals
-    return _verified(pts, point_of, spacing)
+    return _verified(flat, point_of, spacing)

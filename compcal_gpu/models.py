@@ -43,8 +43,6 @@ import numpy as np
 
 #: Every slot a model may use: the paper's Table 2 order, then SPEC's extension slots k2, k3.
 SLOT_ORDER = ("k", "xc", "yc", "a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2", "k2", "k3")
-#: Slots of the paper's Table 2 (the extension slots follow them).
-PAPER_SLOTS = SLOT_ORDER[:11]
 K2, K3 = SLOT_ORDER.index("k2"), SLOT_ORDER.index("k3")
 _INDEX = {name: i for i, name in enumerate(SLOT_ORDER)}
 _PLANAR = ("a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2")
@@ -198,7 +196,8 @@ def _forward_full(family, full, pts, jac, radial):
     if radial:
         u = p - centre
         r2 = np.einsum("ij,ij->i", u, u)
-        dist = p + ((k + (k2 + k3 * r2) * r2) * r2)[:, None] * u
+        s = (k + (k2 + k3 * r2) * r2) * r2  # the radial factor minus one
+        dist = p + s[:, None] * u
     else:
         dist = p
     if not jac:
@@ -213,9 +212,8 @@ def _forward_full(family, full, pts, jac, radial):
     if radial:
         # m = d dist / d p = (1 + s) I + 2 s' u u^T, s = k r2 + k2 r2^2 + k3 r2^3, s' = ds / dr2
         m = (2.0 * (k + (2.0 * k2 + 3.0 * k3 * r2) * r2))[:, None, None] * u[:, :, None] * u[:, None, :]
-        f = 1.0 + (k + (k2 + k3 * r2) * r2) * r2
-        m[:, 0, 0] += f
-        m[:, 1, 1] += f
+        m[:, 0, 0] += 1.0 + s
+        m[:, 1, 1] += 1.0 + s
         jfull[:, :, 0] = u * r2[:, None]
         jfull[:, :, 1:3] = _EYE2 - m  # d/d(xc, yc)
         jfull[:, :, K2] = u * (r2 * r2)[:, None]

@@ -202,14 +202,14 @@ def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int) ->
 
 @functools.lru_cache(maxsize=None)
 def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP,
-                     per_frame: bool = False, radial: bool = True, quartic: bool = False):
+                     per_frame: bool = False, radial: bool = True, extended: bool = False):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
     :func:`frac_bits` for the *input* plane, ``alpha`` False for coefficient rows whose alpha
     terms are zero (the projective model: two additions a pixel fewer), ``radial`` False for rows
-    whose k and k2 are zero (no radial factor: the centre and q are folded into the numerators once
-    a thread, five operations a pixel fewer), ``quartic`` True for rows with a k2 or k3 term
+    whose k, k2 and k3 are zero (no radial factor: the centre and q are folded into the numerators
+    once a thread, five operations a pixel fewer), ``extended`` True for rows with a k2 or k3 term
     (two multiply-adds a pixel more), ``strip`` pixels a thread
     (tuning), ``per_frame`` True to read row n of ``cf`` for frame n (else the ``co`` argument
     serves every frame).
@@ -319,7 +319,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                 if wp.static(radial):
                     r2 = u * u + v * v
                     kr = c.k
-                    if wp.static(quartic):
+                    if wp.static(extended):
                         kr = c.k + (c.k2 + c.k3 * r2) * r2
                     tr = c.q + c.q * kr * r2
                     u = c.cx + tr * u
