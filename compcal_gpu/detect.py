@@ -136,11 +136,11 @@ def _line_mask(g):
     h, w = g.shape
     block = max(15, (min(h, w) // 16) | 1)
     mean = cv2.blur(g, (block, block))
-    diff = g - mean
-    c = max(3.0, 0.15 * float(np.std(diff)))
+    diff = cv2.subtract(g, mean)
+    c = max(3.0, 0.15 * float(cv2.meanStdDev(diff)[1][0, 0]))
     dark = (diff < -c).astype(np.uint8)
     light = (diff > c).astype(np.uint8)
-    return (dark, "dark") if dark.mean() <= light.mean() else (light, "light")
+    return (dark, "dark") if cv2.countNonZero(dark) <= cv2.countNonZero(light) else (light, "light")
 
 
 def _line_width(mask):
@@ -167,8 +167,10 @@ def _junctions(mask, lw):
     # the threshold between the line and the crossing levels: Otsu on the ink pixels' responses
     # (two populations), kept within sane bounds of the line level
     vals = frac[(mask > 0) & (frac > 0.5 * line_only)]
-    hist, edges = np.histogram(vals, bins=128)
-    centres = 0.5 * (edges[:-1] + edges[1:])
+    lo, hi = (float(vals.min()), float(vals.max())) if vals.size else (0.0, 1.0)
+    width = max(hi - lo, 1e-12) / 128  # np.histogram(vals, bins=128), by one pass of bincount
+    hist = np.bincount(np.minimum(((vals - lo) / width).astype(np.int64), 127), minlength=128)
+    centres = lo + width * (np.arange(128) + 0.5)
     w0 = np.cumsum(hist)
     w1 = w0[-1] - w0
     m0 = np.cumsum(hist * centres) / np.maximum(w0, 1)
@@ -459,8 +461,9 @@ def _lines(g):
     if len(cand) < 5:
         raise DetectionError(f"only {len(cand)} line crossing(s) found")
     h, w = g.shape
+    spacing = nearest_neighbour_spacing(cand)
     try:
-        keep, idx = label_lattice(cand, (w, h))
+        keep, idx = label_lattice(cand, (w, h), spacing=spacing)
     except ValueError as exc:
         raise DetectionError(str(exc)) from None
     cents = cand[keep]
@@ -471,7 +474,6 @@ def _lines(g):
         ok &= ok2
     else:
         pts2 = pts
-    spacing = nearest_neighbour_spacing(cand)
     typical = float(np.median(scatter[ok])) if ok.any() else np.inf
     pts, idx, cents, se = pts2[ok], idx[ok], cents[ok], se[ok]
     params = None
@@ -499,11 +501,15 @@ def _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical, x0=None):
 
     if len(pts) < 12:
         return pts, idx, cents, se, None
-    have = {(int(i), int(j)) for i, j in idx}
-    new = sorted({(i + a, j + b) for i, j in have for a, b in ((1, 0), (-1, 0), (0, 1), (0, -1))} - have)
-    if not new:
+    idx = np.asarray(idx, dtype=np.int64)
+    lo = idx.min(axis=0) - 1
+    have = np.zeros(tuple(idx.max(axis=0) - lo + 2), bool)  # the labelled lattice, with a margin
+    have[idx[:, 0] - lo[0], idx[:, 1] - lo[1]] = True
+    nb = (idx[:, None, :] + np.array([(1, 0), (-1, 0), (0, 1), (0, -1)])).reshape(-1, 2)
+    nb = nb[~have[nb[:, 0] - lo[0], nb[:, 1] - lo[1]]]
+    if not len(nb):
         return pts, idx, cents, se, x0
-    new = np.asarray(new, dtype=np.int64)
+    new = np.unique(nb, axis=0)  # the unlabelled 4-neighbours, sorted by (i, j)
     try:
         res = fit(idx * spacing, pts, "projective", x0=x0)
         if x0 is not None and not res.success:

@@ -68,17 +68,74 @@ def _norm(v) -> float:
     return math.hypot(v[0], v[1])
 
 
+def _nearest_other_sq_brute(pts, rows=None) -> np.ndarray:
+    """Squared distance from the points ``rows`` (all if None) to their nearest other point, by
+    comparing with every point (blocks of 512 rows)."""
+    rows = np.arange(len(pts)) if rows is None else rows
+    best = np.full(len(rows), np.inf)
+    for a in range(0, len(rows), 512):
+        r = rows[a:a + 512]
+        dx = pts[r, None, 0] - pts[None, :, 0]
+        dy = pts[r, None, 1] - pts[None, :, 1]
+        d2 = dx * dx + dy * dy
+        d2[np.arange(len(r)), r] = np.inf
+        best[a:a + 512] = d2.min(axis=1)
+    return best
+
+
 def nearest_other_sq(pts) -> np.ndarray:
     """(N,) squared distance from each point (N, 2) to its nearest other one (inf for a lone
-    point), in blocks of 512 rows."""
+    point); exact.
+
+    The points are binned in square cells of side ``c`` (about four points a cell); a point's
+    nearest other one within ``c`` is always in its own or the 8 neighbouring cells, so those
+    answer every point with a neighbour that close; the rest (and sets too clustered for cells)
+    are compared with every point."""
     pts = np.asarray(pts, dtype=np.float64)
-    best = np.full(len(pts), np.inf)
-    for a in range(0, len(pts), 512):
-        dx = pts[a:a + 512, None, 0] - pts[None, :, 0]
-        dy = pts[a:a + 512, None, 1] - pts[None, :, 1]
-        d2 = dx * dx + dy * dy
-        d2[np.arange(d2.shape[0]), np.arange(a, a + d2.shape[0])] = np.inf
-        best[a:a + 512] = d2.min(axis=1)
+    n = len(pts)
+    if n < 64:
+        return _nearest_other_sq_brute(pts)
+    lo = pts.min(axis=0)
+    ext = np.maximum(pts.max(axis=0) - lo, 1e-9)
+    c = max(2.0 * float(np.sqrt(ext[0] * ext[1] / n)), 1e-9 * float(ext.max()))
+    dims = np.minimum((ext // c).astype(np.int64) + 1, 1 << 20)
+    cell = np.minimum(((pts - lo) // c).astype(np.int64), dims - 1)
+    key = cell[:, 0] * dims[1] + cell[:, 1]
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    counts = np.diff(np.r_[starts, n])
+    if counts.max() > 32:  # too clustered for cells of this size
+        return _nearest_other_sq_brute(pts)
+    # the occupied cells as a sorted key table, their points' coordinates padded with inf (cells, M)
+    m = int(counts.max())
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n) - np.repeat(starts, counts)
+    which = np.empty(n, dtype=np.int64)  # each point's row of the table
+    which[order] = np.repeat(np.arange(len(starts)), counts)
+    sx = np.full((len(starts), m), np.inf)
+    sy = np.full((len(starts), m), np.inf)
+    sx[which, rank], sy[which, rank] = pts[:, 0], pts[:, 1]
+    ukeys = ks[starts]
+    best = np.full(n, np.inf)
+    px, py = pts[:, 0, None], pts[:, 1, None]
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            if dx == 0 and dy == 0:
+                pos, hit = which, np.ones(n, bool)
+            else:
+                nx, ny = cell[:, 0] + dx, cell[:, 1] + dy
+                nk = nx * dims[1] + ny
+                pos = np.minimum(np.searchsorted(ukeys, nk), len(ukeys) - 1)
+                hit = (nx >= 0) & (nx < dims[0]) & (ny >= 0) & (ny < dims[1]) & (ukeys[pos] == nk)
+            ex, ey = sx[pos] - px, sy[pos] - py
+            d2 = ex * ex + ey * ey
+            if dx == 0 and dy == 0:
+                d2[np.arange(n), rank] = np.inf  # the point itself
+            best = np.minimum(best, np.where(hit, d2.min(axis=1), np.inf))
+    far = np.flatnonzero(best > c * c)
+    if len(far):
+        best[far] = _nearest_other_sq_brute(pts, far)
     return best
 
 
@@ -207,7 +264,7 @@ def _verified(flat, point_of, spacing, seed=(0, 0), limit=0.05):
     return keep, list(seen)
 
 
-def label_lattice(points, image_size=None, tol=0.3, seed_point=None):
+def label_lattice(points, image_size=None, tol=0.3, seed_point=None, spacing=None):
     """Label ``points`` (K, 2) with lattice indices.
 
     Args:
@@ -215,6 +272,7 @@ def label_lattice(points, image_size=None, tol=0.3, seed_point=None):
         image_size: (width, height); the seed is the candidate nearest its centre.
         tol: acceptance radius around a prediction, as a fraction of the local spacing.
         seed_point: (2,) position to seed from instead of the image centre.
+        spacing: the points' :func:`nearest_neighbour_spacing`, if the caller has it already.
 
     Returns:
         ``(keep, indices)``: indices into ``points`` (M,) and their (i, j) (M, 2) int, i growing
@@ -226,7 +284,7 @@ def label_lattice(points, image_size=None, tol=0.3, seed_point=None):
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 5:
         raise ValueError(f"need at least 5 candidate points of shape (K, 2), got {pts.shape}")
-    spacing = nearest_neighbour_spacing(pts)
+    spacing = nearest_neighbour_spacing(pts) if spacing is None else float(spacing)
     grid = SpatialHash(pts, spacing)
     if seed_point is None:
         seed_point = (0.5 * (pts.min(0) + pts.max(0)) if image_size is None

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 import compcal_gpu as cc
-from compcal_gpu.lattice import label_lattice, nearest_neighbour_spacing
+from compcal_gpu.lattice import label_lattice, nearest_neighbour_spacing, nearest_other_sq
 from compcal_gpu.models import MODELS
 
 
@@ -63,3 +63,32 @@ def test_rejects_too_few_points():
 def test_spacing_estimate():
     g = cc.grid_points(10, 8, 25.0, (100, 100))
     assert nearest_neighbour_spacing(g) == pytest.approx(25.0)
+
+
+@pytest.mark.parametrize("kind", ["uniform", "ties", "clustered", "collinear", "grid", "few"])
+def test_nearest_other_exact(kind):
+    """The binned nearest-neighbour search equals the full float64 distance matrix, bit for bit,
+    on sets that stress its cells: ties and duplicates, a dense cluster beside sparse points, a
+    line (degenerate cells), a jittered grid (neighbours near the cell size), fewer than 64."""
+    rng = np.random.default_rng(["uniform", "ties", "clustered", "collinear", "grid", "few"].index(kind))
+    n = 1500
+    if kind == "uniform":
+        p = rng.uniform(0, 1000, (n, 2))
+    elif kind == "ties":
+        p = np.round(rng.uniform(0, 40, (n, 2))) * 20.0
+    elif kind == "clustered":
+        p = np.vstack([rng.normal(0, 1, (n // 2, 2)), rng.uniform(0, 5000, (n, 2))])
+    elif kind == "collinear":
+        p = np.column_stack([rng.uniform(0, 1000, n), np.full(n, 3.0)])
+    elif kind == "grid":
+        gx, gy = np.meshgrid(np.arange(40) * 48.0, np.arange(23) * 48.0)
+        p = np.column_stack([gx.ravel(), gy.ravel()]) + rng.normal(0, 1.0, (920, 2))
+    else:
+        p = rng.uniform(0, 100, (7, 2))
+    d2 = ((p[:, None, :] - p[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d2, np.inf)
+    np.testing.assert_array_equal(nearest_other_sq(p), d2.min(axis=1))
+
+
+def test_nearest_other_lone_point():
+    assert nearest_other_sq(np.array([[1.0, 2.0]])).tolist() == [np.inf]
