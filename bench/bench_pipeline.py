@@ -166,7 +166,8 @@ def ffmpeg_chain(cal):
     """perspective + lenscorrection approximating the calibration (for the speed comparison)."""
     full = cal.model.expand(cal.params)
     k, xc, yc = full[:3]
-    planar = cc.Calibration("projective", np.concatenate([[0.0, xc, yc], full[3:]]), cal.size)
+    proj = cc.MODELS["projective"]
+    planar = cc.Calibration("projective", proj.restrict(np.concatenate([[0.0, xc, yc], full[3:]])), cal.size)
     corners = planar.distort(np.array([[0, 0], [W - 1, 0], [0, H - 1], [W - 1, H - 1]], float))
     pers = ":".join(f"x{i}={x:.2f}:y{i}={y:.2f}" for i, (x, y) in enumerate(corners))
     r2 = (W / 2) ** 2 + (H / 2) ** 2  # lenscorrection's radius is relative to the half diagonal
@@ -335,15 +336,22 @@ def main():
 
         variants = [("host codecs (OpenImageIO), 2 workers a GPU", {"codecs": "cpu"})]
         if available() and device.startswith("cuda"):
-            # jobs 0: compcal's own default threads (4 read, every core writing with the split)
-            variants += [("GPU codecs, GPU encode only, 16+16 threads", {"codecs": "gpu", "host_encode": False}),
-                         ("GPU codecs, GPU encode only, 4+4 threads", {"codecs": "gpu", "host_encode": False,
-                                                                       "jobs": 4}),
-                         ("GPU codecs + host encode split, defaults", {"codecs": "gpu", "jobs": 0}),
-                         ("split, 16 read + 16 write threads", {"codecs": "gpu"}),
-                         ("split, batch 32", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 32}),
-                         ("split, 4 workers", {"codecs": "gpu", "jobs": 0, "gpu_workers": 4}),
-                         ("GPU codecs + host encode split, defaults again", {"codecs": "gpu", "jobs": 0})]
+            # jobs 0: compcal's own default threads (4 read + 4 write; every core writing with the split)
+            variants += [("GPU codecs, defaults (GPU encode, 4+4 threads)", {"codecs": "gpu", "jobs": 0}),
+                         ("GPU codecs, 16+16 threads", {"codecs": "gpu"}),
+                         ("GPU codecs, batch 32", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 32}),
+                         ("GPU codecs + host encode split (--host-encode)", {"codecs": "gpu", "jobs": 0,
+                                                                              "host_encode": True}),
+                         ("GPU codecs, defaults again", {"codecs": "gpu", "jobs": 0})]
+            if os.environ.get("BENCH_MORE"):  # tuning rows
+                variants += [("split, 8 threads", {"codecs": "gpu", "jobs": 8, "host_encode": True}),
+                             ("split, 4 threads", {"codecs": "gpu", "jobs": 4, "host_encode": True}),
+                             ("GPU codecs, 1 worker", {"codecs": "gpu", "jobs": 0, "gpu_workers": 1}),
+                             ("GPU codecs, 3 workers", {"codecs": "gpu", "jobs": 0, "gpu_workers": 3}),
+                             ("GPU codecs, batch 32, 3 workers", {"codecs": "gpu", "jobs": 0, "gpu_workers": 3,
+                                                                  "jpeg_batch": 32}),
+                             ("GPU codecs, batch 16", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 16}),
+                             ("GPU codecs, batch 32 again", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 32})]
         bench_folder("1920x1080 JPEG (q90 in, q95 out)", jdir, cal, cal_path, args.work, device, args.threads,
                      args.batch, variants)
     if args.tiffs:

@@ -63,7 +63,7 @@ class BatchOptions:
     codecs: str = "auto"  # JPEG -> JPEG codecs: "auto" (GPU when nvImageCodec and CUDA), "gpu", "cpu"
     gpu_workers: int = 2  # worker threads a CUDA device (each with its own stream and staging)
     jpeg_batch: int = 64  # JPEGs per batch on the GPU codec path (nvImageCodec gains from large ones)
-    host_encode: bool = True  # GPU codec path: the host's write threads encode part of each batch
+    host_encode: bool = False  # GPU codec path: the host's write threads encode part of each batch
 
     def __post_init__(self):
         if self.codecs not in CODECS:
@@ -320,7 +320,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     threads = write_threads = opts.jobs or os.cpu_count() or 1
     if not opts.jobs and gpu_jpeg and todo and all(_gpu_jpeg_job(j) for j in todo):
         # only bytes to read on the host: a few threads, which leave the GIL to the codec workers
-        # (H200 runs 13 and 15: 4 + 4 threads beat 16 + 16 in 3 of 4 runs); every core writes
+        # (H200 runs 13 and 15, H100 session 7: 4 + 4 threads beat 16 + 16); every core writes
         # where the host encodes part of the batches (libjpeg-turbo releases the GIL)
         threads = min(threads, GPU_JPEG_THREADS)
         write_threads = write_threads if opts.host_encode else threads

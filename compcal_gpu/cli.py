@@ -117,7 +117,7 @@ def _cmd_correct(args) -> int:
     cal = Calibration.load(args.calibration)
     opts = BatchOptions(batch=args.batch, jobs=args.jobs, device=args.device, interp=args.interp, border=args.border,
                         fill=args.fill, what=args.what, mode=args.mode, quality=args.quality,
-                        metadata=not args.no_metadata, codecs=args.codecs, host_encode=not args.gpu_encode_only)
+                        metadata=not args.no_metadata, codecs=args.codecs, host_encode=args.host_encode)
     jobs, ignored = plan_jobs(args.inputs, args.output, args.calibration, args.overwrite, args.resume,
                               args.inside_input)
     todo = [j for j in jobs if j.action == "correct"]
@@ -257,9 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--codecs", choices=["auto", "gpu", "cpu"], default="auto",
                    help="JPEG to JPEG: decode and encode on the GPU with nvImageCodec (gpu; auto when it is "
                         "installed and the devices are CUDA) or with OpenImageIO on the host cores (cpu)")
-    k.add_argument("--gpu-encode-only", action="store_true",
-                   help="with GPU codecs, encode every JPEG on the GPU (default: the host's cores encode part of "
-                        "each batch, as many as keep them busy)")
+    k.add_argument("--host-encode", action="store_true",
+                   help="with GPU codecs, let the host's cores encode part of each batch (default: every JPEG is "
+                        "encoded on the GPU, which measured faster)")
     k.add_argument("--summary", metavar="FILE.json", help="write a JSON summary")
     k.set_defaults(func=_cmd_correct)
 
