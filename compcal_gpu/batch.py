@@ -19,10 +19,10 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ._io import atomic_write_bytes, is_partial_of
-from .gpu_jpeg import (JPEG_EXTENSIONS, HostShare, app_segments, available, encode_on_host, give_codec, take_codec,
-                       with_segments)
+from .gpu_jpeg import (JPEG_EXTENSIONS, HostShare, app_segments, available, encode_on_host, frame_header, give_codec,
+                       take_codec, with_segments)
 from .calibration import Calibration
-from .images import ImageError, image_extensions, open_image, read_image, write_image
+from .images import ImageError, image_extensions, read_image, write_image
 from .multi import CorrectorCache, DevicePool, fast_switching, resolve_devices
 from .progress import Progress
 
@@ -248,10 +248,11 @@ def _decode(job, size):
 
 @dataclass
 class _Jpeg:
-    """A JPEG read for the GPU codec path: its bytes, header spec and metadata segments."""
+    """A JPEG read for the GPU codec path: its bytes, chroma subsampling (OpenImageIO's name, None
+    for 4:2:0 or unnamed) and metadata segments."""
 
     data: bytes
-    spec: object
+    subsampling: str | None
     segments: list
     shape: tuple
 
@@ -262,26 +263,26 @@ def _gpu_jpeg_job(job) -> bool:
 
 
 def _read_jpeg(job, size):
-    """The GPU codec path's decode stage on the host: the file's bytes and header. A JPEG that is
-    not 3-channel 8-bit is decoded here by OpenImageIO instead (an ImageData)."""
+    """The GPU codec path's decode stage on the host: the file's bytes, its frame header and
+    metadata segments, read once. A JPEG that is not 3-component 8-bit Huffman-coded DCT (what
+    nvImageCodec decodes), or whose header our parser does not follow, is decoded here by
+    OpenImageIO instead (an ImageData), which also words the error for a broken file."""
     t0 = time.perf_counter()
-    inp = open_image(job.src)
-    spec = inp.spec()
-    inp.close()
-    _check_size(job, spec.width, spec.height, size)
-    if spec.nchannels != 3 or str(spec.format) != "uint8":
-        return _decode(job, size)
     with open(job.src, "rb") as f:
         data = f.read()
     try:
+        head = frame_header(data)
         segments = app_segments(data)
-    except ValueError:  # a header our parser does not follow: OpenImageIO's path decides
+    except ValueError:
         return _decode(job, size)
-    return _Jpeg(data, spec, segments, (spec.height, spec.width, 3)), time.perf_counter() - t0
+    if head.components != 3 or head.precision != 8 or not head.huffman_dct or head.height == 0:
+        return _decode(job, size)
+    _check_size(job, head.width, head.height, size)
+    return _Jpeg(data, head.subsampling, segments, (head.height, head.width, 3)), time.perf_counter() - t0
 
 
 def _subsampling(item: _Jpeg):
-    return item.spec.get_string_attribute("jpeg:subsampling", "") or None
+    return item.subsampling
 
 
 def _write_jpeg(job, data, segments, quality=None, subsampling=None, share=None):

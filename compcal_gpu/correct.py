@@ -208,12 +208,12 @@ class Corrector:
     def _pick_fast(self):
         """The strip kernel for the current rows: without the alpha, radial or k2/k3 terms where
         every row's are zero."""
-        strip_u8 = kernels_module("strip_u8")
+        strip_u8, rm = kernels_module("strip_u8"), kernels_module("remap")
         _, h, w, ch = self.input_shape
         wo = self.geometry.size[0]
-        alpha = bool(np.any(self.rows[:, [0, 1, 2, 6, 7, 8]] != 0))
-        extended = bool(np.any(self.rows[:, [18, 20]] != 0))
-        radial = extended or bool(np.any(self.rows[:, 15] != 0))
+        alpha = bool(np.any(self.rows[:, list(rm.COLS_ALPHA)] != 0))
+        extended = bool(np.any(self.rows[:, [rm.COL_K2, rm.COL_K3]] != 0))
+        radial = extended or bool(np.any(self.rows[:, rm.COL_K] != 0))
         lanes, strip, frac = strip_u8.LANES, int(self.strip), self.fast_frac
         self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, strip, bool(self.per_frame), radial,
                                               extended)

@@ -21,6 +21,7 @@ decides how many images of each batch go to the host: as many as keep the host e
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 import os
 import threading
 import time
@@ -102,6 +103,44 @@ def app_segments(data: bytes) -> list[bytes]:
         ValueError: ``data`` is not a JPEG stream or its header is corrupt."""
     segs, _ = _segments(data)
     return [bytes(data[s:e]) for m, s, e in segs if _is_meta(m)]
+
+
+#: luma sampling factors (h, v) with 1 x 1 chroma -> OpenImageIO's ``jpeg:subsampling`` name
+_FACTORS = {(1, 1): "4:4:4", (2, 1): "4:2:2", (1, 2): "4:4:0", (2, 2): "4:2:0", (4, 1): "4:1:1"}
+
+
+@dataclass
+class FrameHeader:
+    """What a JPEG's frame header (SOF) says: size, components, sample precision, whether it is
+    baseline / extended / progressive Huffman coding (SOF0-2, what nvImageCodec decodes), and the
+    chroma subsampling as OpenImageIO names it (None when it has no such name)."""
+
+    width: int
+    height: int
+    components: int
+    precision: int
+    huffman_dct: bool
+    subsampling: str | None
+
+
+def frame_header(data: bytes) -> FrameHeader:
+    """The frame header of a JPEG stream (read from the bytes, no decoder).
+
+    Raises:
+        ValueError: not a JPEG stream, a corrupt header, or no frame header before the scan."""
+    segs, _ = _segments(data)
+    for m, s, e in segs:
+        if 0xC0 <= m <= 0xCF and m not in (0xC4, 0xC8, 0xCC):  # SOFn (not DHT, JPG, DAC)
+            if e - s < 10:
+                raise ValueError(f"JPEG frame header at byte {s} is cut short")
+            precision, height, width, nc = data[s + 4], int.from_bytes(data[s + 5:s + 7], "big"), \
+                int.from_bytes(data[s + 7:s + 9], "big"), data[s + 9]
+            if e - s < 10 + 3 * nc:
+                raise ValueError(f"JPEG frame header at byte {s} is cut short")
+            factors = [(data[s + 11 + 3 * c] >> 4, data[s + 11 + 3 * c] & 15) for c in range(nc)]
+            sub = _FACTORS.get(factors[0]) if nc == 3 and factors[1] == factors[2] == (1, 1) else None
+            return FrameHeader(width, height, nc, precision, m in (0xC0, 0xC1, 0xC2), sub)
+    raise ValueError("JPEG stream has no frame header before its scan")
 
 
 def with_segments(encoded: bytes, segments) -> bytes:

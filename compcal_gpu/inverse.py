@@ -48,8 +48,13 @@ def _radial_g(r, k, k2, k3):
 def radial_valid_radius(k: float, k2: float = 0.0, k3: float = 0.0) -> float:
     """Largest distorted radius (px from the centre) that has an inverse: ``inf`` when the radial
     map never folds (k >= 0 and k2 = k3 = 0, for example)."""
+    return _fold_and_limit(k, k2, k3)[1]
+
+
+def _fold_and_limit(k, k2, k3):
+    """(:func:`radial_fold`, :func:`radial_valid_radius`): the fold radius and its image."""
     r = radial_fold(k, k2, k3)
-    return np.inf if not np.isfinite(r) else float(_radial_g(r, k, k2, k3))
+    return r, (np.inf if not np.isfinite(r) else float(_radial_g(r, k, k2, k3)))
 
 
 def radial_limit(model: Model, params):
@@ -167,7 +172,7 @@ def invert_radial(points, k: float, center, k2: float = 0.0, k3: float = 0.0) ->
     """
     d = np.asarray(points, dtype=np.float64) - np.asarray(center, dtype=np.float64)
     rd2 = np.einsum("ij,ij->i", d, d)
-    limit = radial_valid_radius(k, k2, k3)
+    fold, limit = _fold_and_limit(k, k2, k3)
     bad = rd2 > limit * limit
     if bad.any():
         i = int(np.argmax(bad))
@@ -178,7 +183,7 @@ def invert_radial(points, k: float, center, k2: float = 0.0, k3: float = 0.0) ->
     if k2 == 0.0 and k3 == 0.0:
         return d * _radial_scale(k * rd2)[:, None] + center
     rd = np.sqrt(rd2)
-    r = _radial_root(rd, float(k), float(k2), float(k3), radial_fold(k, k2, k3))
+    r = _radial_root(rd, float(k), float(k2), float(k3), fold)
     with np.errstate(divide="ignore", invalid="ignore"):
         scale = np.where(rd > 0, r / rd, 1.0)
     return d * scale[:, None] + center

@@ -31,8 +31,11 @@ wp.set_module_options({"enable_backward": False})
 #: the kernels never cap their block count.
 LEAN = {"grid_stride": False} if "grid_stride" in inspect.signature(wp.kernel).parameters else {}
 
-#: Row layout of the coefficient array.
+#: Row layout of the coefficient array: its length and the columns the host reads by name (the
+#: kernels' :func:`load_coef` is the layout's definition).
 COEF_LEN = 21
+COLS_ALPHA = (0, 1, 2, 6, 7, 8)  # alpha_u, alpha_v: zero for the projective family
+COL_K, COL_CX, COL_CY, COL_K2, COL_Q, COL_K3 = 15, 16, 17, 18, 19, 20
 INTERPS = ("bilinear", "bicubic")
 BORDERS = ("constant", "replicate", "reflect")
 
@@ -79,7 +82,7 @@ def coef_struct(row) -> Coef:
     c = Coef()
     c.au, c.bu, c.av = wp.vec3(*r[0:3]), wp.vec3(*r[3:6]), wp.vec3(*r[6:9])
     c.bv, c.g = wp.vec3(*r[9:12]), wp.vec3(*r[12:15])
-    c.k, c.cx, c.cy, c.k2, c.q, c.k3 = r[15], r[16], r[17], r[18], r[19], r[20]
+    c.k, c.cx, c.cy, c.k2, c.q, c.k3 = r[COL_K], r[COL_CX], r[COL_CY], r[COL_K2], r[COL_Q], r[COL_K3]
     return c
 
 

@@ -406,3 +406,41 @@ def test_gpu_codec_path_over_a_device_list(tmp_path, rng):
         assert s.done == 6 and not s.failed
     for i in range(6):
         assert (tmp_path / "one" / f"{i}.jpg").read_bytes() == (tmp_path / "two" / f"{i}.jpg").read_bytes()
+
+
+@pytest.mark.parametrize("factor,name", [("444", "4:4:4"), ("422", "4:2:2"), ("420", "4:2:0"), ("440", "4:4:0"),
+                                         ("411", "4:1:1")])
+@pytest.mark.parametrize("progressive", [False, True])
+def test_jpeg_frame_header(factor, name, progressive, rng):
+    """The frame header read from the bytes against what libjpeg-turbo (OpenCV) was asked to write
+    and what it decodes: size, components, precision, subsampling."""
+    import cv2
+
+    from compcal_gpu.gpu_jpeg import frame_header
+
+    img = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                                         getattr(cv2, "IMWRITE_JPEG_SAMPLING_FACTOR_" + factor),
+                                         cv2.IMWRITE_JPEG_PROGRESSIVE, int(progressive)])
+    head = frame_header(buf.tobytes())
+    assert (head.width, head.height) == cv2.imdecode(buf, cv2.IMREAD_COLOR).shape[1::-1] == (53, 37)
+    assert (head.components, head.precision, head.huffman_dct, head.subsampling) == (3, 8, True, name)
+
+
+def test_jpeg_frame_header_grey_and_broken(rng):
+    import cv2
+
+    from compcal_gpu.gpu_jpeg import frame_header
+
+    ok, buf = cv2.imencode(".jpg", rng.integers(0, 256, (20, 30), dtype=np.uint8))
+    data = buf.tobytes()
+    head = frame_header(data)
+    assert (head.width, head.height, head.components, head.subsampling) == (30, 20, 1, None)
+    sof = data.index(b"\xff\xc0")
+    with pytest.raises(ValueError, match="cut short|runs past"):
+        frame_header(data[:sof + 8])
+    with pytest.raises(ValueError, match="no SOI"):
+        frame_header(b"GIF89a" + data)
+    no_sof = data[:sof] + data[sof + 2 + int.from_bytes(data[sof + 2:sof + 4], "big"):]
+    with pytest.raises(ValueError, match="no frame header"):
+        frame_header(no_sof)

@@ -1,3 +1,4 @@
+import argparse
 import subprocess
 import sys
 import tempfile
@@ -42,3 +43,25 @@ def test_unwritable_output_is_a_one_line_error(tmp_path):
     p = run("paper", "--out", str(blocker / "sub"))
     assert p.returncode == 2
     assert "Traceback" not in p.stderr and p.stderr.startswith("compcal: error:")
+
+
+def test_cli_choices_match_the_library():
+    """The command line lists its choices literally (so that it starts without importing the
+    library); each list must equal the constant the library validates against."""
+    from compcal_gpu.batch import CODECS
+    from compcal_gpu.cli import build_parser
+    from compcal_gpu.correct import BORDERS, INTERPS, WHATS
+    from compcal_gpu.detect import TARGETS
+    from compcal_gpu.geometry import MODES
+
+    want = {"--interp": INTERPS, "--border": BORDERS, "--what": WHATS, "--target": TARGETS,
+            "--mode": MODES, "--codecs": CODECS}
+    seen = set()
+    parser = build_parser()
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)][0]
+    for name, sub in subs.choices.items():
+        for action in sub._actions:
+            for flag in set(action.option_strings) & set(want):
+                assert tuple(action.choices) == tuple(want[flag]), (name, flag)
+                seen.add(flag)
+    assert seen == set(want)

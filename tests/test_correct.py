@@ -5,6 +5,7 @@ import pytest
 
 import compcal_gpu as cc
 from compcal_gpu.models import MODELS
+from compcal_gpu._kernels import kernels_module
 
 from reference import reference_correct, to_dtype
 
@@ -258,10 +259,11 @@ def test_strip_uint8_kernel_equals_the_plain_kernel(channels, border, name, rng)
     cal = random_calibration(rng, name, w, h)
     fast = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0)
     rows = fast.rows
-    assert np.any(rows[:, [0, 1, 2, 6, 7, 8]] != 0) == (name == "paper")
-    assert np.any(rows[:, 15] != 0) == (name != "perspective")
-    assert np.any(rows[:, [18, 20]] != 0) == name.startswith("projective+k2")
-    assert np.any(rows[:, 20] != 0) == (name == "projective+k2+k3")
+    rm = kernels_module("remap")
+    assert np.any(rows[:, list(rm.COLS_ALPHA)] != 0) == (name == "paper")
+    assert np.any(rows[:, rm.COL_K] != 0) == (name != "perspective")
+    assert np.any(rows[:, [rm.COL_K2, rm.COL_K3]] != 0) == name.startswith("projective+k2")
+    assert np.any(rows[:, rm.COL_K3] != 0) == (name == "projective+k2+k3")
     slow = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0, vectorize=False)
     assert fast.fast is not None and slow.fast is None
     a, b = fast(frames).astype(int), slow(frames).astype(int)
@@ -374,7 +376,6 @@ def test_strip_kernel_pixels_per_thread_keep_the_accuracy(channels, w, rng):
 
 def test_magic_division_constants_divide_exactly(rng):
     # the CUDA branch of kernels.strip_u8.divide, emulated with Python integers, against //
-    from compcal_gpu._kernels import kernels_module
 
     divisor_magic = kernels_module("strip_u8").divisor_magic
     divisors = [1, 2, 3, 5, 7, 30, 32, 960, 1080, 2160, 4095, 65537, 2 ** 31 - 1] + list(rng.integers(1, 2 ** 20, 40))
