@@ -31,6 +31,8 @@ HALO = 2.0  # across-line window beyond half the line width, px
 INNER_PAD = 2.0  # columns (rows) skipped at a crossing: 0.75 line widths plus this, px
 PASSES_W = 3  # iterations of the weighted centroid
 TWO_PASS = True  # refine again from the refined positions (windows centred on the lines)
+FIRST_ALONG = 1.9  # the first pass only centres the windows and directions: one cell each side
+FIRST_PASSES = 1  # and one weighted-centroid iteration
 COMPLETE_ROUNDS = 4  # rings of crossings added by prediction (corners of strong distortion)
 COMPLETE_MARGIN = 2.0  # px from the border for a crossing found by prediction
 COMPLETE_SCATTER = 4.0  # a predicted crossing's line fits may scatter this many times the typical
@@ -264,7 +266,7 @@ def _crossings_along(points, indices, dirs, reach):
     return out
 
 
-def _line_centres(g, p, t, reach, lw, polarity, near=None):
+def _line_centres(g, p, t, reach, lw, polarity, near=None, along=ALONG, passes=PASSES_W):
     """Centres of one line through each point, on the pixel grid (no interpolation).
 
     For a line closer to horizontal, each pixel column near the point gives the darkness-weighted
@@ -281,7 +283,7 @@ def _line_centres(g, p, t, reach, lw, polarity, near=None):
     slope = np.where(col, t[:, 1] / np.where(col, t[:, 0], 1.0), t[:, 0] / np.where(col, 1.0, t[:, 1]))
     r_in = np.full(len(p), np.ceil(0.75 * lw + INNER_PAD))
     proj = np.where(col, np.abs(t[:, 0]), np.abs(t[:, 1]))
-    r_out = np.maximum(np.floor(ALONG * reach * proj), r_in + 3)
+    r_out = np.maximum(np.floor(along * reach * proj), r_in + 3)
     smax = int(r_out.max())
     steps = np.arange(-smax, smax + 1)
     along = np.round(pa)[:, None] + steps[None, :]  # integer columns (or rows)
@@ -326,7 +328,7 @@ def _line_centres(g, p, t, reach, lw, polarity, near=None):
     # symmetric profile at its fixed point (the weights are wide enough to sum smoothly)
     sw = max(1.2, 0.45 * lw)
     c2 = np.float32(-0.5 / sw ** 2)
-    for _ in range(PASSES_W):
+    for _ in range(passes):
         d = offs_f[None, :] - pos[:, None]
         wts = ink * np.exp(d * d * c2)
         den = wts @ one
@@ -384,7 +386,7 @@ def _powers(x):
     return out
 
 
-def _refine_lines(g, pts, indices, lw, polarity, only=None):
+def _refine_lines(g, pts, indices, lw, polarity, only=None, along=ALONG, passes=PASSES_W):
     """Sub-pixel crossings by intersecting locally fitted line centres. Returns (points, ok,
     scatter): scatter is the larger RMS deviation of the two lines' centres from their fits (px).
     ``only`` (N,) bool limits the work to some points (the others only lend their positions to
@@ -402,7 +404,8 @@ def _refine_lines(g, pts, indices, lw, polarity, only=None):
     good = np.ones(len(p), bool)
     scatter = np.zeros(len(p))
     for a in range(2):
-        rel, pos, wgt, col = _line_centres(g, p, dirs[ok, a], reach[ok].min(axis=1), lw, polarity, near[ok, a])
+        rel, pos, wgt, col = _line_centres(g, p, dirs[ok, a], reach[ok].min(axis=1), lw, polarity, near[ok, a],
+                                           along, passes)
         q, cov, gd = _fit_poly(rel, pos, wgt)
         fits.append(q)
         modes.append(col)
@@ -468,7 +471,7 @@ def _lines(g):
         raise DetectionError(str(exc)) from None
     cents = cand[keep]
     # two passes: refine, then refine again from the refined positions (better directions)
-    pts, ok, scatter, se = _refine_lines(g, cents, idx, lw, polarity)
+    pts, ok, scatter, se = _refine_lines(g, cents, idx, lw, polarity, along=FIRST_ALONG, passes=FIRST_PASSES)
     if TWO_PASS:
         pts2, ok2, scatter, se = _refine_lines(g, np.where(ok[:, None], pts, cents), idx, lw, polarity)
         ok &= ok2

@@ -1,0 +1,254 @@
+"""A baseline JPEG encoder in Warp kernels, for batches of corrected images on the device.
+
+nvImageCodec's GPU encoder serialises at about 900-1,000 1080p images/s on an H100 (session 7),
+which caps the folder pipeline. This encoder runs the whole encode as three kernel launches a
+batch (:mod:`kernels.jpeg_enc`): DCT and quantisation one thread a block, Huffman coding one
+thread a restart segment (an MCU row; the stream carries a DRI marker, so the segments are
+independent), and packing. The host only downloads the packed bytes and writes the headers.
+
+Tables: libjpeg's, taken from a tiny image libjpeg-turbo (OpenCV) encodes at the same quality
+and subsampling: the quantisation tables of that quality and the standard Huffman tables
+(T.81 Annex K), so the output decodes like libjpeg-turbo's own at that quality (the DCT is
+float32 here, libjpeg's is integer: a code value apart at most in nearly all pixels).
+"""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from ._kernels import kernels_module
+from .gpu_jpeg import _segments
+
+__all__ = ["JpegTables", "WarpJpegEncoder", "jpeg_tables", "SUBSAMPLINGS"]
+
+#: OpenImageIO's subsampling names -> luma blocks an MCU (across, down)
+SUBSAMPLINGS = {"4:4:4": (1, 1), "4:2:2": (2, 1), "4:2:0": (2, 2), "4:4:0": (1, 2), "4:1:1": (4, 1)}
+#: bytes a block may take in a segment's slot on average before the segment goes to another
+#: encoder (photos at quality 95 take about 12; pure noise about 60)
+SLOT_BYTES_PER_BLOCK = 96
+
+
+def _zigzag() -> np.ndarray:
+    """(64,) the natural (row * 8 + column) index of each zigzag position."""
+    order = sorted(((i, j) for i in range(8) for j in range(8)),
+                   key=lambda p: (p[0] + p[1], p[0] if (p[0] + p[1]) % 2 else p[1]))
+    return np.array([i * 8 + j for i, j in order], dtype=np.int32)
+
+
+ZIGZAG = _zigzag()
+
+
+def _dct_matrix() -> np.ndarray:
+    u = np.arange(8)[:, None]
+    x = np.arange(8)[None, :]
+    c = np.where(u == 0, np.sqrt(0.5), 1.0)
+    return (0.5 * c * np.cos((2 * x + 1) * u * np.pi / 16)).astype(np.float32)
+
+
+def _huffman_codes(counts, symbols, size):
+    """(codes, lengths) (size,) of a canonical Huffman table (T.81 Annex C)."""
+    codes = np.zeros(size, np.int32)
+    lengths = np.zeros(size, np.int32)
+    code, k = 0, 0
+    for length in range(1, 17):
+        for _ in range(counts[length - 1]):
+            codes[symbols[k]] = code
+            lengths[symbols[k]] = length
+            code += 1
+            k += 1
+        code <<= 1
+    return codes, lengths
+
+
+class JpegTables:
+    """Header segments and kernel tables of one quality and subsampling (see :func:`jpeg_tables`).
+
+    Attributes:
+        factors: (h, v) luma blocks an MCU.
+        qt: (2, 64) float32 quantisation tables (luma, chroma), natural order.
+        dc_code, dc_len: (2, 16) int32; ac_code, ac_len: (2, 256) int32.
+        dqt, dht: the template's DQT and DHT segments (bytes, with markers).
+        sof: the template's SOF0 segment (its size bytes are replaced per image).
+        sos: the template's SOS segment.
+    """
+
+    def __init__(self, template: bytes, factors):
+        self.factors = tuple(factors)
+        segs, sos_at = _segments(template)
+        qt = {}
+        dc, ac = {}, {}
+        self.dqt, self.dht, self.sof = b"", b"", None
+        for m, s, e in segs:
+            body = template[s + 4:e]
+            if m == 0xDB:
+                self.dqt += template[s:e]
+                i = 0
+                while i < len(body):
+                    pq, tq = body[i] >> 4, body[i] & 15
+                    if pq:
+                        raise ValueError("16-bit quantisation tables are not supported")
+                    vals = np.frombuffer(body[i + 1:i + 65], np.uint8).astype(np.float32)
+                    table = np.empty(64, np.float32)
+                    table[ZIGZAG] = vals
+                    qt[tq] = table
+                    i += 65
+            elif m == 0xC4:
+                self.dht += template[s:e]
+                i = 0
+                while i < len(body):
+                    tc, th = body[i] >> 4, body[i] & 15
+                    counts = list(body[i + 1:i + 17])
+                    n = sum(counts)
+                    symbols = list(body[i + 17:i + 17 + n])
+                    (dc if tc == 0 else ac)[th] = _huffman_codes(counts, symbols, 16 if tc == 0 else 256)
+                    i += 17 + n
+            elif m == 0xC0:
+                self.sof = template[s:e]
+        end = sos_at + 2 + int.from_bytes(template[sos_at + 2:sos_at + 4], "big")
+        self.sos = template[sos_at:end]
+        comps = self.sof[10:10 + 9]  # (id, factors, table) x 3
+        qsel = [comps[2], comps[5], comps[8]]
+        hsel = [self.sos[6], self.sos[8], self.sos[10]]  # (Td << 4 | Ta) of each component
+        if qsel[1] != qsel[2] or hsel[1] != hsel[2]:
+            raise ValueError("the template's chroma components use different tables")
+        self.qt = np.stack([qt[qsel[0]], qt[qsel[1]]])
+        self.dc_code = np.stack([dc[hsel[0] >> 4][0], dc[hsel[1] >> 4][0]])
+        self.dc_len = np.stack([dc[hsel[0] >> 4][1], dc[hsel[1] >> 4][1]])
+        self.ac_code = np.stack([ac[hsel[0] & 15][0], ac[hsel[1] & 15][0]])
+        self.ac_len = np.stack([ac[hsel[0] & 15][1], ac[hsel[1] & 15][1]])
+
+    def header(self, width: int, height: int, restart: int) -> bytes:
+        """SOI, DQT, SOF0 (this size), DHT, DRI (``restart`` MCUs) and SOS."""
+        sof = self.sof[:5] + int(height).to_bytes(2, "big") + int(width).to_bytes(2, "big") + self.sof[9:]
+        dri = b"\xff\xdd\x00\x04" + int(restart).to_bytes(2, "big")
+        return b"\xff\xd8" + self.dqt + sof + self.dht + dri + self.sos
+
+
+@functools.lru_cache(maxsize=32)
+def jpeg_tables(quality: int, subsampling: str = "4:2:0") -> JpegTables:
+    """The tables libjpeg-turbo uses at ``quality`` (1-100) and ``subsampling`` (a key of
+    :data:`SUBSAMPLINGS`), read from a 16 x 16 image it encodes (cached)."""
+    import cv2
+
+    if subsampling not in SUBSAMPLINGS:
+        raise ValueError(f"subsampling must be one of {sorted(SUBSAMPLINGS)}, got {subsampling!r}")
+    if not 1 <= int(quality) <= 100:
+        raise ValueError(f"quality must be 1..100, got {quality!r}")
+    h, v = SUBSAMPLINGS[subsampling]
+    factor = {"4:4:4": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444, "4:2:2": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422,
+              "4:2:0": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420, "4:4:0": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_440,
+              "4:1:1": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_411}[subsampling]
+    ok, buf = cv2.imencode(".jpg", np.full((16, 16, 3), 128, np.uint8),
+                           [cv2.IMWRITE_JPEG_QUALITY, int(quality), cv2.IMWRITE_JPEG_SAMPLING_FACTOR, factor,
+                            cv2.IMWRITE_JPEG_OPTIMIZE, 0, cv2.IMWRITE_JPEG_PROGRESSIVE, 0])
+    if not ok:
+        raise RuntimeError("libjpeg-turbo could not encode the table template")
+    return JpegTables(buf.tobytes(), (h, v))
+
+
+class WarpJpegEncoder:
+    """Baseline JPEG encoding of batches of same-sized RGB uint8 images on one Warp device.
+
+    Args:
+        device: the Warp device (CUDA, or the CPU device for tests).
+    """
+
+    def __init__(self, device):
+        import warp as wp
+
+        self.wp, self.device = wp, device
+        self.k = kernels_module("jpeg_enc")
+        self._const = {}
+        self._buffers = {}
+        self.dct = wp.array(_dct_matrix(), dtype=wp.float32, device=device)
+        self.zigzag = wp.array(ZIGZAG, dtype=int, device=device)
+
+    def _tables(self, quality, subsampling):
+        key = (int(quality), subsampling)
+        if key not in self._const:
+            t = jpeg_tables(*key)
+            wp, d = self.wp, self.device
+            self._const[key] = (t, wp.array(t.qt, dtype=wp.float32, device=d),
+                                *(wp.array(a, dtype=int, device=d) for a in (t.dc_code, t.dc_len, t.ac_code, t.ac_len)))
+        return self._const[key]
+
+    def _buffer(self, name, shape, dtype):
+        b = self._buffers.get(name)
+        if b is None or b.shape != tuple(shape) or b.dtype != dtype:
+            b = self._buffers[name] = self.wp.empty(shape, dtype=dtype, device=self.device)
+        return b
+
+    def _check(self, images):
+        wp = self.wp
+        if not isinstance(images, wp.array) or images.ndim != 4 or images.shape[3] != 3 or images.dtype != wp.uint8:
+            raise ValueError(f"images must be a (N, H, W, 3) uint8 Warp array, got "
+                             f"{getattr(images, 'shape', None)} {getattr(images, 'dtype', type(images))}")
+        if not images.is_contiguous:
+            raise ValueError("images must be contiguous")
+        if images.device != self.device:
+            raise ValueError(f"images are on {images.device}, the encoder on {self.device}")
+
+    def _coefficients(self, images, t, qt, stream):
+        """(coef (N * B, 64) int16 Warp array, MCUs across, MCUs down, blocks an image)."""
+        wp = self.wp
+        n, h, w, _ = images.shape
+        hm, vm = t.factors
+        mx, my = -(-w // (8 * hm)), -(-h // (8 * vm))
+        bpi = mx * my * (hm * vm + 2)
+        flat = wp.array(ptr=images.ptr, dtype=wp.uint8, shape=(n * h * w * 3,), device=self.device)
+        coef = self._buffer("coef", (n * bpi, 64), wp.int16)
+        wp.launch(self.k.fdct_quant, dim=n * bpi, device=self.device, stream=stream,
+                  inputs=[flat, h, w, mx, hm, vm, bpi, self.dct, qt, self.zigzag], outputs=[coef])
+        return coef, mx, my, bpi
+
+    def quantised(self, images, quality: int = 95, subsampling: str = "4:2:0"):
+        """The quantised DCT coefficients the encoder codes: (N, MCUs, blocks an MCU, 64) int16 in
+        zigzag order, MCUs row by row, an MCU's luma blocks row by row, then Cb, Cr."""
+        self._check(images)
+        t, qt = self._tables(quality, subsampling)[:2]
+        coef, mx, my, bpi = self._coefficients(images, t, qt, None)
+        return coef.numpy().reshape(images.shape[0], mx * my, -1, 64)
+
+    def encode(self, images, quality: int = 95, subsampling: str = "4:2:0", stream=None) -> list:
+        """Encode ``images``, a Warp array (N, H, W, 3) uint8 RGB, contiguous, on this device.
+
+        Returns (N,) JPEG streams (bytes; a JFIF-free header: add metadata with
+        :func:`compcal_gpu.gpu_jpeg.with_segments`), None for an image whose entropy-coded data
+        outgrew its slots (pure noise, say: encode that one elsewhere).
+        """
+        wp, k = self.wp, self.k
+        self._check(images)
+        n, h, w, _ = images.shape
+        t, qt, dcc, dcl, acc, acl = self._tables(quality, subsampling)
+        hm, vm = t.factors
+        coef, mx, my, bpi = self._coefficients(images, t, qt, stream)
+        cap = SLOT_BYTES_PER_BLOCK * mx * (hm * vm + 2)
+        seg = self._buffer("seg", (n * my * cap,), wp.uint8)
+        seg_len = self._buffer("seg_len", (n * my,), int)
+        wp.launch(k.huffman, dim=n * my, device=self.device, stream=stream,
+                  inputs=[coef, mx, my, hm, vm, bpi, dcc, dcl, acc, acl, cap], outputs=[seg, seg_len])
+        lengths = seg_len.numpy().reshape(n, my).astype(np.int64)  # (synchronises)
+        bad = (lengths < 0).any(axis=1)
+        sizes = np.where(lengths < 0, 0, lengths)
+        sizes[:, :-1] += 2  # the RST markers
+        sizes[bad] = 0
+        offsets = np.concatenate([[0], np.cumsum(sizes.ravel())])
+        total = int(offsets[-1])
+        out = [None] * n
+        if total:
+            good_len = np.where(bad[:, None], 0, lengths).ravel().astype(np.int32)
+            packed = self._buffers.get("packed")
+            if packed is None or packed.shape[0] < total:
+                packed = self._buffers["packed"] = wp.empty(2 * total, dtype=wp.uint8, device=self.device)
+            wp.launch(k.pack, dim=n * my, device=self.device, stream=stream,
+                      inputs=[seg, wp.array(good_len, dtype=int, device=self.device), cap, my,
+                              wp.array(offsets[:-1].astype(np.int32), dtype=int, device=self.device)],
+                      outputs=[packed])
+            data = packed[:total].numpy()  # (a copy on CUDA; the buffer itself on the CPU device, read at once)
+            head = t.header(w, h, mx)
+            for i in range(n):
+                if not bad[i]:
+                    a, b = offsets[i * my], offsets[(i + 1) * my]
+                    out[i] = head + data[a:b].tobytes() + b"\xff\xd9"
+        return out
