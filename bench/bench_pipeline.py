@@ -342,6 +342,10 @@ def main():
                          ("GPU codecs, batch 32", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 32}),
                          ("GPU codecs + host encode split (--host-encode)", {"codecs": "gpu", "jobs": 0,
                                                                               "host_encode": True}),
+                         ("GPU codecs, Warp JPEG encoder", {"codecs": "gpu", "jobs": 0, "jpeg_encoder": "warp"}),
+                         ("Warp JPEG encoder, 16+16 threads", {"codecs": "gpu", "jpeg_encoder": "warp"}),
+                         ("Warp JPEG encoder, batch 32", {"codecs": "gpu", "jobs": 0, "jpeg_encoder": "warp",
+                                                          "jpeg_batch": 32}),
                          ("GPU codecs, defaults again", {"codecs": "gpu", "jobs": 0})]
             if os.environ.get("BENCH_MORE"):  # tuning rows
                 variants += [("split, 8 threads", {"codecs": "gpu", "jobs": 8, "host_encode": True}),

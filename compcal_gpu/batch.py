@@ -19,8 +19,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ._io import atomic_write_bytes, is_partial_of
-from .gpu_jpeg import (JPEG_EXTENSIONS, HostShare, app_segments, available, encode_on_host, frame_header, give_codec,
-                       take_codec, with_segments)
+from .gpu_jpeg import (ENCODERS, JPEG_EXTENSIONS, HostShare, app_segments, available, encode_on_host, frame_header,
+                       give_codec, take_codec, with_segments)
 from .calibration import Calibration
 from .images import ImageError, image_extensions, read_image, write_image
 from .multi import CorrectorCache, DevicePool, fast_switching, resolve_devices
@@ -64,10 +64,13 @@ class BatchOptions:
     gpu_workers: int = 2  # worker threads a CUDA device (each with its own stream and staging)
     jpeg_batch: int = 64  # JPEGs per batch on the GPU codec path (nvImageCodec gains from large ones)
     host_encode: bool = False  # GPU codec path: the host's write threads encode part of each batch
+    jpeg_encoder: str = "nvimgcodec"  # GPU codec path's encoder: "nvimgcodec" or "warp" (compcal_gpu.jpeg_encode)
 
     def __post_init__(self):
         if self.codecs not in CODECS:
             raise ValueError(f"codecs must be one of {', '.join(CODECS)}, got {self.codecs!r}")
+        if self.jpeg_encoder not in ENCODERS:
+            raise ValueError(f"jpeg_encoder must be one of {', '.join(ENCODERS)}, got {self.jpeg_encoder!r}")
         if int(self.jpeg_batch) < 1:
             raise ValueError(f"jpeg_batch must be at least 1, got {self.jpeg_batch!r}")
         if int(self.gpu_workers) < 1:
@@ -210,13 +213,14 @@ class _Kernels:
         self.correctors = CorrectorCache(calibration, interp=opts.interp, border=opts.border, fill=opts.fill,
                                          what=opts.what, mode=opts.mode)
         self.quality = int(opts.quality)
+        self.jpeg_encoder = opts.jpeg_encoder
 
     def run_jpeg(self, device, items: list, share=None) -> list:
         """Same-sized :class:`_Jpeg` items through the calling worker's own :class:`JpegCodec`:
         encoded bytes (without metadata) each, an RGB array for one left to the host's encoder
         (``share``, a :class:`~compcal_gpu.gpu_jpeg.HostShare`), None where nvImageCodec could
         not decode one."""
-        codec = take_codec(device)
+        codec = take_codec(device, self.jpeg_encoder)
         try:
             return codec.run(self.correctors, [it.data for it in items], self.quality,
                              [_subsampling(it) for it in items], items[0].shape, share)
@@ -326,7 +330,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
         threads = min(threads, GPU_JPEG_THREADS)
         write_threads = write_threads if opts.host_encode else threads
     # host encodes kept in flight on the GPU codec path: two a write thread
-    share = HostShare(2 * write_threads if gpu_jpeg and opts.host_encode else 0)
+    share = HostShare(2 * write_threads if gpu_jpeg and opts.host_encode and opts.jpeg_encoder == "nvimgcodec" else 0)
     summary = BatchSummary(total=len(jobs), skipped=len(jobs) - len(todo))
     progress = progress or Progress(len(todo), quiet=True)
     kernels = _Kernels(calibration, opts)

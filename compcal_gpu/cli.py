@@ -117,7 +117,8 @@ def _cmd_correct(args) -> int:
     cal = Calibration.load(args.calibration)
     opts = BatchOptions(batch=args.batch, jobs=args.jobs, device=args.device, interp=args.interp, border=args.border,
                         fill=args.fill, what=args.what, mode=args.mode, quality=args.quality,
-                        metadata=not args.no_metadata, codecs=args.codecs, host_encode=args.host_encode)
+                        metadata=not args.no_metadata, codecs=args.codecs, host_encode=args.host_encode,
+                        jpeg_encoder=args.jpeg_encoder)
     jobs, ignored = plan_jobs(args.inputs, args.output, args.calibration, args.overwrite, args.resume,
                               args.inside_input)
     todo = [j for j in jobs if j.action == "correct"]
@@ -257,6 +258,9 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--codecs", choices=["auto", "gpu", "cpu"], default="auto",
                    help="JPEG to JPEG: decode and encode on the GPU with nvImageCodec (gpu; auto when it is "
                         "installed and the devices are CUDA) or with OpenImageIO on the host cores (cpu)")
+    k.add_argument("--jpeg-encoder", choices=["nvimgcodec", "warp"], default="nvimgcodec",
+                   help="with GPU codecs, what encodes: nvImageCodec's encoder, or compcal's own baseline JPEG "
+                        "encoder in Warp kernels (libjpeg's tables at --quality, restart markers every MCU row)")
     k.add_argument("--host-encode", action="store_true",
                    help="with GPU codecs, let the host's cores encode part of each batch (default: every JPEG is "
                         "encoded on the GPU, which measured faster)")

@@ -204,19 +204,24 @@ _pool: dict = {}  # device -> idle JpegCodec objects (their set-up costs tens of
 _pool_lock = threading.Lock()
 
 
-def take_codec(device) -> "JpegCodec":
-    """An idle :class:`JpegCodec` for ``device`` from the process-wide pool (a new one if none is
-    idle); give it back with :func:`give_codec`."""
+#: what encodes on the GPU codec path: nvImageCodec's encoder, or our Warp kernels
+#: (:mod:`compcal_gpu.jpeg_encode`)
+ENCODERS = ("nvimgcodec", "warp")
+
+
+def take_codec(device, encoder: str = "nvimgcodec") -> "JpegCodec":
+    """An idle :class:`JpegCodec` for ``device`` and ``encoder`` from the process-wide pool (a new
+    one if none is idle); give it back with :func:`give_codec`."""
     with _pool_lock:
-        idle = _pool.setdefault(str(device), [])
+        idle = _pool.setdefault((str(device), encoder), [])
         if idle:
             return idle.pop()
-    return JpegCodec(device)
+    return JpegCodec(device, encoder)
 
 
 def give_codec(codec: "JpegCodec") -> None:
     with _pool_lock:
-        _pool.setdefault(str(codec.device), []).append(codec)
+        _pool.setdefault((str(codec.device), codec.encoder_name), []).append(codec)
 
 
 class JpegCodec:
@@ -225,11 +230,17 @@ class JpegCodec:
 
     Args:
         device: the Warp device (CUDA: nvImageCodec on that card; CPU: its CPU codecs).
+        encoder: one of :data:`ENCODERS`: ``"warp"`` encodes with
+            :class:`~compcal_gpu.jpeg_encode.WarpJpegEncoder` on the device (nvImageCodec's
+            encoder then only takes the images that outgrow its slots).
     """
 
-    def __init__(self, device):
+    def __init__(self, device, encoder: str = "nvimgcodec"):
         from .correct import _wp
 
+        if encoder not in ENCODERS:
+            raise ValueError(f"encoder must be one of {', '.join(ENCODERS)}, got {encoder!r}")
+        self.encoder_name = encoder
         nv = _nv()
         if nv is None:
             raise RuntimeError("nvImageCodec is not installed (pip install compcal-gpu[nvimgcodec])")
@@ -245,6 +256,11 @@ class JpegCodec:
             self.encoder = nv.Encoder(device_id=nv.NVIMGCODEC_DEVICE_CPU_ONLY, backends=cpu)
             self.stream = None
         self.dparams = nv.DecodeParams(apply_exif_orientation=False, color_spec=nv.ColorSpec.SRGB)
+        self.warp_encoder = None
+        if encoder == "warp":
+            from .jpeg_encode import WarpJpegEncoder
+
+            self.warp_encoder = WarpJpegEncoder(device)
         self._out = {}
         # seconds in each stage of run (download: images handed to the host's encoder)
         self.stage_s = {"decode": 0.0, "correct": 0.0, "download": 0.0, "encode": 0.0}
@@ -254,6 +270,54 @@ class JpegCodec:
         css = getattr(nv.ChromaSubsampling, "CSS_" + _SUBSAMPLING.get(subsampling, "420"))
         return nv.EncodeParams(quality_type=nv.QualityType.QUALITY, quality_value=float(quality),
                                chroma_subsampling=css)
+
+    def _src(self, im):
+        """A decoded image as a (1, H, W, C) Warp array on the device (in place on CUDA)."""
+        wp = self.wp
+        h, w, c = im.shape
+        if not self.device.is_cuda:
+            return wp.array(np.ascontiguousarray(np.asarray(im))[None], dtype=wp.uint8, device=self.device)
+        cai = im.__cuda_array_interface__
+        strides = cai.get("strides") or (w * c, c, 1)
+        return wp.array(ptr=int(cai["data"][0]), dtype=wp.uint8, shape=(1, h, w, c),
+                        strides=(h * strides[0],) + tuple(strides), device=self.device)
+
+    def _run_warp(self, correctors, done, out, quality, subsampling, t1):
+        """The rest of :meth:`run` with the Warp encoder: each chroma subsampling's images corrected
+        into one (n, H, W, 3) batch, encoded in one call; nvImageCodec encodes the few that
+        outgrow the encoder's slots."""
+        from .jpeg_encode import SUBSAMPLINGS
+
+        nv, wp = self.nv, self.wp
+        cs = self.stream.cuda_stream if self.stream is not None else 0
+        by_sub = {}
+        for i, im in done:
+            by_sub.setdefault(subsampling[i] if subsampling[i] in SUBSAMPLINGS else "4:2:0", []).append((i, im))
+        for sub, group in by_sub.items():
+            t2 = time.perf_counter()
+            h, w, c = group[0][1].shape
+            corr = correctors.get(self.device, (1, h, w, c), np.uint8)
+            key = ("batch", len(group), corr.output_shape)
+            dst = self._out.get(key)
+            if dst is None:
+                dst = self._out[key] = wp.empty((len(group),) + tuple(corr.output_shape[1:]), dtype=wp.uint8,
+                                                device=self.device)
+            for k, (_, im) in enumerate(group):
+                corr.launch(self._src(im), dst[k:k + 1], stream=self.stream)
+            t3 = time.perf_counter()
+            self.stage_s["correct"] += t3 - t2
+            enc = self.warp_encoder.encode(dst, quality, sub, stream=self.stream)
+            rest = [k for k, e in enumerate(enc) if e is None]
+            if rest:  # outgrew the slots: nvImageCodec's encoder
+                again = self.encoder.encode([nv.as_image(dst[k], cuda_stream=cs) if self.device.is_cuda
+                                             else dst[k].numpy() for k in rest], "jpeg",
+                                            params=self._eparams(quality, sub), cuda_stream=cs)
+                for k, e in zip(rest, again):
+                    enc[k] = bytes(e) if e is not None else None
+            for (i, _), e in zip(group, enc):
+                out[i] = e
+            self.stage_s["encode"] += time.perf_counter() - t3
+        return out
 
     def run(self, correctors, data: list, quality: int, subsampling: list, shape: tuple, share=None) -> list:
         """Correct a batch of JPEG streams of one size with ``correctors`` (a
@@ -274,6 +338,8 @@ class JpegCodec:
         done = [(i, im) for i, im in enumerate(imgs) if im is not None and tuple(im.shape) == tuple(shape)]
         if not done:
             return out
+        if self.warp_encoder is not None:
+            return self._run_warp(correctors, done, out, quality, subsampling, t1)
         corrected, hosted = [], []  # per image: what the GPU encoder takes, and its host copy's source
         for i, im in done:
             h, w, c = im.shape

@@ -189,7 +189,7 @@ class WarpJpegEncoder:
         if images.device != self.device:
             raise ValueError(f"images are on {images.device}, the encoder on {self.device}")
 
-    def _coefficients(self, images, t, qt, stream):
+    def _coefficients(self, images, t, qt):
         """(coef (N * B, 64) int16 Warp array, MCUs across, MCUs down, blocks an image)."""
         wp = self.wp
         n, h, w, _ = images.shape
@@ -198,7 +198,7 @@ class WarpJpegEncoder:
         bpi = mx * my * (hm * vm + 2)
         flat = wp.array(ptr=images.ptr, dtype=wp.uint8, shape=(n * h * w * 3,), device=self.device)
         coef = self._buffer("coef", (n * bpi, 64), wp.int16)
-        wp.launch(self.k.fdct_quant, dim=n * bpi, device=self.device, stream=stream,
+        wp.launch(self.k.fdct_quant, dim=n * bpi, device=self.device,
                   inputs=[flat, h, w, mx, hm, vm, bpi, self.dct, qt, self.zigzag], outputs=[coef])
         return coef, mx, my, bpi
 
@@ -207,28 +207,35 @@ class WarpJpegEncoder:
         zigzag order, MCUs row by row, an MCU's luma blocks row by row, then Cb, Cr."""
         self._check(images)
         t, qt = self._tables(quality, subsampling)[:2]
-        coef, mx, my, bpi = self._coefficients(images, t, qt, None)
+        coef, mx, my, bpi = self._coefficients(images, t, qt)
         return coef.numpy().reshape(images.shape[0], mx * my, -1, 64)
 
     def encode(self, images, quality: int = 95, subsampling: str = "4:2:0", stream=None) -> list:
         """Encode ``images``, a Warp array (N, H, W, 3) uint8 RGB, contiguous, on this device.
 
+        ``stream``: a Warp stream of the device to run on (None: its current stream).
+
         Returns (N,) JPEG streams (bytes; a JFIF-free header: add metadata with
         :func:`compcal_gpu.gpu_jpeg.with_segments`), None for an image whose entropy-coded data
         outgrew its slots (pure noise, say: encode that one elsewhere).
         """
+        if stream is not None:
+            with self.wp.ScopedStream(stream):
+                return self.encode(images, quality, subsampling)
         wp, k = self.wp, self.k
         self._check(images)
         n, h, w, _ = images.shape
         t, qt, dcc, dcl, acc, acl = self._tables(quality, subsampling)
         hm, vm = t.factors
-        coef, mx, my, bpi = self._coefficients(images, t, qt, stream)
+        coef, mx, my, bpi = self._coefficients(images, t, qt)
         cap = SLOT_BYTES_PER_BLOCK * mx * (hm * vm + 2)
         seg = self._buffer("seg", (n * my * cap,), wp.uint8)
         seg_len = self._buffer("seg_len", (n * my,), int)
-        wp.launch(k.huffman, dim=n * my, device=self.device, stream=stream,
+        wp.launch(k.huffman, dim=n * my, device=self.device,
                   inputs=[coef, mx, my, hm, vm, bpi, dcc, dcl, acc, acl, cap], outputs=[seg, seg_len])
-        lengths = seg_len.numpy().reshape(n, my).astype(np.int64)  # (synchronises)
+        if self.device.is_cuda:
+            wp.synchronize_stream(wp.get_stream(self.device))
+        lengths = seg_len.numpy().reshape(n, my).astype(np.int64)
         bad = (lengths < 0).any(axis=1)
         sizes = np.where(lengths < 0, 0, lengths)
         sizes[:, :-1] += 2  # the RST markers
@@ -241,7 +248,7 @@ class WarpJpegEncoder:
             packed = self._buffers.get("packed")
             if packed is None or packed.shape[0] < total:
                 packed = self._buffers["packed"] = wp.empty(2 * total, dtype=wp.uint8, device=self.device)
-            wp.launch(k.pack, dim=n * my, device=self.device, stream=stream,
+            wp.launch(k.pack, dim=n * my, device=self.device,
                       inputs=[seg, wp.array(good_len, dtype=int, device=self.device), cap, my,
                               wp.array(offsets[:-1].astype(np.int32), dtype=int, device=self.device)],
                       outputs=[packed])
