@@ -57,6 +57,19 @@ def main():
     sizes = [len(o) for o in out if o is not None]
     print(f"  Warp encoder:         {a.n / t_w:9.1f} img/s  ({1e3 * t_w:.1f} ms a batch; mean {np.mean(sizes) / 1e3:.0f} kB; "
           f"{sum(o is None for o in out)} left to another encoder)")
+    from compcal_gpu import jpeg_encode
+
+    for r_mcus in (8, 2, 32, 120):  # the restart interval: threads of the Huffman stage
+        jpeg_encode.RESTART_MCUS = r_mcus
+        enc.stage_s = {}
+        enc.encode(batches[0], a.quality, "4:2:0")
+        enc.stage_s = {}
+        for r in range(a.reps):
+            enc.encode(batches[r % 4], a.quality, "4:2:0")
+        print(f"  stages (synchronised), restart every {r_mcus:3d} MCUs: "
+              + ", ".join(f"{k} {1e3 * v / a.reps:.2f}" for k, v in enc.stage_s.items()) + " ms a batch")
+    enc.stage_s = None
+    jpeg_encode.RESTART_MCUS = 8
     ref = host[(a.reps - 1) % 4]
     k_err = []
     for i in range(min(3, a.n)):

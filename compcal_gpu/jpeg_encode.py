@@ -27,23 +27,18 @@ SUBSAMPLINGS = {"4:4:4": (1, 1), "4:2:2": (2, 1), "4:2:0": (2, 2), "4:4:0": (1, 
 #: bytes a block may take in a segment's slot on average before the segment goes to another
 #: encoder (photos at quality 95 take about 12; pure noise about 60)
 SLOT_BYTES_PER_BLOCK = 96
+#: MCUs a restart segment (one GPU thread codes one; the stream carries a marker a segment, 2 bytes
+#: and at most 7 padding bits: 0.3 % of a 1080p photo at quality 95 for 8)
+RESTART_MCUS = 8
 
 
 def _zigzag() -> np.ndarray:
-    """(64,) the natural (row * 8 + column) index of each zigzag position."""
-    order = sorted(((i, j) for i in range(8) for j in range(8)),
-                   key=lambda p: (p[0] + p[1], p[0] if (p[0] + p[1]) % 2 else p[1]))
-    return np.array([i * 8 + j for i, j in order], dtype=np.int32)
+    """(64,) the natural (row * 8 + column) index of each zigzag position (the kernels' table
+    inverted)."""
+    return np.argsort(np.array(kernels_module("jpeg_enc")._zigzag_positions())).astype(np.int32)
 
 
 ZIGZAG = _zigzag()
-
-
-def _dct_matrix() -> np.ndarray:
-    u = np.arange(8)[:, None]
-    x = np.arange(8)[None, :]
-    c = np.where(u == 0, np.sqrt(0.5), 1.0)
-    return (0.5 * c * np.cos((2 * x + 1) * u * np.pi / 16)).astype(np.float32)
 
 
 def _huffman_codes(counts, symbols, size):
@@ -161,8 +156,8 @@ class WarpJpegEncoder:
         self.k = kernels_module("jpeg_enc")
         self._const = {}
         self._buffers = {}
-        self.dct = wp.array(_dct_matrix(), dtype=wp.float32, device=device)
-        self.zigzag = wp.array(ZIGZAG, dtype=int, device=device)
+        self.stage_s = None  # a dict to collect seconds a stage (synchronising between them)
+        self._t = 0.0
 
     def _tables(self, quality, subsampling):
         key = (int(quality), subsampling)
@@ -172,6 +167,16 @@ class WarpJpegEncoder:
             self._const[key] = (t, wp.array(t.qt, dtype=wp.float32, device=d),
                                 *(wp.array(a, dtype=int, device=d) for a in (t.dc_code, t.dc_len, t.ac_code, t.ac_len)))
         return self._const[key]
+
+    def _tick(self, name):
+        import time
+
+        if self.device.is_cuda:
+            self.wp.synchronize_device(self.device)
+        now = time.perf_counter()
+        if name is not None:
+            self.stage_s[name] = self.stage_s.get(name, 0.0) + now - self._t
+        self._t = now
 
     def _buffer(self, name, shape, dtype):
         b = self._buffers.get(name)
@@ -199,7 +204,7 @@ class WarpJpegEncoder:
         flat = wp.array(ptr=images.ptr, dtype=wp.uint8, shape=(n * h * w * 3,), device=self.device)
         coef = self._buffer("coef", (n * bpi, 64), wp.int16)
         wp.launch(self.k.fdct_quant, dim=n * bpi, device=self.device,
-                  inputs=[flat, h, w, mx, hm, vm, bpi, self.dct, qt, self.zigzag], outputs=[coef])
+                  inputs=[flat, h, w, mx, hm, vm, bpi, qt], outputs=[coef])
         return coef, mx, my, bpi
 
     def quantised(self, images, quality: int = 95, subsampling: str = "4:2:0"):
@@ -227,15 +232,23 @@ class WarpJpegEncoder:
         n, h, w, _ = images.shape
         t, qt, dcc, dcl, acc, acl = self._tables(quality, subsampling)
         hm, vm = t.factors
+        prof = self.stage_s is not None
+        tick = self._tick if prof else (lambda name: None)
+        tick(None)
         coef, mx, my, bpi = self._coefficients(images, t, qt)
-        cap = SLOT_BYTES_PER_BLOCK * mx * (hm * vm + 2)
-        seg = self._buffer("seg", (n * my * cap,), wp.uint8)
-        seg_len = self._buffer("seg_len", (n * my,), int)
-        wp.launch(k.huffman, dim=n * my, device=self.device,
-                  inputs=[coef, mx, my, hm, vm, bpi, dcc, dcl, acc, acl, cap], outputs=[seg, seg_len])
+        tick("dct")
+        mcus = mx * my
+        r = max(1, min(int(RESTART_MCUS), mcus))
+        n_seg = -(-mcus // r)
+        cap = SLOT_BYTES_PER_BLOCK * r * (hm * vm + 2)
+        seg = self._buffer("seg", (n * n_seg * cap,), wp.uint8)
+        seg_len = self._buffer("seg_len", (n * n_seg,), int)
+        wp.launch(k.huffman, dim=n * n_seg, device=self.device,
+                  inputs=[coef, mcus, r, n_seg, hm, vm, bpi, dcc, dcl, acc, acl, cap], outputs=[seg, seg_len])
         if self.device.is_cuda:
             wp.synchronize_stream(wp.get_stream(self.device))
-        lengths = seg_len.numpy().reshape(n, my).astype(np.int64)
+        tick("huffman")
+        lengths = seg_len.numpy().reshape(n, n_seg).astype(np.int64)
         bad = (lengths < 0).any(axis=1)
         sizes = np.where(lengths < 0, 0, lengths)
         sizes[:, :-1] += 2  # the RST markers
@@ -248,14 +261,25 @@ class WarpJpegEncoder:
             packed = self._buffers.get("packed")
             if packed is None or packed.shape[0] < total:
                 packed = self._buffers["packed"] = wp.empty(2 * total, dtype=wp.uint8, device=self.device)
-            wp.launch(k.pack, dim=n * my, device=self.device,
-                      inputs=[seg, wp.array(good_len, dtype=int, device=self.device), cap, my,
+                if self.device.is_cuda:  # its host copy: pinned, for full-speed downloads
+                    self._buffers["host"] = wp.empty(2 * total, dtype=wp.uint8, device="cpu", pinned=True)
+            wp.launch(k.pack, dim=n * n_seg, device=self.device,
+                      inputs=[seg, wp.array(good_len, dtype=int, device=self.device), cap, n_seg,
                               wp.array(offsets[:-1].astype(np.int32), dtype=int, device=self.device)],
                       outputs=[packed])
-            data = packed[:total].numpy()  # (a copy on CUDA; the buffer itself on the CPU device, read at once)
-            head = t.header(w, h, mx)
+            tick("pack")
+            if self.device.is_cuda:
+                host = self._buffers["host"]
+                wp.copy(host, packed, count=total)
+                wp.synchronize_stream(wp.get_stream(self.device))
+                data = host.numpy()[:total]
+            else:
+                data = packed.numpy()[:total]
+            tick("download")
+            head = t.header(w, h, r)
             for i in range(n):
                 if not bad[i]:
-                    a, b = offsets[i * my], offsets[(i + 1) * my]
-                    out[i] = head + data[a:b].tobytes() + b"\xff\xd9"
+                    a, b = offsets[i * n_seg], offsets[(i + 1) * n_seg]
+                    out[i] = b"".join((head, data[a:b], b"\xff\xd9"))
+            tick("assemble")
         return out

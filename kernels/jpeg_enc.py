@@ -6,7 +6,7 @@ Three launches a batch of same-sized RGB images:
    it, chroma averaged over its subsampling cell, the image's edge pixels replicated beyond it),
    level-shifted, the 2-D DCT as two 8x8 matrix products (float32), divided by the quantisation
    table and rounded half away from zero, stored in zigzag order.
-2. :data:`huffman`, one thread a restart segment (one MCU row): DC differences and AC run
+2. :data:`huffman`, one thread a restart segment (``restart`` MCUs): DC differences and AC run
    lengths through the Huffman tables, bits packed most significant first with a zero byte
    stuffed after every 0xFF, the last byte padded with ones. A segment that would outgrow its
    slot is marked (length -1) and left to another encoder.
@@ -14,11 +14,35 @@ Three launches a batch of same-sized RGB images:
    neighbours of one image, at offsets the host computed from the lengths.
 """
 
+import math
+
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
 mat88 = wp.types.matrix(shape=(8, 8), dtype=wp.float32)
+vec64i = wp.types.vector(length=64, dtype=wp.int32)
+
+
+def _dct_values():
+    c = [math.sqrt(0.5)] + [1.0] * 7
+    return [0.5 * c[u] * math.cos((2 * x + 1) * u * math.pi / 16) for u in range(8) for x in range(8)]
+
+
+def _zigzag_positions():
+    order = sorted(((i, j) for i in range(8) for j in range(8)),
+                   key=lambda p: (p[0] + p[1], p[0] if (p[0] + p[1]) % 2 else p[1]))
+    pos = [0] * 64
+    for z, (i, j) in enumerate(order):
+        pos[i * 8 + j] = z
+    return pos
+
+
+#: the DCT-II matrix ``D[u, x] = c(u) / 2 cos((2 x + 1) u pi / 16)`` and the zigzag position of
+#: each natural index, as compile-time constants (the 8 x 8 loops below unroll, so every index is
+#: a constant and the block stays in registers)
+DCT = wp.constant(mat88(*_dct_values()))
+ZIGZAG_POS = wp.constant(vec64i(*_zigzag_positions()))
 
 
 @wp.func
@@ -37,16 +61,13 @@ def sample(src: wp.array(dtype=wp.uint8), base: int, w: int, h: int, x: int, y: 
 
 @wp.kernel
 def fdct_quant(src: wp.array(dtype=wp.uint8), h: int, w: int, mcus_x: int, hmax: int, vmax: int, bpi: int,
-               dct: wp.array2d(dtype=wp.float32), qt: wp.array2d(dtype=wp.float32), zigzag: wp.array(dtype=int),
-               coef: wp.array2d(dtype=wp.int16)):
+               qt: wp.array2d(dtype=wp.float32), coef: wp.array2d(dtype=wp.int16)):
     """One 8x8 block.
 
     Args (N images, B = bpi blocks an image, MCUs of hmax x vmax luma blocks, then Cb, Cr):
         src: the images, (N, H, W, 3) uint8 RGB, contiguous, flat.
         h, w: image size; mcus_x: MCUs a row; hmax, vmax: luma blocks an MCU across and down.
-        dct: (8, 8) the DCT-II matrix, ``dct[u, x] = c(u) / 2 cos((2 x + 1) u pi / 16)``.
         qt: (2, 64) quantisation tables (luma, chroma) in natural order.
-        zigzag: (64,) the natural index of each zigzag position.
         coef: (N * B, 64) out: quantised coefficients in zigzag order.
     """
     b = wp.tid()
@@ -72,31 +93,29 @@ def fdct_quant(src: wp.array(dtype=wp.uint8), h: int, w: int, mcus_x: int, hmax:
         sv = vmax
     base = n * h * w * 3
     inv = 1.0 / float(sh * sv)
-    s = mat88()
+    # rows first: t[r, u] = sum_x s[r, x] D[u, x], a row of samples at a time
+    t = mat88()
     for r in range(8):
+        row = wp.vector(dtype=wp.float32, length=8)
         for c in range(8):
             acc = float(0.0)
             for dy in range(sv):
                 for dx in range(sh):
                     acc += sample(src, base, w, h, ox + c * sh + dx, oy + r * sv + dy, comp)
-            s[r, c] = acc * inv - 128.0
-    # rows then columns: t = D s, S = t D^T (S[v, u]: v the vertical frequency)
-    t = mat88()
+            row[c] = acc * inv - 128.0
+        for u in range(8):
+            acc = float(0.0)
+            for c in range(8):
+                acc += row[c] * DCT[u, c]
+            t[r, u] = acc
+    # then columns: S[v, u] = sum_r D[v, r] t[r, u], quantised and stored at its zigzag position
+    table = wp.min(comp, 1)
     for v in range(8):
-        for c in range(8):
+        for u in range(8):
             acc = float(0.0)
             for r in range(8):
-                acc += dct[v, r] * s[r, c]
-            t[v, c] = acc
-    table = wp.min(comp, 1)
-    for z in range(64):
-        nat = zigzag[z]
-        v = nat // 8
-        u = nat - v * 8
-        acc = float(0.0)
-        for c in range(8):
-            acc += t[v, c] * dct[u, c]
-        coef[b, z] = wp.int16(int(wp.round(acc / qt[table, nat])))
+                acc += DCT[v, r] * t[r, u]
+            coef[b, ZIGZAG_POS[v * 8 + u]] = wp.int16(int(wp.round(acc / qt[table, v * 8 + u])))
 
 
 @wp.func
@@ -134,21 +153,23 @@ def magnitude(v: int):
 
 
 @wp.kernel
-def huffman(coef: wp.array2d(dtype=wp.int16), mcus_x: int, mcus_y: int, hmax: int, vmax: int, bpi: int,
+def huffman(coef: wp.array2d(dtype=wp.int16), mcus: int, restart: int, n_seg: int, hmax: int, vmax: int, bpi: int,
             dc_code: wp.array2d(dtype=int), dc_len: wp.array2d(dtype=int), ac_code: wp.array2d(dtype=int),
             ac_len: wp.array2d(dtype=int), cap: int, seg: wp.array(dtype=wp.uint8), seg_len: wp.array(dtype=int)):
-    """One restart segment (MCU row sy of image n; thread n * mcus_y + sy).
+    """One restart segment: MCUs sg * restart .. (sg + 1) * restart - 1 (raster order, the last
+    segment shorter) of image n; thread n * n_seg + sg.
 
     Args:
-        coef: (N * B, 64) from :data:`fdct_quant`.
+        coef: (N * B, 64) from :data:`fdct_quant`; mcus: MCUs an image; restart: MCUs a segment;
+            n_seg: segments an image.
         dc_code, dc_len: (2, 16) the DC tables' codes and lengths by category (luma, chroma);
         ac_code, ac_len: (2, 256) the AC tables' by symbol (run << 4 | category).
-        cap: bytes a segment slot; seg: (N * mcus_y * cap,) out: the slots.
-        seg_len: (N * mcus_y,) out: each segment's length in bytes, -1 where it outgrew its slot.
+        cap: bytes a segment slot; seg: (N * n_seg * cap,) out: the slots.
+        seg_len: (N * n_seg,) out: each segment's length in bytes, -1 where it outgrew its slot.
     """
     i = wp.tid()
-    n = i // mcus_y
-    sy = i - n * mcus_y
+    n = i // n_seg
+    sg = i - n * n_seg
     n_luma = hmax * vmax
     bpm = n_luma + 2
     start = i * cap
@@ -159,8 +180,9 @@ def huffman(coef: wp.array2d(dtype=wp.int16), mcus_x: int, mcus_y: int, hmax: in
     p0 = int(0)
     p1 = int(0)
     p2 = int(0)
-    for mx in range(mcus_x):
-        first = n * bpi + (sy * mcus_x + mx) * bpm
+    m0 = sg * restart
+    for m in range(m0, wp.min(m0 + restart, mcus)):
+        first = n * bpi + m * bpm
         for j in range(bpm):
             b = first + j
             comp = wp.max(j - n_luma + 1, 0)
@@ -206,13 +228,13 @@ def huffman(coef: wp.array2d(dtype=wp.int16), mcus_x: int, mcus_y: int, hmax: in
 
 
 @wp.kernel
-def pack(seg: wp.array(dtype=wp.uint8), seg_len: wp.array(dtype=int), cap: int, mcus_y: int,
+def pack(seg: wp.array(dtype=wp.uint8), seg_len: wp.array(dtype=int), cap: int, n_seg: int,
          offset: wp.array(dtype=int), out: wp.array(dtype=wp.uint8)):
-    """Segment i copied to out[offset[i]:], followed by RST(sy mod 8) unless it is its image's last.
+    """Segment i copied to out[offset[i]:], followed by RST(sg mod 8) unless it is its image's last.
 
     Args:
         seg, seg_len, cap: as :data:`huffman` wrote them (every length >= 0 here).
-        mcus_y: segments an image; offset: (N * mcus_y,) where each segment goes.
+        n_seg: segments an image; offset: (N * n_seg,) where each segment goes.
         out: the packed entropy-coded data of every image.
     """
     i = wp.tid()
@@ -221,7 +243,7 @@ def pack(seg: wp.array(dtype=wp.uint8), seg_len: wp.array(dtype=int), cap: int, 
     m = seg_len[i]
     for k in range(m):
         out[dst + k] = seg[src + k]
-    sy = i % mcus_y
-    if sy < mcus_y - 1:
+    sg = i % n_seg
+    if sg < n_seg - 1:
         out[dst + m] = wp.uint8(255)
-        out[dst + m + 1] = wp.uint8(0xD0 + sy % 8)
+        out[dst + m + 1] = wp.uint8(0xD0 + sg % 8)

@@ -113,14 +113,22 @@ def test_batch_keeps_images_apart(enc, rng):
         assert all(np.abs(out[k] - other).mean() > 10 for j, other in enumerate(imgs) if j != k)
 
 
-def test_restart_markers(enc, rng):
-    img = photo_like(rng, 70, 40)  # 5 MCU rows of 4:2:0: 4 RST markers, RST0..RST3, and a DRI of 3 MCUs
+def test_restart_markers(enc, rng, monkeypatch):
+    # 15 MCUs of 4:2:0 (3 x 5) in segments of 3 (whole rows here): RST0..RST3 and a DRI of 3;
+    # and segments of 4, which cross rows: RST0..RST2, each image decoding the same
+    monkeypatch.setattr(jpeg_encode, "RESTART_MCUS", 4)
+    img = photo_like(rng, 70, 40)
+    four = enc.encode(warp.array(img[None], dtype=warp.uint8, device="cpu"), 95, "4:2:0")[0]
+    monkeypatch.setattr(jpeg_encode, "RESTART_MCUS", 3)
     data = enc.encode(warp.array(img[None], dtype=warp.uint8, device="cpu"), 95, "4:2:0")[0]
     assert data[:2] == b"\xff\xd8" and data[-2:] == b"\xff\xd9"
     dri = data.index(b"\xff\xdd")
     assert int.from_bytes(data[dri + 4:dri + 6], "big") == 3
     scan = data[data.index(b"\xff\xda"):]
     assert [scan.count(bytes([0xFF, 0xD0 + k])) for k in range(8)] == [1, 1, 1, 1, 0, 0, 0, 0]
+    scan4 = four[four.index(b"\xff\xda"):]
+    assert [scan4.count(bytes([0xFF, 0xD0 + k])) for k in range(8)] == [1, 1, 1, 0, 0, 0, 0, 0]
+    np.testing.assert_array_equal(decode(four), decode(data))
 
 
 def test_outgrown_slots_give_none(enc, rng, monkeypatch):
