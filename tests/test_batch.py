@@ -389,6 +389,8 @@ def test_codecs_option_is_validated():
         BatchOptions(gpu_workers=0)
     with pytest.raises(ValueError, match="jpeg_batch must be at least 1, got 0"):
         BatchOptions(jpeg_batch=0)
+    with pytest.raises(ValueError, match="jpeg_encoder must be one of nvimgcodec, warp, got 'nvjpeg'"):
+        BatchOptions(jpeg_encoder="nvjpeg")
 
 
 def test_gpu_codec_path_over_a_device_list(tmp_path, rng):

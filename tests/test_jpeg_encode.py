@@ -160,3 +160,11 @@ def test_encode_rejects_bad_images(enc, arg, match):
 def test_tables_reject_bad_arguments(quality, sub, match):
     with pytest.raises(ValueError, match=match):
         jpeg_tables(quality, sub)
+
+
+def test_codec_rejects_unknown_encoder():
+    pytest.importorskip("nvidia.nvimgcodec", reason="nvImageCodec is not installed (pip install .[nvimgcodec])")
+    from compcal_gpu.gpu_jpeg import JpegCodec
+
+    with pytest.raises(ValueError, match="encoder must be one of nvimgcodec, warp, got 'x'"):
+        JpegCodec(warp.get_device("cpu"), "x")
