@@ -336,17 +336,30 @@ def main():
 
         variants = [("host codecs (OpenImageIO), 2 workers a GPU", {"codecs": "cpu"})]
         if available() and device.startswith("cuda"):
-            # jobs 0: compcal's own default threads (4 read + 4 write; every core writing with the split)
-            variants += [("GPU codecs, defaults (GPU encode, 4+4 threads)", {"codecs": "gpu", "jobs": 0}),
-                         ("GPU codecs, 16+16 threads", {"codecs": "gpu"}),
-                         ("GPU codecs, batch 32", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 32}),
-                         ("GPU codecs + host encode split (--host-encode)", {"codecs": "gpu", "jobs": 0,
-                                                                              "host_encode": True}),
-                         ("GPU codecs, Warp JPEG encoder", {"codecs": "gpu", "jobs": 0, "jpeg_encoder": "warp"}),
-                         ("Warp JPEG encoder, 16+16 threads", {"codecs": "gpu", "jpeg_encoder": "warp"}),
-                         ("Warp JPEG encoder, batch 32", {"codecs": "gpu", "jobs": 0, "jpeg_encoder": "warp",
-                                                          "jpeg_batch": 32}),
+            # jobs 0: compcal's own default threads (GPU_JPEG_THREADS; every core writing with the split)
+            nv = {"codecs": "gpu", "jpeg_encoder": "nvimgcodec"}
+            variants += [("GPU codecs, defaults (Warp encoder, batch 32, 8+8 threads)", {"codecs": "gpu", "jobs": 0}),
+                         ("nvImageCodec encoder, batch 32, 4+4 threads", dict(nv, jobs=0)),
+                         ("nvImageCodec encoder, batch 64, 4+4 threads", dict(nv, jobs=0, jpeg_batch=64)),
+                         ("nvImageCodec encoder + host encode split (--host-encode)", dict(nv, jobs=0, host_encode=True)),
+                         ("Warp encoder, batch 64", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 64}),
+                         ("Warp encoder, 16+16 threads", {"codecs": "gpu", "jobs": 16}),
                          ("GPU codecs, defaults again", {"codecs": "gpu", "jobs": 0})]
+            if os.environ.get("BENCH_WARP"):  # the Warp encoder's tuning rows, alternating with nvImageCodec's
+                variants = variants[:1] + [
+                    ("Warp encoder, batch 32", {"codecs": "gpu", "jobs": 0, "jpeg_encoder": "warp", "jpeg_batch": 32}),
+                    ("nvImageCodec, batch 32", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 32,
+                                                "jpeg_encoder": "nvimgcodec"}),
+                    ("Warp encoder, batch 16", {"codecs": "gpu", "jobs": 0, "jpeg_encoder": "warp", "jpeg_batch": 16}),
+                    ("Warp encoder, batch 32, 3 workers", {"codecs": "gpu", "jobs": 0, "jpeg_encoder": "warp",
+                                                            "jpeg_batch": 32, "gpu_workers": 3}),
+                    ("Warp encoder, batch 32, 8+8 threads", {"codecs": "gpu", "jobs": 8, "jpeg_encoder": "warp",
+                                                              "jpeg_batch": 32}),
+                    ("Warp encoder, batch 32 again", {"codecs": "gpu", "jobs": 0, "jpeg_encoder": "warp",
+                                                      "jpeg_batch": 32}),
+                    ("defaults (Warp encoder, batch 32, 8+8 threads)", {"codecs": "gpu", "jobs": 0}),
+                    ("nvImageCodec, batch 32 again", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 32,
+                                                      "jpeg_encoder": "nvimgcodec"})]
             if os.environ.get("BENCH_MORE"):  # tuning rows
                 variants += [("split, 8 threads", {"codecs": "gpu", "jobs": 8, "host_encode": True}),
                              ("split, 4 threads", {"codecs": "gpu", "jobs": 4, "host_encode": True}),

@@ -42,8 +42,13 @@ class Job:
 
 #: ``BatchOptions.codecs``: where JPEG inputs with JPEG outputs are decoded and encoded.
 CODECS = ("auto", "gpu", "cpu")
-#: Host read and write threads each (``jobs=0``) when every file takes the GPU codec path.
-GPU_JPEG_THREADS = 4
+#: Host read and write threads each (``jobs=0``) when every file takes the GPU codec path, by
+#: encoder (H100, session 7: 8 + 8 beat 4 + 4 with the Warp encoder, 1,058 against 930-940
+#: files/s; with nvImageCodec's 4 + 4 beat 16 + 16, which compete with its calls for the GIL).
+GPU_JPEG_THREADS = {"warp": 8, "nvimgcodec": 4}
+#: ``BatchOptions.jpeg_encoder``: "auto" is the Warp encoder on CUDA devices, nvImageCodec's
+#: (CPU) encoder on the CPU device (where the Warp kernels run one core).
+JPEG_ENCODERS = ("auto",) + ENCODERS
 
 
 @dataclass
@@ -62,15 +67,15 @@ class BatchOptions:
     metadata: bool = True
     codecs: str = "auto"  # JPEG -> JPEG codecs: "auto" (GPU when nvImageCodec and CUDA), "gpu", "cpu"
     gpu_workers: int = 2  # worker threads a CUDA device (each with its own stream and staging)
-    jpeg_batch: int = 64  # JPEGs per batch on the GPU codec path (nvImageCodec gains from large ones)
+    jpeg_batch: int = 32  # JPEGs per batch on the GPU codec path (H100, session 7: 32 beat 16 and 64)
     host_encode: bool = False  # GPU codec path: the host's write threads encode part of each batch
-    jpeg_encoder: str = "nvimgcodec"  # GPU codec path's encoder: "nvimgcodec" or "warp" (compcal_gpu.jpeg_encode)
+    jpeg_encoder: str = "auto"  # GPU codec path's encoder: JPEG_ENCODERS ("warp": compcal_gpu.jpeg_encode)
 
     def __post_init__(self):
         if self.codecs not in CODECS:
             raise ValueError(f"codecs must be one of {', '.join(CODECS)}, got {self.codecs!r}")
-        if self.jpeg_encoder not in ENCODERS:
-            raise ValueError(f"jpeg_encoder must be one of {', '.join(ENCODERS)}, got {self.jpeg_encoder!r}")
+        if self.jpeg_encoder not in JPEG_ENCODERS:
+            raise ValueError(f"jpeg_encoder must be one of {', '.join(JPEG_ENCODERS)}, got {self.jpeg_encoder!r}")
         if int(self.jpeg_batch) < 1:
             raise ValueError(f"jpeg_batch must be at least 1, got {self.jpeg_batch!r}")
         if int(self.gpu_workers) < 1:
@@ -209,11 +214,11 @@ class _Kernels:
     """The batch's correction: one prepared Corrector per (device, shape, dtype), channels beyond 4
     in chunks. ``run(device, batch)`` is what the device pool's workers call."""
 
-    def __init__(self, calibration, opts: BatchOptions):
+    def __init__(self, calibration, opts: BatchOptions, jpeg_encoder: str = "nvimgcodec"):
         self.correctors = CorrectorCache(calibration, interp=opts.interp, border=opts.border, fill=opts.fill,
                                          what=opts.what, mode=opts.mode)
         self.quality = int(opts.quality)
-        self.jpeg_encoder = opts.jpeg_encoder
+        self.jpeg_encoder = jpeg_encoder  # resolved: one of gpu_jpeg.ENCODERS
 
     def run_jpeg(self, device, items: list, share=None) -> list:
         """Same-sized :class:`_Jpeg` items through the calling worker's own :class:`JpegCodec`:
@@ -322,18 +327,21 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
         raise ValueError("codecs='gpu' needs nvImageCodec (pip install compcal-gpu[nvimgcodec])")
     devices = resolve_devices(opts.device)
     gpu_jpeg = opts.codecs == "gpu" or (opts.codecs == "auto" and available() and all(d.is_cuda for d in devices))
+    encoder = opts.jpeg_encoder
+    if encoder == "auto":
+        encoder = "warp" if all(d.is_cuda for d in devices) else "nvimgcodec"
     threads = write_threads = opts.jobs or os.cpu_count() or 1
     if not opts.jobs and gpu_jpeg and todo and all(_gpu_jpeg_job(j) for j in todo):
-        # only bytes to read on the host: a few threads, which leave the GIL to the codec workers
-        # (H200 runs 13 and 15, H100 session 7: 4 + 4 threads beat 16 + 16); every core writes
-        # where the host encodes part of the batches (libjpeg-turbo releases the GIL)
-        threads = min(threads, GPU_JPEG_THREADS)
+        # only bytes to read and write on the host: a few threads, which leave the GIL to the codec
+        # workers (see GPU_JPEG_THREADS); every core writes where the host encodes part of the
+        # batches (libjpeg-turbo releases the GIL)
+        threads = min(threads, GPU_JPEG_THREADS[encoder])
         write_threads = write_threads if opts.host_encode else threads
     # host encodes kept in flight on the GPU codec path: two a write thread
-    share = HostShare(2 * write_threads if gpu_jpeg and opts.host_encode and opts.jpeg_encoder == "nvimgcodec" else 0)
+    share = HostShare(2 * write_threads if gpu_jpeg and opts.host_encode and encoder == "nvimgcodec" else 0)
     summary = BatchSummary(total=len(jobs), skipped=len(jobs) - len(todo))
     progress = progress or Progress(len(todo), quiet=True)
-    kernels = _Kernels(calibration, opts)
+    kernels = _Kernels(calibration, opts, encoder)
     t_start = time.perf_counter()
     window = max(2 * opts.batch, 2 * threads, 2 * write_threads, 2 * opts.jpeg_batch if gpu_jpeg else 0)
 

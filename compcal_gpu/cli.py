@@ -258,9 +258,10 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--codecs", choices=["auto", "gpu", "cpu"], default="auto",
                    help="JPEG to JPEG: decode and encode on the GPU with nvImageCodec (gpu; auto when it is "
                         "installed and the devices are CUDA) or with OpenImageIO on the host cores (cpu)")
-    k.add_argument("--jpeg-encoder", choices=["nvimgcodec", "warp"], default="nvimgcodec",
-                   help="with GPU codecs, what encodes: nvImageCodec's encoder, or compcal's own baseline JPEG "
-                        "encoder in Warp kernels (libjpeg's tables at --quality, restart markers every MCU row)")
+    k.add_argument("--jpeg-encoder", choices=["auto", "nvimgcodec", "warp"], default="auto",
+                   help="with GPU codecs, what encodes: compcal's own baseline JPEG encoder in Warp kernels (warp; "
+                        "libjpeg's tables at --quality, a restart marker every 8 MCUs; auto on CUDA devices) or "
+                        "nvImageCodec's encoder (nvimgcodec; auto on the CPU device)")
     k.add_argument("--host-encode", action="store_true",
                    help="with GPU codecs, let the host's cores encode part of each batch (default: every JPEG is "
                         "encoded on the GPU, which measured faster)")

@@ -389,7 +389,7 @@ def test_codecs_option_is_validated():
         BatchOptions(gpu_workers=0)
     with pytest.raises(ValueError, match="jpeg_batch must be at least 1, got 0"):
         BatchOptions(jpeg_batch=0)
-    with pytest.raises(ValueError, match="jpeg_encoder must be one of nvimgcodec, warp, got 'nvjpeg'"):
+    with pytest.raises(ValueError, match="jpeg_encoder must be one of auto, nvimgcodec, warp, got 'nvjpeg'"):
         BatchOptions(jpeg_encoder="nvjpeg")
 
 

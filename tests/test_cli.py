@@ -48,15 +48,14 @@ def test_unwritable_output_is_a_one_line_error(tmp_path):
 def test_cli_choices_match_the_library():
     """The command line lists its choices literally (so that it starts without importing the
     library); each list must equal the constant the library validates against."""
-    from compcal_gpu.batch import CODECS
+    from compcal_gpu.batch import CODECS, JPEG_ENCODERS
     from compcal_gpu.cli import build_parser
     from compcal_gpu.correct import BORDERS, INTERPS, WHATS
     from compcal_gpu.detect import TARGETS
     from compcal_gpu.geometry import MODES
-    from compcal_gpu.gpu_jpeg import ENCODERS
 
     want = {"--interp": INTERPS, "--border": BORDERS, "--what": WHATS, "--target": TARGETS,
-            "--mode": MODES, "--codecs": CODECS, "--jpeg-encoder": ENCODERS}
+            "--mode": MODES, "--codecs": CODECS, "--jpeg-encoder": JPEG_ENCODERS}
     seen = set()
     parser = build_parser()
     subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)][0]
