@@ -30,6 +30,9 @@ SLOT_BYTES_PER_BLOCK = 96
 #: MCUs a restart segment (one GPU thread codes one; the stream carries a marker a segment, 2 bytes
 #: and at most 7 padding bits: 0.3 % of a 1080p photo at quality 95 for 8)
 RESTART_MCUS = 8
+#: the largest buffer a launch indexes (Warp's array offsets are 32-bit): larger batches are
+#: encoded in parts, and an image too large on its own comes back None
+MAX_BUFFER_BYTES = 2 ** 31 - 1
 
 
 def _zigzag() -> np.ndarray:
@@ -168,6 +171,14 @@ class WarpJpegEncoder:
                                 *(wp.array(a, dtype=int, device=d) for a in (t.dc_code, t.dc_len, t.ac_code, t.ac_len)))
         return self._const[key]
 
+    @staticmethod
+    def _bytes_per_image(h, w, hm, vm):
+        """The largest of an image's shares of the launches' buffers (pixels, coefficients, slots)."""
+        mcus = -(-w // (8 * hm)) * -(-h // (8 * vm))
+        blocks = mcus * (hm * vm + 2)
+        r = max(1, min(int(RESTART_MCUS), mcus))
+        return max(h * w * 3, blocks * 128, -(-mcus // r) * SLOT_BYTES_PER_BLOCK * r * (hm * vm + 2))
+
     def _tick(self, name):
         import time
 
@@ -232,6 +243,15 @@ class WarpJpegEncoder:
         n, h, w, _ = images.shape
         t, qt, dcc, dcl, acc, acl = self._tables(quality, subsampling)
         hm, vm = t.factors
+        per_image = self._bytes_per_image(h, w, hm, vm)
+        if per_image > MAX_BUFFER_BYTES:
+            return [None] * n
+        part = max(1, MAX_BUFFER_BYTES // per_image)
+        if n > part:
+            out = []
+            for i in range(0, n, part):
+                out += self.encode(images[i:min(i + part, n)], quality, subsampling)
+            return out
         prof = self.stage_s is not None
         tick = self._tick if prof else (lambda name: None)
         tick(None)

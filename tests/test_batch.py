@@ -369,6 +369,31 @@ def test_gpu_codec_path_reports_undecodable_files_and_goes_on(tmp_path, rng):
         assert not (tmp_path / "out" / "garbage.jpg").exists()
 
 
+def test_warp_encoder_hands_outgrown_images_to_nvimgcodec(tmp_path, rng, monkeypatch):
+    """With the Warp encoder's slots too small for every image, nvImageCodec's encoder writes them:
+    the same outputs as the nvImageCodec path, metadata and subsampling kept."""
+    pytest.importorskip("nvidia.nvimgcodec", reason="nvImageCodec is not installed (pip install .[nvimgcodec])")
+    from compcal_gpu import jpeg_encode
+    from compcal_gpu.batch import BatchOptions, correct_files
+
+    (tmp_path / "in").mkdir()
+    for i, sub in enumerate(("4:2:0", "4:4:4")):
+        _jpeg_with_metadata(tmp_path / "in" / f"{i}.jpg", smooth(rng, H, W, 3, np.uint8), sub)
+    cal = calibration()
+    cal.save(tmp_path / "c.json")
+    monkeypatch.setattr(jpeg_encode, "SLOT_BYTES_PER_BLOCK", 1)
+    for enc in ("warp", "nvimgcodec"):
+        jobs, _ = plan_jobs([str(tmp_path / "in")], str(tmp_path / enc), str(tmp_path / "c.json"))
+        s = correct_files(cal, jobs, BatchOptions(device="cpu", codecs="gpu", jpeg_batch=2, jobs=1,
+                                                  jpeg_encoder=enc))
+        assert s.done == 2 and not s.failed, s.failed
+    for i, sub in enumerate(("4:2:0", "4:4:4")):
+        a, b = (read_image(tmp_path / enc / f"{i}.jpg") for enc in ("warp", "nvimgcodec"))
+        np.testing.assert_array_equal(a.pixels, b.pixels)
+        assert a.spec.get_string_attribute("jpeg:subsampling") == sub
+        assert a.spec.get_string_attribute("Make") == "Acme"
+
+
 def test_host_share_keeps_its_target_in_flight():
     from compcal_gpu.gpu_jpeg import HostShare
 

@@ -168,3 +168,16 @@ def test_codec_rejects_unknown_encoder():
 
     with pytest.raises(ValueError, match="encoder must be one of nvimgcodec, warp, got 'x'"):
         JpegCodec(warp.get_device("cpu"), "x")
+
+
+def test_large_batches_are_encoded_in_parts(enc, rng, monkeypatch):
+    """A batch whose buffers would pass the 32-bit limit is encoded in parts, to the same bytes;
+    an image beyond it on its own comes back None."""
+    imgs = np.stack([photo_like(rng, 24, 40) for _ in range(5)])
+    arr = warp.array(imgs, dtype=warp.uint8, device="cpu")
+    whole = enc.encode(arr, 90, "4:2:0")
+    per = WarpJpegEncoder._bytes_per_image(24, 40, 2, 2)
+    monkeypatch.setattr(jpeg_encode, "MAX_BUFFER_BYTES", 2 * per)  # parts of 2, 2 and 1
+    assert enc.encode(arr, 90, "4:2:0") == whole
+    monkeypatch.setattr(jpeg_encode, "MAX_BUFFER_BYTES", per - 1)
+    assert enc.encode(arr, 90, "4:2:0") == [None] * 5
