@@ -49,11 +49,15 @@ class _AtomicOutput:
         return False
 
 
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (fsync, then rename)."""
+def atomic_write_bytes(path, data) -> None:
+    """Write ``data`` (bytes, or a list or tuple of bytes-like parts, written one after another
+    without joining them) to ``path`` atomically (fsync, then rename)."""
     with atomic_output(path) as tmp:
         with open(tmp, "wb") as f:
-            f.write(data)
+            if isinstance(data, (list, tuple)):
+                f.writelines(data)
+            else:
+                f.write(data)
             f.flush()
             os.fsync(f.fileno())
 

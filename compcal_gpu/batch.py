@@ -19,8 +19,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ._io import atomic_write_bytes, is_partial_of
-from .gpu_jpeg import (ENCODERS, JPEG_EXTENSIONS, HostShare, app_segments, available, encode_on_host, frame_header,
-                       give_codec, take_codec, with_segments)
+from .gpu_jpeg import (ENCODERS, JPEG_EXTENSIONS, HostShare, JpegStream, app_segments, available, encode_on_host,
+                       frame_header, give_codec, take_codec, with_segments)
 from .calibration import Calibration
 from .images import ImageError, image_extensions, read_image, write_image
 from .multi import CorrectorCache, DevicePool, fast_switching, resolve_devices
@@ -305,7 +305,10 @@ def _write_jpeg(job, data, segments, quality=None, subsampling=None, share=None)
         if share is not None:
             share.done()
     os.makedirs(os.path.dirname(job.dst), exist_ok=True)
-    atomic_write_bytes(job.dst, with_segments(data, segments))
+    if isinstance(data, JpegStream):  # the Warp encoder's: header and data written without joining
+        atomic_write_bytes(job.dst, data.parts(with_segments(data.head, segments)))
+    else:
+        atomic_write_bytes(job.dst, with_segments(data, segments))
     return time.perf_counter() - t0
 
 

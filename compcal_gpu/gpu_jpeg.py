@@ -173,6 +173,28 @@ def encode_on_host(rgb: np.ndarray, quality: int, subsampling=None) -> bytes:
     return buf.tobytes()
 
 
+class JpegStream:
+    """One encoded image as its header (SOI to SOS, bytes) and entropy-coded data (a view into
+    its batch's host copy, EOI excluded), so that writers need not join them.
+
+    ``bytes(stream)`` is the whole JPEG stream; :meth:`parts` the pieces to write in order."""
+
+    EOI = b"\xff\xd9"
+
+    def __init__(self, head: bytes, body):
+        self.head, self.body = head, body
+
+    def parts(self, head=None) -> list:
+        """[header, data, EOI], with ``head`` in place of the header if given."""
+        return [self.head if head is None else head, self.body, self.EOI]
+
+    def __bytes__(self):
+        return b"".join(self.parts())
+
+    def __len__(self):
+        return len(self.head) + len(self.body) + 2
+
+
 class HostShare:
     """How many images of a batch the host encodes (see the module text): enough to keep
     ``target`` host encodes queued or running. Thread-safe; the batch calls :meth:`take` as a
@@ -306,7 +328,7 @@ class JpegCodec:
                 corr.launch(self._src(im), dst[k:k + 1], stream=self.stream)
             t3 = time.perf_counter()
             self.stage_s["correct"] += t3 - t2
-            enc = self.warp_encoder.encode(dst, quality, sub, stream=self.stream)
+            enc = self.warp_encoder.encode(dst, quality, sub, stream=self.stream, as_parts=True)
             rest = [k for k, e in enumerate(enc) if e is None]
             if rest:  # outgrew the slots: nvImageCodec's encoder
                 again = self.encoder.encode([nv.as_image(dst[k], cuda_stream=cs) if self.device.is_cuda

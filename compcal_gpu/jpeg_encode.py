@@ -18,9 +18,9 @@ import functools
 import numpy as np
 
 from ._kernels import kernels_module
-from .gpu_jpeg import _segments
+from .gpu_jpeg import JpegStream, _segments
 
-__all__ = ["JpegTables", "WarpJpegEncoder", "jpeg_tables", "SUBSAMPLINGS"]
+__all__ = ["JpegStream", "JpegTables", "WarpJpegEncoder", "jpeg_tables", "SUBSAMPLINGS"]
 
 #: OpenImageIO's subsampling names -> luma blocks an MCU (across, down)
 SUBSAMPLINGS = {"4:4:4": (1, 1), "4:2:2": (2, 1), "4:2:0": (2, 2), "4:4:0": (1, 2), "4:1:1": (4, 1)}
@@ -226,10 +226,11 @@ class WarpJpegEncoder:
         coef, mx, my, bpi = self._coefficients(images, t, qt)
         return coef.numpy().reshape(images.shape[0], mx * my, -1, 64)
 
-    def encode(self, images, quality: int = 95, subsampling: str = "4:2:0", stream=None) -> list:
+    def encode(self, images, quality: int = 95, subsampling: str = "4:2:0", stream=None, as_parts=False) -> list:
         """Encode ``images``, a Warp array (N, H, W, 3) uint8 RGB, contiguous, on this device.
 
         ``stream``: a Warp stream of the device to run on (None: its current stream).
+        ``as_parts``: return :class:`JpegStream` objects instead of bytes (no joining on the host).
 
         Returns (N,) JPEG streams (bytes; a JFIF-free header: add metadata with
         :func:`compcal_gpu.gpu_jpeg.with_segments`), None for an image whose entropy-coded data
@@ -237,7 +238,7 @@ class WarpJpegEncoder:
         """
         if stream is not None:
             with self.wp.ScopedStream(stream):
-                return self.encode(images, quality, subsampling)
+                return self.encode(images, quality, subsampling, as_parts=as_parts)
         wp, k = self.wp, self.k
         self._check(images)
         n, h, w, _ = images.shape
@@ -250,7 +251,7 @@ class WarpJpegEncoder:
         if n > part:
             out = []
             for i in range(0, n, part):
-                out += self.encode(images[i:min(i + part, n)], quality, subsampling)
+                out += self.encode(images[i:min(i + part, n)], quality, subsampling, as_parts=as_parts)
             return out
         prof = self.stage_s is not None
         tick = self._tick if prof else (lambda name: None)
@@ -297,9 +298,11 @@ class WarpJpegEncoder:
                 data = packed.numpy()[:total]
             tick("download")
             head = t.header(w, h, r)
+            if as_parts:
+                data = memoryview(data.copy())  # the buffers are the next batch's
             for i in range(n):
                 if not bad[i]:
                     a, b = offsets[i * n_seg], offsets[(i + 1) * n_seg]
-                    out[i] = b"".join((head, data[a:b], b"\xff\xd9"))
+                    out[i] = JpegStream(head, data[a:b]) if as_parts else b"".join((head, data[a:b], JpegStream.EOI))
             tick("assemble")
         return out

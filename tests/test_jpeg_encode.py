@@ -181,3 +181,18 @@ def test_large_batches_are_encoded_in_parts(enc, rng, monkeypatch):
     assert enc.encode(arr, 90, "4:2:0") == whole
     monkeypatch.setattr(jpeg_encode, "MAX_BUFFER_BYTES", per - 1)
     assert enc.encode(arr, 90, "4:2:0") == [None] * 5
+
+
+def test_parts_equal_the_joined_stream(enc, rng, tmp_path):
+    """as_parts gives header and data to write without joining: the same bytes, also once the
+    encoder's buffers have served another batch, and written whole by atomic_write_bytes."""
+    from compcal_gpu._io import atomic_write_bytes
+
+    imgs = np.stack([photo_like(rng, 30, 44) for _ in range(2)])
+    arr = warp.array(imgs, dtype=warp.uint8, device="cpu")
+    joined = enc.encode(arr, 92, "4:2:2")
+    parts = enc.encode(arr, 92, "4:2:2", as_parts=True)
+    enc.encode(warp.array(255 - imgs, dtype=warp.uint8, device="cpu"), 92, "4:2:2")  # reuses the buffers
+    assert [bytes(p) for p in parts] == joined and [len(p) for p in parts] == [len(j) for j in joined]
+    atomic_write_bytes(tmp_path / "a.jpg", parts[0].parts())
+    assert (tmp_path / "a.jpg").read_bytes() == joined[0]
