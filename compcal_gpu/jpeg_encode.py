@@ -3,8 +3,9 @@
 nvImageCodec's GPU encoder serialises at about 900-1,000 1080p images/s on an H100 (session 7),
 which caps the folder pipeline. This encoder runs the whole encode as three kernel launches a
 batch (:mod:`kernels.jpeg_enc`): DCT and quantisation one thread a block, Huffman coding one
-thread a restart segment (an MCU row; the stream carries a DRI marker, so the segments are
-independent), and packing. The host only downloads the packed bytes and writes the headers.
+thread a restart segment (:data:`RESTART_MCUS` MCUs; the stream carries a DRI marker, so the
+segments are independent), and packing. The host only downloads the packed bytes and writes the
+headers. On an H100 it encodes 2,900 1080p images/s, 3.4x nvImageCodec's encoder (session 7).
 
 Tables: libjpeg's, taken from a tiny image libjpeg-turbo (OpenCV) encodes at the same quality
 and subsampling: the quantisation tables of that quality and the standard Huffman tables
@@ -190,10 +191,13 @@ class WarpJpegEncoder:
         self._t = now
 
     def _buffer(self, name, shape, dtype):
+        """A ``shape`` view of the reused buffer ``name`` (grown when too small: batches of other
+        sizes or subsamplings share it)."""
+        size = int(np.prod(shape))
         b = self._buffers.get(name)
-        if b is None or b.shape != tuple(shape) or b.dtype != dtype:
-            b = self._buffers[name] = self.wp.empty(shape, dtype=dtype, device=self.device)
-        return b
+        if b is None or b.dtype != dtype or b.size < size:
+            b = self._buffers[name] = self.wp.empty(max(size, 1), dtype=dtype, device=self.device)
+        return self.wp.array(ptr=b.ptr, dtype=dtype, shape=tuple(shape), device=self.device)
 
     def _check(self, images):
         wp = self.wp
@@ -224,7 +228,7 @@ class WarpJpegEncoder:
         self._check(images)
         t, qt = self._tables(quality, subsampling)[:2]
         coef, mx, my, bpi = self._coefficients(images, t, qt)
-        return coef.numpy().reshape(images.shape[0], mx * my, -1, 64)
+        return coef.numpy().reshape(images.shape[0], mx * my, -1, 64).copy()
 
     def encode(self, images, quality: int = 95, subsampling: str = "4:2:0", stream=None, as_parts=False) -> list:
         """Encode ``images``, a Warp array (N, H, W, 3) uint8 RGB, contiguous, on this device.
