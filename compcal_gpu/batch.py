@@ -19,8 +19,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ._io import atomic_write_bytes, is_partial_of
-from .gpu_jpeg import (ENCODERS, JPEG_EXTENSIONS, HostShare, JpegStream, app_segments, available, encode_on_host,
-                       frame_header, give_codec, take_codec, with_segments)
+from .gpu_jpeg import ENCODERS, JPEG_EXTENSIONS, HostShare, available, encode_on_host, give_codec, take_codec
+from .jpeg_markers import JpegStream, app_segments, frame_header, with_segments
 from .calibration import Calibration
 from .images import ImageError, image_extensions, read_image, write_image
 from .multi import CorrectorCache, DevicePool, fast_switching, resolve_devices

@@ -12,7 +12,10 @@ density, APP1 EXIF and XMP, APP2 ICC profile, APP13 IPTC, COM, ...) byte for byt
 order, in place of the encoder's own; the pixels are not rotated, so the EXIF orientation stays
 true. Chroma subsampling is the input's (as OpenImageIO's writer keeps it), quality the batch's.
 
-Split encoding: nvImageCodec's GPU encoder serialises at about 1,000 1080p images/s, while the
+The JPEG stream's markers (segments, frame header) are read by :mod:`compcal_gpu.jpeg_markers`;
+the encoder on CUDA devices is our own (:mod:`compcal_gpu.jpeg_encode`) unless asked otherwise.
+
+Split encoding (``--host-encode``, off by default: it measured slower): nvImageCodec's GPU encoder serialises at about 1,000 1080p images/s, while the
 host's cores sit nearly idle on this path. So a batch may hand some of its corrected images back
 as host arrays (downloaded from the card) instead of encoding them on the GPU: the host's write
 threads encode those with libjpeg-turbo through :func:`encode_on_host` (same quality and chroma
@@ -21,19 +24,17 @@ decides how many images of each batch go to the host: as many as keep the host e
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 import os
 import threading
 import time
 
 import numpy as np
 
-__all__ = ["available", "app_segments", "with_segments", "encode_on_host", "HostShare", "JpegCodec", "take_codec",
-           "give_codec", "JPEG_EXTENSIONS"]
+
+__all__ = ["available", "encode_on_host", "HostShare", "JpegCodec", "take_codec", "give_codec", "JPEG_EXTENSIONS",
+           "ENCODERS"]
 
 JPEG_EXTENSIONS = (".jpg", ".jpeg", ".jpe", ".jfif", ".jif", ".jfi")
-_SOI, _SOS, _EOI = 0xD8, 0xDA, 0xD9
-_STANDALONE = {0x01} | set(range(0xD0, 0xD8))  # TEM, RSTn: no length field
 _module = {}
 _import_lock = threading.Lock()
 
@@ -63,97 +64,6 @@ def available() -> bool:
     return _nv() is not None
 
 
-def _segments(data: bytes):
-    """(marker, start, end) of each marker segment from SOI up to (not including) SOS.
-
-    Raises ``ValueError`` for data that is not a JPEG stream or whose header is cut short."""
-    if len(data) < 4 or data[0] != 0xFF or data[1] != _SOI:
-        raise ValueError("not a JPEG stream (no SOI marker)")
-    out, i, n = [], 2, len(data)
-    while True:
-        while i < n and data[i] == 0xFF and i + 1 < n and data[i + 1] == 0xFF:
-            i += 1  # fill bytes
-        if i + 1 >= n or data[i] != 0xFF:
-            raise ValueError(f"JPEG header is corrupt at byte {i}")
-        m = data[i + 1]
-        if m == _SOS or m == _EOI:
-            return out, i
-        if m in _STANDALONE:
-            out.append((m, i, i + 2))
-            i += 2
-            continue
-        if i + 4 > n:
-            raise ValueError("JPEG header is cut short")
-        end = i + 2 + int.from_bytes(data[i + 2:i + 4], "big")
-        if end > n or end < i + 4:
-            raise ValueError(f"JPEG segment at byte {i} runs past the end")
-        out.append((m, i, end))
-        i = end
-
-
-def _is_meta(marker: int) -> bool:
-    return 0xE0 <= marker <= 0xEF or marker == 0xFE  # APP0..APP15, COM
-
-
-def app_segments(data: bytes) -> list[bytes]:
-    """The application (APP0..APP15) and comment segments of a JPEG stream's header, each with its
-    marker and length, in file order.
-
-    Raises:
-        ValueError: ``data`` is not a JPEG stream or its header is corrupt."""
-    segs, _ = _segments(data)
-    return [bytes(data[s:e]) for m, s, e in segs if _is_meta(m)]
-
-
-#: luma sampling factors (h, v) with 1 x 1 chroma -> OpenImageIO's ``jpeg:subsampling`` name
-_FACTORS = {(1, 1): "4:4:4", (2, 1): "4:2:2", (1, 2): "4:4:0", (2, 2): "4:2:0", (4, 1): "4:1:1"}
-
-
-@dataclass
-class FrameHeader:
-    """What a JPEG's frame header (SOF) says: size, components, sample precision, whether it is
-    baseline / extended / progressive Huffman coding (SOF0-2, what nvImageCodec decodes), and the
-    chroma subsampling as OpenImageIO names it (None when it has no such name)."""
-
-    width: int
-    height: int
-    components: int
-    precision: int
-    huffman_dct: bool
-    subsampling: str | None
-
-
-def frame_header(data: bytes) -> FrameHeader:
-    """The frame header of a JPEG stream (read from the bytes, no decoder).
-
-    Raises:
-        ValueError: not a JPEG stream, a corrupt header, or no frame header before the scan."""
-    segs, _ = _segments(data)
-    for m, s, e in segs:
-        if 0xC0 <= m <= 0xCF and m not in (0xC4, 0xC8, 0xCC):  # SOFn (not DHT, JPG, DAC)
-            if e - s < 10:
-                raise ValueError(f"JPEG frame header at byte {s} is cut short")
-            precision, height, width, nc = data[s + 4], int.from_bytes(data[s + 5:s + 7], "big"), \
-                int.from_bytes(data[s + 7:s + 9], "big"), data[s + 9]
-            if e - s < 10 + 3 * nc:
-                raise ValueError(f"JPEG frame header at byte {s} is cut short")
-            factors = [(data[s + 11 + 3 * c] >> 4, data[s + 11 + 3 * c] & 15) for c in range(nc)]
-            sub = _FACTORS.get(factors[0]) if nc == 3 and factors[1] == factors[2] == (1, 1) else None
-            return FrameHeader(width, height, nc, precision, m in (0xC0, 0xC1, 0xC2), sub)
-    raise ValueError("JPEG stream has no frame header before its scan")
-
-
-def with_segments(encoded: bytes, segments) -> bytes:
-    """``encoded`` (a JPEG stream) with its own application and comment segments replaced by
-    ``segments`` (as :func:`app_segments` returns them), placed right after SOI.
-
-    Raises:
-        ValueError: ``encoded`` is not a JPEG stream."""
-    segs, sos = _segments(encoded)
-    keep = [bytes(encoded[s:e]) for m, s, e in segs if not _is_meta(m)]
-    return b"".join([b"\xff\xd8", *segments, *keep, bytes(encoded[sos:])])
-
-
 #: OpenImageIO's ``jpeg:subsampling`` -> the suffix of OpenCV's sampling-factor and
 #: nvImageCodec's chroma-subsampling constants (4:2:0 for anything else).
 _SUBSAMPLING = {"4:4:4": "444", "4:2:2": "422", "4:4:0": "440", "4:1:1": "411", "4:2:0": "420"}
@@ -162,7 +72,7 @@ _SUBSAMPLING = {"4:4:4": "444", "4:2:2": "422", "4:4:0": "440", "4:1:1": "411", 
 def encode_on_host(rgb: np.ndarray, quality: int, subsampling=None) -> bytes:
     """One (H, W, 3) uint8 RGB image as a baseline JPEG by libjpeg-turbo (OpenCV), with
     ``quality`` and ``subsampling`` (OpenImageIO's ``jpeg:subsampling`` string, None for 4:2:0).
-    The stream carries OpenCV's JFIF segment: :func:`with_segments` replaces it."""
+    The stream carries OpenCV's JFIF segment: :func:`~compcal_gpu.jpeg_markers.with_segments` replaces it."""
     import cv2
 
     factor = getattr(cv2, "IMWRITE_JPEG_SAMPLING_FACTOR_" + _SUBSAMPLING.get(subsampling, "420"))
@@ -171,28 +81,6 @@ def encode_on_host(rgb: np.ndarray, quality: int, subsampling=None) -> bytes:
     if not ok:
         raise RuntimeError("libjpeg-turbo could not encode the corrected image")
     return buf.tobytes()
-
-
-class JpegStream:
-    """One encoded image as its header (SOI to SOS, bytes) and entropy-coded data (a view into
-    its batch's host copy, EOI excluded), so that writers need not join them.
-
-    ``bytes(stream)`` is the whole JPEG stream; :meth:`parts` the pieces to write in order."""
-
-    EOI = b"\xff\xd9"
-
-    def __init__(self, head: bytes, body):
-        self.head, self.body = head, body
-
-    def parts(self, head=None) -> list:
-        """[header, data, EOI], with ``head`` in place of the header if given."""
-        return [self.head if head is None else head, self.body, self.EOI]
-
-    def __bytes__(self):
-        return b"".join(self.parts())
-
-    def __len__(self):
-        return len(self.head) + len(self.body) + 2
 
 
 class HostShare:
@@ -347,7 +235,7 @@ class JpegCodec:
         ``data`` (N,) bytes, ``subsampling`` (N,) OpenImageIO's ``jpeg:subsampling`` of each (or
         None), ``shape`` the (H, W, 3) their headers declare, ``share`` a :class:`HostShare` (None:
         the GPU encodes all). Returns (N,) items: encoded JPEG bytes (without the input's
-        metadata: see :func:`with_segments`), an (H, W, 3) uint8 RGB array for an image left to
+        metadata: see :func:`~compcal_gpu.jpeg_markers.with_segments`), an (H, W, 3) uint8 RGB array for an image left to
         the host's encoder (:func:`encode_on_host`; ``share.done()`` is the caller's once it is
         encoded), or None where a stream could not be decoded to that shape."""
         nv, wp = self.nv, self.wp

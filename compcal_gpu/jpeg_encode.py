@@ -19,12 +19,10 @@ import functools
 import numpy as np
 
 from ._kernels import kernels_module
-from .gpu_jpeg import JpegStream, _segments
+from .jpeg_markers import SUBSAMPLINGS, JpegStream, _segments
 
 __all__ = ["JpegStream", "JpegTables", "WarpJpegEncoder", "jpeg_tables", "SUBSAMPLINGS"]
 
-#: OpenImageIO's subsampling names -> luma blocks an MCU (across, down)
-SUBSAMPLINGS = {"4:4:4": (1, 1), "4:2:2": (2, 1), "4:2:0": (2, 2), "4:4:0": (1, 2), "4:1:1": (4, 1)}
 #: bytes a block may take in a segment's slot on average before the segment goes to another
 #: encoder (photos at quality 95 take about 12; pure noise about 60)
 SLOT_BYTES_PER_BLOCK = 96

@@ -263,7 +263,7 @@ def _jpeg_with_metadata(path, pixels, subsampling="4:2:0"):
 def test_jpeg_segments_splice_keeps_the_inputs_metadata_byte_for_byte(tmp_path, rng):
     import cv2
 
-    from compcal_gpu.gpu_jpeg import app_segments, with_segments
+    from compcal_gpu.jpeg_markers import app_segments, with_segments
 
     _jpeg_with_metadata(tmp_path / "a.jpg", smooth(rng, H, W, 3, np.uint8))
     src = (tmp_path / "a.jpg").read_bytes()
@@ -299,7 +299,7 @@ def test_gpu_codec_path_matches_the_host_path(tmp_path, rng, host_encode, encode
     # encoder "warp": compcal's own JPEG encoder in Warp kernels
     pytest.importorskip("nvidia.nvimgcodec", reason="nvImageCodec is not installed (pip install .[nvimgcodec])")
     from compcal_gpu.batch import BatchOptions, correct_files
-    from compcal_gpu.gpu_jpeg import app_segments
+    from compcal_gpu.jpeg_markers import app_segments
 
     (tmp_path / "in").mkdir()
     imgs = {}
@@ -446,7 +446,7 @@ def test_jpeg_frame_header(factor, name, progressive, rng):
     and what it decodes: size, components, precision, subsampling."""
     import cv2
 
-    from compcal_gpu.gpu_jpeg import frame_header
+    from compcal_gpu.jpeg_markers import frame_header
 
     img = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
@@ -460,7 +460,7 @@ def test_jpeg_frame_header(factor, name, progressive, rng):
 def test_jpeg_frame_header_grey_and_broken(rng):
     import cv2
 
-    from compcal_gpu.gpu_jpeg import frame_header
+    from compcal_gpu.jpeg_markers import frame_header
 
     ok, buf = cv2.imencode(".jpg", rng.integers(0, 256, (20, 30), dtype=np.uint8))
     data = buf.tobytes()
