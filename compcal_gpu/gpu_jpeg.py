@@ -30,7 +30,6 @@ import time
 
 import numpy as np
 
-
 __all__ = ["available", "encode_on_host", "HostShare", "JpegCodec", "take_codec", "give_codec", "JPEG_EXTENSIONS",
            "ENCODERS"]
 
