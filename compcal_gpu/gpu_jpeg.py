@@ -1,6 +1,7 @@
 """JPEG in, JPEG out on the GPU: nvImageCodec decodes a batch (the hardware JPEG decoder where the
-card has one), the kernels correct it in device memory and nvImageCodec encodes it, so the pixels
-never cross PCIe and the host cores only read and write bytes.
+card has one), the kernels correct it in device memory and our Warp JPEG encoder (or
+nvImageCodec's) encodes it, so the pixels never cross PCIe and the host cores only read and write
+bytes.
 
 Optional: ``pip install compcal-gpu[nvimgcodec]`` (NVIDIA's nvImageCodec with nvJPEG). Without it,
 or for any file this path does not take (not a 3-channel 8-bit JPEG, or another output format),
@@ -15,8 +16,9 @@ true. Chroma subsampling is the input's (as OpenImageIO's writer keeps it), qual
 The JPEG stream's markers (segments, frame header) are read by :mod:`compcal_gpu.jpeg_markers`;
 the encoder on CUDA devices is our own (:mod:`compcal_gpu.jpeg_encode`) unless asked otherwise.
 
-Split encoding (``--host-encode``, off by default: it measured slower): nvImageCodec's GPU encoder serialises at about 1,000 1080p images/s, while the
-host's cores sit nearly idle on this path. So a batch may hand some of its corrected images back
+Split encoding (``--host-encode``, off by default: it measured slower): nvImageCodec's GPU
+encoder serialises at about 1,000 1080p images/s, while the host's cores sit nearly idle on this
+path. So a batch may hand some of its corrected images back
 as host arrays (downloaded from the card) instead of encoding them on the GPU: the host's write
 threads encode those with libjpeg-turbo through :func:`encode_on_host` (same quality and chroma
 subsampling, the same metadata segments), while the GPU encodes the rest. :class:`HostShare`
@@ -71,7 +73,8 @@ _SUBSAMPLING = {"4:4:4": "444", "4:2:2": "422", "4:4:0": "440", "4:1:1": "411", 
 def encode_on_host(rgb: np.ndarray, quality: int, subsampling=None) -> bytes:
     """One (H, W, 3) uint8 RGB image as a baseline JPEG by libjpeg-turbo (OpenCV), with
     ``quality`` and ``subsampling`` (OpenImageIO's ``jpeg:subsampling`` string, None for 4:2:0).
-    The stream carries OpenCV's JFIF segment: :func:`~compcal_gpu.jpeg_markers.with_segments` replaces it."""
+    The stream carries OpenCV's JFIF segment: :func:`~compcal_gpu.jpeg_markers.with_segments`
+    replaces it."""
     import cv2
 
     factor = getattr(cv2, "IMWRITE_JPEG_SAMPLING_FACTOR_" + _SUBSAMPLING.get(subsampling, "420"))
