@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .lattice import SpatialHash, label_lattice, nearest_neighbour_spacing, nearest_other_sq
+from .models import MODELS
 
 __all__ = ["Detection", "DetectionError", "detect", "TARGETS"]
 
@@ -36,6 +37,7 @@ FIRST_PASSES = 1  # and one weighted-centroid iteration
 COMPLETE_ROUNDS = 4  # rings of crossings added by prediction (corners of strong distortion)
 COMPLETE_MARGIN = 2.0  # px from the border for a crossing found by prediction
 COMPLETE_SCATTER = 4.0  # a predicted crossing's line fits may scatter this many times the typical
+COMPLETE_REFIT = 0.02  # a completion round that added fewer than this share of points keeps its fit
 ALONG = 3.8  # along-line fit range, in half-spacings (nearly two cells each side)
 SKIP_SLACK = 0.1  # samples skipped around the neighbouring crossings: r_in plus this many spacings
 DEG = 3  # degree of the polynomial fitted to a line's centres
@@ -479,25 +481,31 @@ def _lines(g):
         pts2 = pts
     typical = float(np.median(scatter[ok])) if ok.any() else np.inf
     pts, idx, cents, se = pts2[ok], idx[ok], cents[ok], se[ok]
-    params = None
+    params, n_old = None, 0
     for _ in range(COMPLETE_ROUNDS):
         n_before = len(pts)
-        pts, idx, cents, se, params = _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical, params)
+        pts, idx, cents, se, params = _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical, params,
+                                                n_old)
         if len(pts) == n_before:
             break
+        n_old = n_before
     # drop the crossings whose fits say they are far less certain than the rest (mostly at the
     # border, where a line's centres lie on one side and its fit is extrapolated)
     keep = se <= max(SE_K * float(np.median(se)), SE_FLOOR) if len(se) else np.ones(0, bool)
     return Detection(pts[keep], idx[keep], "lines", (w, h), cents[keep], cand, spacing, polarity, stderr=se[keep])
 
 
-def _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical, x0=None):
+def _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical, x0=None, n_old=0):
     """Crossings the candidate stage missed (cut by the image border, or next to an occlusion):
     predict each unlabelled 4-neighbour of a labelled crossing from a model fitted to the labelled
     ones, refine it like the others, and keep it if it is in the image and within 1 px of the
     prediction (0.5 px), at least COMPLETE_MARGIN px inside the image, and with line fits that
     scatter at most COMPLETE_SCATTER times the ``typical`` scatter of the others. The model fit
-    starts from ``x0`` (the previous round's parameters) when given. Returns the extended
+    starts from ``x0`` (the previous round's parameters) when given. ``n_old`` > 0: the points
+    before it were there in the previous round, the rest it added; only the candidates within two
+    lattice steps of an added point can refine differently now, so only those are tried, and
+    where the round added under COMPLETE_REFIT of the points the previous fit (``x0``) still
+    predicts them. Returns the extended
     (points, indices, centroids, standard errors; centroids NaN for the new ones) and the fitted
     parameters (None if there was no fit)."""
     from .fitting import fit
@@ -513,19 +521,33 @@ def _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical, x0=None):
     if not len(nb):
         return pts, idx, cents, se, x0
     new = np.unique(nb, axis=0)  # the unlabelled 4-neighbours, sorted by (i, j)
-    try:
-        res = fit(idx * spacing, pts, "projective", x0=x0)
-        if x0 is not None and not res.success:
-            res = fit(idx * spacing, pts, "projective")
-    except ValueError:
-        return pts, idx, cents, se, None
-    if not res.success:
-        return pts, idx, cents, se, None
-    pred = res.model.forward(res.params, new * spacing)
+    if n_old:  # only those near the crossings the last round added
+        near = np.zeros_like(have)
+        for di in range(-2, 3):
+            for dj in range(-2, 3):
+                near[np.clip(idx[n_old:, 0] - lo[0] + di, 0, near.shape[0] - 1),
+                     np.clip(idx[n_old:, 1] - lo[1] + dj, 0, near.shape[1] - 1)] = True
+        new = new[near[new[:, 0] - lo[0], new[:, 1] - lo[1]]]
+        if not len(new):
+            return pts, idx, cents, se, x0
+    model = MODELS["projective"]
+    if n_old and x0 is not None and len(pts) - n_old < COMPLETE_REFIT * len(pts):
+        params = x0
+    else:
+        try:
+            res = fit(idx * spacing, pts, "projective", x0=x0)
+            if x0 is not None and not res.success:
+                res = fit(idx * spacing, pts, "projective")
+        except ValueError:
+            return pts, idx, cents, se, None
+        if not res.success:
+            return pts, idx, cents, se, None
+        params = res.params
+    pred = model.forward(params, new * spacing)
     h, w = g.shape
     inside = (pred[:, 0] >= 1) & (pred[:, 0] <= w - 2) & (pred[:, 1] >= 1) & (pred[:, 1] <= h - 2)
     if not inside.any():
-        return pts, idx, cents, se, res.params
+        return pts, idx, cents, se, params
     all_pts = np.vstack([pts, pred[inside]])
     all_idx = np.vstack([idx, new[inside]])
     m = len(pts)
@@ -537,7 +559,7 @@ def _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical, x0=None):
         & (got[:, 1] >= margin) & (got[:, 1] <= h - 1 - margin) & (scatter[m:] <= COMPLETE_SCATTER * typical)
     return (np.vstack([pts, got[good]]), np.vstack([idx, new[inside][good]]),
             np.vstack([cents, np.full((int(good.sum()), 2), np.nan)]), np.concatenate([se, se_all[m:][good]]),
-            res.params)
+            params)
 
 
 # -- dots --------------------------------------------------------------------------------------
