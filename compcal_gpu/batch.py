@@ -20,7 +20,7 @@ import numpy as np
 
 from ._io import atomic_write_bytes, is_partial_of
 from .gpu_jpeg import ENCODERS, JPEG_EXTENSIONS, HostShare, available, encode_on_host, give_codec, take_codec
-from .jpeg_markers import JpegStream, app_segments, frame_header, with_segments
+from .jpeg_markers import JpegStream, read_header, with_segments
 from .calibration import Calibration
 from .images import ImageError, image_extensions, read_image, write_image
 from .multi import CorrectorCache, DevicePool, fast_switching, resolve_devices
@@ -228,7 +228,7 @@ class _Kernels:
         codec = take_codec(device, self.jpeg_encoder)
         try:
             return codec.run(self.correctors, [it.data for it in items], self.quality,
-                             [_subsampling(it) for it in items], items[0].shape, share)
+                             [it.subsampling for it in items], items[0].shape, share)
         finally:
             give_codec(codec)
 
@@ -280,18 +280,13 @@ def _read_jpeg(job, size):
     with open(job.src, "rb") as f:
         data = f.read()
     try:
-        head = frame_header(data)
-        segments = app_segments(data)
+        head, segments = read_header(data)
     except ValueError:
         return _decode(job, size)
     if head.components != 3 or head.precision != 8 or not head.huffman_dct or head.height == 0:
         return _decode(job, size)
     _check_size(job, head.width, head.height, size)
     return _Jpeg(data, head.subsampling, segments, (head.height, head.width, 3)), time.perf_counter() - t0
-
-
-def _subsampling(item: _Jpeg):
-    return item.subsampling
 
 
 def _write_jpeg(job, data, segments, quality=None, subsampling=None, share=None):
@@ -329,19 +324,19 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     if opts.codecs == "gpu" and not available():
         raise ValueError("codecs='gpu' needs nvImageCodec (pip install compcal-gpu[nvimgcodec])")
     devices = resolve_devices(opts.device)
-    gpu_jpeg = opts.codecs == "gpu" or (opts.codecs == "auto" and available() and all(d.is_cuda for d in devices))
-    encoder = opts.jpeg_encoder
-    if encoder == "auto":
-        encoder = "warp" if all(d.is_cuda for d in devices) else "nvimgcodec"
+    cuda = all(d.is_cuda for d in devices)
+    gpu_jpeg = opts.codecs == "gpu" or (opts.codecs == "auto" and available() and cuda)
+    encoder = opts.jpeg_encoder if opts.jpeg_encoder != "auto" else ("warp" if cuda else "nvimgcodec")
+    host_encode = gpu_jpeg and opts.host_encode and encoder == "nvimgcodec"  # the Warp encoder leaves no share
     threads = write_threads = opts.jobs or os.cpu_count() or 1
     if not opts.jobs and gpu_jpeg and todo and all(_gpu_jpeg_job(j) for j in todo):
         # only bytes to read and write on the host: a few threads, which leave the GIL to the codec
         # workers (see GPU_JPEG_THREADS); every core writes where the host encodes part of the
         # batches (libjpeg-turbo releases the GIL)
         threads = min(threads, GPU_JPEG_THREADS[encoder])
-        write_threads = write_threads if opts.host_encode else threads
+        write_threads = write_threads if host_encode else threads
     # host encodes kept in flight on the GPU codec path: two a write thread
-    share = HostShare(2 * write_threads if gpu_jpeg and opts.host_encode and encoder == "nvimgcodec" else 0)
+    share = HostShare(2 * write_threads if host_encode else 0)
     summary = BatchSummary(total=len(jobs), skipped=len(jobs) - len(todo))
     progress = progress or Progress(len(todo), quiet=True)
     kernels = _Kernels(calibration, opts, encoder)
@@ -391,7 +386,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                         segs = img.segments if opts.metadata else []
                         host = isinstance(out[i], np.ndarray)
                         encodes.append((job, epool.submit(_write_jpeg, job, out[i], segs, opts.quality,
-                                                          _subsampling(img), share if host else None)))
+                                                          img.subsampling, share if host else None)))
                 drain_encodes(window)
 
         def run_group(key):

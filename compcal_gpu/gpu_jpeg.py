@@ -32,6 +32,8 @@ import time
 
 import numpy as np
 
+from .jpeg_markers import SUBSAMPLINGS, subsampling_suffix
+
 __all__ = ["available", "encode_on_host", "HostShare", "JpegCodec", "take_codec", "give_codec", "JPEG_EXTENSIONS",
            "ENCODERS"]
 
@@ -65,9 +67,6 @@ def available() -> bool:
     return _nv() is not None
 
 
-#: OpenImageIO's ``jpeg:subsampling`` -> the suffix of OpenCV's sampling-factor and
-#: nvImageCodec's chroma-subsampling constants (4:2:0 for anything else).
-_SUBSAMPLING = {"4:4:4": "444", "4:2:2": "422", "4:4:0": "440", "4:1:1": "411", "4:2:0": "420"}
 
 
 def encode_on_host(rgb: np.ndarray, quality: int, subsampling=None) -> bytes:
@@ -77,7 +76,7 @@ def encode_on_host(rgb: np.ndarray, quality: int, subsampling=None) -> bytes:
     replaces it."""
     import cv2
 
-    factor = getattr(cv2, "IMWRITE_JPEG_SAMPLING_FACTOR_" + _SUBSAMPLING.get(subsampling, "420"))
+    factor = getattr(cv2, "IMWRITE_JPEG_SAMPLING_FACTOR_" + subsampling_suffix(subsampling))
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                            [cv2.IMWRITE_JPEG_QUALITY, int(quality), cv2.IMWRITE_JPEG_SAMPLING_FACTOR, factor])
     if not ok:
@@ -179,7 +178,7 @@ class JpegCodec:
 
     def _eparams(self, quality, subsampling):
         nv = self.nv
-        css = getattr(nv.ChromaSubsampling, "CSS_" + _SUBSAMPLING.get(subsampling, "420"))
+        css = getattr(nv.ChromaSubsampling, "CSS_" + subsampling_suffix(subsampling))
         return nv.EncodeParams(quality_type=nv.QualityType.QUALITY, quality_value=float(quality),
                                chroma_subsampling=css)
 
@@ -194,12 +193,10 @@ class JpegCodec:
         return wp.array(ptr=int(cai["data"][0]), dtype=wp.uint8, shape=(1, h, w, c),
                         strides=(h * strides[0],) + tuple(strides), device=self.device)
 
-    def _run_warp(self, correctors, done, out, quality, subsampling, t1):
+    def _run_warp(self, correctors, done, out, quality, subsampling):
         """The rest of :meth:`run` with the Warp encoder: each chroma subsampling's images corrected
         into one (n, H, W, 3) batch, encoded in one call; nvImageCodec encodes the few that
         outgrow the encoder's slots."""
-        from .jpeg_encode import SUBSAMPLINGS
-
         nv, wp = self.nv, self.wp
         cs = self.stream.cuda_stream if self.stream is not None else 0
         by_sub = {}
@@ -237,8 +234,8 @@ class JpegCodec:
         ``data`` (N,) bytes, ``subsampling`` (N,) OpenImageIO's ``jpeg:subsampling`` of each (or
         None), ``shape`` the (H, W, 3) their headers declare, ``share`` a :class:`HostShare` (None:
         the GPU encodes all). Returns (N,) items: encoded JPEG bytes (without the input's
-        metadata: see :func:`~compcal_gpu.jpeg_markers.with_segments`), an (H, W, 3) uint8 RGB array for an image left to
-        the host's encoder (:func:`encode_on_host`; ``share.done()`` is the caller's once it is
+        metadata: see :func:`~compcal_gpu.jpeg_markers.with_segments`), an (H, W, 3) uint8 RGB
+        array for an image left to the host's encoder (:func:`encode_on_host`; ``share.done()`` is the caller's once it is
         encoded), or None where a stream could not be decoded to that shape."""
         nv, wp = self.nv, self.wp
         cs = self.stream.cuda_stream if self.stream is not None else 0
@@ -251,21 +248,17 @@ class JpegCodec:
         if not done:
             return out
         if self.warp_encoder is not None:
-            return self._run_warp(correctors, done, out, quality, subsampling, t1)
+            return self._run_warp(correctors, done, out, quality, subsampling)
         corrected, hosted = [], []  # per image: what the GPU encoder takes, and its host copy's source
         for i, im in done:
             h, w, c = im.shape
             corr = correctors.get(self.device, (1, h, w, c), np.uint8)
             if self.device.is_cuda:
-                cai = im.__cuda_array_interface__
-                strides = cai.get("strides") or (w * c, c, 1)
-                src = wp.array(ptr=int(cai["data"][0]), dtype=wp.uint8, shape=(1, h, w, c),
-                               strides=(h * strides[0],) + tuple(strides), device=self.device)
                 key = (i, corr.output_shape)
                 dst = self._out.get(key)
                 if dst is None:
                     dst = self._out[key] = corr.empty_output()
-                corr.launch(src, dst, stream=self.stream)
+                corr.launch(self._src(im), dst, stream=self.stream)
                 corrected.append(nv.as_image(dst[0], cuda_stream=cs))
                 hosted.append(dst)
             else:

@@ -19,7 +19,7 @@ import functools
 import numpy as np
 
 from ._kernels import kernels_module
-from .jpeg_markers import SUBSAMPLINGS, JpegStream, _segments
+from .jpeg_markers import SUBSAMPLINGS, JpegStream, _segments, subsampling_suffix
 
 __all__ = ["JpegStream", "JpegTables", "WarpJpegEncoder", "jpeg_tables", "SUBSAMPLINGS"]
 
@@ -132,16 +132,13 @@ def jpeg_tables(quality: int, subsampling: str = "4:2:0") -> JpegTables:
         raise ValueError(f"subsampling must be one of {sorted(SUBSAMPLINGS)}, got {subsampling!r}")
     if not 1 <= int(quality) <= 100:
         raise ValueError(f"quality must be 1..100, got {quality!r}")
-    h, v = SUBSAMPLINGS[subsampling]
-    factor = {"4:4:4": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444, "4:2:2": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422,
-              "4:2:0": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420, "4:4:0": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_440,
-              "4:1:1": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_411}[subsampling]
+    factor = getattr(cv2, "IMWRITE_JPEG_SAMPLING_FACTOR_" + subsampling_suffix(subsampling))
     ok, buf = cv2.imencode(".jpg", np.full((16, 16, 3), 128, np.uint8),
                            [cv2.IMWRITE_JPEG_QUALITY, int(quality), cv2.IMWRITE_JPEG_SAMPLING_FACTOR, factor,
                             cv2.IMWRITE_JPEG_OPTIMIZE, 0, cv2.IMWRITE_JPEG_PROGRESSIVE, 0])
     if not ok:
         raise RuntimeError("libjpeg-turbo could not encode the table template")
-    return JpegTables(buf.tobytes(), (h, v))
+    return JpegTables(buf.tobytes(), SUBSAMPLINGS[subsampling])
 
 
 class WarpJpegEncoder:
@@ -235,7 +232,7 @@ class WarpJpegEncoder:
         ``as_parts``: return :class:`JpegStream` objects instead of bytes (no joining on the host).
 
         Returns (N,) JPEG streams (bytes; a JFIF-free header: add metadata with
-        :func:`compcal_gpu.gpu_jpeg.with_segments`), None for an image whose entropy-coded data
+        :func:`compcal_gpu.jpeg_markers.with_segments`), None for an image whose entropy-coded data
         outgrew its slots (pure noise, say: encode that one elsewhere).
         """
         if stream is not None:

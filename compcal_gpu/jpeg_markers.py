@@ -6,7 +6,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["FrameHeader", "JpegStream", "SUBSAMPLINGS", "app_segments", "frame_header", "with_segments"]
+__all__ = ["FrameHeader", "JpegStream", "SUBSAMPLINGS", "app_segments", "frame_header", "read_header",
+           "subsampling_suffix", "with_segments"]
 
 _SOI, _SOS, _EOI = 0xD8, 0xDA, 0xD9
 _STANDALONE = {0x01} | set(range(0xD0, 0xD8))  # TEM, RSTn: no length field
@@ -50,13 +51,23 @@ def app_segments(data: bytes) -> list[bytes]:
 
     Raises:
         ValueError: ``data`` is not a JPEG stream or its header is corrupt."""
-    segs, _ = _segments(data)
+    return _meta(data, _segments(data)[0])
+
+
+def _meta(data, segs):
     return [bytes(data[s:e]) for m, s, e in segs if _is_meta(m)]
 
 
 #: OpenImageIO's ``jpeg:subsampling`` names -> luma blocks an MCU (across, down), chroma 1 x 1
 SUBSAMPLINGS = {"4:4:4": (1, 1), "4:2:2": (2, 1), "4:2:0": (2, 2), "4:4:0": (1, 2), "4:1:1": (4, 1)}
 _FACTORS = {v: k for k, v in SUBSAMPLINGS.items()}
+
+
+def subsampling_suffix(name) -> str:
+    """The suffix of OpenCV's sampling-factor and nvImageCodec's chroma-subsampling constants for
+    a subsampling name (``"4:2:2"`` -> ``"422"``); 4:2:0's for None or a name not in
+    :data:`SUBSAMPLINGS`."""
+    return (name if name in SUBSAMPLINGS else "4:2:0").replace(":", "")
 
 
 @dataclass
@@ -78,7 +89,19 @@ def frame_header(data: bytes) -> FrameHeader:
 
     Raises:
         ValueError: not a JPEG stream, a corrupt header, or no frame header before the scan."""
+    return _frame(data, _segments(data)[0])
+
+
+def read_header(data: bytes):
+    """(:func:`frame_header`, :func:`app_segments`) of a JPEG stream, from one pass over its header.
+
+    Raises:
+        ValueError: as :func:`frame_header`."""
     segs, _ = _segments(data)
+    return _frame(data, segs), _meta(data, segs)
+
+
+def _frame(data, segs) -> FrameHeader:
     for m, s, e in segs:
         if 0xC0 <= m <= 0xCF and m not in (0xC4, 0xC8, 0xCC):  # SOFn (not DHT, JPG, DAC)
             if e - s < 10:

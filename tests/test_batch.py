@@ -446,8 +446,10 @@ def test_jpeg_frame_header(factor, name, progressive, rng):
     and what it decodes: size, components, precision, subsampling."""
     import cv2
 
-    from compcal_gpu.jpeg_markers import frame_header
+    from compcal_gpu.jpeg_markers import app_segments, frame_header, read_header, subsampling_suffix
 
+    assert getattr(cv2, "IMWRITE_JPEG_SAMPLING_FACTOR_" + subsampling_suffix(name)) == getattr(
+        cv2, "IMWRITE_JPEG_SAMPLING_FACTOR_" + factor)
     img = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
                                          getattr(cv2, "IMWRITE_JPEG_SAMPLING_FACTOR_" + factor),
@@ -455,6 +457,7 @@ def test_jpeg_frame_header(factor, name, progressive, rng):
     head = frame_header(buf.tobytes())
     assert (head.width, head.height) == cv2.imdecode(buf, cv2.IMREAD_COLOR).shape[1::-1] == (53, 37)
     assert (head.components, head.precision, head.huffman_dct, head.subsampling) == (3, 8, True, name)
+    assert read_header(buf.tobytes()) == (head, app_segments(buf.tobytes()))
 
 
 def test_jpeg_frame_header_grey_and_broken(rng):
