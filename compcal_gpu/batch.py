@@ -20,11 +20,13 @@ import numpy as np
 
 from ._io import atomic_write_bytes, is_partial_of
 from .gpu_jpeg import ENCODERS, JPEG_EXTENSIONS, HostShare, available, encode_on_host, give_codec, take_codec
+from .gpu_tiff import TiffItem, give_tiff_codec, read_tiff, take_tiff_codec
 from .jpeg_markers import JpegStream, read_header, with_segments
 from .calibration import Calibration
 from .images import ImageError, image_extensions, read_image, write_image
 from .multi import CorrectorCache, DevicePool, fast_switching, resolve_devices
 from .progress import Progress
+from .tiff_file import TIFF_EXTENSIONS, NotForGpu
 
 __all__ = ["Job", "PlanError", "BatchOptions", "BatchSummary", "plan_jobs", "correct_files", "stale_partials"]
 
@@ -40,7 +42,10 @@ class Job:
     action: str = "correct"  # "correct" or "skip" (resume: output up to date)
 
 
-#: ``BatchOptions.codecs``: where JPEG inputs with JPEG outputs are decoded and encoded.
+#: ``BatchOptions.codecs``: where JPEG inputs with JPEG outputs, and TIFF inputs with TIFF outputs,
+#: are decoded and encoded: "auto" on the GPU where the devices are CUDA (JPEG: and nvImageCodec
+#: is installed), "gpu" on the devices whatever they are (how the CPU device tests these paths),
+#: "cpu" by OpenImageIO on the host's cores.
 CODECS = ("auto", "gpu", "cpu")
 #: Host read and write threads each (``jobs=0``) when every file takes the GPU codec path, by
 #: encoder (H100, session 7: 8 + 8 beat 4 + 4 with the Warp encoder, 1,058 against 930-940
@@ -68,6 +73,7 @@ class BatchOptions:
     codecs: str = "auto"  # JPEG -> JPEG codecs: "auto" (GPU when nvImageCodec and CUDA), "gpu", "cpu"
     gpu_workers: int = 2  # worker threads a CUDA device (each with its own stream and staging)
     jpeg_batch: int = 32  # JPEGs per batch on the GPU codec path (H100, session 7: 32 beat 16 and 64)
+    tiff_batch: int = 32  # TIFFs per batch on the GPU codec path (a thread a strip: batches fill the GPU)
     host_encode: bool = False  # GPU codec path: the host's write threads encode part of each batch
     jpeg_encoder: str = "auto"  # GPU codec path's encoder: JPEG_ENCODERS ("warp": compcal_gpu.jpeg_encode)
 
@@ -78,6 +84,8 @@ class BatchOptions:
             raise ValueError(f"jpeg_encoder must be one of {', '.join(JPEG_ENCODERS)}, got {self.jpeg_encoder!r}")
         if int(self.jpeg_batch) < 1:
             raise ValueError(f"jpeg_batch must be at least 1, got {self.jpeg_batch!r}")
+        if int(self.tiff_batch) < 1:
+            raise ValueError(f"tiff_batch must be at least 1, got {self.tiff_batch!r}")
         if int(self.gpu_workers) < 1:
             raise ValueError(f"gpu_workers must be at least 1, got {self.gpu_workers!r}")
         if int(self.batch) < 1:
@@ -232,6 +240,16 @@ class _Kernels:
         finally:
             give_codec(codec)
 
+    def run_tiff(self, device, items: list, keep_tags: bool = True) -> list:
+        """Same-layout :class:`~compcal_gpu.gpu_tiff.TiffItem` items through the calling worker's own
+        :class:`~compcal_gpu.gpu_tiff.TiffCodec`: a TiffOutput each, None where the GPU could not
+        decode one."""
+        codec = take_tiff_codec(device)
+        try:
+            return codec.run(self.correctors, items, keep_tags)
+        finally:
+            give_tiff_codec(codec)
+
     def run(self, device, images: list) -> np.ndarray:
         """Correct same-shaped (H, W, C) images as one batch (N, H, W, C)."""
         h, w, c = images[0].shape
@@ -289,6 +307,41 @@ def _read_jpeg(job, size):
     return _Jpeg(data, head.subsampling, segments, (head.height, head.width, 3)), time.perf_counter() - t0
 
 
+def _gpu_tiff_job(job) -> bool:
+    return (os.path.splitext(job.src)[1].lower() in TIFF_EXTENSIONS
+            and os.path.splitext(job.dst)[1].lower() in TIFF_EXTENSIONS)
+
+
+def _read_tiff(job, size, pinned):
+    """The GPU TIFF path's decode stage on the host: the file's bytes (into a pinned block on CUDA
+    hosts) and its strip layout. A TIFF the GPU path does not take
+    (:class:`~compcal_gpu.tiff_file.NotForGpu`), or a file it cannot read, is decoded here by
+    OpenImageIO instead (an ImageData), which also words the error for a broken file."""
+    t0 = time.perf_counter()
+    try:
+        item = read_tiff(job.src, pinned)
+    except (NotForGpu, OSError):
+        return _decode(job, size)
+    try:
+        _check_size(job, item.layout.width, item.layout.height, size)
+    except ImageError:
+        item.block.release()
+        raise
+    return item, time.perf_counter() - t0
+
+
+def _write_tiff(job, out):
+    """Write a corrected TIFF (a :class:`~compcal_gpu.gpu_tiff.TiffOutput`), then give its host
+    block back."""
+    t0 = time.perf_counter()
+    try:
+        os.makedirs(os.path.dirname(job.dst), exist_ok=True)
+        atomic_write_bytes(job.dst, out.parts)
+    finally:
+        out.block.release()
+    return time.perf_counter() - t0
+
+
 def _write_jpeg(job, data, segments, quality=None, subsampling=None, share=None):
     """Write a corrected JPEG: ``data`` its encoded bytes, or an RGB array to encode here first
     (then ``share.done()`` when that is over)."""
@@ -321,11 +374,12 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     batches are in memory at once. Failures are collected, never raised."""
     opts = opts or BatchOptions()
     todo = [j for j in jobs if j.action == "correct"]
-    if opts.codecs == "gpu" and not available():
-        raise ValueError("codecs='gpu' needs nvImageCodec (pip install compcal-gpu[nvimgcodec])")
+    if opts.codecs == "gpu" and not available() and any(_gpu_jpeg_job(j) for j in todo):
+        raise ValueError("codecs='gpu' needs nvImageCodec for JPEGs (pip install compcal-gpu[nvimgcodec])")
     devices = resolve_devices(opts.device)
     cuda = all(d.is_cuda for d in devices)
     gpu_jpeg = opts.codecs == "gpu" or (opts.codecs == "auto" and available() and cuda)
+    gpu_tiff = opts.codecs == "gpu" or (opts.codecs == "auto" and cuda)
     encoder = opts.jpeg_encoder if opts.jpeg_encoder != "auto" else ("warp" if cuda else "nvimgcodec")
     host_encode = gpu_jpeg and opts.host_encode and encoder == "nvimgcodec"  # the Warp encoder leaves no share
     threads = write_threads = opts.jobs or os.cpu_count() or 1
@@ -341,7 +395,9 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     progress = progress or Progress(len(todo), quiet=True)
     kernels = _Kernels(calibration, opts, encoder)
     t_start = time.perf_counter()
-    window = max(2 * opts.batch, 2 * threads, 2 * write_threads, 2 * opts.jpeg_batch if gpu_jpeg else 0)
+    window = max(2 * opts.batch, 2 * threads, 2 * write_threads, 2 * opts.jpeg_batch if gpu_jpeg else 0,
+                 2 * opts.tiff_batch if gpu_tiff else 0)
+    group_size = {"jpeg": opts.jpeg_batch, "tiff": opts.tiff_batch}
 
     def fail(job, exc):
         msg = str(exc) if str(exc).startswith(job.src) or str(exc).startswith(job.dst) else f"{job.src}: {exc}"
@@ -378,7 +434,12 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                     continue
                 summary.kernel_s += time.perf_counter() - t0
                 for i, (job, img) in enumerate(items):
-                    if not isinstance(img, _Jpeg):
+                    if isinstance(img, TiffItem):
+                        if out[i] is None:  # the GPU could not decode its strips: OpenImageIO's turn
+                            decodes.append((job, dpool.submit(_decode, job, calibration.size)))
+                        else:
+                            encodes.append((job, epool.submit(_write_tiff, job, out[i])))
+                    elif not isinstance(img, _Jpeg):
                         encodes.append((job, epool.submit(_encode, job, out[i], img.spec, opts)))
                     elif out[i] is None:  # nvImageCodec could not decode it: OpenImageIO's turn
                         decodes.append((job, dpool.submit(_decode, job, calibration.size)))
@@ -393,6 +454,8 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
             items = groups.pop(key)
             if key[0] == "jpeg":
                 fut = gpus.submit(kernels.run_jpeg, [img for _, img in items], share)
+            elif key[0] == "tiff":
+                fut = gpus.submit(kernels.run_tiff, [img for _, img in items], opts.metadata)
             else:
                 fut = gpus.submit(kernels.run, [img.pixels for _, img in items])
             batches.append((items, fut, time.perf_counter()))
@@ -406,16 +469,25 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                 fail(job, exc)
                 return
             summary.decode_s += dt
-            key = ("jpeg",) + img.shape if isinstance(img, _Jpeg) else img.pixels.shape + (img.pixels.dtype.str,)
+            if isinstance(img, _Jpeg):
+                key = ("jpeg",) + img.shape
+            elif isinstance(img, TiffItem):
+                key = ("tiff",) + img.key
+            else:
+                key = img.pixels.shape + (img.pixels.dtype.str,)
             groups.setdefault(key, []).append((job, img))
-            if len(groups[key]) >= (opts.jpeg_batch if key[0] == "jpeg" else opts.batch):
+            if len(groups[key]) >= group_size.get(key[0], opts.batch):
                 run_group(key)
             elif sum(len(v) for v in groups.values()) > window:
                 run_group(next(iter(groups)))  # many shapes: do not hold images forever
 
         for job in todo:
-            read = _read_jpeg if gpu_jpeg and _gpu_jpeg_job(job) else _decode
-            decodes.append((job, dpool.submit(read, job, calibration.size)))
+            if gpu_jpeg and _gpu_jpeg_job(job):
+                decodes.append((job, dpool.submit(_read_jpeg, job, calibration.size)))
+            elif gpu_tiff and _gpu_tiff_job(job):
+                decodes.append((job, dpool.submit(_read_tiff, job, calibration.size, cuda)))
+            else:
+                decodes.append((job, dpool.submit(_decode, job, calibration.size)))
             while len(decodes) > window:
                 take_decode()
         for _ in range(2):  # the second round: files the GPU decoder gave back to OpenImageIO
