@@ -92,7 +92,7 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
         # warm-up (CUDA context, kernel build or cache load, codec set-up) on a batch for each
         # GPU worker, untimed: each worker's first batch sets up its codecs (about 0.17 s each)
         warm = os.path.join(work, "warm")
-        per = max(o.batch, o.jpeg_batch if o.codecs != "cpu" else 0)
+        per = max(o.batch, max(o.jpeg_batch, o.tiff_batch) if o.codecs != "cpu" else 0)
         correct_files(cal, plan_jobs([os.path.join(folder, nm) for nm in names[:per * o.gpu_workers]], warm,
                                      cal_path)[0], o)
         shutil.rmtree(warm, ignore_errors=True)
@@ -372,8 +372,15 @@ def main():
         bench_folder("1920x1080 JPEG (q90 in, q95 out)", jdir, cal, cal_path, args.work, device, args.threads,
                      args.batch, variants)
     if args.tiffs:
+        variants = [("host codecs (OpenImageIO), 2 workers a GPU", {"codecs": "cpu"})]
+        if device.startswith("cuda"):
+            variants += [("GPU codecs (our LZW kernels), batch 32", {"codecs": "gpu"}),
+                         ("GPU codecs, batch 16", {"codecs": "gpu", "tiff_batch": 16}),
+                         ("GPU codecs, batch 32, 8+8 threads", {"codecs": "gpu", "jobs": 8}),
+                         ("GPU codecs, batch 32, 3 workers", {"codecs": "gpu", "gpu_workers": 3}),
+                         ("GPU codecs, batch 32 again", {"codecs": "gpu"})]
         bench_folder("1920x1080 16-bit RGB TIFF (LZW)", tdir, cal, cal_path, args.work, device, args.threads, args.batch,
-                     [("host codecs (OpenImageIO), 2 workers a GPU", {})])
+                     variants)
     if args.frames:
         bench_video(args.work, cal, maps, args.frames, device, args.batch)
         if args.video_stages:

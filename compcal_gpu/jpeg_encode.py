@@ -19,6 +19,7 @@ import functools
 import numpy as np
 
 from ._kernels import kernels_module
+from .buffers import DeviceBuffers
 from .jpeg_markers import SUBSAMPLINGS, JpegStream, _segments, subsampling_suffix
 
 __all__ = ["JpegStream", "JpegTables", "WarpJpegEncoder", "jpeg_tables", "SUBSAMPLINGS"]
@@ -154,7 +155,8 @@ class WarpJpegEncoder:
         self.wp, self.device = wp, device
         self.k = kernels_module("jpeg_enc")
         self._const = {}
-        self._buffers = {}
+        self.buf = DeviceBuffers(wp, device)
+        self._host = None  # the packed data's pinned host copy (CUDA)
         self.stage_s = None  # a dict to collect seconds a stage (synchronising between them)
         self._t = 0.0
 
@@ -185,15 +187,6 @@ class WarpJpegEncoder:
             self.stage_s[name] = self.stage_s.get(name, 0.0) + now - self._t
         self._t = now
 
-    def _buffer(self, name, shape, dtype):
-        """A ``shape`` view of the reused buffer ``name`` (grown when too small: batches of other
-        sizes or subsamplings share it)."""
-        size = int(np.prod(shape))
-        b = self._buffers.get(name)
-        if b is None or b.dtype != dtype or b.size < size:
-            b = self._buffers[name] = self.wp.empty(max(size, 1), dtype=dtype, device=self.device)
-        return self.wp.array(ptr=b.ptr, dtype=dtype, shape=tuple(shape), device=self.device)
-
     def _check(self, images):
         wp = self.wp
         if not isinstance(images, wp.array) or images.ndim != 4 or images.shape[3] != 3 or images.dtype != wp.uint8:
@@ -212,7 +205,7 @@ class WarpJpegEncoder:
         mx, my = -(-w // (8 * hm)), -(-h // (8 * vm))
         bpi = mx * my * (hm * vm + 2)
         flat = wp.array(ptr=images.ptr, dtype=wp.uint8, shape=(n * h * w * 3,), device=self.device)
-        coef = self._buffer("coef", (n * bpi, 64), wp.int16)
+        coef = self.buf.get("coef", (n * bpi, 64), wp.int16)
         wp.launch(self.k.fdct_quant, dim=n * bpi, device=self.device,
                   inputs=[flat, h, w, mx, hm, vm, bpi, qt], outputs=[coef])
         return coef, mx, my, bpi
@@ -261,8 +254,8 @@ class WarpJpegEncoder:
         r = max(1, min(int(RESTART_MCUS), mcus))
         n_seg = -(-mcus // r)
         cap = SLOT_BYTES_PER_BLOCK * r * (hm * vm + 2)
-        seg = self._buffer("seg", (n * n_seg * cap,), wp.uint8)
-        seg_len = self._buffer("seg_len", (n * n_seg,), int)
+        seg = self.buf.get("seg", (n * n_seg * cap,), wp.uint8)
+        seg_len = self.buf.get("seg_len", (n * n_seg,), int)
         wp.launch(k.huffman, dim=n * n_seg, device=self.device,
                   inputs=[coef, mcus, r, n_seg, hm, vm, bpi, dcc, dcl, acc, acl, cap], outputs=[seg, seg_len])
         if self.device.is_cuda:
@@ -278,21 +271,18 @@ class WarpJpegEncoder:
         out = [None] * n
         if total:
             good_len = np.where(bad[:, None], 0, lengths).ravel().astype(np.int32)
-            packed = self._buffers.get("packed")
-            if packed is None or packed.shape[0] < total:
-                packed = self._buffers["packed"] = wp.empty(2 * total, dtype=wp.uint8, device=self.device)
-                if self.device.is_cuda:  # its host copy: pinned, for full-speed downloads
-                    self._buffers["host"] = wp.empty(2 * total, dtype=wp.uint8, device="cpu", pinned=True)
+            packed = self.buf.get("packed", (total,), wp.uint8)
             wp.launch(k.pack, dim=n * n_seg, device=self.device,
                       inputs=[seg, wp.array(good_len, dtype=int, device=self.device), cap, n_seg,
                               wp.array(offsets[:-1].astype(np.int32), dtype=int, device=self.device)],
                       outputs=[packed])
             tick("pack")
-            if self.device.is_cuda:
-                host = self._buffers["host"]
-                wp.copy(host, packed, count=total)
+            if self.device.is_cuda:  # through a pinned host buffer, for full-speed downloads
+                if self._host is None or self._host.size < total:
+                    self._host = wp.empty(2 * total, dtype=wp.uint8, device="cpu", pinned=True)
+                wp.copy(self._host, packed, count=total)
                 wp.synchronize_stream(wp.get_stream(self.device))
-                data = host.numpy()[:total]
+                data = self._host.numpy()[:total]
             else:
                 data = packed.numpy()[:total]
             tick("download")
