@@ -257,7 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--no-metadata", action="store_true", help="do not copy EXIF, ICC and other metadata")
     k.add_argument("--codecs", choices=["auto", "gpu", "cpu"], default="auto",
                    help="JPEG to JPEG: decode and encode on the GPU with nvImageCodec (gpu; auto when it is "
-                        "installed and the devices are CUDA) or with OpenImageIO on the host cores (cpu)")
+                        "installed and the devices are CUDA); TIFF to TIFF (uncompressed or LZW): with our own "
+                        "Warp kernels (gpu; auto on CUDA devices); or with OpenImageIO on the host cores (cpu)")
     k.add_argument("--jpeg-encoder", choices=["auto", "nvimgcodec", "warp"], default="auto",
                    help="with GPU codecs, what encodes: compcal's own baseline JPEG encoder in Warp kernels (warp; "
                         "libjpeg's tables at --quality, a restart marker every 8 MCUs; auto on CUDA devices) or "
