@@ -339,6 +339,7 @@ def main():
             # jobs 0: compcal's own default threads (GPU_JPEG_THREADS; every core writing with the split)
             nv = {"codecs": "gpu", "jpeg_encoder": "nvimgcodec"}
             variants += [("GPU codecs, defaults (Warp encoder, batch 32, 8+8 threads)", {"codecs": "gpu", "jobs": 0}),
+                         ("GPU codecs, defaults, --no-sync", {"codecs": "gpu", "jobs": 0, "sync": False}),
                          ("nvImageCodec encoder, batch 32, 4+4 threads", dict(nv, jobs=0)),
                          ("nvImageCodec encoder, batch 64, 4+4 threads", dict(nv, jobs=0, jpeg_batch=64)),
                          ("nvImageCodec encoder + host encode split (--host-encode)", dict(nv, jobs=0, host_encode=True)),
@@ -375,10 +376,12 @@ def main():
         variants = [("host codecs (OpenImageIO), 2 workers a GPU", {"codecs": "cpu"})]
         if device.startswith("cuda"):
             variants += [("GPU codecs (our LZW kernels), batch 32", {"codecs": "gpu"}),
-                         ("GPU codecs, batch 16", {"codecs": "gpu", "tiff_batch": 16}),
-                         ("GPU codecs, batch 32, 8+8 threads", {"codecs": "gpu", "jobs": 8}),
-                         ("GPU codecs, batch 32, 3 workers", {"codecs": "gpu", "gpu_workers": 3}),
-                         ("GPU codecs, batch 32 again", {"codecs": "gpu"})]
+                         ("GPU codecs, --no-sync", {"codecs": "gpu", "sync": False}),
+                         ("host codecs, --no-sync", {"codecs": "cpu", "sync": False}),
+                         ("GPU codecs, batch 16, --no-sync", {"codecs": "gpu", "tiff_batch": 16, "sync": False}),
+                         ("GPU codecs, 8+8 threads, --no-sync", {"codecs": "gpu", "jobs": 8, "sync": False}),
+                         ("GPU codecs, batch 32 again", {"codecs": "gpu"}),
+                         ("GPU codecs, --no-sync again", {"codecs": "gpu", "sync": False})]
         bench_folder("1920x1080 16-bit RGB TIFF (LZW)", tdir, cal, cal_path, args.work, device, args.threads, args.batch,
                      variants)
     if args.frames:

@@ -1,4 +1,11 @@
-"""Atomic file output: nothing appears under a final name until it is complete."""
+"""Atomic file output: nothing appears under a final name until it is complete.
+
+Durability: with ``sync`` (the default) the temporary file is flushed to the disk (fsync) before
+its rename, so that after a power cut or kernel crash a final name holds the whole file or
+nothing; without it a killed process still leaves no partial file (the kernel's page cache
+outlives the process), but a machine crash may (``compcal correct --no-sync``: faster where the
+disk is slower than the pipeline).
+"""
 from __future__ import annotations
 
 import os
@@ -23,16 +30,25 @@ def is_partial_of(entry: str, name: str | None = None) -> bool:
     return entry.startswith("." + name + "." if name is not None else ".") and ".part" in entry
 
 
-def atomic_output(path, suffix=""):
+def atomic_output(path, suffix="", sync=True):
     """A context manager giving a temporary path in the folder of ``path``; on success the file is
-    renamed onto ``path`` (``os.replace``), on error it is removed."""
-    return _AtomicOutput(os.fspath(path), suffix)
+    flushed to the disk (``sync``) and renamed onto ``path`` (``os.replace``), on error removed."""
+    return _AtomicOutput(os.fspath(path), suffix, sync)
+
+
+def _fsync_path(path):
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 class _AtomicOutput:
-    def __init__(self, path, suffix):
+    def __init__(self, path, suffix, sync):
         self.path = path
         self.suffix = suffix or os.path.splitext(path)[1]
+        self.sync = sync
 
     def __enter__(self):
         self.tmp = partial_path(self.path, self.suffix)
@@ -40,26 +56,37 @@ class _AtomicOutput:
 
     def __exit__(self, exc_type, exc, tb):
         if exc_type is None:
-            os.replace(self.tmp, self.path)
-        else:
             try:
-                os.unlink(self.tmp)
-            except FileNotFoundError:
-                pass
+                if self.sync:
+                    _fsync_path(self.tmp)
+                os.replace(self.tmp, self.path)
+            except BaseException:
+                _remove(self.tmp)
+                raise
+            return False
+        _remove(self.tmp)
         return False
 
 
-def atomic_write_bytes(path, data) -> None:
+def _remove(path):
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+def atomic_write_bytes(path, data, sync=True) -> None:
     """Write ``data`` (bytes, or a list or tuple of bytes-like parts, written one after another
-    without joining them) to ``path`` atomically (fsync, then rename)."""
-    with atomic_output(path) as tmp:
+    without joining them) to ``path`` atomically (fsync where ``sync``, then rename)."""
+    with atomic_output(path, sync=False) as tmp:
         with open(tmp, "wb") as f:
             if isinstance(data, (list, tuple)):
                 f.writelines(data)
             else:
                 f.write(data)
             f.flush()
-            os.fsync(f.fileno())
+            if sync:
+                os.fsync(f.fileno())
 
 
 def atomic_imwrite(path, image) -> None:

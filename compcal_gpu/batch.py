@@ -74,6 +74,7 @@ class BatchOptions:
     gpu_workers: int = 2  # worker threads a CUDA device (each with its own stream and staging)
     jpeg_batch: int = 32  # JPEGs per batch on the GPU codec path (H100, session 7: 32 beat 16 and 64)
     tiff_batch: int = 32  # TIFFs per batch on the GPU codec path (a thread a strip: batches fill the GPU)
+    sync: bool = True  # flush each output to the disk before its rename (compcal_gpu._io)
     host_encode: bool = False  # GPU codec path: the host's write threads encode part of each batch
     jpeg_encoder: str = "auto"  # GPU codec path's encoder: JPEG_ENCODERS ("warp": compcal_gpu.jpeg_encode)
 
@@ -330,19 +331,19 @@ def _read_tiff(job, size, pinned):
     return item, time.perf_counter() - t0
 
 
-def _write_tiff(job, out):
+def _write_tiff(job, out, sync=True):
     """Write a corrected TIFF (a :class:`~compcal_gpu.gpu_tiff.TiffOutput`), then give its host
     block back."""
     t0 = time.perf_counter()
     try:
         os.makedirs(os.path.dirname(job.dst), exist_ok=True)
-        atomic_write_bytes(job.dst, out.parts)
+        atomic_write_bytes(job.dst, out.parts, sync)
     finally:
         out.block.release()
     return time.perf_counter() - t0
 
 
-def _write_jpeg(job, data, segments, quality=None, subsampling=None, share=None):
+def _write_jpeg(job, data, segments, quality=None, subsampling=None, share=None, sync=True):
     """Write a corrected JPEG: ``data`` its encoded bytes, or an RGB array to encode here first
     (then ``share.done()`` when that is over)."""
     t0 = time.perf_counter()
@@ -354,16 +355,16 @@ def _write_jpeg(job, data, segments, quality=None, subsampling=None, share=None)
             share.done()
     os.makedirs(os.path.dirname(job.dst), exist_ok=True)
     if isinstance(data, JpegStream):  # the Warp encoder's: header and data written without joining
-        atomic_write_bytes(job.dst, data.parts(with_segments(data.head, segments)))
+        atomic_write_bytes(job.dst, data.parts(with_segments(data.head, segments)), sync)
     else:
-        atomic_write_bytes(job.dst, with_segments(data, segments))
+        atomic_write_bytes(job.dst, with_segments(data, segments), sync)
     return time.perf_counter() - t0
 
 
 def _encode(job, pixels, spec, opts):
     t0 = time.perf_counter()
     os.makedirs(os.path.dirname(job.dst), exist_ok=True)
-    write_image(job.dst, pixels, spec if opts.metadata else None, quality=opts.quality)
+    write_image(job.dst, pixels, spec if opts.metadata else None, quality=opts.quality, sync=opts.sync)
     return time.perf_counter() - t0
 
 
@@ -438,7 +439,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                         if out[i] is None:  # the GPU could not decode its strips: OpenImageIO's turn
                             decodes.append((job, dpool.submit(_decode, job, calibration.size)))
                         else:
-                            encodes.append((job, epool.submit(_write_tiff, job, out[i])))
+                            encodes.append((job, epool.submit(_write_tiff, job, out[i], opts.sync)))
                     elif not isinstance(img, _Jpeg):
                         encodes.append((job, epool.submit(_encode, job, out[i], img.spec, opts)))
                     elif out[i] is None:  # nvImageCodec could not decode it: OpenImageIO's turn
@@ -447,7 +448,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                         segs = img.segments if opts.metadata else []
                         host = isinstance(out[i], np.ndarray)
                         encodes.append((job, epool.submit(_write_jpeg, job, out[i], segs, opts.quality,
-                                                          img.subsampling, share if host else None)))
+                                                          img.subsampling, share if host else None, opts.sync)))
                 drain_encodes(window)
 
         def run_group(key):

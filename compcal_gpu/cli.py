@@ -118,6 +118,7 @@ def _cmd_correct(args) -> int:
     opts = BatchOptions(batch=args.batch, jobs=args.jobs, device=args.device, interp=args.interp, border=args.border,
                         fill=args.fill, what=args.what, mode=args.mode, quality=args.quality,
                         metadata=not args.no_metadata, codecs=args.codecs, host_encode=args.host_encode,
+                        sync=not args.no_sync,
                         jpeg_encoder=args.jpeg_encoder)
     jobs, ignored = plan_jobs(args.inputs, args.output, args.calibration, args.overwrite, args.resume,
                               args.inside_input)
@@ -255,6 +256,9 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--inside-input", action="store_true", help="allow OUTDIR inside an input folder")
     k.add_argument("--quality", type=int, default=95, help="JPEG quality of JPEG outputs")
     k.add_argument("--no-metadata", action="store_true", help="do not copy EXIF, ICC and other metadata")
+    k.add_argument("--no-sync", action="store_true",
+                   help="do not flush each output to the disk before its rename (faster where the disk is "
+                        "slower than the pipeline; a killed run still leaves no partial file, a power cut may)")
     k.add_argument("--codecs", choices=["auto", "gpu", "cpu"], default="auto",
                    help="JPEG to JPEG: decode and encode on the GPU with nvImageCodec (gpu; auto when it is "
                         "installed and the devices are CUDA); TIFF to TIFF (uncompressed or LZW): with our own "

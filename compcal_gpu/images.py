@@ -100,7 +100,7 @@ def read_image(path) -> ImageData:
     return ImageData(pixels, spec, path)
 
 
-def write_image(path, pixels: np.ndarray, like=None, quality: int = 95) -> None:
+def write_image(path, pixels: np.ndarray, like=None, quality: int = 95, sync: bool = True) -> None:
     """Write ``pixels`` (H, W, C) to ``path`` atomically (temporary name, then rename).
 
     Args:
@@ -109,6 +109,7 @@ def write_image(path, pixels: np.ndarray, like=None, quality: int = 95) -> None:
         like: the input's OpenImageIO spec: its metadata (EXIF, ICC profile, orientation, colour
             space, compression, ...) is copied; None writes plain pixels.
         quality: JPEG/WebP quality 1..100, used when the input spec names none.
+        sync: flush the file to the disk before the rename (see :mod:`compcal_gpu._io`).
     """
     oiio = _oiio()
     path = os.fspath(path)
@@ -131,7 +132,7 @@ def write_image(path, pixels: np.ndarray, like=None, quality: int = 95) -> None:
     if os.path.splitext(path)[1].lower() in (".jpg", ".jpeg", ".jpe", ".jfif", ".jif", ".jfi", ".webp"):
         if not str(spec.get_string_attribute("compression", "")).lower().startswith(("jpeg:", "webp:")):
             spec.attribute("compression", f"jpeg:{int(quality)}")
-    with atomic_output(path) as tmp:
+    with atomic_output(path, sync=sync) as tmp:
         out = oiio.ImageOutput.create(tmp)
         if out is None:
             raise ImageError(f"{path}: no writer for this format ({_reason(oiio.geterror(), 'unknown format')})")

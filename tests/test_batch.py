@@ -477,3 +477,23 @@ def test_jpeg_frame_header_grey_and_broken(rng):
     no_sof = data[:sof] + data[sof + 2 + int.from_bytes(data[sof + 2:sof + 4], "big"):]
     with pytest.raises(ValueError, match="no frame header"):
         frame_header(no_sof)
+
+
+@pytest.mark.parametrize("codecs", ["cpu", "gpu"])
+def test_outputs_are_flushed_to_disk_unless_no_sync(tmp_path, rng, monkeypatch, codecs):
+    """Every output is fsync'd before its rename (a power cut leaves whole files or none); with
+    --no-sync none is. A spy around the real os.fsync counts the calls."""
+    (tmp_path / "in").mkdir()
+    for i in range(3):
+        write_image(tmp_path / "in" / f"{i}.tif", smooth(rng, H, W, 3, np.uint16))
+    write_image(tmp_path / "in" / "p.png", smooth(rng, H, W, 3, np.uint8))
+    calibration().save(tmp_path / "c.json")
+    real, calls = os.fsync, []
+    monkeypatch.setattr(os, "fsync", lambda fd: (calls.append(fd), real(fd))[1])
+    for flag, want in (([], 4), (["--no-sync"], 0)):
+        calls.clear()
+        out = tmp_path / f"out{len(flag)}"
+        assert main(["correct", str(tmp_path / "in"), "-c", str(tmp_path / "c.json"), "-o", str(out), "--device", "cpu",
+                     "--codecs", codecs, "--quiet"] + flag) == 0
+        assert len(calls) == want, (flag, len(calls))
+        assert sorted(os.listdir(out)) == ["0.tif", "1.tif", "2.tif", "p.png"]
