@@ -355,7 +355,10 @@ def _write_jpeg(job, data, segments, quality=None, subsampling=None, share=None,
             share.done()
     os.makedirs(os.path.dirname(job.dst), exist_ok=True)
     if isinstance(data, JpegStream):  # the Warp encoder's: header and data written without joining
-        atomic_write_bytes(job.dst, data.parts(with_segments(data.head, segments)), sync)
+        try:
+            atomic_write_bytes(job.dst, data.parts(with_segments(data.head, segments)), sync)
+        finally:
+            data.release()
     else:
         atomic_write_bytes(job.dst, with_segments(data, segments), sync)
     return time.perf_counter() - t0

@@ -19,7 +19,7 @@ import functools
 import numpy as np
 
 from ._kernels import kernels_module
-from .buffers import DeviceBuffers
+from .buffers import DeviceBuffers, host_pool
 from .jpeg_markers import SUBSAMPLINGS, JpegStream, _segments, subsampling_suffix
 
 __all__ = ["JpegStream", "JpegTables", "WarpJpegEncoder", "jpeg_tables", "SUBSAMPLINGS"]
@@ -156,7 +156,6 @@ class WarpJpegEncoder:
         self.k = kernels_module("jpeg_enc")
         self._const = {}
         self.buf = DeviceBuffers(wp, device)
-        self._host = None  # the packed data's pinned host copy (CUDA)
         self.stage_s = None  # a dict to collect seconds a stage (synchronising between them)
         self._t = 0.0
 
@@ -277,21 +276,22 @@ class WarpJpegEncoder:
                               wp.array(offsets[:-1].astype(np.int32), dtype=int, device=self.device)],
                       outputs=[packed])
             tick("pack")
-            if self.device.is_cuda:  # through a pinned host buffer, for full-speed downloads
-                if self._host is None or self._host.size < total:
-                    self._host = wp.empty(2 * total, dtype=wp.uint8, device="cpu", pinned=True)
-                wp.copy(self._host, packed, count=total)
+            block = None
+            if self.device.is_cuda:  # into a pinned host block, for full-speed downloads
+                block = host_pool(True).take(total, users=max(1, int((~bad).sum())) if as_parts else 1)
+                wp.copy(block.array, packed, count=total)
                 wp.synchronize_stream(wp.get_stream(self.device))
-                data = self._host.numpy()[:total]
+                data = memoryview(block.view)
             else:
-                data = packed.numpy()[:total]
+                data = memoryview(packed.numpy()[:total].copy())
             tick("download")
             head = t.header(w, h, r)
-            if as_parts:
-                data = memoryview(data.copy())  # the buffers are the next batch's
             for i in range(n):
                 if not bad[i]:
                     a, b = offsets[i * n_seg], offsets[(i + 1) * n_seg]
-                    out[i] = JpegStream(head, data[a:b]) if as_parts else b"".join((head, data[a:b], JpegStream.EOI))
+                    # as parts, each stream holds the block until it is written (JpegStream.release)
+                    out[i] = JpegStream(head, data[a:b], block) if as_parts else b"".join((head, data[a:b], JpegStream.EOI))
+            if block is not None and not as_parts:
+                block.release()
             tick("assemble")
         return out

@@ -131,12 +131,19 @@ class JpegStream:
     """One encoded image as its header (SOI to SOS, bytes) and entropy-coded data (a view into
     its batch's host copy, EOI excluded), so that writers need not join them.
 
-    ``bytes(stream)`` is the whole JPEG stream; :meth:`parts` the pieces to write in order."""
+    ``bytes(stream)`` is the whole JPEG stream; :meth:`parts` the pieces to write in order.
+    ``block``: the lent host block (:class:`~compcal_gpu.buffers.HostBlock`) the data lies in, if
+    any; :meth:`release` gives it back once the stream is written."""
 
     EOI = b"\xff\xd9"
 
-    def __init__(self, head: bytes, body):
-        self.head, self.body = head, body
+    def __init__(self, head: bytes, body, block=None):
+        self.head, self.body, self.block = head, body, block
+
+    def release(self):
+        if self.block is not None:
+            self.block.release()
+            self.block = None
 
     def parts(self, head=None) -> list:
         """[header, data, EOI], with ``head`` in place of the header if given."""
