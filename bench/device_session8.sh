@@ -16,6 +16,9 @@ if want disk; then
   { dd if=/dev/zero of=/tmp/ddtest bs=16M count=128 2>&1 | tail -1; \
     dd if=/dev/zero of=/tmp/ddtest bs=16M count=128 conv=fsync 2>&1 | tail -1; rm -f /tmp/ddtest; } | tee "$OUT/disk.log"
 fi
+if want probe; then
+  python3 -c "import av; print('PyAV GPU codecs:', sorted(c for c in av.codecs_available if 'cuvid' in c or 'nvenc' in c or 'nvdec' in c))" 2>&1 | tail -1
+fi
 want tiff_codec && step tiff_codec 200 python3 bench/bench_tiff_codec.py --n 32 --reps 7
 want tiff && step pipeline_tiff 300 python3 bench/bench_pipeline.py --device cuda --jpegs 0 --tiffs 200 --frames 0 --work /tmp/pipe
 want jpeg && step pipeline_jpeg 300 python3 bench/bench_pipeline.py --device cuda --jpegs 500 --tiffs 0 --frames 0 --work /tmp/pipe
