@@ -341,11 +341,11 @@ def main():
             variants += [("GPU codecs, defaults (Warp encoder, batch 32, 8+8 threads)", {"codecs": "gpu", "jobs": 0}),
                          ("GPU codecs, defaults, --no-sync", {"codecs": "gpu", "jobs": 0, "sync": False}),
                          ("nvImageCodec encoder, batch 32, 4+4 threads", dict(nv, jobs=0)),
-                         ("nvImageCodec encoder, batch 64, 4+4 threads", dict(nv, jobs=0, jpeg_batch=64)),
-                         ("nvImageCodec encoder + host encode split (--host-encode)", dict(nv, jobs=0, host_encode=True)),
                          ("Warp encoder, batch 64", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 64}),
                          ("Warp encoder, 16+16 threads", {"codecs": "gpu", "jobs": 16}),
-                         ("GPU codecs, defaults again", {"codecs": "gpu", "jobs": 0})]
+                         ("GPU codecs, defaults again", {"codecs": "gpu", "jobs": 0}),
+                         ("GPU codecs, defaults, --no-sync again", {"codecs": "gpu", "jobs": 0, "sync": False}),
+                         ("Warp encoder, 16+16 threads, --no-sync", {"codecs": "gpu", "jobs": 16, "sync": False})]
             if os.environ.get("BENCH_WARP"):  # the Warp encoder's tuning rows, alternating with nvImageCodec's
                 variants = variants[:1] + [
                     ("Warp encoder, batch 32", {"codecs": "gpu", "jobs": 0, "jpeg_encoder": "warp", "jpeg_batch": 32}),
@@ -378,7 +378,6 @@ def main():
             variants += [("GPU codecs (our LZW kernels), batch 32", {"codecs": "gpu"}),
                          ("GPU codecs, --no-sync", {"codecs": "gpu", "sync": False}),
                          ("host codecs, --no-sync", {"codecs": "cpu", "sync": False}),
-                         ("GPU codecs, batch 16, --no-sync", {"codecs": "gpu", "tiff_batch": 16, "sync": False}),
                          ("GPU codecs, 8+8 threads, --no-sync", {"codecs": "gpu", "jobs": 8, "sync": False}),
                          ("GPU codecs, batch 32 again", {"codecs": "gpu"}),
                          ("GPU codecs, --no-sync again", {"codecs": "gpu", "sync": False})]

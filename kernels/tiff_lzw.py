@@ -29,7 +29,10 @@ FIRST_FREE = wp.constant(258)
 #: string-table entries after which the encoder clears the table (libtiff: 4094)
 TABLE_FULL = wp.constant(4094)
 #: slots of an encoding thread's hash table (4094 codes at most: half full at worst)
-HASH_SLOTS = 8192
+HASH_BITS = wp.constant(13)
+#: 2^32 / golden ratio, the multiplier of Fibonacci hashing
+FIBONACCI = wp.constant(wp.uint32(0x9E3779B9))
+HASH_SLOTS = 1 << 13
 HASH_MASK = wp.constant(HASH_SLOTS - 1)
 #: decoded bytes a strip may hold (a decode table entry keeps a 20-bit offset)
 MAX_STRIP_BYTES = 1 << 20
@@ -180,6 +183,14 @@ def put_code(out: wp.array(dtype=wp.uint8), pos: int, end: int, acc: int, nb: in
 
 
 @wp.func
+def hash_slot(key: wp.uint32) -> int:
+    """The home slot of a (prefix code, byte) key: Fibonacci hashing (Knuth's multiplicative
+    method), which spreads the keys of a strip evenly; compress's ``(byte << s) ^ code`` piles
+    them into runs that linear probing walks for hundreds of slots."""
+    return int((key * FIBONACCI) >> wp.uint32(32 - HASH_BITS))
+
+
+@wp.func
 def clear_table(table: wp.array(dtype=wp.uint32), n: int, i: int):
     for h in range(HASH_SLOTS):
         table[h * n + i] = wp.uint32(0)
@@ -227,7 +238,7 @@ def lzw_encode(img: wp.array(dtype=wp.uint8), height: int, samples: int, channel
                     ent = c
                 else:
                     key = wp.uint32((ent << 8) | c)
-                    h = ((c << 5) ^ ent) & HASH_MASK
+                    h = hash_slot(key)
                     found = int(-1)
                     e = table[h * n + i]
                     while e != wp.uint32(0):
