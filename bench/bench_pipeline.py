@@ -14,6 +14,7 @@ Usage: python bench/bench_pipeline.py [--jpegs 500] [--tiffs 200] [--frames 600]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import shutil
 import subprocess
@@ -140,13 +141,16 @@ class _PassThrough:
 
     path = "yuv420"
 
+    def __init__(self, pix_fmt="yuv420p"):
+        self.pix_fmt, self.layout = pix_fmt, "nv12" if pix_fmt == "nv12" else "i420"
+
     def run(self, device, frames):
         from compcal_gpu.video import frame_from, frame_into
 
         buf = np.empty((len(frames), H * 3 // 2, W), np.uint8)
         for f, b in zip(frames, buf):
-            frame_into(f, b, "i420")
-        return [frame_from(b, "yuv420p", "i420") for b in buf]
+            frame_into(f, b, self.layout)
+        return [frame_from(b, self.pix_fmt, self.layout) for b in buf]
 
 
 def ffmpeg_exe():
@@ -174,11 +178,11 @@ def ffmpeg_chain(cal):
     return f"perspective={pers}:interpolation=linear,lenscorrection=cx={xc / W:.4f}:cy={yc / H:.4f}:k1={k * r2:.5f}:k2=0"
 
 
-def x264_stream(out, rate):
-    """A 1080p yuv420p libx264 stream on ``out`` with the benchmark's settings and, as compcal
-    video sets them, frame + slice threads on every core."""
+def x264_stream(out, rate, pix_fmt="yuv420p"):
+    """A 1080p 4:2:0 (``pix_fmt``) libx264 stream on ``out`` with the benchmark's settings and, as
+    compcal video sets them, frame + slice threads on every core."""
     v = out.add_stream("libx264", rate=rate)
-    v.width, v.height, v.pix_fmt = W, H, "yuv420p"
+    v.width, v.height, v.pix_fmt = W, H, pix_fmt
     v.codec_context.options = {"crf": CRF, "preset": PRESET}
     v.codec_context.thread_count = 0
     v.codec_context.thread_type = "AUTO"
@@ -193,22 +197,35 @@ def bench_video(work, cal, maps, frames, device, batch):
     make_clip(clip, maps, frames)
     opts = VideoOptions(device=device, crf=float(CRF), preset=PRESET, batch=batch)
     cc.correct_yuv420(np.zeros((batch, H * 3 // 2, W), np.uint8), cal, device=device)  # warm-up, untimed
+    from compcal_gpu.progress import Progress
+    from compcal_gpu.video import _hwaccel
+
     rows = {}
-    out = os.path.join(work, "c.mp4")
-    s = correct_video(clip, out, cal, opts)
-    assert s.error is None and s.frames == frames, s
-    rows["compcal video"] = s.wall_s
-    # the same pipeline, correction left out
+    decoded = {}
+    decoders = ("auto", "cpu") if device.startswith("cuda") else ("cpu",)
+    for dec in decoders:
+        out = os.path.join(work, f"c_{dec}.mp4")
+        s = correct_video(clip, out, cal, dataclasses.replace(opts, decoder=dec))
+        assert s.error is None and s.frames == frames, s
+        rows[f"compcal video, decoder {dec} (decoded on the {s.decoder}, {s.pix_fmt})"] = s.wall_s
+        with av.open(out) as c:
+            decoded[dec] = [f.to_ndarray(format="yuv420p") for k, f in zip(range(60), c.decode(c.streams.video[0]))]
+        if dec == decoders[0]:  # compcal video's defaults
+            main_row, main_s = list(rows)[-1], s
+    s = main_s
+    if len(decoded) == 2:
+        d = np.mean([np.abs(a.astype(int) - b).mean() for a, b in zip(decoded["auto"], decoded["cpu"])])
+        print(f"    outputs decoded on the {s.decoder} vs the cpu (first 60 frames): mean |d| {d:.4f}", flush=True)
+    # the same pipeline (same decoder), correction left out
+    hw, fmt = _hwaccel(opts, clip, "yuv420p")
     t0 = time.perf_counter()
-    with av.open(clip) as inp, av.open(os.path.join(work, "p.mp4"), "w") as o:
+    with av.open(clip, hwaccel=hw) as inp, av.open(os.path.join(work, "p.mp4"), "w") as o:
         vin = inp.streams.video[0]
         vin.thread_type = "AUTO"
-        vout = x264_stream(o, vin.average_rate)
+        vout = x264_stream(o, vin.average_rate, fmt or "yuv420p")
         vout.time_base = vout.codec_context.time_base = vin.time_base
         summ = VideoSummary(clip, "p.mp4")
-        from compcal_gpu.progress import Progress
-
-        _run_pipeline(inp, vin, o, vout, {}, _PassThrough(), opts, summ, Progress(None, quiet=True))
+        _run_pipeline(inp, vin, o, vout, {}, _PassThrough(fmt or "yuv420p"), opts, summ, Progress(None, quiet=True))
     rows["PyAV decode + encode, same pipeline, no correction"] = time.perf_counter() - t0
     exe = ffmpeg_exe()
     if exe:
@@ -227,6 +244,7 @@ def bench_video(work, cal, maps, frames, device, batch):
     for label, t in rows.items():
         print(f"    {label:<55} {frames / t:8.1f} fps  ({t:.2f} s)", flush=True)
     plain = rows["PyAV decode + encode, same pipeline, no correction"]
+    rows["compcal video"] = rows[main_row]
     print(f"    correction adds {100 * (rows['compcal video'] / plain - 1):+.1f} % to plain decode + encode (same "
           f"pipeline); batches on the device, submission to result: {s.kernel_s:.2f} s", flush=True)
     if "ffmpeg -vf perspective,lenscorrection" in rows and "ffmpeg decode + encode, no filter" in rows:

@@ -22,3 +22,4 @@ fi
 want tiff_codec && step tiff_codec 200 python3 bench/bench_tiff_codec.py --n 32 --reps 7
 want tiff && step pipeline_tiff 300 python3 bench/bench_pipeline.py --device cuda --jpegs 0 --tiffs 200 --frames 0 --work /tmp/pipe
 want jpeg && step pipeline_jpeg 300 python3 bench/bench_pipeline.py --device cuda --jpegs 500 --tiffs 0 --frames 0 --work /tmp/pipe
+want video && step pipeline_video 300 python3 bench/bench_pipeline.py --device cuda --jpegs 0 --tiffs 0 --frames 600 --work /tmp/pipe

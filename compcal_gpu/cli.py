@@ -153,7 +153,8 @@ def _cmd_video(args) -> int:
     if os.path.exists(args.output) and not args.overwrite:
         raise ValueError(f"{args.output}: exists already; pass --overwrite")
     opts = VideoOptions(codec=args.codec, crf=args.crf, preset=args.preset, batch=args.batch, device=args.device,
-                        interp=args.interp, border=args.border, what=args.what, strict=args.strict)
+                        interp=args.interp, border=args.border, what=args.what, strict=args.strict,
+                        decoder=args.decoder)
     progress = Progress(probe_frames(args.input), "frames", quiet=args.quiet, label="video: ")
     s = correct_video(args.input, args.output, cal, opts, progress)
     if s.error:
@@ -285,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--crf", type=float, help="constant-rate factor (x264, x265, vp9, svt-av1)")
     v.add_argument("--preset", help="encoder preset (x264, x265)")
     v.add_argument("--batch", type=int, default=8, help="frames per GPU batch")
+    v.add_argument("--decoder", choices=["auto", "gpu", "cpu"], default="auto",
+                   help="decode on the card's video decoder (NVDEC through FFmpeg's CUDA hwaccel: gpu; auto for "
+                        "8-bit 4:2:0 input on CUDA devices) or with FFmpeg's software decoder (cpu)")
     v.add_argument("--strict", action="store_true", help="write no output when the input is truncated or corrupt")
     v.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
     v.set_defaults(func=_cmd_video)

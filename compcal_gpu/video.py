@@ -8,6 +8,12 @@ primaries and transfer tags and the display rotation are kept; audio, subtitle a
 are copied packet for packet. The output is written under a temporary name and renamed at the
 end; a truncated or corrupt input ends with an error and (unless ``strict``) a valid output of
 the frames done.
+
+Decoding: on CUDA devices 8-bit 4:2:0 input is decoded by the card's video decoder (NVDEC,
+through FFmpeg's CUDA hwaccel: the same decoder, so the same frames bit for bit, with its time
+stamps and side data) and arrives as NV12 planes, which leaves the host's cores to the encoder
+(``decoder``: ``"auto"``, ``"gpu"`` or ``"cpu"``). Where the hwaccel cannot open, FFmpeg's
+software decoder takes over.
 """
 from __future__ import annotations
 
@@ -34,6 +40,9 @@ ENCODERS = {"h264": "libx264", "hevc": "libx265", "vp9": "libvpx-vp9", "av1": "l
 YUV420 = {"yuv420p": ("i420", np.uint8, 8), "yuvj420p": ("i420", np.uint8, 8), "nv12": ("nv12", np.uint8, 8),
           "yuv420p10le": ("i420", np.uint16, 10)}
 _CRF_CODECS = ("libx264", "libx265", "libvpx-vp9", "libsvtav1")
+#: ``VideoOptions.decoder``: "auto" (the GPU's decoder for 8-bit 4:2:0 input when the devices are
+#: CUDA), "gpu" (whenever FFmpeg has the CUDA hwaccel), "cpu" (FFmpeg's software decoder)
+DECODERS = ("auto", "gpu", "cpu")
 
 
 class VideoError(ValueError):
@@ -51,10 +60,13 @@ class VideoOptions:
     border: str = "constant"
     what: str = "all"
     strict: bool = False  # no output at all when the input is truncated or corrupt
+    decoder: str = "auto"  # DECODERS
 
     def __post_init__(self):
         if int(self.batch) < 1:
             raise ValueError(f"batch must be at least 1, got {self.batch!r}")
+        if self.decoder not in DECODERS:
+            raise ValueError(f"decoder must be one of {', '.join(DECODERS)}, got {self.decoder!r}")
 
 
 @dataclass
@@ -64,6 +76,7 @@ class VideoSummary:
     frames: int = 0
     expected: int | None = None
     path: str = ""  # "yuv420" or "rgb"
+    decoder: str = "cpu"  # "gpu": NVDEC through FFmpeg's CUDA hwaccel
     pix_fmt: str = ""
     codec: str = ""
     wall_s: float = 0.0
@@ -206,6 +219,34 @@ def frame_from(arr: np.ndarray, pix_fmt: str, layout: str):
     return g
 
 
+def _hwaccel(opts, src, pix_fmt):
+    """(the CUDA hwaccel to decode ``src`` with, the pixel format of its frames), or (None, None)
+    (see ``VideoOptions.decoder``); checked by decoding the first frame, which must come back as
+    4:2:0 planes the kernels take."""
+    from .multi import resolve_devices
+
+    av = _av()
+    if opts.decoder == "cpu":
+        return None, None
+    devices = resolve_devices(opts.device)
+    if opts.decoder == "auto" and not (all(d.is_cuda for d in devices) and pix_fmt in ("yuv420p", "yuvj420p")):
+        return None, None
+    try:
+        from av.codec.hwaccel import HWAccel, hwdevices_available
+
+        if "cuda" not in hwdevices_available():
+            return None, None
+        ordinal = str(devices[0].ordinal) if devices[0].is_cuda else None
+        hw = HWAccel("cuda", device=ordinal, allow_software_fallback=False)
+        with av.open(src, hwaccel=hw) as c:
+            frame = next(c.decode(c.streams.video[0]), None)
+    except Exception:  # noqa: BLE001 - no driver, no NVDEC for this stream, an old PyAV: software
+        return None, None
+    if frame is None or frame.format.name not in YUV420:
+        return None, None
+    return hw, frame.format.name
+
+
 def _encoder_name(opts, in_codec):
     av = _av()
     name = opts.codec or ENCODERS.get(in_codec, "libx264")
@@ -246,6 +287,10 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         inp = av.open(src)
     except av.error.FFmpegError as exc:
         raise VideoError(f"{src}: not a readable video ({exc.strerror or exc})") from None
+    hw, hw_fmt = _hwaccel(opts, src, inp.streams.video[0].codec_context.pix_fmt) if inp.streams.video else (None, None)
+    if hw is not None:
+        inp.close()
+        inp = av.open(src, hwaccel=hw)
     t_start = time.perf_counter()
     summary = VideoSummary(src, dst)
     out = tmp = None
@@ -261,12 +306,14 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
                              f"{calibration.size[0]}x{calibration.size[1]}")
         summary.expected = _expected_frames(inp, vin)
         enc = _encoder_name(opts, cc_in.name)
+        pix_fmt = cc_in.pix_fmt
+        if hw is not None:
+            summary.decoder, pix_fmt = "gpu", hw_fmt  # NVDEC's frames come down as NV12
         tmp = partial_path(dst)  # renamed at the end, kept or removed by the rules above
         out = av.open(tmp, "w", format=inp.format.name.split(",")[0] if not os.path.splitext(dst)[1] else None)
         rate = vin.average_rate or vin.guessed_rate or 25
         vout = out.add_stream(enc, rate=rate)
         vout.width, vout.height = w, h
-        pix_fmt = cc_in.pix_fmt
         supported = [f.name for f in (av.codec.Codec(enc, "w").video_formats or [])]
         vout.pix_fmt = pix_fmt if (not supported or pix_fmt in supported) else (
             "yuv420p10le" if "10" in pix_fmt and "yuv420p10le" in supported else "yuv420p")
@@ -292,7 +339,7 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
                     copies[s.index] = out.add_stream_from_template(s)
                 except (ValueError, av.error.FFmpegError):
                     pass  # a stream the output container cannot hold
-        full_range = cc_in.color_range == 2 or pix_fmt == "yuvj420p"
+        full_range = cc_in.color_range == 2 or cc_in.pix_fmt == "yuvj420p"
         corrector = _FrameCorrector(calibration, pix_fmt, w, h, opts, full_range, vout.pix_fmt)
         summary.path, summary.pix_fmt, summary.codec = corrector.path, vout.pix_fmt, enc
         progress = progress or Progress(summary.expected, "frames", quiet=True)

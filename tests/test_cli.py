@@ -53,9 +53,10 @@ def test_cli_choices_match_the_library():
     from compcal_gpu.correct import BORDERS, INTERPS, WHATS
     from compcal_gpu.detect import TARGETS
     from compcal_gpu.geometry import MODES
+    from compcal_gpu.video import DECODERS
 
     want = {"--interp": INTERPS, "--border": BORDERS, "--what": WHATS, "--target": TARGETS,
-            "--mode": MODES, "--codecs": CODECS, "--jpeg-encoder": JPEG_ENCODERS}
+            "--mode": MODES, "--codecs": CODECS, "--jpeg-encoder": JPEG_ENCODERS, "--decoder": DECODERS}
     seen = set()
     parser = build_parser()
     subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)][0]

@@ -192,3 +192,38 @@ def test_frame_planes_copy_like_to_ndarray(fmt, layout, dtype, rng):
     np.testing.assert_array_equal(g.to_ndarray(format=fmt), arr)
     with pytest.raises(ValueError, match="contiguous"):
         frame_from(np.empty((h * 3 // 2, w + 2), dtype)[:, :w], fmt, layout)
+
+
+def test_gpu_decoder_falls_back_to_software_where_it_cannot_open(tmp_path):
+    """decoder="gpu" without a CUDA driver (CI, or a stream NVDEC does not take): FFmpeg's software
+    decoder, the same output as decoder="cpu", and the summary says which decoded."""
+    from compcal_gpu.video import _hwaccel
+
+    src = tmp_path / "in.mp4"
+    make_clip(src, n=8, audio=False)
+    cal = calibration()
+    try:
+        import warp as wp
+
+        wp.init()
+        cuda = wp.is_cuda_available()
+    except Exception:  # noqa: BLE001
+        cuda = False
+    if cuda:
+        pytest.skip("a CUDA device is present: the hwaccel may open here (measured in bench_pipeline instead)")
+    assert _hwaccel(VideoOptions(decoder="gpu", device="cpu"), str(src), "yuv420p") == (None, None)
+    assert _hwaccel(VideoOptions(decoder="auto", device="cpu"), str(src), "yuv420p") == (None, None)
+    outs = {}
+    for dec in ("gpu", "cpu"):
+        s = correct_video(src, tmp_path / f"{dec}.mp4", cal, VideoOptions(device="cpu", decoder=dec))
+        assert s.error is None and s.frames == 8 and s.decoder == "cpu"
+        with av.open(str(tmp_path / f"{dec}.mp4")) as c:
+            outs[dec] = [f.to_ndarray(format="yuv420p") for f in c.decode(c.streams.video[0])]
+    assert len(outs["gpu"]) == 8
+    for a, b in zip(outs["gpu"], outs["cpu"]):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_decoder_option_is_validated():
+    with pytest.raises(ValueError, match="decoder must be one of auto, gpu, cpu, got 'nvdec'"):
+        VideoOptions(decoder="nvdec")
