@@ -60,6 +60,19 @@ def make_inputs(work, n_jpeg, n_tiff, threads):
     return truth, maps, jdir, tdir
 
 
+def codec_stages() -> dict:
+    """Seconds in each stage of the GPU codec paths so far, summed over the pooled codecs."""
+    from compcal_gpu import gpu_jpeg, gpu_tiff
+
+    tot = {}
+    for pool in (gpu_jpeg._pool, gpu_tiff._pool):
+        for codecs in pool.values():
+            for c in codecs:
+                for k, v in c.stage_s.items():
+                    tot[k] = tot.get(k, 0.0) + v
+    return tot
+
+
 def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, variants):
     """cv2's job once, then compcal under each of ``variants`` ((name, BatchOptions fields) pairs)."""
     import cv2
@@ -98,13 +111,18 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
                                      cal_path)[0], o)
         shutil.rmtree(warm, ignore_errors=True)
         shutil.rmtree(out, ignore_errors=True)
+        before = codec_stages()
         s = correct_files(cal, jobs, o)
         assert not s.failed, s.failed[:3]
+        stages = {k: v - before.get(k, 0.0) for k, v in codec_stages().items()}
         print(f"    compcal, {vname:<42} {s.files_per_s:8.1f} files/s ({s.wall_s:.2f} s)   ratio to cv2 "
               f"{s.files_per_s / (n / t_cv):.2f}x", flush=True)
         print(f"        on {s.device}, jobs={o.jobs}, {s.host_encoded} encoded on the host: thread-seconds "
               f"decode/read {s.decode_s:.1f}, device batches (submission to result) {s.kernel_s:.2f}, encode/write "
               f"{s.encode_s:.1f}; per file {1e3 * s.decode_s / n:.1f} / {1e3 * s.encode_s / n:.1f} ms", flush=True)
+        if any(v > 0 for v in stages.values()):
+            print("        GPU codec workers' thread-seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()
+                                                                          if v > 0), flush=True)
         # the outputs against the first variant's (a check that every path corrects the same way)
         got = [cv2.imread(os.path.join(out, nm), cv2.IMREAD_UNCHANGED).astype(np.int32) for nm in (names[0], names[-1])]
         if first is None:
@@ -217,16 +235,20 @@ def bench_video(work, cal, maps, frames, device, batch):
         d = np.mean([np.abs(a.astype(int) - b).mean() for a, b in zip(decoded["auto"], decoded["cpu"])])
         print(f"    outputs decoded on the {s.decoder} vs the cpu (first 60 frames): mean |d| {d:.4f}", flush=True)
     # the same pipeline (same decoder), correction left out
-    hw, fmt = _hwaccel(opts, clip, "yuv420p")
-    t0 = time.perf_counter()
-    with av.open(clip, hwaccel=hw) as inp, av.open(os.path.join(work, "p.mp4"), "w") as o:
-        vin = inp.streams.video[0]
-        vin.thread_type = "AUTO"
-        vout = x264_stream(o, vin.average_rate, fmt or "yuv420p")
-        vout.time_base = vout.codec_context.time_base = vin.time_base
-        summ = VideoSummary(clip, "p.mp4")
-        _run_pipeline(inp, vin, o, vout, {}, _PassThrough(fmt or "yuv420p"), opts, summ, Progress(None, quiet=True))
-    rows["PyAV decode + encode, same pipeline, no correction"] = time.perf_counter() - t0
+    for dec in decoders:
+        hw, fmt = _hwaccel(dataclasses.replace(opts, decoder=dec), clip, "yuv420p")
+        t0 = time.perf_counter()
+        with av.open(clip, hwaccel=hw) as inp, av.open(os.path.join(work, "p.mp4"), "w") as o:
+            vin = inp.streams.video[0]
+            vin.thread_type = "AUTO"
+            vout = x264_stream(o, vin.average_rate, fmt or "yuv420p")
+            vout.time_base = vout.codec_context.time_base = vin.time_base
+            summ = VideoSummary(clip, "p.mp4")
+            _run_pipeline(inp, vin, o, vout, {}, _PassThrough(fmt or "yuv420p"), opts, summ,
+                          Progress(None, quiet=True))
+        rows[f"PyAV decode + encode, same pipeline, no correction, decoder {dec}"] = time.perf_counter() - t0
+        if dec == decoders[0]:
+            plain_row = list(rows)[-1]
     exe = ffmpeg_exe()
     if exe:
         enc = ["-c:v", "libx264", "-crf", CRF, "-preset", PRESET, "-an"]
@@ -243,10 +265,16 @@ def bench_video(work, cal, maps, frames, device, batch):
           f"{s.path} planes, batch {batch}):", flush=True)
     for label, t in rows.items():
         print(f"    {label:<55} {frames / t:8.1f} fps  ({t:.2f} s)", flush=True)
-    plain = rows["PyAV decode + encode, same pipeline, no correction"]
+    plain = rows[plain_row]
     rows["compcal video"] = rows[main_row]
     print(f"    correction adds {100 * (rows['compcal video'] / plain - 1):+.1f} % to plain decode + encode (same "
-          f"pipeline); batches on the device, submission to result: {s.kernel_s:.2f} s", flush=True)
+          f"pipeline and decoder); batches on the device, submission to result: {s.kernel_s:.2f} s", flush=True)
+    if len(decoders) == 2:
+        c_row = [r for r in rows if r.startswith("compcal video, decoder cpu")][0]
+        p_row = "PyAV decode + encode, same pipeline, no correction, decoder cpu"
+        print(f"    with the CPU decoder: correction adds {100 * (rows[c_row] / rows[p_row] - 1):+.1f} %; "
+              f"{rows.get('ffmpeg -vf perspective,lenscorrection', float('nan')) / rows[c_row]:.2f}x the filter chain",
+              flush=True)
     if "ffmpeg -vf perspective,lenscorrection" in rows and "ffmpeg decode + encode, no filter" in rows:
         print(f"    compcal video vs ffmpeg filter chain: "
               f"{rows['ffmpeg -vf perspective,lenscorrection'] / rows['compcal video']:.2f}x faster; vs ffmpeg "
