@@ -309,3 +309,21 @@ def test_host_blocks_are_reused_after_release():
     a.release()
     c = pool.take(900)
     assert c.array is a.array and c.view.size == 900
+
+
+def test_gpu_tiff_path_over_a_device_list(tmp_path, rng):
+    """The multi-device code path (the same device twice, as CI can run it): the same files as one
+    device, byte for byte."""
+    from test_batch import calibration, smooth
+
+    (tmp_path / "in").mkdir()
+    for i in range(5):
+        oiio_write(tmp_path / "in" / f"{i}.tif", smooth(rng, H, W, 3, np.uint16), compression="lzw")
+    cal = calibration(W, H)
+    cal.save(tmp_path / "c.json")
+    for name, devices in (("one", "cpu"), ("two", "cpu,cpu")):
+        jobs, _ = plan_jobs([str(tmp_path / "in")], str(tmp_path / name), str(tmp_path / "c.json"))
+        s = correct_files(cal, jobs, BatchOptions(device=devices, codecs="gpu", tiff_batch=2, jobs=2))
+        assert s.done == 5 and not s.failed
+    for i in range(5):
+        assert (tmp_path / "one" / f"{i}.tif").read_bytes() == (tmp_path / "two" / f"{i}.tif").read_bytes()
