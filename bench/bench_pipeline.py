@@ -220,7 +220,7 @@ def bench_video(work, cal, maps, frames, device, batch):
 
     rows = {}
     decoded = {}
-    decoders = ("auto", "cpu") if device.startswith("cuda") else ("cpu",)
+    decoders = ("auto", "gpu", "cpu") if device.startswith("cuda") else ("cpu",)
     for dec in decoders:
         out = os.path.join(work, f"c_{dec}.mp4")
         s = correct_video(clip, out, cal, dataclasses.replace(opts, decoder=dec))
@@ -231,11 +231,11 @@ def bench_video(work, cal, maps, frames, device, batch):
         if dec == decoders[0]:  # compcal video's defaults
             main_row, main_s = list(rows)[-1], s
     s = main_s
-    if len(decoded) == 2:
-        d = np.mean([np.abs(a.astype(int) - b).mean() for a, b in zip(decoded["auto"], decoded["cpu"])])
-        print(f"    outputs decoded on the {s.decoder} vs the cpu (first 60 frames): mean |d| {d:.4f}", flush=True)
+    if "gpu" in decoded:
+        d = np.mean([np.abs(a.astype(int) - b).mean() for a, b in zip(decoded["gpu"], decoded["cpu"])])
+        print(f"    outputs decoded with --decoder gpu vs cpu (first 60 frames): mean |d| {d:.4f}", flush=True)
     # the same pipeline (same decoder), correction left out
-    for dec in decoders:
+    for dec in decoders[-2:]:
         hw, fmt = _hwaccel(dataclasses.replace(opts, decoder=dec), clip, "yuv420p")
         t0 = time.perf_counter()
         with av.open(clip, hwaccel=hw) as inp, av.open(os.path.join(work, "p.mp4"), "w") as o:
@@ -247,7 +247,7 @@ def bench_video(work, cal, maps, frames, device, batch):
             _run_pipeline(inp, vin, o, vout, {}, _PassThrough(fmt or "yuv420p"), opts, summ,
                           Progress(None, quiet=True))
         rows[f"PyAV decode + encode, same pipeline, no correction, decoder {dec}"] = time.perf_counter() - t0
-        if dec == decoders[0]:
+        if (hw is not None) == (main_s.decoder == "gpu"):
             plain_row = list(rows)[-1]
     exe = ffmpeg_exe()
     if exe:
@@ -269,10 +269,10 @@ def bench_video(work, cal, maps, frames, device, batch):
     rows["compcal video"] = rows[main_row]
     print(f"    correction adds {100 * (rows['compcal video'] / plain - 1):+.1f} % to plain decode + encode (same "
           f"pipeline and decoder); batches on the device, submission to result: {s.kernel_s:.2f} s", flush=True)
-    if len(decoders) == 2:
-        c_row = [r for r in rows if r.startswith("compcal video, decoder cpu")][0]
-        p_row = "PyAV decode + encode, same pipeline, no correction, decoder cpu"
-        print(f"    with the CPU decoder: correction adds {100 * (rows[c_row] / rows[p_row] - 1):+.1f} %; "
+    for dec in decoders[1:-1]:  # the other decoder than compcal video's default
+        c_row = [r for r in rows if r.startswith(f"compcal video, decoder {dec}")][0]
+        p_row = f"PyAV decode + encode, same pipeline, no correction, decoder {dec}"
+        print(f"    with --decoder {dec}: correction adds {100 * (rows[c_row] / rows[p_row] - 1):+.1f} %; "
               f"{rows.get('ffmpeg -vf perspective,lenscorrection', float('nan')) / rows[c_row]:.2f}x the filter chain",
               flush=True)
     if "ffmpeg -vf perspective,lenscorrection" in rows and "ffmpeg decode + encode, no filter" in rows:

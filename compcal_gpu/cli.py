@@ -287,8 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--preset", help="encoder preset (x264, x265)")
     v.add_argument("--batch", type=int, default=8, help="frames per GPU batch")
     v.add_argument("--decoder", choices=["auto", "gpu", "cpu"], default="auto",
-                   help="decode on the card's video decoder (NVDEC through FFmpeg's CUDA hwaccel: gpu; auto for "
-                        "8-bit 4:2:0 input on CUDA devices) or with FFmpeg's software decoder (cpu)")
+                   help="decode on the card's video decoder (NVDEC through FFmpeg's CUDA hwaccel: gpu) or with "
+                        "FFmpeg's software decoder (cpu; auto, which measured faster in the whole pipeline)")
     v.add_argument("--strict", action="store_true", help="write no output when the input is truncated or corrupt")
     v.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
     v.set_defaults(func=_cmd_video)

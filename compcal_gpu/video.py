@@ -9,11 +9,11 @@ are copied packet for packet. The output is written under a temporary name and r
 end; a truncated or corrupt input ends with an error and (unless ``strict``) a valid output of
 the frames done.
 
-Decoding: on CUDA devices 8-bit 4:2:0 input is decoded by the card's video decoder (NVDEC,
-through FFmpeg's CUDA hwaccel: the same decoder, so the same frames bit for bit, with its time
-stamps and side data) and arrives as NV12 planes, which leaves the host's cores to the encoder
-(``decoder``: ``"auto"``, ``"gpu"`` or ``"cpu"``). Where the hwaccel cannot open, FFmpeg's
-software decoder takes over.
+Decoding: with ``decoder="gpu"`` 8-bit 4:2:0 input is decoded by the card's video decoder
+(NVDEC, through FFmpeg's CUDA hwaccel: the same frames bit for bit, with their time stamps and
+side data) and arrives as NV12 planes, which leaves the host's cores to the encoder; where the
+hwaccel cannot open, FFmpeg's software decoder takes over. ``"auto"`` is the CPU decoder for now
+(:data:`AUTO_GPU_DECODE`: NVDEC measured slower in the whole pipeline).
 """
 from __future__ import annotations
 
@@ -41,8 +41,12 @@ YUV420 = {"yuv420p": ("i420", np.uint8, 8), "yuvj420p": ("i420", np.uint8, 8), "
           "yuv420p10le": ("i420", np.uint16, 10)}
 _CRF_CODECS = ("libx264", "libx265", "libvpx-vp9", "libsvtav1")
 #: ``VideoOptions.decoder``: "auto" (the GPU's decoder for 8-bit 4:2:0 input when the devices are
-#: CUDA), "gpu" (whenever FFmpeg has the CUDA hwaccel), "cpu" (FFmpeg's software decoder)
+#: CUDA and :data:`AUTO_GPU_DECODE`, else the CPU's), "gpu" (whenever FFmpeg has the CUDA
+#: hwaccel), "cpu" (FFmpeg's software decoder)
 DECODERS = ("auto", "gpu", "cpu")
+#: whether "auto" decodes on the GPU. Off: on an H100 host (session 8) compcal video ran 239.5 fps
+#: with NVDEC (FFmpeg's hwaccel in a CUDA context of its own) against 285.0 with the CPU decoder
+AUTO_GPU_DECODE = False
 
 
 class VideoError(ValueError):
@@ -226,7 +230,7 @@ def _hwaccel(opts, src, pix_fmt):
     from .multi import resolve_devices
 
     av = _av()
-    if opts.decoder == "cpu":
+    if opts.decoder == "cpu" or (opts.decoder == "auto" and not AUTO_GPU_DECODE):
         return None, None
     devices = resolve_devices(opts.device)
     if opts.decoder == "auto" and not (all(d.is_cuda for d in devices) and pix_fmt in ("yuv420p", "yuvj420p")):
