@@ -18,6 +18,7 @@
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -268,6 +269,36 @@ def _crossings_along(points, indices, dirs, reach):
     return out
 
 
+#: the window table of :func:`_distinct_windows`, a thread's own (its entries are only read where
+#: the same call wrote them, so it is never cleared)
+_window_table = threading.local()
+#: window positions this far outside the image are clamped: their windows lie wholly outside it
+#: either way (the half-width of a window is a few pixels)
+WINDOW_MARGIN = 64
+
+
+def _distinct_windows(mode, along, c0, size):
+    """(first, inv) as ``np.unique(key, return_index=True, return_inverse=True)`` of the windows'
+    keys (mode, along, c0) would give them, up to which sample stands for each window: ``first``
+    (K,) one sample of each distinct window, ``inv`` (N,) each sample's window in ``first``. A
+    direct-mapped table instead of a sort (positions clamped to ``size`` + :data:`WINDOW_MARGIN`
+    either side, which merges only windows wholly outside the image)."""
+    span = size + 2 * WINDOW_MARGIN + 1
+    key = (mode.astype(np.int64) * span + np.clip(along, -WINDOW_MARGIN, size + WINDOW_MARGIN) + WINDOW_MARGIN) * span \
+        + np.clip(c0, -WINDOW_MARGIN, size + WINDOW_MARGIN) + WINDOW_MARGIN
+    table = getattr(_window_table, "a", None)
+    if table is None or table.size < 2 * span * span:
+        table = _window_table.a = np.empty(2 * span * span, np.int32)
+    n = len(key)
+    idx = np.arange(n, dtype=np.int32)
+    table[key] = idx  # the last sample of each window stands for it
+    rep = table[key]
+    first = np.flatnonzero(rep == idx)
+    slot = np.empty(n, np.int32)
+    slot[first] = np.arange(len(first), dtype=np.int32)
+    return first, slot[rep]
+
+
 def _line_centres(g, p, t, reach, lw, polarity, near=None, along=ALONG, passes=PASSES_W):
     """Centres of one line through each point, on the pixel grid (no interpolation).
 
@@ -305,8 +336,7 @@ def _line_centres(g, p, t, reach, lw, polarity, near=None, along=ALONG, passes=P
     along_all = along[pi, si].astype(np.int32)
     # a window is fixed by (mode, along, c0): neighbouring crossings' fits along one line share
     # most of their windows (about 2.5 times over), so each distinct one is computed once
-    key = ((col[pi].astype(np.int64) << 21) + along_all + (1 << 20) << 23) + c0_all + (1 << 22)
-    _, first, inv = np.unique(key, return_index=True, return_inverse=True)
+    first, inv = _distinct_windows(col[pi], along_all, c0_all, max(h, w))
     c0, along_i, cm = c0_all[first], along_all[first], col[pi][first]
     half = int(np.ceil(0.5 * lw + HALO))
     offs = np.arange(-half, half + 1, dtype=np.int32)

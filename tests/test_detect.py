@@ -306,3 +306,25 @@ def test_dots_with_grid_size_use_find_circles_grid_labels(rng):
     b = {tuple(map(int, k)): p for k, p in zip(ocv.indices, ocv.points)}
     assert a.keys() == b.keys()
     assert max(np.hypot(*(a[k] - b[k])) for k in a) < 1e-9
+
+
+def test_distinct_windows_match_numpy_unique(rng):
+    """The direct-mapped window table groups samples exactly as np.unique of their keys does,
+    positions far outside the image included (clamped together: their windows lie outside)."""
+    import sys
+
+    dm = sys.modules["compcal_gpu.detect"]
+    n = 5000
+    mode = rng.integers(0, 2, n).astype(bool)
+    along = rng.integers(-10, 300, n).astype(np.int32)
+    c0 = rng.integers(-10, 200, n).astype(np.int32)
+    idx = rng.integers(0, n // 3, n)
+    mode, along, c0 = mode[idx], along[idx], c0[idx]
+    first, inv = dm._distinct_windows(mode, along, c0, 300)
+    key = (mode.astype(np.int64) << 40) + (along.astype(np.int64) << 20) + c0 + 1000
+    uniq, ref_inv = np.unique(key, return_inverse=True)
+    assert len(first) == len(uniq) and len(set(key[first])) == len(first)
+    np.testing.assert_array_equal(key[first][inv], key)  # each sample's window is its own
+    # far outside: merged, and only there
+    f2, i2 = dm._distinct_windows(np.zeros(3, bool), np.array([-500, -900, 5], np.int32), np.zeros(3, np.int32), 300)
+    assert len(f2) == 2 and i2[0] == i2[1] != i2[2]
