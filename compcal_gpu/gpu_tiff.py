@@ -16,6 +16,7 @@ On Warp's CPU device the same kernels run (how CI tests this path).
 from __future__ import annotations
 
 import contextlib
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -70,8 +71,6 @@ def read_tiff(path, pinned: bool) -> TiffItem:
     Raises:
         NotForGpu: a TIFF the GPU path does not take (the block is given back).
         OSError: the file cannot be read."""
-    import os
-
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size
         block = host_pool(pinned).take(size)
