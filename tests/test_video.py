@@ -214,10 +214,10 @@ def test_gpu_decoder_falls_back_to_software_where_it_cannot_open(tmp_path):
     assert _hwaccel(VideoOptions(decoder="gpu", device="cpu"), str(src), "yuv420p") == (None, None)
     assert _hwaccel(VideoOptions(decoder="auto", device="cpu"), str(src), "yuv420p") == (None, None)
     outs = {}
-    for dec in ("gpu", "cpu"):
-        s = correct_video(src, tmp_path / f"{dec}.mp4", cal, VideoOptions(device="cpu", decoder=dec))
+    for dec in ("gpu", "cpu"):  # lossless output (FFV1): the corrected frames themselves, compared exactly
+        s = correct_video(src, tmp_path / f"{dec}.mkv", cal, VideoOptions(device="cpu", decoder=dec, codec="ffv1"))
         assert s.error is None and s.frames == 8 and s.decoder == "cpu"
-        with av.open(str(tmp_path / f"{dec}.mp4")) as c:
+        with av.open(str(tmp_path / f"{dec}.mkv")) as c:
             outs[dec] = [f.to_ndarray(format="yuv420p") for f in c.decode(c.streams.video[0])]
     assert len(outs["gpu"]) == 8
     for a, b in zip(outs["gpu"], outs["cpu"]):
