@@ -80,7 +80,7 @@ class TiffLayout:
         return (self.height, self.width, self.channels)
 
 
-def _values(data, order, typ, count, raw):
+def _values(order, typ, count, raw):
     """A field's values as ints (integer types only)."""
     codes = {1: "B", 3: "H", 4: "I", 6: "b", 8: "h", 9: "i"}
     if typ not in codes:
@@ -135,7 +135,7 @@ def read_layout(data, max_strip_bytes=None) -> TiffLayout:
             if default is None:
                 raise NotForGpu(f"tag {tag} is missing")
             return default
-        return _values(data, order, *fields[tag])
+        return _values(order, *fields[tag])
 
     width, height = ints(WIDTH)[0], ints(HEIGHT)[0]
     channels = ints(SAMPLES, [1])[0]
