@@ -65,11 +65,9 @@ def codec_stages() -> dict:
     from compcal_gpu import gpu_jpeg, gpu_tiff
 
     tot = {}
-    for pool in (gpu_jpeg._pool, gpu_tiff._pool):
-        for codecs in pool.values():
-            for c in codecs:
-                for k, v in c.stage_s.items():
-                    tot[k] = tot.get(k, 0.0) + v
+    for c in gpu_jpeg._pool.idle() + gpu_tiff._pool.idle():
+        for k, v in c.stage_s.items():
+            tot[k] = tot.get(k, 0.0) + v
     return tot
 
 

@@ -438,15 +438,13 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                     continue
                 summary.kernel_s += time.perf_counter() - t0
                 for i, (job, img) in enumerate(items):
-                    if isinstance(img, TiffItem):
-                        if out[i] is None:  # the GPU could not decode its strips: OpenImageIO's turn
-                            decodes.append((job, dpool.submit(_decode, job, calibration.size)))
-                        else:
-                            encodes.append((job, epool.submit(_write_tiff, job, out[i], opts.sync)))
+                    if isinstance(img, (TiffItem, _Jpeg)) and out[i] is None:
+                        # the GPU codec could not decode it: OpenImageIO's turn
+                        decodes.append((job, dpool.submit(_decode, job, calibration.size)))
+                    elif isinstance(img, TiffItem):
+                        encodes.append((job, epool.submit(_write_tiff, job, out[i], opts.sync)))
                     elif not isinstance(img, _Jpeg):
                         encodes.append((job, epool.submit(_encode, job, out[i], img.spec, opts)))
-                    elif out[i] is None:  # nvImageCodec could not decode it: OpenImageIO's turn
-                        decodes.append((job, dpool.submit(_decode, job, calibration.size)))
                     else:
                         segs = img.segments if opts.metadata else []
                         host = isinstance(out[i], np.ndarray)

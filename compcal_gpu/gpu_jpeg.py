@@ -33,6 +33,7 @@ import time
 import numpy as np
 
 from .jpeg_markers import SUBSAMPLINGS, subsampling_suffix
+from .multi import IdlePool
 
 __all__ = ["available", "encode_on_host", "HostShare", "JpegCodec", "take_codec", "give_codec", "JPEG_EXTENSIONS",
            "ENCODERS"]
@@ -111,8 +112,7 @@ class HostShare:
             self.pending -= 1
 
 
-_pool: dict = {}  # device -> idle JpegCodec objects (their set-up costs tens of ms to seconds)
-_pool_lock = threading.Lock()
+_pool = IdlePool()  # idle JpegCodec objects by (device, encoder)
 
 
 #: what encodes on the GPU codec path: nvImageCodec's encoder, or our Warp kernels
@@ -123,16 +123,11 @@ ENCODERS = ("nvimgcodec", "warp")
 def take_codec(device, encoder: str = "nvimgcodec") -> "JpegCodec":
     """An idle :class:`JpegCodec` for ``device`` and ``encoder`` from the process-wide pool (a new
     one if none is idle); give it back with :func:`give_codec`."""
-    with _pool_lock:
-        idle = _pool.setdefault((str(device), encoder), [])
-        if idle:
-            return idle.pop()
-    return JpegCodec(device, encoder)
+    return _pool.take((str(device), encoder), lambda: JpegCodec(device, encoder))
 
 
 def give_codec(codec: "JpegCodec") -> None:
-    with _pool_lock:
-        _pool.setdefault((str(codec.device), codec.encoder_name), []).append(codec)
+    _pool.give((str(codec.device), codec.encoder_name), codec)
 
 
 class JpegCodec:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import threading
 import time
 from dataclasses import dataclass
 
@@ -25,7 +24,8 @@ import numpy as np
 
 from ._kernels import kernels_module
 from .buffers import DeviceBuffers, host_pool
-from .tiff_file import TiffLayout, read_layout, tiff_parts
+from .multi import IdlePool
+from .tiff_file import TiffLayout, read_layout, strip_bytes, tiff_parts
 
 __all__ = ["TiffCodec", "TiffItem", "TiffOutput", "read_tiff", "take_tiff_codec", "give_tiff_codec",
            "KEEP_STRIP_BYTES", "STRIP_BYTES"]
@@ -92,23 +92,17 @@ def output_rows_per_strip(layout: TiffLayout, row_bytes: int) -> int:
     return max(1, STRIP_BYTES // row_bytes)
 
 
-_pool: dict = {}
-_pool_lock = threading.Lock()
+_pool = IdlePool()  # idle TiffCodec objects by device
 
 
 def take_tiff_codec(device) -> "TiffCodec":
     """An idle :class:`TiffCodec` for ``device`` from the process-wide pool (give it back with
     :func:`give_tiff_codec`)."""
-    with _pool_lock:
-        idle = _pool.setdefault(str(device), [])
-        if idle:
-            return idle.pop()
-    return TiffCodec(device)
+    return _pool.take(str(device), lambda: TiffCodec(device))
 
 
 def give_tiff_codec(codec: "TiffCodec") -> None:
-    with _pool_lock:
-        _pool.setdefault(str(codec.device), []).append(codec)
+    _pool.give(str(codec.device), codec)
 
 
 class TiffCodec:
@@ -205,7 +199,7 @@ class TiffCodec:
             s_src = np.concatenate([b + it.layout.offsets for it, b in zip(items, bases)])
             s_len = np.concatenate([it.layout.counts for it in items])
             s_dst = (np.arange(n)[:, None] * (h * row) + first[None] * row).ravel()
-            s_size = np.tile(np.minimum(rps, h - first) * row, n)
+            s_size = np.tile(strip_bytes(h, rps, row), n)
             S = n * strips
             raw = self.buf.get("raw", (n * h * row,), wp.uint8)
             status = self.buf.get("status", (S,), int)
@@ -248,7 +242,7 @@ class TiffCodec:
             self._sync()
             lengths = slot_len.numpy().reshape(n, strips).astype(np.int64)
         else:
-            lengths = np.tile(np.minimum(rps, ho - np.arange(strips) * rps) * row, (n, 1)).astype(np.int64)
+            lengths = np.tile(strip_bytes(ho, rps, row), (n, 1))
         bad = (lengths < 0).any(axis=1)
         if status is not None:
             bad |= (status.numpy().reshape(n, -1) != 0).any(axis=1)
@@ -278,6 +272,7 @@ class TiffCodec:
                 out[i] = TiffOutput(tiff_parts(it.layout, wo, ho, rps, lengths[i], memoryview(block.view[a:b]),
                                                keep_tags), block)
         return out
+
 
 def _slot_bytes(strip_bytes: int) -> int:
     """A strip's LZW slot: at most one 12-bit code a byte, a Clear code every 3,836 codes, the

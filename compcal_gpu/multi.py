@@ -122,6 +122,31 @@ class BuiltOnce:
             return self.items[key]
 
 
+class IdlePool:
+    """Idle objects by key (codecs whose set-up costs tens of ms to seconds), lent to one thread at
+    a time: :meth:`take` one (built if none is idle), :meth:`give` it back. Thread-safe."""
+
+    def __init__(self):
+        self._idle = {}
+        self._lock = threading.Lock()
+
+    def take(self, key, build):
+        with self._lock:
+            idle = self._idle.setdefault(key, [])
+            if idle:
+                return idle.pop()
+        return build()
+
+    def give(self, key, obj):
+        with self._lock:
+            self._idle.setdefault(key, []).append(obj)
+
+    def idle(self) -> list:
+        """Every idle object (for reports such as their stage times)."""
+        with self._lock:
+            return [o for objs in self._idle.values() for o in objs]
+
+
 class CorrectorCache:
     """Prepared :class:`~compcal_gpu.correct.Corrector` objects by (device, batch shape, dtype),
     built on first use, for the pool's workers. ``options`` as for the Corrector."""

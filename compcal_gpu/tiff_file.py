@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["NotForGpu", "TiffLayout", "read_layout", "tiff_parts", "TIFF_EXTENSIONS"]
+__all__ = ["NotForGpu", "TiffLayout", "read_layout", "strip_bytes", "tiff_parts", "TIFF_EXTENSIONS"]
 
 TIFF_EXTENSIONS = (".tif", ".tiff")
 #: bytes of a value of each TIFF field type (BYTE, ASCII, SHORT, LONG, RATIONAL, SBYTE, UNDEFINED,
@@ -78,6 +78,12 @@ class TiffLayout:
     @property
     def shape(self) -> tuple:
         return (self.height, self.width, self.channels)
+
+
+def strip_bytes(height: int, rows_per_strip: int, row_bytes: int) -> np.ndarray:
+    """(strips,) int64 the uncoded bytes of each strip of an image (the last may hold fewer rows)."""
+    first = np.arange(-(-height // rows_per_strip), dtype=np.int64) * rows_per_strip
+    return np.minimum(rows_per_strip, height - first) * row_bytes
 
 
 def _values(order, typ, count, raw):
@@ -173,7 +179,7 @@ def read_layout(data, max_strip_bytes=None) -> TiffLayout:
                         predictor if compression == 5 else 1, rps, offsets, counts, entries)
     if max_strip_bytes is not None and rps * layout.row_bytes > max_strip_bytes:
         raise NotForGpu(f"strips of {rps * layout.row_bytes} bytes (the decoder takes {max_strip_bytes})")
-    if compression == 1 and np.any(counts < np.minimum(rps, height - np.arange(strips) * rps) * layout.row_bytes):
+    if compression == 1 and np.any(counts < strip_bytes(height, rps, layout.row_bytes)):
         raise NotForGpu("uncompressed strips shorter than their rows")
     if compression == 5 and counts[0] >= 2 and mv[offsets[0]] == 0 and mv[offsets[0] + 1] & 1:
         raise NotForGpu("old-style LZW (libtiff before 5.0)")

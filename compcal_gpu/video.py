@@ -241,8 +241,9 @@ def _hwaccel(opts, src, pix_fmt):
         if "cuda" not in hwdevices_available():
             return None, None
         ordinal = str(devices[0].ordinal) if devices[0].is_cuda else None
-        # the device's primary context, which Warp uses too: with a context of its own, FFmpeg's
-        # copies and our kernels time-slice the card (H100: 240 against 285 fps from the CPU decoder)
+        # the device's primary context, which Warp uses too: with a context of its own (H100,
+        # session 8: 240 against 285 fps from the CPU decoder) FFmpeg's copies and our kernels
+        # may time-slice the card; with the primary context it is not measured yet
         hw = HWAccel("cuda", device=ordinal, allow_software_fallback=False, options={"primary_ctx": "1"})
         with av.open(src, hwaccel=hw) as c:
             frame = next(c.decode(c.streams.video[0]), None)
