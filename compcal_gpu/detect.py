@@ -18,11 +18,11 @@
 """
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from .line_samples import line_samples, power_sums
 from .lattice import SpatialHash, label_lattice, nearest_neighbour_spacing, nearest_other_sq
 from .models import MODELS
 
@@ -143,8 +143,8 @@ def _line_mask(g):
     mean = cv2.blur(g, (block, block))
     diff = cv2.subtract(g, mean)
     c = max(3.0, 0.15 * float(cv2.meanStdDev(diff)[1][0, 0]))
-    dark = (diff < -c).astype(np.uint8)
-    light = (diff > c).astype(np.uint8)
+    dark = (diff < -c).view(np.uint8)  # 0 or 1
+    light = (diff > c).view(np.uint8)
     return (dark, "dark") if cv2.countNonZero(dark) <= cv2.countNonZero(light) else (light, "light")
 
 
@@ -167,23 +167,28 @@ def _junctions(mask, lw):
     import cv2
 
     k = int(max(5, round(3.0 * lw))) | 1
-    frac = cv2.boxFilter(mask.astype(np.float32), -1, (k, k), normalize=True)
-    line_only = min(float(np.median(frac[mask > 0])), lw / k)
+    # the ink pixels in each k x k box, exact in 16 bits (k * k <= 2^16 - 1 for lines up to 28 px)
+    cnt = cv2.boxFilter(mask, cv2.CV_16U if k * k < 65536 else cv2.CV_32S, (k, k), normalize=False)
+    hist = np.bincount(cnt[mask.view(bool)], minlength=k * k + 1).astype(np.int64)  # the responses on ink
+    if not hist.sum():
+        raise DetectionError("no line crossings found")
+    line_only = min(_hist_median(hist), lw * k)  # a line's response, in pixels of ink
     # the threshold between the line and the crossing levels: Otsu on the ink pixels' responses
-    # (two populations), kept within sane bounds of the line level
-    vals = frac[(mask > 0) & (frac > 0.5 * line_only)]
-    lo, hi = (float(vals.min()), float(vals.max())) if vals.size else (0.0, 1.0)
-    width = max(hi - lo, 1e-12) / 128  # np.histogram(vals, bins=128), by one pass of bincount
-    hist = np.bincount(np.minimum(((vals - lo) / width).astype(np.int64), 127), minlength=128)
-    centres = lo + width * (np.arange(128) + 0.5)
-    w0 = np.cumsum(hist)
+    # (two populations; exact, the responses being integers), kept within sane bounds of the line
+    # level
+    levels = np.arange(len(hist), dtype=np.float64)
+    h2 = np.where(levels > 0.5 * line_only, hist, 0)
+    w0 = np.cumsum(h2)
     w1 = w0[-1] - w0
-    m0 = np.cumsum(hist * centres) / np.maximum(w0, 1)
-    m1 = (np.sum(hist * centres) - np.cumsum(hist * centres)) / np.maximum(w1, 1)
-    otsu = centres[int(np.argmax(w0 * w1 * (m0 - m1) ** 2))]
+    s0 = np.cumsum(h2 * levels)
+    m0 = s0 / np.maximum(w0, 1)
+    m1 = (s0[-1] - s0) / np.maximum(w1, 1)
+    otsu = float(np.argmax(w0 * w1 * (m0 - m1) ** 2))  # the last level of the lower class
     thr = float(np.clip(otsu, 1.2 * line_only, 1.8 * line_only))
-    strong = cv2.morphologyEx((frac > thr).astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-    n, lab, stats, cents = cv2.connectedComponentsWithStats(strong, connectivity=8)
+    strong = cv2.morphologyEx((cnt > thr).view(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    # (Grana's block-based labelling: the same labels, stats and centroids as the default, in about
+    # half the time on one thread)
+    n, lab, stats, cents = cv2.connectedComponentsWithStatsWithAlgorithm(strong, 8, cv2.CV_32S, cv2.CCL_GRANA)
     if n <= 1:
         raise DetectionError("no line crossings found")
     area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
@@ -206,6 +211,14 @@ def _junctions(mask, lw):
         out[c] = (cand[close] * wgt[close, None]).sum(0) / wgt[close].sum()
         keep[c] = True
     return out[order[keep[order]]].reshape(-1, 2)
+
+
+def _hist_median(hist):
+    """``np.median`` of the values whose histogram over 0, 1, 2, ... is ``hist`` (integer counts)."""
+    n = int(hist.sum())
+    cum = np.cumsum(hist)
+    lo, hi = np.searchsorted(cum, [(n - 1) // 2 + 1, n // 2 + 1])
+    return 0.5 * (float(lo) + float(hi))
 
 
 def _lattice_lookup(indices, pad):
@@ -269,46 +282,17 @@ def _crossings_along(points, indices, dirs, reach):
     return out
 
 
-#: the window table of :func:`_distinct_windows`, a thread's own (its entries are only read where
-#: the same call wrote them, so it is never cleared)
-_window_table = threading.local()
-#: window positions this far outside the image are clamped: their windows lie wholly outside it
-#: either way (the half-width of a window is a few pixels)
-WINDOW_MARGIN = 64
-
-
-def _distinct_windows(mode, along, c0, size):
-    """(first, inv) as ``np.unique(key, return_index=True, return_inverse=True)`` of the windows'
-    keys (mode, along, c0) would give them, up to which sample stands for each window: ``first``
-    (K,) one sample of each distinct window, ``inv`` (N,) each sample's window in ``first``. A
-    direct-mapped table instead of a sort (positions clamped to ``size`` + :data:`WINDOW_MARGIN`
-    either side, which merges only windows wholly outside the image)."""
-    span = size + 2 * WINDOW_MARGIN + 1
-    key = (mode.astype(np.int64) * span + np.clip(along, -WINDOW_MARGIN, size + WINDOW_MARGIN) + WINDOW_MARGIN) * span \
-        + np.clip(c0, -WINDOW_MARGIN, size + WINDOW_MARGIN) + WINDOW_MARGIN
-    table = getattr(_window_table, "a", None)
-    if table is None or table.size < 2 * span * span:
-        table = _window_table.a = np.empty(2 * span * span, np.int32)
-    n = len(key)
-    idx = np.arange(n, dtype=np.int32)
-    table[key] = idx  # the last sample of each window stands for it
-    rep = table[key]
-    first = np.flatnonzero(rep == idx)
-    slot = np.empty(n, np.int32)
-    slot[first] = np.arange(len(first), dtype=np.int32)
-    return first, slot[rep]
-
-
 def _line_centres(g, p, t, reach, lw, polarity, near=None, along=ALONG, passes=PASSES_W):
     """Centres of one line through each point, on the pixel grid (no interpolation).
 
     For a line closer to horizontal, each pixel column near the point gives the darkness-weighted
     centroid of the rows across the line (exact for a pixel-integrated straight line); for a line
-    closer to vertical, each row gives it over columns. Columns or rows within the crossing are
-    skipped. Returns (along (P, S), across (P, S), weight (P, S), column_mode (P,)) in coordinates
-    relative to the point: ``across = f(along)``.
+    closer to vertical, each row gives it over columns. Columns or rows within the crossing, and
+    near the other crossings on the line (``near`` (P, K, 2) offsets), are skipped; the windows
+    themselves are :func:`compcal_gpu.line_samples.line_samples`. Returns (along (P, S), across
+    (P, S), weight (P, S), column_mode (P,)) in coordinates relative to the point:
+    ``across = f(along)``.
     """
-    h, w = g.shape
     col = np.abs(t[:, 0]) >= np.abs(t[:, 1])
     # along/across axes per point: (x, y) for column mode, (y, x) for row mode
     pa = np.where(col, p[:, 0], p[:, 1])
@@ -318,62 +302,20 @@ def _line_centres(g, p, t, reach, lw, polarity, near=None, along=ALONG, passes=P
     proj = np.where(col, np.abs(t[:, 0]), np.abs(t[:, 1]))
     r_out = np.maximum(np.floor(along * reach * proj), r_in + 3)
     smax = int(r_out.max())
-    steps = np.arange(-smax, smax + 1)
-    along = np.round(pa)[:, None] + steps[None, :]  # integer columns (or rows)
-    rel = along - pa[:, None]
-    use = (np.abs(rel) >= r_in[:, None]) & (np.abs(rel) <= r_out[:, None])
-    if near is not None:  # skip the samples near the other crossings on this line
+    if near is None:
+        near_a = np.empty((len(p), 0))
+    else:
         near_a = np.where(col[:, None], near[:, :, 0], near[:, :, 1])  # (P, K) along offsets
-        slack = r_in + SKIP_SLACK * 2.0 * reach * proj
-        for c in range(near_a.shape[1]):
-            d = np.abs(rel - near_a[:, c, None])
-            use &= ~(d < slack[:, None])
-    # only the samples in use, as (N, O) arrays: integers in 32 bits, the rest in float32, across
-    # positions relative to each sample's rounded predicted centre (these arrays are the cost)
-    pi, si = np.nonzero(use)
-    centre = pc[pi] + slope[pi] * rel[pi, si]  # predicted line position across
-    c0_all = np.round(centre).astype(np.int32)
-    along_all = along[pi, si].astype(np.int32)
-    # a window is fixed by (mode, along, c0): neighbouring crossings' fits along one line share
-    # most of their windows (about 2.5 times over), so each distinct one is computed once
-    first, inv = _distinct_windows(col[pi], along_all, c0_all, max(h, w))
-    c0, along_i, cm = c0_all[first], along_all[first], col[pi][first]
+    slack = r_in + SKIP_SLACK * 2.0 * reach * proj
     half = int(np.ceil(0.5 * lw + HALO))
-    offs = np.arange(-half, half + 1, dtype=np.int32)
-    across_i = c0[:, None] + offs[None, :]
-    # column mode: x = along, y = across; row mode the other way round. The flat index is
-    # across * stride_across + along * stride_along with each coordinate clamped to its axis
-    n_across = np.where(cm, h, w).astype(np.int32)[:, None]
-    n_along = np.where(cm, w, h).astype(np.int32)
-    inside = (across_i >= 0) & (across_i < n_across) & ((along_i >= 0) & (along_i < n_along))[:, None]
-    base_i = np.clip(along_i, 0, n_along - 1) * np.where(cm, 1, w).astype(np.int32)
-    flat = np.clip(across_i, 0, n_across - 1) * np.where(cm, w, 1).astype(np.int32)[:, None] + base_i[:, None]
-    vals = np.take(g.ravel(), flat).astype(np.float32, copy=False)
-    offs_f = offs.astype(np.float32)
-    base = np.float32(0.25) * (vals[:, 0] + vals[:, 1] + vals[:, -2] + vals[:, -1])
-    ink = (base[:, None] - vals) if polarity == "dark" else (vals - base[:, None])
-    ink *= inside
-    one = np.ones(len(offs), np.float32)  # sums over the short last axis as matrix products (faster)
-    strength = ink @ one
-    pos = (ink @ offs_f) / np.where(np.abs(strength) > 1e-9, strength, 1.0)
     # iterated Gaussian-weighted centroid: less noise than the plain one, and unbiased for a
     # symmetric profile at its fixed point (the weights are wide enough to sum smoothly)
     sw = max(1.2, 0.45 * lw)
-    c2 = np.float32(-0.5 / sw ** 2)
-    for _ in range(passes):
-        d = offs_f[None, :] - pos[:, None]
-        wts = ink * np.exp(d * d * c2)
-        den = wts @ one
-        some = np.abs(den) > 1e-9
-        pos = np.where(some, (wts @ offs_f) / np.where(some, den, 1.0), pos)
-    pos, strength, allin = pos[inv], strength[inv], inside.all(-1)[inv]  # back to every sample
-    ok = allin & (strength > 0)
+    rel, across, strength = line_samples(g, pa, pc, slope, col, r_in, r_out, near_a, slack, smax, half, sw, passes,
+                                         polarity == "dark")
+    ok = strength > 0
     med = np.median(strength[ok]) if ok.any() else 1.0
-    ok &= strength > 0.4 * med
-    across = np.zeros(use.shape)
-    across[pi, si] = pos + (c0_all - pc[pi])
-    wgt = np.zeros(use.shape)
-    wgt[pi, si] = ok
+    wgt = (strength > 0.4 * med).astype(np.float64)
     return rel, across, wgt, col
 
 
@@ -381,19 +323,10 @@ def _fit_poly(x, y, wgt):
     """Weighted least squares ``y = q0 + q1 x + ... + qD x^D`` (D = DEG) per row: coefficients
     (P, D + 1), their unscaled covariance ``(A^T W A)^-1`` (P, D + 1, D + 1) and a validity mask."""
     # the normal equations from weighted power sums: (A^T W A)_ij = sum w x^(i+j) (a Hankel
-    # matrix), (A^T W y)_i = sum w y x^i; 2 D + 1 passes over (P, S) instead of (P, S, D + 1) arrays
-    m = np.empty(x.shape[:-1] + (2 * DEG + 1,))
-    atb = np.empty(x.shape[:-1] + (DEG + 1,))
-    wk = np.array(wgt, dtype=np.float64)
-    wy = wk * y
-    for k in range(2 * DEG + 1):
-        m[..., k] = wk.sum(-1)
-        if k <= DEG:
-            atb[..., k] = wy.sum(-1)
-            wy *= x
-        wk *= x
+    # matrix), (A^T W y)_i = sum w y x^i
+    m, atb, used = power_sums(x, y, wgt, DEG)
     ata = m[..., np.add.outer(np.arange(DEG + 1), np.arange(DEG + 1))]
-    good = np.count_nonzero(wgt > 0, axis=-1) >= 2 * (DEG + 1)
+    good = used >= 2 * (DEG + 1)
     ata[~good] = np.eye(DEG + 1)
     cov = np.linalg.inv(ata + 1e-9 * np.eye(DEG + 1))
     return np.einsum("pij,pj->pi", cov, atb), cov, good
@@ -565,7 +498,7 @@ def _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical, x0=None, n
         params = x0
     else:
         try:
-            res = fit(idx * spacing, pts, "projective", x0=x0)
+            res = fit(idx * spacing, pts, "projective", x0=x0, multistart=False)
             if x0 is not None and not res.success:
                 res = fit(idx * spacing, pts, "projective")
         except ValueError:

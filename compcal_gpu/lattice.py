@@ -10,10 +10,11 @@ along its row and column are inconsistent is dropped: a point is never mislabell
 """
 from __future__ import annotations
 
-import heapq
 import math
 
 import numpy as np
+
+from .lattice_grow import grow
 
 __all__ = ["label_lattice", "nearest_neighbour_spacing"]
 
@@ -42,25 +43,6 @@ class SpatialHash:
         keep = d <= r
         order = np.argsort(d[keep])
         return out[keep][order], d[keep][order]
-
-    def near_list(self, q, r, flat):
-        """The indices of the points within ``r`` of ``q``, nearest first, as a list (scalar
-        arithmetic on ``flat``, the points as a list of (x, y): faster than :meth:`near` for the
-        few points a query finds)."""
-        qx, qy = q
-        c = self.cell
-        found = []
-        get = self.buckets.get
-        ys = range(int((qy - r) // c), int((qy + r) // c) + 1)  # only the cells the disc touches
-        for gx in range(int((qx - r) // c), int((qx + r) // c) + 1):
-            for gy in ys:
-                for k in get((gx, gy), ()):
-                    x, y = flat[k]
-                    d = math.hypot(x - qx, y - qy)
-                    if d <= r:
-                        found.append((d, k))
-        found.sort()
-        return [k for _, k in found]
 
 
 def _norm(v) -> float:
@@ -197,73 +179,6 @@ def _seed_basis(pts, grid, seed, spacing):
     return e1, e2
 
 
-def _residuals(pts, point_of, lab):
-    """Distances from a labelled point to the predictions of its row and column neighbours
-    (scalar arithmetic: ``pts`` is indexed point by point; a list of (x, y) is fastest)."""
-    i, j = lab
-    px, py = pts[point_of[lab]]
-    out = []
-    for di, dj in ((1, 0), (0, 1)):
-        a, b = point_of.get((i - di, j - dj)), point_of.get((i + di, j + dj))
-        if a is not None and b is not None:
-            (ax, ay), (bx, by) = pts[a], pts[b]
-            out.append(math.hypot(0.5 * (ax + bx) - px, 0.5 * (ay + by) - py))
-        for s in (1, -1):
-            n1, n2 = point_of.get((i - s * di, j - s * dj)), point_of.get((i - 2 * s * di, j - 2 * s * dj))
-            if n1 is not None and n2 is not None:
-                (x1, y1), (x2, y2) = pts[n1], pts[n2]
-                out.append(math.hypot(2 * x1 - x2 - px, 2 * y1 - y2 - py))
-    return out
-
-
-def _edge_ok(pts, point_of, a, b, d):
-    """Is the lattice edge a -> b (direction d) continuous with the edges before and after it?
-    (``pts``: a list of (x, y).)"""
-    (ax, ay), (bx, by) = pts[point_of[a]], pts[point_of[b]]
-    vx, vy = bx - ax, by - ay
-    nv = math.hypot(vx, vy)
-    prev = point_of.get((a[0] - d[0], a[1] - d[1]))
-    nxt = point_of.get((b[0] + d[0], b[1] + d[1]))
-    for other, before in ((prev, True), (nxt, False)):
-        if other is None:
-            continue
-        ox, oy = pts[other]
-        ux, uy = (ax - ox, ay - oy) if before else (ox - bx, oy - by)
-        nu = math.hypot(ux, uy)
-        ratio = nv / max(nu, 1e-9)
-        cos = (vx * ux + vy * uy) / max(nv * nu, 1e-9)
-        if not (0.75 < ratio < 1.33 and cos > 0.95):
-            return False
-    return True
-
-
-def _verified(flat, point_of, spacing, seed=(0, 0), limit=0.05):
-    """Labels that (1) agree with a prediction of their row or column neighbours within
-    ``limit * spacing`` and (2) connect to the seed through geometrically continuous edges.
-    Iterated until stable. ``flat``: the points as a list of (x, y)."""
-    todo = list(point_of)
-    while todo:
-        bad = [lab for lab in todo
-               if not (res := _residuals(flat, point_of, lab)) or min(res) > limit * spacing]
-        for lab in bad:
-            point_of.pop(lab)
-        # only labels within two steps of a dropped one along a row or column can change
-        todo = [lab for lab in {(i + a * di, j + a * dj) for i, j in bad for di, dj in ((1, 0), (0, 1))
-                                for a in (-2, -1, 1, 2)} if lab in point_of]
-    if seed not in point_of:
-        return [], []
-    seen, stack = {seed}, [seed]
-    while stack:
-        lab = stack.pop()
-        for d in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            nb = (lab[0] + d[0], lab[1] + d[1])
-            if nb in point_of and nb not in seen and _edge_ok(flat, point_of, lab, nb, d):
-                seen.add(nb)
-                stack.append(nb)
-    keep = [point_of[lab] for lab in seen]
-    return keep, list(seen)
-
-
 def label_lattice(points, image_size=None, tol=0.3, seed_point=None, spacing=None):
     """Label ``points`` (K, 2) with lattice indices.
 
@@ -297,7 +212,7 @@ def label_lattice(points, image_size=None, tol=0.3, seed_point=None, spacing=Non
         if basis is None:
             continue
         tried += 1
-        keep, idx = _grow(pts, grid, int(seed), basis, spacing, tol)
+        keep, idx = _grow(pts, int(seed), basis, spacing, tol)
         if best is None or len(keep) > len(best[0]):
             best = (keep, idx)
         if len(keep) >= 0.5 * len(pts) or tried >= 3:
@@ -313,57 +228,8 @@ def label_lattice(points, image_size=None, tol=0.3, seed_point=None, spacing=Non
     return keep[order], idx[order]
 
 
-def _grow(pts, grid, seed, basis, spacing, tol):
-    """Region growing from ``seed`` with local ``basis``; returns verified (keep, labels)."""
-    # scalar arithmetic on a list of (x, y) throughout: numpy's per-call cost dominates here
-    flat = np.asarray(pts, dtype=np.float64).tolist()
-    label_of = {int(seed): (0, 0)}
-    point_of = {(0, 0): int(seed)}
-    local = {(0, 0): tuple(tuple(float(c) for c in e) for e in basis)}
-    bad_points, bad_labels = set(), set()
-    heap = [(0.0, 0, 0)]
-    steps = ((1, 0), (-1, 0), (0, 1), (0, -1))
-    while heap:
-        _, i, j = heapq.heappop(heap)
-        if (i, j) in bad_labels or (i, j) not in point_of:
-            continue
-        px, py = flat[point_of[(i, j)]]
-        (e1x, e1y), (e2x, e2y) = local[(i, j)]
-        for di, dj in steps:
-            lab = (i + di, j + dj)
-            if lab in point_of or lab in bad_labels:
-                continue
-            back = point_of.get((i - di, j - dj))
-            sx, sy = e1x * di + e2x * dj, e1y * di + e2y * dj
-            if back is not None:
-                bx, by = flat[back]
-                qx, qy = 2 * px - bx, 2 * py - by
-            else:
-                qx, qy = px + sx, py + sy
-            r = tol * math.hypot(sx, sy)
-            cand = [c for c in grid.near_list((qx, qy), 2.0 * r, flat) if c not in bad_points]
-            if not cand:
-                continue
-            c0 = cand[0]
-            d0 = math.hypot(flat[c0][0] - qx, flat[c0][1] - qy)
-            if d0 > r:
-                continue
-            if len(cand) > 1 and math.hypot(flat[cand[1]][0] - qx, flat[cand[1]][1] - qy) < 2.0 * d0 + 0.5:
-                bad_labels.add(lab)  # two candidates too close to tell apart
-                continue
-            if c0 in label_of:
-                # wanted by two labels: trust neither
-                other = label_of.pop(c0)
-                point_of.pop(other, None)
-                bad_labels.update((other, lab))
-                bad_points.add(c0)
-                continue
-            label_of[c0] = lab
-            point_of[lab] = c0
-            vx, vy = flat[c0][0] - px, flat[c0][1] - py
-            local[lab] = ((vx * di, vy * di), (e2x, e2y)) if di else ((e1x, e1y), (vx * dj, vy * dj))
-            heapq.heappush(heap, (float(abs(lab[0]) + abs(lab[1])), lab[0], lab[1]))
-    # consistency: each point must agree with what its row and column neighbours predict
-    # (interpolation from both sides, or extrapolation from two on one side); clutter accepted
-    # in place of a missing point fails this, true points pass with noise-level residuals
-    return _verified(flat, point_of, spacing)
+def _grow(pts, seed, basis, spacing, tol):
+    """Region growing from ``seed`` with local ``basis``; returns verified (keep, labels)
+    (compiled: :func:`compcal_gpu.lattice_grow.grow`)."""
+    keep, labels = grow(pts, seed, basis, spacing, tol)
+    return keep.tolist(), labels.tolist()

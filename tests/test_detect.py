@@ -308,23 +308,82 @@ def test_dots_with_grid_size_use_find_circles_grid_labels(rng):
     assert max(np.hypot(*(a[k] - b[k])) for k in a) < 1e-9
 
 
-def test_distinct_windows_match_numpy_unique(rng):
-    """The direct-mapped window table groups samples exactly as np.unique of their keys does,
-    positions far outside the image included (clamped together: their windows lie outside)."""
-    import sys
+def _window_reference(g, a, c0, col, half, sw, passes, dark):
+    """One line-centre window in float64 numpy, written from its definition (no sharing of
+    windows, the Gaussian weights by np.exp): (position relative to c0, ink, wholly inside)."""
+    h, w = g.shape
+    n_across, n_along = (h, w) if col else (w, h)
+    o = np.arange(-half, half + 1)
+    cc_ = c0 + o
+    inside = (cc_ >= 0) & (cc_ < n_across) & (0 <= a < n_along)
+    aa = min(max(a, 0), n_along - 1)
+    cl = np.clip(cc_, 0, n_across - 1)
+    v = (g[cl, aa] if col else g[aa, cl]).astype(np.float64)
+    base = 0.25 * (v[0] + v[1] + v[-2] + v[-1])
+    ink = np.where(inside, base - v if dark else v - base, 0.0)
+    st = ink.sum()
+    pos = (ink * o).sum() / st if abs(st) > 1e-9 else 0.0
+    for _ in range(passes):
+        wt = ink * np.exp(-0.5 * (o - pos) ** 2 / sw ** 2)
+        if abs(wt.sum()) > 1e-9:
+            pos = (wt * o).sum() / wt.sum()
+    return pos, st, bool(inside.all())
 
-    dm = sys.modules["compcal_gpu.detect"]
-    n = 5000
-    mode = rng.integers(0, 2, n).astype(bool)
-    along = rng.integers(-10, 300, n).astype(np.int32)
-    c0 = rng.integers(-10, 200, n).astype(np.int32)
-    idx = rng.integers(0, n // 3, n)
-    mode, along, c0 = mode[idx], along[idx], c0[idx]
-    first, inv = dm._distinct_windows(mode, along, c0, 300)
-    key = (mode.astype(np.int64) << 40) + (along.astype(np.int64) << 20) + c0 + 1000
-    uniq, ref_inv = np.unique(key, return_inverse=True)
-    assert len(first) == len(uniq) and len(set(key[first])) == len(first)
-    np.testing.assert_array_equal(key[first][inv], key)  # each sample's window is its own
-    # far outside: merged, and only there
-    f2, i2 = dm._distinct_windows(np.zeros(3, bool), np.array([-500, -900, 5], np.int32), np.zeros(3, np.int32), 300)
-    assert len(f2) == 2 and i2[0] == i2[1] != i2[2]
+
+@pytest.mark.parametrize("dark", [True, False])
+def test_line_samples_match_a_float64_reference(rng, dark):
+    """The compiled line-centre sampler against the windows computed one by one from their
+    definition: crossings inside, at and beyond the borders, both modes, skips near other
+    crossings (NaN: none); shared windows give each sample its own window's result, and the
+    window table is left as it was found (a second call gives the same)."""
+    from compcal_gpu import line_samples as ls
+
+    h, w = 60, 90
+    g = (rng.random((h, w)) * 200).astype(np.float32)
+    n = 40
+    p = np.column_stack([rng.uniform(-8, w + 8, n), rng.uniform(-8, h + 8, n)])
+    p[:6] = p[6:12]  # crossings at the same place share all their windows
+    col = rng.random(n) < 0.5
+    pa, pc = np.where(col, p[:, 0], p[:, 1]), np.where(col, p[:, 1], p[:, 0])
+    slope = rng.uniform(-0.4, 0.4, n)
+    r_in = np.full(n, 4.0)
+    r_out = rng.uniform(7, 14, n)
+    near_a = np.column_stack([rng.uniform(-15, 15, n), np.full(n, np.nan)])
+    slack = np.full(n, 2.5)
+    smax, half, sw, passes = 14, 5, 1.4, 3
+    args = (g, pa, pc, slope, col, r_in, r_out, near_a, slack, smax, half, sw, passes, dark)
+    rel, across, strength = ls.line_samples(*args)
+    used = 0
+    for i in range(n):
+        for s in range(2 * smax + 1):
+            a = int(np.round(pa[i])) - smax + s
+            r = a - pa[i]
+            assert rel[i, s] == pytest.approx(r, abs=1e-12)
+            use = r_in[i] <= abs(r) <= r_out[i] and not np.any(np.abs(r - near_a[i]) < slack[i])
+            if not use:
+                assert across[i, s] == 0 and strength[i, s] == 0
+                continue
+            used += 1
+            c0 = int(np.round(pc[i] + slope[i] * r))
+            pos, st, allin = _window_reference(g, a, c0, col[i], half, sw, passes, dark)
+            assert across[i, s] == pytest.approx(pos + c0 - pc[i], abs=1e-9)
+            assert strength[i, s] == (pytest.approx(st, abs=1e-6) if allin else 0.0)
+    assert used > 200
+    again = ls.line_samples(*args)
+    for x, y in zip((rel, across, strength), again):
+        np.testing.assert_array_equal(x, y)
+    assert (ls._tables.a == -1).all()
+
+
+def test_power_sums_match_numpy(rng):
+    from compcal_gpu.line_samples import power_sums
+
+    x = rng.uniform(-20, 20, (7, 30))
+    y = rng.normal(0, 3, (7, 30))
+    wgt = (rng.random((7, 30)) < 0.6).astype(np.float64)
+    wgt[3] = 0.0
+    m, atb, used = power_sums(x, y, wgt, 3)
+    np.testing.assert_allclose(m, np.stack([(wgt * x ** k).sum(1) for k in range(7)], 1), rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(atb, np.stack([(wgt * y * x ** k).sum(1) for k in range(4)], 1), rtol=1e-12,
+                               atol=1e-9)
+    np.testing.assert_array_equal(used, (wgt > 0).sum(1))
