@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .line_samples import line_samples, power_sums
 from .lattice import SpatialHash, label_lattice, nearest_neighbour_spacing, nearest_other_sq
 from .models import MODELS
 
@@ -311,6 +310,8 @@ def _line_centres(g, p, t, reach, lw, polarity, near=None, along=ALONG, passes=P
     # iterated Gaussian-weighted centroid: less noise than the plain one, and unbiased for a
     # symmetric profile at its fixed point (the weights are wide enough to sum smoothly)
     sw = max(1.2, 0.45 * lw)
+    from .line_samples import line_samples  # Numba, compiled on first use
+
     rel, across, strength = line_samples(g, pa, pc, slope, col, r_in, r_out, near_a, slack, smax, half, sw, passes,
                                          polarity == "dark")
     ok = strength > 0
@@ -324,6 +325,8 @@ def _fit_poly(x, y, wgt):
     (P, D + 1), their unscaled covariance ``(A^T W A)^-1`` (P, D + 1, D + 1) and a validity mask."""
     # the normal equations from weighted power sums: (A^T W A)_ij = sum w x^(i+j) (a Hankel
     # matrix), (A^T W y)_i = sum w y x^i
+    from .line_samples import power_sums
+
     m, atb, used = power_sums(x, y, wgt, DEG)
     ata = m[..., np.add.outer(np.arange(DEG + 1), np.arange(DEG + 1))]
     good = used >= 2 * (DEG + 1)

@@ -14,8 +14,6 @@ import math
 
 import numpy as np
 
-from .lattice_grow import grow
-
 __all__ = ["label_lattice", "nearest_neighbour_spacing"]
 
 
@@ -231,5 +229,7 @@ def label_lattice(points, image_size=None, tol=0.3, seed_point=None, spacing=Non
 def _grow(pts, seed, basis, spacing, tol):
     """Region growing from ``seed`` with local ``basis``; returns verified (keep, labels)
     (compiled: :func:`compcal_gpu.lattice_grow.grow`)."""
+    from .lattice_grow import grow  # Numba, compiled on first use
+
     keep, labels = grow(pts, seed, basis, spacing, tol)
     return keep.tolist(), labels.tolist()
