@@ -2,15 +2,8 @@
 # Session 8's GPU measurements in one call (after `source .dev/unpack.sh`): the disk the outputs go
 # to, the GPU TIFF codec, then the folder pipeline (JPEG and TIFF rows beside cv2). Each step is
 # bounded and its log kept under $OUT. Usage: bash bench/device_session8.sh [STEP ...]
-F='^Module\|^Warp\|^   [A-Z]\|^     "\|^     /\|nvjpeg2k\|nvtiff\|nvTIFF\|Note: If\|ERROR\|WARNING\|Failed to load\|outputs vs'
-step() {  # step NAME SECONDS COMMAND...
-  local name=$1 secs=$2; shift 2
-  echo "== $name ($(date -u +%H:%M:%S))"
-  timeout "$secs" "$@" 2>&1 | grep -v "$F" | tee "$OUT/$name.log"
-}
-want() { [ $# -eq 0 ] || [[ " $ARGS " == *" $1 "* ]]; }
 ARGS="$*"
-nvidia-smi --query-gpu=name,clocks.max.sm --format=csv,noheader
+source "$(dirname "$0")/device_lib.sh"
 if want disk; then
   echo "== disk ($(date -u +%H:%M:%S))"; df -hT /tmp | tail -1
   { dd if=/dev/zero of=/tmp/ddtest bs=16M count=128 2>&1 | tail -1; \
