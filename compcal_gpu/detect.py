@@ -18,6 +18,7 @@
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -134,24 +135,42 @@ def detect(image, target="lines", *, grid=None, min_points=6) -> Detection:
 
 
 # -- line grids ------------------------------------------------------------------------------
+#: each thread's scratch images of the line-grid stages (see :func:`_scratch`)
+_scratch_images = threading.local()
+
+
+def _scratch(name, shape, dtype):
+    """A thread's reusable scratch array (contents undefined). The line-grid stages' whole-image
+    temporaries (about 8 MB each at 1080p) allocated afresh cost page faults on every call
+    (about 10 ms a detection on the dev VM); these stay mapped. Only the current detection reads
+    them."""
+    a = getattr(_scratch_images, name, None)
+    if a is None or a.shape != tuple(shape) or a.dtype != np.dtype(dtype):
+        a = np.empty(shape, dtype)
+        setattr(_scratch_images, name, a)
+    return a
+
+
 def _line_mask(g):
     import cv2
 
     h, w = g.shape
     block = max(15, (min(h, w) // 16) | 1)
-    mean = cv2.blur(g, (block, block))
-    diff = cv2.subtract(g, mean)
+    diff = cv2.blur(g, (block, block), dst=_scratch("diff", g.shape, np.float32))
+    cv2.subtract(g, diff, dst=diff)  # the image less its local mean
     c = max(3.0, 0.15 * float(cv2.meanStdDev(diff)[1][0, 0]))
-    dark = (diff < -c).view(np.uint8)  # 0 or 1
-    light = (diff > c).view(np.uint8)
+    dark = np.less(diff, -c, out=_scratch("dark", g.shape, bool)).view(np.uint8)  # 0 or 1
+    light = np.greater(diff, c, out=_scratch("light", g.shape, bool)).view(np.uint8)
     return (dark, "dark") if cv2.countNonZero(dark) <= cv2.countNonZero(light) else (light, "light")
 
 
 def _line_width(mask):
     import cv2
 
-    dt = cv2.distanceTransform(mask, cv2.DIST_L2, 5)
-    ridge = (dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8))) & (dt > 0)
+    dt = cv2.distanceTransform(mask, cv2.DIST_L2, 5, dst=_scratch("dt", mask.shape, np.float32))
+    top = cv2.dilate(dt, np.ones((3, 3), np.uint8), dst=_scratch("dt_max", mask.shape, np.float32))
+    ridge = np.greater_equal(dt, top, out=_scratch("ridge", mask.shape, bool))
+    ridge &= mask.view(bool)  # (dt > 0 exactly on the mask)
     vals = dt[ridge]
     if vals.size == 0:
         raise DetectionError("no lines found")
@@ -167,7 +186,9 @@ def _junctions(mask, lw):
 
     k = int(max(5, round(3.0 * lw))) | 1
     # the ink pixels in each k x k box, exact in 16 bits (k * k <= 2^16 - 1 for lines up to 28 px)
-    cnt = cv2.boxFilter(mask, cv2.CV_16U if k * k < 65536 else cv2.CV_32S, (k, k), normalize=False)
+    wide = k * k >= 65536
+    cnt = cv2.boxFilter(mask, cv2.CV_32S if wide else cv2.CV_16U, (k, k), normalize=False,
+                        dst=_scratch("count", mask.shape, np.int32 if wide else np.uint16))
     hist = np.bincount(cnt[mask.view(bool)], minlength=k * k + 1).astype(np.int64)  # the responses on ink
     if not hist.sum():
         raise DetectionError("no line crossings found")
@@ -184,10 +205,12 @@ def _junctions(mask, lw):
     m1 = (s0[-1] - s0) / np.maximum(w1, 1)
     otsu = float(np.argmax(w0 * w1 * (m0 - m1) ** 2))  # the last level of the lower class
     thr = float(np.clip(otsu, 1.2 * line_only, 1.8 * line_only))
-    strong = cv2.morphologyEx((cnt > thr).view(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    strong = np.greater(cnt, thr, out=_scratch("strong", mask.shape, bool)).view(np.uint8)
+    cv2.morphologyEx(strong, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8), dst=strong)
     # (Grana's block-based labelling: the same labels, stats and centroids as the default, in about
     # half the time on one thread)
-    n, lab, stats, cents = cv2.connectedComponentsWithStatsWithAlgorithm(strong, 8, cv2.CV_32S, cv2.CCL_GRANA)
+    n, _, stats, cents = cv2.connectedComponentsWithStatsWithAlgorithm(
+        strong, 8, cv2.CV_32S, cv2.CCL_GRANA, labels=_scratch("labels", mask.shape, np.int32))
     if n <= 1:
         raise DetectionError("no line crossings found")
     area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
@@ -220,31 +243,33 @@ def _hist_median(hist):
     return 0.5 * (float(lo) + float(hi))
 
 
-def _lattice_lookup(indices, pad):
-    """``at(off)``: for each point (N,) the index of the point at its lattice index plus ``off``
-    (up to ``pad`` steps on each axis), -1 where there is none."""
+def _lattice_lookup(indices, pad, rows=None):
+    """``at(off)``: for each point (N,), or each of the points ``rows``, the index of the point at
+    its lattice index plus ``off`` (up to ``pad`` steps on each axis), -1 where there is none."""
     idx = np.asarray(indices, dtype=np.int64)
     lo = idx.min(axis=0) - pad
     table = np.full(tuple(idx.max(axis=0) - lo + pad + 1), -1, dtype=np.int64)  # lattice -> point
     table[idx[:, 0] - lo[0], idx[:, 1] - lo[1]] = np.arange(len(idx))
+    mine = idx if rows is None else idx[rows]
 
     def at(off):
-        return table[idx[:, 0] - lo[0] + off[0], idx[:, 1] - lo[1] + off[1]]
+        return table[mine[:, 0] - lo[0] + off[0], mine[:, 1] - lo[1] + off[1]]
 
     return at
 
 
-def _neighbour_dirs(points, indices):
-    """Unit directions of the two lattice lines through each point, and the half-distances to
-    the neighbours along them; NaN where no direction can be had. The direction comes from the
-    point's own neighbours along the line where they exist, else from the parallel line segment
-    of a labelled neighbour row or column (a neighbour may be occluded or off the image)."""
-    n = len(points)
+def _neighbour_dirs(points, indices, rows=None):
+    """Unit directions of the two lattice lines through each point (or each of the points
+    ``rows``), and the half-distances to the neighbours along them; NaN where no direction can
+    be had. The direction comes from the point's own neighbours along the line where they exist,
+    else from the parallel line segment of a labelled neighbour row or column (a neighbour may be
+    occluded or off the image)."""
+    n = len(points) if rows is None else len(rows)
     dirs = np.full((n, 2, 2), np.nan)
     reach = np.full((n, 2), np.nan)
     if n == 0:
         return dirs, reach
-    at = _lattice_lookup(indices, 1)
+    at = _lattice_lookup(indices, 1, rows)
     for a, (di, dj) in enumerate(((1, 0), (0, 1))):
         oi, oj = dj, di  # the other lattice direction
         pairs = [((di, dj), (-di, -dj), 0.25), ((di, dj), (0, 0), 0.5), ((0, 0), (-di, -dj), 0.5)]
@@ -263,21 +288,23 @@ def _neighbour_dirs(points, indices):
     return dirs, reach
 
 
-def _crossings_along(points, indices, dirs, reach):
-    """Offsets (N, 2, 4, 2) from each point to the crossings k = -2, -1, 1, 2 steps along each of
-    its two lattice lines: the labelled points where they exist, else ``k * 2 * reach * dir``
-    (NaN where the direction is). The line fits skip the samples near them."""
-    n = len(points)
+def _crossings_along(points, indices, dirs, reach, rows=None):
+    """Offsets (N, 2, 4, 2) from each point (or each of the points ``rows``, whose ``dirs`` and
+    ``reach`` these are) to the crossings k = -2, -1, 1, 2 steps along each of its two lattice
+    lines: the labelled points where they exist, else ``k * 2 * reach * dir`` (NaN where the
+    direction is). The line fits skip the samples near them."""
+    mine = points if rows is None else points[rows]
+    n = len(mine)
     out = np.full((n, 2, 4, 2), np.nan)
     if n == 0:
         return out
-    at = _lattice_lookup(indices, 2)
+    at = _lattice_lookup(indices, 2, rows)
     for a, step in enumerate(((1, 0), (0, 1))):
         for c, k in enumerate((-2, -1, 1, 2)):
             j = at((k * step[0], k * step[1]))
             guess = k * 2.0 * reach[:, a, None] * dirs[:, a]
             # dirs[:, a] points from the step -1 side to the step +1 side, so k * dir extrapolates
-            out[:, a, c] = np.where((j >= 0)[:, None], points[np.maximum(j, 0)] - points, guess)
+            out[:, a, c] = np.where((j >= 0)[:, None], points[np.maximum(j, 0)] - mine, guess)
     return out
 
 
@@ -359,11 +386,14 @@ def _refine_lines(g, pts, indices, lw, polarity, only=None, along=ALONG, passes=
     scatter): scatter is the larger RMS deviation of the two lines' centres from their fits (px).
     ``only`` (N,) bool limits the work to some points (the others only lend their positions to
     the line directions); the rest come back unchanged with ok False."""
-    dirs, reach = _neighbour_dirs(pts, indices)
-    near = _crossings_along(pts, indices, dirs, reach)
+    rows = np.arange(len(pts)) if only is None else np.flatnonzero(only)
+    sub_dirs, sub_reach = _neighbour_dirs(pts, indices, rows)
+    dirs = np.full((len(pts), 2, 2), np.nan)
+    reach = np.full((len(pts), 2), np.nan)
+    near = np.full((len(pts), 2, 4, 2), np.nan)
+    dirs[rows], reach[rows] = sub_dirs, sub_reach
+    near[rows] = _crossings_along(pts, indices, sub_dirs, sub_reach, rows)
     ok = np.isfinite(dirs).all(axis=(1, 2)) & np.isfinite(reach).all(axis=1)
-    if only is not None:
-        ok &= only
     out = pts.copy()
     if not ok.any():
         return out, ok, np.full(len(pts), np.inf), np.full(len(pts), np.inf)
