@@ -99,7 +99,12 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
     out = os.path.join(work, "out_" + os.path.basename(folder))
     jobs, _ = plan_jobs([folder], out, cal_path)
     first = None
+    import compcal_gpu.batch as batch_mod
+
+    default_start = batch_mod.START_BATCHES
     for vname, fields in variants:
+        fields = dict(fields)
+        batch_mod.START_BATCHES = fields.pop("start_batches", default_start)  # an A/B of the batch ramp
         o = BatchOptions(**{"batch": batch, "jobs": threads, "device": device, **fields})
         # warm-up (CUDA context, kernel build or cache load, codec set-up) on a batch for each
         # GPU worker, untimed: each worker's first batch sets up its codecs (about 0.17 s each)
@@ -130,6 +135,7 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
             print(f"        outputs vs the first variant's (2 files): mean |d| {np.mean([x.mean() for x in d]):.3f}, "
                   f"99th percentile {max(np.percentile(x, 99) for x in d):.0f}, max {max(x.max() for x in d)}", flush=True)
         shutil.rmtree(out, ignore_errors=True)
+    batch_mod.START_BATCHES = default_start
 
 
 def make_clip(path, maps, frames):
@@ -388,6 +394,7 @@ def main():
                          ("Warp encoder, batch 64", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 64}),
                          ("Warp encoder, 16+16 threads", {"codecs": "gpu", "jobs": 16}),
                          ("GPU codecs, defaults again", {"codecs": "gpu", "jobs": 0}),
+                         ("defaults, full-size first batches", {"codecs": "gpu", "jobs": 0, "start_batches": ()}),
                          ("GPU codecs, defaults, --no-sync again", {"codecs": "gpu", "jobs": 0, "sync": False}),
                          ("Warp encoder, 16+16 threads, --no-sync", {"codecs": "gpu", "jobs": 16, "sync": False})]
             if os.environ.get("BENCH_WARP"):  # the Warp encoder's tuning rows, alternating with nvImageCodec's
@@ -424,6 +431,7 @@ def main():
                          ("host codecs, --no-sync", {"codecs": "cpu", "sync": False}),
                          ("GPU codecs, 8+8 threads, --no-sync", {"codecs": "gpu", "jobs": 8, "sync": False}),
                          ("GPU codecs, batch 32 again", {"codecs": "gpu"}),
+                         ("GPU codecs, full-size first batches", {"codecs": "gpu", "start_batches": ()}),
                          ("GPU codecs, --no-sync again", {"codecs": "gpu", "sync": False})]
         bench_folder("1920x1080 16-bit RGB TIFF (LZW)", tdir, cal, cal_path, args.work, device, args.threads, args.batch,
                      variants)

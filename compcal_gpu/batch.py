@@ -42,6 +42,11 @@ class Job:
     action: str = "correct"  # "correct" or "skip" (resume: output up to date)
 
 
+#: The sizes of the first batches on the GPU codec paths: small, so that the GPU and then the write
+#: threads start sooner (a full first batch of 32 1080p JPEGs keeps them idle for its whole
+#: decode, correction and encode); the later ones are ``jpeg_batch`` / ``tiff_batch``.
+START_BATCHES = (8, 16)
+
 #: ``BatchOptions.codecs``: where JPEG inputs with JPEG outputs, and TIFF inputs with TIFF outputs,
 #: are decoded and encoded: "auto" on the GPU where the devices are CUDA (JPEG: and nvImageCodec
 #: is installed), "gpu" on the devices whatever they are (how the CPU device tests these paths),
@@ -402,6 +407,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     window = max(2 * opts.batch, 2 * threads, 2 * write_threads, 2 * opts.jpeg_batch if gpu_jpeg else 0,
                  2 * opts.tiff_batch if gpu_tiff else 0)
     group_size = {"jpeg": opts.jpeg_batch, "tiff": opts.tiff_batch}
+    started = collections.Counter()  # batches submitted by kind (the GPU codecs' first ones are smaller)
 
     def fail(job, exc):
         msg = str(exc) if str(exc).startswith(job.src) or str(exc).startswith(job.dst) else f"{job.src}: {exc}"
@@ -478,7 +484,11 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
             else:
                 key = img.pixels.shape + (img.pixels.dtype.str,)
             groups.setdefault(key, []).append((job, img))
-            if len(groups[key]) >= group_size.get(key[0], opts.batch):
+            size = group_size.get(key[0], opts.batch)
+            if key[0] in group_size and started[key[0]] < len(START_BATCHES):
+                size = min(size, START_BATCHES[started[key[0]]])
+            if len(groups[key]) >= size:
+                started[key[0]] += 1
                 run_group(key)
             elif sum(len(v) for v in groups.values()) > window:
                 run_group(next(iter(groups)))  # many shapes: do not hold images forever

@@ -497,3 +497,35 @@ def test_outputs_are_flushed_to_disk_unless_no_sync(tmp_path, rng, monkeypatch, 
                      "--codecs", codecs, "--quiet"] + flag) == 0
         assert len(calls) == want, (flag, len(calls))
         assert sorted(os.listdir(out)) == ["0.tif", "1.tif", "2.tif", "p.png"]
+
+
+def test_first_gpu_codec_batches_are_smaller_and_change_no_output(tmp_path, rng, monkeypatch):
+    """The GPU codec paths start with batches of START_BATCHES (the GPU and the writers start
+    sooner), then take tiff_batch / jpeg_batch files; the outputs are the same bytes as with full
+    batches from the start. A spy around the real TiffCodec.run records the batch sizes."""
+    from compcal_gpu import batch as batch_mod
+    from compcal_gpu.batch import BatchOptions, correct_files
+    from compcal_gpu.gpu_tiff import TiffCodec
+
+    (tmp_path / "in").mkdir()
+    import cv2
+
+    for i in range(30):  # OpenCV writes LZW (the GPU path's codec)
+        cv2.imwrite(str(tmp_path / "in" / f"{i:02d}.tif"), smooth(rng, 24, 32, 3, np.uint16))
+    cal = calibration(32, 24)
+    cal.save(tmp_path / "c.json")
+    real, sizes = TiffCodec.run, []
+    monkeypatch.setattr(TiffCodec, "run", lambda self, c, items, keep: (sizes.append(len(items)),
+                                                                         real(self, c, items, keep))[1])
+    for start in ((8, 16), ()):
+        monkeypatch.setattr(batch_mod, "START_BATCHES", start)
+        sizes.clear()
+        jobs, _ = plan_jobs([str(tmp_path / "in")], str(tmp_path / f"out{len(start)}"), str(tmp_path / "c.json"))
+        s = correct_files(cal, jobs, BatchOptions(device="cpu", codecs="gpu", tiff_batch=20, jobs=1, gpu_workers=1))
+        assert s.done == 30 and not s.failed
+        if start:  # reading order is submission order with one reader thread
+            assert sizes == [8, 16, 6], sizes
+        else:
+            assert sizes == [20, 10], sizes
+    for i in range(30):
+        assert (tmp_path / "out2" / f"{i:02d}.tif").read_bytes() == (tmp_path / "out0" / f"{i:02d}.tif").read_bytes()
