@@ -39,6 +39,7 @@ COMPLETE_ROUNDS = 4  # rings of crossings added by prediction (corners of strong
 COMPLETE_MARGIN = 2.0  # px from the border for a crossing found by prediction
 COMPLETE_SCATTER = 4.0  # a predicted crossing's line fits may scatter this many times the typical
 COMPLETE_REFIT = 0.02  # a completion round that added fewer than this share of points keeps its fit
+COMPLETE_FIT_POINTS = 100  # with four times as many, the completion's model is fitted to a quarter
 ALONG = 3.8  # along-line fit range, in half-spacings (nearly two cells each side)
 SKIP_SLACK = 0.1  # samples skipped around the neighbouring crossings: r_in plus this many spacings
 DEG = 3  # degree of the polynomial fitted to a line's centres
@@ -530,10 +531,14 @@ def _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical, x0=None, n
     if n_old and x0 is not None and len(pts) - n_old < COMPLETE_REFIT * len(pts):
         params = x0
     else:
+        # (on every other row and column of a large lattice: a quarter of the points predict
+        # the missing ones as well, the refinement has the last word)
+        sub = ((idx[:, 0] % 2 == 0) & (idx[:, 1] % 2 == 0)) if len(pts) >= 4 * COMPLETE_FIT_POINTS else \
+            np.ones(len(pts), bool)
         try:
-            res = fit(idx * spacing, pts, "projective", x0=x0, multistart=False)
+            res = fit(idx[sub] * spacing, pts[sub], "projective", x0=x0, multistart=False)
             if x0 is not None and not res.success:
-                res = fit(idx * spacing, pts, "projective")
+                res = fit(idx[sub] * spacing, pts[sub], "projective")
         except ValueError:
             return pts, idx, cents, se, None
         if not res.success:
