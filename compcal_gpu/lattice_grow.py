@@ -205,6 +205,8 @@ def grow(pts, seed, basis, spacing, tol, limit=0.05):
     """Labels grown from ``seed`` (index into ``pts`` (N, 2), label (0, 0)) with its local
     ``basis`` (e1, e2) (two (2,) vectors), then verified. Returns (points (M,), labels (M, 2))."""
     pts = np.ascontiguousarray(pts, dtype=np.float64)
+    if len(pts) >= OFF:  # labels grow a step at a time: |i|, |j| < len(pts), which the keys must hold
+        raise ValueError(f"too many candidate points for the lattice labelling: {len(pts)} (at most {OFF - 1})")
     cell = float(spacing)
     gx = np.floor(pts[:, 0] / cell).astype(np.int64)
     gy = np.floor(pts[:, 1] / cell).astype(np.int64)
