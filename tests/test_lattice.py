@@ -60,6 +60,17 @@ def test_rejects_too_few_points():
         label_lattice(np.zeros((3, 2)))
 
 
+def test_rejects_more_points_than_the_label_keys_hold():
+    # the compiled growth packs (i, j) into one 64-bit key with 2^20 either side: a lattice of
+    # 1024 x 1024 candidates is refused by name and count, not mislabelled
+    from compcal_gpu.lattice_grow import OFF
+
+    side = int(np.sqrt(OFF))
+    g = np.stack(np.meshgrid(np.arange(side, dtype=float), np.arange(side, dtype=float)), -1).reshape(-1, 2) * 10.0
+    with pytest.raises(ValueError, match=f"too many candidate points.*{OFF}"):
+        label_lattice(g, spacing=10.0)
+
+
 def test_spacing_estimate():
     g = cc.grid_points(10, 8, 25.0, (100, 100))
     assert nearest_neighbour_spacing(g) == pytest.approx(25.0)
