@@ -186,7 +186,8 @@ def _junctions(mask, lw):
     import cv2
 
     k = int(max(5, round(3.0 * lw))) | 1
-    # the ink pixels in each k x k box, exact in 16 bits (k * k <= 2^16 - 1 for lines up to 28 px)
+    # the ink pixels in each k x k box: exact integers, in 16 bits while k * k < 2^16 (k <= 255,
+    # lines up to about 85 px wide)
     wide = k * k >= 65536
     cnt = cv2.boxFilter(mask, cv2.CV_32S if wide else cv2.CV_16U, (k, k), normalize=False,
                         dst=_scratch("count", mask.shape, np.int32 if wide else np.uint16))

@@ -218,18 +218,15 @@ def label_lattice(points, image_size=None, tol=0.3, seed_point=None, spacing=Non
     if best is None:
         raise ValueError("no lattice found around the image centre (neighbours not in two directions)")
     keep, idx = best
-    if not keep:
+    if not len(keep):
         raise ValueError("no lattice found: no labelled point is confirmed by its neighbours")
-    keep = np.asarray(keep)
-    idx = np.asarray(idx, dtype=np.int64)
     order = np.lexsort((idx[:, 0], idx[:, 1]))
     return keep[order], idx[order]
 
 
 def _grow(pts, seed, basis, spacing, tol):
-    """Region growing from ``seed`` with local ``basis``; returns verified (keep, labels)
-    (compiled: :func:`compcal_gpu.lattice_grow.grow`)."""
+    """Region growing from ``seed`` with local ``basis``; returns verified (keep (M,), labels
+    (M, 2)) int64 arrays (compiled: :func:`compcal_gpu.lattice_grow.grow`)."""
     from .lattice_grow import grow  # Numba, compiled on first use
 
-    keep, labels = grow(pts, seed, basis, spacing, tol)
-    return keep.tolist(), labels.tolist()
+    return grow(pts, seed, basis, spacing, tol)

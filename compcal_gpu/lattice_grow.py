@@ -90,7 +90,7 @@ def _kernel(pts, starts, items, x0, y0, ncx, ncy, cell, seed, e1x, e1y, e2x, e2y
     n = pts.shape[0]
     point_of = Dict.empty(key_t, val_t)  # label key -> point
     bad_labels = Dict.empty(key_t, val_t)
-    lab_i = np.zeros(n, np.int64)  # the label of a point, where label_of says it has one
+    lab_i = np.zeros(n, np.int64)  # the label of a point, where ``labelled`` says it has one
     lab_j = np.zeros(n, np.int64)
     labelled = np.zeros(n, np.bool_)
     bad_point = np.zeros(n, np.bool_)
