@@ -1,5 +1,5 @@
 """Grid detection (issue 3): accuracy on rendered line grids, labelling over random renders, real
-photos and speed. Usage: python bench/bench_detect.py [--sections accuracy,labelling,real,speed]"""
+photos and speed. Usage: python bench/bench_detect.py [--sections accuracy,chessboards,labelling,real,speed]"""
 from __future__ import annotations
 
 import argparse
@@ -78,6 +78,41 @@ def accuracy():
                   + (f"  {wrong} WRONG" if wrong else ""), flush=True)
 
 
+def chessboards():
+    import cv2
+
+    print("Chessboards, rendered 1280x960, squares 50 px, 11x7 inner corners, supersample 3: corner rms against "
+          "truth, px")
+    print(f"{'distortion':<10} {'noise':>5} {'blur':>4} {'ours':>7} {'cv2 SB alone':>13} {'cv2 classic+cornerSubPix 5':>27}")
+    rng = np.random.default_rng(3)
+    flags = cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_EXHAUSTIVE
+    sums = np.zeros(3)
+    n = 0
+    for t in range(16):
+        cal, name = (paper_like(1280, 960), "paper") if t == 0 else (random_cal(rng, 1280, 960), f"random {t}")
+        noise, blur = ((0, 0), (5, 1), (5, 2), (10, 1))[t % 4]
+        r = render(cal, RenderSpec("chessboard", (1280, 960), 50.0, extent=(-6, 6, -4, 4), supersample=3, noise=noise,
+                                   blur=blur, seed=t))
+        truth = r.points[(np.abs(r.indices[:, 0]) <= 5) & (np.abs(r.indices[:, 1]) <= 3)]
+
+        def rms(p):
+            p = np.asarray(p, np.float64).reshape(-1, 2)
+            d = np.hypot(truth[None, :, 0] - p[:, None, 0], truth[None, :, 1] - p[:, None, 1]).min(1)
+            return float(np.sqrt(np.mean(d ** 2)))
+
+        det = detect(r.image, "chessboard", grid=(11, 7))
+        # (cv2.findChessboardCornersSB(img, (11, 7), flags=CALIB_CB_ACCURACY | CALIB_CB_EXHAUSTIVE);
+        # cv2.findChessboardCorners + cv2.cornerSubPix(img, c, (5, 5), (-1, -1), (EPS | COUNT, 100, 1e-4)))
+        _, sb = cv2.findChessboardCornersSB(r.image, (11, 7), flags=flags)
+        okc, cl = cv2.findChessboardCorners(r.image, (11, 7))
+        sub = cv2.cornerSubPix(r.image, cl, (5, 5), (-1, -1), (3, 100, 1e-4)) if okc else None
+        row = (rms(det.points), rms(sb), rms(sub) if okc else float("nan"))
+        sums += row
+        n += 1
+        print(f"{name:<10} {noise:>5} {blur:>4} {row[0]:>7.4f} {row[1]:>13.4f} {row[2]:>27.4f}", flush=True)
+    print(f"{'mean':<21} {sums[0] / n:>7.4f} {sums[1] / n:>13.4f} {sums[2] / n:>27.4f}")
+
+
 def labelling(n=300):
     print(f"Labelling over {n} random renders (640x480 lines, spacing 32, 40 % crops, 10 % occluded, noise 3, blur 1)")
     wrong = found = visible = failed = 0
@@ -113,11 +148,14 @@ def real():
     rows = []
     for f in sorted(glob.glob(os.path.join(base, "*.jpg"))):
         run = calibrate_image(f, "chessboard", (9, 6))
-        rows.append((os.path.basename(f), run.fit.rms, run.fit.max))
+        k2 = calibrate_image(f, "chessboard", (9, 6), model="projective+k2")
+        rows.append((os.path.basename(f), run.fit.rms, k2.fit.rms))
     ok = sum(r[1] <= 0.25 for r in rows)
     print(f"OpenCV samples, chessboard 9x6, projective, one view at a time: {len(rows)} detected; "
-          f"rms <= 0.25 px in {ok} of {len(rows)}")
+          f"rms <= 0.25 px in {ok} of {len(rows)}, median {np.median([r[1] for r in rows]):.3f} px")
     print("  " + ", ".join(f"{n} {rms:.3f}" for n, rms, _ in rows))
+    print(f"  projective+k2: rms <= 0.25 px in {sum(r[2] <= 0.25 for r in rows)} of {len(rows)}, "
+          f"max {max(r[2] for r in rows):.3f} px")
     f = os.path.join(DATA, "discorpy", "line_pattern_01.jpg")
     run = calibrate_image(f, "lines")
     g = cv2.imread(f, 0)
@@ -159,7 +197,7 @@ def speed():
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--sections", default="accuracy,labelling,real,speed")
+    ap.add_argument("--sections", default="accuracy,chessboards,labelling,real,speed")
     ap.add_argument("--renders", type=int, default=300)
     a = ap.parse_args()
     for s in a.sections.split(","):

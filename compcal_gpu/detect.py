@@ -11,7 +11,8 @@
   from a model fitted to the others and refined the same way. Crossings far less certain than
   the rest (a line's centres on one side only, extrapolated) are dropped.
 - ``chessboard``: OpenCV's ``findChessboardCornersSB`` (accuracy flag), falling back to the
-  classic detector plus ``cornerSubPix``.
+  classic detector, finds and orders the corners; each is then refined to the centre of point
+  symmetry of the image around it (:mod:`compcal_gpu.corners`).
 - ``dots``: blob centres by intensity-weighted centroids, lattice-labelled. A blob's centroid is
   not the image of the dot's centre under perspective and lens distortion; that bias needs the
   model, so :func:`compcal_gpu.calibrate.calibrate_image` removes it (see ``dot_centre_bias``).
@@ -662,13 +663,18 @@ def _chessboard(g, grid):
     found, corners = cv2.findChessboardCornersSB(img, (cols, rows), flags=cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_EXHAUSTIVE)
     labeller = "cv2.findChessboardCornersSB"
     if not found:
-        labeller = "cv2.findChessboardCorners+cornerSubPix"
+        labeller = "cv2.findChessboardCorners"
         found, corners = cv2.findChessboardCorners(img, (cols, rows), flags=cv2.CALIB_CB_ADAPTIVE_THRESH
                                                    | cv2.CALIB_CB_NORMALIZE_IMAGE)
         if not found:
             raise DetectionError(f"no {cols}x{rows} chessboard found")
-        corners = cv2.cornerSubPix(img, corners, (11, 11), (-1, -1),
-                                   (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4))
+    # OpenCV's corners, to well under a pixel, start the point-symmetry refinement (more accurate
+    # than either detector's own sub-pixel step: see compcal_gpu.corners)
+    from .corners import symmetric_corners
+
+    refined, _ = symmetric_corners(g, corners.reshape(rows, cols, 2).astype(np.float64))
+    corners = refined.reshape(rows, cols, 2)
+    labeller += "+symmetry"
     pts, idx = _oriented_grid(corners.reshape(rows, cols, 2), g.shape)
     h, w = g.shape
     return Detection(pts, idx, "chessboard", (w, h), np.full(pts.shape, np.nan), pts, float("nan"), "dark",

@@ -154,34 +154,29 @@ def test_bad_target_name():
 def test_opencv_sample_chessboards(shared_data):
     files = sorted(glob.glob(str(shared_data / "opencv-samples" / "*.jpg")))
     assert len(files) == 26
-    rms = []
+    rms = {}
     for f in files:
         run = calibrate_image(f, "chessboard", (9, 6))
         assert len(run.detection.points) == 54
-        rms.append(run.fit.rms)
-    # issue 3 asks for <= 0.25 px in every view; with one radial term 21 of 26 views meet it, the
-    # worst is 0.31 px
-    assert max(rms) < 0.35
-    assert sum(r <= 0.25 for r in rms) >= 20
+        assert run.detection.labeller.endswith("+symmetry")
+        rms[os.path.basename(f)] = run.fit.rms
+    # issue 3 asks for <= 0.25 px in every view; with the point-symmetric corners 24 of 26 views
+    # meet it with one radial term (OpenCV's SB corners alone: 20 of 25 found, see
+    # bench/opencv_one_view.py); right08 and right12 need the lens's r^4 term (next test)
+    assert max(rms.values()) < 0.3
+    assert sum(r <= 0.25 for r in rms.values()) >= 24, rms
+    assert np.median(list(rms.values())) < 0.17
 
 
 def test_opencv_sample_chessboards_with_k2(shared_data):
-    # the right camera's lens has a strong r^4 term: projective+k2 takes 24 of 26 views to <= 0.25 px
-    # and is never worse than projective; the two others (left13, right13) hold the board bent along
-    # its last line of corners: that line's residuals are several times the others'
+    # the right camera's lens has a strong r^4 term (its reference k2 is -0.11): projective+k2
+    # takes every view to <= 0.25 px and is never worse than projective
     files = sorted(glob.glob(str(shared_data / "opencv-samples" / "*.jpg")))
-    worse = []
     for f in files:
         base = calibrate_image(f, "chessboard", (9, 6))
         run = calibrate_image(f, "chessboard", (9, 6), model="projective+k2")
         assert run.fit.success and run.fit.rms <= base.fit.rms + 1e-9
-        if run.fit.rms > 0.25:
-            d = np.hypot(*run.fit.residuals.T)
-            j = run.detection.indices[:, 1]
-            line = [np.sqrt(np.mean(d[j == v] ** 2)) for v in np.unique(j)]
-            worse.append((os.path.basename(f), max(line) / np.median(line)))
-    assert len(worse) <= 2, worse
-    assert all(ratio > 3 for _, ratio in worse), worse
+        assert run.fit.rms <= 0.25, (os.path.basename(f), run.fit.rms)
 
 
 def test_discorpy_line_grid(shared_data):
