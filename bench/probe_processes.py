@@ -40,6 +40,7 @@ def main():
     ap.add_argument("--work", default="/tmp/probe-procs")
     ap.add_argument("--sync", type=int, default=1)
     ap.add_argument("--device", default="cuda")
+    ap.add_argument("--codecs", default="gpu", help="gpu (the measurement) or cpu (a smoke run without a GPU)")
     a = ap.parse_args()
     import cv2
     import compcal_gpu as cc
@@ -71,7 +72,7 @@ def main():
     for rep in range(2):
         for p in [int(x) for x in a.procs.split(",")]:
             go, ready, results = ctx.Event(), ctx.Queue(), ctx.Queue()
-            fields = {"codecs": "gpu", "jobs": 0, "device": a.device, "sync": bool(a.sync)}
+            fields = {"codecs": a.codecs, "jobs": 0, "device": a.device, "sync": bool(a.sync)}
             procs = [ctx.Process(target=child, args=(names[k::p], jdir, cal_path, os.path.join(a.work, f"out{k}"),
                                                      go, ready, results, fields)) for k in range(p)]
             for pr in procs:
@@ -85,7 +86,7 @@ def main():
             for pr in procs:
                 pr.join()
             done = sum(r[0] for r in got)
-            print(f"  {p} process(es), GPU codecs defaults: {done} done, {sum(r[1] for r in got)} failed, "
+            print(f"  {p} process(es), {a.codecs} codecs, defaults: {done} done, {sum(r[1] for r in got)} failed, "
                   f"{done / wall:.1f} files/s ({wall:.2f} s), ratio to cv2 {done / wall / cv_rate:.2f}x; "
                   f"each process {', '.join(f'{r[3] - r[2]:.2f}' for r in got)} s", flush=True)
             for k in range(p):
