@@ -160,6 +160,8 @@ def test_opencv_sample_chessboards(shared_data):
         assert len(run.detection.points) == 54
         assert run.detection.labeller.endswith("+symmetry")
         rms[os.path.basename(f)] = run.fit.rms
+        if os.path.basename(f) == "left05.jpg":  # SB finds no board here: the classic detector's path
+            assert run.detection.labeller == "cv2.findChessboardCorners+symmetry"
     # issue 3 asks for <= 0.25 px in every view; with the point-symmetric corners 24 of 26 views
     # meet it with one radial term (OpenCV's SB corners alone: 20 of 25 found, see
     # bench/opencv_one_view.py); right08 and right12 need the lens's r^4 term (next test)
