@@ -175,7 +175,8 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     t3 = run.table3
     summary = "\n".join([
         f"source: {run.calibration.source['name']} (sha256 {run.calibration.source['sha256'][:16]}...)",
-        f"target: {det.target}, points: {len(det.points)} labelled of {len(det.candidates)} candidates",
+        f"target: {det.target}, points: {len(det.points)} labelled of {len(det.candidates)} candidates "
+        f"(labelled by {det.labeller})",
         f"model: {res.model.name}, rms {res.rms:.4f} px, max {res.max:.4f} px, start {res.start}",
         f"ideal grid: spacing {run.calibration.spacing:.3f} px, index (0, 0) at {run.calibration.origin}",
         "Table 3 (px): distorted mean {distorted_mean:.3f} max {distorted_max:.3f}; corrected mean "

@@ -206,6 +206,7 @@ def test_synth_then_calibrate_with_report(tmp_path):
     assert cal.fit["rms"] < 0.1 and cal.source["name"] == "grid.png"
     assert sorted(f.name for f in (tmp_path / "rep").iterdir()) == ["corrected.png", "detected.png", "residuals.png",
                                                                     "summary.txt"]
+    assert "(labelled by compcal)" in (tmp_path / "rep" / "summary.txt").read_text()
 
 
 def test_synth_and_calibrate_with_k2(tmp_path):
