@@ -185,13 +185,16 @@ def speed():
         detect(img, "lines")
         ts.append(time.perf_counter() - t)
     print(f"speed, one core: 1920x1080 line grid, {len(det.points)} crossings: {1e3 * statistics.median(ts):.0f} ms")
-    rc = render(cal, RenderSpec("chessboard", (1920, 1080), 48.0, extent=(-15, 15, -9, 9), supersample=2))
+    # a chessboard of about as many corners (47 x 23 = 1,081; squares 32 px), through the same
+    # distortion (until session 10: 29 x 17 = 493 corners of 48 px, which took SB the same time
+    # within 20 %)
+    rc = render(cal, RenderSpec("chessboard", (1920, 1080), 32.0, extent=(-24, 24, -12, 12), supersample=2))
     ts = []
     for _ in range(3):
         t = time.perf_counter()
-        ok, c = cv2.findChessboardCornersSB(rc.image, (29, 17), flags=cv2.CALIB_CB_ACCURACY)
+        ok, c = cv2.findChessboardCornersSB(rc.image, (47, 23), flags=cv2.CALIB_CB_ACCURACY)
         ts.append(time.perf_counter() - t)
-    print(f"  cv2.findChessboardCornersSB 29x17 (493 corners) on 1920x1080, one thread: "
+    print(f"  cv2.findChessboardCornersSB 47x23 (1,081 corners) on 1920x1080, one thread: "
           f"{1e3 * statistics.median(ts):.0f} ms (found: {bool(ok)})")
 
 
