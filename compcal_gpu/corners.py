@@ -13,7 +13,9 @@ boards). Gauss-Newton on the residuals ``r_d = I(c + d) - I(c - d)``, whose grad
 is ``grad I(c + d) - grad I(c - d)``. Unlike a gradient-orthogonality refinement (OpenCV's
 ``cornerSubPix``), it needs no edge model, and unlike a fixed window the disc is scaled to each
 corner: ``RADIUS_FRAC`` times the distance to the nearest other corner of the grid (so that no
-other corner is inside it) and kept inside the image.
+other corner is inside it) and kept inside the image. The iterations are compiled (Numba, like
+the line-grid detector's hot loops): 25 ms for 1,081 corners on one core of the dev VM, against
+190 ms as whole-array numpy passes; the smoothing covers only the board's bounding box.
 
 Measured (dev VM, bench/bench_detect.py --sections chessboards,real): on 16 rendered 1280x960
 boards the corners are 0.008-0.010 px RMS from the truth without noise or blur and 0.016-0.032 px
@@ -23,6 +25,7 @@ from 0.20 to 0.15 px.
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 __all__ = ["symmetric_corners", "RADIUS_FRAC", "SMOOTH_SIGMA"]
@@ -35,16 +38,54 @@ TOL = 1e-4  # px, the last Gauss-Newton step
 _N = 21  # samples across the unit disc's diameter
 
 
-def _bilinear(img, x, y):
-    """Bilinear samples (same shape as x, y) of img (H, W) float32 at float64 positions inside
-    [0, W - 1] x [0, H - 1]."""
-    h, w = img.shape
-    x0 = np.minimum(np.floor(x).astype(np.int64), w - 2)
-    y0 = np.minimum(np.floor(y).astype(np.int64), h - 2)
-    fx, fy = x - x0, y - y0
-    top = img[y0, x0] * (1.0 - fx) + img[y0, x0 + 1] * fx
-    bottom = img[y0 + 1, x0] * (1.0 - fx) + img[y0 + 1, x0 + 1] * fx
+@numba.njit(cache=True, nogil=True)
+def _sample(f, x, y):
+    """Bilinear sample of f (H, W) at (x, y), clamped into [0, W - 1] x [0, H - 1]."""
+    h, w = f.shape
+    x = min(max(x, 0.0), w - 1.0)
+    y = min(max(y, 0.0), h - 1.0)
+    x0 = min(int(x), w - 2)
+    y0 = min(int(y), h - 2)
+    fx = x - x0
+    fy = y - y0
+    top = f[y0, x0] * (1.0 - fx) + f[y0, x0 + 1] * fx
+    bottom = f[y0 + 1, x0] * (1.0 - fx) + f[y0 + 1, x0 + 1] * fx
     return top * (1.0 - fy) + bottom * fy
+
+
+@numba.njit(cache=True, nogil=True)
+def _gauss_newton(f, gx, gy, c, rad, ux, uy, max_iter, tol):
+    """Gauss-Newton on each corner of c (K, 2) in place: residuals f(c + d) - f(c - d) over the
+    offsets d = rad[k] (ux, uy). Returns (K,) bool: a sound normal matrix at every step."""
+    good = np.ones(c.shape[0], np.bool_)
+    for k in range(c.shape[0]):
+        for _ in range(max_iter):
+            a11 = a12 = a22 = b1 = b2 = 0.0
+            for o in range(ux.shape[0]):
+                dx = rad[k] * ux[o]
+                dy = rad[k] * uy[o]
+                px, py = c[k, 0] + dx, c[k, 1] + dy
+                mx, my = c[k, 0] - dx, c[k, 1] - dy
+                r = _sample(f, px, py) - _sample(f, mx, my)
+                jx = _sample(gx, px, py) - _sample(gx, mx, my)
+                jy = _sample(gy, px, py) - _sample(gy, mx, my)
+                a11 += jx * jx
+                a12 += jx * jy
+                a22 += jy * jy
+                b1 += jx * r
+                b2 += jy * r
+            det = a11 * a22 - a12 * a12
+            # a flat or one-edge neighbourhood: the normal matrix is (nearly) singular
+            if not det > 1e-6 * max(a11 + a22, 1e-30) ** 2:
+                good[k] = False
+                break
+            sx = min(max((a22 * b1 - a12 * b2) / det, -1.0), 1.0)  # each step clipped to a pixel
+            sy = min(max((a11 * b2 - a12 * b1) / det, -1.0), 1.0)
+            c[k, 0] -= sx
+            c[k, 1] -= sy
+            if max(abs(sx), abs(sy)) < tol:
+                break
+    return good
 
 
 def _nearest_other(grid):
@@ -95,47 +136,35 @@ def symmetric_corners(image, grid, *, radius_frac=RADIUS_FRAC, sigma=SMOOTH_SIGM
     if not sigma >= 0.0:
         raise ValueError(f"sigma must be >= 0, got {sigma!r}")
     h, w = img.shape
-    f = img.astype(np.float32)
-    if sigma > 0:
-        f = cv2.GaussianBlur(f, (0, 0), sigma)
-    gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)  # central differences
-    gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
     start = grid.reshape(-1, 2)
     near = _nearest_other(grid)
     # the disc stays inside the image, with a pixel to spare for the bilinear samples
     border = np.minimum.reduce([start[:, 0], w - 1 - start[:, 0], start[:, 1], h - 1 - start[:, 1]]) - 1.0
     rad = np.minimum(radius_frac * near, border)
     ok = rad >= MIN_RADIUS
+    if not ok.any():
+        return start.copy(), np.zeros(len(start), bool)
+    # smoothed image and its gradient over the board's bounding box only (plus the discs, a
+    # quarter spacing of movement and the smoothing's reach)
+    reach = float(np.max(rad[ok] + 0.25 * near[ok])) + 3.0 * sigma + 3.0
+    x_lo = max(int(np.floor(start[ok, 0].min() - reach)), 0)
+    y_lo = max(int(np.floor(start[ok, 1].min() - reach)), 0)
+    x_hi = min(int(np.ceil(start[ok, 0].max() + reach)) + 1, w)
+    y_hi = min(int(np.ceil(start[ok, 1].max() + reach)) + 1, h)
+    f = img[y_lo:y_hi, x_lo:x_hi].astype(np.float32)
+    if sigma > 0:
+        f = cv2.GaussianBlur(f, (0, 0), sigma)
+    gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)  # central differences
+    gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
     # a half disc of offsets on a unit grid, scaled to each corner's radius
     s = np.linspace(-1.0, 1.0, _N)
     ux, uy = (a.ravel() for a in np.meshgrid(s, s))
     half = (ux ** 2 + uy ** 2 <= 1.0) & ((uy > 0) | ((uy == 0) & (ux > 0)))
-    dx = rad[ok, None] * ux[half]
-    dy = rad[ok, None] * uy[half]
-    c = start[ok].copy()
-    good = np.ones(len(c), bool)
-    lo, hi = np.zeros(2), np.array([w - 1.0, h - 1.0])
-    for _ in range(MAX_ITER):
-        px, py = c[:, :1] + dx, c[:, 1:] + dy
-        mx, my = c[:, :1] - dx, c[:, 1:] - dy
-        # (positions stay inside: each step is clipped to a pixel and a point that leaves its
-        # start by a quarter of its spacing is discarded below)
-        px, mx = np.clip(px, lo[0], hi[0]), np.clip(mx, lo[0], hi[0])
-        py, my = np.clip(py, lo[1], hi[1]), np.clip(my, lo[1], hi[1])
-        r = _bilinear(f, px, py) - _bilinear(f, mx, my)
-        jx = _bilinear(gx, px, py) - _bilinear(gx, mx, my)
-        jy = _bilinear(gy, px, py) - _bilinear(gy, mx, my)
-        a11, a12, a22 = (jx * jx).sum(1), (jx * jy).sum(1), (jy * jy).sum(1)
-        b1, b2 = (jx * r).sum(1), (jy * r).sum(1)
-        det = a11 * a22 - a12 * a12
-        # a flat or one-edge neighbourhood: the normal matrix is (nearly) singular
-        good &= det > 1e-6 * np.maximum(a11 + a22, 1e-30) ** 2
-        det = np.where(good, det, 1.0)
-        step = np.stack([(a22 * b1 - a12 * b2) / det, (a11 * b2 - a12 * b1) / det], axis=1)
-        step = np.clip(np.where(good[:, None], step, 0.0), -1.0, 1.0)
-        c -= step
-        if np.abs(step).max(initial=0.0) < TOL:
-            break
+    origin = np.array([x_lo, y_lo], np.float64)
+    c = start[ok] - origin  # positions in the crop
+    good = _gauss_newton(f, gx, gy, c, np.ascontiguousarray(rad[ok]), np.ascontiguousarray(ux[half]),
+                         np.ascontiguousarray(uy[half]), MAX_ITER, TOL)
+    c += origin
     good &= np.isfinite(c).all(axis=1) & (np.hypot(*(c - start[ok]).T) <= 0.25 * near[ok])
     out = start.copy()
     rows = np.flatnonzero(ok)
