@@ -13,15 +13,18 @@ boards). Gauss-Newton on the residuals ``r_d = I(c + d) - I(c - d)``, whose grad
 is ``grad I(c + d) - grad I(c - d)``. Unlike a gradient-orthogonality refinement (OpenCV's
 ``cornerSubPix``), it needs no edge model, and unlike a fixed window the disc is scaled to each
 corner: ``RADIUS_FRAC`` times the distance to the nearest other corner of the grid (so that no
-other corner is inside it) and kept inside the image. The iterations are compiled (Numba, like
-the line-grid detector's hot loops): 25 ms for 1,081 corners on one core of the dev VM, against
-190 ms as whole-array numpy passes; the smoothing covers only the board's bounding box.
+other corner is inside it) and kept inside the image. The offsets lie on a square grid of
+``STEP`` = 1 px (coarser for discs wider than ``MAX_STEPS`` px), which samples every corner at the
+same pair of mirrored sub-pixel phases (on the four sharp, noiseless renders below: 0.0075 px
+mean error, against 0.0085 and 0.019 for grids of 21 and 31 samples across each disc). The iterations are compiled (Numba, like the
+line-grid detector's hot loops): 30 ms for 1,081 corners of 32 px squares on one core of the dev
+VM (as whole-array numpy passes: 190 ms); the smoothing covers only the board's bounding box.
 
 Measured (dev VM, bench/bench_detect.py --sections chessboards,real): on 16 rendered 1280x960
-boards the corners are 0.008-0.010 px RMS from the truth without noise or blur and 0.016-0.032 px
-at noise 5-10 (mean 0.019; OpenCV's ``findChessboardCornersSB`` with its accuracy flag: 0.018-0.024
-and 0.033-0.064, mean 0.038); on OpenCV's 26 sample views the projective fit's median RMS drops
-from 0.20 to 0.15 px.
+boards the corners are 0.005-0.010 px RMS from the truth without noise or blur and 0.014-0.031 px
+at noise 5-10 (mean 0.0176; OpenCV's ``findChessboardCornersSB`` with its accuracy flag:
+0.018-0.024 and 0.033-0.064, mean 0.038); on OpenCV's 26 sample views the projective fit's
+median RMS drops from 0.20 to 0.15 px.
 """
 from __future__ import annotations
 
@@ -35,7 +38,8 @@ SMOOTH_SIGMA = 1.2  # px, Gaussian smoothing of the image before sampling
 MIN_RADIUS = 2.0  # px; a corner whose disc would be smaller (at the image border) keeps its start
 MAX_ITER = 30
 TOL = 1e-4  # px, the last Gauss-Newton step
-_N = 21  # samples across the unit disc's diameter
+STEP = 1.0  # px between the offsets (a square grid) ...
+MAX_STEPS = 24  # ... or more, so that a disc's radius spans at most this many
 
 
 @numba.njit(cache=True, nogil=True)
@@ -54,26 +58,33 @@ def _sample(f, x, y):
 
 
 @numba.njit(cache=True, nogil=True)
-def _gauss_newton(f, gx, gy, c, rad, ux, uy, max_iter, tol):
+def _gauss_newton(f, gx, gy, c, rad, steps, max_iter, tol):
     """Gauss-Newton on each corner of c (K, 2) in place: residuals f(c + d) - f(c - d) over the
-    offsets d = rad[k] (ux, uy). Returns (K,) bool: a sound normal matrix at every step."""
+    offsets d on a square grid of steps[k] px within rad[k] of the corner (a half disc: d and -d
+    give the same residual). Returns (K,) bool: a sound normal matrix at every step."""
     good = np.ones(c.shape[0], np.bool_)
     for k in range(c.shape[0]):
+        step = steps[k]
+        m = int(rad[k] / step)
+        r2max = (rad[k] / step) ** 2
         for _ in range(max_iter):
             a11 = a12 = a22 = b1 = b2 = 0.0
-            for o in range(ux.shape[0]):
-                dx = rad[k] * ux[o]
-                dy = rad[k] * uy[o]
-                px, py = c[k, 0] + dx, c[k, 1] + dy
-                mx, my = c[k, 0] - dx, c[k, 1] - dy
-                r = _sample(f, px, py) - _sample(f, mx, my)
-                jx = _sample(gx, px, py) - _sample(gx, mx, my)
-                jy = _sample(gy, px, py) - _sample(gy, mx, my)
-                a11 += jx * jx
-                a12 += jx * jy
-                a22 += jy * jy
-                b1 += jx * r
-                b2 += jy * r
+            for j in range(0, m + 1):
+                for i in range(-m, m + 1):
+                    if j == 0 and i <= 0 or i * i + j * j > r2max:
+                        continue
+                    dx = i * step
+                    dy = j * step
+                    px, py = c[k, 0] + dx, c[k, 1] + dy
+                    mx, my = c[k, 0] - dx, c[k, 1] - dy
+                    r = _sample(f, px, py) - _sample(f, mx, my)
+                    jx = _sample(gx, px, py) - _sample(gx, mx, my)
+                    jy = _sample(gy, px, py) - _sample(gy, mx, my)
+                    a11 += jx * jx
+                    a12 += jx * jy
+                    a22 += jy * jy
+                    b1 += jx * r
+                    b2 += jy * r
             det = a11 * a22 - a12 * a12
             # a flat or one-edge neighbourhood: the normal matrix is (nearly) singular
             if not det > 1e-6 * max(a11 + a22, 1e-30) ** 2:
@@ -156,14 +167,10 @@ def symmetric_corners(image, grid, *, radius_frac=RADIUS_FRAC, sigma=SMOOTH_SIGM
         f = cv2.GaussianBlur(f, (0, 0), sigma)
     gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)  # central differences
     gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
-    # a half disc of offsets on a unit grid, scaled to each corner's radius
-    s = np.linspace(-1.0, 1.0, _N)
-    ux, uy = (a.ravel() for a in np.meshgrid(s, s))
-    half = (ux ** 2 + uy ** 2 <= 1.0) & ((uy > 0) | ((uy == 0) & (ux > 0)))
     origin = np.array([x_lo, y_lo], np.float64)
     c = start[ok] - origin  # positions in the crop
-    good = _gauss_newton(f, gx, gy, c, np.ascontiguousarray(rad[ok]), np.ascontiguousarray(ux[half]),
-                         np.ascontiguousarray(uy[half]), MAX_ITER, TOL)
+    r_ok = np.ascontiguousarray(rad[ok])
+    good = _gauss_newton(f, gx, gy, c, r_ok, np.maximum(STEP, r_ok / MAX_STEPS), MAX_ITER, TOL)
     c += origin
     good &= np.isfinite(c).all(axis=1) & (np.hypot(*(c - start[ok]).T) <= 0.25 * near[ok])
     out = start.copy()
