@@ -47,9 +47,12 @@ def test_affine_saddles_found_exactly():
 def test_rendered_boards_beat_opencv_sb():
     rng = np.random.default_rng(3)
     err_sb, err_sym = [], []
-    for seed, (noise, blur) in enumerate(((0, 0), (5, 1), (10, 1), (5, 2))):
+    # (the last: uneven light and JPEG compression)
+    for seed, (noise, blur, light, jpeg) in enumerate(((0, 0, 0, 0), (5, 1, 0, 0), (10, 1, 0, 0), (5, 2, 0, 0),
+                                                       (4, 1, 0.6, 75))):
         r = render(random_cal(rng, 800, 600), RenderSpec("chessboard", (800, 600), 40.0, extent=(-6, 6, -4, 4),
-                                                          supersample=3, noise=noise, blur=blur, seed=seed))
+                                                          supersample=3, noise=noise, blur=blur, light=light,
+                                                          jpeg=jpeg, seed=seed))
         ok, sb = cv2.findChessboardCornersSB(r.image, (11, 7), flags=cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_EXHAUSTIVE)
         assert ok
         truth = r.points[(np.abs(r.indices[:, 0]) <= 5) & (np.abs(r.indices[:, 1]) <= 3)]
