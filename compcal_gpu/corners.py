@@ -43,8 +43,17 @@ MAX_STEPS = 24  # ... or more, so that a disc's radius spans at most this many
 
 
 @numba.njit(cache=True, nogil=True)
-def _sample(f, x, y):
-    """Bilinear sample of f (H, W) at (x, y), clamped into [0, W - 1] x [0, H - 1]."""
+def _lerp(a, x0, y0, fx, fy):
+    """Bilinear value of a (H, W) between taps (x0, y0) .. (x0 + 1, y0 + 1), weights fx, fy."""
+    top = a[y0, x0] * (1.0 - fx) + a[y0, x0 + 1] * fx
+    bottom = a[y0 + 1, x0] * (1.0 - fx) + a[y0 + 1, x0 + 1] * fx
+    return top * (1.0 - fy) + bottom * fy
+
+
+@numba.njit(cache=True, nogil=True)
+def _sample3(f, gx, gy, x, y):
+    """Bilinear samples of f, gx and gy (H, W each) at one position (x, y), clamped into
+    [0, W - 1] x [0, H - 1]: the taps and weights found once for the three."""
     h, w = f.shape
     x = min(max(x, 0.0), w - 1.0)
     y = min(max(y, 0.0), h - 1.0)
@@ -52,9 +61,7 @@ def _sample(f, x, y):
     y0 = min(int(y), h - 2)
     fx = x - x0
     fy = y - y0
-    top = f[y0, x0] * (1.0 - fx) + f[y0, x0 + 1] * fx
-    bottom = f[y0 + 1, x0] * (1.0 - fx) + f[y0 + 1, x0 + 1] * fx
-    return top * (1.0 - fy) + bottom * fy
+    return _lerp(f, x0, y0, fx, fy), _lerp(gx, x0, y0, fx, fy), _lerp(gy, x0, y0, fx, fy)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -77,9 +84,11 @@ def _gauss_newton(f, gx, gy, c, rad, steps, max_iter, tol):
                     dy = j * step
                     px, py = c[k, 0] + dx, c[k, 1] + dy
                     mx, my = c[k, 0] - dx, c[k, 1] - dy
-                    r = _sample(f, px, py) - _sample(f, mx, my)
-                    jx = _sample(gx, px, py) - _sample(gx, mx, my)
-                    jy = _sample(gy, px, py) - _sample(gy, mx, my)
+                    fp, gxp, gyp = _sample3(f, gx, gy, px, py)
+                    fm, gxm, gym = _sample3(f, gx, gy, mx, my)
+                    r = fp - fm
+                    jx = gxp - gxm
+                    jy = gyp - gym
                     a11 += jx * jx
                     a12 += jx * jy
                     a22 += jy * jy
