@@ -673,9 +673,8 @@ def _chessboard(g, grid):
     from .corners import symmetric_corners
 
     refined, _ = symmetric_corners(g, corners.reshape(rows, cols, 2).astype(np.float64))
-    corners = refined.reshape(rows, cols, 2)
     labeller += "+symmetry"
-    pts, idx = _oriented_grid(corners.reshape(rows, cols, 2), g.shape)
+    pts, idx = _oriented_grid(refined.reshape(rows, cols, 2), g.shape)
     h, w = g.shape
     return Detection(pts, idx, "chessboard", (w, h), np.full(pts.shape, np.nan), pts, float("nan"), "dark",
                      labeller=labeller)
