@@ -99,12 +99,7 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
     out = os.path.join(work, "out_" + os.path.basename(folder))
     jobs, _ = plan_jobs([folder], out, cal_path)
     first = None
-    import compcal_gpu.batch as batch_mod
-
-    default_start = batch_mod.START_BATCHES
     for vname, fields in variants:
-        fields = dict(fields)
-        batch_mod.START_BATCHES = fields.pop("start_batches", default_start)  # an A/B of the batch ramp
         o = BatchOptions(**{"batch": batch, "jobs": threads, "device": device, **fields})
         # warm-up (CUDA context, kernel build or cache load, codec set-up) on a batch for each
         # GPU worker, untimed: each worker's first batch sets up its codecs (about 0.17 s each)
@@ -135,7 +130,6 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
             print(f"        outputs vs the first variant's (2 files): mean |d| {np.mean([x.mean() for x in d]):.3f}, "
                   f"99th percentile {max(np.percentile(x, 99) for x in d):.0f}, max {max(x.max() for x in d)}", flush=True)
         shutil.rmtree(out, ignore_errors=True)
-    batch_mod.START_BATCHES = default_start
 
 
 def make_clip(path, maps, frames):

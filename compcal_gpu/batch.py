@@ -82,6 +82,7 @@ class BatchOptions:
     sync: bool = True  # flush each output to the disk before its rename (compcal_gpu._io)
     host_encode: bool = False  # GPU codec path: the host's write threads encode part of each batch
     jpeg_encoder: str = "auto"  # GPU codec path's encoder: JPEG_ENCODERS ("warp": compcal_gpu.jpeg_encode)
+    start_batches: tuple = START_BATCHES  # GPU codec paths: the first batches' sizes (then jpeg_batch / tiff_batch)
 
     def __post_init__(self):
         if self.codecs not in CODECS:
@@ -100,6 +101,8 @@ class BatchOptions:
             raise ValueError(f"jobs must be 0 (all cores) or more, got {self.jobs!r}")
         if not 1 <= int(self.quality) <= 100:
             raise ValueError(f"quality must be 1..100, got {self.quality!r}")
+        if any(int(n) < 1 for n in self.start_batches):
+            raise ValueError(f"start_batches must be sizes of at least 1, got {self.start_batches!r}")
 
 
 @dataclass
@@ -485,8 +488,8 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                 key = img.pixels.shape + (img.pixels.dtype.str,)
             groups.setdefault(key, []).append((job, img))
             size = group_size.get(key[0], opts.batch)
-            if key[0] in group_size and started[key[0]] < len(START_BATCHES):
-                size = min(size, START_BATCHES[started[key[0]]])
+            if key[0] in group_size and started[key[0]] < len(opts.start_batches):
+                size = min(size, int(opts.start_batches[started[key[0]]]))
             if len(groups[key]) >= size:
                 started[key[0]] += 1
                 run_group(key)

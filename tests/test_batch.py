@@ -416,6 +416,8 @@ def test_codecs_option_is_validated():
         BatchOptions(jpeg_batch=0)
     with pytest.raises(ValueError, match="jpeg_encoder must be one of auto, nvimgcodec, warp, got 'nvjpeg'"):
         BatchOptions(jpeg_encoder="nvjpeg")
+    with pytest.raises(ValueError, match=r"start_batches must be sizes of at least 1, got \(8, 0\)"):
+        BatchOptions(start_batches=(8, 0))
 
 
 def test_gpu_codec_path_over_a_device_list(tmp_path, rng):
@@ -500,11 +502,11 @@ def test_outputs_are_flushed_to_disk_unless_no_sync(tmp_path, rng, monkeypatch, 
 
 
 def test_first_gpu_codec_batches_are_smaller_and_change_no_output(tmp_path, rng, monkeypatch):
-    """The GPU codec paths start with batches of START_BATCHES (the GPU and the writers start
-    sooner), then take tiff_batch / jpeg_batch files; the outputs are the same bytes as with full
-    batches from the start. A spy around the real TiffCodec.run records the batch sizes."""
-    from compcal_gpu import batch as batch_mod
-    from compcal_gpu.batch import BatchOptions, correct_files
+    """The GPU codec paths start with batches of start_batches (default START_BATCHES: the GPU and
+    the writers start sooner), then take tiff_batch / jpeg_batch files; the outputs are the same
+    bytes as with full batches from the start. A spy around the real TiffCodec.run records the
+    batch sizes."""
+    from compcal_gpu.batch import START_BATCHES, BatchOptions, correct_files
     from compcal_gpu.gpu_tiff import TiffCodec
 
     (tmp_path / "in").mkdir()
@@ -517,11 +519,12 @@ def test_first_gpu_codec_batches_are_smaller_and_change_no_output(tmp_path, rng,
     real, sizes = TiffCodec.run, []
     monkeypatch.setattr(TiffCodec, "run", lambda self, c, items, keep: (sizes.append(len(items)),
                                                                          real(self, c, items, keep))[1])
+    assert START_BATCHES == (8, 16) and BatchOptions().start_batches == START_BATCHES
     for start in ((8, 16), ()):
-        monkeypatch.setattr(batch_mod, "START_BATCHES", start)
         sizes.clear()
         jobs, _ = plan_jobs([str(tmp_path / "in")], str(tmp_path / f"out{len(start)}"), str(tmp_path / "c.json"))
-        s = correct_files(cal, jobs, BatchOptions(device="cpu", codecs="gpu", tiff_batch=20, jobs=1, gpu_workers=1))
+        s = correct_files(cal, jobs, BatchOptions(device="cpu", codecs="gpu", tiff_batch=20, jobs=1, gpu_workers=1,
+                                                  start_batches=start))
         assert s.done == 30 and not s.failed
         if start:  # reading order is submission order with one reader thread
             assert sizes == [8, 16, 6], sizes
