@@ -42,6 +42,13 @@ def random_cal(rng, w, h):
         "c1": rng.uniform(-1e-4, 1e-4) * 1280 / w, "c2": rng.uniform(-1e-4, 1e-4) * 960 / h}), (w, h))
 
 
+def nearest_rms(points, truth):
+    """RMS distance (px) from each of ``points`` (N, 2) to the nearest of ``truth`` (M, 2)."""
+    p = np.asarray(points, np.float64).reshape(-1, 2)
+    d = np.hypot(truth[None, :, 0] - p[:, None, 0], truth[None, :, 1] - p[:, None, 1]).min(1)
+    return float(np.sqrt(np.mean(d ** 2)))
+
+
 def match(det, r):
     """(errors of the detected points, errors of the paper-style centroids, labelling offsets)
     against the truth, matching by lattice index up to one constant offset."""
@@ -94,19 +101,13 @@ def chessboards():
         r = render(cal, RenderSpec("chessboard", (1280, 960), 50.0, extent=(-6, 6, -4, 4), supersample=3, noise=noise,
                                    blur=blur, seed=t))
         truth = r.points[(np.abs(r.indices[:, 0]) <= 5) & (np.abs(r.indices[:, 1]) <= 3)]
-
-        def rms(p):
-            p = np.asarray(p, np.float64).reshape(-1, 2)
-            d = np.hypot(truth[None, :, 0] - p[:, None, 0], truth[None, :, 1] - p[:, None, 1]).min(1)
-            return float(np.sqrt(np.mean(d ** 2)))
-
         det = detect(r.image, "chessboard", grid=(11, 7))
         # (cv2.findChessboardCornersSB(img, (11, 7), flags=CALIB_CB_ACCURACY | CALIB_CB_EXHAUSTIVE);
         # cv2.findChessboardCorners + cv2.cornerSubPix(img, c, (5, 5), (-1, -1), (EPS | COUNT, 100, 1e-4)))
         _, sb = cv2.findChessboardCornersSB(r.image, (11, 7), flags=flags)
         okc, cl = cv2.findChessboardCorners(r.image, (11, 7))
         sub = cv2.cornerSubPix(r.image, cl, (5, 5), (-1, -1), (3, 100, 1e-4)) if okc else None
-        row = (rms(det.points), rms(sb), rms(sub) if okc else float("nan"))
+        row = (nearest_rms(det.points, truth), nearest_rms(sb, truth), nearest_rms(sub, truth) if okc else float("nan"))
         sums += row
         n += 1
         print(f"{name:<10} {noise:>5} {blur:>4} {row[0]:>7.4f} {row[1]:>13.4f} {row[2]:>27.4f}", flush=True)

@@ -10,7 +10,7 @@ from compcal_gpu.corners import symmetric_corners
 from compcal_gpu.render import RenderSpec, render  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "bench"))
-from bench_detect import random_cal  # noqa: E402
+from bench_detect import nearest_rms, random_cal  # noqa: E402
 
 
 def saddle_image(centres, shape, m, scale=3.0):
@@ -58,9 +58,8 @@ def test_rendered_boards_beat_opencv_sb():
         truth = r.points[(np.abs(r.indices[:, 0]) <= 5) & (np.abs(r.indices[:, 1]) <= 3)]
         pts, refined = symmetric_corners(r.image, sb.reshape(7, 11, 2))
         assert refined.all()
-        for p, out in ((sb.reshape(-1, 2), err_sb), (pts, err_sym)):
-            d = np.hypot(truth[None, :, 0] - p[:, None, 0], truth[None, :, 1] - p[:, None, 1]).min(1)
-            out.append(np.sqrt(np.mean(d ** 2)))
+        err_sb.append(nearest_rms(sb, truth))
+        err_sym.append(nearest_rms(pts, truth))
     # a sharp, noiseless board: without the smoothing, bilinear samples of the edges bias the
     # centre by about 0.06 px
     assert err_sym[0] < 0.02

@@ -16,7 +16,7 @@ from compcal_gpu.models import MODELS
 from compcal_gpu.render import RenderSpec, render
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "bench"))
-from bench_detect import match, paper_like, random_cal  # noqa: E402
+from bench_detect import match, nearest_rms, paper_like, random_cal  # noqa: E402
 
 
 def moderate(w, h):
@@ -131,8 +131,7 @@ def test_chessboard_through_the_renderer(rng):
     r = render(cal, RenderSpec("chessboard", (800, 600), 50.0, extent=(-5, 5, -4, 4), supersample=3, noise=2))
     det = detect(r.image, "chessboard", grid=(9, 7))
     truth = r.points[(np.abs(r.indices[:, 0]) <= 4) & (np.abs(r.indices[:, 1]) <= 3)]
-    d = np.hypot(truth[None, :, 0] - det.points[:, None, 0], truth[None, :, 1] - det.points[:, None, 1]).min(1)
-    assert len(det.points) == 63 and np.sqrt(np.mean(d ** 2)) < 0.1
+    assert len(det.points) == 63 and nearest_rms(det.points, truth) < 0.1
 
 
 def test_chessboard_needs_its_grid():
