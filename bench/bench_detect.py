@@ -144,12 +144,13 @@ def real():
     if not os.path.isdir(base):
         print(f"real photos: {DATA} not present")
         return
-    from compcal_gpu.calibrate import calibrate_image
+    from compcal_gpu.calibrate import calibrate_detection, calibrate_image, read_image
 
     rows = []
     for f in sorted(glob.glob(os.path.join(base, "*.jpg"))):
-        run = calibrate_image(f, "chessboard", (9, 6))
-        k2 = calibrate_image(f, "chessboard", (9, 6), model="projective+k2")
+        det = detect(read_image(f), "chessboard", grid=(9, 6))
+        run = calibrate_detection(det, source_path=f)
+        k2 = calibrate_detection(det, "projective+k2", source_path=f)
         rows.append((os.path.basename(f), run.fit.rms, k2.fit.rms))
     ok = sum(r[1] <= 0.25 for r in rows)
     print(f"OpenCV samples, chessboard 9x6, projective, one view at a time: {len(rows)} detected; "

@@ -11,7 +11,7 @@ from .calibration import Calibration
 from .detect import Detection, detect
 from .fitting import FitResult, fit
 
-__all__ = ["CalibrationRun", "auto_model", "calibrate_image", "dot_centre_bias", "read_image", "table3", "write_report"]
+__all__ = ["CalibrationRun", "auto_model", "calibrate_detection", "calibrate_image", "dot_centre_bias", "read_image", "table3", "write_report"]
 
 #: Fit / bias-correction rounds for dot grids (the bias changes little once the model is close).
 DOT_ROUNDS = 3
@@ -107,21 +107,32 @@ def auto_model(ideal, observed, image_size, ideal_center):
 
 
 def calibrate_image(path, target="lines", grid=None, spacing=None, model="projective") -> CalibrationRun:
-    """Detect the target in the photo at ``path`` and fit ``model`` (a model name, or ``"auto"``:
-    :func:`auto_model` chooses from the detected points).
+    """Detect the target in the photo at ``path`` and fit ``model`` to it: :func:`read_image`,
+    :func:`~compcal_gpu.detect.detect`, then :func:`calibrate_detection` (see there).
+
+    Raises:
+        ValueError (DetectionError included): unreadable image, no grid, too few points, no fit.
+    """
+    img = read_image(path)
+    return calibrate_detection(detect(img, target, grid=grid), model, spacing, source_path=path)
+
+
+def calibrate_detection(det: Detection, model="projective", spacing=None, source_path=None) -> CalibrationRun:
+    """Fit ``model`` (a model name, or ``"auto"``: :func:`auto_model` chooses from the points) to
+    a detection, so that one detection can be fitted with several models.
 
     The ideal grid has spacing ``spacing`` (default: the photo's own spacing near its centre) and
     lattice index (0, 0) (the point nearest the image centre) at the image centre. For dot grids
     the blob centroids are corrected for the ellipse-centre bias (:func:`dot_centre_bias`) under
     the model fitted so far, and the model is fitted again (``DOT_ROUNDS`` fits in all); the
-    returned detection holds the corrected points.
+    returned detection holds the corrected points. ``source_path``: the photo, named (with its
+    sha256) in the calibration and in error messages.
 
     Raises:
-        ValueError (DetectionError included): unreadable image, no grid, too few points.
+        ValueError: the spacing is not positive, or the fit did not converge.
     """
-    img = read_image(path)
-    det = detect(img, target, grid=grid)
-    h, w = img.shape[:2]
+    w, h = det.image_size
+    where = f"{source_path}: " if source_path is not None else ""
     s = float(spacing) if spacing is not None else _local_spacing(det)
     if not (np.isfinite(s) and s > 0):
         raise ValueError(f"spacing must be positive, got {spacing!r}")
@@ -136,8 +147,8 @@ def calibrate_image(path, target="lines", grid=None, spacing=None, model="projec
         if r or res is None:
             res = fit(ideal, observed, model, image_size=(w, h), ideal_center=origin)
         if not res.success:
-            raise ValueError(f"{path}: the fit did not converge ({res.message})")
-        cal = Calibration.from_fit(res, (w, h), s, origin, source_path=path)
+            raise ValueError(f"{where}the fit did not converge ({res.message})")
+        cal = Calibration.from_fit(res, (w, h), s, origin, source_path=source_path)
         if r + 1 < rounds:  # blob centroids -> images of the dot centres, under the model so far
             observed = det.points - dot_centre_bias(cal, ideal, det.radius * s / det.spacing)
     if rounds > 1:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import compcal_gpu as cc
-from compcal_gpu.calibrate import calibrate_image
+from compcal_gpu.calibrate import calibrate_detection, calibrate_image, read_image
 from compcal_gpu.detect import DetectionError, detect
 from compcal_gpu.models import MODELS
 from compcal_gpu.render import RenderSpec, render
@@ -117,6 +117,22 @@ def test_orientation_i_right_j_down(rng):
     assert p[(1, 0)][0] > p[(0, 0)][0] and p[(0, 1)][1] > p[(0, 0)][1]
 
 
+def test_calibrate_detection_fits_one_detection_with_each_model(rng):
+    cal = random_cal(rng, 480, 360)
+    r = render(cal, RenderSpec("lines", (480, 360), 30.0, supersample=2))
+    det = detect(r.image, "lines")
+    runs = {m: calibrate_detection(det, m, spacing=30.0) for m in ("projective", "projective+k2", "auto")}
+    for m, run in runs.items():
+        assert run.fit.success and run.detection is det and run.calibration.source is None
+        assert run.calibration.spacing == 30.0 and len(run.ideal) == len(det.points)
+    assert runs["projective+k2"].fit.rms <= runs["projective"].fit.rms + 1e-12
+    # the image of the ideal points through the fitted model is where the detector put them
+    assert runs["projective"].fit.rms < 0.1
+    for bad in (0.0, -3.0, float("nan")):
+        with pytest.raises(ValueError, match="spacing must be positive"):
+            calibrate_detection(det, spacing=bad)
+
+
 def test_dots_detected_and_labelled(rng):
     cal = random_cal(rng, 640, 480)
     r = render(cal, RenderSpec("dots", (640, 480), 40.0, dot_radius=8, extent=(-7, 7, -5, 5), supersample=3))
@@ -153,31 +169,28 @@ def test_bad_target_name():
 def test_opencv_sample_chessboards(shared_data):
     files = sorted(glob.glob(str(shared_data / "opencv-samples" / "*.jpg")))
     assert len(files) == 26
-    rms = {}
+    rms, rms_k2 = {}, {}
     for f in files:
-        run = calibrate_image(f, "chessboard", (9, 6))
+        det = detect(read_image(f), "chessboard", grid=(9, 6))
+        run = calibrate_detection(det, source_path=f)
         assert len(run.detection.points) == 54
         assert run.detection.labeller.endswith("+symmetry")
-        rms[os.path.basename(f)] = run.fit.rms
-        if os.path.basename(f) == "left05.jpg":  # SB finds no board here: the classic detector's path
+        name = os.path.basename(f)
+        rms[name] = run.fit.rms
+        if name == "left05.jpg":  # SB finds no board here: the classic detector's path
             assert run.detection.labeller == "cv2.findChessboardCorners+symmetry"
+        # the same points with the r^4 term: never worse than projective
+        k2 = calibrate_detection(det, "projective+k2", source_path=f)
+        assert k2.fit.success and k2.fit.rms <= run.fit.rms + 1e-9
+        rms_k2[name] = k2.fit.rms
     # issue 3 asks for <= 0.25 px in every view; with the point-symmetric corners 24 of 26 views
     # meet it with one radial term (OpenCV's SB corners alone: 20 of 25 found, see
-    # bench/opencv_one_view.py); right08 and right12 need the lens's r^4 term (next test)
+    # bench/opencv_one_view.py); right08 and right12 need the lens's r^4 term (its reference k2
+    # is -0.11): projective+k2 takes every view to <= 0.25 px
     assert max(rms.values()) < 0.3
     assert sum(r <= 0.25 for r in rms.values()) >= 24, rms
     assert np.median(list(rms.values())) < 0.17
-
-
-def test_opencv_sample_chessboards_with_k2(shared_data):
-    # the right camera's lens has a strong r^4 term (its reference k2 is -0.11): projective+k2
-    # takes every view to <= 0.25 px and is never worse than projective
-    files = sorted(glob.glob(str(shared_data / "opencv-samples" / "*.jpg")))
-    for f in files:
-        base = calibrate_image(f, "chessboard", (9, 6))
-        run = calibrate_image(f, "chessboard", (9, 6), model="projective+k2")
-        assert run.fit.success and run.fit.rms <= base.fit.rms + 1e-9
-        assert run.fit.rms <= 0.25, (os.path.basename(f), run.fit.rms)
+    assert max(rms_k2.values()) <= 0.25, rms_k2
 
 
 def test_discorpy_line_grid(shared_data):
