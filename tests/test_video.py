@@ -98,6 +98,40 @@ def test_video_keeps_frames_timestamps_and_audio(tmp_path):
     assert not [f for f in os.listdir(tmp_path) if ".part" in f]
 
 
+SRT = "1\n00:00:00,000 --> 00:00:00,400\nfirst line\n\n2\n00:00:00,400 --> 00:00:01,100\nsecond line\n"
+
+
+def with_subtitles(src, dst, tmp_path):
+    """``src``'s streams and an SRT subtitle stream, packet for packet, into the Matroska file ``dst``."""
+    srt = tmp_path / "subs.srt"
+    srt.write_text(SRT)
+    with av.open(str(src)) as a, av.open(str(srt)) as b, av.open(str(dst), "w") as out:
+        pairs = [(c, s, out.add_stream_from_template(s)) for c in (a, b) for s in c.streams]
+        for c, s, o in pairs:
+            for p in c.demux(s):
+                if p.dts is not None:
+                    p.stream = o
+                    out.mux(p)
+
+
+def stream_packets(path, kind):
+    with av.open(str(path)) as c:
+        s = [t for t in c.streams if t.type == kind][0]
+        return [(p.pts, p.duration, bytes(p)) for p in c.demux(s) if p.dts is not None]
+
+
+def test_subtitle_and_audio_streams_are_copied_packet_for_packet(tmp_path):
+    clip, src, dst = tmp_path / "clip.mp4", tmp_path / "in.mkv", tmp_path / "out.mkv"
+    make_clip(clip, n=24)
+    with_subtitles(clip, src, tmp_path)
+    subs = stream_packets(src, "subtitle")
+    assert [b for _, _, b in subs] == [b"first line", b"second line"]
+    s = correct_video(src, dst, calibration(), VideoOptions(device="cpu"))
+    assert s.frames == 24
+    assert stream_packets(dst, "subtitle") == subs
+    assert stream_packets(dst, "audio") == stream_packets(src, "audio")
+
+
 def test_ten_bit_stays_ten_bit(tmp_path):
     src, dst = tmp_path / "in10.mkv", tmp_path / "out10.mkv"
     make_clip(src, n=8, pix_fmt="yuv420p10le", audio=False)
