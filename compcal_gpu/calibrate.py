@@ -8,7 +8,7 @@ import numpy as np
 
 from ._io import atomic_imwrite, atomic_output
 from .calibration import Calibration
-from .detect import Detection, detect
+from .detect import Detection, DetectionError, detect, grey_levels
 from .fitting import FitResult, fit
 
 __all__ = ["CalibrationRun", "auto_model", "calibrate_detection", "calibrate_image", "dot_centre_bias", "read_image", "table3", "write_report"]
@@ -114,7 +114,11 @@ def calibrate_image(path, target="lines", grid=None, spacing=None, model="projec
         ValueError (DetectionError included): unreadable image, no grid, too few points, no fit.
     """
     img = read_image(path)
-    return calibrate_detection(detect(img, target, grid=grid), model, spacing, source_path=path)
+    try:
+        det = detect(img, target, grid=grid)
+    except DetectionError as exc:
+        raise DetectionError(f"{path}: {exc}") from None
+    return calibrate_detection(det, model, spacing, source_path=path)
 
 
 def calibrate_detection(det: Detection, model="projective", spacing=None, source_path=None) -> CalibrationRun:
@@ -164,7 +168,7 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     from .correct import correct
 
     os.makedirs(out_dir, exist_ok=True)
-    img8 = image if image.dtype == np.uint8 else (image / (np.iinfo(image.dtype).max / 255.0)).astype(np.uint8)
+    img8 = image if image.dtype == np.uint8 else np.clip(grey_levels(image) + 0.5, 0, 255).astype(np.uint8)
     base = cv2.cvtColor(img8, cv2.COLOR_GRAY2BGR) if img8.ndim == 2 else img8[:, :, :3].copy()
     det, res = run.detection, run.fit
     overlay = base.copy()
@@ -182,7 +186,7 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
         cv2.arrowedLine(resid, a, b, (0, 0, 255), 1, cv2.LINE_AA, tipLength=0.3)
     cv2.putText(resid, f"residuals x{mag:.0f}, rms {res.rms:.3f} px, max {res.max:.3f} px", (10, 20),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 255), 1, cv2.LINE_AA)
-    corrected = correct(image, run.calibration, device=device)
+    corrected = correct(img8, run.calibration, device=device)  # an 8-bit preview, whatever the depth
     t3 = run.table3
     summary = "\n".join([
         f"source: {run.calibration.source['name']} (sha256 {run.calibration.source['sha256'][:16]}...)",

@@ -90,6 +90,25 @@ class Detection:
     stderr: np.ndarray = field(default_factory=lambda: np.empty(0))  # lines: (N,) px, see _refine_lines
 
 
+def grey_levels(a, dtype=None) -> np.ndarray:
+    """``a`` as float32 grey levels 0..255 (any shape): uint8 as it is, other integers scaled by
+    their type's maximum, floats (any range: 0..1, 0..255, HDR) by the 99.9th percentile of their
+    finite values, NaN and inf set to 0. ``dtype``: the type ``a`` was stored as, if it has been
+    converted since (say, averaged over channels)."""
+    dt = np.dtype(dtype if dtype is not None else np.asarray(a).dtype)
+    a = np.asarray(a).astype(np.float32)
+    if np.issubdtype(dt, np.integer) and dt != np.uint8:
+        a *= 255.0 / float(np.iinfo(dt).max)
+    elif np.issubdtype(dt, np.floating):
+        finite = np.isfinite(a)
+        if not finite.all():
+            a = np.where(finite, a, 0.0).astype(np.float32)
+        hi = float(np.percentile(a[finite], 99.9)) if finite.any() else 0.0
+        if hi > 0:
+            a *= 255.0 / hi
+    return a
+
+
 def _gray(image):
     import cv2
 
@@ -102,17 +121,16 @@ def _gray(image):
         raise ValueError(f"image must be (H, W) or (H, W, C), got shape {np.shape(image)}")
     if a.shape[0] < 16 or a.shape[1] < 16:
         raise ValueError(f"image too small for a grid: {a.shape[1]}x{a.shape[0]}")
-    a = a.astype(np.float32)
-    if np.issubdtype(np.asarray(image).dtype, np.integer) and np.asarray(image).dtype != np.uint8:
-        a *= 255.0 / float(np.iinfo(np.asarray(image).dtype).max)
-    return a
+    # the thresholds work in grey levels
+    return grey_levels(a, np.asarray(image).dtype)
 
 
 def detect(image, target="lines", *, grid=None, min_points=6) -> Detection:
     """Detect a grid target.
 
     Args:
-        image: (H, W) or (H, W, C) image (uint8, uint16 or float in 0..255).
+        image: (H, W) or (H, W, C) image: uint8, uint16 (scaled to 0..255) or float in any range
+            (its 99.9th percentile taken as white).
         target: ``"lines"``, ``"chessboard"`` or ``"dots"``.
         grid: (cols, rows) of inner corners, required for ``"chessboard"``; for ``"dots"``, the
             dot grid's (cols, rows) lets ``cv2.findCirclesGrid`` label a whole symmetric grid

@@ -133,6 +133,19 @@ def test_calibrate_detection_fits_one_detection_with_each_model(rng):
             calibrate_detection(det, spacing=bad)
 
 
+def test_float_images_in_any_range_detect_like_uint8(rng):
+    r = render(random_cal(rng, 480, 360), RenderSpec("lines", (480, 360), 30.0, supersample=2, noise=2))
+    ref = detect(r.image, "lines")
+    f = r.image.astype(np.float32) / 255.0
+    hdr = f * 40.0
+    hdr[5, 7] = np.nan
+    hdr[9, 3] = np.inf
+    for img in (f, hdr, np.dstack([f, f, f]).astype(np.float64)):
+        det = detect(img, "lines")
+        assert len(det.points) == len(ref.points)
+        np.testing.assert_allclose(det.points, ref.points, atol=0.02)
+
+
 def test_dots_detected_and_labelled(rng):
     cal = random_cal(rng, 640, 480)
     r = render(cal, RenderSpec("dots", (640, 480), 40.0, dot_radius=8, extent=(-7, 7, -5, 5), supersample=3))
@@ -221,6 +234,26 @@ def test_synth_then_calibrate_with_report(tmp_path):
     assert "(labelled by compcal)" in (tmp_path / "rep" / "summary.txt").read_text()
 
 
+def test_calibrate_and_report_a_float_tiff(tmp_path, rng):
+    # a float image in 0..1 (float TIFF / EXR convention): detected, fitted and previewed in 8 bits
+    import cv2
+
+    from compcal_gpu.calibrate import write_report
+
+    r = render(random_cal(rng, 480, 360), RenderSpec("lines", (480, 360), 30.0, supersample=2, noise=2))
+    path = tmp_path / "grid.tif"
+    cv2.imwrite(str(path), r.image.astype(np.float32) / 255.0)
+    run = calibrate_image(path, "lines")
+    assert run.fit.rms < 0.1
+    write_report(run, read_image(path), tmp_path / "rep", device="cpu")
+    prev = cv2.imread(str(tmp_path / "rep" / "corrected.png"), cv2.IMREAD_UNCHANGED)
+    # the preview shows the float range with its 99.9th percentile as white
+    f = r.image.astype(np.float32) / 255.0
+    shown = np.clip(f * (255.0 / np.percentile(f, 99.9)) + 0.5, 0, 255).astype(np.uint8)
+    want = cc.correct(shown, run.calibration, device="cpu")
+    assert prev.dtype == np.uint8 and prev.max() == 255 and np.abs(prev.astype(int) - want).max() <= 1
+
+
 def test_synth_and_calibrate_with_k2(tmp_path):
     # a lens with an r^4 term: synth renders it, calibrate --model projective+k2 recovers the truth
     img = tmp_path / "grid.png"
@@ -261,6 +294,7 @@ def test_calibrate_unreadable_and_gridless_images_exit_2(tmp_path):
     cv2.imwrite(str(blank), np.full((120, 160), 200, np.uint8))
     p = compcal("calibrate", str(blank), "-o", str(tmp_path / "c.json"))
     assert p.returncode == 2 and p.stderr.startswith("compcal: error:") and p.stderr.count("\n") == 1
+    assert "blank.png: " in p.stderr  # the one line names the file
     assert not (tmp_path / "c.json").exists()
     p = compcal("calibrate", str(tmp_path / "missing.png"), "-o", str(tmp_path / "c.json"))
     assert p.returncode == 2 and "missing.png: no such file" in p.stderr
