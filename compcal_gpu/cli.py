@@ -157,6 +157,8 @@ def _cmd_video(args) -> int:
                         decoder=args.decoder)
     progress = Progress(probe_frames(args.input), "frames", quiet=args.quiet, label="video: ")
     s = correct_video(args.input, args.output, cal, opts, progress)
+    for d in s.dropped:
+        print(f"compcal: warning: {s.dst}: not copied: {d}", file=sys.stderr)
     if s.error:
         kept = f"kept {s.frames} corrected frames in {s.dst}" if s.written else "no output written"
         print(f"compcal: error: {s.error}; {kept}", file=sys.stderr)

@@ -22,7 +22,7 @@ import os
 import queue
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -87,6 +87,7 @@ class VideoSummary:
     kernel_s: float = 0.0
     error: str | None = None  # truncated / corrupt input
     written: bool = False
+    dropped: list = field(default_factory=list)  # streams the output container cannot hold, with why
 
     @property
     def fps(self) -> float:
@@ -109,9 +110,22 @@ def _expected_frames(container, v):
         return None
     if v.duration:
         return int(round(float(v.duration * v.time_base * rate)))
-    if container.duration:
+    own = _tag_seconds(v.metadata.get("DURATION"))  # Matroska's per-stream duration tag
+    if own is not None:
+        return int(round(own * float(rate)))
+    if container.duration:  # the longest stream's: audio or subtitles may run longer
         return int(round(container.duration / 1e6 * float(rate)))
     return None
+
+
+def _tag_seconds(text):
+    """Seconds of a duration tag "HH:MM:SS.fraction" (as Matroska muxers write it), else None."""
+    try:
+        h, m, sec = str(text).split(":")
+        out = int(h) * 3600 + int(m) * 60 + float(sec)
+    except (TypeError, ValueError):
+        return None
+    return out if out > 0 else None
 
 
 def probe_frames(path):
@@ -317,9 +331,12 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         if hw is not None:
             summary.decoder, pix_fmt = "gpu", hw_fmt  # NVDEC's frames come down as NV12
         tmp = partial_path(dst)  # renamed at the end, kept or removed by the rules above
-        out = av.open(tmp, "w", format=inp.format.name.split(",")[0] if not os.path.splitext(dst)[1] else None)
         rate = vin.average_rate or vin.guessed_rate or 25
-        vout = out.add_stream(enc, rate=rate)
+        try:
+            out = av.open(tmp, "w", format=inp.format.name.split(",")[0] if not os.path.splitext(dst)[1] else None)
+            vout = out.add_stream(enc, rate=rate)
+        except (ValueError, av.error.FFmpegError) as exc:
+            raise VideoError(f"{dst}: cannot write {enc} video to this kind of file ({exc})") from None
         vout.width, vout.height = w, h
         supported = [f.name for f in (av.codec.Codec(enc, "w").video_formats or [])]
         vout.pix_fmt = pix_fmt if (not supported or pix_fmt in supported) else (
@@ -344,8 +361,8 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
             if s.index != vin.index and s.type in ("audio", "subtitle", "data"):
                 try:
                     copies[s.index] = out.add_stream_from_template(s)
-                except (ValueError, av.error.FFmpegError):
-                    pass  # a stream the output container cannot hold
+                except (ValueError, av.error.FFmpegError) as exc:  # the output container cannot hold it
+                    summary.dropped.append(f"stream {s.index} ({s.type}, {s.codec_context.name}): {exc}")
         full_range = cc_in.color_range == 2 or cc_in.pix_fmt == "yuvj420p"
         corrector = _FrameCorrector(calibration, pix_fmt, w, h, opts, full_range, vout.pix_fmt)
         summary.path, summary.pix_fmt, summary.codec = corrector.path, vout.pix_fmt, enc

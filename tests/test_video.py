@@ -106,11 +106,11 @@ def with_subtitles(src, dst, tmp_path):
     srt = tmp_path / "subs.srt"
     srt.write_text(SRT)
     with av.open(str(src)) as a, av.open(str(srt)) as b, av.open(str(dst), "w") as out:
-        pairs = [(c, s, out.add_stream_from_template(s)) for c in (a, b) for s in c.streams]
-        for c, s, o in pairs:
-            for p in c.demux(s):
+        to = [{s.index: out.add_stream_from_template(s) for s in c.streams} for c in (a, b)]
+        for c, streams in zip((a, b), to):  # one pass over each input (a second demux would start at its end)
+            for p in c.demux():
                 if p.dts is not None:
-                    p.stream = o
+                    p.stream = streams[p.stream.index]
                     out.mux(p)
 
 
@@ -120,16 +120,26 @@ def stream_packets(path, kind):
         return [(p.pts, p.duration, bytes(p)) for p in c.demux(s) if p.dts is not None]
 
 
-def test_subtitle_and_audio_streams_are_copied_packet_for_packet(tmp_path):
+def test_subtitle_and_audio_streams_are_copied_packet_for_packet(tmp_path, capsys):
     clip, src, dst = tmp_path / "clip.mp4", tmp_path / "in.mkv", tmp_path / "out.mkv"
-    make_clip(clip, n=24)
+    make_clip(clip, n=12)  # half a second of video; the subtitles run to 1.1 s
     with_subtitles(clip, src, tmp_path)
-    subs = stream_packets(src, "subtitle")
-    assert [b for _, _, b in subs] == [b"first line", b"second line"]
+    subs, audio = stream_packets(src, "subtitle"), stream_packets(src, "audio")
+    assert [b for _, _, b in subs] == [b"first line", b"second line"] and len(audio) > 10
     s = correct_video(src, dst, calibration(), VideoOptions(device="cpu"))
-    assert s.frames == 24
+    # the frame count expected comes from the video stream's own duration tag (0.5 s, give or
+    # take a frame), not the container's (1.1 s), so nothing is called truncated
+    assert s.frames == 12 and abs(s.expected - 12) <= 1 and s.error is None and not s.dropped
     assert stream_packets(dst, "subtitle") == subs
-    assert stream_packets(dst, "audio") == stream_packets(src, "audio")
+    assert stream_packets(dst, "audio") == audio
+    # MP4 cannot hold SRT: the audio is still copied, the subtitle stream is named as not copied
+    cal_path = tmp_path / "c.json"
+    calibration().save(cal_path)
+    assert main(["video", str(src), "-c", str(cal_path), "-o", str(tmp_path / "out.mp4"), "--device", "cpu",
+                 "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "out.mp4: not copied: stream 2 (subtitle, srt)" in err, err
+    assert stream_packets(tmp_path / "out.mp4", "audio")[-1][2] == audio[-1][2]
 
 
 def test_ten_bit_stays_ten_bit(tmp_path):
@@ -200,6 +210,13 @@ def test_unreadable_or_mismatched_video_is_a_one_line_error(tmp_path, capsys):
     assert main(["video", str(tmp_path / "ok.mp4"), "-c", str(tmp_path / "c.json"), "-o",
                  str(tmp_path / "keep.mp4"), "--device", "cpu"]) == 2
     assert (tmp_path / "keep.mp4").read_bytes() == b"precious"
+    capsys.readouterr()
+    # an output whose container cannot take the video: one line naming it, no file left behind
+    assert main(["video", str(tmp_path / "ok.mp4"), "-c", str(tmp_path / "c.json"), "-o",
+                 str(tmp_path / "o.png"), "--device", "cpu"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "o.png: cannot write libx264 video" in err, err
+    assert sorted(os.listdir(tmp_path)) == ["c.json", "junk.mp4", "keep.mp4", "ok.mp4", "other.json"]
 
 
 @pytest.mark.parametrize("fmt, layout, dtype", [("yuv420p", "i420", np.uint8), ("nv12", "nv12", np.uint8),
