@@ -326,7 +326,10 @@ def correct(frames, calibration, device=None, **options):
 
     Args:
         frames: (H, W), (H, W, C) or (N, H, W, C) numpy array (uint8, uint16, float32 or float16;
-            C in 1..4), or a Warp array (N, H, W, C) already on a device.
+            C in 1..4), or a Warp array (N, H, W, C) already on a device. Any size: the model's
+            pixel coordinates are used as they are, so frames of another size than the
+            calibration's (``calibration.size``) are not rejected here (``compcal correct`` and
+            ``compcal video`` refuse such files, and crops or tiles are the caller's to offset).
         calibration: a :class:`Calibration`, or a list of N for per-frame coefficients.
         device: Warp device or name; None: the Warp array's own device, else CUDA when present,
             else CPU.
