@@ -10,6 +10,7 @@ from ._io import atomic_imwrite, atomic_output
 from .calibration import Calibration
 from .detect import Detection, DetectionError, detect, grey_levels
 from .fitting import FitResult, fit
+from .pictures import as_bgr, draw_crosses, side_by_side
 
 __all__ = ["CalibrationRun", "auto_model", "calibrate_detection", "calibrate_image", "dot_centre_bias", "read_image", "table3", "write_report"]
 
@@ -162,14 +163,15 @@ def calibrate_detection(det: Detection, model="projective", spacing=None, source
 
 def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     """Pictures and a summary: detected points with labels, magnified residual vectors, the
-    corrected preview and ``summary.txt``. Returns the paths written (each atomically)."""
+    corrected preview, before and after side by side (the after with the ideal lattice's points as
+    crosses, where the corrected grid's points should sit) and ``summary.txt``. Returns the paths written (each atomically)."""
     import cv2
 
     from .correct import correct
 
     os.makedirs(out_dir, exist_ok=True)
     img8 = image if image.dtype == np.uint8 else np.clip(grey_levels(image) + 0.5, 0, 255).astype(np.uint8)
-    base = cv2.cvtColor(img8, cv2.COLOR_GRAY2BGR) if img8.ndim == 2 else img8[:, :, :3].copy()
+    base = as_bgr(img8)
     det, res = run.detection, run.fit
     overlay = base.copy()
     for (i, j), p in zip(det.indices, det.points):
@@ -187,6 +189,8 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     cv2.putText(resid, f"residuals x{mag:.0f}, rms {res.rms:.3f} px, max {res.max:.3f} px", (10, 20),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 255), 1, cv2.LINE_AA)
     corrected = correct(img8, run.calibration, device=device)  # an 8-bit preview, whatever the depth
+    # the check: in the corrected image the grid's points should sit on the ideal lattice (crosses)
+    check = draw_crosses(as_bgr(corrected), run.ideal, size=max(3, int(0.15 * run.calibration.spacing)))
     t3 = run.table3
     summary = "\n".join([
         f"source: {run.calibration.source['name']} (sha256 {run.calibration.source['sha256'][:16]}...)",
@@ -199,7 +203,10 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
         "max {ratio_max:.2f} %".format(**t3),
         "", res.summary(), ""])
     paths = []
-    for name, pic in (("detected.png", overlay), ("residuals.png", resid), ("corrected.png", corrected)):
+    pics = (("detected.png", overlay), ("residuals.png", resid), ("corrected.png", corrected),
+            ("before_after.png", side_by_side(base, check, ("before", "after (+ ideal grid)"),
+                                              half=base.shape[1] > 960)))
+    for name, pic in pics:
         path = os.path.join(out_dir, name)
         atomic_imwrite(path, pic)
         paths.append(path)

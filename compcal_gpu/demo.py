@@ -18,6 +18,7 @@ import numpy as np
 from ._io import atomic_imwrite, atomic_output
 from .calibration import Calibration
 from .models import MODELS
+from .pictures import side_by_side
 
 __all__ = ["run_demo", "scene_image", "photograph"]
 
@@ -80,17 +81,6 @@ def _psnr(a, b, mask):
     d = (a.astype(np.float64) - b.astype(np.float64))[mask]
     mse = float(np.mean(d ** 2))
     return float("inf") if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
-
-
-def _side_by_side(a, b, labels):
-    import cv2
-
-    pics = []
-    for img, label in zip((a, b), labels):
-        small = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
-        cv2.putText(small, label, (12, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (0, 0, 255), 2, cv2.LINE_AA)
-        pics.append(small)
-    return np.concatenate(pics, axis=1)
 
 
 def _make_clip(path, maps, frames, fps=24):
@@ -163,7 +153,7 @@ def run_demo(out_dir, device=None, frames=36, log=print) -> dict:
     valid &= correct(photograph(np.full((h, w, 1), 255, np.uint8), maps), run.calibration, device=dev) == 255
     psnr_before, psnr_after = _psnr(photo, scene, valid), _psnr(fixed, scene, valid)
     for name, img in (("scene_distorted.png", photo), ("scene_corrected.png", fixed),
-                      ("before_after.png", _side_by_side(photo, fixed, ("before", "after")))):
+                      ("before_after.png", side_by_side(photo, fixed, ("before", "after")))):
         atomic_imwrite(os.path.join(out_dir, name), img)
     log(f"3. corrected a scene photo on {dev} in {1e3 * t_corr:.0f} ms: PSNR against the undistorted scene "
         f"{psnr_before:.1f} dB before, {psnr_after:.1f} dB after -> before_after.png")
@@ -185,7 +175,7 @@ def run_demo(out_dir, device=None, frames=36, log=print) -> dict:
             last = [f for f in c.decode(video=0)][-1].to_ndarray(format="bgr24")
         with av.open(clip) as c:
             first = [f for f in c.decode(video=0)][-1].to_ndarray(format="bgr24")
-        atomic_imwrite(os.path.join(out_dir, "clip_before_after.png"), _side_by_side(first, last, ("before", "after")))
+        atomic_imwrite(os.path.join(out_dir, "clip_before_after.png"), side_by_side(first, last, ("before", "after")))
         log(f"4. corrected a {s.frames}-frame clip ({s.path} planes, audio copied) at {s.fps:.0f} fps -> "
             f"{fixed_clip}")
         result.update(clip_frames=s.frames, clip_fps=s.fps)

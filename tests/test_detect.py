@@ -229,9 +229,19 @@ def test_synth_then_calibrate_with_report(tmp_path):
     assert "Table 3" in p.stdout
     cal = cc.Calibration.load(out)
     assert cal.fit["rms"] < 0.1 and cal.source["name"] == "grid.png"
-    assert sorted(f.name for f in (tmp_path / "rep").iterdir()) == ["corrected.png", "detected.png", "residuals.png",
-                                                                    "summary.txt"]
+    assert sorted(f.name for f in (tmp_path / "rep").iterdir()) == ["before_after.png", "corrected.png", "detected.png",
+                                                                    "residuals.png", "summary.txt"]
     assert "(labelled by compcal)" in (tmp_path / "rep" / "summary.txt").read_text()
+    import cv2
+
+    both = cv2.imread(str(tmp_path / "rep" / "before_after.png"))
+    assert both.shape == (480, 1280, 3)  # full size up to 960 px wide
+    # what the "after" half shows: the corrected grid's dark crossings sit on the ideal lattice
+    fixed = cv2.imread(str(tmp_path / "rep" / "corrected.png"), cv2.IMREAD_GRAYSCALE).astype(float)
+    run = cc.calibrate_image(img, "lines")
+    at = np.rint(run.ideal).astype(int)
+    inside = (at[:, 0] >= 0) & (at[:, 0] < 640) & (at[:, 1] >= 0) & (at[:, 1] < 480)
+    assert inside.sum() > 100 and fixed[at[inside, 1], at[inside, 0]].mean() < 0.5 * fixed.mean()
 
 
 def test_calibrate_and_report_a_float_tiff(tmp_path, rng):
