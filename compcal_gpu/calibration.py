@@ -138,6 +138,30 @@ class Calibration:
         """Distorted-image radius around (xc, yc) inside which :meth:`undistort` is defined."""
         return float(radial_limit(self.model, self.params)[1])
 
+    def folded_fraction(self, size=None, samples: int = 64) -> float:
+        """Fraction of an output frame (``size`` (width, height) of ideal pixels, default the
+        calibration's) where the forward map folds: its Jacobian's determinant, by central
+        differences on a ``samples`` x ``samples`` grid, has not the sign it has at the frame's
+        centre (or is not finite) and the point lands inside the photo (``self.size``). There a
+        correction shows the photo mirrored: a fit extrapolated far beyond its points, or a lens
+        term of the wrong sign. 0.0 for a sane model."""
+        w, h = (int(v) for v in (size if size is not None else self.size))
+        n = max(2, int(samples))
+        gx, gy = np.meshgrid(np.linspace(0.0, w - 1.0, n), np.linspace(0.0, h - 1.0, n))
+        pts = np.column_stack([np.append(gx.ravel(), (w - 1) / 2.0), np.append(gy.ravel(), (h - 1) / 2.0)])
+        d = 0.5
+        with np.errstate(all="ignore"):
+            jx = (self.distort(pts + [d, 0.0]) - self.distort(pts - [d, 0.0])) / (2 * d)
+            jy = (self.distort(pts + [0.0, d]) - self.distort(pts - [0.0, d])) / (2 * d)
+            det = jx[:, 0] * jy[:, 1] - jx[:, 1] * jy[:, 0]
+            at = self.distort(pts[:-1])
+        sign = np.sign(det[-1]) if np.isfinite(det[-1]) and det[-1] != 0 else 1.0
+        folded = ~np.isfinite(det[:-1]) | (det[:-1] * sign <= 0)
+        # only where the fold lands inside the photo does the correction show anything of it
+        iw, ih = self.size
+        inside = (at[:, 0] > -1) & (at[:, 0] < iw) & (at[:, 1] > -1) & (at[:, 1] < ih)
+        return float((folded & inside).mean())
+
     # -- files ------------------------------------------------------------------------------
     def to_dict(self) -> dict:
         from . import __version__

@@ -58,10 +58,21 @@ def _parent(path):
     os.makedirs(folder, exist_ok=True)
 
 
+def _warn_fold(cal, name, what="all") -> None:
+    """A warning line where the correction's forward map folds inside the frame."""
+    f = (cal.lens_only() if what == "lens" else cal).folded_fraction()
+    if f > 0:
+        w, h = cal.size
+        print(f"compcal: warning: {name}: the model folds over {100 * f:.1f} % of the {w}x{h} frame (the "
+              f"correction shows the image mirrored there); a grid that covers more of the frame extends "
+              f"the fit", file=sys.stderr)
+
+
 def _cmd_calibrate(args) -> int:
     from .calibrate import calibrate_image, write_report
 
     run = calibrate_image(args.image, args.target, args.grid, args.spacing, args.model)
+    _warn_fold(run.calibration, args.image)
     _parent(args.output)
     run.calibration.save(args.output)
     r, t3 = run.fit, run.table3
@@ -115,6 +126,7 @@ def _cmd_correct(args) -> int:
     from .progress import Progress
 
     cal = Calibration.load(args.calibration)
+    _warn_fold(cal, args.calibration, args.what)
     opts = BatchOptions(batch=args.batch, jobs=args.jobs, device=args.device, interp=args.interp, border=args.border,
                         fill=args.fill, what=args.what, mode=args.mode, quality=args.quality,
                         metadata=not args.no_metadata, codecs=args.codecs, host_encode=args.host_encode,
@@ -150,6 +162,7 @@ def _cmd_video(args) -> int:
     from .video import VideoOptions, correct_video, probe_frames
 
     cal = Calibration.load(args.calibration)
+    _warn_fold(cal, args.calibration, args.what)
     if os.path.exists(args.output) and not args.overwrite:
         raise ValueError(f"{args.output}: exists already; pass --overwrite")
     opts = VideoOptions(codec=args.codec, crf=args.crf, preset=args.preset, batch=args.batch, device=args.device,

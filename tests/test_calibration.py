@@ -233,3 +233,37 @@ def test_point_arguments_are_validated():
         cal.distort(np.zeros((3, 3)))
     with pytest.raises(ValueError, match="NaN or inf"):
         cal.undistort([[np.nan, 1.0]])
+
+
+@pytest.mark.parametrize("k", [-1e-5, -6e-5, -1e-4])
+def test_folded_fraction_matches_the_radial_fold(k):
+    # pure radial model about the frame's centre: the map r -> r (1 + k r^2) folds beyond
+    # r = 1 / sqrt(-3 k); the fraction counts grid points beyond it whose image lies inside the photo
+    w, h, n = 160, 120, 64
+    cx, cy = (w - 1) / 2, (h - 1) / 2
+    cal = cc.Calibration("radial", MODELS["radial"].pack({"k": k, "xc": cx, "yc": cy}), (w, h))
+    gx, gy = np.meshgrid(np.linspace(0, w - 1, n), np.linspace(0, h - 1, n))
+    r2 = (gx - cx) ** 2 + (gy - cy) ** 2
+    s = 1 + k * r2
+    xd, yd = cx + (gx - cx) * s, cy + (gy - cy) * s
+    inside = (xd > -1) & (xd < w) & (yd > -1) & (yd < h)
+    want = np.mean((r2 > 1 / (-3 * k)) & inside)
+    assert abs(cal.folded_fraction(samples=n) - want) <= 2.0 / n ** 2  # a point or two on the fold itself
+    assert (want > 0) == (k < -2e-5)
+
+
+def test_folded_calibration_is_a_warning_on_the_command_line(tmp_path, capsys):
+    from compcal_gpu.cli import main
+
+    (tmp_path / "in").mkdir()
+    cv2.imwrite(str(tmp_path / "in" / "a.png"), np.full((120, 160, 3), 90, np.uint8))
+    m = MODELS["radial"]
+    cc.Calibration("radial", m.pack({"k": -1e-4, "xc": 79.5, "yc": 59.5}), (160, 120)).save(tmp_path / "fold.json")
+    cc.Calibration("radial", m.pack({"k": -1e-5, "xc": 79.5, "yc": 59.5}), (160, 120)).save(tmp_path / "ok.json")
+    assert main(["correct", str(tmp_path / "in" / "a.png"), "-c", str(tmp_path / "ok.json"), "-o", str(tmp_path / "o1"),
+                 "--device", "cpu", "--quiet"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    assert main(["correct", str(tmp_path / "in" / "a.png"), "-c", str(tmp_path / "fold.json"), "-o", str(tmp_path / "o2"),
+                 "--device", "cpu", "--quiet"]) == 0
+    err = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(err) == 1 and "fold.json: the model folds over" in err[0] and "160x120" in err[0]
