@@ -142,9 +142,10 @@ class Calibration:
         """Fraction of an output frame (``size`` (width, height) of ideal pixels, default the
         calibration's) where the forward map folds: its Jacobian's determinant, by central
         differences on a ``samples`` x ``samples`` grid, has not the sign it has at the frame's
-        centre (or is not finite) and the point lands inside the photo (``self.size``). There a
-        correction shows the photo mirrored: a fit extrapolated far beyond its points, or a lens
-        term of the wrong sign. 0.0 for a sane model."""
+        centre (or is not finite) and the point lands inside the photo (``self.size``): there the
+        map would show the photo mirrored, so the correction treats such pixels as outside
+        (:func:`compcal_gpu.inverse.has_image`). A fit extrapolated far beyond its points, or a
+        lens term of the wrong sign. 0.0 for a sane model."""
         w, h = (int(v) for v in (size if size is not None else self.size))
         n = max(2, int(samples))
         gx, gy = np.meshgrid(np.linspace(0.0, w - 1.0, n), np.linspace(0.0, h - 1.0, n))

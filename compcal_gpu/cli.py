@@ -63,9 +63,9 @@ def _warn_fold(cal, name, what="all") -> None:
     f = (cal.lens_only() if what == "lens" else cal).folded_fraction()
     if f > 0:
         w, h = cal.size
-        print(f"compcal: warning: {name}: the model folds over {100 * f:.1f} % of the {w}x{h} frame (the "
-              f"correction shows the image mirrored there); a grid that covers more of the frame extends "
-              f"the fit", file=sys.stderr)
+        print(f"compcal: warning: {name}: the model folds over {100 * f:.1f} % of the {w}x{h} frame (no "
+              f"image there: the correction fills it like pixels outside the photo); a grid that covers more "
+              f"of the frame extends the fit", file=sys.stderr)
 
 
 def _cmd_calibrate(args) -> int:

@@ -15,6 +15,7 @@ import numpy as np
 from ._kernels import kernels_module
 from .calibration import Calibration
 from .geometry import MODES, OutputGeometry, output_geometry
+from .inverse import radial_fold
 from .models import K2, K3
 
 __all__ = ["Corrector", "Yuv420Corrector", "correct", "correct_yuv420", "resolve_device", "kernel_rows", "INTERPS", "BORDERS", "WHATS"]
@@ -59,7 +60,7 @@ def _dtypes():
 
 
 def kernel_rows(calibrations, geometry: OutputGeometry, sub=1, off=(0.0, 0.0)) -> np.ndarray:
-    """Folded coefficient rows (M, 21) float32 for :func:`kernels.remap.map_position`.
+    """Folded coefficient rows (M, 22) float32 for :func:`kernels.remap.map_position`.
 
     Folds, in float64, the output geometry (output pixel -> ideal point), the plane subsampling
     (plane pixel x -> luma pixel ``x * sub + off``, and back) and each model's planar part into
@@ -92,9 +93,30 @@ def kernel_rows(calibrations, geometry: OutputGeometry, sub=1, off=(0.0, 0.0)) -
             beta_v = np.array([b1, b2, b3]) @ t
         if not cal.model.has_radial:
             k = k2 = k3 = 0.0
+        fold = radial_fold(k, k2, k3)  # u is in luma pixels from the centre, like the model's radius
         rows.append(np.concatenate([alpha_u, beta_u, alpha_v, beta_v, gamma,
-                                    [k, (xc - off[0]) / sub, (yc - off[1]) / sub, k2, 1.0 / sub, k3]]))
+                                    [k, (xc - off[0]) / sub, (yc - off[1]) / sub, k2, 1.0 / sub, k3,
+                                     fold * fold if np.isfinite(fold) else np.inf]]))
     return np.asarray(rows, dtype=np.float32)
+
+
+def reaches_no_image(rows, size) -> bool:
+    """Does any output pixel of a plane of ``size`` (width, height) under these kernel ``rows``
+    ((M, 22), :func:`kernel_rows`) reach where the model has no image (the horizon, or within 10 %
+    of the radial fold's radius)? Sampled in float64 on a 65 x 65 grid with the corners (where a
+    projective row's denominator, linear, and radius, convex, take their extremes)."""
+    w, h = (int(v) for v in size)
+    gx, gy = np.meshgrid(np.linspace(0.0, w - 1.0, 65), np.linspace(0.0, h - 1.0, 65))
+    x = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)])
+    for r in np.asarray(rows, dtype=np.float64):
+        den = r[12:15] @ x
+        if np.any(den <= 0):
+            return True
+        u = r[0:3] @ x + (r[3:6] @ x) / den
+        v = r[6:9] @ x + (r[9:12] @ x) / den
+        if np.any(u * u + v * v >= 0.81 * r[21]):
+            return True
+    return False
 
 
 @dataclass
@@ -197,7 +219,7 @@ class Corrector:
         self.block_dim = int(self.block_dim or 256)
 
     def set_rows(self, rows: np.ndarray):
-        """Use these kernel coefficient rows ((1 or N, 21), see :func:`kernel_rows`) from now on."""
+        """Use these kernel coefficient rows ((1 or N, 22), see :func:`kernel_rows`) from now on."""
         wp = _wp()
         self.rows = np.asarray(rows, dtype=np.float32)
         self.coef = wp.array(self.rows, dtype=wp.float32, device=self.device)
@@ -215,8 +237,9 @@ class Corrector:
         extended = bool(np.any(self.rows[:, [rm.COL_K2, rm.COL_K3]] != 0))
         radial = extended or bool(np.any(self.rows[:, rm.COL_K] != 0))
         lanes, strip, frac = strip_u8.LANES, int(self.strip), self.fast_frac
+        guard = reaches_no_image(self.rows, self.geometry.size)
         self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, strip, bool(self.per_frame), radial,
-                                              extended)
+                                              extended, guard)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(
             lambda rows_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac))

@@ -20,7 +20,7 @@ import numpy as np
 from .homography import params_to_homography
 from .models import K2, K3, MODELS, Model, planar_only
 
-__all__ = ["before_fold", "radial_fold", "radial_limit", "radial_valid_radius", "invert_radial",
+__all__ = ["before_fold", "has_image", "radial_fold", "radial_limit", "radial_valid_radius", "invert_radial",
            "undistort_points"]
 
 
@@ -38,6 +38,23 @@ def radial_fold(k: float, k2: float = 0.0, k3: float = 0.0) -> float:
     roots = np.roots(c) * x0
     real = roots[(np.abs(roots.imag) <= 1e-9 * np.abs(roots)) & (roots.real > 0)].real
     return float(np.sqrt(real.min())) if real.size else np.inf
+
+
+def has_image(model: Model, params, points) -> np.ndarray:
+    """(N,) bool: which ideal points (N, 2) the model maps to an image point: in front of the
+    planar part's horizon (denominator ``c1 x + c2 y + 1 > 0``) and inside the radial part's first
+    fold (:func:`radial_fold`; beyond it the map turns back). The correction kernels treat the
+    others as outside the input (:mod:`kernels.remap`)."""
+    pts = np.asarray(points, dtype=np.float64)
+    full = model.expand(params)
+    with np.errstate(all="ignore"):
+        ok = pts @ full[9:11] + 1.0 > 0
+        if model.has_radial:
+            fold = radial_fold(full[0], full[K2], full[K3])
+            if np.isfinite(fold):
+                u = model.forward(model.restrict(planar_only(full)), pts) - full[1:3]
+                ok &= np.einsum("ij,ij->i", u, u) < fold * fold
+    return ok
 
 
 def _radial_g(r, k, k2, k3):

@@ -29,7 +29,8 @@ def _ideal_grid(geom):
 
 def remap_maps(cal: Calibration, input_size, output_size=None, mode="same", scale=None, origin=None, what="all"):
     """``(map_x, map_y)``, each (Ho, Wo) float32, for ``cv2.remap(img, map_x, map_y, ...)``: the
-    input position that each output pixel samples (computed in float64).
+    input position that each output pixel samples (computed in float64); -1 where the model has
+    no image (beyond its radial fold or horizon: outside, as the kernels treat it).
 
     Args:
         cal: the calibration.
@@ -38,9 +39,21 @@ def remap_maps(cal: Calibration, input_size, output_size=None, mode="same", scal
     """
     model, params = _lens_only(cal, what)
     geom = output_geometry(model, params, input_size, output_size, mode, scale, origin)
-    d = model.forward(params, _ideal_grid(geom))
+    d, _ = _forward_or_outside(model, params, _ideal_grid(geom))
     wo, ho = geom.size
     return d[:, 0].reshape(ho, wo).astype(np.float32), d[:, 1].reshape(ho, wo).astype(np.float32)
+
+
+def _forward_or_outside(model, params, ideal):
+    """(the forward map of ideal points (N, 2) with -1, outside the input, where the model has no
+    image, as the kernels treat those pixels; the (N,) mask of the others), see
+    :func:`compcal_gpu.inverse.has_image`."""
+    from .inverse import has_image
+
+    d = model.forward(params, ideal)
+    ok = has_image(model, params, ideal)
+    d[~ok] = -1.0
+    return d, ok
 
 
 def stmap(cal: Calibration, input_size, direction="forward", output_size=None, mode="same", scale=None,
@@ -49,7 +62,7 @@ def stmap(cal: Calibration, input_size, direction="forward", output_size=None, m
     (origin bottom-left, pixel centres), B = 0.
 
     ``direction="forward"`` (the undistorting map): an image of the output size whose pixels hold
-    the input UV to sample. ``direction="backward"`` (the redistorting map): an image of the input
+    the input UV to sample (-1 where the model has no image). ``direction="backward"`` (the redistorting map): an image of the input
     size whose pixels hold the output UV where that input pixel lands; pixels with no ideal
     position (beyond the radial model's valid radius) hold -1.
     """
@@ -58,8 +71,9 @@ def stmap(cal: Calibration, input_size, direction="forward", output_size=None, m
     geom = output_geometry(model, params, (w, h), output_size, mode, scale, origin)
     wo, ho = geom.size
     if direction == "forward":
-        d = model.forward(params, _ideal_grid(geom))
+        d, ok = _forward_or_outside(model, params, _ideal_grid(geom))
         uv = np.column_stack([(d[:, 0] + 0.5) / w, 1.0 - (d[:, 1] + 0.5) / h])
+        uv[~ok] = -1.0
         shape = (ho, wo)
     elif direction == "backward":
         from .inverse import radial_limit, undistort_points

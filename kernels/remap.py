@@ -14,9 +14,14 @@ For every output pixel (xo, yo) of every frame n the kernel
 No per-pixel map is stored. Kernels are specialised at build time (dtype, channels,
 interpolation, border) by :func:`get_kernel`, so the inner loops carry no run-time branches.
 
-Coefficient rows (``wp.array2d(dtype=float32)``, one row per batch or per frame), 21 floats:
-``[alpha_u(3), beta_u(3), alpha_v(3), beta_v(3), gamma(3), k, xc', yc', k2, q, k3]`` (see
+Coefficient rows (``wp.array2d(dtype=float32)``, one row per batch or per frame), 22 floats:
+``[alpha_u(3), beta_u(3), alpha_v(3), beta_v(3), gamma(3), k, xc', yc', k2, q, k3, fold2]`` (see
 :func:`map_position`).
+
+Where the model has no image, the map gives NaN, which every kernel treats as a position outside
+the input (the border policy applies): beyond the radial part's first fold (``r2 >= fold2``,
+where the map turns back and would show the photo mirrored) and on or behind the horizon of the
+planar part (``gamma.X <= 0``).
 """
 
 import functools
@@ -33,9 +38,9 @@ LEAN = {"grid_stride": False} if "grid_stride" in inspect.signature(wp.kernel).p
 
 #: Row layout of the coefficient array: its length and the columns the host reads by name (the
 #: kernels' :func:`load_coef` is the layout's definition).
-COEF_LEN = 21
+COEF_LEN = 22
 COLS_ALPHA = (0, 1, 2, 6, 7, 8)  # alpha_u, alpha_v: zero for the projective family
-COL_K, COL_CX, COL_CY, COL_K2, COL_Q, COL_K3 = 15, 16, 17, 18, 19, 20
+COL_K, COL_CX, COL_CY, COL_K2, COL_Q, COL_K3, COL_FOLD2 = 15, 16, 17, 18, 19, 20, 21
 INTERPS = ("bilinear", "bicubic")
 BORDERS = ("constant", "replicate", "reflect")
 
@@ -55,6 +60,7 @@ class Coef:
     k2: float
     q: float
     k3: float
+    fold2: float  # squared radius (of u) of the radial part's first fold; inf where it has none
 
 
 @wp.func
@@ -72,17 +78,19 @@ def load_coef(cf: wp.array2d(dtype=wp.float32), r: int) -> Coef:
     c.k2 = cf[r, 18]
     c.q = cf[r, 19]
     c.k3 = cf[r, 20]
+    c.fold2 = cf[r, 21]
     return c
 
 
 def coef_struct(row) -> Coef:
-    """The :class:`Coef` of one 21-float coefficient row on the host (the layout :func:`load_coef`
+    """The :class:`Coef` of one 22-float coefficient row on the host (the layout :func:`load_coef`
     reads), for kernels that take the row as an argument."""
     r = [float(v) for v in row]
     c = Coef()
     c.au, c.bu, c.av = wp.vec3(*r[0:3]), wp.vec3(*r[3:6]), wp.vec3(*r[6:9])
     c.bv, c.g = wp.vec3(*r[9:12]), wp.vec3(*r[12:15])
     c.k, c.cx, c.cy, c.k2, c.q, c.k3 = r[COL_K], r[COL_CX], r[COL_CY], r[COL_K2], r[COL_Q], r[COL_K3]
+    c.fold2 = r[COL_FOLD2]
     return c
 
 
@@ -95,13 +103,17 @@ def map_position(c: Coef, xo: float, yo: float) -> wp.vec2:
     position is ``centre' + q u (1 + s)`` with ``s = (k + (k2 + k3 r2) r2) r2``, ``r2 = u^2 + v^2``. :func:`compcal_gpu.correct.kernel_rows` folds each
     model (``projective``: alpha = 0; ``paper``: alpha carries Eq. 1's ``+ x``), the output
     geometry and the chroma-plane subsampling into the row, in float64 on the host.
+    NaN (outside) where the model has no image: ``gamma.X <= 0`` or ``r2 >= fold2``.
     """
     x = wp.vec3(xo, yo, 1.0)
-    inv = 1.0 / wp.dot(c.g, x)
+    den = wp.dot(c.g, x)
+    inv = 1.0 / den
     u = wp.dot(c.au, x) + wp.dot(c.bu, x) * inv
     v = wp.dot(c.av, x) + wp.dot(c.bv, x) * inv
     r2 = u * u + v * v
     t = c.q * (1.0 + (c.k + (c.k2 + c.k3 * r2) * r2) * r2)
+    if den <= 0.0 or r2 >= c.fold2:
+        return wp.vec2(wp.nan, wp.nan)
     return wp.vec2(c.cx + t * u, c.cy + t * v)
 
 
@@ -248,7 +260,7 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
     Kernel arguments:
         src, sp: the flat input array and its :class:`Plane` (N, H, W, C with element strides).
         dst, dp: the flat output array and its plane; every output element is written.
-        cf: ``wp.array2d(float32)`` (1 or N, 21) coefficient rows.
+        cf: ``wp.array2d(float32)`` (1 or N, 22) coefficient rows.
         per_frame: 1 to use row n for frame n, 0 to use row 0 for all.
         fill: the constant border value.
         max_val: the largest output value (integer dtypes), unused for floats.

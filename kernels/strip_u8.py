@@ -202,7 +202,7 @@ def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int) ->
 
 @functools.lru_cache(maxsize=None)
 def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP,
-                     per_frame: bool = False, radial: bool = True, extended: bool = False):
+                     per_frame: bool = False, radial: bool = True, extended: bool = False, guard: bool = False):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
@@ -210,13 +210,16 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     terms are zero (the projective model: two additions a pixel fewer), ``radial`` False for rows
     whose k, k2 and k3 are zero (no radial factor: the centre and q are folded into the numerators
     once a thread, five operations a pixel fewer), ``extended`` True for rows with a k2 or k3 term
-    (two multiply-adds a pixel more), ``strip`` pixels a thread
+    (two multiply-adds a pixel more), ``guard`` True where some pixel may reach where the model
+    has no image (:func:`compcal_gpu.correct.reaches_no_image`: a pixel on or behind the horizon,
+    ``de <= 0``, or beyond the radial fold, ``r2 >= fold2``, is then outside, as in
+    :func:`kernels.remap.map_position`; three operations a pixel more), ``strip`` pixels a thread
     (tuning), ``per_frame`` True to read row n of ``cf`` for frame n (else the ``co`` argument
     serves every frame).
 
     Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
     :class:`~kernels.remap.Plane` (pixels must be ``channels`` elements apart: ``sx`` is not
-    read), ``cf`` (rows, 21) coefficient rows and ``co`` one row as a :class:`~kernels.remap.Coef`,
+    read), ``cf`` (rows, 22) coefficient rows and ``co`` one row as a :class:`~kernels.remap.Coef`,
     ``fill`` (the constant border's code value, 0..255), ``row0`` (first output row of the launch), ``wo`` (output pixels a row) and
     ``ax`` = :func:`make_axes` (threads a row = ``LANES * ceil(wo / (LANES * strip))``, rows a
     launch, the input axes). The launch has frames * rows * threads-a-row threads.
@@ -316,14 +319,23 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                 if wp.static(alpha):
                     u = u + au
                     v = v + av
+                no_image = False
+                if wp.static(guard):
+                    no_image = de <= 0.0
                 if wp.static(radial):
                     r2 = u * u + v * v
+                    if wp.static(guard):
+                        no_image = no_image or r2 >= c.fold2
                     kr = c.k
                     if wp.static(extended):
                         kr = c.k + (c.k2 + c.k3 * r2) * r2
                     tr = c.q + c.q * kr * r2
                     u = c.cx + tr * u
                     v = c.cy + tr * v
+                if wp.static(guard):
+                    if no_image:
+                        u = wp.nan
+                        v = wp.nan
                 u = fold(u, ax.px, ax.ipx, ax.fwl)
                 v = fold(v, ax.py, ax.ipy, ax.fhl)
                 # unclamped fixed point serves the interior test (see fixed_unclamped)

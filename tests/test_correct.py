@@ -388,3 +388,68 @@ def test_magic_division_constants_divide_exactly(rng):
             assert (t + ((v - t) >> s1)) >> s2 == v // int(d), (d, v)
     with pytest.raises(ValueError, match="divisor must be positive"):
         divisor_magic(0)
+
+
+def _masked_reference(img, cal, mask, **kw):
+    """reference_correct with the pixels of ``mask`` (H, W) sampled far outside the input."""
+    h, w, _ = img.shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    d = cal.model.forward(cal.params, np.column_stack([xs.ravel(), ys.ravel()]))
+    d[mask.ravel()] = -100.0
+    from reference import sample
+
+    return sample(img, d[:, 0].reshape(h, w), d[:, 1].reshape(h, w), **kw), d
+
+
+@pytest.mark.parametrize("dtype, interp", [(np.uint8, "bilinear"), (np.uint8, "bicubic"), (np.float32, "bilinear")])
+@pytest.mark.parametrize("case", ["fold", "horizon"])
+@pytest.mark.parametrize("border", ["constant", "replicate"])
+def test_no_image_beyond_the_fold_or_the_horizon(case, dtype, interp, border, rng):
+    # beyond the radial map's fold (r > 1 / sqrt(-3 k): the map turns back) and on or behind the
+    # planar part's horizon (1 + c1 x <= 0) the model has no image: those pixels are outside the
+    # input (fill, or the replicated edge), never the photo mirrored
+    w, h = 160, 120
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    if case == "fold":
+        k = -1e-4
+        cal = cc.Calibration("radial", MODELS["radial"].pack({"k": k, "xc": 79.5, "yc": 59.5}), (w, h))
+        t = ((xs - 79.5) ** 2 + (ys - 59.5) ** 2) * (-3 * k)  # (r / fold)^2
+    else:
+        # behind the horizon (x > 110) the homography's sign flips bring the photo back in view
+        cal = cc.Calibration("projective", MODELS["projective"].pack({"c1": -1 / 110.0, "a3": -200.0, "b2": -1.3,
+                                                                       "xc": 80, "yc": 60}), (w, h))
+        t = xs / 110.0  # 1 + c1 x <= 0: t >= 1 on or behind the horizon
+    mask = t >= 1
+    edge = np.abs(t - 1) < 2e-3  # float32 and float64 may decide a pixel on the line differently
+    img = smooth_image(rng, h, w, 3, dtype)
+    fill = 64.0 if dtype == np.uint8 else 0.25  # an integer fill: the strip kernel takes uint8 bilinear
+    ref, d = _masked_reference(img, cal, mask, interp=interp, border=border, fill=fill)
+    # without the rule some of those pixels would show the photo
+    with np.errstate(all="ignore"):
+        raw = cal.model.forward(cal.params, np.column_stack([xs.ravel(), ys.ravel()]))
+    seen = (raw[:, 0] > 2) & (raw[:, 0] < w - 3) & (raw[:, 1] > 2) & (raw[:, 1] < h - 3)
+    assert (seen & mask.ravel()).sum() > 200
+    out = cc.correct(img, cal, device="cpu", interp=interp, border=border, fill=fill)
+    if dtype == np.uint8 and interp == "bilinear":
+        assert cc.Corrector(cal, (1, h, w, 3), dtype, device="cpu", fill=fill).fast is not None  # the strip kernel
+    keep = ~edge
+    assert_close(out[keep], ref[keep], dtype)
+    # the exported maps say the same: -1 (outside) where there is no image
+    mx, my = cc.remap_maps(cal, (w, h))
+    assert np.all(mx[mask & ~edge] == -1) and np.all(mx[~mask & ~edge] != -1)
+
+
+def test_guarded_strip_kernel_only_where_needed(rng):
+    from compcal_gpu.correct import kernel_rows, reaches_no_image
+    from compcal_gpu.geometry import output_geometry
+
+    def needs(cal):
+        g = output_geometry(cal.model, cal.params, cal.size, None, "same", None, None)
+        return reaches_no_image(kernel_rows([cal], g), g.size)
+
+    m = MODELS["radial"]
+    assert not needs(cc.Calibration("radial", m.pack({"k": -1e-5, "xc": 79.5, "yc": 59.5}), (160, 120)))
+    assert needs(cc.Calibration("radial", m.pack({"k": -1e-4, "xc": 79.5, "yc": 59.5}), (160, 120)))
+    for _ in range(20):  # the random models of the reference tests keep the unguarded kernel
+        w, h = int(rng.integers(20, 200)), int(rng.integers(20, 200))
+        assert not needs(random_calibration(rng, "projective+k2", w, h))
