@@ -23,6 +23,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import compcal_gpu as cc  # noqa: E402
+from compcal_gpu._kernels import kernels_module  # noqa: E402
 from compcal_gpu.models import MODELS  # noqa: E402
 
 
@@ -161,6 +162,14 @@ def main():
         ck2 = cc.Corrector(demo_calibration(w, h, "projective+k2"), (n, h, w, 3), np.uint8, device=device)
         t = gpu_time(lambda: ck2.launch(src, dst), wp, device, a.reps)
         row("compcal bilinear 4K RGB u8, strip kernel, projective+k2 model", n, t, nbytes_4k, copy_gbs)
+        # the guard variant (built where a pixel may reach the radial fold or the horizon), forced
+        # on the same calibration: what the no-image test costs a pixel
+        cgd = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)
+        cgd.fast = kernels_module("strip_u8").get_kernel_strip(3, "constant", cgd.fast_frac, False, cgd.strip,
+                                                               False, True, False, True)
+        t = gpu_time(lambda: cgd.launch(src, dst), wp, device, a.reps)
+        row("compcal bilinear 4K RGB u8, strip kernel, guard variant (fold / horizon test)", n, t, nbytes_4k,
+            copy_gbs)
         cpf = cc.Corrector([cal] * n, (n, h, w, 3), np.uint8, device=device)
         t = gpu_time(lambda: cpf.launch(src, dst), wp, device, a.reps)
         row("compcal bilinear 4K RGB u8, strip kernel, per-frame coefficient rows", n, t, nbytes_4k, copy_gbs)
