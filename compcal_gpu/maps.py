@@ -50,7 +50,8 @@ def _forward_or_outside(model, params, ideal):
     :func:`compcal_gpu.inverse.has_image`."""
     from .inverse import has_image
 
-    d = model.forward(params, ideal)
+    with np.errstate(all="ignore"):  # on the horizon the map divides by zero: no image there anyway
+        d = model.forward(params, ideal)
     ok = has_image(model, params, ideal)
     d[~ok] = -1.0
     return d, ok

@@ -394,7 +394,8 @@ def _masked_reference(img, cal, mask, **kw):
     """reference_correct with the pixels of ``mask`` (H, W) sampled far outside the input."""
     h, w, _ = img.shape
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    d = cal.model.forward(cal.params, np.column_stack([xs.ravel(), ys.ravel()]))
+    with np.errstate(all="ignore"):  # the horizon case divides by zero on the horizon itself
+        d = cal.model.forward(cal.params, np.column_stack([xs.ravel(), ys.ravel()]))
     d[mask.ravel()] = -100.0
     from reference import sample
 
