@@ -88,6 +88,8 @@ class VideoSummary:
     error: str | None = None  # truncated / corrupt input
     written: bool = False
     dropped: list = field(default_factory=list)  # streams the output container cannot hold, with why
+    first_s: float | None = None  # time stamps of the earliest and latest frame decoded (s)
+    last_s: float | None = None
 
     @property
     def fps(self) -> float:
@@ -106,15 +108,40 @@ def _expected_frames(container, v):
     if v.frames:
         return int(v.frames)
     rate = v.average_rate or v.guessed_rate
-    if not rate:
+    seconds = _declared_seconds(container, v)
+    if not rate or seconds is None:
         return None
+    return int(round(seconds * float(rate)))
+
+
+def _declared_seconds(container, v):
+    """The video stream's declared duration (s): its own, Matroska's per-stream DURATION tag, or
+    the container's (the longest stream's: audio or subtitles may run longer); None if unknown."""
     if v.duration:
-        return int(round(float(v.duration * v.time_base * rate)))
-    own = _tag_seconds(v.metadata.get("DURATION"))  # Matroska's per-stream duration tag
+        return float(v.duration * v.time_base)
+    own = _tag_seconds(v.metadata.get("DURATION"))
     if own is not None:
-        return int(round(own * float(rate)))
-    if container.duration:  # the longest stream's: audio or subtitles may run longer
-        return int(round(container.duration / 1e6 * float(rate)))
+        return own
+    return container.duration / 1e6 if container.duration else None
+
+
+def _truncation(container, v, summary):
+    """Why the decoded frames fall short of what the file declares, or None. A declared frame count
+    is exact; otherwise the decoded frames' time span (first to last time stamp, plus one frame)
+    is compared with the declared duration, which holds for variable frame rates too, where
+    duration x nominal rate is no count (a frame rate's 2 frames or 1 % of slack)."""
+    if v.frames:
+        if summary.frames < v.frames:
+            return f"truncated: {summary.frames} of {int(v.frames)} frames decoded"
+        return None
+    declared = _declared_seconds(container, v)
+    rate = float(v.average_rate or v.guessed_rate or 0) or None
+    if declared is None or summary.first_s is None:
+        return None
+    frame = 1.0 / rate if rate else 0.0
+    span = summary.last_s - summary.first_s + frame
+    if span < declared - max(2 * frame, 0.01 * declared):
+        return f"truncated: {summary.frames} frames decoded, covering {span:.2f} s of {declared:.2f} s"
     return None
 
 
@@ -328,6 +355,8 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         summary.expected = _expected_frames(inp, vin)
         enc = _encoder_name(opts, cc_in.name)
         pix_fmt = cc_in.pix_fmt
+        if not pix_fmt:  # FFmpeg found no frame to learn it from
+            raise VideoError(f"{src}: corrupt or truncated video (no decodable frame: its pixel format is unknown)")
         if hw is not None:
             summary.decoder, pix_fmt = "gpu", hw_fmt  # NVDEC's frames come down as NV12
         tmp = partial_path(dst)  # renamed at the end, kept or removed by the rules above
@@ -368,10 +397,9 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         summary.path, summary.pix_fmt, summary.codec = corrector.path, vout.pix_fmt, enc
         progress = progress or Progress(summary.expected, "frames", quiet=True)
         _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress)
-        # a declared count is exact; one from the duration may be off by a frame or two
-        slack = 0 if vin.frames else max(2, (summary.expected or 0) // 100)
-        if summary.expected and summary.frames < summary.expected - slack and summary.error is None:
-            summary.error = f"{src}: truncated: {summary.frames} of {summary.expected} frames decoded"
+        short = _truncation(inp, vin, summary)
+        if short and summary.error is None:
+            summary.error = f"{src}: {short}"
         out.close()
         out = None
         if summary.error and opts.strict:
@@ -492,6 +520,10 @@ def _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress):
         frames = []
         for f, g in zip(batch, corrected):
             g.pts, g.time_base = f.pts, f.time_base
+            if f.pts is not None and f.time_base:
+                t = float(f.pts * f.time_base)
+                summary.first_s = t if summary.first_s is None else min(summary.first_s, t)
+                summary.last_s = t if summary.last_s is None else max(summary.last_s, t)
             _copy_color_tags(g, f)
             frames.append(g)
         summary.frames += len(frames)

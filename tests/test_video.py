@@ -10,7 +10,7 @@ av = pytest.importorskip("av", reason="PyAV is needed for video")
 import compcal_gpu as cc  # noqa: E402
 from compcal_gpu.cli import main  # noqa: E402
 from compcal_gpu.models import MODELS  # noqa: E402
-from compcal_gpu.video import VideoOptions, correct_video  # noqa: E402
+from compcal_gpu.video import VideoError, VideoOptions, correct_video  # noqa: E402
 
 W, H = 96, 64
 
@@ -142,6 +142,39 @@ def test_subtitle_and_audio_streams_are_copied_packet_for_packet(tmp_path, capsy
     assert stream_packets(tmp_path / "out.mp4", "audio")[-1][2] == audio[-1][2]
 
 
+def test_variable_frame_rate_is_not_called_truncated(tmp_path):
+    # a phone-style clip: frames at irregular times (1 ms time base), 10 frames over 0.9 s at a
+    # nominal 30 fps (duration x rate would expect 28): kept stamp for stamp, no error
+    import fractions
+
+    src, dst = tmp_path / "vfr.mkv", tmp_path / "vfr_out.mkv"
+    with av.open(str(src), "w") as out:
+        v = out.add_stream("libx264", rate=30)
+        v.width, v.height, v.pix_fmt = W, H, "yuv420p"
+        v.time_base = fractions.Fraction(1, 1000)
+        for i, t in enumerate([0, 33, 50, 120, 121, 300, 301, 302, 500, 900]):
+            f = av.VideoFrame.from_ndarray(frame_rgb(i), format="rgb24").reformat(format="yuv420p")
+            f.pts, f.time_base = t, v.time_base
+            for p in v.encode(f):
+                out.mux(p)
+        for p in v.encode():
+            out.mux(p)
+    s = correct_video(src, dst, calibration(), VideoOptions(device="cpu"))
+    assert s.frames == 10 and s.error is None, s.error
+    assert [p for p, _ in video_frames(dst)] == [p for p, _ in video_frames(src)]
+    # cut short, the same clip is still reported as truncated (by time: 0.93 s declared)
+    data = src.read_bytes()
+    cut = tmp_path / "cut.mkv"
+    cut.write_bytes(data[: len(data) * 8 // 10])
+    s = correct_video(cut, tmp_path / "cut_out.mkv", calibration(), VideoOptions(device="cpu"))
+    assert 0 < s.frames < 10 and s.error and "truncated" in s.error and "of 0.93 s" in s.error
+    # cut before its first whole frame: a one-line error, no output
+    cut.write_bytes(data[: len(data) * 3 // 10])
+    with pytest.raises(VideoError, match="cut.mkv: corrupt or truncated video"):
+        correct_video(cut, tmp_path / "cut_out2.mkv", calibration(), VideoOptions(device="cpu"))
+    assert not (tmp_path / "cut_out2.mkv").exists()
+
+
 def test_ten_bit_stays_ten_bit(tmp_path):
     src, dst = tmp_path / "in10.mkv", tmp_path / "out10.mkv"
     make_clip(src, n=8, pix_fmt="yuv420p10le", audio=False)
@@ -182,7 +215,7 @@ def test_truncated_input_keeps_the_frames_done_or_nothing_with_strict(tmp_path, 
     out = tmp_path / "o.mkv"
     rc = main(["video", str(cut), "-c", str(tmp_path / "c.json"), "-o", str(out), "--device", "cpu", "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 1 and len(err) == 1 and "cut.mkv: truncated" in err[0] and "of 48 frames" in err[0]
+    assert rc == 1 and len(err) == 1 and "cut.mkv: truncated: " in err[0] and "of 2.00 s" in err[0]
     n_done = len(video_frames(out))  # a valid, playable file of the frames done
     assert 10 < n_done < 48
     strict = tmp_path / "s.mkv"
