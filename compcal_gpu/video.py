@@ -387,11 +387,17 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
             vout.codec_context.sample_aspect_ratio = vin.sample_aspect_ratio
         copies = {}
         for s in inp.streams:
-            if s.index != vin.index and s.type in ("audio", "subtitle", "data"):
-                try:
-                    copies[s.index] = out.add_stream_from_template(s)
-                except (ValueError, av.error.FFmpegError) as exc:  # the output container cannot hold it
-                    summary.dropped.append(f"stream {s.index} ({s.type}, {s.codec_context.name}): {exc}")
+            if s.index == vin.index:
+                continue
+            name = getattr(s.codec_context, "name", None) if s.type != "attachment" else "attachment"
+            if s.type not in ("audio", "subtitle", "data"):  # more video, cover art, fonts
+                summary.dropped.append(f"stream {s.index} ({s.type}, {name}): only the first video stream "
+                                       f"is corrected and kept")
+                continue
+            try:
+                copies[s.index] = out.add_stream_from_template(s)
+            except (ValueError, av.error.FFmpegError) as exc:  # the output container cannot hold it
+                summary.dropped.append(f"stream {s.index} ({s.type}, {name}): {exc}")
         full_range = cc_in.color_range == 2 or cc_in.pix_fmt == "yuvj420p"
         corrector = _FrameCorrector(calibration, pix_fmt, w, h, opts, full_range, vout.pix_fmt)
         summary.path, summary.pix_fmt, summary.codec = corrector.path, vout.pix_fmt, enc

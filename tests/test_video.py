@@ -142,6 +142,28 @@ def test_subtitle_and_audio_streams_are_copied_packet_for_packet(tmp_path, capsy
     assert stream_packets(tmp_path / "out.mp4", "audio")[-1][2] == audio[-1][2]
 
 
+def test_a_second_video_stream_is_named_as_not_kept(tmp_path):
+    src = tmp_path / "two.mkv"
+    with av.open(str(src), "w") as out:
+        vs = [out.add_stream("libx264", rate=24) for _ in range(2)]
+        for v in vs:
+            v.width, v.height, v.pix_fmt = W, H, "yuv420p"
+        for i in range(6):
+            for v in vs:
+                f = av.VideoFrame.from_ndarray(frame_rgb(i), format="rgb24").reformat(format="yuv420p")
+                f.pts = i
+                for p in v.encode(f):
+                    out.mux(p)
+        for v in vs:
+            for p in v.encode():
+                out.mux(p)
+    s = correct_video(src, tmp_path / "out.mkv", calibration(), VideoOptions(device="cpu"))
+    assert s.frames == 6 and s.error is None
+    assert s.dropped == ["stream 1 (video, h264): only the first video stream is corrected and kept"]
+    with av.open(str(tmp_path / "out.mkv")) as c:
+        assert [t.type for t in c.streams] == ["video"]
+
+
 def test_variable_frame_rate_is_not_called_truncated(tmp_path):
     # a phone-style clip: frames at irregular times (1 ms time base), 10 frames over 0.9 s at a
     # nominal 30 fps (duration x rate would expect 28): kept stamp for stamp, no error
