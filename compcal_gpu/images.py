@@ -73,15 +73,24 @@ def open_image(path):
 
 
 def read_image(path) -> ImageData:
-    """Read subimage 0 of an image file in its own pixel type (uint8, uint16, half or float).
+    """Read an image file's one image in its own pixel type (uint8, uint16, half or float).
 
     Raises:
-        ImageError: missing, unreadable or corrupt file, or a pixel type the kernels do not take.
+        ImageError: missing, unreadable or corrupt file, a pixel type the kernels do not take, or
+            a file of several images (pages, parts, frames), which cannot be written back whole.
     """
     oiio = _oiio()
     path = os.fspath(path)
     inp = open_image(path)
     try:
+        if inp.seek_subimage(1, 0):  # a multi-page TIFF, a multi-part EXR, an animation
+            n = 2
+            while n < 10000 and inp.seek_subimage(n, 0):
+                n += 1
+            raise ImageError(f"{path}: holds {n} images (pages, parts or frames); only single-image files are "
+                             f"corrected (writing the first alone would lose the others)")
+        inp.geterror()  # clears the failed seek's "could not seek" message
+        inp.seek_subimage(0, 0)
         spec = inp.spec()
         fmt = str(spec.format)
         if fmt not in PIXEL_TYPES or any(str(t) != fmt for t in spec.channelformats):

@@ -532,3 +532,31 @@ def test_first_gpu_codec_batches_are_smaller_and_change_no_output(tmp_path, rng,
             assert sizes == [20, 10], sizes
     for i in range(30):
         assert (tmp_path / "out2" / f"{i:02d}.tif").read_bytes() == (tmp_path / "out0" / f"{i:02d}.tif").read_bytes()
+
+
+def test_a_multi_page_tiff_is_reported_not_cut_to_its_first_page(tmp_path, rng, capsys):
+    import OpenImageIO as oiio
+
+    src = tmp_path / "in"
+    src.mkdir()
+    path = str(src / "pages.tif")
+    specs = [oiio.ImageSpec(W, H, 3, "uint16") for _ in range(3)]
+    out = oiio.ImageOutput.create(path)
+    assert out.open(path, specs)
+    for k in range(3):
+        if k:
+            assert out.open(path, specs[k], "AppendSubimage")
+        assert out.write_image(smooth(rng, H, W, 3, np.uint16))
+    out.close()
+    write_image(src / "single.tif", smooth(rng, H, W, 3, np.uint16))
+    with pytest.raises(ImageError, match="pages.tif: holds 3 images"):
+        read_image(path)
+    cal_path = tmp_path / "c.json"
+    calibration().save(cal_path)
+    capsys.readouterr()
+    for codecs in ("cpu", "gpu"):  # the GPU TIFF reader gives multi-image files to OpenImageIO
+        assert run_cli("correct", src, "-c", cal_path, "-o", tmp_path / codecs, "--device", "cpu", "--quiet",
+                       "--codecs", codecs) == 1
+        err = capsys.readouterr().err
+        assert "pages.tif: holds 3 images" in err and "1 failed" in err, err
+        assert sorted(os.listdir(tmp_path / codecs)) == ["single.tif"], err
