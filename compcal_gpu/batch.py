@@ -301,8 +301,9 @@ def _gpu_jpeg_job(job) -> bool:
 def _read_jpeg(job, size):
     """The GPU codec path's decode stage on the host: the file's bytes, its frame header and
     metadata segments, read once. A JPEG that is not 3-component 8-bit Huffman-coded DCT (what
-    nvImageCodec decodes), or whose header our parser does not follow, is decoded here by
-    OpenImageIO instead (an ImageData), which also words the error for a broken file."""
+    nvImageCodec decodes), whose header our parser does not follow, or that ends without an EOI
+    marker (cut short: nvImageCodec's decoders fill in the rest without a word), is decoded here
+    by OpenImageIO instead (an ImageData), which also words the error for a broken file."""
     t0 = time.perf_counter()
     with open(job.src, "rb") as f:
         data = f.read()
@@ -310,8 +311,8 @@ def _read_jpeg(job, size):
         head, segments = read_header(data)
     except ValueError:
         return _decode(job, size)
-    if head.components != 3 or head.precision != 8 or not head.huffman_dct or head.height == 0:
-        return _decode(job, size)
+    if head.components != 3 or head.precision != 8 or not head.huffman_dct or head.height == 0 or not head.complete:
+        return _decode(job, size)  # (a stream cut short: OpenImageIO words the error)
     _check_size(job, head.width, head.height, size)
     return _Jpeg(data, head.subsampling, segments, (head.height, head.width, 3)), time.perf_counter() - t0
 

@@ -83,14 +83,6 @@ def read_image(path) -> ImageData:
     path = os.fspath(path)
     inp = open_image(path)
     try:
-        if inp.seek_subimage(1, 0):  # a multi-page TIFF, a multi-part EXR, an animation
-            n = 2
-            while n < 10000 and inp.seek_subimage(n, 0):
-                n += 1
-            raise ImageError(f"{path}: holds {n} images (pages, parts or frames); only single-image files are "
-                             f"corrected (writing the first alone would lose the others)")
-        inp.geterror()  # clears the failed seek's "could not seek" message
-        inp.seek_subimage(0, 0)
         spec = inp.spec()
         fmt = str(spec.format)
         if fmt not in PIXEL_TYPES or any(str(t) != fmt for t in spec.channelformats):
@@ -98,6 +90,12 @@ def read_image(path) -> ImageData:
         pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.UNKNOWN)
         if pixels is None or inp.has_error:
             raise ImageError(f"{path}: corrupt image data ({_reason(inp.geterror(), 'read failed')})")
+        if inp.seek_subimage(1, 0):  # a multi-page TIFF, a multi-part EXR, an animation
+            n = 2
+            while n < 10000 and inp.seek_subimage(n, 0):
+                n += 1
+            raise ImageError(f"{path}: holds {n} images (pages, parts or frames); only single-image files are "
+                             f"corrected (writing the first alone would lose the others)")
     finally:
         inp.close()
     pixels = np.asarray(pixels)

@@ -74,7 +74,8 @@ def subsampling_suffix(name) -> str:
 class FrameHeader:
     """What a JPEG's frame header (SOF) says: size, components, sample precision, whether it is
     baseline / extended / progressive Huffman coding (SOF0-2, what nvImageCodec decodes), and the
-    chroma subsampling as OpenImageIO names it (None when it has no such name)."""
+    chroma subsampling as OpenImageIO names it (None when it has no such name), and whether an
+    end-of-image marker follows the scan (a file cut short has none)."""
 
     width: int
     height: int
@@ -82,6 +83,7 @@ class FrameHeader:
     precision: int
     huffman_dct: bool
     subsampling: str | None
+    complete: bool = True
 
 
 def frame_header(data: bytes) -> FrameHeader:
@@ -89,7 +91,7 @@ def frame_header(data: bytes) -> FrameHeader:
 
     Raises:
         ValueError: not a JPEG stream, a corrupt header, or no frame header before the scan."""
-    return _frame(data, _segments(data)[0])
+    return _frame(data, *_segments(data))
 
 
 def read_header(data: bytes):
@@ -97,11 +99,11 @@ def read_header(data: bytes):
 
     Raises:
         ValueError: as :func:`frame_header`."""
-    segs, _ = _segments(data)
-    return _frame(data, segs), _meta(data, segs)
+    segs, sos = _segments(data)
+    return _frame(data, segs, sos), _meta(data, segs)
 
 
-def _frame(data, segs) -> FrameHeader:
+def _frame(data, segs, sos) -> FrameHeader:
     for m, s, e in segs:
         if 0xC0 <= m <= 0xCF and m not in (0xC4, 0xC8, 0xCC):  # SOFn (not DHT, JPG, DAC)
             if e - s < 10:
@@ -112,7 +114,9 @@ def _frame(data, segs) -> FrameHeader:
                 raise ValueError(f"JPEG frame header at byte {s} is cut short")
             factors = [(data[s + 11 + 3 * c] >> 4, data[s + 11 + 3 * c] & 15) for c in range(nc)]
             sub = _FACTORS.get(factors[0]) if nc == 3 and factors[1] == factors[2] == (1, 1) else None
-            return FrameHeader(width, height, nc, precision, m in (0xC0, 0xC1, 0xC2), sub)
+            # EOI after the scan's start (an embedded thumbnail's EOI lies before it, in APP1)
+            complete = bytes(data[-2:]) == b"\xff\xd9" or bytes(data).rfind(b"\xff\xd9", sos) > sos
+            return FrameHeader(width, height, nc, precision, m in (0xC0, 0xC1, 0xC2), sub, complete)
     raise ValueError("JPEG stream has no frame header before its scan")
 
 

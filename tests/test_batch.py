@@ -114,6 +114,14 @@ def test_bad_files_are_reported_and_the_batch_goes_on(tree, tmp_path, capsys):
     (src / "corrupt.jpg").write_bytes(b"\xff\xd8\xff\xe0 this is not a jpeg")
     good = (src / "a.png").read_bytes()
     (src / "sub" / "truncated.png").write_bytes(good[: len(good) // 2])
+    jpeg = (src / "e.jpg").read_bytes()
+    (src / "cut.jpg").write_bytes(jpeg[: len(jpeg) * 2 // 3])  # header whole, scan cut short
+    (src / "stub.jpg").write_bytes(jpeg[: jpeg.index(b"\xff\xda") + 60])  # little past the scan's start
+    import cv2
+
+    ok, prog = cv2.imencode(".jpg", smooth(np.random.default_rng(5), H, W, 3, np.uint8),
+                            [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+    (src / "prog_cut.jpg").write_bytes(prog.tobytes()[: prog.size // 2])  # libjpeg only warns for this one
     write_image(src / "wrong_size.png", np.zeros((H + 2, W, 3), np.uint8))
     rc = run_cli("correct", src, "-c", cal_path, "-o", tmp_path / "out", "--device", "cpu", "--quiet",
                  "--summary", tmp_path / "s.json")
@@ -121,7 +129,8 @@ def test_bad_files_are_reported_and_the_batch_goes_on(tree, tmp_path, capsys):
     err = capsys.readouterr().err
     summary = json.loads((tmp_path / "s.json").read_text())
     failed = {os.path.basename(f["file"]): f["error"] for f in summary["failed"]}
-    assert set(failed) == {"corrupt.jpg", "truncated.png", "wrong_size.png"}
+    assert set(failed) == {"corrupt.jpg", "truncated.png", "cut.jpg", "stub.jpg", "prog_cut.jpg",
+                           "wrong_size.png"}
     assert "calibration is for 64x48" in failed["wrong_size.png"]
     for name, msg in failed.items():
         assert name in msg and "\n" not in msg
@@ -359,14 +368,18 @@ def test_gpu_codec_path_reports_undecodable_files_and_goes_on(tmp_path, rng):
     src = (tmp_path / "in" / "ok.jpg").read_bytes()
     sos = src.index(b"\xff\xda")
     (tmp_path / "in" / "garbage.jpg").write_bytes(src[:sos + 2] + b"\x00\x01" + rng.bytes(200))
+    # cut short in its scan: the missing EOI sends it to OpenImageIO, which reports it (a decoder
+    # may fill the rest in: libjpeg does, with only a warning)
+    (tmp_path / "in" / "cut.jpg").write_bytes(src[: (sos + len(src)) // 2])
     cal = calibration()
     cal.save(tmp_path / "c.json")
     jobs, _ = plan_jobs([str(tmp_path / "in")], str(tmp_path / "out"), str(tmp_path / "c.json"))
     s = correct_files(cal, jobs, BatchOptions(device="cpu", codecs="gpu", batch=4, jobs=1))
-    assert s.done + len(s.failed) == 2 and (tmp_path / "out" / "ok.jpg").exists()
+    assert s.done == 1 and (tmp_path / "out" / "ok.jpg").exists()
+    assert sorted(os.path.basename(f["file"]) for f in s.failed) == ["cut.jpg", "garbage.jpg"]
     for f in s.failed:
-        assert "garbage.jpg" in f["error"] and "\n" not in f["error"]
-        assert not (tmp_path / "out" / "garbage.jpg").exists()
+        assert os.path.basename(f["file"]) in f["error"] and "\n" not in f["error"]
+    assert sorted(os.listdir(tmp_path / "out")) == ["ok.jpg"]
 
 
 def test_warp_encoder_hands_outgrown_images_to_nvimgcodec(tmp_path, rng, monkeypatch):
