@@ -39,7 +39,7 @@ ENCODERS = {"h264": "libx264", "hevc": "libx265", "vp9": "libvpx-vp9", "av1": "l
 #: Planar 4:2:0 pixel formats -> (layout, dtype, bits).
 YUV420 = {"yuv420p": ("i420", np.uint8, 8), "yuvj420p": ("i420", np.uint8, 8), "nv12": ("nv12", np.uint8, 8),
           "yuv420p10le": ("i420", np.uint16, 10)}
-_CRF_CODECS = ("libx264", "libx265", "libvpx-vp9", "libsvtav1")
+_CRF_CODECS = ("libx264", "libx264rgb", "libx265", "libvpx-vp9", "libsvtav1")
 #: ``VideoOptions.decoder``: "auto" (the GPU's decoder for 8-bit 4:2:0 input when the devices are
 #: CUDA and :data:`AUTO_GPU_DECODE`, else the CPU's), "gpu" (whenever FFmpeg has the CUDA
 #: hwaccel), "cpu" (FFmpeg's software decoder)
@@ -88,6 +88,7 @@ class VideoSummary:
     error: str | None = None  # truncated / corrupt input
     written: bool = False
     dropped: list = field(default_factory=list)  # streams the output container cannot hold, with why
+    encode_failed: bool = False  # the encoder or muxer failed: no output is kept
     first_s: float | None = None  # time stamps of the earliest and latest frame decoded (s)
     last_s: float | None = None
 
@@ -295,14 +296,33 @@ def _hwaccel(opts, src, pix_fmt):
     return hw, frame.format.name
 
 
-def _encoder_name(opts, in_codec):
+#: H.264 input in RGB (libx264rgb's output) stays RGB: libx264 itself takes only YUV.
+_RGB_FORMATS = ("rgb24", "bgr24", "bgr0", "gbrp")
+
+
+def _encoder_name(opts, in_codec, pix_fmt=None):
     av = _av()
     name = opts.codec or ENCODERS.get(in_codec, "libx264")
+    if not opts.codec and name == "libx264" and pix_fmt in _RGB_FORMATS:
+        name = "libx264rgb"
     try:
         av.codec.Codec(name, "w")
     except Exception:  # noqa: BLE001 - PyAV raises several types for unknown codecs
         raise VideoError(f"encoder {name!r} is not available in this FFmpeg build") from None
     return name
+
+
+def _output_format(pix_fmt, supported):
+    """The input's pixel format where the encoder takes it, else the nearest it takes: RGB for RGB
+    input (libx264rgb decodes to planar gbrp), 10-bit 4:2:0 for 10-bit input, else yuv420p."""
+    if not supported or pix_fmt in supported:
+        return pix_fmt
+    rgb = [f for f in ("rgb24", "bgr24", "bgr0", "gbrp") if f in supported]
+    if (pix_fmt.startswith(("gbr", "rgb", "bgr")) or pix_fmt in _RGB_FORMATS) and rgb:
+        return rgb[0]
+    if "10" in pix_fmt and "yuv420p10le" in supported:
+        return "yuv420p10le"
+    return "yuv420p" if "yuv420p" in supported else supported[0]
 
 
 def _copy_color_tags(dst, src):
@@ -353,7 +373,7 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
             raise VideoError(f"{src}: video is {w}x{h}, the calibration is for "
                              f"{calibration.size[0]}x{calibration.size[1]}")
         summary.expected = _expected_frames(inp, vin)
-        enc = _encoder_name(opts, cc_in.name)
+        enc = _encoder_name(opts, cc_in.name, cc_in.pix_fmt)
         pix_fmt = cc_in.pix_fmt
         if not pix_fmt:  # FFmpeg found no frame to learn it from
             raise VideoError(f"{src}: corrupt or truncated video (no decodable frame: its pixel format is unknown)")
@@ -368,16 +388,17 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
             raise VideoError(f"{dst}: cannot write {enc} video to this kind of file ({exc})") from None
         vout.width, vout.height = w, h
         supported = [f.name for f in (av.codec.Codec(enc, "w").video_formats or [])]
-        vout.pix_fmt = pix_fmt if (not supported or pix_fmt in supported) else (
-            "yuv420p10le" if "10" in pix_fmt and "yuv420p10le" in supported else "yuv420p")
+        vout.pix_fmt = _output_format(pix_fmt, supported)
         vout.time_base = vin.time_base
         vout.codec_context.time_base = vin.time_base
         _copy_color_tags(vout.codec_context, cc_in)
         options = {}
         if opts.crf is not None and enc in _CRF_CODECS:
             options["crf"] = str(opts.crf)
-        if opts.preset and enc in ("libx264", "libx265"):
+        if opts.preset and enc in ("libx264", "libx265", "libx264rgb"):
             options["preset"] = opts.preset
+        if enc == "libx265":
+            options["x265-params"] = "log-level=error"  # x265 prints its banner itself, not through FFmpeg's log
         vout.codec_context.options = options
         # frame and slice threads on every core, as the ffmpeg tool sets them (PyAV's default is
         # slice threads only: about 2x slower for libx264 on 16 cores)
@@ -408,7 +429,7 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
             summary.error = f"{src}: {short}"
         out.close()
         out = None
-        if summary.error and opts.strict:
+        if (summary.error and opts.strict) or summary.encode_failed:  # (no valid file to keep)
             os.unlink(tmp)
         elif summary.frames == 0:
             os.unlink(tmp)
@@ -504,7 +525,8 @@ def _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress):
             for p in vout.encode():
                 out.mux(p)
         except Exception as exc:  # noqa: BLE001 - reported; the queue is drained so the others finish
-            errors.append(f"{summary.dst}: encoding failed ({exc})")
+            errors.insert(0, f"{summary.dst}: encoding failed ({exc})")
+            summary.encode_failed = True
             stop.set()
             while encoded.get()[0] is not _END:
                 pass

@@ -217,6 +217,21 @@ def test_non_420_goes_through_rgb_and_keeps_its_format(tmp_path):
     assert psnr(b[2][1], cc.correct(a[2][1], calibration(), device="cpu")) > 33
 
 
+def test_rgb_h264_stays_rgb_and_a_failed_encoder_leaves_no_file(tmp_path):
+    # libx264rgb's RGB stream: re-encoded by libx264rgb in RGB, not squeezed into yuv420p
+    src, dst = tmp_path / "rgb.mkv", tmp_path / "rgb_out.mkv"
+    make_clip(src, n=6, pix_fmt="rgb24", audio=False, codec="libx264rgb")
+    s = correct_video(src, dst, calibration(), VideoOptions(device="cpu", crf=8))
+    assert s.codec == "libx264rgb" and s.path == "rgb" and s.error is None
+    a, b = video_frames(src, "rgb24"), video_frames(dst, "rgb24")
+    assert psnr(b[2][1], cc.correct(a[2][1], calibration(), device="cpu")) > 33
+    # an encoder that cannot open (crf out of range): an error naming the output, and no file
+    bad = tmp_path / "bad.mkv"
+    s = correct_video(src, bad, calibration(), VideoOptions(device="cpu", crf=-5))
+    assert s.error.startswith(f"{bad}: encoding failed") and not s.written
+    assert not bad.exists() and not [f for f in os.listdir(tmp_path) if ".part" in f]
+
+
 def test_colour_tags_and_rotation_are_kept(tmp_path):
     src, dst = tmp_path / "tag.mp4", tmp_path / "tag_out.mp4"
     make_clip(src, n=6, pix_fmt="yuv420p", audio=False, rotation=90, full_range=True)
