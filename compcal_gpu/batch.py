@@ -168,6 +168,8 @@ def plan_jobs(inputs, outdir, calibration_path=None, overwrite=False, resume=Fal
     if not inputs:
         raise PlanError("no inputs given")
     outdir = os.path.abspath(outdir)
+    if os.path.exists(outdir) and not os.path.isdir(outdir):
+        raise PlanError(f"{outdir}: exists and is not a folder; choose another output folder")
     pairs, ignored = [], 0
     for item in inputs:
         if os.path.isdir(item):

@@ -185,6 +185,15 @@ def test_plan_rejects_collisions_and_missing_inputs(tmp_path):
         plan_jobs([tmp_path / "x"], tmp_path / "out", overwrite=True, resume=True)
 
 
+def test_an_output_folder_that_is_a_file_is_refused_up_front(tree, tmp_path):
+    src, cal_path, _ = tree
+    (tmp_path / "taken").write_bytes(b"keep me")
+    with pytest.raises(PlanError, match="taken: exists and is not a folder"):
+        plan_jobs([str(src)], str(tmp_path / "taken"), str(cal_path))
+    assert run_cli("correct", src, "-c", cal_path, "-o", tmp_path / "taken", "--device", "cpu", "--quiet") == 2
+    assert (tmp_path / "taken").read_bytes() == b"keep me"
+
+
 def test_bad_calibration_file_is_a_one_line_error(tree, tmp_path, capsys):
     src, cal_path, _ = tree
     text = re.sub(r'"k": [^,}]+', '"k": NaN', cal_path.read_text(), count=1)
