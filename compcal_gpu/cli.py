@@ -163,6 +163,8 @@ def _cmd_video(args) -> int:
 
     cal = Calibration.load(args.calibration)
     _warn_fold(cal, args.calibration, args.what)
+    if os.path.isdir(args.output):
+        raise ValueError(f"{args.output}: is a folder; give the output video's file name")
     if os.path.exists(args.output) and not args.overwrite:
         raise ValueError(f"{args.output}: exists already; pass --overwrite")
     opts = VideoOptions(codec=args.codec, crf=args.crf, preset=args.preset, batch=args.batch, device=args.device,

@@ -280,7 +280,12 @@ def test_unreadable_or_mismatched_video_is_a_one_line_error(tmp_path, capsys):
     assert main(["video", str(tmp_path / "ok.mp4"), "-c", str(tmp_path / "c.json"), "-o",
                  str(tmp_path / "keep.mp4"), "--device", "cpu"]) == 2
     assert (tmp_path / "keep.mp4").read_bytes() == b"precious"
+    (tmp_path / "adir").mkdir()
     capsys.readouterr()
+    assert main(["video", str(tmp_path / "ok.mp4"), "-c", str(tmp_path / "c.json"), "-o", str(tmp_path / "adir"),
+                 "--device", "cpu", "--overwrite"]) == 2
+    assert "adir: is a folder" in capsys.readouterr().err
+    (tmp_path / "adir").rmdir()
     # an output whose container cannot take the video: one line naming it, no file left behind
     assert main(["video", str(tmp_path / "ok.mp4"), "-c", str(tmp_path / "c.json"), "-o",
                  str(tmp_path / "o.png"), "--device", "cpu"]) == 2
