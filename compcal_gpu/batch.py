@@ -261,6 +261,10 @@ class _Kernels:
         finally:
             give_tiff_codec(codec)
 
+    def run_pages(self, device, images: list, batch: int) -> np.ndarray:
+        """Correct a file's pages (same-shaped (H, W, C) images), ``batch`` at a time."""
+        return np.concatenate([self.run(device, images[i:i + batch]) for i in range(0, len(images), batch)])
+
     def run(self, device, images: list) -> np.ndarray:
         """Correct same-shaped (H, W, C) images as one batch (N, H, W, C)."""
         h, w, c = images[0].shape
@@ -276,12 +280,25 @@ def _check_size(job, w, h, size):
         raise ImageError(f"{job.src}: image is {w}x{h}, the calibration is for {size[0]}x{size[1]}")
 
 
+@dataclass
+class _Pages:
+    """A file of several same-shaped images (a multi-page TIFF, a multi-part EXR): corrected as one
+    batch of its own and written back page for page."""
+
+    pages: list  # of ImageData
+
+
 def _decode(job, size):
     t0 = time.perf_counter()
-    img = read_image(job.src)
-    h, w = img.pixels.shape[:2]
-    _check_size(job, w, h, size)
-    return img, time.perf_counter() - t0
+    pages = read_image(job.src, pages=True)
+    for k, img in enumerate(pages):
+        h, w = img.pixels.shape[:2]
+        _check_size(job, w, h, size)
+        first = pages[0].pixels
+        if img.pixels.shape != first.shape or img.pixels.dtype != first.dtype:
+            raise ImageError(f"{job.src}: page {k + 1} is {img.pixels.shape} {img.pixels.dtype}, page 1 "
+                             f"{first.shape} {first.dtype}; only files whose pages are alike are corrected")
+    return (pages[0] if len(pages) == 1 else _Pages(pages)), time.perf_counter() - t0
 
 
 @dataclass
@@ -376,6 +393,7 @@ def _write_jpeg(job, data, segments, quality=None, subsampling=None, share=None,
 
 
 def _encode(job, pixels, spec, opts):
+    """Write one corrected image, or a list of pages with their specs."""
     t0 = time.perf_counter()
     os.makedirs(os.path.dirname(job.dst), exist_ok=True)
     write_image(job.dst, pixels, spec if opts.metadata else None, quality=opts.quality, sync=opts.sync)
@@ -455,6 +473,9 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                         decodes.append((job, dpool.submit(_decode, job, calibration.size)))
                     elif isinstance(img, TiffItem):
                         encodes.append((job, epool.submit(_write_tiff, job, out[i], opts.sync)))
+                    elif isinstance(img, _Pages):  # the batch is this file's pages
+                        encodes.append((job, epool.submit(_encode, job, list(out), [p.spec for p in img.pages],
+                                                          opts)))
                     elif not isinstance(img, _Jpeg):
                         encodes.append((job, epool.submit(_encode, job, out[i], img.spec, opts)))
                     else:
@@ -470,6 +491,8 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                 fut = gpus.submit(kernels.run_jpeg, [img for _, img in items], share)
             elif key[0] == "tiff":
                 fut = gpus.submit(kernels.run_tiff, [img for _, img in items], opts.metadata)
+            elif key[0] == "pages":
+                fut = gpus.submit(kernels.run_pages, [p.pixels for p in items[0][1].pages], max(1, opts.batch))
             else:
                 fut = gpus.submit(kernels.run, [img.pixels for _, img in items])
             batches.append((items, fut, time.perf_counter()))
@@ -487,9 +510,14 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                 key = ("jpeg",) + img.shape
             elif isinstance(img, TiffItem):
                 key = ("tiff",) + img.key
+            elif isinstance(img, _Pages):  # a batch of its own
+                key = ("pages", job.src)
             else:
                 key = img.pixels.shape + (img.pixels.dtype.str,)
             groups.setdefault(key, []).append((job, img))
+            if key[0] == "pages":
+                run_group(key)
+                return
             size = group_size.get(key[0], opts.batch)
             if key[0] in group_size and started[key[0]] < len(opts.start_batches):
                 size = min(size, int(opts.start_batches[started[key[0]]]))

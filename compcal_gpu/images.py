@@ -72,54 +72,95 @@ def open_image(path):
     return inp
 
 
-def read_image(path) -> ImageData:
-    """Read an image file's one image in its own pixel type (uint8, uint16, half or float).
+def read_image(path, pages: bool = False):
+    """Read an image file in its own pixel type (uint8, uint16, half or float).
+
+    Returns its :class:`ImageData`; with ``pages``, a list of them, one a subimage (the pages of a
+    multi-page TIFF, the parts of a multi-part EXR), for files of one image too.
 
     Raises:
         ImageError: missing, unreadable or corrupt file, a pixel type the kernels do not take, or
-            a file of several images (pages, parts, frames), which cannot be written back whole.
+            (without ``pages``) a file of several images, which could not be written back whole.
     """
-    oiio = _oiio()
     path = os.fspath(path)
     inp = open_image(path)
+    out = []
     try:
-        spec = inp.spec()
-        fmt = str(spec.format)
-        if fmt not in PIXEL_TYPES or any(str(t) != fmt for t in spec.channelformats):
-            raise ImageError(f"{path}: pixel type {fmt} is not supported (uint8, uint16, half or float)")
-        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.UNKNOWN)
-        if pixels is None or inp.has_error:
-            raise ImageError(f"{path}: corrupt image data ({_reason(inp.geterror(), 'read failed')})")
-        if inp.seek_subimage(1, 0):  # a multi-page TIFF, a multi-part EXR, an animation
-            n = 2
-            while n < 10000 and inp.seek_subimage(n, 0):
-                n += 1
-            raise ImageError(f"{path}: holds {n} images (pages, parts or frames); only single-image files are "
-                             f"corrected (writing the first alone would lose the others)")
+        while True:
+            out.append(_read_subimage(inp, path, len(out)))
+            if not inp.seek_subimage(len(out), 0):  # probed only after reading: see _read_subimage
+                break
+            if not pages:
+                n = len(out) + 1
+                while n < 10000 and inp.seek_subimage(n, 0):
+                    n += 1
+                raise ImageError(f"{path}: holds {n} images (pages, parts or frames); only single-image files "
+                                 f"are corrected (writing the first alone would lose the others)")
     finally:
         inp.close()
+    return out if pages else out[0]
+
+
+def _read_subimage(inp, path, index) -> ImageData:
+    """The subimage ``inp`` stands at. (Seeking to another subimage before reading swallows
+    libjpeg's premature-end error for a cut JPEG, so the probe for more comes after.)"""
+    oiio = _oiio()
+    spec = inp.spec()
+    where = f"{path}: page {index + 1}" if index else path
+    fmt = str(spec.format)
+    if fmt not in PIXEL_TYPES or any(str(t) != fmt for t in spec.channelformats):
+        raise ImageError(f"{where}: pixel type {fmt} is not supported (uint8, uint16, half or float)")
+    pixels = inp.read_image(index, 0, 0, spec.nchannels, oiio.UNKNOWN)
+    if pixels is None or inp.has_error:
+        raise ImageError(f"{where}: corrupt image data ({_reason(inp.geterror(), 'read failed')})")
     pixels = np.asarray(pixels)
     if pixels.ndim == 2:
         pixels = pixels[:, :, None]
     if pixels.shape != (spec.height, spec.width, spec.nchannels) or pixels.dtype != PIXEL_TYPES[fmt]:
-        raise ImageError(f"{path}: decoded {pixels.shape} {pixels.dtype}, expected "
+        raise ImageError(f"{where}: decoded {pixels.shape} {pixels.dtype}, expected "
                          f"{(spec.height, spec.width, spec.nchannels)} {fmt}")
     return ImageData(pixels, spec, path)
 
 
-def write_image(path, pixels: np.ndarray, like=None, quality: int = 95, sync: bool = True) -> None:
+def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True) -> None:
     """Write ``pixels`` (H, W, C) to ``path`` atomically (temporary name, then rename).
 
     Args:
         path: the output file; its extension picks the format.
-        pixels: (H, W, C) or (H, W) array of uint8, uint16, float16 or float32.
-        like: the input's OpenImageIO spec: its metadata (EXIF, ICC profile, orientation, colour
-            space, compression, ...) is copied; None writes plain pixels.
+        pixels: (H, W, C) or (H, W) array of uint8, uint16, float16 or float32; or a list of
+            them, written as the pages (subimages) of one file.
+        like: the input's OpenImageIO spec (a list of them for pages): its metadata (EXIF, ICC
+            profile, orientation, colour space, compression, ...) is copied; None writes plain pixels.
         quality: JPEG/WebP quality 1..100, used when the input spec names none.
         sync: flush the file to the disk before the rename (see :mod:`compcal_gpu._io`).
     """
-    oiio = _oiio()
     path = os.fspath(path)
+    many = isinstance(pixels, (list, tuple))
+    arrays = list(pixels) if many else [pixels]
+    likes = list(like) if many and like is not None else [like] * len(arrays)
+    pairs = [_page(path, a, lk, quality) for a, lk in zip(arrays, likes)]
+    oiio = _oiio()
+    with atomic_output(path, sync=sync) as tmp:
+        out = oiio.ImageOutput.create(tmp)
+        if out is None:
+            raise ImageError(f"{path}: no writer for this format ({_reason(oiio.geterror(), 'unknown format')})")
+        try:
+            if len(pairs) > 1 and not out.supports("multiimage"):
+                raise ImageError(f"{path}: this format cannot hold {len(pairs)} images")
+            for k, (a, spec) in enumerate(pairs):
+                opened = out.open(tmp, [p[1] for p in pairs]) if k == 0 and len(pairs) > 1 else (
+                    out.open(tmp, spec, "AppendSubimage") if k else out.open(tmp, spec))
+                if not opened:
+                    raise ImageError(f"{path}: cannot open for writing ({_reason(out.geterror(), 'unknown error')})")
+                if not out.write_image(a):
+                    raise ImageError(f"{path}: write failed ({_reason(out.geterror(), 'unknown error')})")
+        finally:
+            out.close()
+
+
+def _page(path, pixels, like, quality):
+    """(the (H, W, C) array, the OpenImageIO spec to write it with)."""
+    oiio = _oiio()
     a = np.ascontiguousarray(pixels)
     if a.ndim == 2:
         a = a[:, :, None]
@@ -139,14 +180,4 @@ def write_image(path, pixels: np.ndarray, like=None, quality: int = 95, sync: bo
     if os.path.splitext(path)[1].lower() in (".jpg", ".jpeg", ".jpe", ".jfif", ".jif", ".jfi", ".webp"):
         if not str(spec.get_string_attribute("compression", "")).lower().startswith(("jpeg:", "webp:")):
             spec.attribute("compression", f"jpeg:{int(quality)}")
-    with atomic_output(path, sync=sync) as tmp:
-        out = oiio.ImageOutput.create(tmp)
-        if out is None:
-            raise ImageError(f"{path}: no writer for this format ({_reason(oiio.geterror(), 'unknown format')})")
-        try:
-            if not out.open(tmp, spec):
-                raise ImageError(f"{path}: cannot open for writing ({_reason(out.geterror(), 'unknown error')})")
-            if not out.write_image(a):
-                raise ImageError(f"{path}: write failed ({_reason(out.geterror(), 'unknown error')})")
-        finally:
-            out.close()
+    return a, spec

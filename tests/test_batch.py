@@ -556,29 +556,44 @@ def test_first_gpu_codec_batches_are_smaller_and_change_no_output(tmp_path, rng,
         assert (tmp_path / "out2" / f"{i:02d}.tif").read_bytes() == (tmp_path / "out0" / f"{i:02d}.tif").read_bytes()
 
 
-def test_a_multi_page_tiff_is_reported_not_cut_to_its_first_page(tmp_path, rng, capsys):
+def test_a_multi_page_tiff_is_corrected_page_for_page(tmp_path, rng, capsys):
     import OpenImageIO as oiio
 
     src = tmp_path / "in"
     src.mkdir()
-    path = str(src / "pages.tif")
-    specs = [oiio.ImageSpec(W, H, 3, "uint16") for _ in range(3)]
-    out = oiio.ImageOutput.create(path)
-    assert out.open(path, specs)
-    for k in range(3):
-        if k:
-            assert out.open(path, specs[k], "AppendSubimage")
-        assert out.write_image(smooth(rng, H, W, 3, np.uint16))
-    out.close()
-    write_image(src / "single.tif", smooth(rng, H, W, 3, np.uint16))
+
+    def pages_file(path, shapes):
+        specs = [oiio.ImageSpec(w, h, 3, "uint16") for w, h in shapes]
+        for k, sp in enumerate(specs):
+            sp.attribute("ImageDescription", f"page {k}")
+        out = oiio.ImageOutput.create(path)
+        assert out.open(path, specs)
+        pix = []
+        for k, (w, h) in enumerate(shapes):
+            if k:
+                assert out.open(path, specs[k], "AppendSubimage")
+            pix.append(smooth(rng, h, w, 3, np.uint16))
+            assert out.write_image(pix[-1])
+        out.close()
+        return pix
+
+    pages = pages_file(str(src / "pages.tif"), [(W, H)] * 3)
+    pages_file(str(src / "mixed.tif"), [(W, H), (W // 2, H)])  # pages unlike: reported
     with pytest.raises(ImageError, match="pages.tif: holds 3 images"):
-        read_image(path)
+        read_image(src / "pages.tif")  # one image asked for: it would lose the others
+    assert len(read_image(src / "pages.tif", pages=True)) == 3
     cal_path = tmp_path / "c.json"
-    calibration().save(cal_path)
+    cal = calibration()
+    cal.save(cal_path)
     capsys.readouterr()
     for codecs in ("cpu", "gpu"):  # the GPU TIFF reader gives multi-image files to OpenImageIO
         assert run_cli("correct", src, "-c", cal_path, "-o", tmp_path / codecs, "--device", "cpu", "--quiet",
-                       "--codecs", codecs) == 1
+                       "--codecs", codecs, "--batch", "2") == 1
         err = capsys.readouterr().err
-        assert "pages.tif: holds 3 images" in err and "1 failed" in err, err
-        assert sorted(os.listdir(tmp_path / codecs)) == ["single.tif"], err
+        assert "mixed.tif: image is 32x48, the calibration is for 64x48" in err and "1 failed" in err, err
+        got = read_image(tmp_path / codecs / "pages.tif", pages=True)
+        assert len(got) == 3  # every page, each corrected like a file of its own, its tags kept
+        for k, (p, g) in enumerate(zip(pages, got)):
+            np.testing.assert_array_equal(g.pixels, cc.correct(p, cal, device="cpu"))
+            assert g.spec.get_string_attribute("ImageDescription") == f"page {k}"
+        assert sorted(os.listdir(tmp_path / codecs)) == ["pages.tif"]
