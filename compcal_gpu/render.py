@@ -130,6 +130,22 @@ def render(cal: Calibration, spec: RenderSpec) -> Rendered:
         raise ValueError(f"size must be at least 8x8, got {spec.size!r}")
     if not spec.spacing > 2:
         raise ValueError(f"spacing must be > 2 px, got {spec.spacing!r}")
+    for name in ("blur", "noise", "line_width", "dot_radius"):
+        v = getattr(spec, name)
+        if not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+    if not 0 <= spec.light < 1:
+        raise ValueError(f"light must be in [0, 1) (a relative amplitude), got {spec.light!r}")
+    if not (spec.jpeg == 0 or 1 <= spec.jpeg <= 100):
+        raise ValueError(f"jpeg must be a quality 1..100 or 0 for none, got {spec.jpeg!r}")
+    if not 0 <= spec.occlude <= 1:
+        raise ValueError(f"occlude must be a fraction in [0, 1], got {spec.occlude!r}")
+    if int(spec.supersample) < 1:
+        raise ValueError(f"supersample must be at least 1, got {spec.supersample!r}")
+    if spec.crop is not None:
+        cx, cy, cw, ch = (int(v) for v in spec.crop)
+        if cx < 0 or cy < 0 or cw < 8 or ch < 8 or cx + cw > w or cy + ch > h:
+            raise ValueError(f"crop must be x,y,w,h inside the {w}x{h} photo (w, h >= 8), got {spec.crop!r}")
     ss = int(spec.supersample)
     origin = spec.origin if spec.origin is not None else ((w - 1) / 2.0, (h - 1) / 2.0)
     spec = RenderSpec(**{**vars(spec), "origin": tuple(float(v) for v in origin)})

@@ -49,3 +49,16 @@ def test_render_rejects_unknown_target():
 def test_detection_of_a_blank_image_is_a_clear_error():
     with pytest.raises(DetectionError):
         detect(np.full((100, 100), 128, np.uint8), "lines")
+
+
+@pytest.mark.parametrize("field, value, pattern", [
+    ("blur", -1.0, "blur must be finite and >= 0"), ("noise", float("nan"), "noise must be finite"),
+    ("line_width", -2.0, "line_width must be"), ("dot_radius", float("inf"), "dot_radius must be"),
+    ("light", 1.5, "light must be in"), ("jpeg", 101, "jpeg must be a quality"), ("jpeg", -3, "jpeg must be"),
+    ("occlude", 1.2, "occlude must be a fraction"), ("supersample", 0, "supersample must be at least 1"),
+    ("crop", (0, 0, 9999, 9999), "crop must be x,y,w,h inside the 64x48 photo"),
+    ("crop", (-1, 0, 20, 20), "crop must be"), ("crop", (0, 0, 4, 20), "crop must be")])
+def test_render_rejects_bad_spec_values(field, value, pattern):
+    spec = RenderSpec("lines", (64, 48), 10.0, **{"supersample": 1, field: value})
+    with pytest.raises(ValueError, match=pattern):
+        render(cc.Calibration("projective", MODELS["projective"].identity((32.0, 24.0)), (64, 48)), spec)
