@@ -440,6 +440,11 @@ def test_codecs_option_is_validated():
         BatchOptions(jpeg_encoder="nvjpeg")
     with pytest.raises(ValueError, match=r"start_batches must be sizes of at least 1, got \(8, 0\)"):
         BatchOptions(start_batches=(8, 0))
+    with pytest.raises(ValueError, match="fill must be finite, got nan"):
+        BatchOptions(fill=float("nan"))
+    for name, bad in (("interp", "nearest"), ("border", "wrap"), ("what", "planar"), ("mode", "zoom")):
+        with pytest.raises(ValueError, match=f"{name} must be one of .*, got '{bad}'"):
+            BatchOptions(**{name: bad})
 
 
 def test_gpu_codec_path_over_a_device_list(tmp_path, rng):
