@@ -353,3 +353,8 @@ def test_gpu_decoder_falls_back_to_software_where_it_cannot_open(tmp_path):
 def test_decoder_option_is_validated():
     with pytest.raises(ValueError, match="decoder must be one of auto, gpu, cpu, got 'nvdec'"):
         VideoOptions(decoder="nvdec")
+    with pytest.raises(ValueError, match="crf must be finite, got nan"):
+        VideoOptions(crf=float("nan"))
+    for name, bad in (("interp", "nearest"), ("border", "wrap"), ("what", "planar")):
+        with pytest.raises(ValueError, match=f"{name} must be one of .*, got '{bad}'"):
+            VideoOptions(**{name: bad})
