@@ -115,6 +115,8 @@ def _make_clip(path, maps, frames, fps=24):
 
 def run_demo(out_dir, device=None, frames=36, log=print) -> dict:
     """Run the demo into ``out_dir``; returns the numbers it printed."""
+    if int(frames) < 0:
+        raise ValueError(f"frames must be 0 (no clip) or more, got {frames!r}")
     from .calibrate import calibrate_image, read_image, write_report
     from .correct import correct, resolve_device
     from .render import RenderSpec, render

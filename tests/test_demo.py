@@ -19,3 +19,9 @@ def test_demo_runs_and_recovers_the_scene(tmp_path):
     assert r["psnr_after"] > 32 and r["psnr_after"] > r["psnr_before"] + 15
     assert r["fit_rms"] < 0.1 and r["table3"]["corrected_mean"] < 0.1 < r["table3"]["distorted_mean"]
     assert r["clip_frames"] == 6 and len(lines) == 5
+
+
+def test_demo_rejects_a_negative_frame_count(tmp_path):
+    with pytest.raises(ValueError, match="frames must be 0 \\(no clip\\) or more, got -3"):
+        run_demo(tmp_path / "d", device="cpu", frames=-3)
+    assert not (tmp_path / "d").exists()
