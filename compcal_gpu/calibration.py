@@ -173,7 +173,11 @@ class Calibration:
         return d
 
     def save(self, path) -> None:
-        """Write the JSON file atomically (temporary file in the same folder, then rename)."""
+        """Write the JSON file atomically (temporary file in the same folder, then rename).
+
+        Raises ``CalibrationError`` where ``path`` is a folder."""
+        if os.path.isdir(path):
+            raise CalibrationError(f"{path}: is a folder; give the calibration file's name")
         text = json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n"
         atomic_write_bytes(path, text.encode("utf-8"))
 

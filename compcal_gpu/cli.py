@@ -71,6 +71,8 @@ def _warn_fold(cal, name, what="all") -> None:
 def _cmd_calibrate(args) -> int:
     from .calibrate import calibrate_image, write_report
 
+    if os.path.isdir(args.output):  # before the work, not after it
+        raise ValueError(f"{args.output}: is a folder; give the calibration file's name")
     run = calibrate_image(args.image, args.target, args.grid, args.spacing, args.model)
     _warn_fold(run.calibration, args.image)
     _parent(args.output)

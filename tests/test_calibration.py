@@ -267,3 +267,11 @@ def test_folded_calibration_is_a_warning_on_the_command_line(tmp_path, capsys):
                  "--device", "cpu", "--quiet"]) == 0
     err = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
     assert len(err) == 1 and "fold.json: the model folds over" in err[0] and "160x120" in err[0]
+
+
+def test_save_into_a_folder_name_is_a_clear_error(tmp_path):
+    cal = cc.Calibration("projective", MODELS["projective"].identity((32.0, 24.0)), (64, 48))
+    (tmp_path / "d").mkdir()
+    with pytest.raises(CalibrationError, match="d: is a folder; give the calibration file's name"):
+        cal.save(tmp_path / "d")
+    assert os.listdir(tmp_path / "d") == [] and sorted(os.listdir(tmp_path)) == ["d"]
