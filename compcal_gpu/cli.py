@@ -145,6 +145,10 @@ def _cmd_correct(args) -> int:
     for p in stale_partials(jobs):
         os.unlink(p)  # a temporary file of a killed run, never a final output
     progress = Progress(len(todo), "files", quiet=args.quiet, label="correct: ")
+    if args.summary:  # its folder made, or found unusable, before the work
+        if os.path.isdir(args.summary):
+            raise ValueError(f"{args.summary}: is a folder; give the summary file's name")
+        _parent(args.summary)
     summary = correct_files(cal, jobs, opts, progress)
     for f in summary.failed:
         print(f"compcal: error: {f['error']}", file=sys.stderr)

@@ -124,10 +124,10 @@ def test_bad_files_are_reported_and_the_batch_goes_on(tree, tmp_path, capsys):
     (src / "prog_cut.jpg").write_bytes(prog.tobytes()[: prog.size // 2])  # libjpeg only warns for this one
     write_image(src / "wrong_size.png", np.zeros((H + 2, W, 3), np.uint8))
     rc = run_cli("correct", src, "-c", cal_path, "-o", tmp_path / "out", "--device", "cpu", "--quiet",
-                 "--summary", tmp_path / "s.json")
+                 "--summary", tmp_path / "reports" / "s.json")  # its folder made
     assert rc == 1
     err = capsys.readouterr().err
-    summary = json.loads((tmp_path / "s.json").read_text())
+    summary = json.loads((tmp_path / "reports" / "s.json").read_text())
     failed = {os.path.basename(f["file"]): f["error"] for f in summary["failed"]}
     assert set(failed) == {"corrupt.jpg", "truncated.png", "cut.jpg", "stub.jpg", "prog_cut.jpg",
                            "wrong_size.png"}
