@@ -173,6 +173,7 @@ def _cmd_video(args) -> int:
         raise ValueError(f"{args.output}: is a folder; give the output video's file name")
     if os.path.exists(args.output) and not args.overwrite:
         raise ValueError(f"{args.output}: exists already; pass --overwrite")
+    _parent(args.output)  # as correct makes OUTDIR and calibrate its output's folder
     opts = VideoOptions(codec=args.codec, crf=args.crf, preset=args.preset, batch=args.batch, device=args.device,
                         interp=args.interp, border=args.border, what=args.what, strict=args.strict,
                         decoder=args.decoder)

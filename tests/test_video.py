@@ -79,7 +79,7 @@ def psnr(a, b):
 
 
 def test_video_keeps_frames_timestamps_and_audio(tmp_path):
-    src, dst = tmp_path / "in.mp4", tmp_path / "out.mp4"
+    src, dst = tmp_path / "in.mp4", tmp_path / "made" / "out.mp4"  # the output's folder is made
     make_clip(src)
     cal = calibration()
     cal.save(tmp_path / "c.json")
@@ -95,7 +95,7 @@ def test_video_keeps_frames_timestamps_and_audio(tmp_path):
     for (_, a), (_, b) in zip(fin, fout):
         want = cc.correct_yuv420(a, cal, device="cpu")
         assert a.shape == b.shape == (H * 3 // 2, W) and psnr(b, want) > 35
-    assert not [f for f in os.listdir(tmp_path) if ".part" in f]
+    assert not [f for f in os.listdir(dst.parent) if ".part" in f]
 
 
 SRT = "1\n00:00:00,000 --> 00:00:00,400\nfirst line\n\n2\n00:00:00,400 --> 00:00:01,100\nsecond line\n"
