@@ -675,7 +675,8 @@ def _chessboard(g, grid):
     import cv2
 
     if grid is None or len(grid) != 2 or min(grid) < 2:
-        raise ValueError(f"a chessboard needs its count of inner corners: grid=(cols, rows), or --grid COLSxROWS on the command line; got {grid!r}")
+        raise ValueError(f"a chessboard needs its count of inner corners: grid=(cols, rows), or --grid COLSxROWS "
+                         f"on the command line; got {grid!r}")
     cols, rows = int(grid[0]), int(grid[1])
     img = np.clip(g, 0, 255).astype(np.uint8)
     found, corners = cv2.findChessboardCornersSB(img, (cols, rows), flags=cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_EXHAUSTIVE)
