@@ -18,8 +18,10 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BatchOptions", "BatchSummary", "DevicePool", "ImageError", "VideoError", "VideoOptions", "VideoSummary",
-    "correct_batches", "correct_files", "correct_video", "plan_jobs", "read_image", "resolve_devices", "write_image",
-    "Calibration", "CalibrationError", "CalibrationRun", "calibrate_detection", "calibrate_image", "Corrector", "Detection", "DetectionError", "FitResult", "Yuv420Corrector", "MODELS", "Model", "PAPER_START", "PAPER_TRUE", "SLOT_ORDER", "StageResult",
-    "correct", "correct_yuv420", "detect", "fit", "geometry", "get_model", "grid_points", "paper_case", "random_case", "remap_maps", "stmap",
+    "correct_batches", "correct_files", "correct_video", "plan_jobs", "read_image", "resolve_devices",
+    "write_image", "Calibration", "CalibrationError", "CalibrationRun", "calibrate_detection",
+    "calibrate_image", "Corrector", "Detection", "DetectionError", "FitResult", "Yuv420Corrector", "MODELS",
+    "Model", "PAPER_START", "PAPER_TRUE", "SLOT_ORDER", "StageResult", "correct", "correct_yuv420", "detect",
+    "fit", "geometry", "get_model", "grid_points", "paper_case", "random_case", "remap_maps", "stmap",
     "write_stmap",
 ]

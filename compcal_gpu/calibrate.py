@@ -12,7 +12,8 @@ from .detect import Detection, DetectionError, detect, grey_levels
 from .fitting import FitResult, fit
 from .pictures import as_bgr, draw_crosses, side_by_side
 
-__all__ = ["CalibrationRun", "auto_model", "calibrate_detection", "calibrate_image", "dot_centre_bias", "read_image", "table3", "write_report"]
+__all__ = ["CalibrationRun", "auto_model", "calibrate_detection", "calibrate_image", "dot_centre_bias", "read_image",
+           "table3", "write_report"]
 
 #: Fit / bias-correction rounds for dot grids (the bias changes little once the model is close).
 DOT_ROUNDS = 3
@@ -164,7 +165,8 @@ def calibrate_detection(det: Detection, model="projective", spacing=None, source
 def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     """Pictures and a summary: detected points with labels, magnified residual vectors, the
     corrected preview, before and after side by side (the after with the ideal lattice's points as
-    crosses, where the corrected grid's points should sit) and ``summary.txt``. Returns the paths written (each atomically)."""
+    crosses, where the corrected grid's points should sit) and ``summary.txt``. Returns the paths
+    written (each atomically)."""
     import cv2
 
     from .correct import correct

@@ -63,9 +63,10 @@ def stmap(cal: Calibration, input_size, direction="forward", output_size=None, m
     (origin bottom-left, pixel centres), B = 0.
 
     ``direction="forward"`` (the undistorting map): an image of the output size whose pixels hold
-    the input UV to sample (-1 where the model has no image). ``direction="backward"`` (the redistorting map): an image of the input
-    size whose pixels hold the output UV where that input pixel lands; pixels with no ideal
-    position (beyond the radial model's valid radius) hold -1.
+    the input UV to sample (-1 where the model has no image). ``direction="backward"`` (the
+    redistorting map): an image of the input size whose pixels hold the output UV where that
+    input pixel lands; pixels with no ideal position (beyond the radial model's valid radius)
+    hold -1.
     """
     model, params = _lens_only(cal, what)
     w, h = (int(v) for v in input_size)

@@ -260,11 +260,11 @@ def test_folded_calibration_is_a_warning_on_the_command_line(tmp_path, capsys):
     m = MODELS["radial"]
     cc.Calibration("radial", m.pack({"k": -1e-4, "xc": 79.5, "yc": 59.5}), (160, 120)).save(tmp_path / "fold.json")
     cc.Calibration("radial", m.pack({"k": -1e-5, "xc": 79.5, "yc": 59.5}), (160, 120)).save(tmp_path / "ok.json")
-    assert main(["correct", str(tmp_path / "in" / "a.png"), "-c", str(tmp_path / "ok.json"), "-o", str(tmp_path / "o1"),
-                 "--device", "cpu", "--quiet"]) == 0
+    assert main(["correct", str(tmp_path / "in" / "a.png"), "-c", str(tmp_path / "ok.json"), "-o",
+                 str(tmp_path / "o1"), "--device", "cpu", "--quiet"]) == 0
     assert "warning" not in capsys.readouterr().err
-    assert main(["correct", str(tmp_path / "in" / "a.png"), "-c", str(tmp_path / "fold.json"), "-o", str(tmp_path / "o2"),
-                 "--device", "cpu", "--quiet"]) == 0
+    assert main(["correct", str(tmp_path / "in" / "a.png"), "-c", str(tmp_path / "fold.json"), "-o",
+                 str(tmp_path / "o2"), "--device", "cpu", "--quiet"]) == 0
     err = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
     assert len(err) == 1 and "fold.json: the model folds over" in err[0] and "160x120" in err[0]
 
