@@ -19,8 +19,10 @@ def partial_path(path, suffix=None) -> str:
     (hidden, and keeping the extension, which picks the format of image and video writers)."""
     path = os.fspath(path)
     ext = os.path.splitext(path)[1] if suffix is None else suffix
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".part" + ext,
-                               dir=os.path.dirname(os.path.abspath(path)))
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"{path}: its folder {folder} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".part" + ext, dir=folder)
     os.close(fd)
     return tmp
 

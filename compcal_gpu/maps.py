@@ -5,6 +5,8 @@ tools that only take maps: ``cv2.remap``, NPP, Nuke's STMap node, game engines.
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from ._io import atomic_output
@@ -27,6 +29,17 @@ def _ideal_grid(geom):
     return np.column_stack([xx.ravel() * geom.scale + geom.origin[0], yy.ravel() * geom.scale + geom.origin[1]])
 
 
+def _size(input_size):
+    """(width, height) of the input images, validated."""
+    try:
+        w, h = (int(v) for v in input_size)
+    except (TypeError, ValueError):
+        raise ValueError(f"input_size must be (width, height), got {input_size!r}") from None
+    if w < 1 or h < 1:
+        raise ValueError(f"input_size must be two positive integers (width, height), got {input_size!r}")
+    return w, h
+
+
 def remap_maps(cal: Calibration, input_size, output_size=None, mode="same", scale=None, origin=None, what="all"):
     """``(map_x, map_y)``, each (Ho, Wo) float32, for ``cv2.remap(img, map_x, map_y, ...)``: the
     input position that each output pixel samples (computed in float64); -1 where the model has
@@ -38,7 +51,7 @@ def remap_maps(cal: Calibration, input_size, output_size=None, mode="same", scal
         output_size, mode, scale, origin, what: as for :func:`compcal_gpu.correct`.
     """
     model, params = _lens_only(cal, what)
-    geom = output_geometry(model, params, input_size, output_size, mode, scale, origin)
+    geom = output_geometry(model, params, _size(input_size), output_size, mode, scale, origin)
     d, _ = _forward_or_outside(model, params, _ideal_grid(geom))
     wo, ho = geom.size
     return d[:, 0].reshape(ho, wo).astype(np.float32), d[:, 1].reshape(ho, wo).astype(np.float32)
@@ -69,7 +82,7 @@ def stmap(cal: Calibration, input_size, direction="forward", output_size=None, m
     hold -1.
     """
     model, params = _lens_only(cal, what)
-    w, h = (int(v) for v in input_size)
+    w, h = _size(input_size)
     geom = output_geometry(model, params, (w, h), output_size, mode, scale, origin)
     wo, ho = geom.size
     if direction == "forward":
@@ -98,8 +111,12 @@ def stmap(cal: Calibration, input_size, direction="forward", output_size=None, m
 
 
 def write_stmap(path, cal: Calibration, input_size, direction="forward", **kw) -> None:
-    """Write :func:`stmap` as a float32 EXR through OpenImageIO (atomically)."""
+    """Write :func:`stmap` as a float32 EXR through OpenImageIO (atomically); ``path`` must end
+    in ``.exr``."""
     import OpenImageIO as oiio
+
+    if os.path.splitext(os.fspath(path))[1].lower() != ".exr":
+        raise ValueError(f"{path}: an STMap is a float EXR; give a name ending in .exr")
 
     img = stmap(cal, input_size, direction, **kw)
     h, w = img.shape[:2]

@@ -77,3 +77,21 @@ def test_write_stmap_exr_round_trip(tmp_path, rng):
 def test_stmap_rejects_bad_direction(rng):
     with pytest.raises(ValueError, match="direction must be"):
         cc.stmap(random_calibration(rng, "projective", 8, 8), (8, 8), "sideways")
+
+
+@pytest.mark.parametrize("size, pattern", [((0, 0), "must be two positive integers"), ((-5, 8), "must be two positive"),
+                                           (5, r"must be \(width, height\)")])
+def test_maps_reject_bad_input_sizes(size, pattern, rng):
+    cal = random_calibration(rng, "projective", 8, 8)
+    for fn in (lambda: cc.remap_maps(cal, size), lambda: cc.stmap(cal, size)):
+        with pytest.raises(ValueError, match="input_size " + pattern):
+            fn()
+
+
+def test_write_stmap_needs_an_exr_name_and_an_existing_folder(tmp_path, rng):
+    cal = random_calibration(rng, "projective", 8, 8)
+    with pytest.raises(ValueError, match="st.png: an STMap is a float EXR"):
+        cc.write_stmap(tmp_path / "st.png", cal, (8, 8))
+    with pytest.raises(FileNotFoundError, match="st.exr: its folder .*missing does not exist"):
+        cc.write_stmap(tmp_path / "missing" / "st.exr", cal, (8, 8))
+    assert list(tmp_path.iterdir()) == []
