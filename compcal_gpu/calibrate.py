@@ -153,7 +153,13 @@ def calibrate_detection(det: Detection, model="projective", spacing=None, source
         if r or res is None:
             res = fit(ideal, observed, model, image_size=(w, h), ideal_center=origin)
         if not res.success:
-            raise ValueError(f"{where}the fit did not converge ({res.message})")
+            hint = ""
+            if not any(sl in res.model.slots for sl in ("a1", "a3", "c1")):
+                # no planar part: the detected grid must already sit on the ideal one
+                hint = ("; this model has no planar part, so the photo's grid would have to face the camera "
+                        "squarely with its crossing nearest the centre at the image centre: fit projective "
+                        "(and correct with --what lens to remove only the lens part)")
+            raise ValueError(f"{where}the fit did not converge ({res.message}){hint}")
         cal = Calibration.from_fit(res, (w, h), s, origin, source_path=source_path)
         if r + 1 < rounds:  # blob centroids -> images of the dot centres, under the model so far
             observed = det.points - dot_centre_bias(cal, ideal, det.radius * s / det.spacing)

@@ -210,6 +210,10 @@ def test_discorpy_line_grid(shared_data):
     run = calibrate_image(str(shared_data / "discorpy" / "line_pattern_01.jpg"), "lines")
     assert len(run.detection.points) >= 1300  # of about 1374 visible crossings
     assert run.fit.rms <= 0.2
+    # a lens-only model cannot place this photo's grid on the ideal one: the error says why
+    photo = str(shared_data / "discorpy" / "line_pattern_01.jpg")
+    with pytest.raises(ValueError, match="line_pattern_01.jpg: the fit did not converge .*no planar part"):
+        calibrate_detection(run.detection, "radial", source_path=photo)
 
 
 # -- the command -------------------------------------------------------------------------------
