@@ -21,9 +21,16 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
+def _folder_arg(path) -> None:
+    """An output folder argument that names an existing file is refused before the work."""
+    if path and os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"{path}: exists and is not a folder; choose another output folder")
+
+
 def _cmd_paper(args) -> int:
     from .paper import format_tables, run_paper, write_figures
 
+    _folder_arg(args.out)
     run = run_paper()
     print(format_tables(run))
     if args.out:
@@ -73,6 +80,7 @@ def _cmd_calibrate(args) -> int:
 
     if os.path.isdir(args.output):  # before the work, not after it
         raise ValueError(f"{args.output}: is a folder; give the calibration file's name")
+    _folder_arg(args.report)
     run = calibrate_image(args.image, args.target, args.grid, args.spacing, args.model)
     _warn_fold(run.calibration, args.image)
     _parent(args.output)
@@ -193,6 +201,7 @@ def _cmd_video(args) -> int:
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
+    _folder_arg(args.out)
     run_demo(args.out, device=args.device, frames=args.frames)
     return EXIT_OK
 

@@ -43,6 +43,11 @@ def test_unwritable_output_is_a_one_line_error(tmp_path):
     p = run("paper", "--out", str(blocker / "sub"))
     assert p.returncode == 2
     assert "Traceback" not in p.stderr and p.stderr.startswith("compcal: error:")
+    # an output folder that is a file: refused up front, in one line naming it, the file kept
+    for args in (["paper", "--out", str(blocker)], ["demo", "--out", str(blocker)]):
+        p = run(*args)
+        assert p.returncode == 2 and "file: exists and is not a folder" in p.stderr, p.stderr
+        assert p.stderr.count("\n") == 1 and blocker.read_text() == "x"
 
 
 def test_cli_choices_match_the_library():
