@@ -104,14 +104,9 @@ class BatchOptions:
         if any(int(n) < 1 for n in self.start_batches):
             raise ValueError(f"start_batches must be sizes of at least 1, got {self.start_batches!r}")
         # the correction's own options, checked here once rather than failing every file
-        from .correct import BORDERS, INTERPS, WHATS
-        from .geometry import MODES
+        from .correct import check_options
 
-        for name, allowed in (("interp", INTERPS), ("border", BORDERS), ("what", WHATS), ("mode", MODES)):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if not np.isfinite(float(self.fill)):
-            raise ValueError(f"fill must be finite, got {self.fill!r}")
+        check_options(interp=self.interp, border=self.border, what=self.what, mode=self.mode, fill=self.fill)
 
 
 @dataclass

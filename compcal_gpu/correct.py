@@ -18,7 +18,8 @@ from .geometry import MODES, OutputGeometry, output_geometry
 from .inverse import radial_fold
 from .models import K2, K3
 
-__all__ = ["Corrector", "Yuv420Corrector", "correct", "correct_yuv420", "resolve_device", "kernel_rows", "INTERPS", "BORDERS", "WHATS"]
+__all__ = ["Corrector", "Yuv420Corrector", "check_options", "correct", "correct_yuv420", "resolve_device", "kernel_rows",
+           "INTERPS", "BORDERS", "WHATS"]
 
 INTERPS = ("bilinear", "bicubic")
 BORDERS = ("constant", "replicate", "reflect")
@@ -119,6 +120,21 @@ def reaches_no_image(rows, size) -> bool:
     return False
 
 
+_CHOICES = {"interp": INTERPS, "border": BORDERS, "what": WHATS, "mode": MODES}
+
+
+def check_options(**values) -> None:
+    """Validate the correction options given (``interp``, ``border``, ``what``, ``mode`` against
+    their choices, ``fill`` finite): the one check behind :class:`Corrector`, ``BatchOptions`` and
+    ``VideoOptions``. Raises ``ValueError`` naming the option and the value."""
+    for name, value in values.items():
+        if name == "fill":
+            if not np.isfinite(float(value)):
+                raise ValueError(f"fill must be finite, got {value!r}")
+        elif value not in _CHOICES[name]:
+            raise ValueError(f"{name} must be one of {_CHOICES[name]}, got {value!r}")
+
+
 @dataclass
 class Corrector:
     """A prepared correction for batches of one shape and dtype.
@@ -164,16 +180,7 @@ class Corrector:
         _wp()
         get_kernel = kernels_module("remap").get_kernel
 
-        if self.interp not in INTERPS:
-            raise ValueError(f"interp must be one of {INTERPS}, got {self.interp!r}")
-        if self.border not in BORDERS:
-            raise ValueError(f"border must be one of {BORDERS}, got {self.border!r}")
-        if self.what not in WHATS:
-            raise ValueError(f"what must be one of {WHATS}, got {self.what!r}")
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if not np.isfinite(self.fill):
-            raise ValueError(f"fill must be finite, got {self.fill!r}")
+        check_options(interp=self.interp, border=self.border, what=self.what, mode=self.mode, fill=self.fill)
         shape = tuple(int(v) for v in self.input_shape)
         if len(shape) != 4 or min(shape) < 1 or shape[3] > 4:
             raise ValueError(f"input_shape must be (N, H, W, C) with C in 1..4, got {self.input_shape!r}")

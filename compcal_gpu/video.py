@@ -71,11 +71,9 @@ class VideoOptions:
             raise ValueError(f"batch must be at least 1, got {self.batch!r}")
         if self.decoder not in DECODERS:
             raise ValueError(f"decoder must be one of {', '.join(DECODERS)}, got {self.decoder!r}")
-        from .correct import BORDERS, INTERPS, WHATS
+        from .correct import check_options
 
-        for name, allowed in (("interp", INTERPS), ("border", BORDERS), ("what", WHATS)):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        check_options(interp=self.interp, border=self.border, what=self.what)
         if self.crf is not None and not np.isfinite(float(self.crf)):
             raise ValueError(f"crf must be finite, got {self.crf!r}")
 
