@@ -27,6 +27,13 @@ def _folder_arg(path) -> None:
         raise ValueError(f"{path}: exists and is not a folder; choose another output folder")
 
 
+def _file_arg(path, what) -> None:
+    """An output file argument that names a folder is refused before the work (``what``: the file's name
+    in the message)."""
+    if path and os.path.isdir(path):
+        raise ValueError(f"{path}: is a folder; give the {what} file's name")
+
+
 def _cmd_paper(args) -> int:
     from .paper import format_tables, run_paper, write_figures
 
@@ -78,8 +85,7 @@ def _warn_fold(cal, name, what="all") -> None:
 def _cmd_calibrate(args) -> int:
     from .calibrate import calibrate_image, write_report
 
-    if os.path.isdir(args.output):  # before the work, not after it
-        raise ValueError(f"{args.output}: is a folder; give the calibration file's name")
+    _file_arg(args.output, "calibration")
     _folder_arg(args.report)
     run = calibrate_image(args.image, args.target, args.grid, args.spacing, args.model)
     _warn_fold(run.calibration, args.image)
@@ -154,8 +160,7 @@ def _cmd_correct(args) -> int:
         os.unlink(p)  # a temporary file of a killed run, never a final output
     progress = Progress(len(todo), "files", quiet=args.quiet, label="correct: ")
     if args.summary:  # its folder made, or found unusable, before the work
-        if os.path.isdir(args.summary):
-            raise ValueError(f"{args.summary}: is a folder; give the summary file's name")
+        _file_arg(args.summary, "summary")
         _parent(args.summary)
     summary = correct_files(cal, jobs, opts, progress)
     for f in summary.failed:
@@ -177,8 +182,7 @@ def _cmd_video(args) -> int:
 
     cal = Calibration.load(args.calibration)
     _warn_fold(cal, args.calibration, args.what)
-    if os.path.isdir(args.output):
-        raise ValueError(f"{args.output}: is a folder; give the output video's file name")
+    _file_arg(args.output, "output video")
     if os.path.exists(args.output) and not args.overwrite:
         raise ValueError(f"{args.output}: exists already; pass --overwrite")
     _parent(args.output)  # as correct makes OUTDIR and calibrate its output's folder
