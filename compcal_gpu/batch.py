@@ -295,10 +295,10 @@ class _Pages:
 def _decode(job, size):
     t0 = time.perf_counter()
     pages = read_image(job.src, pages=True)
+    first = pages[0].pixels
     for k, img in enumerate(pages):
         h, w = img.pixels.shape[:2]
         _check_size(job, w, h, size)
-        first = pages[0].pixels
         if img.pixels.shape != first.shape or img.pixels.dtype != first.dtype:
             raise ImageError(f"{job.src}: page {k + 1} is {img.pixels.shape} {img.pixels.dtype}, page 1 "
                              f"{first.shape} {first.dtype}; only files whose pages are alike are corrected")

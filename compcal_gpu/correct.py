@@ -97,7 +97,7 @@ def kernel_rows(calibrations, geometry: OutputGeometry, sub=1, off=(0.0, 0.0)) -
         fold = radial_fold(k, k2, k3)  # u is in luma pixels from the centre, like the model's radius
         rows.append(np.concatenate([alpha_u, beta_u, alpha_v, beta_v, gamma,
                                     [k, (xc - off[0]) / sub, (yc - off[1]) / sub, k2, 1.0 / sub, k3,
-                                     fold * fold if np.isfinite(fold) else np.inf]]))
+                                     fold * fold]]))  # (inf where it never folds)
     return np.asarray(rows, dtype=np.float32)
 
 

@@ -148,8 +148,10 @@ def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True) -
             if len(pairs) > 1 and not out.supports("multiimage"):
                 raise ImageError(f"{path}: this format cannot hold {len(pairs)} images")
             for k, (a, spec) in enumerate(pairs):
-                opened = out.open(tmp, [p[1] for p in pairs]) if k == 0 and len(pairs) > 1 else (
-                    out.open(tmp, spec, "AppendSubimage") if k else out.open(tmp, spec))
+                if k:
+                    opened = out.open(tmp, spec, "AppendSubimage")
+                else:  # the first open declares every page
+                    opened = out.open(tmp, [p[1] for p in pairs]) if len(pairs) > 1 else out.open(tmp, spec)
                 if not opened:
                     raise ImageError(f"{path}: cannot open for writing ({_reason(out.geterror(), 'unknown error')})")
                 if not out.write_image(a):

@@ -322,8 +322,8 @@ def _output_format(pix_fmt, supported):
     input (libx264rgb decodes to planar gbrp), 10-bit 4:2:0 for 10-bit input, else yuv420p."""
     if not supported or pix_fmt in supported:
         return pix_fmt
-    rgb = [f for f in ("rgb24", "bgr24", "bgr0", "gbrp") if f in supported]
-    if (pix_fmt.startswith(("gbr", "rgb", "bgr")) or pix_fmt in _RGB_FORMATS) and rgb:
+    rgb = [f for f in _RGB_FORMATS if f in supported]
+    if pix_fmt.startswith(("gbr", "rgb", "bgr")) and rgb:
         return rgb[0]
     if "10" in pix_fmt and "yuv420p10le" in supported:
         return "yuv420p10le"
