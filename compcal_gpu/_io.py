@@ -5,13 +5,22 @@ its rename, so that after a power cut or kernel crash a final name holds the who
 nothing; without it a killed process still leaves no partial file (the kernel's page cache
 outlives the process), but a machine crash may (``compcal correct --no-sync``: faster where the
 disk is slower than the pipeline).
+
+Permissions: a temporary file is created private (0600, ``tempfile.mkstemp``); before its rename it
+gets the mode a plain ``open()`` would have given it (0666 less the process's umask), so that
+outputs are as readable as any other file the user writes.
 """
 from __future__ import annotations
 
 import os
 import tempfile
 
-__all__ = ["atomic_write_bytes", "atomic_output", "atomic_imwrite", "partial_path", "is_partial_of"]
+__all__ = ["atomic_write_bytes", "atomic_output", "atomic_imwrite", "partial_path", "is_partial_of", "publish"]
+
+# The umask, read once at import (os.umask can only be read by setting it, which would race with
+# threads creating files later).
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
 
 
 def partial_path(path, suffix=None) -> str:
@@ -38,6 +47,15 @@ def atomic_output(path, suffix="", sync=True):
     return _AtomicOutput(os.fspath(path), suffix, sync)
 
 
+def publish(tmp, path, sync=True) -> None:
+    """Give the finished temporary file ``tmp`` a plain file's mode, flush it to the disk
+    (``sync``) and rename it onto ``path``."""
+    os.chmod(tmp, 0o666 & ~_UMASK)
+    if sync:
+        _fsync_path(tmp)
+    os.replace(tmp, path)
+
+
 def _fsync_path(path):
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -59,9 +77,7 @@ class _AtomicOutput:
     def __exit__(self, exc_type, exc, tb):
         if exc_type is None:
             try:
-                if self.sync:
-                    _fsync_path(self.tmp)
-                os.replace(self.tmp, self.path)
+                publish(self.tmp, self.path, self.sync)
             except BaseException:
                 _remove(self.tmp)
                 raise

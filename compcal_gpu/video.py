@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._io import partial_path
+from ._io import partial_path, publish
 from .calibration import Calibration
 from .multi import BuiltOnce, DevicePool, fast_switching
 from .progress import Progress
@@ -440,7 +440,7 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
             os.unlink(tmp)
             summary.error = summary.error or f"{src}: no frames decoded"
         else:
-            os.replace(tmp, dst)
+            publish(tmp, dst)
             summary.written = True
         tmp = None
     finally:

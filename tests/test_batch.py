@@ -528,6 +528,23 @@ def test_outputs_are_flushed_to_disk_unless_no_sync(tmp_path, rng, monkeypatch, 
         assert sorted(os.listdir(out)) == ["0.tif", "1.tif", "2.tif", "p.png"]
 
 
+@pytest.mark.parametrize("codecs", ["cpu", "gpu"])
+def test_outputs_get_a_plain_files_mode(tmp_path, rng, codecs):
+    """Outputs are private (mkstemp's 0600) while written; finished, they have the mode open() gives
+    a new file under the umask, as readable as the user's other files."""
+    (tmp_path / "in").mkdir()
+    write_image(tmp_path / "in" / "a.tif", smooth(rng, H, W, 3, np.uint8))
+    write_image(tmp_path / "in" / "b.jpg", smooth(rng, H, W, 3, np.uint8))
+    calibration().save(tmp_path / "c.json")
+    (tmp_path / "plain").touch()  # what open() makes
+    want = os.stat(tmp_path / "plain").st_mode & 0o777
+    assert want != 0o600  # (the check means nothing under a umask of 077)
+    assert main(["correct", str(tmp_path / "in"), "-c", str(tmp_path / "c.json"), "-o", str(tmp_path / "out"),
+                 "--device", "cpu", "--codecs", codecs, "--quiet", "--summary", str(tmp_path / "s.json")]) == 0
+    for p in (tmp_path / "out" / "a.tif", tmp_path / "out" / "b.jpg", tmp_path / "s.json"):
+        assert os.stat(p).st_mode & 0o777 == want, (p, oct(os.stat(p).st_mode))
+
+
 def test_first_gpu_codec_batches_are_smaller_and_change_no_output(tmp_path, rng, monkeypatch):
     """The GPU codec paths start with batches of start_batches (default START_BATCHES: the GPU and
     the writers start sooner), then take tiff_batch / jpeg_batch files; the outputs are the same

@@ -96,6 +96,8 @@ def test_video_keeps_frames_timestamps_and_audio(tmp_path):
         want = cc.correct_yuv420(a, cal, device="cpu")
         assert a.shape == b.shape == (H * 3 // 2, W) and psnr(b, want) > 35
     assert not [f for f in os.listdir(dst.parent) if ".part" in f]
+    (tmp_path / "plain").touch()  # the output has the mode open() gives a new file, not mkstemp's 0600
+    assert os.stat(dst).st_mode & 0o777 == os.stat(tmp_path / "plain").st_mode & 0o777 != 0o600
 
 
 SRT = "1\n00:00:00,000 --> 00:00:00,400\nfirst line\n\n2\n00:00:00,400 --> 00:00:01,100\nsecond line\n"
