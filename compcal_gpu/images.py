@@ -4,6 +4,13 @@ depth and channel count with the input's metadata, atomically.
 Orientation: a calibration describes the camera's stored pixel grid, so pixels are corrected as
 stored and the ``Orientation`` tag (EXIF) is copied unchanged; viewers then turn the corrected
 image exactly as they turned the original. (``compcal calibrate`` also reads stored pixels.)
+
+Alpha: values are read and resampled as stored. Formats that store colour unassociated with alpha
+(PNG, TGA, WebP, TIFF with unassociated extra samples) are read without OpenImageIO's
+premultiplication, and the spec that comes with them says so, so that the writer does not divide
+again: otherwise a semi-transparent pixel's colour would change (by up to 124 code values in
+8-bit PNG, measured) even where the map moves nothing. Formats that store it premultiplied (EXR)
+are resampled premultiplied, as stored. (So is ``cv2.remap`` on the arrays ``cv2.imread`` gives.)
 """
 from __future__ import annotations
 
@@ -66,7 +73,9 @@ def open_image(path):
     oiio = _oiio()
     if not os.path.isfile(path):
         raise ImageError(f"{path}: no such file")
-    inp = oiio.ImageInput.open(path)
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)  # alpha as stored: see the module's docstring
+    inp = oiio.ImageInput.open(path, config)
     if inp is None:
         raise ImageError(f"{path}: not a readable image ({_reason(oiio.geterror(), 'unknown format')})")
     return inp

@@ -109,6 +109,42 @@ def test_metadata_is_kept(tmp_path, rng):
     assert read_image(tmp_path / "bare" / "m.tif").spec.get_string_attribute("Make") == ""
 
 
+@pytest.mark.parametrize("codecs", ["cpu", "gpu"])
+def test_unassociated_alpha_is_resampled_as_stored(tmp_path, rng, codecs):
+    """PNG, TGA and TIFF with unassociated alpha: colour values go through as stored. OpenImageIO's
+    default premultiplies on reading and divides on writing, which changed semi-transparent colours
+    by up to 124 code values in 8-bit PNG even under the identity map."""
+    import cv2
+    import OpenImageIO as oiio
+
+    src, out = tmp_path / "in", tmp_path / "out"
+    src.mkdir()
+    stored = {}
+    for name, dt in (("a.png", np.uint8), ("b.png", np.uint16), ("c.tga", np.uint8), ("d.tif", np.uint16)):
+        a = rng.integers(0, np.iinfo(dt).max, (H, W, 4), dtype=dt)
+        a[..., 3] = rng.integers(1, 40, (H, W))  # nearly transparent everywhere
+        spec = oiio.ImageSpec(W, H, 4, oiio.TypeDesc(np.dtype(dt).name))
+        spec.attribute("oiio:UnassociatedAlpha", 1)  # the array is colour as stored, not premultiplied
+        o = oiio.ImageOutput.create(str(src / name))
+        assert o.open(str(src / name), spec) and o.write_image(a) and o.close()
+        stored[name] = a
+    for i, (name, a) in enumerate(stored.items()):  # OpenCV's reading is the independent check
+        if name.endswith(".png"):
+            np.testing.assert_array_equal(cv2.imread(str(src / name), cv2.IMREAD_UNCHANGED)[..., [2, 1, 0, 3]], a)
+    cal = cc.Calibration("projective", MODELS["projective"].identity((W / 2, H / 2)), (W, H))
+    cal.save(tmp_path / "id.json")
+    calibration().save(tmp_path / "c.json")
+    for c, folder in (("id.json", out / "id"), ("c.json", out / "c")):
+        assert main(["correct", str(src), "-c", str(tmp_path / c), "-o", str(folder), "--device", "cpu",
+                     "--codecs", codecs, "--quiet"]) == 0
+    for name, a in stored.items():
+        np.testing.assert_array_equal(read_image(out / "id" / name).pixels, a, err_msg=name)
+        np.testing.assert_array_equal(read_image(out / "c" / name).pixels, cc.correct(a, calibration(), device="cpu"))
+        if name.endswith(".png"):
+            got = cv2.imread(str(out / "id" / name), cv2.IMREAD_UNCHANGED)[..., [2, 1, 0, 3]]
+            np.testing.assert_array_equal(got, a, err_msg=name)
+
+
 def test_bad_files_are_reported_and_the_batch_goes_on(tree, tmp_path, capsys):
     src, cal_path, files = tree
     (src / "corrupt.jpg").write_bytes(b"\xff\xd8\xff\xe0 this is not a jpeg")
