@@ -29,11 +29,12 @@ import numpy as np
 
 from ._io import atomic_write_bytes
 from .inverse import radial_limit, undistort_points
-from .models import Model, get_model
+from .models import Model, get_model, planar_only
 
 __all__ = ["Calibration", "CalibrationError", "FORMAT", "file_sha256"]
 
 FORMAT = "compcal/1"
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 class CalibrationError(ValueError):
@@ -87,10 +88,30 @@ class Calibration:
                                    f"{self.model.name!r}, got {self.params.shape}")
         if not np.all(np.isfinite(self.params)):
             raise CalibrationError(f"coefficients must be finite, got {self.coefficients}")
+        big = [s for s, v in zip(self.model.slots, self.params) if abs(v) > _FLOAT32_MAX]
+        if big:
+            raise CalibrationError(f"coefficient {big[0]!r} = {self.coefficients[big[0]]:g} is beyond float32 "
+                                   f"range (the kernels' arithmetic); not a calibration of a camera")
         if (len(self.size) != 2 or any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1
                                        for v in self.size)):
             raise CalibrationError(f"size must be two positive integers (width, height), got {self.size!r}")
         self.size = (int(self.size[0]), int(self.size[1]))
+        self._check_planar()
+
+    def _check_planar(self):
+        """The planar part must image the ideal frame's centre: ahead of its horizon, and with a
+        nonsingular Jacobian there."""
+        centre = np.array([[(self.size[0] - 1) / 2.0, (self.size[1] - 1) / 2.0]])
+        full = planar_only(self.model.expand(self.params))
+        if full[9] * centre[0, 0] + full[10] * centre[0, 1] + 1.0 <= 0.0:
+            raise CalibrationError("the ideal frame's centre lies on or beyond the planar part's horizon "
+                                   "(c1 x + c2 y + 1 <= 0 there); not a calibration of a camera")
+        _, _, jx = get_model("perspective" if self.model.family == "projective" else "paper_perspective").forward(
+            full[3:11], centre, jac=True)
+        det = float(np.linalg.det(jx[0]))
+        if not abs(det) > 1e-9:
+            raise CalibrationError(f"the planar part is singular at the ideal frame's centre (Jacobian "
+                                   f"determinant {det:g}); not a calibration of a camera")
 
     # -- construction -----------------------------------------------------------------------
     @classmethod
@@ -188,8 +209,12 @@ class Calibration:
             if not isinstance(d, dict):
                 raise CalibrationError("top level must be a JSON object")
             fmt = d.get("format")
+            if fmt is None:
+                raise CalibrationError(f"no 'format' key: not a compcal calibration (expected \"format\": {FORMAT!r})")
             if fmt != FORMAT:
                 raise CalibrationError(f"unknown format {fmt!r} (expected {FORMAT!r})")
+            if "model" not in d:
+                raise CalibrationError("no 'model' key")
             try:
                 model = get_model(d.get("model"))
             except ValueError as exc:
@@ -252,7 +277,7 @@ class Calibration:
         except OSError as exc:
             raise CalibrationError(f"{path}: cannot read ({exc.strerror or exc})") from None
         try:
-            d = json.loads(raw.decode("utf-8"), parse_constant=reject_constant)
+            d = json.loads(raw.decode("utf-8-sig"), parse_constant=reject_constant)  # (a BOM is allowed)
         except CalibrationError as exc:
             raise CalibrationError(f"{path}: {exc}") from None
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:

@@ -180,6 +180,12 @@ def _good_dict():
     (lambda d: d["ideal"].update(spacing=-1.0), "spacing must be positive"),
     (lambda d: d["fit"].update(covariance=[[1.0]]), "covariance must be 11x11"),
     (lambda d: d.update(fit=[]), "'fit' must be an object"),
+    (lambda d: d.pop("format"), "no 'format' key"),
+    (lambda d: d.pop("model"), "no 'model' key"),
+    (lambda d: d["coefficients"].update(k=1e300), "coefficient 'k' = 1e\\+300 is beyond float32 range"),
+    # the planar part maps the whole frame to one line: a1 = -1 and a2 = 0 zero the first row of I + A
+    (lambda d: d["coefficients"].update(a1=-1.0, a2=0.0, c1=0.0, c2=0.0), "planar part is singular"),
+    (lambda d: d["coefficients"].update(c1=-1.0 / 150, c2=0.0), "beyond the planar part's horizon"),
 ])
 def test_load_rejects_invalid_files(tmp_path, mutate, pattern):
     d = _good_dict()
@@ -199,6 +205,13 @@ def test_load_rejects_non_finite_numbers(tmp_path, literal):
     path.write_text(text)
     with pytest.raises(CalibrationError, match=f"nan.json: non-finite number {literal}"):
         cc.Calibration.load(path)
+
+
+def test_load_accepts_a_byte_order_mark(tmp_path):
+    """Editors on Windows save UTF-8 with a BOM; the file is the same calibration."""
+    path = tmp_path / "bom.json"
+    path.write_bytes(b"\xef\xbb\xbf" + json.dumps(_good_dict()).encode())
+    np.testing.assert_array_equal(cc.Calibration.load(path).params, calib().params)
 
 
 def test_load_rejects_non_json_and_missing_files(tmp_path):
