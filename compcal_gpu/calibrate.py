@@ -23,15 +23,22 @@ AUTO_K2_T = 3.0
 
 
 def read_image(path) -> np.ndarray:
-    """Read an image file (any depth, grey or colour); ``ValueError`` naming the file otherwise."""
+    """Read an image file (any depth, grey or colour) as OpenCV does (colour as BGR); formats
+    OpenCV does not read (EXR, which its wheels leave off, HDR variants, ...) through OpenImageIO.
+    ``ValueError`` naming the file otherwise."""
     import cv2
+
+    from . import images
 
     if not os.path.isfile(path):
         raise ValueError(f"{path}: no such file")
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None or img.size == 0:
-        raise ValueError(f"{path}: not a readable image (unknown format or corrupt data)")
-    return img
+    if img is not None and img.size:
+        return img
+    img = images.read_image(path).pixels  # ImageError (a ValueError) names the file and the problem
+    if img.shape[2] == 1:
+        return img[:, :, 0]
+    return img[:, :, [2, 1, 0] + list(range(3, img.shape[2]))] if img.shape[2] >= 3 else img
 
 
 @dataclass
@@ -118,8 +125,8 @@ def calibrate_image(path, target="lines", grid=None, spacing=None, model="projec
     img = read_image(path)
     try:
         det = detect(img, target, grid=grid)
-    except DetectionError as exc:
-        raise DetectionError(f"{path}: {exc}") from None
+    except ValueError as exc:  # DetectionError, or an image detect cannot take (too small, ...)
+        raise type(exc)(f"{path}: {exc}") from None
     return calibrate_detection(det, model, spacing, source_path=path)
 
 

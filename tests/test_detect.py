@@ -248,15 +248,20 @@ def test_synth_then_calibrate_with_report(tmp_path):
     assert inside.sum() > 100 and fixed[at[inside, 1], at[inside, 0]].mean() < 0.5 * fixed.mean()
 
 
-def test_calibrate_and_report_a_float_tiff(tmp_path, rng):
+@pytest.mark.parametrize("ext", [".tif", ".exr"])
+def test_calibrate_and_report_a_float_image(tmp_path, rng, ext):
     # a float image in 0..1 (float TIFF / EXR convention): detected, fitted and previewed in 8 bits
+    # (OpenCV's wheels read no EXR: that one comes through OpenImageIO)
     import cv2
 
     from compcal_gpu.calibrate import write_report
+    from compcal_gpu.images import write_image
 
     r = render(random_cal(rng, 480, 360), RenderSpec("lines", (480, 360), 30.0, supersample=2, noise=2))
-    path = tmp_path / "grid.tif"
-    cv2.imwrite(str(path), r.image.astype(np.float32) / 255.0)
+    path = tmp_path / f"grid{ext}"
+    write_image(path, r.image.astype(np.float32) / 255.0)
+    if ext == ".exr":
+        assert cv2.imread(str(path), cv2.IMREAD_UNCHANGED) is None
     run = calibrate_image(path, "lines")
     assert run.fit.rms < 0.1
     write_report(run, read_image(path), tmp_path / "rep", device="cpu")
@@ -312,6 +317,9 @@ def test_calibrate_unreadable_and_gridless_images_exit_2(tmp_path):
     assert not (tmp_path / "c.json").exists()
     p = compcal("calibrate", str(tmp_path / "missing.png"), "-o", str(tmp_path / "c.json"))
     assert p.returncode == 2 and "missing.png: no such file" in p.stderr
+    cv2.imwrite(str(tmp_path / "tiny.png"), np.full((5, 5), 200, np.uint8))
+    p = compcal("calibrate", str(tmp_path / "tiny.png"), "-o", str(tmp_path / "c.json"))
+    assert p.returncode == 2 and "tiny.png: image too small for a grid: 5x5" in p.stderr
 
 
 def test_dot_centre_bias_correction_under_strong_perspective(tmp_path):
