@@ -181,7 +181,12 @@ def _line_mask(g):
     c = max(3.0, 0.15 * float(cv2.meanStdDev(diff)[1][0, 0]))
     dark = np.less(diff, -c, out=_scratch("dark", g.shape, bool)).view(np.uint8)  # 0 or 1
     light = np.greater(diff, c, out=_scratch("light", g.shape, bool)).view(np.uint8)
-    return (dark, "dark") if cv2.countNonZero(dark) <= cv2.countNonZero(light) else (light, "light")
+    # the lines' side is the one with the long tail: the ink lies far from the local mean, the
+    # paper between the lines just above it. (Counting the pixels beyond c on each side, the
+    # sparser side, fails on faint photos: with 15 grey levels of contrast and noise of 1 the
+    # paper's side is the sparser.)
+    lo, hi = np.percentile(diff[::4, ::4], (0.5, 99.5))
+    return (dark, "dark") if -lo >= hi else (light, "light")
 
 
 def _line_width(mask):

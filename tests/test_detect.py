@@ -54,6 +54,21 @@ def test_line_grid_under_the_papers_distortion(noise, blur, limit):
     check_render(paper_like(1280, 960), noise, blur, limit, seed=2)
 
 
+@pytest.mark.parametrize("dark_lines", [True, False])
+def test_a_faint_line_grid_is_found(dark_lines):
+    """A grid of 10 grey levels' contrast with noise of 1 level (a dim photo): the lines' side is
+    the one with the long tail of the local contrast. (Picking the sparser side took the paper
+    between the lines there, and found nothing.)"""
+    r = render(moderate(1280, 960), RenderSpec("lines", (1280, 960), 40.0, line_width=3.0, blur=1.0, supersample=3))
+    a = r.image.astype(np.float64) if dark_lines else 255.0 - r.image
+    faint = np.clip(a * 0.05 + 100 + np.random.default_rng(3).normal(0, 1, a.shape), 0, 255).round().astype(np.uint8)
+    assert np.ptp(np.percentile(faint, (1, 99))) <= 16
+    det = detect(faint, "lines")
+    err, _, wrong, on_visible = match(det, r)
+    assert wrong == 0 and on_visible >= 0.95 * r.visible.sum()
+    assert np.sqrt(np.mean(err ** 2)) < 0.15
+
+
 def test_line_fit_covariance_matches_numpy_polyfit(rng):
     # the line fits' coefficients and unscaled covariance against numpy.polyfit (weights enter
     # polyfit as the square roots: it weights residuals, we weight squared residuals)
