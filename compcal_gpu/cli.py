@@ -2,7 +2,8 @@
 
 Exit codes: 0 success; 1 some inputs failed (the rest were processed), or a video input was
 truncated or corrupt; 2 usage or configuration error (bad calibration file, unsafe output folder,
-existing outputs, unreadable video). Expected bad input prints one line ``compcal: error: ...`` naming the file and the problem,
+existing outputs, unreadable video); 130 interrupted (Ctrl-C), 143 terminated (SIGTERM), each
+leaving no temporary file behind. Expected bad input prints one line ``compcal: error: ...`` naming the file and the problem,
 never a traceback.
 """
 from __future__ import annotations
@@ -341,20 +342,38 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, ``docker stop``, systemd), unwound like Ctrl-C so that temporary files go."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated()
+
+
 def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     if not getattr(args, "func", None):
         ap.print_help(sys.stderr)
         return EXIT_USAGE
+    import signal
+    import threading
+
+    old = None
+    if threading.current_thread() is threading.main_thread():
+        old = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return args.func(args)
     except (ValueError, OSError) as exc:
         print(f"compcal: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("compcal: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        term = isinstance(exc, _Terminated)
+        print(f"compcal: {'terminated' if term else 'interrupted'}", file=sys.stderr)
+        return 128 + (signal.SIGTERM if term else signal.SIGINT)
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -519,6 +519,8 @@ def _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress):
                 kind, item = encoded.get()
                 if kind is _END:
                     break
+                if stop.is_set():  # interrupted: the output goes, so drain without encoding
+                    continue
                 if kind == "packet":
                     item.stream = copies[item.stream.index]
                     out.mux(item)
@@ -527,8 +529,9 @@ def _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress):
                     for p in vout.encode(frame):
                         out.mux(p)
                 progress.update(len(item))
-            for p in vout.encode():
-                out.mux(p)
+            if not stop.is_set():
+                for p in vout.encode():
+                    out.mux(p)
         except Exception as exc:  # noqa: BLE001 - reported; the queue is drained so the others finish
             errors.insert(0, f"{summary.dst}: encoding failed ({exc})")
             summary.encode_failed = True
@@ -587,10 +590,11 @@ def _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress):
             flush(batch)
         complete(0)
     finally:
+        if not finished:  # an exception here (Ctrl-C, SIGTERM): the reader and the writer stop short
+            stop.set()
         pool.close()
         encoded.put((_END, None))
-        if not finished:  # an exception here: let the reader finish
-            stop.set()
+        if not finished:
             while decoded.get()[0] is not _END:
                 pass
         for t in threads:

@@ -263,7 +263,10 @@ def test_read_image_errors_name_the_file(tmp_path):
         read_image(tmp_path / "x.png")
 
 
-def test_kill_9_leaves_no_partial_file_and_resume_completes(tmp_path, rng):
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT])
+def test_a_killed_run_leaves_no_partial_file_and_resume_completes(tmp_path, rng, sig):
+    """kill -9: no partial file under a final name, and --resume completes the rest. SIGTERM
+    (kill, docker stop) and Ctrl-C: the same, with exit 143 / 130 and no temporary file left."""
     src, out = tmp_path / "in", tmp_path / "out"
     src.mkdir()
     w, h = 320, 240
@@ -285,10 +288,13 @@ def test_kill_9_leaves_no_partial_file_and_resume_completes(tmp_path, rng):
         if len([f for f in os.listdir(out) if not f.startswith(".")]) >= 3:
             break
         time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
+    proc.send_signal(sig)
     proc.wait()
     finals = [f for f in os.listdir(out) if not f.startswith(".")]
     assert 0 < len(finals) < n, "the run was not interrupted mid-way"
+    if sig != signal.SIGKILL:
+        assert proc.returncode == 128 + sig
+        assert [f for f in os.listdir(out) if f.startswith(".")] == []  # (the stale one went at the start)
     cal = calibration(w, h)
     for f in finals:  # every file under a final name is complete and right
         np.testing.assert_array_equal(read_image(out / f).pixels,

@@ -360,3 +360,33 @@ def test_decoder_option_is_validated():
     for name, bad in (("interp", "nearest"), ("border", "wrap"), ("what", "planar")):
         with pytest.raises(ValueError, match=f"{name} must be one of .*, got '{bad}'"):
             VideoOptions(**{name: bad})
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_stopped_run_leaves_no_file(tmp_path, sig):
+    """SIGTERM (kill, docker stop) or Ctrl-C mid-run: exit 143 / 130, no output and no temporary
+    file (the encoder is not drained for an output that goes anyway)."""
+    import signal
+    import subprocess
+    import sys
+
+    src, dst = tmp_path / "in.mp4", tmp_path / "out" / "out.mp4"
+    w, h = 480, 320
+    make_clip(src, n=120, audio=False, size=(w, h))
+    m = MODELS["projective"]
+    cc.Calibration("projective", m.pack({"k": -1e-7, "xc": w / 2, "yc": h / 2}), (w, h)).save(tmp_path / "c.json")
+    cmd = [sys.executable, "-m", "compcal_gpu.cli", "video", str(src), "-c", str(tmp_path / "c.json"), "-o", str(dst),
+           "--device", "cpu"]
+    proc = subprocess.Popen(cmd, env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    seen = []
+    for line in proc.stderr:  # until the first progress line: frames are being corrected and encoded
+        seen.append(line)
+        if line.startswith("video: "):
+            break
+    assert proc.poll() is None, ("the run ended before the signal", seen)
+    proc.send_signal(getattr(signal, sig))
+    err = "".join(seen) + proc.communicate(timeout=60)[1]
+    assert proc.returncode == 128 + getattr(signal, sig), err
+    assert ("terminated" if sig == "SIGTERM" else "interrupted") in err and "Traceback" not in err
+    assert os.listdir(dst.parent) == []
