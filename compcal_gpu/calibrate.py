@@ -8,7 +8,7 @@ import numpy as np
 
 from ._io import atomic_imwrite, atomic_output
 from .calibration import Calibration
-from .detect import Detection, DetectionError, detect, grey_levels
+from .detect import Detection, detect, grey_levels
 from .fitting import FitResult, fit
 from .pictures import as_bgr, draw_crosses, side_by_side
 
