@@ -320,7 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("input", metavar="IN")
     v.add_argument("-o", "--output", required=True, metavar="OUT")
     _add_correction_options(v)
-    v.add_argument("--codec", help="encoder (default: the input's codec family, e.g. libx264 for H.264)")
+    v.add_argument("--codec", help="encoder (default: the input codec's: libx264 for H.264, prores_ks for ProRes, "
+                        "png for PNG-in-MOV, ...; H.264 where FFmpeg cannot encode it)")
     v.add_argument("--crf", type=float, help="constant-rate factor (x264, x265, vp9, svt-av1)")
     v.add_argument("--preset", help="encoder preset (x264, x265)")
     v.add_argument("--batch", type=int, default=8, help="frames per GPU batch")

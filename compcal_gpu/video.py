@@ -2,8 +2,11 @@
 batches of frames in between, and decoding, correction and encoding run in three threads.
 
 4:2:0 input (yuv420p, yuvj420p, nv12, yuv420p10le) goes through the kernels as planes, with no
-RGB round trip; other pixel formats go through RGB (rgb24, or rgb48 above 8 bits) and back to
-the input's format when the encoder takes it. Frame rate, time stamps, colour range, matrix,
+RGB round trip; other pixel formats go through RGB (rgb24, or rgb48 above 8 bits; RGBA, its
+alpha resampled with the colour, for formats with alpha) and back to the input's format when the
+encoder takes it, else the nearest it takes (:func:`_output_format`). The encoder is the input
+codec's (:func:`_encoder_name`: libx264 for H.264, prores_ks for ProRes, FFmpeg's PNG encoder for
+PNG-in-MOV, ...), so a lossless or intra-frame master stays one. Frame rate, time stamps, colour range, matrix,
 primaries and transfer tags and the display rotation are kept; audio, subtitle and data streams
 are copied packet for packet. The output is written under a temporary name and renamed at the
 end; a truncated or corrupt input ends with an error and (unless ``strict``) a valid output of
@@ -35,7 +38,7 @@ __all__ = ["VideoError", "VideoOptions", "VideoSummary", "correct_video", "probe
 
 #: Encoder for each input codec when ``codec`` is not given.
 ENCODERS = {"h264": "libx264", "hevc": "libx265", "vp9": "libvpx-vp9", "av1": "libsvtav1", "mpeg4": "mpeg4",
-            "ffv1": "ffv1"}
+            "ffv1": "ffv1", "prores": "prores_ks"}
 #: Planar 4:2:0 pixel formats -> (layout, dtype, bits).
 YUV420 = {"yuv420p": ("i420", np.uint8, 8), "yuvj420p": ("i420", np.uint8, 8), "nv12": ("nv12", np.uint8, 8),
           "yuv420p10le": ("i420", np.uint16, 10)}
@@ -184,10 +187,12 @@ class _FrameCorrector:
         if pix_fmt in YUV420:
             self.layout, self.dtype, self.bits = YUV420[pix_fmt]
             self.path, self.array_format = "yuv420", pix_fmt
-        else:
-            deep = any(c.bits > 8 for c in _av().VideoFormat(pix_fmt).components)
-            self.path, self.array_format = "rgb", ("rgb48le" if deep else "rgb24")
-            self.dtype = np.uint16 if deep else np.uint8
+        else:  # RGB(A) of the input's depth; alpha is resampled with the colour
+            alpha, _, bits, _ = _describe(pix_fmt)
+            self.channels = 4 if alpha else 3
+            self.path = "rgb"
+            self.array_format = ("rgba64le" if alpha else "rgb48le") if bits > 8 else ("rgba" if alpha else "rgb24")
+            self.dtype = np.uint16 if bits > 8 else np.uint8
 
     def _corrector(self, device, n):
         from .correct import Corrector, Yuv420Corrector
@@ -199,8 +204,8 @@ class _FrameCorrector:
                                        o.interp, o.border, full_range=self.full_range, what=o.what)
         else:
             def build():
-                return Corrector(self.cal, (n, self.h, self.w, 3), self.dtype, device, o.interp, o.border, 0.0,
-                                 o.what)
+                return Corrector(self.cal, (n, self.h, self.w, self.channels), self.dtype, device, o.interp, o.border,
+                                 0.0, o.what)
         return self.cache.get((str(device), n), build)
 
     def run(self, device, frames):
@@ -306,8 +311,16 @@ _RGB_FORMATS = ("rgb24", "bgr24", "bgr0", "gbrp")
 
 
 def _encoder_name(opts, in_codec, pix_fmt=None):
+    """``--codec``, else the input codec's encoder: :data:`ENCODERS` where we prefer one (libx264
+    for H.264, prores_ks for ProRes, ...), else FFmpeg's own encoder for that codec (PNG, QuickTime
+    RLE, DNxHD, MJPEG, ...: a lossless or intra-frame master stays one), else libx264."""
     av = _av()
-    name = opts.codec or ENCODERS.get(in_codec, "libx264")
+    name = opts.codec or ENCODERS.get(in_codec)
+    if name is None:
+        try:
+            name = av.codec.Codec(in_codec, "w").name
+        except Exception:  # noqa: BLE001 - no encoder for this codec in FFmpeg: H.264
+            name = "libx264"
     if not opts.codec and name == "libx264" and pix_fmt in _RGB_FORMATS:
         name = "libx264rgb"
     try:
@@ -317,17 +330,30 @@ def _encoder_name(opts, in_codec, pix_fmt=None):
     return name
 
 
+def _describe(pix_fmt):
+    """(has alpha, is RGB, bits of the colour components, chroma subsampling (x, y) or None)."""
+    f = _av().VideoFormat(pix_fmt, 16, 16)
+    comps = f.components
+    colour = [c for c in comps if not c.is_alpha]
+    sub = None if f.is_rgb or len(colour) < 3 else (16 // colour[1].width, 16 // colour[1].height)
+    return any(c.is_alpha for c in comps), bool(f.is_rgb), max(c.bits for c in colour), sub
+
+
 def _output_format(pix_fmt, supported):
-    """The input's pixel format where the encoder takes it, else the nearest it takes: RGB for RGB
-    input (libx264rgb decodes to planar gbrp), 10-bit 4:2:0 for 10-bit input, else yuv420p."""
+    """The input's pixel format where the encoder takes it, else the nearest it takes, judged in
+    this order: alpha kept (or not made up), RGB for RGB and YUV for YUV, no fewer bits, the same
+    chroma subsampling, the nearest depth (ties: the encoder's own order). So libx264rgb's planar
+    gbrp comes out RGB, 10-bit 4:2:2 into an encoder of 4:2:0 stays 10-bit, and 12-bit ProRes
+    4444 with alpha becomes prores_ks's 10-bit 4:4:4 with alpha."""
     if not supported or pix_fmt in supported:
         return pix_fmt
-    rgb = [f for f in _RGB_FORMATS if f in supported]
-    if pix_fmt.startswith(("gbr", "rgb", "bgr")) and rgb:
-        return rgb[0]
-    if "10" in pix_fmt and "yuv420p10le" in supported:
-        return "yuv420p10le"
-    return "yuv420p" if "yuv420p" in supported else supported[0]
+    alpha, rgb, bits, sub = _describe(pix_fmt)
+
+    def score(name):
+        a, r, b, s = _describe(name)
+        return a == alpha, r == rgb, b >= bits, s == sub, -abs(b - bits)
+
+    return max(supported, key=score)
 
 
 def _copy_color_tags(dst, src):
@@ -394,6 +420,8 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         vout.width, vout.height = w, h
         supported = [f.name for f in (av.codec.Codec(enc, "w").video_formats or [])]
         vout.pix_fmt = _output_format(pix_fmt, supported)
+        if _describe(pix_fmt)[0] and not _describe(vout.pix_fmt)[0]:
+            summary.dropped.append(f"the alpha channel of stream {vin.index}: {enc} takes no pixel format with alpha")
         vout.time_base = vin.time_base
         vout.codec_context.time_base = vin.time_base
         _copy_color_tags(vout.codec_context, cc_in)

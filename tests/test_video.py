@@ -390,3 +390,48 @@ def test_a_stopped_run_leaves_no_file(tmp_path, sig):
     assert proc.returncode == 128 + getattr(signal, sig), err
     assert ("terminated" if sig == "SIGTERM" else "interrupted") in err and "Traceback" not in err
     assert os.listdir(dst.parent) == []
+
+
+def test_lossless_rgba_and_prores_keep_their_codec_alpha_and_depth(tmp_path, capsys):
+    """A PNG-in-MOV master with alpha comes out PNG-in-MOV with alpha, every frame exactly
+    ``correct()`` of the input's RGBA (alpha resampled with the colour); ProRes 4444 comes out
+    ProRes (prores_ks) with its alpha, not H.264 4:2:0 (what any codec without an entry of ours
+    became)."""
+    cal = calibration()
+    cal.save(tmp_path / "c.json")
+
+    def rgba(i):
+        a = np.dstack([frame_rgb(i), np.zeros((H, W), np.uint8)])
+        a[..., 3] = np.clip(np.hypot(*np.mgrid[0:H, 0:W] - np.array([H / 2, W / 3])[:, None, None]) * 6, 0, 255)
+        return a
+
+    for name, codec, pix in (("m.mov", "png", "rgba"), ("p.mov", "prores_ks", "yuva444p10le")):
+        src, dst = tmp_path / name, tmp_path / f"out_{name}"
+        with av.open(str(src), "w") as out:
+            v = out.add_stream(codec, rate=24)
+            v.width, v.height, v.pix_fmt = W, H, pix
+            for i in range(6):
+                f = av.VideoFrame.from_ndarray(rgba(i), format="rgba").reformat(format=pix)
+                f.pts = i
+                for p in v.encode(f):
+                    out.mux(p)
+            for p in v.encode():
+                out.mux(p)
+        assert main(["video", str(src), "-c", str(tmp_path / "c.json"), "-o", str(dst), "--device", "cpu",
+                     "--quiet"]) == 0
+        with av.open(str(dst)) as c:
+            assert c.streams.video[0].codec_context.name == ("png" if codec == "png" else "prores")
+            got = [f.to_ndarray(format="rgba") for f in c.decode(video=0)]
+        with av.open(str(src)) as c:
+            want = [cc.correct(f.to_ndarray(format="rgba"), cal, device="cpu") for f in c.decode(video=0)]
+        assert len(got) == len(want) == 6
+        for g, w in zip(got, want):
+            if codec == "png":
+                np.testing.assert_array_equal(g, w)
+            else:  # ProRes's own loss, the alpha plane included
+                assert np.abs(g.astype(int) - w).max() <= 6 and np.abs(g[..., 3].astype(int) - w[..., 3]).mean() < 1
+    # an encoder without alpha: said, not silent
+    capsys.readouterr()
+    assert main(["video", str(tmp_path / "m.mov"), "-c", str(tmp_path / "c.json"), "-o", str(tmp_path / "x.mp4"),
+                 "--device", "cpu", "--quiet", "--codec", "libx264"]) == 0
+    assert "not copied: the alpha channel of stream 0: libx264 takes no pixel format with alpha" in capsys.readouterr().err
