@@ -43,6 +43,8 @@ ENCODERS = {"h264": "libx264", "hevc": "libx265", "vp9": "libvpx-vp9", "av1": "l
 YUV420 = {"yuv420p": ("i420", np.uint8, 8), "yuvj420p": ("i420", np.uint8, 8), "nv12": ("nv12", np.uint8, 8),
           "yuv420p10le": ("i420", np.uint16, 10)}
 _CRF_CODECS = ("libx264", "libx264rgb", "libx265", "libvpx-vp9", "libsvtav1")
+#: ``--preset`` (x264's and x265's names)
+PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow", "placebo")
 #: ``VideoOptions.decoder``: "auto" (the GPU's decoder for 8-bit 4:2:0 input when the devices are
 #: CUDA and :data:`AUTO_GPU_DECODE`, else the CPU's), "gpu" (whenever FFmpeg has the CUDA
 #: hwaccel), "cpu" (FFmpeg's software decoder)
@@ -79,6 +81,8 @@ class VideoOptions:
         check_options(interp=self.interp, border=self.border, what=self.what)
         if self.crf is not None and not np.isfinite(float(self.crf)):
             raise ValueError(f"crf must be finite, got {self.crf!r}")
+        if self.preset is not None and self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
 
 
 @dataclass
@@ -396,6 +400,8 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
     try:
         if not inp.streams.video:
             raise VideoError(f"{src}: no video stream")
+        if inp.format.name == "image2" or inp.format.name.endswith("_pipe"):  # FFmpeg's still-image readers
+            raise VideoError(f"{src}: a still image ({inp.format.name}), not a video: correct it with `compcal correct`")
         vin = inp.streams.video[0]
         vin.thread_type = "AUTO"
         cc_in = vin.codec_context

@@ -293,6 +293,16 @@ def test_unreadable_or_mismatched_video_is_a_one_line_error(tmp_path, capsys):
                  str(tmp_path / "o.png"), "--device", "cpu"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "o.png: cannot write libx264 video" in err, err
+    # a still image given as the video (FFmpeg reads it as a stream of one frame)
+    from compcal_gpu.images import write_image
+
+    for name in ("still.png", "still.jpg"):
+        write_image(tmp_path / name, frame_rgb(0))
+        assert main(["video", str(tmp_path / name), "-c", str(tmp_path / "c.json"), "-o", str(tmp_path / "o.mp4"),
+                     "--device", "cpu"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"{name}: a still image" in err and "compcal correct" in err, err
+        os.unlink(tmp_path / name)
     assert sorted(os.listdir(tmp_path)) == ["c.json", "junk.mp4", "keep.mp4", "ok.mp4", "other.json"]
 
 
@@ -357,6 +367,8 @@ def test_decoder_option_is_validated():
         VideoOptions(decoder="nvdec")
     with pytest.raises(ValueError, match="crf must be finite, got nan"):
         VideoOptions(crf=float("nan"))
+    with pytest.raises(ValueError, match="preset must be one of ultrafast, .*, got 'warp9'"):
+        VideoOptions(preset="warp9")
     for name, bad in (("interp", "nearest"), ("border", "wrap"), ("what", "planar")):
         with pytest.raises(ValueError, match=f"{name} must be one of .*, got '{bad}'"):
             VideoOptions(**{name: bad})
