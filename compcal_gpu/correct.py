@@ -337,8 +337,15 @@ def _row_chunks(rows, device):
 
 
 def _as_batch(frames):
-    """(batch (N, H, W, C), restore callable) for a numpy image or batch."""
+    """(batch (N, H, W, C), restore callable) for a numpy image or batch. Big-endian arrays (FITS,
+    some TIFF readers) are taken in native order; float64 (scikit-image's default) is corrected in
+    the kernels' float32 and given back as float64."""
     a = np.asarray(frames)
+    if not a.dtype.isnative:
+        a = a.astype(a.dtype.newbyteorder("="))
+    if a.dtype == np.float64:
+        batch, restore = _as_batch(a.astype(np.float32))
+        return batch, lambda o: restore(o).astype(np.float64)
     if a.ndim == 2:
         return a[None, :, :, None], lambda o: o[0, :, :, 0]
     if a.ndim == 3:
@@ -355,8 +362,9 @@ def correct(frames, calibration, device=None, **options):
     """Correct an image or a batch of frames.
 
     Args:
-        frames: (H, W), (H, W, C) or (N, H, W, C) numpy array (uint8, uint16, float32 or float16;
-            C in 1..4), or a Warp array (N, H, W, C) already on a device. Any size: the model's
+        frames: (H, W), (H, W, C) or (N, H, W, C) numpy array (uint8, uint16, float32 or float16,
+            in either byte order; float64 goes through float32; C in 1..4), or a Warp array
+            (N, H, W, C) already on a device. Any size: the model's
             pixel coordinates are used as they are, so frames of another size than the
             calibration's (``calibration.size``) are not rejected here (``compcal correct`` and
             ``compcal video`` refuse such files, and crops or tiles are the caller's to offset).

@@ -189,6 +189,19 @@ def test_correct_rejects_bad_frames(frames, pattern, rng):
         cc.correct(frames, cal, device="cpu")
 
 
+def test_big_endian_and_float64_frames(rng):
+    """Big-endian uint16 (FITS, some TIFF readers) is corrected as its native-order values; float64
+    (scikit-image's default) goes through the float32 kernels and comes back float64."""
+    cal = random_calibration(rng, "projective", 20, 10)
+    a = rng.integers(0, 65535, (10, 20, 3)).astype(np.uint16)
+    got = cc.correct(a.astype(">u2"), cal, device="cpu")
+    np.testing.assert_array_equal(got, cc.correct(a, cal, device="cpu"))
+    f = rng.random((10, 20, 3))
+    got = cc.correct(f, cal, device="cpu")
+    assert got.dtype == np.float64
+    np.testing.assert_array_equal(got, cc.correct(f.astype(np.float32), cal, device="cpu").astype(np.float64))
+
+
 def test_wrong_number_of_per_frame_calibrations(rng):
     cal = random_calibration(rng, "projective", 20, 10)
     with pytest.raises(ValueError, match="2 calibrations for a batch of 3 frames"):
