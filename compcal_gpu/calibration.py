@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._io import atomic_write_bytes
-from .inverse import radial_limit, undistort_points
+from .inverse import has_image, radial_limit, undistort_points
 from .models import Model, get_model, planar_only
 
 __all__ = ["Calibration", "CalibrationError", "FORMAT", "file_sha256"]
@@ -183,6 +183,22 @@ class Calibration:
         iw, ih = self.size
         inside = (at[:, 0] > -1) & (at[:, 0] < iw) & (at[:, 1] > -1) & (at[:, 1] < ih)
         return float((folded & inside).mean())
+
+    def empty_fraction(self, size=None, samples: int = 64) -> float:
+        """Fraction of an output frame (``size`` (width, height), default the calibration's) that
+        the correction leaves empty: ideal points on a ``samples`` x ``samples`` grid that map
+        outside the photo or where the model has no image (:func:`compcal_gpu.inverse.has_image`).
+        A few per cent at the corners is usual; most of the frame means coefficients in the
+        wrong units (``k`` is px^-2: OpenCV's k1 / f^2) or a fit far from its points."""
+        w, h = (int(v) for v in (size if size is not None else self.size))
+        n = max(2, int(samples))
+        gx, gy = np.meshgrid(np.linspace(0.0, w - 1.0, n), np.linspace(0.0, h - 1.0, n))
+        pts = np.column_stack([gx.ravel(), gy.ravel()])
+        with np.errstate(all="ignore"):
+            at = self.distort(pts)
+        iw, ih = self.size
+        inside = (at[:, 0] > -1) & (at[:, 0] < iw) & (at[:, 1] > -1) & (at[:, 1] < ih)
+        return float(1.0 - (inside & has_image(self.model, self.params, pts)).mean())
 
     # -- files ------------------------------------------------------------------------------
     def to_dict(self) -> dict:

@@ -73,9 +73,20 @@ def _parent(path):
     os.makedirs(folder, exist_ok=True)
 
 
+#: ``_warn_fold`` warns where the correction leaves more than this fraction of the frame empty.
+EMPTY_WARN = 0.5
+
+
 def _warn_fold(cal, name, what="all") -> None:
-    """A warning line where the correction's forward map folds inside the frame."""
-    f = (cal.lens_only() if what == "lens" else cal).folded_fraction()
+    """A warning line where the correction's forward map folds inside the frame, and one where it
+    leaves most of the frame empty."""
+    used = cal.lens_only() if what == "lens" else cal
+    e = used.empty_fraction()
+    if e > EMPTY_WARN:
+        print(f"compcal: warning: {name}: the correction leaves {100 * e:.1f} % of the frame empty (those ideal "
+              f"points map outside the photo); check the coefficients' units (k is px^-2: OpenCV's k1 / f^2)",
+              file=sys.stderr)
+    f = used.folded_fraction()
     if f > 0:
         w, h = cal.size
         print(f"compcal: warning: {name}: the model folds over {100 * f:.1f} % of the {w}x{h} frame (no "

@@ -282,6 +282,30 @@ def test_folded_calibration_is_a_warning_on_the_command_line(tmp_path, capsys):
     assert len(err) == 1 and "fold.json: the model folds over" in err[0] and "160x120" in err[0]
 
 
+def test_empty_fraction_and_its_warning(tmp_path, capsys):
+    """A shift by a quarter of the width leaves a quarter of the frame empty (an independent count
+    of the sample columns that land outside); OpenCV's k1 = -0.3 pasted as k (px^-2, so f^2 times
+    too strong) leaves nearly all of it empty, which the command line says in one line."""
+    from compcal_gpu.cli import main
+
+    w, h = 160, 120
+    shift = cc.Calibration("projective", MODELS["projective"].pack({"a3": 40.0, "xc": 80.0, "yc": 60.0}), (w, h))
+    xs = np.linspace(0.0, w - 1.0, 64)
+    assert shift.empty_fraction() == pytest.approx(np.mean(xs + 40.0 >= w))
+    m = MODELS["radial"]
+    pasted = cc.Calibration("radial", m.pack({"k": -0.3, "xc": 79.5, "yc": 59.5}), (w, h))
+    assert pasted.empty_fraction() > 0.99
+    pasted.save(tmp_path / "pasted.json")
+    shift.save(tmp_path / "shift.json")
+    (tmp_path / "in").mkdir()
+    cv2.imwrite(str(tmp_path / "in" / "a.png"), np.full((h, w, 3), 90, np.uint8))
+    for name, want in (("shift.json", False), ("pasted.json", True)):
+        assert main(["correct", str(tmp_path / "in" / "a.png"), "-c", str(tmp_path / name), "-o",
+                     str(tmp_path / f"o_{name}"), "--device", "cpu", "--quiet"]) == 0
+        err = capsys.readouterr().err
+        assert (f"{name}: the correction leaves" in err and "% of the frame empty" in err) == want, err
+
+
 def test_save_into_a_folder_name_is_a_clear_error(tmp_path):
     cal = cc.Calibration("projective", MODELS["projective"].identity((32.0, 24.0)), (64, 48))
     (tmp_path / "d").mkdir()
