@@ -188,7 +188,7 @@ class _FrameCorrector:
         self.full_range = full_range
         self.cache = BuiltOnce()
         self._local = threading.local()
-        if pix_fmt in YUV420:
+        if pix_fmt in YUV420 and w % 2 == 0 and h % 2 == 0:  # (odd sizes: FFV1 and cropped H.264 have them)
             self.layout, self.dtype, self.bits = YUV420[pix_fmt]
             self.path, self.array_format = "yuv420", pix_fmt
         else:  # RGB(A) of the input's depth; alpha is resampled with the colour

@@ -447,3 +447,26 @@ def test_lossless_rgba_and_prores_keep_their_codec_alpha_and_depth(tmp_path, cap
     assert main(["video", str(tmp_path / "m.mov"), "-c", str(tmp_path / "c.json"), "-o", str(tmp_path / "x.mp4"),
                  "--device", "cpu", "--quiet", "--codec", "libx264"]) == 0
     assert "not copied: the alpha channel of stream 0: libx264 takes no pixel format with alpha" in capsys.readouterr().err
+
+
+def test_odd_sized_420_goes_through_rgb(tmp_path):
+    """4:2:0 of odd width and height (FFV1 and cropped streams carry it): the planes cannot be
+    halved, so the frames go through RGB; lossless FFV1 out shows exactly that conversion."""
+    w, h = 37, 23
+    src, dst = tmp_path / "odd.mkv", tmp_path / "out.mkv"
+    make_clip(src, n=4, audio=False, codec="ffv1", size=(w, h))
+    m = MODELS["projective"]
+    cal = cc.Calibration("projective", m.pack({"k": -2e-4, "xc": w / 2, "yc": h / 2, "a3": 0.7}), (w, h))
+    cal.save(tmp_path / "c.json")
+    assert main(["video", str(src), "-c", str(tmp_path / "c.json"), "-o", str(dst), "--device", "cpu",
+                 "--quiet"]) == 0
+    with av.open(str(dst)) as c:
+        assert c.streams.video[0].codec_context.pix_fmt == "yuv420p"
+        got = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]  # (PyAV gives no odd 4:2:0 planes)
+    with av.open(str(src)) as c:
+        want = [av.VideoFrame.from_ndarray(cc.correct(f.to_ndarray(format="rgb24"), cal, device="cpu"),
+                                           format="rgb24").reformat(format="yuv420p").to_ndarray(format="rgb24")
+                for f in c.decode(video=0)]
+    assert len(got) == len(want) == 4
+    for g, wnt in zip(got, want):
+        np.testing.assert_array_equal(g, wnt)
