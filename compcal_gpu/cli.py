@@ -35,6 +35,12 @@ def _file_arg(path, what) -> None:
         raise ValueError(f"{path}: is a folder; give the {what} file's name")
 
 
+def _new_file(path, overwrite) -> None:
+    """An output file that exists already is kept unless ``--overwrite``, refused before the work."""
+    if path and os.path.exists(path) and not overwrite:
+        raise ValueError(f"{path}: exists already; pass --overwrite")
+
+
 def _cmd_paper(args) -> int:
     from .paper import format_tables, run_paper, write_figures
 
@@ -98,6 +104,7 @@ def _cmd_calibrate(args) -> int:
     from .calibrate import calibrate_image, write_report
 
     _file_arg(args.output, "calibration")
+    _new_file(args.output, args.overwrite)
     _folder_arg(args.report)
     run = calibrate_image(args.image, args.target, args.grid, args.spacing, args.model)
     _warn_fold(run.calibration, args.image)
@@ -136,10 +143,12 @@ def _cmd_synth(args) -> int:
                       supersample=args.supersample,
                       extent=None if args.target == "lines" else (-args.cells, args.cells, -args.cells * 3 // 4,
                                                                    args.cells * 3 // 4))
+    truth = args.truth or os.path.splitext(args.output)[0] + ".truth.json"
+    for path in (args.output, truth):
+        _new_file(path, args.overwrite)
     out = render(cal, spec)
     _parent(args.output)
     atomic_imwrite(args.output, out.image)
-    truth = args.truth or os.path.splitext(args.output)[0] + ".truth.json"
     _parent(truth)
     atomic_write_bytes(truth, out.truth_json().encode())
     print(f"wrote {args.output} ({out.image.shape[1]}x{out.image.shape[0]}, {int(out.visible.sum())} visible "
@@ -195,8 +204,7 @@ def _cmd_video(args) -> int:
     cal = Calibration.load(args.calibration)
     _warn_fold(cal, args.calibration, args.what)
     _file_arg(args.output, "output video")
-    if os.path.exists(args.output) and not args.overwrite:
-        raise ValueError(f"{args.output}: exists already; pass --overwrite")
+    _new_file(args.output, args.overwrite)
     _parent(args.output)  # as correct makes OUTDIR and calibrate its output's folder
     opts = VideoOptions(codec=args.codec, crf=args.crf, preset=args.preset, batch=args.batch, device=args.device,
                         interp=args.interp, border=args.border, what=args.what, strict=args.strict,
@@ -261,6 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "r^6), paper, radial, radial+k2, radial+k2+k3, or auto (projective+k2 where its k2 is "
                         "significant, else projective)")
     c.add_argument("-o", "--output", required=True, metavar="CALIB.json")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing CALIB.json")
     c.add_argument("--report", metavar="DIR", help="write detected points, residuals, corrected preview, summary")
     c.add_argument("--device", default=None, help="Warp device for the preview (default: CUDA if present, else cpu)")
     c.set_defaults(func=_cmd_calibrate)
@@ -285,6 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--crop", help="x,y,width,height")
     y.add_argument("--supersample", type=int, default=4)
     y.add_argument("--truth", metavar="TRUTH.json", help="default: OUT.truth.json")
+    y.add_argument("--overwrite", action="store_true", help="replace existing OUT.png and TRUTH.json")
     y.set_defaults(func=_cmd_synth)
     k = sub.add_parser("correct", help="correct image files and folders",
                        description="Correct image files and folders (recursive) into OUTDIR, mirroring the input "

@@ -1,9 +1,12 @@
 import argparse
+import json
 import subprocess
 import sys
 import tempfile
 
 import cv2
+
+from compcal_gpu.cli import main
 
 
 def run(*args):
@@ -71,3 +74,24 @@ def test_cli_choices_match_the_library():
                 assert tuple(action.choices) == tuple(want[flag]), (name, flag)
                 seen.add(flag)
     assert seen == set(want)
+
+
+def test_calibrate_and_synth_keep_existing_files_unless_overwrite(tmp_path, capsys):
+    """Like correct and video: an existing output is refused before the work (exit 2, the file
+    untouched) and replaced with --overwrite."""
+    img, truth, cal = tmp_path / "g.png", tmp_path / "g.truth.json", tmp_path / "c.json"
+    assert main(["synth", str(img), "--size", "320x240", "--spacing", "20"]) == 0
+    for path, other in ((img, truth), (truth, img)):
+        before = path.read_bytes()
+        path.write_bytes(b"precious")
+        other.unlink()  # (either one existing is refused)
+        assert main(["synth", str(img), "--size", "320x240", "--spacing", "20"]) == 2
+        assert f"{path}: exists already; pass --overwrite" in capsys.readouterr().err
+        assert path.read_bytes() == b"precious"
+        assert main(["synth", str(img), "--size", "320x240", "--spacing", "20", "--overwrite"]) == 0
+        assert path.read_bytes() == before
+    cal.write_bytes(b"precious")
+    assert main(["calibrate", str(img), "-o", str(cal)]) == 2
+    assert f"{cal}: exists already; pass --overwrite" in capsys.readouterr().err and cal.read_bytes() == b"precious"
+    assert main(["calibrate", str(img), "-o", str(cal), "--overwrite"]) == 0
+    assert json.loads(cal.read_text())["format"] == "compcal/1"
