@@ -101,6 +101,8 @@ class VideoSummary:
     written: bool = False
     dropped: list = field(default_factory=list)  # streams the output container cannot hold, with why
     encode_failed: bool = False  # the encoder or muxer failed: no output is kept
+    decode_errors: int = 0  # errors the decoder or demuxer reported (and concealed)
+    decode_first: str = ""  # the first of them
     first_s: float | None = None  # time stamps of the earliest and latest frame decoded (s)
     last_s: float | None = None
 
@@ -466,6 +468,9 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         short = _truncation(inp, vin, summary)
         if short and summary.error is None:
             summary.error = f"{src}: {short}"
+        if summary.decode_errors and summary.error is None:  # damaged data the decoder concealed
+            summary.error = (f"{src}: corrupt input: FFmpeg reported {summary.decode_errors} decoding error(s) and "
+                             f"concealed them (first: {summary.decode_first}); the frames were corrected as decoded")
         out.close()
         out = None
         if (summary.error and opts.strict) or summary.encode_failed:  # (no valid file to keep)
@@ -497,8 +502,13 @@ _END = object()
 def _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress):
     """Decode (thread) -> correct in batches (this thread) -> encode and mux (thread), with the
     interpreter's thread switch interval lowered meanwhile (:func:`~compcal_gpu.multi.fast_switching`)."""
-    with fast_switching():
+    av = _av()
+    with fast_switching(), av.logging.Capture(local=False) as logs:  # (FFmpeg's lines are ours to report)
         _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress)
+    # a decoder conceals damaged data and goes on: count what it and the demuxer reported
+    errs = [m.strip() for level, name, m in logs
+            if level <= av.logging.ERROR and name in (vin.codec_context.name, inp.format.name)]
+    summary.decode_errors, summary.decode_first = len(errs), (errs[0] if errs else "")
 
 
 def _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress):

@@ -470,3 +470,30 @@ def test_odd_sized_420_goes_through_rgb(tmp_path):
     assert len(got) == len(want) == 4
     for g, wnt in zip(got, want):
         np.testing.assert_array_equal(g, wnt)
+
+
+def test_damage_the_decoder_conceals_is_reported(tmp_path, capsys):
+    """Bit errors in the middle of an H.264 stream: FFmpeg conceals them and decodes every frame;
+    that is reported as one line (exit 1, the frames kept; --strict: none), not left to FFmpeg's
+    own log lines or passed as a clean run."""
+    import random
+
+    src, bad = tmp_path / "a.mp4", tmp_path / "b.mp4"
+    make_clip(src, n=30, audio=False, size=(320, 240))
+    d = bytearray(src.read_bytes())
+    random.seed(0)
+    for _ in range(40):
+        d[random.randrange(len(d) // 3, 2 * len(d) // 3)] ^= 0x55
+    bad.write_bytes(bytes(d))
+    m = MODELS["projective"]
+    cc.Calibration("projective", m.pack({"k": -1e-6, "xc": 160.0, "yc": 120.0}), (320, 240)).save(tmp_path / "c.json")
+    args = ["-c", str(tmp_path / "c.json"), "--device", "cpu", "--quiet"]
+    capsys.readouterr()
+    assert main(["video", str(src), "-o", str(tmp_path / "oa.mp4")] + args) == 0
+    assert capsys.readouterr().err == ""
+    assert main(["video", str(bad), "-o", str(tmp_path / "ob.mp4")] + args) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "b.mp4: corrupt input: FFmpeg reported" in err and "concealed" in err, err
+    assert len(video_frames(tmp_path / "ob.mp4")) == 30
+    assert main(["video", str(bad), "-o", str(tmp_path / "oc.mp4"), "--strict"] + args) == 1
+    assert not (tmp_path / "oc.mp4").exists()
