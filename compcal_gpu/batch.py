@@ -334,8 +334,9 @@ def _read_jpeg(job, size):
         head, segments = read_header(data)
     except ValueError:
         return _decode(job, size)
-    if head.components != 3 or head.precision != 8 or not head.huffman_dct or head.height == 0 or not head.complete:
-        return _decode(job, size)  # (a stream cut short: OpenImageIO words the error)
+    if (head.components != 3 or head.precision != 8 or not head.huffman_dct or head.height == 0
+            or head.damage is not None):
+        return _decode(job, size)  # (a stream cut short or damaged: OpenImageIO words the error)
     _check_size(job, head.width, head.height, size)
     return _Jpeg(data, head.subsampling, segments, (head.height, head.width, 3)), time.perf_counter() - t0
 

@@ -6,11 +6,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 __all__ = ["FrameHeader", "JpegStream", "SUBSAMPLINGS", "app_segments", "frame_header", "read_header",
-           "subsampling_suffix", "with_segments"]
+           "scan_damage", "subsampling_suffix", "with_segments"]
 
 _SOI, _SOS, _EOI = 0xD8, 0xDA, 0xD9
 _STANDALONE = {0x01} | set(range(0xD0, 0xD8))  # TEM, RSTn: no length field
+#: segments that may stand between the scans of a stream (progressive JPEG: tables, restart
+#: interval, comments; DNL after the first scan)
+_BETWEEN_SCANS = {0xC4, 0xCC, 0xDB, 0xDC, 0xDD, 0xFE} | set(range(0xE0, 0xF0))
 
 
 def _segments(data: bytes):
@@ -74,8 +79,9 @@ def subsampling_suffix(name) -> str:
 class FrameHeader:
     """What a JPEG's frame header (SOF) says: size, components, sample precision, whether it is
     baseline / extended / progressive Huffman coding (SOF0-2, what nvImageCodec decodes), and the
-    chroma subsampling as OpenImageIO names it (None when it has no such name), and whether an
-    end-of-image marker follows the scan (a file cut short has none)."""
+    chroma subsampling as OpenImageIO names it (None when it has no such name), whether an
+    end-of-image marker follows the scans (a file cut short has none) and what is wrong in the
+    scans' marker structure (:func:`scan_damage`)."""
 
     width: int
     height: int
@@ -84,6 +90,7 @@ class FrameHeader:
     huffman_dct: bool
     subsampling: str | None
     complete: bool = True
+    damage: str | None = None  # what :func:`scan_damage` found wrong in the scans, if anything
 
 
 def frame_header(data: bytes) -> FrameHeader:
@@ -114,10 +121,58 @@ def _frame(data, segs, sos) -> FrameHeader:
                 raise ValueError(f"JPEG frame header at byte {s} is cut short")
             factors = [(data[s + 11 + 3 * c] >> 4, data[s + 11 + 3 * c] & 15) for c in range(nc)]
             sub = _FACTORS.get(factors[0]) if nc == 3 and factors[1] == factors[2] == (1, 1) else None
-            # EOI after the scan's start (an embedded thumbnail's EOI lies before it, in APP1)
-            complete = bytes(data[-2:]) == b"\xff\xd9" or bytes(data).rfind(b"\xff\xd9", sos) > sos
-            return FrameHeader(width, height, nc, precision, m in (0xC0, 0xC1, 0xC2), sub, complete)
+            damage = scan_damage(data, sos)
+            return FrameHeader(width, height, nc, precision, m in (0xC0, 0xC1, 0xC2), sub,
+                               damage is None or not damage.startswith("cut short"), damage)
     raise ValueError("JPEG stream has no frame header before its scan")
+
+
+def scan_damage(data: bytes, sos: int) -> str | None:
+    """What is wrong with the marker structure of a JPEG stream from its first scan (SOS at byte
+    ``sos``) on, or None: each scan's entropy-coded data may hold only stuffed bytes (FF 00), fill
+    bytes and restart markers in order (RST0..RST7, cycling); it ends at a marker that may follow
+    a scan (another SOS, tables, restart interval, comments, applications: progressive streams)
+    or at EOI. A reason starting with ``"cut short"`` means no EOI was reached.
+
+    Catches damage that hits the markers (bit errors that make or break an FF byte, lost restart
+    markers, a stream cut short), not errors inside Huffman codes, which only a decoder sees.
+    Vectorised over the FF bytes (numpy), about a millisecond a megabyte."""
+    a = np.frombuffer(data, np.uint8)
+    n = a.size
+    ff = np.flatnonzero(a[sos:n - 1] == 0xFF) + sos  # every FF byte with one after it
+    nxt = a[ff + 1]
+    rst = (nxt >= 0xD0) & (nxt <= 0xD7)
+    stops = ff[(nxt != 0x00) & (nxt != 0xFF) & ~rst]  # markers that end a scan (or a fill run)
+    rst_at, rst_k = ff[rst], nxt[rst].astype(np.int64) - 0xD0
+    i = sos
+    while True:  # at a marker that is not in entropy-coded data
+        while i + 1 < n and a[i] == 0xFF and a[i + 1] == 0xFF:
+            i += 1  # fill bytes
+        if i + 1 >= n:
+            return "cut short: no end-of-image marker after the scans"
+        if a[i] != 0xFF:
+            return f"a marker was expected at byte {i}"
+        m = int(a[i + 1])
+        if m == _EOI:
+            return None
+        if m != _SOS and m not in _BETWEEN_SCANS:
+            return f"invalid marker FF{m:02X} at byte {i}"
+        if i + 4 > n:
+            return "cut short inside a segment"
+        end = i + 2 + (int(a[i + 2]) << 8 | int(a[i + 3]))
+        if end > n:
+            return "cut short inside a segment"
+        if m != _SOS:
+            i = end
+            continue
+        k = np.searchsorted(stops, end)
+        if k == stops.size:
+            return "cut short: no end-of-image marker after the scans"
+        j = int(stops[k])  # the scan's data is end..j
+        lo, hi = np.searchsorted(rst_at, [end, j])
+        if hi > lo and np.any(rst_k[lo:hi] != np.arange(hi - lo) % 8):
+            return f"restart markers out of order in the scan at byte {i}"
+        i = j
 
 
 def with_segments(encoded: bytes, segments) -> bytes:

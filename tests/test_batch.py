@@ -422,12 +422,16 @@ def test_gpu_codec_path_reports_undecodable_files_and_goes_on(tmp_path, rng):
     # cut short in its scan: the missing EOI sends it to OpenImageIO, which reports it (a decoder
     # may fill the rest in: libjpeg does, with only a warning)
     (tmp_path / "in" / "cut.jpg").write_bytes(src[: (sos + len(src)) // 2])
+    # an FF byte of the scan turned into a marker: libjpeg in nvImageCodec conceals it and decodes
+    # (the scan_damage check sends it to OpenImageIO, which reports it)
+    mid = src.index(b"\xff\x00", sos + 20)
+    (tmp_path / "in" / "damaged.jpg").write_bytes(src[:mid + 1] + b"\x54" + src[mid + 2:])
     cal = calibration()
     cal.save(tmp_path / "c.json")
     jobs, _ = plan_jobs([str(tmp_path / "in")], str(tmp_path / "out"), str(tmp_path / "c.json"))
     s = correct_files(cal, jobs, BatchOptions(device="cpu", codecs="gpu", batch=4, jobs=1))
     assert s.done == 1 and (tmp_path / "out" / "ok.jpg").exists()
-    assert sorted(os.path.basename(f["file"]) for f in s.failed) == ["cut.jpg", "garbage.jpg"]
+    assert sorted(os.path.basename(f["file"]) for f in s.failed) == ["cut.jpg", "damaged.jpg", "garbage.jpg"]
     for f in s.failed:
         assert os.path.basename(f["file"]) in f["error"] and "\n" not in f["error"]
     assert sorted(os.listdir(tmp_path / "out")) == ["ok.jpg"]
@@ -548,6 +552,37 @@ def test_jpeg_frame_header_grey_and_broken(rng):
     no_sof = data[:sof] + data[sof + 2 + int.from_bytes(data[sof + 2:sof + 4], "big"):]
     with pytest.raises(ValueError, match="no frame header"):
         frame_header(no_sof)
+
+
+def test_scan_damage_follows_the_marker_structure(rng):
+    """scan_damage walks the scans: clean baseline, restart-marker and progressive streams (and
+    data after EOI, as motion photos carry) pass; an FF byte turned into a marker, a restart
+    marker out of order, a cut stream are named. OpenCV's encoder makes the streams."""
+    import cv2
+
+    from compcal_gpu.jpeg_markers import _segments, scan_damage
+
+    img = smooth(rng, 96, 128, 3, np.uint8)
+    streams = {name: cv2.imencode(".jpg", img, flags)[1].tobytes() for name, flags in (
+        ("baseline", []), ("restarts", [cv2.IMWRITE_JPEG_RST_INTERVAL, 2]), ("progressive", [cv2.IMWRITE_JPEG_PROGRESSIVE, 1]))}
+
+    def damage(data):
+        return scan_damage(data, _segments(data)[1])
+
+    for name, data in streams.items():
+        assert damage(data) is None, name
+        assert damage(data + b"\x00\x00ftypmp42" + rng.bytes(100)) is None, name
+        assert damage(data[:-2]).startswith("cut short"), name
+        assert damage(data[: len(data) * 2 // 3]).startswith("cut short"), name
+    assert streams["progressive"].count(b"\xff\xda") > 2  # (several scans, tables between them)
+    data = streams["baseline"]
+    sos = _segments(data)[1]
+    mid = data.index(b"\xff\x00", sos + 20)  # a stuffed FF in the scan becomes marker FF54
+    assert damage(data[:mid + 1] + b"\x54" + data[mid + 2:]) == f"invalid marker FF54 at byte {mid}"
+    data = streams["restarts"]
+    r = data.index(b"\xff\xd1")
+    assert "restart markers out of order" in damage(data[:r + 1] + b"\xd3" + data[r + 2:])
+    assert "restart markers out of order" in damage(data[:r] + data[r + 2:])  # one lost
 
 
 @pytest.mark.parametrize("codecs", ["cpu", "gpu"])
