@@ -116,10 +116,18 @@ def _read_subimage(inp, path, index) -> ImageData:
     oiio = _oiio()
     spec = inp.spec()
     where = f"{path}: page {index + 1}" if index else path
+    if (spec.x, spec.y, spec.width, spec.height) != (spec.full_x, spec.full_y, spec.full_width, spec.full_height):
+        raise ImageError(f"{where}: its data window ({spec.width}x{spec.height} at {spec.x},{spec.y}) is not its "
+                         f"display window ({spec.full_width}x{spec.full_height} at {spec.full_x},{spec.full_y}); "
+                         f"only whole-frame images are corrected (the model's pixels are the frame's)")
     fmt = str(spec.format)
-    if fmt not in PIXEL_TYPES or any(str(t) != fmt for t in spec.channelformats):
-        raise ImageError(f"{where}: pixel type {fmt} is not supported (uint8, uint16, half or float)")
-    pixels = inp.read_image(index, 0, 0, spec.nchannels, oiio.UNKNOWN)
+    kinds = sorted({str(t) for t in spec.channelformats} | {fmt})
+    if any(k not in PIXEL_TYPES for k in kinds):
+        bad = [k for k in kinds if k not in PIXEL_TYPES]
+        raise ImageError(f"{where}: pixel type {bad[0]} is not supported (uint8, uint16, half or float)")
+    if len(kinds) > 1:  # channels of several types (EXR: half RGBA, float Z): read all as float,
+        fmt = "float"   # written back each in its own type (see _page)
+    pixels = inp.read_image(index, 0, 0, spec.nchannels, oiio.UNKNOWN if len(kinds) == 1 else oiio.FLOAT)
     if pixels is None or inp.has_error:
         raise ImageError(f"{where}: corrupt image data ({_reason(inp.geterror(), 'read failed')})")
     pixels = np.asarray(pixels)
@@ -185,7 +193,10 @@ def _page(path, pixels, like, quality):
         spec.full_width, spec.full_height = w, h
         spec.x = spec.y = spec.full_x = spec.full_y = 0
         spec.tile_width = spec.tile_height = 0
+        mixed = tuple(like.channelformats)
         spec.set_format(oiio.TypeDesc(fmt))
+        if len(mixed) == c and fmt == "float" and len({str(t) for t in mixed}) > 1:
+            spec.channelformats = mixed  # (read as float: each channel back in its own type)
     else:
         spec = oiio.ImageSpec(w, h, c, fmt)
     if os.path.splitext(path)[1].lower() in (".jpg", ".jpeg", ".jpe", ".jfif", ".jif", ".jfi", ".webp"):

@@ -255,6 +255,45 @@ def test_more_than_four_channels_in_chunks(tmp_path, rng):
     np.testing.assert_array_equal(got, want)
 
 
+def test_exr_with_channels_of_two_types_and_windowed_exr(tmp_path, rng):
+    """An EXR of half RGBA and a float Z (VFX renders): every channel is corrected in float32 and
+    written back in its own type (Z exact against correct() of the float, RGBA that rounded to
+    half once). An EXR whose data window is not its display window (overscan) is refused by
+    name: writing its data window as the frame would lose the frame's geometry."""
+    import OpenImageIO as oiio
+
+    src = tmp_path / "in"
+    src.mkdir()
+    a = smooth(rng, H, W, 5, np.float32)
+    a[..., 4] = a[..., 4] * 1000.0  # depth, beyond half's precision
+    spec = oiio.ImageSpec(W, H, 5, "half")
+    spec.channelnames = ("R", "G", "B", "A", "Z")
+    spec.channelformats = (oiio.TypeDesc("half"),) * 4 + (oiio.TypeDesc("float"),)
+    o = oiio.ImageOutput.create(str(src / "mixed.exr"))
+    assert o.open(str(src / "mixed.exr"), spec) and o.write_image(a) and o.close()
+    win = oiio.ImageSpec(W + 4, H + 4, 3, "half")
+    win.x = win.y = -2
+    win.full_x, win.full_y, win.full_width, win.full_height = 0, 0, W, H
+    o = oiio.ImageOutput.create(str(src / "overscan.exr"))
+    assert o.open(str(src / "overscan.exr"), win) and o.write_image(np.zeros((H + 4, W + 4, 3), np.float16)) and o.close()
+    calibration().save(tmp_path / "c.json")
+    assert main(["correct", str(src), "-c", str(tmp_path / "c.json"), "-o", str(tmp_path / "out"), "--device", "cpu",
+                 "--quiet", "--summary", str(tmp_path / "s.json")]) == 1
+    failed = json.loads((tmp_path / "s.json").read_text())["failed"]
+    assert len(failed) == 1 and "overscan.exr: its data window (68x52 at -2,-2) is not its display window" in \
+        failed[0]["error"]
+    inp = oiio.ImageInput.open(str(tmp_path / "out" / "mixed.exr"))
+    assert [str(t) for t in inp.spec().channelformats] == ["half"] * 4 + ["float"]
+    got = inp.read_image(oiio.FLOAT)
+    inp.close()
+    stored = a.copy()
+    stored[..., :4] = stored[..., :4].astype(np.float16)  # what the input file holds
+    cal = calibration()
+    want = np.concatenate([cc.correct(stored[..., :4], cal, device="cpu"), cc.correct(stored[..., 4:], cal, device="cpu")], -1)
+    np.testing.assert_array_equal(got[..., 4], want[..., 4])
+    np.testing.assert_array_equal(got[..., :4], want[..., :4].astype(np.float16).astype(np.float32))
+
+
 def test_read_image_errors_name_the_file(tmp_path):
     with pytest.raises(ImageError, match="no such file"):
         read_image(tmp_path / "missing.png")
