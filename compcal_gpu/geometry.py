@@ -57,6 +57,15 @@ def _field_points(model, params, w, h):
     return undistort_points(model, params, pts)
 
 
+def _pair(value, name, form, kind=int):
+    """Two numbers, else ``ValueError`` naming the argument."""
+    try:
+        a, b = value
+        return kind(a), kind(b)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be {form}, got {value!r}") from None
+
+
 def output_geometry(model, params, input_size, output_size=None, mode="same", scale=None, origin=None):
     """Resolve the output geometry.
 
@@ -70,12 +79,12 @@ def output_geometry(model, params, input_size, output_size=None, mode="same", sc
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     w, h = (int(v) for v in input_size)
-    wo, ho = (int(v) for v in (output_size or input_size))
+    wo, ho = _pair(output_size or input_size, "output_size", "(width, height)")
     if wo < 1 or ho < 1:
         raise ValueError(f"output_size must be positive, got {output_size!r}")
     if mode == "same":
         s = 1.0 if scale is None else float(scale)
-        o = (0.0, 0.0) if origin is None else (float(origin[0]), float(origin[1]))
+        o = (0.0, 0.0) if origin is None else _pair(origin, "origin", "(x, y)", float)
         if not (np.isfinite(s) and s > 0) or not np.all(np.isfinite(o)):
             raise ValueError(f"scale must be positive and origin finite, got scale={scale!r}, origin={origin!r}")
         return OutputGeometry((wo, ho), s, o)

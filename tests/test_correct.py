@@ -171,6 +171,8 @@ def test_agrees_with_cv2_remap_through_exported_maps(rng):
     ({"fill": float("nan")}, "fill must be finite"),
     ({"device": "cuda:7"}, "device 'cuda:7' is not available"),
     ({"mode": "crop", "scale": 2.0}, "scale and origin are chosen by mode"),
+    ({"origin": (1.0,)}, r"origin must be \(x, y\), got \(1.0,\)"),
+    ({"output_size": 640}, r"output_size must be \(width, height\), got 640"),
 ])
 def test_correct_rejects_bad_options(kw, pattern, rng):
     cal = random_calibration(rng, "projective", 20, 10)
