@@ -15,12 +15,20 @@ from __future__ import annotations
 import os
 import tempfile
 
-__all__ = ["atomic_write_bytes", "atomic_output", "atomic_imwrite", "partial_path", "is_partial_of", "publish"]
+__all__ = ["atomic_write_bytes", "atomic_output", "atomic_imwrite", "check_output_folder", "partial_path",
+           "is_partial_of", "publish"]
 
 # The umask, read once at import (os.umask can only be read by setting it, which would race with
 # threads creating files later).
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)
+
+
+def check_output_folder(path, error=ValueError) -> None:
+    """An output folder that names an existing file is refused before the work (``error``: the
+    exception type to raise)."""
+    if path and os.path.exists(path) and not os.path.isdir(path):
+        raise error(f"{path}: exists and is not a folder; choose another output folder")
 
 
 def partial_path(path, suffix=None) -> str:

@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ._io import atomic_write_bytes, is_partial_of
+from ._io import atomic_write_bytes, check_output_folder, is_partial_of
 from .gpu_jpeg import ENCODERS, JPEG_EXTENSIONS, HostShare, available, encode_on_host, give_codec, take_codec
 from .gpu_tiff import TiffItem, give_tiff_codec, read_tiff, take_tiff_codec
 from .jpeg_markers import JpegStream, read_header, with_segments
@@ -172,8 +172,7 @@ def plan_jobs(inputs, outdir, calibration_path=None, overwrite=False, resume=Fal
     if not inputs:
         raise PlanError("no inputs given")
     outdir = os.path.abspath(outdir)
-    if os.path.exists(outdir) and not os.path.isdir(outdir):
-        raise PlanError(f"{outdir}: exists and is not a folder; choose another output folder")
+    check_output_folder(outdir, PlanError)
     pairs, ignored = [], 0
     for item in inputs:
         if os.path.isdir(item):

@@ -24,8 +24,9 @@ class _Parser(argparse.ArgumentParser):
 
 def _folder_arg(path) -> None:
     """An output folder argument that names an existing file is refused before the work."""
-    if path and os.path.exists(path) and not os.path.isdir(path):
-        raise ValueError(f"{path}: exists and is not a folder; choose another output folder")
+    from ._io import check_output_folder
+
+    check_output_folder(path)
 
 
 def _file_arg(path, what) -> None:
