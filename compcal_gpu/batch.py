@@ -83,6 +83,7 @@ class BatchOptions:
     host_encode: bool = False  # GPU codec path: the host's write threads encode part of each batch
     jpeg_encoder: str = "auto"  # GPU codec path's encoder: JPEG_ENCODERS ("warp": compcal_gpu.jpeg_encode)
     start_batches: tuple = START_BATCHES  # GPU codec paths: the first batches' sizes (then jpeg_batch / tiff_batch)
+    memory: int | None = None  # bytes of images in flight at most (about); None: memory_budget()
 
     def __post_init__(self):
         if self.codecs not in CODECS:
@@ -101,6 +102,8 @@ class BatchOptions:
             raise ValueError(f"jobs must be 0 (all cores) or more, got {self.jobs!r}")
         if not 1 <= int(self.quality) <= 100:
             raise ValueError(f"quality must be 1..100, got {self.quality!r}")
+        if self.memory is not None and not int(self.memory) >= 1:
+            raise ValueError(f"memory must be a positive number of bytes, got {self.memory!r}")
         if any(int(n) < 1 for n in self.start_batches):
             raise ValueError(f"start_batches must be sizes of at least 1, got {self.start_batches!r}")
         # the correction's own options, checked here once rather than failing every file
@@ -404,6 +407,24 @@ def _encode(job, pixels, spec, opts):
     return time.perf_counter() - t0
 
 
+def memory_budget() -> int:
+    """The default bound on the images a folder run holds at once: a quarter of the machine's
+    memory, at most 4 GiB (a 100-megapixel folder would otherwise hold tens of gigabytes)."""
+    try:
+        ram = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # not POSIX
+        ram = 16 << 30
+    return int(min(4 << 30, ram // 4))
+
+
+def in_flight_cap(size, memory) -> int:
+    """Images that fit ``memory`` bytes for frames of ``size`` (width, height), each counted as 4
+    bytes a pixel (RGB(A) 8-bit, or fewer channels of more bits); at least 8. A run holds images
+    in four places (being decoded, grouped into a batch, in the kernels, being encoded), each
+    bounded by a quarter of this."""
+    return max(8, int(memory // (4 * int(size[0]) * int(size[1]))))
+
+
 def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = None, progress: Progress | None = None
                   ) -> BatchSummary:
     """Correct every job's input into its output. Decoding and encoding run in ``opts.jobs``
@@ -434,6 +455,8 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     t_start = time.perf_counter()
     window = max(2 * opts.batch, 2 * threads, 2 * write_threads, 2 * opts.jpeg_batch if gpu_jpeg else 0,
                  2 * opts.tiff_batch if gpu_tiff else 0)
+    # large frames: fewer in flight, and batches of at most half of them
+    window = min(window, in_flight_cap(calibration.size, opts.memory or memory_budget()) // 4)
     group_size = {"jpeg": opts.jpeg_batch, "tiff": opts.tiff_batch}
     started = collections.Counter()  # batches submitted by kind (the GPU codecs' first ones are smaller)
 
@@ -522,7 +545,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
             if key[0] == "pages":
                 run_group(key)
                 return
-            size = group_size.get(key[0], opts.batch)
+            size = min(group_size.get(key[0], opts.batch), max(1, window // 2))
             if key[0] in group_size and started[key[0]] < len(opts.start_batches):
                 size = min(size, int(opts.start_batches[started[key[0]]]))
             if len(groups[key]) >= size:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import compcal_gpu as cc
-from compcal_gpu.batch import PlanError, plan_jobs
+from compcal_gpu.batch import BatchOptions, PlanError, plan_jobs
 from compcal_gpu.cli import main
 from compcal_gpu.images import ImageError, read_image, write_image
 from compcal_gpu.models import MODELS
@@ -292,6 +292,53 @@ def test_exr_with_channels_of_two_types_and_windowed_exr(tmp_path, rng):
     want = np.concatenate([cc.correct(stored[..., :4], cal, device="cpu"), cc.correct(stored[..., 4:], cal, device="cpu")], -1)
     np.testing.assert_array_equal(got[..., 4], want[..., 4])
     np.testing.assert_array_equal(got[..., :4], want[..., :4].astype(np.float16).astype(np.float32))
+
+
+def test_images_in_flight_are_bounded_by_memory(tmp_path, rng, monkeypatch):
+    """With ``memory`` for 16 images' worth (in_flight_cap), no more than that are decoded and not
+    yet written at any time, though the defaults would hold about 40 on this many threads (a folder of
+    100-megapixel photos held tens of gigabytes); every output is still right. Spies around the
+    real _decode and _encode count the images alive."""
+    import threading
+
+    import compcal_gpu.batch as B
+
+    src = tmp_path / "in"
+    src.mkdir()
+    for i in range(48):
+        write_image(src / f"{i:02d}.tif", smooth(rng, H, W, 3, np.uint8))
+    calibration().save(tmp_path / "c.json")
+    jobs, _ = plan_jobs([str(src)], str(tmp_path / "out"), str(tmp_path / "c.json"))
+    lock, live, peak = threading.Lock(), [0], [0]
+    real_decode, real_encode = B._decode, B._encode
+
+    def decode(*a, **k):
+        out = real_decode(*a, **k)
+        with lock:
+            live[0] += 1
+            peak[0] = max(peak[0], live[0])
+        return out
+
+    def encode(*a, **k):
+        out = real_encode(*a, **k)
+        with lock:
+            live[0] -= 1
+        return out
+
+    monkeypatch.setattr(B, "_decode", decode)
+    monkeypatch.setattr(B, "_encode", encode)
+    cap = B.in_flight_cap((W, H), 16 * 4 * W * H)
+    assert cap == 16
+    s = B.correct_files(calibration(), jobs, BatchOptions(device="cpu", codecs="cpu", batch=8, jobs=4,
+                                                          memory=16 * 4 * W * H))
+    assert s.done == 48 and not s.failed
+    assert 2 <= peak[0] <= cap, peak[0]
+    cal = calibration()
+    for f in ("00.tif", "47.tif"):
+        np.testing.assert_array_equal(read_image(tmp_path / "out" / f).pixels,
+                                      cc.correct(read_image(src / f).pixels, cal, device="cpu"))
+    with pytest.raises(ValueError, match="memory must be a positive number of bytes, got 0"):
+        BatchOptions(memory=0)
 
 
 def test_read_image_errors_name_the_file(tmp_path):
