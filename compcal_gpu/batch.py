@@ -409,12 +409,13 @@ def _encode(job, pixels, spec, opts):
 
 def memory_budget() -> int:
     """The default bound on the images a folder run holds at once: a quarter of the machine's
-    memory, at most 4 GiB (a 100-megapixel folder would otherwise hold tens of gigabytes)."""
+    memory, at most 8 GiB (a 100-megapixel folder would otherwise hold tens of gigabytes; 4K frames
+    keep their full batches)."""
     try:
         ram = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):  # not POSIX
         ram = 16 << 30
-    return int(min(4 << 30, ram // 4))
+    return int(min(8 << 30, ram // 4))
 
 
 def in_flight_cap(size, memory) -> int:
