@@ -341,6 +341,8 @@ def _describe(pix_fmt):
     f = _av().VideoFormat(pix_fmt, 16, 16)
     comps = f.components
     colour = [c for c in comps if not c.is_alpha]
+    if not colour:  # a hardware surface (cuda, vaapi): frames come down in a software format
+        return False, False, 8, None
     sub = None if f.is_rgb or len(colour) < 3 else (16 // colour[1].width, 16 // colour[1].height)
     return any(c.is_alpha for c in comps), bool(f.is_rgb), max(c.bits for c in colour), sub
 
