@@ -79,8 +79,8 @@ class VideoOptions:
         from .correct import check_options
 
         check_options(interp=self.interp, border=self.border, what=self.what)
-        if self.crf is not None and not np.isfinite(float(self.crf)):
-            raise ValueError(f"crf must be finite, got {self.crf!r}")
+        if self.crf is not None and not 0 <= float(self.crf) <= 63:  # (NaN fails too)
+            raise ValueError(f"crf must be 0..63 (x264 and x265: 0..51), got {self.crf!r}")
         if self.preset is not None and self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
 
@@ -437,6 +437,8 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         _copy_color_tags(vout.codec_context, cc_in)
         options = {}
         if opts.crf is not None and enc in _CRF_CODECS:
+            if enc in ("libx264", "libx264rgb", "libx265") and opts.crf > 51:
+                raise VideoError(f"{dst}: --crf {opts.crf:g} is beyond {enc}'s 0..51")
             options["crf"] = str(opts.crf)
         if opts.preset and enc in ("libx264", "libx265", "libx264rgb"):
             options["preset"] = opts.preset

@@ -227,10 +227,17 @@ def test_rgb_h264_stays_rgb_and_a_failed_encoder_leaves_no_file(tmp_path):
     assert s.codec == "libx264rgb" and s.path == "rgb" and s.error is None
     a, b = video_frames(src, "rgb24"), video_frames(dst, "rgb24")
     assert psnr(b[2][1], cc.correct(a[2][1], calibration(), device="cpu")) > 33
-    # an encoder that cannot open (crf out of range): an error naming the output, and no file
+    # an encoder that cannot open (crf out of range, past VideoOptions' own check): an error naming
+    # the output, and no file
     bad = tmp_path / "bad.mkv"
-    s = correct_video(src, bad, calibration(), VideoOptions(device="cpu", crf=-5))
+    opts = VideoOptions(device="cpu")
+    opts.crf = -5
+    s = correct_video(src, bad, calibration(), opts)
     assert s.error.startswith(f"{bad}: encoding failed") and not s.written
+    assert not bad.exists() and not [f for f in os.listdir(tmp_path) if ".part" in f]
+    # a CRF that VP9 takes but x264 does not: refused before the work
+    with pytest.raises(VideoError, match="--crf 55 is beyond libx264rgb's 0..51"):
+        correct_video(src, bad, calibration(), VideoOptions(device="cpu", crf=55))
     assert not bad.exists() and not [f for f in os.listdir(tmp_path) if ".part" in f]
 
 
@@ -365,8 +372,9 @@ def test_gpu_decoder_falls_back_to_software_where_it_cannot_open(tmp_path):
 def test_decoder_option_is_validated():
     with pytest.raises(ValueError, match="decoder must be one of auto, gpu, cpu, got 'nvdec'"):
         VideoOptions(decoder="nvdec")
-    with pytest.raises(ValueError, match="crf must be finite, got nan"):
-        VideoOptions(crf=float("nan"))
+    for bad in (float("nan"), -5.0, 99.0):
+        with pytest.raises(ValueError, match=r"crf must be 0..63 \(x264 and x265: 0..51\), got"):
+            VideoOptions(crf=bad)
     with pytest.raises(ValueError, match="preset must be one of ultrafast, .*, got 'warp9'"):
         VideoOptions(preset="warp9")
     for name, bad in (("interp", "nearest"), ("border", "wrap"), ("what", "planar")):
