@@ -79,9 +79,8 @@ def subsampling_suffix(name) -> str:
 class FrameHeader:
     """What a JPEG's frame header (SOF) says: size, components, sample precision, whether it is
     baseline / extended / progressive Huffman coding (SOF0-2, what nvImageCodec decodes), and the
-    chroma subsampling as OpenImageIO names it (None when it has no such name), whether an
-    end-of-image marker follows the scans (a file cut short has none) and what is wrong in the
-    scans' marker structure (:func:`scan_damage`)."""
+    chroma subsampling as OpenImageIO names it (None when it has no such name), and what is wrong
+    in the scans' marker structure, a stream cut short included (:func:`scan_damage`)."""
 
     width: int
     height: int
@@ -89,7 +88,6 @@ class FrameHeader:
     precision: int
     huffman_dct: bool
     subsampling: str | None
-    complete: bool = True
     damage: str | None = None  # what :func:`scan_damage` found wrong in the scans, if anything
 
 
@@ -121,9 +119,7 @@ def _frame(data, segs, sos) -> FrameHeader:
                 raise ValueError(f"JPEG frame header at byte {s} is cut short")
             factors = [(data[s + 11 + 3 * c] >> 4, data[s + 11 + 3 * c] & 15) for c in range(nc)]
             sub = _FACTORS.get(factors[0]) if nc == 3 and factors[1] == factors[2] == (1, 1) else None
-            damage = scan_damage(data, sos)
-            return FrameHeader(width, height, nc, precision, m in (0xC0, 0xC1, 0xC2), sub,
-                               damage is None or not damage.startswith("cut short"), damage)
+            return FrameHeader(width, height, nc, precision, m in (0xC0, 0xC1, 0xC2), sub, scan_damage(data, sos))
     raise ValueError("JPEG stream has no frame header before its scan")
 
 
