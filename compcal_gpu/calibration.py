@@ -168,9 +168,7 @@ class Calibration:
         (:func:`compcal_gpu.inverse.has_image`). A fit extrapolated far beyond its points, or a
         lens term of the wrong sign. 0.0 for a sane model."""
         w, h = (int(v) for v in (size if size is not None else self.size))
-        n = max(2, int(samples))
-        gx, gy = np.meshgrid(np.linspace(0.0, w - 1.0, n), np.linspace(0.0, h - 1.0, n))
-        pts = np.column_stack([np.append(gx.ravel(), (w - 1) / 2.0), np.append(gy.ravel(), (h - 1) / 2.0)])
+        pts = np.vstack([_frame_samples(w, h, samples), [(w - 1) / 2.0, (h - 1) / 2.0]])
         d = 0.5
         with np.errstate(all="ignore"):
             jx = (self.distort(pts + [d, 0.0]) - self.distort(pts - [d, 0.0])) / (2 * d)
@@ -180,9 +178,7 @@ class Calibration:
         sign = np.sign(det[-1]) if np.isfinite(det[-1]) and det[-1] != 0 else 1.0
         folded = ~np.isfinite(det[:-1]) | (det[:-1] * sign <= 0)
         # only where the fold lands inside the photo does the correction show anything of it
-        iw, ih = self.size
-        inside = (at[:, 0] > -1) & (at[:, 0] < iw) & (at[:, 1] > -1) & (at[:, 1] < ih)
-        return float((folded & inside).mean())
+        return float((folded & self._in_photo(at)).mean())
 
     def empty_fraction(self, size=None, samples: int = 64) -> float:
         """Fraction of an output frame (``size`` (width, height), default the calibration's) that
@@ -191,14 +187,15 @@ class Calibration:
         A few per cent at the corners is usual; most of the frame means coefficients in the
         wrong units (``k`` is px^-2: OpenCV's k1 / f^2) or a fit far from its points."""
         w, h = (int(v) for v in (size if size is not None else self.size))
-        n = max(2, int(samples))
-        gx, gy = np.meshgrid(np.linspace(0.0, w - 1.0, n), np.linspace(0.0, h - 1.0, n))
-        pts = np.column_stack([gx.ravel(), gy.ravel()])
+        pts = _frame_samples(w, h, samples)
         with np.errstate(all="ignore"):
             at = self.distort(pts)
+        return float(1.0 - (self._in_photo(at) & has_image(self.model, self.params, pts)).mean())
+
+    def _in_photo(self, at) -> np.ndarray:
+        """(N,) bool: which distorted positions (N, 2) fall inside the photo (``self.size``)."""
         iw, ih = self.size
-        inside = (at[:, 0] > -1) & (at[:, 0] < iw) & (at[:, 1] > -1) & (at[:, 1] < ih)
-        return float(1.0 - (inside & has_image(self.model, self.params, pts)).mean())
+        return (at[:, 0] > -1) & (at[:, 0] < iw) & (at[:, 1] > -1) & (at[:, 1] < ih)
 
     # -- files ------------------------------------------------------------------------------
     def to_dict(self) -> dict:
@@ -299,6 +296,13 @@ class Calibration:
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise CalibrationError(f"{path}: not a JSON file ({exc})") from None
         return cls.from_dict(d, where=str(path))
+
+
+def _frame_samples(w, h, samples) -> np.ndarray:
+    """(samples**2, 2) points on an even grid over a w x h frame, corners included (samples >= 2)."""
+    n = max(2, int(samples))
+    gx, gy = np.meshgrid(np.linspace(0.0, w - 1.0, n), np.linspace(0.0, h - 1.0, n))
+    return np.column_stack([gx.ravel(), gy.ravel()])
 
 
 def _points(points) -> np.ndarray:
