@@ -42,7 +42,8 @@ ENCODERS = {"h264": "libx264", "hevc": "libx265", "vp9": "libvpx-vp9", "av1": "l
 #: Planar 4:2:0 pixel formats -> (layout, dtype, bits).
 YUV420 = {"yuv420p": ("i420", np.uint8, 8), "yuvj420p": ("i420", np.uint8, 8), "nv12": ("nv12", np.uint8, 8),
           "yuv420p10le": ("i420", np.uint16, 10)}
-_CRF_CODECS = ("libx264", "libx264rgb", "libx265", "libvpx-vp9", "libsvtav1")
+_X26X = ("libx264", "libx264rgb", "libx265")  # x264's and x265's CRF range (0..51) and presets
+_CRF_CODECS = _X26X + ("libvpx-vp9", "libsvtav1")
 #: ``--preset`` (x264's and x265's names)
 PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow", "placebo")
 #: ``VideoOptions.decoder``: "auto" (the GPU's decoder for 8-bit 4:2:0 input when the devices are
@@ -437,10 +438,10 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         _copy_color_tags(vout.codec_context, cc_in)
         options = {}
         if opts.crf is not None and enc in _CRF_CODECS:
-            if enc in ("libx264", "libx264rgb", "libx265") and opts.crf > 51:
+            if enc in _X26X and opts.crf > 51:
                 raise VideoError(f"{dst}: --crf {opts.crf:g} is beyond {enc}'s 0..51")
             options["crf"] = str(opts.crf)
-        if opts.preset and enc in ("libx264", "libx265", "libx264rgb"):
+        if opts.preset and enc in _X26X:
             options["preset"] = opts.preset
         if enc == "libx265":
             options["x265-params"] = "log-level=error"  # x265 prints its banner itself, not through FFmpeg's log
