@@ -1,6 +1,6 @@
 """End-to-end throughput (issue 5): image folders and a video file, beside the CPU tools, in one run.
 
-Folders: N 1920x1080 JPEGs and M 1920x1080 16-bit RGB TIFFs. ``compcal correct`` (the library
+Folders: N 1920x1080 JPEGs, M 1920x1080 16-bit RGB TIFFs and P 1920x1080 8-bit PNGs. ``compcal correct`` (the library
 call behind it) against cv2.imread + cv2.remap + cv2.imwrite on all host cores (one image per
 thread, cv2's own threading off so the cores are not oversubscribed), same formats and quality.
 Where the time goes: decode / kernel / encode thread-seconds from the batch summary.
@@ -9,7 +9,7 @@ Video: a 1080p H.264 clip of F frames. ``compcal video`` beside plain decode + e
 same PyAV pipeline with the correction left out, ``ffmpeg`` with no filter, and ``ffmpeg -vf
 perspective,lenscorrection`` (an equivalent chain), all with the same encoder settings.
 
-Usage: python bench/bench_pipeline.py [--jpegs 500] [--tiffs 200] [--frames 600] [--work DIR] [--device cuda]
+Usage: python bench/bench_pipeline.py [--jpegs 500] [--tiffs 200] [--pngs 0] [--frames 600] [--work DIR] [--device cuda]
 """
 from __future__ import annotations
 
@@ -37,15 +37,15 @@ W, H = 1920, 1080
 CRF, PRESET = "20", "veryfast"
 
 
-def make_inputs(work, n_jpeg, n_tiff, threads):
+def make_inputs(work, n_jpeg, n_tiff, threads, n_png=0):
     import cv2
 
     m = MODELS["projective"]
     truth = cc.Calibration(m, camera_distortion(m, W, H), (W, H))
     maps = _distortion_maps(truth)
-    jdir, tdir = os.path.join(work, "jpeg"), os.path.join(work, "tiff")
-    os.makedirs(jdir, exist_ok=True)
-    os.makedirs(tdir, exist_ok=True)
+    jdir, tdir, pdir = (os.path.join(work, d) for d in ("jpeg", "tiff", "png"))
+    for d in (jdir, tdir, pdir):
+        os.makedirs(d, exist_ok=True)
     base = photograph(scene_image(W + 400, H), (maps[0] + 0, maps[1]))
 
     def one(i):
@@ -54,10 +54,12 @@ def make_inputs(work, n_jpeg, n_tiff, threads):
             cv2.imwrite(os.path.join(jdir, f"f{i:04d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 90])
         if i < n_tiff:
             cv2.imwrite(os.path.join(tdir, f"t{i:04d}.tif"), img.astype(np.uint16) * 257)
+        if i < n_png:
+            cv2.imwrite(os.path.join(pdir, f"p{i:04d}.png"), img)
 
     with ThreadPoolExecutor(threads) as pool:
-        list(pool.map(one, range(max(n_jpeg, n_tiff))))
-    return truth, maps, jdir, tdir
+        list(pool.map(one, range(max(n_jpeg, n_tiff, n_png))))
+    return truth, maps, jdir, tdir, pdir
 
 
 def codec_stages() -> dict:
@@ -359,6 +361,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--jpegs", type=int, default=500)
     ap.add_argument("--tiffs", type=int, default=200)
+    ap.add_argument("--pngs", type=int, default=0)
     ap.add_argument("--frames", type=int, default=600)
     ap.add_argument("--work", default="/tmp/compcal-bench")
     ap.add_argument("--device", default=None)
@@ -370,7 +373,7 @@ def main():
     shutil.rmtree(args.work, ignore_errors=True)
     os.makedirs(args.work)
     t0 = time.perf_counter()
-    truth, maps, jdir, tdir = make_inputs(args.work, args.jpegs, args.tiffs, args.threads)
+    truth, maps, jdir, tdir, pdir = make_inputs(args.work, args.jpegs, args.tiffs, args.threads, args.pngs)
     print(f"inputs made in {time.perf_counter() - t0:.1f} s; device {device}; {args.threads} host threads", flush=True)
     cal = truth
     cal_path = os.path.join(args.work, "calib.json")
@@ -428,6 +431,12 @@ def main():
                          ("GPU codecs, full-size first batches", {"codecs": "gpu", "start_batches": ()}),
                          ("GPU codecs, --no-sync again", {"codecs": "gpu", "sync": False})]
         bench_folder("1920x1080 16-bit RGB TIFF (LZW)", tdir, cal, cal_path, args.work, device, args.threads, args.batch,
+                     variants)
+    if args.pngs:  # host codecs only; the zlib level is what differs (libpng's default is 6)
+        variants = [("host codecs, --png-level 1 (default)", {"codecs": "cpu"}),
+                    ("host codecs, --png-level 6 (libpng's default)", {"codecs": "cpu", "png_level": 6}),
+                    ("host codecs, --png-level 1 again", {"codecs": "cpu"})]
+        bench_folder("1920x1080 8-bit RGB PNG", pdir, cal, cal_path, args.work, device, args.threads, args.batch,
                      variants)
     if args.frames:
         bench_video(args.work, cal, maps, args.frames, device, args.batch)

@@ -23,7 +23,7 @@ def main():
     ap.add_argument("--work", default="/tmp/diag-jpeg")
     a = ap.parse_args()
     os.makedirs(a.work, exist_ok=True)
-    truth, _, jdir, _ = make_inputs(a.work, a.n, 0, os.cpu_count())
+    truth, _, jdir, _, _ = make_inputs(a.work, a.n, 0, os.cpu_count())
     data = [open(os.path.join(jdir, f), "rb").read() for f in sorted(os.listdir(jdir))]
     dev = resolve_device("cuda")
     cache = CorrectorCache(truth)

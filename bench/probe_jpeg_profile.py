@@ -41,7 +41,7 @@ def main():
 
     shutil.rmtree(a.work, ignore_errors=True)
     os.makedirs(a.work)
-    truth, _, jdir, _ = make_inputs(a.work, a.jpegs, 0, os.cpu_count())
+    truth, _, jdir, _, _ = make_inputs(a.work, a.jpegs, 0, os.cpu_count())
     cal_path = os.path.join(a.work, "calib.json")
     truth.save(cal_path)
     cal = cc.Calibration.load(cal_path)

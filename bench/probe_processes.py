@@ -49,7 +49,7 @@ def main():
     shutil.rmtree(a.work, ignore_errors=True)
     os.makedirs(a.work)
     threads = os.cpu_count()
-    truth, maps, jdir, _ = make_inputs(a.work, a.jpegs, 0, threads)
+    truth, maps, jdir, _, _ = make_inputs(a.work, a.jpegs, 0, threads)
     cal_path = os.path.join(a.work, "calib.json")
     truth.save(cal_path)
     names = sorted(os.listdir(jdir))

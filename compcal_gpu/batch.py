@@ -74,6 +74,7 @@ class BatchOptions:
     what: str = "all"
     mode: str = "same"
     quality: int = 95
+    png_level: int = 1  # PNG outputs' zlib level 0..9 (images.write_image)
     metadata: bool = True
     codecs: str = "auto"  # JPEG -> JPEG codecs: "auto" (GPU when nvImageCodec and CUDA), "gpu", "cpu"
     gpu_workers: int = 2  # worker threads a CUDA device (each with its own stream and staging)
@@ -102,6 +103,8 @@ class BatchOptions:
             raise ValueError(f"jobs must be 0 (all cores) or more, got {self.jobs!r}")
         if not 1 <= int(self.quality) <= 100:
             raise ValueError(f"quality must be 1..100, got {self.quality!r}")
+        if not (isinstance(self.png_level, int) and 0 <= self.png_level <= 9):
+            raise ValueError(f"png_level must be an integer 0..9, got {self.png_level!r}")
         if self.memory is not None and not int(self.memory) >= 1:
             raise ValueError(f"memory must be a positive number of bytes, got {self.memory!r}")
         if any(int(n) < 1 for n in self.start_batches):
@@ -403,7 +406,8 @@ def _encode(job, pixels, spec, opts):
     """Write one corrected image, or a list of pages with their specs."""
     t0 = time.perf_counter()
     os.makedirs(os.path.dirname(job.dst), exist_ok=True)
-    write_image(job.dst, pixels, spec if opts.metadata else None, quality=opts.quality, sync=opts.sync)
+    write_image(job.dst, pixels, spec if opts.metadata else None, quality=opts.quality, sync=opts.sync,
+                png_level=opts.png_level)
     return time.perf_counter() - t0
 
 

@@ -166,7 +166,7 @@ def _cmd_correct(args) -> int:
     cal = Calibration.load(args.calibration)
     _warn_fold(cal, args.calibration, args.what)
     opts = BatchOptions(batch=args.batch, jobs=args.jobs, device=args.device, interp=args.interp, border=args.border,
-                        fill=args.fill, what=args.what, mode=args.mode, quality=args.quality,
+                        fill=args.fill, what=args.what, mode=args.mode, quality=args.quality, png_level=args.png_level,
                         metadata=not args.no_metadata, codecs=args.codecs, host_encode=args.host_encode,
                         sync=not args.no_sync,
                         jpeg_encoder=args.jpeg_encoder)
@@ -316,6 +316,10 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--dry-run", action="store_true", help="list what would be done, write nothing")
     k.add_argument("--inside-input", action="store_true", help="allow OUTDIR inside an input folder")
     k.add_argument("--quality", type=int, default=95, help="JPEG quality of JPEG outputs")
+    k.add_argument("--png-level", type=int, default=1, choices=range(10), metavar="0..9",
+                   help="zlib level of PNG outputs (lossless at every level): 1 writes about as fast as "
+                        "cv2.imwrite with smaller files; 6 is libpng's default, 3-5x slower and 10-30 %% smaller "
+                        "again; 9 smallest")
     k.add_argument("--no-metadata", action="store_true", help="do not copy EXIF, ICC and other metadata")
     k.add_argument("--no-sync", action="store_true",
                    help="do not flush each output to the disk before its rename (faster where the disk is "

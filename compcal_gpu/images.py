@@ -139,7 +139,14 @@ def _read_subimage(inp, path, index) -> ImageData:
     return ImageData(pixels, spec, path)
 
 
-def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True) -> None:
+#: zlib levels at which PNG rows are written with the Sub filter alone (one pass a row) rather than
+#: libpng's adaptive choice among five (dev VM, 1080p RGB 8-bit: level 1 + Sub 33-65 ms, about
+#: cv2.imwrite's speed with files 16-34 % smaller than its; libpng's default, level 6 adaptive,
+#: 83-352 ms; see bench/RESULTS.md, session 13)
+PNG_SUB_LEVELS = range(0, 4)
+
+
+def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True, png_level: int = 1) -> None:
     """Write ``pixels`` (H, W, C) to ``path`` atomically (temporary name, then rename).
 
     Args:
@@ -150,12 +157,16 @@ def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True) -
             profile, orientation, colour space, compression, ...) is copied; None writes plain pixels.
         quality: JPEG/WebP quality 1..100, used when the input spec names none.
         sync: flush the file to the disk before the rename (see :mod:`compcal_gpu._io`).
+        png_level: PNG outputs' zlib level 0..9 (lossless whatever it is; 1: fast, 9: smallest);
+            levels in :data:`PNG_SUB_LEVELS` filter every row with Sub, the others let libpng choose.
     """
     path = os.fspath(path)
+    if not (isinstance(png_level, (int, np.integer)) and 0 <= png_level <= 9):
+        raise ValueError(f"png_level must be an integer 0..9, got {png_level!r}")
     many = isinstance(pixels, (list, tuple))
     arrays = list(pixels) if many else [pixels]
     likes = list(like) if many and like is not None else [like] * len(arrays)
-    pairs = [_page(path, a, lk, quality) for a, lk in zip(arrays, likes)]
+    pairs = [_page(path, a, lk, quality, png_level) for a, lk in zip(arrays, likes)]
     oiio = _oiio()
     with atomic_output(path, sync=sync) as tmp:
         out = oiio.ImageOutput.create(tmp)
@@ -177,7 +188,7 @@ def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True) -
             out.close()
 
 
-def _page(path, pixels, like, quality):
+def _page(path, pixels, like, quality, png_level=1):
     """(the (H, W, C) array, the OpenImageIO spec to write it with)."""
     oiio = _oiio()
     a = np.ascontiguousarray(pixels)
@@ -202,4 +213,8 @@ def _page(path, pixels, like, quality):
     if os.path.splitext(path)[1].lower() in (".jpg", ".jpeg", ".jpe", ".jfif", ".jif", ".jfi", ".webp"):
         if not str(spec.get_string_attribute("compression", "")).lower().startswith(("jpeg:", "webp:")):
             spec.attribute("compression", f"jpeg:{int(quality)}")
+    elif os.path.splitext(path)[1].lower() == ".png":
+        spec.attribute("png:compressionLevel", int(png_level))
+        if png_level in PNG_SUB_LEVELS:
+            spec.attribute("png:filter", 0x10)  # libpng's PNG_FILTER_SUB
     return a, spec

@@ -782,3 +782,63 @@ def test_a_multi_page_tiff_is_corrected_page_for_page(tmp_path, rng, capsys):
             np.testing.assert_array_equal(g.pixels, cc.correct(p, cal, device="cpu"))
             assert g.spec.get_string_attribute("ImageDescription") == f"page {k}"
         assert sorted(os.listdir(tmp_path / codecs)) == ["pages.tif"]
+
+
+def _png_rows(path):
+    """(zlib FLEVEL of the first IDAT, the filter type byte of every row, the decoded bytes) of a
+    plain 8-bit PNG, read with struct and zlib alone (PNG spec 11.2.4, RFC 1950 2.2)."""
+    import struct
+    import zlib
+
+    data = open(path, "rb").read()
+    pos, idat, width, height, chans = 8, b"", 0, 0, 0
+    while pos < len(data):
+        n, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        body = data[pos + 8:pos + 8 + n]
+        if kind == b"IHDR":
+            width, height, depth, colour = struct.unpack(">IIBB", body[:10])
+            chans = {0: 1, 2: 3, 4: 2, 6: 4}[colour] * depth // 8
+        elif kind == b"IDAT":
+            idat += body
+        pos += 12 + n
+    raw = zlib.decompress(idat)
+    stride = 1 + width * chans
+    return idat[1] >> 6, [raw[r * stride] for r in range(height)], raw
+
+
+def test_png_level_reaches_the_file(tmp_path, rng):
+    # the zlib level picks the stream's FLEVEL (0: levels 0-1, 1: 2-5, 2: 6, 3: 7-9) and levels
+    # 0-3 filter every row with Sub (type 1); pixels are the same whatever the level
+    img = (rng.random((40, 56, 3)) * 60 + np.arange(56)[None, :, None] * 3).astype(np.uint8)
+    sizes = {}
+    for level, flevel in ((1, 0), (3, 1), (6, 2), (9, 3)):
+        p = tmp_path / f"l{level}.png"
+        write_image(p, img, png_level=level)
+        got, filters, _ = _png_rows(p)
+        assert got == flevel
+        if level <= 3:
+            assert set(filters) == {1}
+        else:
+            assert set(filters) <= {0, 1, 2, 3, 4}
+        np.testing.assert_array_equal(read_image(p).pixels, img)
+        sizes[level] = p.stat().st_size
+    assert sizes[9] < sizes[1]
+    with pytest.raises(ValueError, match="png_level must be an integer 0..9, got 10"):
+        write_image(tmp_path / "x.png", img, png_level=10)
+    with pytest.raises(ValueError, match="png_level must be an integer 0..9, got -1"):
+        BatchOptions(png_level=-1)
+
+
+def test_png_level_of_a_folder_run(tmp_path, rng, monkeypatch):
+    # the command line's --png-level is what the folder's PNGs are written with (default 1)
+    src = tmp_path / "in"
+    src.mkdir()
+    img = (rng.random((48, 64, 3)) * 255).astype(np.uint8)
+    write_image(src / "a.png", img, png_level=9)
+    cal = tmp_path / "c.json"
+    cc.Calibration("projective", MODELS["projective"].identity((32.0, 24.0)), (64, 48)).save(cal)
+    for args, flevel in (([], 0), (["--png-level", "6"], 2)):
+        out = tmp_path / f"out{flevel}"
+        assert main(["correct", str(src), "-c", str(cal), "-o", str(out), "--device", "cpu", "--quiet", *args]) == 0
+        assert _png_rows(out / "a.png")[0] == flevel
+        np.testing.assert_array_equal(read_image(out / "a.png").pixels, img)
