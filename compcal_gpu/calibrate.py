@@ -23,22 +23,18 @@ AUTO_K2_T = 3.0
 
 
 def read_image(path) -> np.ndarray:
-    """Read an image file (any depth, grey or colour) as OpenCV does (colour as BGR); formats
-    OpenCV does not read (EXR, which its wheels leave off, HDR variants, ...) through OpenImageIO.
-    ``ValueError`` naming the file otherwise."""
-    import cv2
-
+    """Read an image file (any depth, grey or colour) through OpenImageIO, the reader the
+    correction uses, laid out as OpenCV lays it out: (H, W) grey, (H, W, C) colour as BGR(A).
+    Grey with alpha gives the grey alone. ``ValueError`` naming the file and the problem (a cut or
+    damaged stream included, which OpenCV decodes with a libjpeg warning on stderr)."""
     from . import images
 
     if not os.path.isfile(path):
         raise ValueError(f"{path}: no such file")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is not None and img.size:
-        return img
     img = images.read_image(path).pixels  # ImageError (a ValueError) names the file and the problem
-    if img.shape[2] == 1:
+    if img.shape[2] <= 2:
         return img[:, :, 0]
-    return img[:, :, [2, 1, 0] + list(range(3, img.shape[2]))] if img.shape[2] >= 3 else img
+    return img[:, :, [2, 1, 0] + list(range(3, img.shape[2]))]
 
 
 @dataclass

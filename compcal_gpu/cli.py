@@ -386,18 +386,22 @@ def main(argv=None) -> int:
     import signal
     import threading
 
+    from ._stderr import LibraryLines
+
     old = None
     if threading.current_thread() is threading.main_thread():
         old = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
-        return args.func(args)
-    except (ValueError, OSError) as exc:
-        print(f"compcal: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt as exc:
-        term = isinstance(exc, _Terminated)
-        print(f"compcal: {'terminated' if term else 'interrupted'}", file=sys.stderr)
-        return 128 + (signal.SIGTERM if term else signal.SIGINT)
+        with LibraryLines():  # libpng's copies of the errors our one line reports: not printed
+            try:
+                return args.func(args)
+            except (ValueError, OSError) as exc:
+                print(f"compcal: error: {exc}", file=sys.stderr)
+                return EXIT_USAGE
+            except KeyboardInterrupt as exc:
+                term = isinstance(exc, _Terminated)
+                print(f"compcal: {'terminated' if term else 'interrupted'}", file=sys.stderr)
+                return 128 + (signal.SIGTERM if term else signal.SIGINT)
     finally:
         if old is not None:
             signal.signal(signal.SIGTERM, old)

@@ -175,6 +175,56 @@ def test_bad_files_are_reported_and_the_batch_goes_on(tree, tmp_path, capsys):
     assert not (tmp_path / "out" / "corrupt.jpg").exists() and not (tmp_path / "out" / "sub" / "truncated.png").exists()
 
 
+def test_bad_png_gives_our_line_alone_on_stderr(tree, tmp_path):
+    # libpng printed "libpng error: IDAT: CRC error" from C before the command's own line, which
+    # says the same; the command's stderr is its own lines alone (the progress lines and the errors)
+    src, cal_path, files = tree
+    good = bytearray((src / "a.png").read_bytes())
+    good[len(good) // 2] ^= 0xFF  # a bit flip inside the pixel data: IDAT's CRC fails
+    (src / "flip.png").write_bytes(bytes(good))
+    (src / "junk.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 10)
+    p = subprocess.run([sys.executable, "-m", "compcal_gpu.cli", "correct", str(src), "-c", str(cal_path), "-o",
+                        str(tmp_path / "out"), "--device", "cpu"], capture_output=True, text=True)
+    assert p.returncode == 1
+    lines = [ln for ln in p.stderr.splitlines() if not ln.startswith("Warp CUDA warning")]
+    assert not [ln for ln in lines if "libpng" in ln], p.stderr
+    assert all(ln.startswith(("compcal: error: ", "correct: ")) for ln in lines[:-1]) and "2 failed" in lines[-1]
+    assert sum(f"{src / 'flip.png'}: corrupt image data (PNG read error: IDAT: " in ln for ln in lines) == 1, p.stderr
+    assert sum(f"{src / 'junk.png'}: not a readable image" in ln for ln in lines) == 1
+
+
+def test_library_lines_relay(tmp_path):
+    # what C writes on descriptor 2 reaches stderr, less libpng's error copies; Python's writes too,
+    # and descriptor 2 is the process's own again afterwards
+    code = """if 1:
+        import os, sys
+        from compcal_gpu._stderr import LibraryLines
+        with LibraryLines() as ll:
+            assert ll.active
+            os.write(2, b"libpng error: IDAT: CRC error\\nkept: a C line\\n")
+            print("python line", file=sys.stderr)
+            os.write(2, b"libpng warning: iCCP: known incorrect sRGB profile\\nno newline at the end")
+        os.write(2, b"\\nafter\\n")
+        with LibraryLines() as ll:
+            pass
+    """
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert sorted(p.stderr.splitlines()) == sorted(["kept: a C line", "python line",
+                                                    "libpng warning: iCCP: known incorrect sRGB profile",
+                                                    "no newline at the end", "after"])
+    assert p.stderr.endswith("after\n")
+
+
+def test_library_lines_leave_a_captured_stderr_alone(capsys):
+    from compcal_gpu._stderr import LibraryLines
+
+    with LibraryLines() as ll:
+        assert not ll.active  # capsys set sys.stderr: nothing redirected
+        print("seen", file=sys.stderr)
+    assert capsys.readouterr().err == "seen\n"
+
+
 def test_safety_rules(tree, tmp_path, capsys):
     src, cal_path, files = tree
     before = digest(src)

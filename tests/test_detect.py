@@ -12,6 +12,7 @@ import pytest
 import compcal_gpu as cc
 from compcal_gpu.calibrate import calibrate_detection, calibrate_image, read_image
 from compcal_gpu.detect import DetectionError, detect
+from compcal_gpu.images import write_image
 from compcal_gpu.models import MODELS
 from compcal_gpu.render import RenderSpec, render
 
@@ -335,6 +336,27 @@ def test_calibrate_unreadable_and_gridless_images_exit_2(tmp_path):
     cv2.imwrite(str(tmp_path / "tiny.png"), np.full((5, 5), 200, np.uint8))
     p = compcal("calibrate", str(tmp_path / "tiny.png"), "-o", str(tmp_path / "c.json"))
     assert p.returncode == 2 and "tiny.png: image too small for a grid: 5x5" in p.stderr
+
+
+def test_calibrate_refuses_a_damaged_photo_in_one_line(tmp_path):
+    # a cut JPEG decodes (libjpeg fills the rest grey and warns on stderr): calibrate said "only N
+    # line crossings found" below libjpeg's own line; it is the file that is at fault
+    import cv2
+
+    grid = tmp_path / "g.png"
+    assert compcal("synth", str(grid), "--size", "320x240", "--spacing", "24").returncode == 0
+    img = cv2.imread(str(grid), cv2.IMREAD_UNCHANGED)
+    ok, data = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    cut = tmp_path / "cut.jpg"
+    cut.write_bytes(data.tobytes()[:len(data) // 3])
+    p = compcal("calibrate", str(cut), "-o", str(tmp_path / "c.json"))
+    assert p.returncode == 2 and p.stderr.count("\n") == 1, p.stderr
+    assert p.stderr.startswith(f"compcal: error: {cut}: corrupt image data"), p.stderr
+    assert not (tmp_path / "c.json").exists()
+    # grey with alpha is read as its grey (OpenCV made it BGRA)
+    ga = tmp_path / "ga.png"
+    write_image(ga, np.dstack([img, np.full_like(img, 255)]))
+    np.testing.assert_array_equal(read_image(ga), img)
 
 
 def test_dot_centre_bias_correction_under_strong_perspective(tmp_path):
