@@ -313,6 +313,40 @@ def _hwaccel(opts, src, pix_fmt):
     return hw, frame.format.name
 
 
+#: VP8/VP9 with alpha (WebM's ``alpha_mode``): FFmpeg's own decoders drop the alpha plane, which
+#: travels beside the colour in each block's side data; libvpx's decoders keep it.
+_ALPHA_DECODERS = {"vp9": "libvpx-vp9", "vp8": "libvpx"}
+
+
+def _alpha_decoder(src, vin):
+    """(a libvpx decoder for ``vin``, the pixel format of its frames, a note) where ``vin`` is
+    VP8/VP9 declaring alpha; (None, None, note or None) otherwise. Checked on the first frame,
+    which must come back with alpha; the note says why alpha is dropped where it is."""
+    av = _av()
+    tags = {k.lower(): v for k, v in (vin.metadata or {}).items()}
+    name = _ALPHA_DECODERS.get(vin.codec_context.name)
+    if name is None or tags.get("alpha_mode") != "1":
+        return None, None, None
+    lost = f"the alpha channel of stream {vin.index}: "
+
+    def make():
+        dec = av.CodecContext.create(name, "r")
+        if vin.codec_context.extradata:
+            dec.extradata = vin.codec_context.extradata
+        dec.thread_count = 0
+        return dec
+
+    try:
+        probe = make()
+        with av.open(src) as c:
+            frame = next((f for p in c.demux(c.streams.video[0]) for f in probe.decode(p)), None)
+    except (av.error.FFmpegError, ValueError) as exc:  # (UnknownCodecError is a ValueError)
+        return None, None, lost + f"FFmpeg's {name} decoder, which keeps it, is not available ({exc})"
+    if frame is None or not _describe(frame.format.name)[0]:
+        return None, None, lost + f"{name} decoded no frame with alpha"
+    return make(), frame.format.name, None
+
+
 #: H.264 input in RGB (libx264rgb's output) stays RGB: libx264 itself takes only YUV.
 _RGB_FORMATS = ("rgb24", "bgr24", "bgr0", "gbrp")
 
@@ -395,7 +429,9 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         inp = av.open(src)
     except av.error.FFmpegError as exc:
         raise VideoError(f"{src}: not a readable video ({exc.strerror or exc})") from None
-    hw, hw_fmt = _hwaccel(opts, src, inp.streams.video[0].codec_context.pix_fmt) if inp.streams.video else (None, None)
+    alpha_dec, alpha_fmt, alpha_note = _alpha_decoder(src, inp.streams.video[0]) if inp.streams.video else (None,) * 3
+    hw, hw_fmt = (_hwaccel(opts, src, inp.streams.video[0].codec_context.pix_fmt)
+                  if inp.streams.video and alpha_dec is None else (None, None))  # (NVDEC drops alpha too)
     if hw is not None:
         inp.close()
         inp = av.open(src, hwaccel=hw)
@@ -421,6 +457,10 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
             raise VideoError(f"{src}: corrupt or truncated video (no decodable frame: its pixel format is unknown)")
         if hw is not None:
             summary.decoder, pix_fmt = "gpu", hw_fmt  # NVDEC's frames come down as NV12
+        if alpha_dec is not None:
+            summary.decoder, pix_fmt = alpha_dec.name, alpha_fmt
+        elif alpha_note:
+            summary.dropped.append(alpha_note)
         tmp = partial_path(dst)  # renamed at the end, kept or removed by the rules above
         rate = vin.average_rate or vin.guessed_rate or 25
         try:
@@ -469,7 +509,7 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         corrector = _FrameCorrector(calibration, pix_fmt, w, h, opts, full_range, vout.pix_fmt)
         summary.path, summary.pix_fmt, summary.codec = corrector.path, vout.pix_fmt, enc
         progress = progress or Progress(summary.expected, "frames", quiet=True)
-        _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress)
+        _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress, alpha_dec or cc_in)
         short = _truncation(inp, vin, summary)
         if short and summary.error is None:
             summary.error = f"{src}: {short}"
@@ -504,19 +544,20 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
 _END = object()
 
 
-def _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress):
-    """Decode (thread) -> correct in batches (this thread) -> encode and mux (thread), with the
-    interpreter's thread switch interval lowered meanwhile (:func:`~compcal_gpu.multi.fast_switching`)."""
+def _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress, decoder):
+    """Decode with ``decoder`` (thread; the stream's own codec context or :func:`_alpha_decoder`'s)
+    -> correct in batches (this thread) -> encode and mux (thread), with the interpreter's thread
+    switch interval lowered meanwhile (:func:`~compcal_gpu.multi.fast_switching`)."""
     av = _av()
     with fast_switching(), av.logging.Capture(local=False) as logs:  # (FFmpeg's lines are ours to report)
-        _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress)
+        _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress, decoder)
     # a decoder conceals damaged data and goes on: count what it and the demuxer reported
     errs = [m.strip() for level, name, m in logs
-            if level <= av.logging.ERROR and name in (vin.codec_context.name, inp.format.name)]
+            if level <= av.logging.ERROR and name in (decoder.name, vin.codec_context.name, inp.format.name)]
     summary.decode_errors, summary.decode_first = len(errs), (errs[0] if errs else "")
 
 
-def _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress):
+def _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress, decoder):
     av = _av()
     decoded = queue.Queue(maxsize=4 * opts.batch)
     encoded = queue.Queue(maxsize=4)
@@ -529,7 +570,9 @@ def _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress):
     def items(packets):
         for packet in packets:
             if packet.stream.index == vin.index:
-                for frame in packet.decode():
+                for frame in decoder.decode(packet):
+                    if frame.time_base is None:  # (a decoder of our own leaves the stream's time base unset)
+                        frame.time_base = vin.time_base
                     yield "frame", frame
             elif packet.dts is not None:
                 yield "packet", packet

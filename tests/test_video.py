@@ -457,6 +457,43 @@ def test_lossless_rgba_and_prores_keep_their_codec_alpha_and_depth(tmp_path, cap
     assert "not copied: the alpha channel of stream 0: libx264 takes no pixel format with alpha" in capsys.readouterr().err
 
 
+def test_vp9_alpha_is_decoded_and_kept(tmp_path, capsys):
+    """WebM VP9 with alpha (what browsers and motion-graphics tools export): FFmpeg's own VP9
+    decoder drops the alpha plane, and the output came out without alpha, without a word. libvpx's
+    decoder keeps it: the output is VP9 with alpha, its alpha ``correct()`` of the input's."""
+    cal = calibration()
+    cal.save(tmp_path / "c.json")
+    src, dst = tmp_path / "a.webm", tmp_path / "out.webm"
+    ramp = np.clip(np.hypot(*np.mgrid[0:H, 0:W] - np.array([H / 2, W / 3])[:, None, None]) * 6, 0, 255)
+    with av.open(str(src), "w") as out:
+        v = out.add_stream("libvpx-vp9", rate=24)
+        v.width, v.height, v.pix_fmt = W, H, "yuva420p"
+        v.codec_context.options = {"lossless": "1"}
+        for i in range(5):
+            f = av.VideoFrame.from_ndarray(np.dstack([frame_rgb(i), ramp.astype(np.uint8)]), format="rgba")
+            f.pts = i
+            for p in v.encode(f):
+                out.mux(p)
+        for p in v.encode():
+            out.mux(p)
+
+    def alphas(path):  # libvpx's decoder: the independent reading of the alpha plane
+        with av.open(str(path)) as c:
+            s = c.streams.video[0]
+            assert s.metadata.get("alpha_mode") == "1"
+            dec = av.CodecContext.create("libvpx-vp9", "r")
+            return [f.to_ndarray(format="rgba") for p in c.demux(s) for f in dec.decode(p)]
+
+    assert main(["video", str(src), "-c", str(tmp_path / "c.json"), "-o", str(dst), "--device", "cpu",
+                 "--quiet"]) == 0
+    assert "alpha" not in capsys.readouterr().err
+    got, want = alphas(dst), [cc.correct(a, cal, device="cpu") for a in alphas(src)]
+    assert len(got) == len(want) == 5
+    for g, w in zip(got, want):
+        assert np.abs(g[..., 3].astype(int) - w[..., 3]).mean() < 2 and np.abs(g[..., 3].astype(int) - w[..., 3]).max() < 40
+        assert np.abs(g[..., :3].astype(int) - w[..., :3]).mean() < 8  # (VP9 at its default CRF)
+
+
 def test_odd_sized_420_goes_through_rgb(tmp_path):
     """4:2:0 of odd width and height (FFV1 and cropped streams carry it): the planes cannot be
     halved, so the frames go through RGB; lossless FFV1 out shows exactly that conversion."""
