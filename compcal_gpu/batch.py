@@ -170,7 +170,8 @@ def plan_jobs(inputs, outdir, calibration_path=None, overwrite=False, resume=Fal
 
     Raises:
         PlanError: a missing input, no images, ``outdir`` inside an input folder (without
-            ``inside_ok``), two inputs for one output, an output that is an input, or existing
+            ``inside_ok``), two files for one output (one file named twice is planned once),
+            an output that is an input, or existing
             outputs without ``overwrite``/``resume``.
     """
     if overwrite and resume:
@@ -197,13 +198,17 @@ def plan_jobs(inputs, outdir, calibration_path=None, overwrite=False, resume=Fal
             raise PlanError(f"{item}: no such file or folder")
     if not pairs:
         raise PlanError(f"no image files found in {', '.join(map(str, inputs))}")
-    seen = {}
+    seen, unique = {}, []
     for src, dst in pairs:
         if os.path.realpath(src) == os.path.realpath(dst):
             raise PlanError(f"{dst}: the output would overwrite its input")
         if dst in seen:
+            if os.path.realpath(seen[dst]) == os.path.realpath(src):  # one file named twice (a folder
+                continue                                                 # and a glob of it): once
             raise PlanError(f"{dst}: two inputs map to this output ({seen[dst]} and {src})")
         seen[dst] = src
+        unique.append((src, dst))
+    pairs = unique
     cal_time = os.path.getmtime(calibration_path) if calibration_path else 0.0
     jobs, existing = [], []
     for src, dst in pairs:

@@ -262,6 +262,10 @@ def test_plan_rejects_collisions_and_missing_inputs(tmp_path):
         write_image(tmp_path / d / "same.png", np.zeros((4, 4, 1), np.uint8))
     with pytest.raises(PlanError, match="two inputs map to this output"):
         plan_jobs([tmp_path / "x" / "same.png", tmp_path / "y" / "same.png"], tmp_path / "out")
+    # one file named twice (the folder and a glob of it, or two spellings of its path): once
+    jobs, _ = plan_jobs([tmp_path / "x", tmp_path / "x" / "same.png", str(tmp_path / "y" / ".." / "x" / "same.png")],
+                        tmp_path / "out")
+    assert [os.path.basename(j.dst) for j in jobs] == ["same.png"]
     with pytest.raises(PlanError, match="no such file or folder"):
         plan_jobs([tmp_path / "nope"], tmp_path / "out")
     (tmp_path / "empty").mkdir()
