@@ -347,6 +347,33 @@ def _alpha_decoder(src, vin):
     return make(), frame.format.name, None
 
 
+def _hdr_x265_params(frame) -> str:
+    """x265's ``master-display`` and ``max-cll`` settings from a decoded frame's HDR10 static
+    metadata (FFmpeg's AVMasteringDisplayMetadata: primaries R, G, B then the white point as
+    rationals, min and max luminance, two has-flags; AVContentLightMetadata: MaxCLL, MaxFALL);
+    '' where the frame carries none. x265's units: chromaticity 1/50000, luminance 1/10000 cd/m^2."""
+    import struct
+
+    from av.sidedata.sidedata import Type
+
+    side = frame.side_data
+    parts = []
+    md = side.get(Type.MASTERING_DISPLAY_METADATA)
+    if md is not None and len(bytes(md)) >= 88:
+        v = struct.unpack("<22i", bytes(md)[:88])
+        q = [v[i] / v[i + 1] if v[i + 1] else 0.0 for i in range(0, 20, 2)]  # R G B WP (x, y), min, max
+        has_prim, has_lum = v[20], v[21]
+        if has_prim and has_lum:
+            c = [round(x * 50000) for x in q[:8]]
+            parts.append(f"master-display=G({c[2]},{c[3]})B({c[4]},{c[5]})R({c[0]},{c[1]})WP({c[6]},{c[7]})"
+                         f"L({round(q[9] * 10000)},{round(q[8] * 10000)})")
+    cll = side.get(Type.CONTENT_LIGHT_LEVEL)
+    if cll is not None and len(bytes(cll)) >= 8:
+        max_cll, max_fall = struct.unpack("<2I", bytes(cll)[:8])
+        parts.append(f"max-cll={max_cll},{max_fall}")
+    return ":".join(parts)
+
+
 #: H.264 input in RGB (libx264rgb's output) stays RGB: libx264 itself takes only YUV.
 _RGB_FORMATS = ("rgb24", "bgr24", "bgr0", "gbrp")
 
@@ -587,6 +614,14 @@ def _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress, d
                 angle = getattr(item, "rotation", 0) or 0
                 if angle and hasattr(vout, "set_display_rotation"):
                     vout.set_display_rotation(angle)
+                hdr = _hdr_x265_params(item)  # HDR10 static metadata, before the encoder opens
+                if hdr and vout.codec_context.name == "libx265":
+                    params = dict(vout.codec_context.options)
+                    params["x265-params"] = ":".join(filter(None, [params.get("x265-params"), hdr]))
+                    vout.codec_context.options = params
+                elif hdr:
+                    summary.dropped.append(f"the HDR10 mastering-display / content-light metadata of stream "
+                                           f"{vin.index}: only libx265 is given it")
                 break
     except (av.error.FFmpegError, ValueError) as exc:
         corrupt(exc)

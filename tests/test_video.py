@@ -1,6 +1,7 @@
 """compcal video: frames and time stamps kept, planes corrected like correct_yuv420, audio copied
 packet for packet, 10-bit kept, colour tags and rotation kept, truncated input handled."""
 import os
+import struct
 
 import numpy as np
 import pytest
@@ -492,6 +493,50 @@ def test_vp9_alpha_is_decoded_and_kept(tmp_path, capsys):
     for g, w in zip(got, want):
         assert np.abs(g[..., 3].astype(int) - w[..., 3]).mean() < 2 and np.abs(g[..., 3].astype(int) - w[..., 3]).max() < 40
         assert np.abs(g[..., :3].astype(int) - w[..., :3]).mean() < 8  # (VP9 at its default CRF)
+
+
+def test_hdr10_static_metadata_is_kept(tmp_path, capsys):
+    """HEVC HDR10: the mastering display (primaries, white point, luminance) and the content light
+    levels, which players tone-map by, were lost (new frames carry no side data); they reach
+    libx265 from the first frame, so the output's frames carry the input's values; an encoder
+    that cannot carry them is a warning line."""
+    from av.sidedata.sidedata import Type
+
+    cal = calibration()
+    cal.save(tmp_path / "c.json")
+    src = tmp_path / "hdr.mp4"
+    with av.open(str(src), "w") as out:
+        v = out.add_stream("libx265", rate=24)
+        v.width, v.height, v.pix_fmt = W, H, "yuv420p10le"
+        v.codec_context.options = {"x265-params": "log-level=error:colorprim=bt2020:transfer=smpte2084:"
+                                   "colormatrix=bt2020nc:master-display=G(13250,34500)B(7500,3000)R(34000,16000)"
+                                   "WP(15635,16450)L(10000000,50):max-cll=1000,400"}
+        for i in range(4):
+            f = av.VideoFrame.from_ndarray(frame_rgb(i), format="rgb24").reformat(format="yuv420p10le")
+            f.pts = i
+            for p in v.encode(f):
+                out.mux(p)
+        for p in v.encode():
+            out.mux(p)
+
+    def hdr(path):
+        with av.open(str(path)) as c:
+            f = next(c.decode(video=0))
+            return {k: bytes(f.side_data[k]) for k in (Type.MASTERING_DISPLAY_METADATA, Type.CONTENT_LIGHT_LEVEL)
+                    if k in f.side_data}
+
+    want = hdr(src)
+    assert len(want) == 2 and struct.unpack("<2I", want[Type.CONTENT_LIGHT_LEVEL]) == (1000, 400)
+    # the luminance pair as FFmpeg parsed it: min 0.005, max 1000 cd/m^2 (x265 takes 1/10000 units)
+    lum = struct.unpack("<22i", want[Type.MASTERING_DISPLAY_METADATA])[16:20]
+    assert lum[0] / lum[1] == pytest.approx(0.005) and lum[2] / lum[3] == pytest.approx(1000)
+    assert main(["video", str(src), "-c", str(tmp_path / "c.json"), "-o", str(tmp_path / "o.mp4"), "--device",
+                 "cpu", "--quiet"]) == 0
+    assert hdr(tmp_path / "o.mp4") == want
+    capsys.readouterr()
+    assert main(["video", str(src), "-c", str(tmp_path / "c.json"), "-o", str(tmp_path / "o.mkv"), "--device",
+                 "cpu", "--quiet", "--codec", "ffv1"]) == 0
+    assert "HDR10 mastering-display / content-light metadata of stream 0: only libx265" in capsys.readouterr().err
 
 
 def test_odd_sized_420_goes_through_rgb(tmp_path):
