@@ -409,7 +409,7 @@ def test_a_killed_run_leaves_no_partial_file_and_resume_completes(tmp_path, rng,
     (kill, docker stop) and Ctrl-C: the same, with exit 143 / 130 and no temporary file left."""
     src, out = tmp_path / "in", tmp_path / "out"
     src.mkdir()
-    w, h = 320, 240
+    w, h = 640, 480  # (big enough that 60 files take seconds: the signal lands mid-way)
     n = 60
     for i in range(n):
         write_image(src / f"f{i:03d}.png", smooth(rng, h, w, 3, np.uint8))
