@@ -16,6 +16,7 @@ from compcal_gpu.batch import BatchOptions, PlanError, plan_jobs
 from compcal_gpu.cli import main
 from compcal_gpu.images import ImageError, read_image, write_image
 from compcal_gpu.models import MODELS
+from interruptible import compcal_command
 
 W, H = 64, 48
 
@@ -409,7 +410,7 @@ def test_a_killed_run_leaves_no_partial_file_and_resume_completes(tmp_path, rng,
     (kill, docker stop) and Ctrl-C: the same, with exit 143 / 130 and no temporary file left."""
     src, out = tmp_path / "in", tmp_path / "out"
     src.mkdir()
-    w, h = 640, 480  # (big enough that 60 files take seconds: the signal lands mid-way)
+    w, h = 320, 240
     n = 60
     for i in range(n):
         write_image(src / f"f{i:03d}.png", smooth(rng, h, w, 3, np.uint8))
@@ -419,8 +420,8 @@ def test_a_killed_run_leaves_no_partial_file_and_resume_completes(tmp_path, rng,
     out.mkdir()
     stale.write_bytes(b"partial")
     os.utime(stale, (time.time() - 3600, time.time() - 3600))
-    cmd = [sys.executable, "-m", "compcal_gpu.cli", "correct", str(src), "-c", str(tmp_path / "c.json"), "-o",
-           str(out), "--device", "cpu", "--batch", "1", "--jobs", "1", "--quiet", "--resume"]
+    cmd = compcal_command("correct", src, "-c", tmp_path / "c.json", "-o", out, "--device", "cpu", "--batch", "1",
+                          "--jobs", "1", "--quiet", "--resume")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
@@ -431,7 +432,7 @@ def test_a_killed_run_leaves_no_partial_file_and_resume_completes(tmp_path, rng,
     proc.send_signal(sig)
     proc.wait()
     finals = [f for f in os.listdir(out) if not f.startswith(".")]
-    assert 0 < len(finals) < n, "the run was not interrupted mid-way"
+    assert 0 < len(finals) < n, f"the run was not interrupted mid-way (exit {proc.returncode})"
     if sig != signal.SIGKILL:
         assert proc.returncode == 128 + sig
         assert [f for f in os.listdir(out) if f.startswith(".")] == []  # (the stale one went at the start)

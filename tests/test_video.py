@@ -391,13 +391,14 @@ def test_a_stopped_run_leaves_no_file(tmp_path, sig):
     import subprocess
     import sys
 
+    from interruptible import compcal_command
+
     src, dst = tmp_path / "in.mp4", tmp_path / "out" / "out.mp4"
     w, h = 480, 320
     make_clip(src, n=120, audio=False, size=(w, h))
     m = MODELS["projective"]
     cc.Calibration("projective", m.pack({"k": -1e-7, "xc": w / 2, "yc": h / 2}), (w, h)).save(tmp_path / "c.json")
-    cmd = [sys.executable, "-m", "compcal_gpu.cli", "video", str(src), "-c", str(tmp_path / "c.json"), "-o", str(dst),
-           "--device", "cpu"]
+    cmd = compcal_command("video", src, "-c", tmp_path / "c.json", "-o", dst, "--device", "cpu")
     proc = subprocess.Popen(cmd, env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     seen = []
