@@ -96,9 +96,27 @@ def _warn_fold(cal, name, what="all") -> None:
     f = used.folded_fraction()
     if f > 0:
         w, h = cal.size
-        print(f"compcal: warning: {name}: the model folds over {100 * f:.1f} % of the {w}x{h} frame (no "
+        share = f"{100 * f:.1f} %" if f >= 0.001 else f"{100 * f:.2g} %"  # (not "0.0 %")
+        print(f"compcal: warning: {name}: the model folds over {share} of the {w}x{h} frame (no "
               f"image there: the correction fills it like pixels outside the photo); a grid that covers more "
               f"of the frame extends the fit", file=sys.stderr)
+
+
+#: A fit whose rms residual exceeds this (px) is warned about: a real target photographed in focus
+#: fits to 0.02-0.25 px (OpenCV's 26 sample views <= 0.25 px, discorpy's grid 0.07 px), so more
+#: is a wrong target type, points on something else, or a lens the model does not describe.
+FIT_RMS_WARN = 0.5
+
+
+def _warn_fit(run, image, target) -> None:
+    """One warning line where the fit is poor (:data:`FIT_RMS_WARN`), with what to check."""
+    r = run.fit
+    if r.rms > FIT_RMS_WARN:
+        others = ", ".join(t for t in ("lines", "chessboard", "dots") if t != target)
+        print(f"compcal: warning: {image}: the fit's rms is {r.rms:.2f} px over {len(run.detection.points)} points "
+              f"(a {target} target in focus fits to a few tenths of a pixel at most): the calibration is saved but "
+              f"suspect; check that the target is {target} (else --target {others.replace(', ', ' or ')}) and look "
+              f"at the detected points (--report DIR), or try --model projective+k2", file=sys.stderr)
 
 
 def _cmd_calibrate(args) -> int:
@@ -109,6 +127,7 @@ def _cmd_calibrate(args) -> int:
     _folder_arg(args.report)
     run = calibrate_image(args.image, args.target, args.grid, args.spacing, args.model)
     _warn_fold(run.calibration, args.image)
+    _warn_fit(run, args.image, args.target)
     _parent(args.output)
     run.calibration.save(args.output)
     r, t3 = run.fit, run.table3

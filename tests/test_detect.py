@@ -338,6 +338,23 @@ def test_calibrate_unreadable_and_gridless_images_exit_2(tmp_path):
     assert p.returncode == 2 and "tiny.png: image too small for a grid: 5x5" in p.stderr
 
 
+def test_calibrate_warns_of_a_poor_fit(tmp_path, shared_data):
+    # OpenCV's chessboard photographed, calibrated as a line grid (the default target): a few
+    # crossings on the squares' edges fit at 1.6 px rms; that was saved without a word
+    left = shared_data / "opencv-samples" / "left01.jpg"
+    p = compcal("calibrate", str(left), "-o", str(tmp_path / "c.json"))
+    assert p.returncode == 0, p.stderr
+    warn = [ln for ln in p.stderr.splitlines() if "the fit's rms is" in ln]
+    assert len(warn) == 1 and warn[0].startswith(f"compcal: warning: {left}: the fit's rms is 1.")
+    assert "--target chessboard or dots" in warn[0] and "suspect" in warn[0]
+    fit = cc.Calibration.load(tmp_path / "c.json").fit["rms"]
+    assert fit > 0.5 and f"{fit:.2f} px" in warn[0]
+    # the same photo as the chessboard it is: no such warning
+    p = compcal("calibrate", str(left), "-o", str(tmp_path / "c2.json"), "--target", "chessboard", "--grid", "9x6")
+    assert p.returncode == 0, p.stderr
+    assert "the fit's rms is" not in p.stderr and cc.Calibration.load(tmp_path / "c2.json").fit["rms"] < 0.5
+
+
 def test_calibrate_refuses_a_damaged_photo_in_one_line(tmp_path):
     # a cut JPEG decodes (libjpeg fills the rest grey and warns on stderr): calibrate said "only N
     # line crossings found" below libjpeg's own line; it is the file that is at fault
