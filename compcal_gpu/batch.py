@@ -21,7 +21,7 @@ import numpy as np
 from ._io import atomic_write_bytes, check_output_folder, is_partial_of
 from .gpu_jpeg import ENCODERS, JPEG_EXTENSIONS, HostShare, available, encode_on_host, give_codec, take_codec
 from .gpu_tiff import TiffItem, give_tiff_codec, read_tiff, take_tiff_codec
-from .jpeg_markers import JpegStream, read_header, with_segments
+from .jpeg_markers import JpegStream, read_header, with_segments, without_exif_thumbnail
 from .calibration import Calibration
 from .images import ImageError, image_extensions, read_image, write_image
 from .multi import CorrectorCache, DevicePool, fast_switching, resolve_devices
@@ -516,7 +516,8 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                     elif not isinstance(img, _Jpeg):
                         encodes.append((job, epool.submit(_encode, job, out[i], img.spec, opts)))
                     else:
-                        segs = img.segments if opts.metadata else []
+                        # (the EXIF thumbnail shows the uncorrected picture: unlinked, as the host path drops it)
+                        segs = [without_exif_thumbnail(g) for g in img.segments] if opts.metadata else []
                         host = isinstance(out[i], np.ndarray)
                         encodes.append((job, epool.submit(_write_jpeg, job, out[i], segs, opts.quality,
                                                           img.subsampling, share if host else None, opts.sync)))

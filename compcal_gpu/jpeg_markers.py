@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["FrameHeader", "JpegStream", "SUBSAMPLINGS", "app_segments", "frame_header", "read_header",
-           "scan_damage", "subsampling_suffix", "with_segments"]
+           "scan_damage", "subsampling_suffix", "with_segments", "without_exif_thumbnail"]
 
 _SOI, _SOS, _EOI = 0xD8, 0xDA, 0xD9
 _STANDALONE = {0x01} | set(range(0xD0, 0xD8))  # TEM, RSTn: no length field
@@ -169,6 +169,47 @@ def scan_damage(data: bytes, sos: int) -> str | None:
         if hi > lo and np.any(rst_k[lo:hi] != np.arange(hi - lo) % 8):
             return f"restart markers out of order in the scan at byte {i}"
         i = j
+
+
+def without_exif_thumbnail(segment: bytes) -> bytes:
+    """``segment`` (a marker segment, as :func:`app_segments` gives them) without its EXIF
+    thumbnail, which is the uncorrected picture and what file browsers show for the corrected one.
+
+    An EXIF APP1 segment's IFD0 links the thumbnail's IFD1 by its next-IFD offset (EXIF 2.3,
+    4.5.2), and IFD1 locates the thumbnail's JPEG stream (JPEGInterchangeFormat, ...Length). The
+    stream's bytes are zeroed and the link set to 0, in place: no offset moves, so every other tag
+    stays valid. Any other segment, or EXIF too short to parse, is returned as it is."""
+    if len(segment) < 4 + 6 + 8 or segment[1] != 0xE1 or segment[4:10] != b"Exif\0\0":
+        return segment
+    tiff = 10  # the TIFF header's start in the segment: offsets count from there
+    order = {b"II": "little", b"MM": "big"}.get(bytes(segment[tiff:tiff + 2]))
+    if order is None:
+        return segment
+
+    def num(at, size):
+        return int.from_bytes(out[at:at + size], order) if at + size <= len(out) else None
+
+    out = bytearray(segment)
+    ifd0 = tiff + num(tiff + 4, 4)
+    count = num(ifd0, 2)
+    if count is None:
+        return segment
+    link = ifd0 + 2 + 12 * count
+    ifd1 = num(link, 4)
+    if not ifd1:
+        return segment
+    ifd1 += tiff
+    tags = {}
+    for k in range(num(ifd1, 2) or 0):
+        e = ifd1 + 2 + 12 * k
+        if e + 12 > len(out):
+            break
+        tags[num(e, 2)] = num(e + 8, 4) if num(e + 2, 2) == 4 else num(e + 8, 2)  # LONG or SHORT value
+    at, n = tags.get(0x0201), tags.get(0x0202)
+    if at is not None and n and tiff + at + n <= len(out):
+        out[tiff + at:tiff + at + n] = bytes(n)
+    out[link:link + 4] = bytes(4)
+    return bytes(out)
 
 
 def with_segments(encoded: bytes, segments) -> bytes:

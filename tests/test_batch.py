@@ -897,3 +897,67 @@ def test_png_level_of_a_folder_run(tmp_path, rng, monkeypatch):
         assert main(["correct", str(src), "-c", str(cal), "-o", str(out), "--device", "cpu", "--quiet", *args]) == 0
         assert _png_rows(out / "a.png")[0] == flevel
         np.testing.assert_array_equal(read_image(out / "a.png").pixels, img)
+
+
+def _exif_with_thumbnail(thumb: bytes, order: str) -> bytes:
+    """An EXIF APP1 segment built by hand (EXIF 2.3 / TIFF 6.0): IFD0 holding Make and linking
+    IFD1, which locates ``thumb`` (JPEGInterchangeFormat, JPEGInterchangeFormatLength)."""
+    import struct
+
+    o = "<" if order == "II" else ">"
+    make = b"TestCam\0"
+    ifd0, ifd1 = 8, 8 + 2 + 12 + 4
+    make_at = ifd1 + 2 + 24 + 4
+    thumb_at = make_at + len(make)
+    t = order.encode() + struct.pack(o + "HI", 42, ifd0)
+    t += struct.pack(o + "H", 1) + struct.pack(o + "HHII", 0x010F, 2, len(make), make_at) + struct.pack(o + "I", ifd1)
+    t += struct.pack(o + "H", 2) + struct.pack(o + "HHII", 0x0201, 4, 1, thumb_at)
+    t += struct.pack(o + "HHII", 0x0202, 4, 1, len(thumb)) + struct.pack(o + "I", 0)
+    body = b"Exif\0\0" + t + make + thumb
+    return b"\xff\xe1" + struct.pack(">H", len(body) + 2) + body
+
+
+@pytest.mark.parametrize("order", ["II", "MM"])
+def test_exif_thumbnail_is_dropped_from_corrected_jpegs(tmp_path, rng, order):
+    # the EXIF thumbnail is the uncorrected picture, which file browsers show for the file: the
+    # host path (OpenImageIO) wrote none; the GPU path copied the input's APP1 as it was
+    import cv2
+    import OpenImageIO as oiio
+
+    from compcal_gpu.jpeg_markers import app_segments, without_exif_thumbnail
+
+    ok, thumb = cv2.imencode(".jpg", np.full((12, 16, 3), 200, np.uint8))
+    seg = _exif_with_thumbnail(thumb.tobytes(), order)
+    got = without_exif_thumbnail(seg)
+    assert len(got) == len(seg) and thumb.tobytes() not in got and got[:seg.index(b"TestCam")] != seg[:seg.index(b"TestCam")]
+    assert b"TestCam\0" in got  # IFD0's data where it was
+    for other in (b"\xff\xe0\x00\x10JFIF\x00\x01\x01\x00\x00\x01\x00\x01\x00\x00", seg[:20], b"\xff\xfe\x00\x05abc"):
+        assert without_exif_thumbnail(other) == other
+    src = tmp_path / "in"
+    src.mkdir()
+    ok, data = cv2.imencode(".jpg", smooth(rng, H, W, 3, np.uint8))
+    data = data.tobytes()
+    (src / "a.jpg").write_bytes(data[:2] + seg + data[2:])
+    inp = oiio.ImageInput.open(str(src / "a.jpg"))
+    assert inp.spec().get_int_attribute("thumbnail_width") == 16  # OpenImageIO reads the hand-built EXIF
+    inp.close()
+    calibration().save(tmp_path / "c.json")
+    paths = ["cpu"]
+    try:
+        import nvidia.nvimgcodec  # noqa: F401
+
+        paths.append("gpu")
+    except ImportError:
+        pass
+    for codecs in paths:
+        out = tmp_path / codecs
+        assert run_cli("correct", src, "-c", tmp_path / "c.json", "-o", out, "--device", "cpu", "--codecs", codecs,
+                       "--quiet") == 0
+        inp = oiio.ImageInput.open(str(out / "a.jpg"))
+        spec = inp.spec()
+        assert spec.get_string_attribute("Make") == "TestCam", codecs
+        assert spec.get_int_attribute("thumbnail_width") == 0, codecs
+        inp.close()
+        assert thumb.tobytes() not in (out / "a.jpg").read_bytes()
+        if codecs == "gpu":
+            assert [s[:4] for s in app_segments((out / "a.jpg").read_bytes())][0] == seg[:4]
