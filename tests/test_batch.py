@@ -942,9 +942,9 @@ def test_exif_thumbnail_is_dropped_from_corrected_jpegs(tmp_path, rng, order):
     assert inp.spec().get_int_attribute("thumbnail_width") == 16  # OpenImageIO reads the hand-built EXIF
     inp.close()
     calibration().save(tmp_path / "c.json")
-    import importlib.util
+    from compcal_gpu.gpu_jpeg import available
 
-    paths = ["cpu"] + (["gpu"] if importlib.util.find_spec("nvidia.nvimgcodec") else [])  # (GPU codecs on the CPU device)
+    paths = ["cpu"] + (["gpu"] if available() else [])  # (nvImageCodec's path runs on the CPU device too)
     for codecs in paths:
         out = tmp_path / codecs
         assert run_cli("correct", src, "-c", tmp_path / "c.json", "-o", out, "--device", "cpu", "--codecs", codecs,
