@@ -6,22 +6,70 @@ nothing; without it a killed process still leaves no partial file (the kernel's 
 outlives the process), but a machine crash may (``compcal correct --no-sync``: faster where the
 disk is slower than the pipeline).
 
+Disk space: the C libraries behind some writers do not survive a full disk (libjpeg calls
+``exit()``, libtiff crashes, OpenImageIO's PNG writer reports success over a truncated file), so
+writes through them first reserve their worst-case size (:func:`reserve_space`): where the free
+space, less what this process's other writes hold, is short, the file fails with a one-line
+``OSError`` (ENOSPC) naming it and the run goes on.
+
 Permissions: a temporary file is created private (0600, ``tempfile.mkstemp``); before its rename it
 gets the mode a plain ``open()`` would have given it (0666 less the process's umask), so that
 outputs are as readable as any other file the user writes.
 """
 from __future__ import annotations
 
+import collections
+import contextlib
+import errno
 import os
 import tempfile
+import threading
 
 __all__ = ["atomic_write_bytes", "atomic_output", "atomic_imwrite", "check_output_folder", "partial_path",
-           "is_partial_of", "publish"]
+           "is_partial_of", "publish", "reserve_space", "worst_case_bytes"]
 
 # The umask, read once at import (os.umask can only be read by setting it, which would race with
 # threads creating files later).
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)
+
+
+_RESERVED = collections.Counter()  # st_dev -> bytes held by writes in progress
+_RESERVED_LOCK = threading.Lock()
+
+
+def worst_case_bytes(raw: int, meta: int = 0) -> int:
+    """The most bytes an image of ``raw`` bytes of pixels (and ``meta`` bytes of metadata) may take in
+    any format we write: LZW and deflate of noise expand it (LZW's 9-12 bit codes for 8-bit bytes:
+    up to 1.5x), plus 64 KiB for headers."""
+    return int(raw * 1.5) + int(meta) + (64 << 10)
+
+
+@contextlib.contextmanager
+def reserve_space(path, nbytes: int):
+    """Hold ``nbytes`` of the free space of the file system ``path`` will be written to while the
+    block runs; ``OSError`` (ENOSPC) naming ``path`` where the free space, less what the process's
+    other writes hold, is short."""
+    folder = os.path.dirname(os.path.abspath(os.fspath(path)))
+    st = os.statvfs(folder)
+    dev = os.stat(folder).st_dev
+    with _RESERVED_LOCK:
+        free = st.f_bavail * st.f_frsize - _RESERVED[dev]
+        if free < nbytes:
+            exc = OSError(f"{path}: no space left on the device to write it: {_mb(free)} free, up to "
+                          f"{_mb(nbytes)} needed; nothing was written")
+            exc.errno = errno.ENOSPC
+            raise exc
+        _RESERVED[dev] += nbytes
+    try:
+        yield
+    finally:
+        with _RESERVED_LOCK:
+            _RESERVED[dev] -= nbytes
+
+
+def _mb(n) -> str:
+    return f"{max(n, 0) / 1e6:.1f} MB"
 
 
 def check_output_folder(path, error=ValueError) -> None:
@@ -105,20 +153,25 @@ def atomic_write_bytes(path, data, sync=True) -> None:
     """Write ``data`` (bytes, or a list or tuple of bytes-like parts, written one after another
     without joining them) to ``path`` atomically (fsync where ``sync``, then rename)."""
     with atomic_output(path, sync=False) as tmp:
-        with open(tmp, "wb") as f:
-            if isinstance(data, (list, tuple)):
-                f.writelines(data)
-            else:
-                f.write(data)
-            f.flush()
-            if sync:
-                os.fsync(f.fileno())
+        try:
+            with open(tmp, "wb") as f:
+                if isinstance(data, (list, tuple)):
+                    f.writelines(data)
+                else:
+                    f.write(data)
+                f.flush()
+                if sync:
+                    os.fsync(f.fileno())
+        except OSError as exc:  # (a full disk: the message names the output, not a temporary file)
+            err = OSError(f"{path}: {exc.strerror or exc}; nothing was written")
+            err.errno = exc.errno
+            raise err from None
 
 
 def atomic_imwrite(path, image) -> None:
     """``cv2.imwrite`` to ``path`` atomically; ``OSError`` naming the file if OpenCV cannot."""
     import cv2
 
-    with atomic_output(path) as tmp:
+    with reserve_space(path, worst_case_bytes(image.nbytes)), atomic_output(path) as tmp:
         if not cv2.imwrite(tmp, image):
             raise OSError(f"{path}: could not write the image")

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._io import atomic_output
+from ._io import atomic_output, reserve_space, worst_case_bytes
 
 __all__ = ["ImageError", "ImageData", "read_image", "write_image", "image_extensions", "PIXEL_TYPES"]
 
@@ -168,10 +168,15 @@ def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True, p
     likes = list(like) if many and like is not None else [like] * len(arrays)
     pairs = [_page(path, a, lk, quality, png_level) for a, lk in zip(arrays, likes)]
     oiio = _oiio()
-    with atomic_output(path, sync=sync) as tmp:
+    # (libjpeg exits and libtiff crashes on a full disk, and the PNG writer reports success: space
+    # for the worst case is reserved first, and every error the writer records is checked)
+    meta = sum(_attribute_bytes(a) for _, spec in pairs for a in spec.extra_attribs)  # (ICC, EXIF, XMP, ...)
+    with reserve_space(path, worst_case_bytes(sum(a.nbytes for a, _ in pairs), meta)), \
+            atomic_output(path, sync=sync) as tmp:
         out = oiio.ImageOutput.create(tmp)
         if out is None:
             raise ImageError(f"{path}: no writer for this format ({_reason(oiio.geterror(), 'unknown format')})")
+        closed = False
         try:
             if len(pairs) > 1 and not out.supports("multiimage"):
                 raise ImageError(f"{path}: this format cannot hold {len(pairs)} images")
@@ -182,10 +187,23 @@ def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True, p
                     opened = out.open(tmp, [p[1] for p in pairs]) if len(pairs) > 1 else out.open(tmp, spec)
                 if not opened:
                     raise ImageError(f"{path}: cannot open for writing ({_reason(out.geterror(), 'unknown error')})")
-                if not out.write_image(a):
+                if not out.write_image(a) or out.has_error:
                     raise ImageError(f"{path}: write failed ({_reason(out.geterror(), 'unknown error')})")
+            closed = True
+            if not out.close() or out.has_error:
+                raise ImageError(f"{path}: write failed ({_reason(out.geterror(), 'unknown error')})")
         finally:
-            out.close()
+            if not closed:
+                out.close()
+
+
+def _attribute_bytes(attr) -> int:
+    """Bytes a metadata attribute of an OpenImageIO spec takes (a string's length, not its pointer's)."""
+    oiio = _oiio()
+    if attr.type.basetype == oiio.STRING:
+        v = attr.value
+        return sum(len(str(x)) for x in v) if isinstance(v, (tuple, list)) else len(str(v))
+    return attr.type.size()
 
 
 def _page(path, pixels, like, quality, png_level=1):

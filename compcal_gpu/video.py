@@ -554,6 +554,10 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
             publish(tmp, dst)
             summary.written = True
         tmp = None
+    except OSError as exc:  # writing the output failed (a full disk): the message names it, not the temporary file
+        if tmp is None:  # (before the output existed: the error is about something else)
+            raise
+        raise VideoError(f"{dst}: cannot write it ({exc.strerror or exc}); nothing was kept") from None
     finally:
         if out is not None:
             try:

@@ -28,3 +28,26 @@ def random_params(rng, model):
         "k3": rng.uniform(-4e-18, 4e-18),
     }
     return model.pack({s: full[s] for s in model.slots})
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A function ``size -> folder``: a tmpfs of ``size`` ("300k") mounted for the test, to fill up
+    for real; skips where it cannot be mounted (root with CAP_SYS_ADMIN needed)."""
+    import subprocess
+
+    mounted = []
+
+    def mount(size):
+        path = tmp_path / f"disk{len(mounted)}"
+        path.mkdir()
+        p = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True,
+                           text=True)
+        if p.returncode:
+            pytest.skip(f"cannot mount a small tmpfs to fill ({p.stderr.strip() or 'mount failed'})")
+        mounted.append(path)
+        return path
+
+    yield mount
+    for path in mounted:
+        subprocess.run(["umount", "-l", str(path)], capture_output=True)

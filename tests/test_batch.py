@@ -957,3 +957,60 @@ def test_exif_thumbnail_is_dropped_from_corrected_jpegs(tmp_path, rng, order):
         assert thumb.tobytes() not in (out / "a.jpg").read_bytes()
         if codecs == "gpu":
             assert [s[:4] for s in app_segments((out / "a.jpg").read_bytes())][0] == seg[:4]
+
+
+def test_reserve_space_holds_the_free_space_of_the_file_system(tmp_path):
+    # real statvfs of the test's folder: half the free space is held, so three quarters more
+    # cannot be, until the first is let go; more than the disk has is refused by name
+    from compcal_gpu._io import reserve_space
+
+    st = os.statvfs(tmp_path)
+    free = st.f_bavail * st.f_frsize
+    with reserve_space(tmp_path / "a.png", free // 2):
+        with pytest.raises(OSError, match=r"b.png: no space left on the device to write it") as e:
+            with reserve_space(tmp_path / "b.png", free // 2 + free // 4):
+                pass
+        assert e.value.errno == 28
+    with reserve_space(tmp_path / "b.png", free // 2 + free // 4):
+        pass
+    with pytest.raises(OSError, match="nothing was written"):
+        with reserve_space(tmp_path / "c.tif", free + (10 << 30)):
+            pass
+
+
+@pytest.mark.parametrize("codecs", ["cpu", "gpu"])
+def test_a_full_disk_fails_files_by_name_and_loses_nothing(tmp_path, rng, codecs, small_disk):
+    # a disk that fills mid-run: libjpeg exited the process, libtiff crashed it (rc 139) and the PNG
+    # writer reported success over truncated files under final names; now each file that does
+    # not fit fails in one line naming it, the run goes on to its summary, and every file under a
+    # final name is whole
+    import cv2
+
+    if codecs == "gpu":
+        pytest.importorskip("nvidia.nvimgcodec", reason="nvImageCodec is not installed (pip install .[nvimgcodec])")
+    src = tmp_path / "in"
+    src.mkdir()
+    w, h = 160, 120
+    for i in range(12):
+        a = (rng.random((h, w, 3)) * 255).astype(np.uint8)
+        for ext in ("png", "jpg", "tif"):
+            cv2.imwrite(str(src / f"{i:02d}.{ext}"), a)
+    cal = calibration(w, h)
+    cal.save(tmp_path / "c.json")
+    full = small_disk("300k")
+    p = subprocess.run([sys.executable, "-m", "compcal_gpu.cli", "correct", str(src), "-c", str(tmp_path / "c.json"),
+                        "-o", str(full / "out"), "--device", "cpu", "--codecs", codecs, "--quiet"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 1, p.stderr
+    errors = [ln for ln in p.stderr.splitlines() if ln.startswith("compcal: error: ")]
+    written = sorted(os.listdir(full / "out"))
+    assert errors and len(errors) + len(written) == 36, p.stderr
+    assert all(f"{full / 'out'}/" in ln for ln in errors), errors
+    assert not [f for f in written if f.startswith(".")]  # no temporary file left
+    for name in written:
+        got = read_image(full / "out" / name).pixels
+        want = cc.correct(read_image(src / name).pixels, cal, device="cpu")
+        if name.endswith(".jpg"):
+            assert np.abs(got.astype(int) - want).mean() < 12  # (JPEG's own loss)
+        else:
+            np.testing.assert_array_equal(got, want)

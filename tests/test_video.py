@@ -2,6 +2,8 @@
 packet for packet, 10-bit kept, colour tags and rotation kept, truncated input handled."""
 import os
 import struct
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -538,6 +540,24 @@ def test_hdr10_static_metadata_is_kept(tmp_path, capsys):
     assert main(["video", str(src), "-c", str(tmp_path / "c.json"), "-o", str(tmp_path / "o.mkv"), "--device",
                  "cpu", "--quiet", "--codec", "ffv1"]) == 0
     assert "HDR10 mastering-display / content-light metadata of stream 0: only libx265" in capsys.readouterr().err
+
+
+def test_a_full_disk_is_one_line_naming_the_output(tmp_path, small_disk):
+    # FFmpeg's write error named the temporary file ("[Errno 28] No space left on device:
+    # '.../.out.mp4.x1y2.part.mp4'"); the line names the output, and nothing is left on the disk
+    src = tmp_path / "in.mp4"
+    w, h = 320, 240
+    make_clip(src, n=48, audio=False, size=(w, h))
+    m = MODELS["projective"]
+    cc.Calibration("projective", m.pack({"k": -1e-6, "xc": w / 2, "yc": h / 2}), (w, h)).save(tmp_path / "c.json")
+    disk = small_disk("16k")
+    p = subprocess.run([sys.executable, "-m", "compcal_gpu.cli", "video", str(src), "-c", str(tmp_path / "c.json"),
+                        "-o", str(disk / "out.mp4"), "--device", "cpu", "--quiet"], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 2, p.stderr
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("compcal: error: ")]
+    assert err == [f"compcal: error: {disk / 'out.mp4'}: cannot write it (No space left on device); nothing was kept"]
+    assert os.listdir(disk) == []
 
 
 def test_odd_sized_420_goes_through_rgb(tmp_path):
