@@ -25,7 +25,8 @@ import os
 import tempfile
 import threading
 
-__all__ = ["atomic_write_bytes", "atomic_output", "atomic_imwrite", "check_output_folder", "partial_path",
+__all__ = ["atomic_write_bytes", "atomic_output", "atomic_imwrite", "check_input_file", "check_output_folder",
+           "partial_path",
            "is_partial_of", "publish", "reserve_space", "worst_case_bytes"]
 
 # The umask, read once at import (os.umask can only be read by setting it, which would race with
@@ -70,6 +71,16 @@ def reserve_space(path, nbytes: int):
 
 def _mb(n) -> str:
     return f"{max(n, 0) / 1e6:.1f} MB"
+
+
+def check_input_file(path, error=ValueError) -> None:
+    """An input that is not a regular file is refused by name (``error``: the exception type): a
+    missing one, a folder, or a FIFO or device, which a reader would block on or read forever."""
+    if not os.path.isfile(path):
+        if not os.path.exists(path):
+            raise error(f"{path}: no such file")
+        kind = "a folder" if os.path.isdir(path) else "not a regular file (a FIFO, socket or device)"
+        raise error(f"{path}: is {kind}, not an image or video file")
 
 
 def check_output_folder(path, error=ValueError) -> None:

@@ -194,6 +194,8 @@ def plan_jobs(inputs, outdir, calibration_path=None, overwrite=False, resume=Fal
                 raise PlanError(f"{outdir}: the output folder is the folder of the input {item}; "
                                 "choose another or pass --inside-input")
             pairs.append((item, os.path.join(outdir, os.path.basename(item))))
+        elif os.path.exists(item):
+            raise PlanError(f"{item}: is not a regular file or folder (a FIFO, socket or device)")
         else:
             raise PlanError(f"{item}: no such file or folder")
     if not pairs:

@@ -29,8 +29,6 @@ def read_image(path) -> np.ndarray:
     damaged stream included, which OpenCV decodes with a libjpeg warning on stderr)."""
     from . import images
 
-    if not os.path.isfile(path):
-        raise ValueError(f"{path}: no such file")
     img = images.read_image(path).pixels  # ImageError (a ValueError) names the file and the problem
     if img.shape[2] <= 2:
         return img[:, :, 0]

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._io import atomic_output, reserve_space, worst_case_bytes
+from ._io import atomic_output, check_input_file, reserve_space, worst_case_bytes
 
 __all__ = ["ImageError", "ImageData", "read_image", "write_image", "image_extensions", "PIXEL_TYPES"]
 
@@ -71,8 +71,7 @@ def open_image(path):
     Raises:
         ImageError: missing file, or not an image OpenImageIO can read."""
     oiio = _oiio()
-    if not os.path.isfile(path):
-        raise ImageError(f"{path}: no such file")
+    check_input_file(path, ImageError)
     config = oiio.ImageSpec()
     config.attribute("oiio:UnassociatedAlpha", 1)  # alpha as stored: see the module's docstring
     inp = oiio.ImageInput.open(path, config)
@@ -187,10 +186,13 @@ def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True, p
                     opened = out.open(tmp, [p[1] for p in pairs]) if len(pairs) > 1 else out.open(tmp, spec)
                 if not opened:
                     raise ImageError(f"{path}: cannot open for writing ({_reason(out.geterror(), 'unknown error')})")
-                if not out.write_image(a) or out.has_error:
+                out.geterror()  # (clears what opening recorded: see close below)
+                if not out.write_image(a) or out.has_error:  # (PNG: success returned over a write error)
                     raise ImageError(f"{path}: write failed ({_reason(out.geterror(), 'unknown error')})")
             closed = True
-            if not out.close() or out.has_error:
+            # (close's result only: the TIFF writer records "failed TIFFWriteCustomDirectory() of the
+            # Exif data" on every close and on opening a next page, for a file that is whole)
+            if not out.close():
                 raise ImageError(f"{path}: write failed ({_reason(out.geterror(), 'unknown error')})")
         finally:
             if not closed:

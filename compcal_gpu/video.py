@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._io import partial_path, publish
+from ._io import check_input_file, partial_path, publish
 from .calibration import Calibration
 from .multi import BuiltOnce, DevicePool, fast_switching
 from .progress import Progress
@@ -450,8 +450,7 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
     src, dst = os.fspath(src), os.fspath(dst)
     if os.path.realpath(src) == os.path.realpath(dst):
         raise VideoError(f"{dst}: the output would overwrite its input")
-    if not os.path.isfile(src):
-        raise VideoError(f"{src}: no such file")
+    check_input_file(src, VideoError)
     try:
         inp = av.open(src)
     except av.error.FFmpegError as exc:

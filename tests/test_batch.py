@@ -1014,3 +1014,18 @@ def test_a_full_disk_fails_files_by_name_and_loses_nothing(tmp_path, rng, codecs
             assert np.abs(got.astype(int) - want).mean() < 12  # (JPEG's own loss)
         else:
             np.testing.assert_array_equal(got, want)
+
+
+def test_a_fifo_among_the_inputs_is_refused_by_name(tree, tmp_path, capsys):
+    # a named pipe called like an image (a camera daemon's output, say) was "no such file"; given
+    # by name it is refused before the run, inside a folder it fails alone and the rest goes on
+    src, cal_path, files = tree
+    os.mkfifo(src / "live.png")
+    with pytest.raises(PlanError, match=r"live.png: is not a regular file or folder \(a FIFO"):
+        plan_jobs([src / "live.png"], tmp_path / "out1")
+    assert run_cli("correct", src, "-c", cal_path, "-o", tmp_path / "out", "--device", "cpu", "--quiet") == 1
+    err = capsys.readouterr().err
+    assert f"compcal: error: {src / 'live.png'}: is not a regular file (a FIFO, socket or device)" in err
+    assert len(list((tmp_path / "out").rglob("*.*"))) == len(files)
+    with pytest.raises(ImageError, match=r"in: is a folder, not an image"):
+        read_image(src)
