@@ -26,7 +26,7 @@ from .calibration import Calibration
 from .images import ImageError, image_extensions, read_image, write_image
 from .multi import CorrectorCache, DevicePool, fast_switching, resolve_devices
 from .progress import Progress
-from .tiff_file import TIFF_EXTENSIONS, NotForGpu
+from .tiff_file import TIFF_EXTENSIONS, NotForGpu, exif_entries
 
 __all__ = ["Job", "PlanError", "BatchOptions", "BatchSummary", "plan_jobs", "correct_files", "stale_partials"]
 
@@ -413,8 +413,9 @@ def _encode(job, pixels, spec, opts):
     """Write one corrected image, or a list of pages with their specs."""
     t0 = time.perf_counter()
     os.makedirs(os.path.dirname(job.dst), exist_ok=True)
+    tiff = all(os.path.splitext(p)[1].lower() in TIFF_EXTENSIONS for p in (job.src, job.dst))
     write_image(job.dst, pixels, spec if opts.metadata else None, quality=opts.quality, sync=opts.sync,
-                png_level=opts.png_level)
+                png_level=opts.png_level, tiff_exif=exif_entries(job.src) if tiff and opts.metadata else None)
     return time.perf_counter() - t0
 
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._io import atomic_output, check_input_file, reserve_space, worst_case_bytes
+from .tiff_file import TIFF_EXTENSIONS, add_exif
 
 __all__ = ["ImageError", "ImageData", "read_image", "write_image", "image_extensions", "PIXEL_TYPES"]
 
@@ -145,7 +146,8 @@ def _read_subimage(inp, path, index) -> ImageData:
 PNG_SUB_LEVELS = range(0, 4)
 
 
-def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True, png_level: int = 1) -> None:
+def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True, png_level: int = 1,
+                tiff_exif=None) -> None:
     """Write ``pixels`` (H, W, C) to ``path`` atomically (temporary name, then rename).
 
     Args:
@@ -158,6 +160,9 @@ def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True, p
         sync: flush the file to the disk before the rename (see :mod:`compcal_gpu._io`).
         png_level: PNG outputs' zlib level 0..9 (lossless whatever it is; 1: fast, 9: smallest);
             levels in :data:`PNG_SUB_LEVELS` filter every row with Sub, the others let libpng choose.
+        tiff_exif: a TIFF output's EXIF IFD, as :func:`compcal_gpu.tiff_file.exif_entries` reads
+            it from the input (OpenImageIO's TIFF writer fails to write one: the ``Exif:`` tags
+            of ``like`` would be lost), added to the file before its rename.
     """
     path = os.fspath(path)
     if not (isinstance(png_level, (int, np.integer)) and 0 <= png_level <= 9):
@@ -194,6 +199,8 @@ def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True, p
             # Exif data" on every close and on opening a next page, for a file that is whole)
             if not out.close():
                 raise ImageError(f"{path}: write failed ({_reason(out.geterror(), 'unknown error')})")
+            if tiff_exif and os.path.splitext(path)[1].lower() in TIFF_EXTENSIONS:
+                add_exif(tmp, tiff_exif)
         finally:
             if not closed:
                 out.close()

@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["NotForGpu", "TiffLayout", "read_layout", "strip_bytes", "tiff_parts", "TIFF_EXTENSIONS"]
+__all__ = ["NotForGpu", "TiffLayout", "add_exif", "exif_entries", "read_layout", "strip_bytes", "tiff_parts",
+           "TIFF_EXTENSIONS"]
 
 TIFF_EXTENSIONS = (".tif", ".tiff")
 #: bytes of a value of each TIFF field type (BYTE, ASCII, SHORT, LONG, RATIONAL, SBYTE, UNDEFINED,
@@ -213,11 +214,18 @@ def tiff_parts(layout: TiffLayout, width: int, height: int, rows_per_strip: int,
                 (ROWS_PER_STRIP, 4, 1, struct.pack(order + "I", rows_per_strip)),
                 (STRIP_OFFSETS, 4, len(offsets), offsets.astype(order + "u4").tobytes()),
                 (STRIP_COUNTS, 4, len(counts), counts.astype(order + "u4").tobytes())]
-    entries.sort(key=lambda e: e[0])
     ifd_at = 8 + data_len + (data_len & 1)
-    blobs_at = ifd_at + 2 + 12 * len(entries) + 4
+    head = (b"MM" if layout.big else b"II") + struct.pack(order + "HI", 42, ifd_at)
+    tail = b"\0" * (data_len & 1) + _ifd_bytes(order, entries, ifd_at)
+    return [head, data, tail]
+
+
+def _ifd_bytes(order, entries, ifd_at, next_ifd=0) -> bytes:
+    """An IFD of ``entries`` ([(tag, type, count, value bytes)], sorted here) placed at file offset
+    ``ifd_at``, its out-of-line values right after it (each at an even offset)."""
+    entries = sorted(entries, key=lambda e: e[0])
+    at = ifd_at + 2 + 12 * len(entries) + 4
     ifd, blobs = [struct.pack(order + "H", len(entries))], []
-    at = blobs_at
     for tag, typ, count, raw in entries:
         if len(raw) <= 4:
             ifd.append(struct.pack(order + "HHI", tag, typ, count) + raw.ljust(4, b"\0"))
@@ -225,7 +233,112 @@ def tiff_parts(layout: TiffLayout, width: int, height: int, rows_per_strip: int,
             ifd.append(struct.pack(order + "HHII", tag, typ, count, at))
             blobs.append(raw + b"\0" * (len(raw) & 1))
             at += len(raw) + (len(raw) & 1)
-    ifd.append(b"\0\0\0\0")
-    head = (b"MM" if layout.big else b"II") + struct.pack(order + "HI", 42, ifd_at)
-    tail = b"\0" * (data_len & 1) + b"".join(ifd) + b"".join(blobs)
-    return [head, data, tail]
+    ifd.append(struct.pack(order + "I", next_ifd))
+    return b"".join(ifd) + b"".join(blobs)
+
+
+#: the EXIF IFD's tag in IFD0 (TIFF/EP, EXIF 2.3 4.6.3), and the pointers inside it that name
+#: further IFDs (interoperability): not carried, their inner offsets would have to move too
+EXIF_IFD, _EXIF_POINTERS = 34665, {40965}
+#: bytes of one byte-ordered unit of each field type (RATIONALs are two LONGs); 1: no order
+_UNITS = {1: 1, 2: 1, 3: 2, 4: 4, 5: 4, 6: 1, 7: 1, 8: 2, 9: 4, 10: 4, 11: 4, 12: 8, 13: 4}
+_SIZES = {**TYPE_SIZES, 13: 4}  # (13: IFD, an offset, TIFF tech note 1)
+
+
+def _read_ifd(f, order, at, size):
+    """([(tag, type, count, value bytes)], next IFD offset) of the IFD at ``at`` of the open file
+    ``f`` of ``size`` bytes; ``ValueError`` where it runs past the end."""
+    f.seek(at)
+    head = f.read(2)
+    if len(head) < 2:
+        raise ValueError("an IFD lies beyond the end of the file")
+    (n,) = struct.unpack(order + "H", head)
+    body = f.read(12 * n + 4)
+    if len(body) < 12 * n + 4:
+        raise ValueError("an IFD runs past the end of the file")
+    out = []
+    for k in range(n):
+        tag, typ, count = struct.unpack(order + "HHI", body[12 * k:12 * k + 8])
+        if typ not in _SIZES:
+            continue  # (a type of a later TIFF version: not carried)
+        size_v = _SIZES[typ] * count
+        raw = body[12 * k + 8:12 * k + 8 + min(size_v, 4)]
+        if size_v > 4:
+            (off,) = struct.unpack(order + "I", raw)
+            if off + size_v > size:
+                raise ValueError(f"tag {tag}'s values lie beyond the end of the file")
+            f.seek(off)
+            raw = f.read(size_v)
+        out.append((tag, typ, count, raw))
+    return out, struct.unpack(order + "I", body[12 * n:])[0]
+
+
+def _header(f):
+    f.seek(0)
+    head = f.read(8)
+    if len(head) < 8 or head[:2] not in (b"II", b"MM"):
+        raise ValueError("not a TIFF file")
+    order = "<" if head[:2] == b"II" else ">"
+    magic, ifd0 = struct.unpack(order + "HI", head[2:])
+    if magic != 42:
+        raise ValueError("BigTIFF or not a TIFF file")
+    return order, ifd0
+
+
+def exif_entries(path):
+    """(byte order, [(tag, type, count, value bytes)]) of the EXIF IFD of the classic TIFF at
+    ``path``, less pointers to further IFDs; None where it has none or is not such a TIFF."""
+    try:
+        with open(path, "rb") as f:
+            size = f.seek(0, 2)
+            order, ifd0 = _header(f)
+            entries, _ = _read_ifd(f, order, ifd0, size)
+            ptr = [e for e in entries if e[0] == EXIF_IFD and e[1] in (4, 13) and e[2] == 1]
+            if not ptr:
+                return None
+            exif, _ = _read_ifd(f, order, struct.unpack(order + "I", ptr[0][3])[0], size)
+    except (OSError, ValueError, struct.error):
+        return None
+    exif = [e for e in exif if e[0] not in _EXIF_POINTERS]
+    return (order, exif) if exif else None
+
+
+def _reorder(raw, typ, src, dst) -> bytes:
+    """A field's value bytes from byte order ``src`` into ``dst`` ("<" or ">")."""
+    unit = _UNITS[typ]
+    if src == dst or unit == 1:
+        return raw
+    return np.frombuffer(raw, np.dtype(f"u{unit}")).byteswap().tobytes()
+
+
+def add_exif(path, exif) -> bool:
+    """Give the classic TIFF at ``path`` the EXIF IFD ``exif`` (as :func:`exif_entries` reads it
+    from the input), in place of the one it has, if any: OpenImageIO's TIFF writer writes a part
+    of the ``Exif:`` tags it was given (ExposureTime and FNumber, not ISOSpeedRatings or
+    UserComment) and reports "failed TIFFWriteCustomDirectory() of the Exif data". The IFD goes
+    at the end of the file, followed by a copy of IFD0 pointing to it, and the header points to
+    that copy; nothing already in the file moves, so every offset stays valid. False (nothing
+    done) where the file is not a classic TIFF."""
+    src_order, entries = exif
+    with open(path, "r+b") as f:
+        size = f.seek(0, 2)
+        try:
+            order, ifd0 = _header(f)
+        except ValueError:
+            return False
+        f.seek(ifd0)
+        (n,) = struct.unpack(order + "H", f.read(2))
+        raw0 = f.read(12 * n + 4)
+        records = [raw0[12 * k:12 * k + 12] for k in range(n)]
+        records = [r for r in records if struct.unpack(order + "H", r[:2])[0] != EXIF_IFD]  # (the writer's own)
+        exif_at = size + (size & 1)
+        block = _ifd_bytes(order, [(t, y, c, _reorder(v, y, src_order, order)) for t, y, c, v in entries], exif_at)
+        new0_at = exif_at + len(block) + (len(block) & 1)
+        records.append(struct.pack(order + "HHII", EXIF_IFD, 4, 1, exif_at))
+        records.sort(key=lambda r: struct.unpack(order + "H", r[:2])[0])
+        new0 = struct.pack(order + "H", len(records)) + b"".join(records) + raw0[12 * n:12 * n + 4]
+        f.seek(size)
+        f.write(b"\0" * (size & 1) + block + b"\0" * (len(block) & 1) + new0)
+        f.seek(4)
+        f.write(struct.pack(order + "I", new0_at))
+    return True

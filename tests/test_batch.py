@@ -1029,3 +1029,69 @@ def test_a_fifo_among_the_inputs_is_refused_by_name(tree, tmp_path, capsys):
     assert len(list((tmp_path / "out").rglob("*.*"))) == len(files)
     with pytest.raises(ImageError, match=r"in: is a folder, not an image"):
         read_image(src)
+
+
+def _plain_tiff(path, img, order):
+    """An uncompressed RGB 8-bit strip TIFF of ``img`` (H, W, 3) in byte order ``order`` ("<": II,
+    ">": MM), written by hand (TIFF 6.0, section 2 and 8): OpenImageIO writes only its machine's order."""
+    import struct
+
+    h, w, _ = img.shape
+    data = np.ascontiguousarray(img, np.uint8).tobytes()
+    entries = [(256, 4, 1, w), (257, 4, 1, h), (258, 3, 3, None), (259, 3, 1, 1), (262, 3, 1, 2), (273, 4, 1, 8),
+               (277, 3, 1, 3), (278, 4, 1, h), (279, 4, 1, len(data)), (271, 2, 4, None)]
+    ifd_at = 8 + len(data)
+    extra_at = ifd_at + 2 + 12 * len(entries) + 4
+    ifd, extra = struct.pack(order + "H", len(entries)), b""
+    for tag, typ, count, v in entries:
+        if tag == 258:
+            ifd += struct.pack(order + "HHII", tag, typ, count, extra_at + len(extra))
+            extra += struct.pack(order + "HHH", 8, 8, 8) + b"\0\0"
+        elif tag == 271:
+            ifd += struct.pack(order + "HHI", tag, typ, count) + b"Cam\0"
+        elif typ == 3:
+            ifd += struct.pack(order + "HHIH", tag, typ, count, v) + b"\0\0"
+        else:
+            ifd += struct.pack(order + "HHII", tag, typ, count, v)
+    ifd += b"\0\0\0\0"
+    head = (b"II" if order == "<" else b"MM") + struct.pack(order + "HI", 42, ifd_at)
+    path.write_bytes(head + data + ifd + extra)
+
+
+def test_tiff_exif_is_kept(tmp_path, rng):
+    # OpenImageIO's TIFF writer wrote only part of the EXIF IFD (ExposureTime and FNumber; no
+    # ISOSpeedRatings, no UserComment) and said "failed TIFFWriteCustomDirectory()"; the input's
+    # EXIF IFD now goes into the output whole, whatever the input's byte order
+    import struct
+
+    import cv2
+    import OpenImageIO as oiio
+
+    from compcal_gpu.tiff_file import add_exif, exif_entries
+
+    src = tmp_path / "in"
+    src.mkdir()
+    img = smooth(rng, H, W, 3, np.uint8)
+    for order, name in (("<", "ii.tif"), (">", "mm.tif")):
+        _plain_tiff(src / name, img, order)
+        exif = [(33434, 5, 1, struct.pack(order + "II", 1, 125)), (33437, 5, 1, struct.pack(order + "II", 28, 10)),
+                (34855, 3, 1, struct.pack(order + "H", 800)), (37510, 7, 12, b"ASCII\0\0\0note")]
+        assert add_exif(src / name, (order, exif))
+        np.testing.assert_array_equal(cv2.imread(str(src / name))[..., ::-1], img)  # libtiff reads what we wrote
+        assert exif_entries(src / name) == (order, exif)
+    calibration().save(tmp_path / "c.json")
+    assert run_cli("correct", src, "-c", tmp_path / "c.json", "-o", tmp_path / "out", "--device", "cpu", "--codecs",
+                   "cpu", "--quiet") == 0
+    for name in ("ii.tif", "mm.tif"):
+        out = tmp_path / "out" / name
+        inp = oiio.ImageInput.open(str(out))
+        spec = inp.spec()
+        assert spec.get_float_attribute("ExposureTime") == pytest.approx(1 / 125)
+        assert spec.get_float_attribute("FNumber") == pytest.approx(2.8)
+        assert tuple(spec.getattribute("Exif:ISOSpeedRatings")) == (800,)
+        assert spec.get_string_attribute("Make") == "Cam"
+        inp.close()
+        order, got = exif_entries(out)
+        assert [(t, y, c) for t, y, c, _ in got] == [(33434, 5, 1), (33437, 5, 1), (34855, 3, 1), (37510, 7, 12)]
+        assert got[-1][3] == b"ASCII\0\0\0note"
+        np.testing.assert_array_equal(cv2.imread(str(out))[..., ::-1], cc.correct(img, calibration(), device="cpu"))
