@@ -26,8 +26,7 @@ import tempfile
 import threading
 
 __all__ = ["atomic_write_bytes", "atomic_output", "atomic_imwrite", "check_input_file", "check_output_folder",
-           "partial_path",
-           "is_partial_of", "publish", "reserve_space", "worst_case_bytes"]
+           "partial_path", "is_partial_of", "publish", "reserve_space", "worst_case_bytes"]
 
 # The umask, read once at import (os.umask can only be read by setting it, which would race with
 # threads creating files later).

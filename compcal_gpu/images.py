@@ -173,7 +173,7 @@ def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True, p
     pairs = [_page(path, a, lk, quality, png_level) for a, lk in zip(arrays, likes)]
     oiio = _oiio()
     # (libjpeg exits and libtiff crashes on a full disk, and the PNG writer reports success: space
-    # for the worst case is reserved first, and every error the writer records is checked)
+    # for the worst case is reserved first, and the errors the writer records while writing count)
     meta = sum(_attribute_bytes(a) for _, spec in pairs for a in spec.extra_attribs)  # (ICC, EXIF, XMP, ...)
     with reserve_space(path, worst_case_bytes(sum(a.nbytes for a, _ in pairs), meta)), \
             atomic_output(path, sync=sync) as tmp:
