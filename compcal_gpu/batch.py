@@ -103,7 +103,7 @@ class BatchOptions:
             raise ValueError(f"jobs must be 0 (all cores) or more, got {self.jobs!r}")
         if not 1 <= int(self.quality) <= 100:
             raise ValueError(f"quality must be 1..100, got {self.quality!r}")
-        if not (isinstance(self.png_level, int) and 0 <= self.png_level <= 9):
+        if not (isinstance(self.png_level, (int, np.integer)) and 0 <= self.png_level <= 9):
             raise ValueError(f"png_level must be an integer 0..9, got {self.png_level!r}")
         if self.memory is not None and not int(self.memory) >= 1:
             raise ValueError(f"memory must be a positive number of bytes, got {self.memory!r}")

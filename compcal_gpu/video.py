@@ -360,7 +360,7 @@ def _hdr_x265_params(frame) -> str:
     parts = []
     md = side.get(Type.MASTERING_DISPLAY_METADATA)
     if md is not None and len(bytes(md)) >= 88:
-        v = struct.unpack("<22i", bytes(md)[:88])
+        v = struct.unpack("=22i", bytes(md)[:88])  # (side data: the machine's own int layout)
         q = [v[i] / v[i + 1] if v[i + 1] else 0.0 for i in range(0, 20, 2)]  # R G B WP (x, y), min, max
         has_prim, has_lum = v[20], v[21]
         if has_prim and has_lum:
@@ -369,7 +369,7 @@ def _hdr_x265_params(frame) -> str:
                          f"L({round(q[9] * 10000)},{round(q[8] * 10000)})")
     cll = side.get(Type.CONTENT_LIGHT_LEVEL)
     if cll is not None and len(bytes(cll)) >= 8:
-        max_cll, max_fall = struct.unpack("<2I", bytes(cll)[:8])
+        max_cll, max_fall = struct.unpack("=2I", bytes(cll)[:8])
         parts.append(f"max-cll={max_cll},{max_fall}")
     return ":".join(parts)
 
