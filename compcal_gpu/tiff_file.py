@@ -4,13 +4,14 @@ new strips with the input's tags.
 :func:`read_layout` takes what the GPU codec (:mod:`compcal_gpu.gpu_tiff`) decodes: a classic
 TIFF (not BigTIFF) of one image, strips of contiguous samples (not tiles, not planar), 8 or 16
 unsigned bits a sample, 1-4 samples a pixel, grey or RGB, uncompressed or LZW (new style) with
-or without the horizontal predictor, and no sub-IFDs (EXIF, GPS, SubIFDs: their inner offsets
-would have to be moved). Anything else raises :class:`NotForGpu`, and the file goes to the
-host's OpenImageIO path, which reads it or words the error.
+or without the horizontal predictor, and no sub-IFDs but the EXIF IFD (GPS, SubIFDs: their inner
+offsets would have to be moved; the EXIF IFD's values are read and written anew). Anything else
+raises :class:`NotForGpu`, and the file goes to the host's OpenImageIO path, which reads it or
+words the error.
 
 :func:`tiff_parts` writes header, strips and IFD in the input's byte order, keeping every tag of
 the input byte for byte (description, resolution, orientation, ICC profile, XMP, software, ...)
-except the ones that describe the new strips and size.
+except the ones that describe the new strips and size, and the EXIF IFD after it.
 """
 from __future__ import annotations
 
@@ -34,8 +35,8 @@ LAYOUT_TAGS = {WIDTH, HEIGHT, STRIP_OFFSETS, ROWS_PER_STRIP, STRIP_COUNTS, 288, 
 #: tags the GPU path does not take (tiles, sub-IFDs, JPEG tables, ...)
 #: tags kept without metadata (they describe the pixels)
 PIXEL_TAGS = {BITS, PHOTOMETRIC, SAMPLES, PLANAR, 338, SAMPLE_FORMAT}
-NOT_TAKEN = {322: "tiled", 323: "tiled", 324: "tiled", 325: "tiled", 330: "SubIFDs", 34665: "an EXIF IFD",
-             34853: "a GPS IFD", 40965: "an interoperability IFD", 347: "JPEG tables", 530: "YCbCr subsampling"}
+NOT_TAKEN = {322: "tiled", 323: "tiled", 324: "tiled", 325: "tiled", 330: "SubIFDs", 34853: "a GPS IFD",
+             40965: "an interoperability IFD", 347: "JPEG tables", 530: "YCbCr subsampling"}
 
 
 class NotForGpu(ValueError):
@@ -54,6 +55,7 @@ class TiffLayout:
         rows_per_strip: rows a strip (the last may hold fewer).
         offsets, counts: (strips,) int64 each strip's byte offset and coded length in the file.
         entries: [(tag, type, count, value bytes in the file's order)] every other tag.
+        exif: the EXIF IFD's entries (the same form, pointers to further IFDs left out), or None.
     """
 
     big: bool
@@ -67,6 +69,7 @@ class TiffLayout:
     offsets: np.ndarray
     counts: np.ndarray
     entries: list
+    exif: list | None = None
 
     @property
     def row_bytes(self) -> int:
@@ -119,7 +122,7 @@ def read_layout(data, max_strip_bytes=None) -> TiffLayout:
     (next_ifd,) = struct.unpack(order + "I", mv[end:end + 4])
     if next_ifd:
         raise NotForGpu("more than one image in the file")
-    fields, entries = {}, []
+    fields, entries, exif = {}, [], None
     for k in range(n):
         tag, typ, count = struct.unpack(order + "HHI", mv[ifd + 2 + 12 * k:ifd + 10 + 12 * k])
         if tag in NOT_TAKEN:
@@ -134,7 +137,14 @@ def read_layout(data, max_strip_bytes=None) -> TiffLayout:
                 raise NotForGpu(f"tag {tag}'s values lie beyond the end of the file")
         raw = bytes(mv[at:at + size])
         fields[tag] = (typ, count, raw)
-        if tag not in LAYOUT_TAGS:
+        if tag == EXIF_IFD:  # a pointer: the IFD's entries are kept, to be written anew
+            if typ not in (4, 13) or count != 1:
+                raise NotForGpu(f"an EXIF IFD pointer of type {typ} and count {count}")
+            try:
+                exif = _exif_of(lambda a, m: bytes(mv[a:a + m]), order, (tag, typ, count, raw), len(mv))
+            except (ValueError, struct.error) as exc:
+                raise NotForGpu(f"the EXIF IFD: {exc}") from None
+        elif tag not in LAYOUT_TAGS:
             entries.append((tag, typ, count, raw))
 
     def ints(tag, default=None):
@@ -177,7 +187,7 @@ def read_layout(data, max_strip_bytes=None) -> TiffLayout:
     if np.any(offsets < 0) or np.any(counts < 0) or np.any(offsets + counts > len(mv)):
         raise NotForGpu("strips lie beyond the end of the file")
     layout = TiffLayout(order == ">", width, height, channels, bits[0] // 8, compression,
-                        predictor if compression == 5 else 1, rps, offsets, counts, entries)
+                        predictor if compression == 5 else 1, rps, offsets, counts, entries, exif or None)
     if max_strip_bytes is not None and rps * layout.row_bytes > max_strip_bytes:
         raise NotForGpu(f"strips of {rps * layout.row_bytes} bytes (the decoder takes {max_strip_bytes})")
     if compression == 1 and np.any(counts < strip_bytes(height, rps, layout.row_bytes)):
@@ -216,7 +226,14 @@ def tiff_parts(layout: TiffLayout, width: int, height: int, rows_per_strip: int,
                 (STRIP_COUNTS, 4, len(counts), counts.astype(order + "u4").tobytes())]
     ifd_at = 8 + data_len + (data_len & 1)
     head = (b"MM" if layout.big else b"II") + struct.pack(order + "HI", 42, ifd_at)
-    tail = b"\0" * (data_len & 1) + _ifd_bytes(order, entries, ifd_at)
+    if keep_tags and layout.exif:  # IFD0 with the pointer, then the EXIF IFD after it (even offset)
+        size0 = len(_ifd_bytes(order, entries + [(EXIF_IFD, 4, 1, b"\0\0\0\0")], ifd_at))
+        exif_at = ifd_at + size0 + (size0 & 1)
+        block = _ifd_bytes(order, entries + [(EXIF_IFD, 4, 1, struct.pack(order + "I", exif_at))], ifd_at)
+        block += b"\0" * (size0 & 1) + _ifd_bytes(order, layout.exif, exif_at)
+    else:
+        block = _ifd_bytes(order, entries, ifd_at)
+    tail = b"\0" * (data_len & 1) + block
     return [head, data, tail]
 
 
@@ -245,15 +262,14 @@ _UNITS = {1: 1, 2: 1, 3: 2, 4: 4, 5: 4, 6: 1, 7: 1, 8: 2, 9: 4, 10: 4, 11: 4, 12
 _SIZES = {**TYPE_SIZES, 13: 4}  # (13: IFD, an offset, TIFF tech note 1)
 
 
-def _read_ifd(f, order, at, size):
-    """([(tag, type, count, value bytes)], next IFD offset) of the IFD at ``at`` of the open file
-    ``f`` of ``size`` bytes; ``ValueError`` where it runs past the end."""
-    f.seek(at)
-    head = f.read(2)
+def _read_ifd(read, order, at, size):
+    """([(tag, type, count, value bytes)], next IFD offset) of the IFD at ``at`` of a file of
+    ``size`` bytes that ``read(offset, n)`` reads; ``ValueError`` where it runs past the end."""
+    head = read(at, 2)
     if len(head) < 2:
         raise ValueError("an IFD lies beyond the end of the file")
     (n,) = struct.unpack(order + "H", head)
-    body = f.read(12 * n + 4)
+    body = read(at + 2, 12 * n + 4)
     if len(body) < 12 * n + 4:
         raise ValueError("an IFD runs past the end of the file")
     out = []
@@ -267,15 +283,19 @@ def _read_ifd(f, order, at, size):
             (off,) = struct.unpack(order + "I", raw)
             if off + size_v > size:
                 raise ValueError(f"tag {tag}'s values lie beyond the end of the file")
-            f.seek(off)
-            raw = f.read(size_v)
-        out.append((tag, typ, count, raw))
+            raw = read(off, size_v)
+        out.append((tag, typ, count, bytes(raw)))
     return out, struct.unpack(order + "I", body[12 * n:])[0]
 
 
-def _header(f):
-    f.seek(0)
-    head = f.read(8)
+def _exif_of(read, order, pointer, size) -> list:
+    """The EXIF IFD that the IFD0 entry ``pointer`` (34665) points to, less pointers to further IFDs."""
+    exif, _ = _read_ifd(read, order, struct.unpack(order + "I", pointer[3])[0], size)
+    return [e for e in exif if e[0] not in _EXIF_POINTERS]
+
+
+def _header(read):
+    head = read(0, 8)
     if len(head) < 8 or head[:2] not in (b"II", b"MM"):
         raise ValueError("not a TIFF file")
     order = "<" if head[:2] == b"II" else ">"
@@ -291,15 +311,17 @@ def exif_entries(path):
     try:
         with open(path, "rb") as f:
             size = f.seek(0, 2)
-            order, ifd0 = _header(f)
-            entries, _ = _read_ifd(f, order, ifd0, size)
+
+            def read(at, n):
+                f.seek(at)
+                return f.read(n)
+
+            order, ifd0 = _header(read)
+            entries, _ = _read_ifd(read, order, ifd0, size)
             ptr = [e for e in entries if e[0] == EXIF_IFD and e[1] in (4, 13) and e[2] == 1]
-            if not ptr:
-                return None
-            exif, _ = _read_ifd(f, order, struct.unpack(order + "I", ptr[0][3])[0], size)
+            exif = _exif_of(read, order, ptr[0], size) if ptr else None
     except (OSError, ValueError, struct.error):
         return None
-    exif = [e for e in exif if e[0] not in _EXIF_POINTERS]
     return (order, exif) if exif else None
 
 
@@ -322,8 +344,13 @@ def add_exif(path, exif) -> bool:
     src_order, entries = exif
     with open(path, "r+b") as f:
         size = f.seek(0, 2)
+
+        def read(at, n):
+            f.seek(at)
+            return f.read(n)
+
         try:
-            order, ifd0 = _header(f)
+            order, ifd0 = _header(read)
         except ValueError:
             return False
         f.seek(ifd0)

@@ -274,22 +274,40 @@ def test_broken_strips_go_to_the_host_path_and_are_reported(tmp_path, rng):
     assert "short.tif" in failed  # OpenImageIO cannot read the cut strips either
 
 
-def test_exif_tiffs_take_the_host_path(tmp_path, rng):
-    from test_batch import calibration, smooth
+def test_exif_tiffs_take_the_gpu_path_with_their_exif(tmp_path, rng):
+    # EXIF TIFFs went to the host path (their EXIF IFD's offsets would move); the GPU path now
+    # writes the IFD anew after IFD0, every entry's bytes as the input's
+    from test_batch import _plain_tiff, calibration, smooth
+
+    from compcal_gpu.tiff_file import add_exif, exif_entries
 
     (tmp_path / "in").mkdir()
     a = smooth(rng, H, W, 3, np.uint8)
-    oiio_write(tmp_path / "in" / "e.tif", a, compression="lzw", ExposureTime=0.01)
-    with pytest.raises(NotForGpu, match="EXIF"):
-        read_layout((tmp_path / "in" / "e.tif").read_bytes())
+    for order, name in (("<", "e.tif"), (">", "mm.tif")):
+        _plain_tiff(tmp_path / "in" / name, a, order)
+        add_exif(tmp_path / "in" / name, (order, [(33434, 5, 1, struct.pack(order + "II", 1, 100)),
+                                                   (34855, 3, 1, struct.pack(order + "H", 640)),
+                                                   (37510, 7, 9, b"ASCII\0\0\0x")]))
+        layout = read_layout((tmp_path / "in" / name).read_bytes())
+        assert [e[0] for e in layout.exif] == [33434, 34855, 37510]
     cal = calibration(W, H)
     cal.save(tmp_path / "c.json")
     jobs, _ = plan_jobs([str(tmp_path / "in")], str(tmp_path / "out"), str(tmp_path / "c.json"))
     s = correct_files(cal, jobs, BatchOptions(device="cpu", codecs="gpu"))
-    assert s.done == 1 and not s.failed
-    out = read_image(tmp_path / "out" / "e.tif")
-    assert abs(out.spec.get_float_attribute("ExposureTime") - 0.01) < 1e-9
-    np.testing.assert_array_equal(out.pixels, cc.correct(a, cal, device="cpu"))
+    assert s.done == 2 and not s.failed
+    for name in ("e.tif", "mm.tif"):
+        src, dst = tmp_path / "in" / name, tmp_path / "out" / name
+        out = read_image(dst)
+        assert abs(out.spec.get_float_attribute("ExposureTime") - 0.01) < 1e-9
+        assert tuple(out.spec.getattribute("Exif:ISOSpeedRatings")) == (640,)
+        np.testing.assert_array_equal(out.pixels, cc.correct(a, cal, device="cpu"))
+        assert exif_entries(dst) == exif_entries(src)
+        # the GPU path's output: the input's IFD0 entries byte for byte (OpenImageIO's would differ)
+        assert read_layout(dst.read_bytes()).entries == read_layout(src.read_bytes()).entries
+    # without metadata: no EXIF IFD
+    jobs, _ = plan_jobs([str(tmp_path / "in")], str(tmp_path / "bare"), str(tmp_path / "c.json"))
+    assert not correct_files(cal, jobs, BatchOptions(device="cpu", codecs="gpu", metadata=False)).failed
+    assert exif_entries(tmp_path / "bare" / "e.tif") is None
 
 
 def test_tiff_batch_is_validated():
