@@ -426,6 +426,23 @@ def _output_format(pix_fmt, supported):
     return max(supported, key=score)
 
 
+#: FFmpeg's AVDISCARD_ALL: a stream its demuxer reads no packets of (MP4's chapter text track,
+#: whose template made the MP4 muxer fail the whole output)
+_DISCARD_ALL = 48
+
+#: tags the muxer or encoder writes itself for the new file (copied, they would misstate it)
+_OWN_TAGS = {"encoder", "duration", "alpha_mode", "creation_time_utc", "major_brand", "minor_version",
+             "compatible_brands", "handler_name_encoder"}
+
+
+def _copy_tags(dst, src) -> None:
+    """The metadata tags of a container or stream ``src`` onto ``dst`` (title, comment, language,
+    dates, handler name, ...), less those the new file's muxer and encoder write (:data:`_OWN_TAGS`)."""
+    tags = {k: v for k, v in (src.metadata or {}).items() if k.lower() not in _OWN_TAGS}
+    if tags:
+        dst.metadata.update(tags)
+
+
 def _copy_color_tags(dst, src):
     for attr in ("color_range", "colorspace", "color_primaries", "color_trc"):
         try:
@@ -527,10 +544,23 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
                 summary.dropped.append(f"stream {s.index} ({s.type}, {name}): only the first video stream "
                                        f"is corrected and kept")
                 continue
+            if int(s.discard) >= _DISCARD_ALL:  # the demuxer's own (MP4's chapter text track): no packets
+                if not inp.chapters():  # (the chapters are carried as chapters, below)
+                    summary.dropped.append(f"stream {s.index} ({s.type}, {name}): the demuxer gives no packets for it")
+                continue
             try:
                 copies[s.index] = out.add_stream_from_template(s)
             except (ValueError, av.error.FFmpegError) as exc:  # the output container cannot hold it
                 summary.dropped.append(f"stream {s.index} ({s.type}, {name}): {exc}")
+                continue
+            _copy_tags(copies[s.index], s)
+        _copy_tags(vout, vin)
+        _copy_tags(out, inp)  # the file's title, comment, dates, ...
+        try:
+            if inp.chapters():
+                out.set_chapters(inp.chapters())
+        except (AttributeError, ValueError, av.error.FFmpegError) as exc:  # (an old PyAV, a container without)
+            summary.dropped.append(f"the chapters: {exc}")
         full_range = cc_in.color_range == 2 or cc_in.pix_fmt == "yuvj420p"
         corrector = _FrameCorrector(calibration, pix_fmt, w, h, opts, full_range, vout.pix_fmt)
         summary.path, summary.pix_fmt, summary.codec = corrector.path, vout.pix_fmt, enc

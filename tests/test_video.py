@@ -560,6 +560,58 @@ def test_a_full_disk_is_one_line_naming_the_output(tmp_path, small_disk):
     assert os.listdir(disk) == []
 
 
+@pytest.mark.parametrize("ext", ["mkv", "mp4"])
+def test_file_tags_chapters_and_stream_tags_are_kept(tmp_path, ext):
+    """A file's title and comment, its chapters, and its streams' language tags were lost (the
+    output carried the muxer's own tags alone), and an MP4 with chapters failed whole ("encoding
+    failed ... Tag text incompatible", no output: its chapter text track was copied as a data
+    stream); they are copied, chapters as chapters, less the tags the muxer writes itself."""
+    import fractions
+
+    src, dst = tmp_path / f"in.{ext}", tmp_path / f"out.{ext}"
+    with av.open(str(src), "w") as out:
+        v = out.add_stream("libx264", rate=24)
+        v.width, v.height, v.pix_fmt = W, H, "yuv420p"
+        v.metadata["language"] = "eng"
+        a = out.add_stream("aac", rate=48000)
+        a.layout = "mono"
+        a.metadata["language"] = "fra"
+        out.metadata.update({"title": "Plate 12", "comment": "camera B, conveyor 3"})
+        tb = fractions.Fraction(1, 1000)
+        out.set_chapters([{"id": 1, "start": 0, "end": 1000, "time_base": tb, "metadata": {"title": "setup"}},
+                          {"id": 2, "start": 1000, "end": 2000, "time_base": tb, "metadata": {"title": "run"}}])
+        for i in range(48):
+            f = av.VideoFrame.from_ndarray(frame_rgb(i), format="rgb24").reformat(format="yuv420p")
+            f.pts = i
+            for p in v.encode(f):
+                out.mux(p)
+        for p in v.encode():
+            out.mux(p)
+        for k in range(0, 96000, 1024):
+            af = av.AudioFrame.from_ndarray(np.zeros((1, 1024), np.float32), format="fltp", layout="mono")
+            af.sample_rate, af.pts = 48000, k
+            for p in a.encode(af):
+                out.mux(p)
+        for p in a.encode():
+            out.mux(p)
+    calibration().save(tmp_path / "c.json")
+    assert main(["video", str(src), "-c", str(tmp_path / "c.json"), "-o", str(dst), "--device", "cpu",
+                 "--quiet"]) == 0
+
+    def tags(path):
+        with av.open(str(path)) as c:
+            meta = {k.lower(): v for k, v in c.metadata.items() if k.lower() in ("title", "comment")}
+            chapters = [(float(ch["start"] * ch["time_base"]), ch["metadata"].get("title")) for ch in c.chapters()]
+            langs = [s.metadata.get("language") for s in c.streams]
+            encoder = {k.lower(): v for k, v in c.metadata.items()}.get("encoder")
+        return meta, chapters, langs, encoder
+
+    want, got = tags(src), tags(dst)
+    assert want[0] == {"title": "Plate 12", "comment": "camera B, conveyor 3"} and len(want[1]) == 2
+    assert got[:3] == want[:3]
+    assert got[3] == want[3]  # (the output's own muxer: the same library version here)
+
+
 def test_odd_sized_420_goes_through_rgb(tmp_path):
     """4:2:0 of odd width and height (FFV1 and cropped streams carry it): the planes cannot be
     halved, so the frames go through RGB; lossless FFV1 out shows exactly that conversion."""
