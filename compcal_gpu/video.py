@@ -437,10 +437,13 @@ _OWN_TAGS = {"encoder", "duration", "alpha_mode", "creation_time_utc", "major_br
 
 def _copy_tags(dst, src) -> None:
     """The metadata tags of a container or stream ``src`` onto ``dst`` (title, comment, language,
-    dates, handler name, ...), less those the new file's muxer and encoder write (:data:`_OWN_TAGS`)."""
+    dates, handler name, ...), less those the new file's muxer and encoder write (:data:`_OWN_TAGS`);
+    for a stream, its disposition too (default, forced, commentary, ...)."""
     tags = {k: v for k, v in (src.metadata or {}).items() if k.lower() not in _OWN_TAGS}
     if tags:
         dst.metadata.update(tags)
+    if hasattr(src, "disposition") and hasattr(dst, "disposition"):
+        dst.disposition = src.disposition
 
 
 def _copy_color_tags(dst, src):

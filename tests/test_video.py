@@ -562,7 +562,8 @@ def test_a_full_disk_is_one_line_naming_the_output(tmp_path, small_disk):
 
 @pytest.mark.parametrize("ext", ["mkv", "mp4"])
 def test_file_tags_chapters_and_stream_tags_are_kept(tmp_path, ext):
-    """A file's title and comment, its chapters, and its streams' language tags were lost (the
+    """A file's title and comment, its chapters, and its streams' language tags and dispositions
+    (default, commentary) were lost (the
     output carried the muxer's own tags alone), and an MP4 with chapters failed whole ("encoding
     failed ... Tag text incompatible", no output: its chapter text track was copied as a data
     stream); they are copied, chapters as chapters, less the tags the muxer writes itself."""
@@ -576,6 +577,7 @@ def test_file_tags_chapters_and_stream_tags_are_kept(tmp_path, ext):
         a = out.add_stream("aac", rate=48000)
         a.layout = "mono"
         a.metadata["language"] = "fra"
+        a.disposition = av.stream.Disposition.default | av.stream.Disposition.comment
         out.metadata.update({"title": "Plate 12", "comment": "camera B, conveyor 3"})
         tb = fractions.Fraction(1, 1000)
         out.set_chapters([{"id": 1, "start": 0, "end": 1000, "time_base": tb, "metadata": {"title": "setup"}},
@@ -602,12 +604,13 @@ def test_file_tags_chapters_and_stream_tags_are_kept(tmp_path, ext):
         with av.open(str(path)) as c:
             meta = {k.lower(): v for k, v in c.metadata.items() if k.lower() in ("title", "comment")}
             chapters = [(float(ch["start"] * ch["time_base"]), ch["metadata"].get("title")) for ch in c.chapters()]
-            langs = [s.metadata.get("language") for s in c.streams]
+            langs = [(s.metadata.get("language"), int(s.disposition)) for s in c.streams]
             encoder = {k.lower(): v for k, v in c.metadata.items()}.get("encoder")
         return meta, chapters, langs, encoder
 
     want, got = tags(src), tags(dst)
     assert want[0] == {"title": "Plate 12", "comment": "camera B, conveyor 3"} and len(want[1]) == 2
+    assert ("fra", int(av.stream.Disposition.default | av.stream.Disposition.comment)) in want[2]
     assert got[:3] == want[:3]
     assert got[3] == want[3]  # (the output's own muxer: the same library version here)
 
