@@ -5,7 +5,8 @@
 # the job over 1-3 processes on one GPU, the TIFF and video rows.
 # "kernel": the check rows and the resident 4K rows with NPP beside them, among them the guard
 # variant of the strip kernel (session 11: no image beyond the radial fold or the horizon).
-# Usage: bash bench/device_session11.sh [STEP ...]   (steps: profile kernel jpeg procs tiff video)
+# "png" (session 13): a folder of 1080p PNGs at the new default zlib level beside cv2's loop.
+# Usage: bash bench/device_session11.sh [STEP ...]   (steps: profile kernel jpeg procs tiff video png)
 ARGS="$*"
 source "$(dirname "$0")/device_lib.sh"
 if want profile; then
@@ -17,3 +18,4 @@ want jpeg && step pipeline_jpeg 200 python3 bench/bench_pipeline.py --device cud
 want procs && step procs 150 python3 bench/probe_processes.py --jpegs 500 --procs 1,2,3
 want tiff && step pipeline_tiff 130 python3 bench/bench_pipeline.py --device cuda --jpegs 0 --tiffs 200 --frames 0 --work /tmp/pipe
 want video && step pipeline_video 200 python3 bench/bench_pipeline.py --device cuda --jpegs 0 --tiffs 0 --frames 600 --work /tmp/pipe
+want png && step pipeline_png 150 python3 bench/bench_pipeline.py --device cuda --jpegs 0 --tiffs 0 --pngs 200 --frames 0 --work /tmp/pipe
