@@ -233,6 +233,8 @@ def _cmd_video(args) -> int:
     s = correct_video(args.input, args.output, cal, opts, progress)
     for d in s.dropped:
         print(f"compcal: warning: {s.dst}: not copied: {d}", file=sys.stderr)
+    for w in s.warnings:
+        print(f"compcal: warning: {s.src}: {w}", file=sys.stderr)
     if s.error:
         kept = f"kept {s.frames} corrected frames in {s.dst}" if s.written else "no output written"
         print(f"compcal: error: {s.error}; {kept}", file=sys.stderr)

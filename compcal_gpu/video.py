@@ -101,6 +101,7 @@ class VideoSummary:
     error: str | None = None  # truncated / corrupt input
     written: bool = False
     dropped: list = field(default_factory=list)  # streams the output container cannot hold, with why
+    warnings: list = field(default_factory=list)  # what the user should know about the result (interlacing)
     encode_failed: bool = False  # the encoder or muxer failed: no output is kept
     decode_errors: int = 0  # errors the decoder or demuxer reported (and concealed)
     decode_first: str = ""  # the first of them
@@ -650,6 +651,11 @@ def _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress, d
                 angle = getattr(item, "rotation", 0) or 0
                 if angle and hasattr(vout, "set_display_rotation"):
                     vout.set_display_rotation(angle)
+                if getattr(item, "interlaced_frame", False):
+                    summary.warnings.append(
+                        "the video is interlaced: each frame is corrected whole, so its two fields, taken half a "
+                        "frame apart, are resampled together (moving edges smear); deinterlace it first (FFmpeg's "
+                        "bwdif or yadif filter) for a clean correction")
                 hdr = _hdr_x265_params(item)  # HDR10 static metadata, before the encoder opens
                 if hdr and vout.codec_context.name == "libx265":
                     params = dict(vout.codec_context.options)

@@ -615,6 +615,32 @@ def test_file_tags_chapters_and_stream_tags_are_kept(tmp_path, ext):
     assert got[3] == want[3]  # (the output's own muxer: the same library version here)
 
 
+def test_interlaced_input_is_warned_about(tmp_path, capsys):
+    # an interlaced source is corrected frame by frame, fields together: said in one line
+    calibration().save(tmp_path / "c.json")
+    for interlaced in (True, False):
+        src = tmp_path / f"i{int(interlaced)}.mp4"
+        with av.open(str(src), "w") as out:
+            v = out.add_stream("libx264", rate=25)
+            v.width, v.height, v.pix_fmt = W, H, "yuv420p"
+            if interlaced:
+                v.codec_context.options = {"x264-params": "interlaced=1:tff=1"}
+            for i in range(6):
+                f = av.VideoFrame.from_ndarray(frame_rgb(i), format="rgb24").reformat(format="yuv420p")
+                f.pts = i
+                for p in v.encode(f):
+                    out.mux(p)
+            for p in v.encode():
+                out.mux(p)
+        capsys.readouterr()
+        assert main(["video", str(src), "-c", str(tmp_path / "c.json"), "-o", str(tmp_path / f"o{int(interlaced)}.mp4"),
+                     "--device", "cpu", "--quiet"]) == 0
+        lines = [ln for ln in capsys.readouterr().err.splitlines() if "interlaced" in ln]
+        assert len(lines) == int(interlaced)
+        if interlaced:
+            assert lines[0].startswith(f"compcal: warning: {src}: the video is interlaced") and "bwdif" in lines[0]
+
+
 def test_odd_sized_420_goes_through_rgb(tmp_path):
     """4:2:0 of odd width and height (FFV1 and cropped streams carry it): the planes cannot be
     halved, so the frames go through RGB; lossless FFV1 out shows exactly that conversion."""
