@@ -30,6 +30,7 @@ class LibraryLines:
     def __init__(self, dropped=DROPPED):
         self.dropped = tuple(dropped)
         self.active = False
+        self._broken = False
 
     def __enter__(self):
         if sys.stderr is not sys.__stderr__ or sys.stderr is None:
@@ -70,10 +71,14 @@ class LibraryLines:
                 self._pass(pending)
 
     def _pass(self, line):
-        if not line.startswith(self.dropped):
-            view = memoryview(line)
+        if self._broken or line.startswith(self.dropped):
+            return
+        view = memoryview(line)
+        try:
             while view:
                 view = view[os.write(self._saved, view):]
+        except OSError:  # stderr went away (`2>&1 | head`): read on regardless, so that C writers never block
+            self._broken = True
 
     def __exit__(self, *exc):
         if not self.active:

@@ -1095,3 +1095,23 @@ def test_tiff_exif_is_kept(tmp_path, rng):
         assert [(t, y, c) for t, y, c, _ in got] == [(33434, 5, 1), (33437, 5, 1), (34855, 3, 1), (37510, 7, 12)]
         assert got[-1][3] == b"ASCII\0\0\0note"
         np.testing.assert_array_equal(cv2.imread(str(out))[..., ::-1], cc.correct(img, calibration(), device="cpu"))
+
+
+def test_library_lines_never_block_when_stderr_goes_away():
+    # `compcal ... 2>&1 | head`: the reader of stderr goes away; the relay must go on reading, or
+    # C libraries writing to descriptor 2 would block once the pipe's 64 KB are full
+    code = """if 1:
+        import os
+        from compcal_gpu._stderr import LibraryLines
+        with LibraryLines():
+            for i in range(4000):
+                os.write(2, b"a C library's line number %d of its output\\\\n" % i)
+        print("done", flush=True)
+    """
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stderr.read(100)
+    p.stderr.close()
+    try:
+        assert p.stdout.read() == b"done\n" and p.wait(timeout=60) == 0
+    finally:
+        p.kill()
