@@ -89,6 +89,21 @@ def check_output_folder(path, error=ValueError) -> None:
         raise error(f"{path}: exists and is not a folder; choose another output folder")
 
 
+#: the longest file name most file systems take (ext4, XFS, APFS, NTFS: 255)
+NAME_MAX = 255
+
+
+def _partial_prefix(name: str, ext: str) -> str:
+    """``.NAME.`` for the temporary files of output ``name``, NAME cut short where the whole
+    temporary name (prefix, mkstemp's 8 characters, ``.part`` and ``ext``) would pass
+    :data:`NAME_MAX` bytes (an output of a 249-character name failed: its temporary name was too long)."""
+    room = NAME_MAX - 2 - 8 - len(".part") - len(ext.encode())
+    raw = name.encode()
+    if len(raw) > room:
+        name = raw[:room].decode(errors="ignore")
+    return "." + name + "."
+
+
 def partial_path(path, suffix=None) -> str:
     """Create and return an empty temporary file beside ``path``, named ``.NAME.XXXX.partEXT``
     (hidden, and keeping the extension, which picks the format of image and video writers)."""
@@ -97,14 +112,17 @@ def partial_path(path, suffix=None) -> str:
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
         raise FileNotFoundError(f"{path}: its folder {folder} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".part" + ext, dir=folder)
+    prefix = _partial_prefix(os.path.basename(path), ext)
+    fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=".part" + ext, dir=folder)
     os.close(fd)
     return tmp
 
 
 def is_partial_of(entry: str, name: str | None = None) -> bool:
     """Is the folder entry ``entry`` a :func:`partial_path` temporary file (of output ``name``)?"""
-    return entry.startswith("." + name + "." if name is not None else ".") and ".part" in entry
+    if name is None:
+        return entry.startswith(".") and ".part" in entry
+    return entry.startswith(_partial_prefix(name, os.path.splitext(name)[1])) and ".part" in entry
 
 
 def atomic_output(path, suffix="", sync=True):

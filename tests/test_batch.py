@@ -1115,3 +1115,23 @@ def test_library_lines_never_block_when_stderr_goes_away():
         assert p.stdout.read() == b"done\n" and p.wait(timeout=60) == 0
     finally:
         p.kill()
+
+
+def test_long_file_names_are_written(tmp_path, rng):
+    # a 249-character name (the file system takes 255) failed: its temporary name ".NAME.XXXXXXXX.part.png"
+    # was too long; the temporary name's NAME is cut short, and the stale-file check still knows it
+    from compcal_gpu._io import is_partial_of, partial_path
+
+    src = tmp_path / "in"
+    src.mkdir()
+    name = "é" * 60 + "a" * 125 + ".png"  # 249 bytes in UTF-8
+    assert len(name.encode()) == 249
+    img = smooth(rng, H, W, 3, np.uint8)
+    write_image(src / name, img)
+    calibration().save(tmp_path / "c.json")
+    assert run_cli("correct", src, "-c", tmp_path / "c.json", "-o", tmp_path / "out", "--device", "cpu", "--quiet") == 0
+    np.testing.assert_array_equal(read_image(tmp_path / "out" / name).pixels, cc.correct(img, calibration(), device="cpu"))
+    tmp = partial_path(tmp_path / "out" / name)
+    entry = os.path.basename(tmp)
+    assert len(entry.encode()) <= 255 and is_partial_of(entry, name) and not is_partial_of(entry, "other.png")
+    os.unlink(tmp)
