@@ -97,6 +97,12 @@ def _partial_prefix(name: str, ext: str) -> str:
     """``.NAME.`` for the temporary files of output ``name``, NAME cut short where the whole
     temporary name (prefix, mkstemp's 8 characters, ``.part`` and ``ext``) would pass
     :data:`NAME_MAX` bytes (an output of a 249-character name failed: its temporary name was too long)."""
+    try:
+        ext.encode("utf-8")
+        name.encode("utf-8")
+    except UnicodeEncodeError:  # (not UTF-8: OpenImageIO's bindings take no such name; its bytes as ASCII)
+        name = name.encode("utf-8", "surrogateescape").decode("ascii", "replace").replace("\ufffd", "_")
+        ext = ext.encode("utf-8", "surrogateescape").decode("ascii", "replace").replace("\ufffd", "_")
     room = NAME_MAX - 2 - 8 - len(".part") - len(ext.encode())
     raw = name.encode()
     if len(raw) > room:

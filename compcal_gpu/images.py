@@ -14,8 +14,10 @@ are resampled premultiplied, as stored. (So is ``cv2.remap`` on the arrays ``cv2
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,6 +68,29 @@ def image_extensions() -> frozenset:
     return frozenset(exts)
 
 
+@contextlib.contextmanager
+def _utf8_name(path):
+    """A name of ``path`` OpenImageIO can take: ``path`` itself, or where it is not UTF-8 (a name
+    in Latin-1 from an old file system: Python holds its bytes as surrogates, which OpenImageIO's
+    bindings refuse) a symbolic link of an ASCII name to it, removed once the file is open (the
+    readers keep their own descriptor)."""
+    path = os.fspath(path)
+    try:
+        path.encode("utf-8")
+    except UnicodeEncodeError:
+        folder = tempfile.mkdtemp(prefix="compcal-name-")
+        ext = os.path.splitext(path)[1].encode("utf-8", "surrogateescape").decode("ascii", "ignore")
+        link = os.path.join(folder, "input" + ext)
+        os.symlink(os.path.abspath(path), link)
+        try:
+            yield link
+        finally:
+            os.unlink(link)
+            os.rmdir(folder)
+        return
+    yield path
+
+
 def open_image(path):
     """An OpenImageIO ImageInput on ``path`` (its header read; close it when done).
 
@@ -75,7 +100,8 @@ def open_image(path):
     check_input_file(path, ImageError)
     config = oiio.ImageSpec()
     config.attribute("oiio:UnassociatedAlpha", 1)  # alpha as stored: see the module's docstring
-    inp = oiio.ImageInput.open(path, config)
+    with _utf8_name(path) as name:
+        inp = oiio.ImageInput.open(name, config)
     if inp is None:
         raise ImageError(f"{path}: not a readable image ({_reason(oiio.geterror(), 'unknown format')})")
     return inp

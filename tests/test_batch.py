@@ -1135,3 +1135,31 @@ def test_long_file_names_are_written(tmp_path, rng):
     entry = os.path.basename(tmp)
     assert len(entry.encode()) <= 255 and is_partial_of(entry, name) and not is_partial_of(entry, "other.png")
     os.unlink(tmp)
+
+
+@pytest.mark.parametrize("codecs", ["cpu", "gpu"])
+def test_names_that_are_not_utf8_are_read_and_written(tmp_path, rng, codecs):
+    # a Latin-1 name (an old file system, a camera card): Python holds its bytes as surrogates,
+    # which OpenImageIO's bindings refused with a many-line "incompatible function arguments"
+    from compcal_gpu.gpu_jpeg import available
+
+    if codecs == "gpu" and not available():
+        pytest.skip("nvImageCodec is not installed (pip install .[nvimgcodec])")
+    src = tmp_path / "in"
+    src.mkdir()
+    imgs = {}
+    for ext, c, dt in ((".png", 3, np.uint8), (".jpg", 3, np.uint8), (".tif", 1, np.uint16), (".exr", 3, np.float16)):
+        name = os.fsdecode(b"caf\xe9" + ext.encode())
+        imgs[name] = smooth(rng, H, W, c, dt)
+        write_image(tmp_path / ("x" + ext), imgs[name])
+        os.rename(tmp_path / ("x" + ext), src / name)
+    calibration().save(tmp_path / "c.json")
+    assert run_cli("correct", src, "-c", tmp_path / "c.json", "-o", tmp_path / "out", "--device", "cpu", "--codecs",
+                   codecs, "--quiet") == 0
+    assert sorted(os.listdir(tmp_path / "out")) == sorted(imgs)
+    for name, img in imgs.items():
+        got = read_image(tmp_path / "out" / name).pixels
+        if name.endswith(".jpg"):  # (against the written pixels: JPEG's loss twice)
+            assert np.abs(got.astype(int) - cc.correct(img, calibration(), device="cpu")).mean() < 6
+        else:  # the pixels written, corrected
+            np.testing.assert_array_equal(got, cc.correct(img, calibration(), device="cpu"))
