@@ -30,6 +30,18 @@ def frame_rgb(i, w=W, h=H):
                      np.full((h, w), 40 + 4 * i)], axis=-1).astype(np.uint8)
 
 
+def mux_frames(out, v, arrays, fmt="rgb24"):
+    """Encode and mux ``arrays`` ((H, W, C) frames in ``fmt``) as stream ``v``'s frames 0, 1, ...,
+    converted to its pixel format, then flush the encoder."""
+    for i, a in enumerate(arrays):
+        f = av.VideoFrame.from_ndarray(a, format=fmt).reformat(format=v.pix_fmt)
+        f.pts = i
+        for p in v.encode(f):
+            out.mux(p)
+    for p in v.encode():
+        out.mux(p)
+
+
 def make_clip(path, n=30, pix_fmt="yuv420p", audio=True, rotation=0, full_range=False, fmt=None, codec="libx264",
               size=(W, H)):
     """A generated clip (and a sine audio track): the test input."""
@@ -473,13 +485,7 @@ def test_vp9_alpha_is_decoded_and_kept(tmp_path, capsys):
         v = out.add_stream("libvpx-vp9", rate=24)
         v.width, v.height, v.pix_fmt = W, H, "yuva420p"
         v.codec_context.options = {"lossless": "1"}
-        for i in range(5):
-            f = av.VideoFrame.from_ndarray(np.dstack([frame_rgb(i), ramp.astype(np.uint8)]), format="rgba")
-            f.pts = i
-            for p in v.encode(f):
-                out.mux(p)
-        for p in v.encode():
-            out.mux(p)
+        mux_frames(out, v, [np.dstack([frame_rgb(i), ramp.astype(np.uint8)]) for i in range(5)], "rgba")
 
     def alphas(path):  # libvpx's decoder: the independent reading of the alpha plane
         with av.open(str(path)) as c:
@@ -514,13 +520,7 @@ def test_hdr10_static_metadata_is_kept(tmp_path, capsys):
         v.codec_context.options = {"x265-params": "log-level=error:colorprim=bt2020:transfer=smpte2084:"
                                    "colormatrix=bt2020nc:master-display=G(13250,34500)B(7500,3000)R(34000,16000)"
                                    "WP(15635,16450)L(10000000,50):max-cll=1000,400"}
-        for i in range(4):
-            f = av.VideoFrame.from_ndarray(frame_rgb(i), format="rgb24").reformat(format="yuv420p10le")
-            f.pts = i
-            for p in v.encode(f):
-                out.mux(p)
-        for p in v.encode():
-            out.mux(p)
+        mux_frames(out, v, [frame_rgb(i) for i in range(4)])
 
     def hdr(path):
         with av.open(str(path)) as c:
@@ -582,13 +582,7 @@ def test_file_tags_chapters_and_stream_tags_are_kept(tmp_path, ext):
         tb = fractions.Fraction(1, 1000)
         out.set_chapters([{"id": 1, "start": 0, "end": 1000, "time_base": tb, "metadata": {"title": "setup"}},
                           {"id": 2, "start": 1000, "end": 2000, "time_base": tb, "metadata": {"title": "run"}}])
-        for i in range(48):
-            f = av.VideoFrame.from_ndarray(frame_rgb(i), format="rgb24").reformat(format="yuv420p")
-            f.pts = i
-            for p in v.encode(f):
-                out.mux(p)
-        for p in v.encode():
-            out.mux(p)
+        mux_frames(out, v, [frame_rgb(i) for i in range(48)])
         for k in range(0, 96000, 1024):
             af = av.AudioFrame.from_ndarray(np.zeros((1, 1024), np.float32), format="fltp", layout="mono")
             af.sample_rate, af.pts = 48000, k
@@ -625,13 +619,7 @@ def test_interlaced_input_is_warned_about(tmp_path, capsys):
             v.width, v.height, v.pix_fmt = W, H, "yuv420p"
             if interlaced:
                 v.codec_context.options = {"x264-params": "interlaced=1:tff=1"}
-            for i in range(6):
-                f = av.VideoFrame.from_ndarray(frame_rgb(i), format="rgb24").reformat(format="yuv420p")
-                f.pts = i
-                for p in v.encode(f):
-                    out.mux(p)
-            for p in v.encode():
-                out.mux(p)
+            mux_frames(out, v, [frame_rgb(i) for i in range(6)])
         capsys.readouterr()
         assert main(["video", str(src), "-c", str(tmp_path / "c.json"), "-o", str(tmp_path / f"o{int(interlaced)}.mp4"),
                      "--device", "cpu", "--quiet"]) == 0
