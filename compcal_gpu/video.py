@@ -540,6 +540,7 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         if vin.sample_aspect_ratio:
             vout.codec_context.sample_aspect_ratio = vin.sample_aspect_ratio
         copies = {}
+        timecode = (vin.metadata or {}).get("timecode")
         for s in inp.streams:
             if s.index == vin.index:
                 continue
@@ -547,6 +548,9 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
             if s.type not in ("audio", "subtitle", "data"):  # more video, cover art, fonts
                 summary.dropped.append(f"stream {s.index} ({s.type}, {name}): only the first video stream "
                                        f"is corrected and kept")
+                continue
+            if s.type == "data" and "timecode" in (s.metadata or {}):  # a QuickTime timecode (tmcd) track:
+                timecode = timecode or s.metadata["timecode"]  # the muxer writes its own from the video's tag
                 continue
             if int(s.discard) >= _DISCARD_ALL:  # the demuxer's own (MP4's chapter text track): no packets
                 if not inp.chapters():  # (the chapters are carried as chapters, below)
@@ -559,6 +563,8 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
                 continue
             _copy_tags(copies[s.index], s)
         _copy_tags(vout, vin)
+        if timecode:  # (from the video stream's tags or the timecode track's)
+            vout.metadata["timecode"] = timecode
         _copy_tags(out, inp)  # the file's title, comment, dates, ...
         try:
             if inp.chapters():
@@ -576,8 +582,13 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         if summary.decode_errors and summary.error is None:  # damaged data the decoder concealed
             summary.error = (f"{src}: corrupt input: FFmpeg reported {summary.decode_errors} decoding error(s) and "
                              f"concealed them (first: {summary.decode_first}); the frames were corrected as decoded")
-        out.close()
-        out = None
+        try:
+            out.close()  # (the trailer: MP4's index of every packet is written here)
+        except av.error.FFmpegError as exc:
+            raise VideoError(f"{dst}: writing the file failed ({exc.strerror or exc}; last log: "
+                             f"{getattr(exc, 'log', None) or '-'}); nothing was kept") from None
+        finally:
+            out = None
         if (summary.error and opts.strict) or summary.encode_failed:  # (no valid file to keep)
             os.unlink(tmp)
         elif summary.frames == 0:

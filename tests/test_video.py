@@ -629,6 +629,30 @@ def test_interlaced_input_is_warned_about(tmp_path, capsys):
             assert lines[0].startswith(f"compcal: warning: {src}: the video is interlaced") and "bwdif" in lines[0]
 
 
+@pytest.mark.parametrize("out_ext", ["mov", "mkv"])
+def test_quicktime_timecode_is_kept(tmp_path, out_ext):
+    """A MOV with a timecode track (what pro cameras and recorders write) failed whole: its tmcd
+    track was copied as a data stream, and the MOV muxer refused it when writing the index
+    ("avg_frame_rate not set for tmcd track"), after every frame was encoded. The timecode now
+    rides on the video stream's tag, from which the MOV muxer writes its own track."""
+    src, dst = tmp_path / "tc.mov", tmp_path / f"out.{out_ext}"
+    with av.open(str(src), "w") as out:
+        v = out.add_stream("libx264", rate=24)
+        v.width, v.height, v.pix_fmt = W, H, "yuv420p"
+        v.metadata["timecode"] = "01:02:03:04"
+        mux_frames(out, v, [frame_rgb(i) for i in range(24)])
+    with av.open(str(src)) as c:
+        assert [s.type for s in c.streams] == ["video", "data"]  # (the tmcd track)
+    calibration().save(tmp_path / "c.json")
+    assert main(["video", str(src), "-c", str(tmp_path / "c.json"), "-o", str(dst), "--device", "cpu",
+                 "--quiet"]) == 0
+    with av.open(str(dst)) as c:
+        assert {k.lower(): v for k, v in c.streams.video[0].metadata.items()}.get("timecode") == "01:02:03:04"
+        assert sum(1 for _ in c.decode(video=0)) == 24
+        if out_ext == "mov":
+            assert [s.metadata.get("timecode") for s in c.streams if s.type == "data"] == ["01:02:03:04"]
+
+
 def test_odd_sized_420_goes_through_rgb(tmp_path):
     """4:2:0 of odd width and height (FFV1 and cropped streams carry it): the planes cannot be
     halved, so the frames go through RGB; lossless FFV1 out shows exactly that conversion."""
