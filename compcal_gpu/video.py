@@ -585,8 +585,9 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         try:
             out.close()  # (the trailer: MP4's index of every packet is written here)
         except av.error.FFmpegError as exc:
-            raise VideoError(f"{dst}: writing the file failed ({exc.strerror or exc}; last log: "
-                             f"{getattr(exc, 'log', None) or '-'}); nothing was kept") from None
+            log = getattr(exc, "log", None)
+            log = f"; FFmpeg: {log[2].strip()}" if isinstance(log, tuple) and len(log) > 2 and log[2] else ""
+            raise VideoError(f"{dst}: cannot write it ({exc.strerror or exc}{log}); nothing was kept") from None
         finally:
             out = None
         if (summary.error and opts.strict) or summary.encode_failed:  # (no valid file to keep)
