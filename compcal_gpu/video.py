@@ -512,9 +512,25 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         rate = vin.average_rate or vin.guessed_rate or 25
         try:
             out = av.open(tmp, "w", format=inp.format.name.split(",")[0] if not os.path.splitext(dst)[1] else None)
+        except (ValueError, av.error.FFmpegError) as exc:
+            raise VideoError(f"{dst}: cannot write video to this kind of file ({exc})") from None
+        if out.format.name in ("image2", "image2pipe", "apng"):  # (one still image a file: not a video)
+            raise VideoError(f"{dst}: an image file, not a video container (.mp4, .mkv, .mov, ...); to write "
+                             f"frames as images, correct them as a folder with `compcal correct`")
+        try:
             vout = out.add_stream(enc, rate=rate)
         except (ValueError, av.error.FFmpegError) as exc:
-            raise VideoError(f"{dst}: cannot write {enc} video to this kind of file ({exc})") from None
+            if opts.codec:  # (asked for by name: said as it is)
+                raise VideoError(f"{dst}: cannot write {enc} video to this kind of file ({exc})") from None
+            # the input's codec does not go in this container (H.264 in WebM): the container's own
+            fallback = _encoder_name(VideoOptions(codec=None), out.default_video_codec)
+            try:
+                vout = out.add_stream(fallback, rate=rate)
+            except (ValueError, av.error.FFmpegError):
+                raise VideoError(f"{dst}: cannot write {enc} video to this kind of file ({exc})") from None
+            summary.warnings.append(f"{enc} video does not go in a {os.path.splitext(dst)[1] or out.format.name} "
+                                    f"file: encoded with {fallback}, the container's own codec")
+            enc = fallback
         vout.width, vout.height = w, h
         supported = [f.name for f in (av.codec.Codec(enc, "w").video_formats or [])]
         vout.pix_fmt = _output_format(pix_fmt, supported)
@@ -695,10 +711,12 @@ def _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress, d
             decoded.put((_END, None))
 
     def writer():
+        ended = False  # (the end mark taken: a failure after it, in the encoder's flush, must not wait for another)
         try:
             while True:
                 kind, item = encoded.get()
                 if kind is _END:
+                    ended = True
                     break
                 if stop.is_set():  # interrupted: the output goes, so drain without encoding
                     continue
@@ -714,10 +732,10 @@ def _pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress, d
                 for p in vout.encode():
                     out.mux(p)
         except Exception as exc:  # noqa: BLE001 - reported; the queue is drained so the others finish
-            errors.insert(0, f"{summary.dst}: encoding failed ({exc})")
+            errors.insert(0, f"{summary.dst}: encoding failed ({str(exc).replace(out.name, summary.dst)})")
             summary.encode_failed = True
             stop.set()
-            while encoded.get()[0] is not _END:
+            while not ended and encoded.get()[0] is not _END:
                 pass
 
     pool = DevicePool(opts.device, cuda_workers=2)

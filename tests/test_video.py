@@ -653,6 +653,35 @@ def test_quicktime_timecode_is_kept(tmp_path, out_ext):
             assert [s.metadata.get("timecode") for s in c.streams if s.type == "data"] == ["01:02:03:04"]
 
 
+def test_a_container_without_the_inputs_codec(tmp_path, capsys):
+    """H.264 into WebM or GIF was refused ("'webm' format does not support 'libx264'"): without
+    --codec the container's own codec is taken, said in a warning line. An image name is not a
+    video. And a muxer that fails only when the encoder is flushed (Ogg here: libvpx holds its
+    frames back) hung the command for ever (the writer waited for a second end mark); it is one
+    line naming the output, exit 1, nothing left."""
+    src = tmp_path / "in.mp4"
+    make_clip(src, n=12, audio=False)
+    calibration().save(tmp_path / "c.json")
+    for ext, codec in (("webm", "vp9"), ("gif", "gif")):
+        capsys.readouterr()
+        assert main(["video", str(src), "-c", str(tmp_path / "c.json"), "-o", str(tmp_path / f"o.{ext}"),
+                     "--device", "cpu", "--quiet"]) == 0
+        assert f"libx264 video does not go in a .{ext} file: encoded with" in capsys.readouterr().err
+        with av.open(str(tmp_path / f"o.{ext}")) as c:
+            assert c.streams.video[0].codec_context.name == codec and sum(1 for _ in c.decode(video=0)) == 12
+    assert main(["video", str(src), "-c", str(tmp_path / "c.json"), "-o", str(tmp_path / "o.png"), "--device",
+                 "cpu", "--quiet"]) == 2
+    assert "o.png: an image file, not a video container" in capsys.readouterr().err
+    p = subprocess.run([sys.executable, "-m", "compcal_gpu.cli", "video", str(src), "-c", str(tmp_path / "c.json"),
+                        "-o", str(tmp_path / "o.ogv"), "--device", "cpu", "--quiet"], capture_output=True, text=True,
+                       timeout=120)
+    if p.returncode == 0:  # (an FFmpeg whose Ogg muxer takes the codec: nothing to hang on)
+        return
+    errs = [ln for ln in p.stderr.splitlines() if ln.startswith("compcal: error: ")]
+    assert p.returncode == 1 and len(errs) == 1 and errs[0].startswith(f"compcal: error: {tmp_path / 'o.ogv'}: ")
+    assert ".part" not in errs[0] and sorted(os.listdir(tmp_path)) == sorted(["c.json", "in.mp4", "o.webm", "o.gif"])
+
+
 def test_odd_sized_420_goes_through_rgb(tmp_path):
     """4:2:0 of odd width and height (FFV1 and cropped streams carry it): the planes cannot be
     halved, so the frames go through RGB; lossless FFV1 out shows exactly that conversion."""
