@@ -314,7 +314,7 @@ def test_unreadable_or_mismatched_video_is_a_one_line_error(tmp_path, capsys):
     assert main(["video", str(tmp_path / "ok.mp4"), "-c", str(tmp_path / "c.json"), "-o",
                  str(tmp_path / "o.png"), "--device", "cpu"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "o.png: cannot write libx264 video" in err, err
+    assert err.count("\n") == 1 and "o.png: an image file, not a video container" in err, err
     # a still image given as the video (FFmpeg reads it as a stream of one frame)
     from compcal_gpu.images import write_image
 
