@@ -4,9 +4,12 @@ subsampling), and re-assembly with another stream's metadata. Pure Python on byt
 """
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 
 import numpy as np
+
+from .tiff_file import int_values, read_ifd, read_tiff_header
 
 __all__ = ["FrameHeader", "JpegStream", "SUBSAMPLINGS", "app_segments", "frame_header", "read_header",
            "scan_damage", "subsampling_suffix", "with_segments", "without_exif_thumbnail"]
@@ -175,40 +178,37 @@ def without_exif_thumbnail(segment: bytes) -> bytes:
     """``segment`` (a marker segment, as :func:`app_segments` gives them) without its EXIF
     thumbnail, which is the uncorrected picture and what file browsers show for the corrected one.
 
-    An EXIF APP1 segment's IFD0 links the thumbnail's IFD1 by its next-IFD offset (EXIF 2.3,
-    4.5.2), and IFD1 locates the thumbnail's JPEG stream (JPEGInterchangeFormat, ...Length). The
+    An EXIF APP1 segment holds a TIFF structure whose IFD0 links the thumbnail's IFD1 by its
+    next-IFD offset (EXIF 2.3, 4.5.2), and IFD1 locates the thumbnail's JPEG stream
+    (JPEGInterchangeFormat, ...Length); read with :mod:`compcal_gpu.tiff_file`'s IFD reader. The
     stream's bytes are zeroed and the link set to 0, in place: no offset moves, so every other tag
     stays valid. Any other segment, or EXIF too short to parse, is returned as it is."""
     if len(segment) < 4 + 6 + 8 or segment[1] != 0xE1 or segment[4:10] != b"Exif\0\0":
         return segment
     tiff = 10  # the TIFF header's start in the segment: offsets count from there
-    order = {b"II": "little", b"MM": "big"}.get(bytes(segment[tiff:tiff + 2]))
-    if order is None:
-        return segment
+    body = bytes(segment[tiff:])
 
-    def num(at, size):
-        return int.from_bytes(out[at:at + size], order) if at + size <= len(out) else None
+    def read(at, n):
+        return body[at:at + n]
 
-    out = bytearray(segment)
-    ifd0 = tiff + num(tiff + 4, 4)
-    count = num(ifd0, 2)
-    if count is None:
+    try:
+        order, ifd0 = read_tiff_header(read)
+        link = ifd0 + 2 + 12 * struct.unpack(order + "H", read(ifd0, 2))[0]
+        (ifd1,) = struct.unpack(order + "I", read(link, 4))
+    except (ValueError, struct.error):
         return segment
-    link = ifd0 + 2 + 12 * count
-    ifd1 = num(link, 4)
     if not ifd1:
         return segment
-    ifd1 += tiff
-    tags = {}
-    for k in range(num(ifd1, 2) or 0):
-        e = ifd1 + 2 + 12 * k
-        if e + 12 > len(out):
-            break
-        tags[num(e, 2)] = num(e + 8, 4) if num(e + 2, 2) == 4 else num(e + 8, 2)  # LONG or SHORT value
+    try:
+        thumb, _ = read_ifd(read, order, ifd1, len(body))
+        tags = {t: int_values(order, y, c, v)[0] for t, y, c, v in thumb if t in (0x0201, 0x0202) and c == 1}
+    except (ValueError, struct.error):  # (IFD1 unreadable: the link goes all the same)
+        tags = {}
+    out = bytearray(segment)
     at, n = tags.get(0x0201), tags.get(0x0202)
     if at is not None and n and tiff + at + n <= len(out):
         out[tiff + at:tiff + at + n] = bytes(n)
-    out[link:link + 4] = bytes(4)
+    out[tiff + link:tiff + link + 4] = bytes(4)
     return bytes(out)
 
 

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["NotForGpu", "TiffLayout", "add_exif", "exif_entries", "read_layout", "strip_bytes", "tiff_parts",
-           "TIFF_EXTENSIONS"]
+__all__ = ["NotForGpu", "TiffLayout", "add_exif", "exif_entries", "int_values", "read_ifd", "read_layout",
+           "read_tiff_header", "strip_bytes", "tiff_parts", "TIFF_EXTENSIONS"]
 
 TIFF_EXTENSIONS = (".tif", ".tiff")
 #: bytes of a value of each TIFF field type (BYTE, ASCII, SHORT, LONG, RATIONAL, SBYTE, UNDEFINED,
@@ -90,7 +90,7 @@ def strip_bytes(height: int, rows_per_strip: int, row_bytes: int) -> np.ndarray:
     return np.minimum(rows_per_strip, height - first) * row_bytes
 
 
-def _values(order, typ, count, raw):
+def int_values(order, typ, count, raw):
     """A field's values as ints (integer types only)."""
     codes = {1: "B", 3: "H", 4: "I", 6: "b", 8: "h", 9: "i"}
     if typ not in codes:
@@ -152,7 +152,7 @@ def read_layout(data, max_strip_bytes=None) -> TiffLayout:
             if default is None:
                 raise NotForGpu(f"tag {tag} is missing")
             return default
-        return _values(order, *fields[tag])
+        return int_values(order, *fields[tag])
 
     width, height = ints(WIDTH)[0], ints(HEIGHT)[0]
     channels = ints(SAMPLES, [1])[0]
@@ -262,7 +262,7 @@ _UNITS = {1: 1, 2: 1, 3: 2, 4: 4, 5: 4, 6: 1, 7: 1, 8: 2, 9: 4, 10: 4, 11: 4, 12
 _SIZES = {**TYPE_SIZES, 13: 4}  # (13: IFD, an offset, TIFF tech note 1)
 
 
-def _read_ifd(read, order, at, size):
+def read_ifd(read, order, at, size):
     """([(tag, type, count, value bytes)], next IFD offset) of the IFD at ``at`` of a file of
     ``size`` bytes that ``read(offset, n)`` reads; ``ValueError`` where it runs past the end."""
     head = read(at, 2)
@@ -290,11 +290,13 @@ def _read_ifd(read, order, at, size):
 
 def _exif_of(read, order, pointer, size) -> list:
     """The EXIF IFD that the IFD0 entry ``pointer`` (34665) points to, less pointers to further IFDs."""
-    exif, _ = _read_ifd(read, order, struct.unpack(order + "I", pointer[3])[0], size)
+    exif, _ = read_ifd(read, order, struct.unpack(order + "I", pointer[3])[0], size)
     return [e for e in exif if e[0] not in _EXIF_POINTERS]
 
 
-def _header(read):
+def read_tiff_header(read):
+    """(byte order "<" or ">", IFD0's offset) of a classic TIFF that ``read(offset, n)`` reads;
+    ``ValueError`` for anything else."""
     head = read(0, 8)
     if len(head) < 8 or head[:2] not in (b"II", b"MM"):
         raise ValueError("not a TIFF file")
@@ -305,19 +307,23 @@ def _header(read):
     return order, ifd0
 
 
+def _file_reader(f):
+    """``read(offset, n)`` over the open binary file ``f`` (for :func:`read_ifd`)."""
+    def read(at, n):
+        f.seek(at)
+        return f.read(n)
+    return read
+
+
 def exif_entries(path):
     """(byte order, [(tag, type, count, value bytes)]) of the EXIF IFD of the classic TIFF at
     ``path``, less pointers to further IFDs; None where it has none or is not such a TIFF."""
     try:
         with open(path, "rb") as f:
             size = f.seek(0, 2)
-
-            def read(at, n):
-                f.seek(at)
-                return f.read(n)
-
-            order, ifd0 = _header(read)
-            entries, _ = _read_ifd(read, order, ifd0, size)
+            read = _file_reader(f)
+            order, ifd0 = read_tiff_header(read)
+            entries, _ = read_ifd(read, order, ifd0, size)
             ptr = [e for e in entries if e[0] == EXIF_IFD and e[1] in (4, 13) and e[2] == 1]
             exif = _exif_of(read, order, ptr[0], size) if ptr else None
     except (OSError, ValueError, struct.error):
@@ -344,18 +350,13 @@ def add_exif(path, exif) -> bool:
     src_order, entries = exif
     with open(path, "r+b") as f:
         size = f.seek(0, 2)
-
-        def read(at, n):
-            f.seek(at)
-            return f.read(n)
-
+        read = _file_reader(f)
         try:
-            order, ifd0 = _header(read)
+            order, ifd0 = read_tiff_header(read)
         except ValueError:
             return False
-        f.seek(ifd0)
-        (n,) = struct.unpack(order + "H", f.read(2))
-        raw0 = f.read(12 * n + 4)
+        (n,) = struct.unpack(order + "H", read(ifd0, 2))
+        raw0 = read(ifd0 + 2, 12 * n + 4)
         records = [raw0[12 * k:12 * k + 12] for k in range(n)]
         records = [r for r in records if struct.unpack(order + "H", r[:2])[0] != EXIF_IFD]  # (the writer's own)
         exif_at = size + (size & 1)
