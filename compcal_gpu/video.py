@@ -556,6 +556,7 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
         if vin.sample_aspect_ratio:
             vout.codec_context.sample_aspect_ratio = vin.sample_aspect_ratio
         copies = {}
+        chapters = inp.chapters()
         timecode = (vin.metadata or {}).get("timecode")
         for s in inp.streams:
             if s.index == vin.index:
@@ -569,7 +570,7 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
                 timecode = timecode or s.metadata["timecode"]  # the muxer writes its own from the video's tag
                 continue
             if int(s.discard) >= _DISCARD_ALL:  # the demuxer's own (MP4's chapter text track): no packets
-                if not inp.chapters():  # (the chapters are carried as chapters, below)
+                if not chapters:  # (the chapters are carried as chapters, below)
                     summary.dropped.append(f"stream {s.index} ({s.type}, {name}): the demuxer gives no packets for it")
                 continue
             try:
@@ -583,8 +584,8 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
             vout.metadata["timecode"] = timecode
         _copy_tags(out, inp)  # the file's title, comment, dates, ...
         try:
-            if inp.chapters():
-                out.set_chapters(inp.chapters())
+            if chapters:
+                out.set_chapters(chapters)
         except (AttributeError, ValueError, av.error.FFmpegError) as exc:  # (an old PyAV, a container without)
             summary.dropped.append(f"the chapters: {exc}")
         full_range = cc_in.color_range == 2 or cc_in.pix_fmt == "yuvj420p"
@@ -602,8 +603,7 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
             out.close()  # (the trailer: MP4's index of every packet is written here)
         except av.error.FFmpegError as exc:
             log = getattr(exc, "log", None)
-            log = f"; FFmpeg: {log[2].strip()}" if isinstance(log, tuple) and len(log) > 2 and log[2] else ""
-            raise VideoError(f"{dst}: cannot write it ({exc.strerror or exc}{log}); nothing was kept") from None
+            raise _write_failed(dst, exc, log[2] if isinstance(log, tuple) and len(log) > 2 else "") from None
         finally:
             out = None
         if (summary.error and opts.strict) or summary.encode_failed:  # (no valid file to keep)
@@ -618,7 +618,7 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
     except OSError as exc:  # writing the output failed (a full disk): the message names it, not the temporary file
         if tmp is None:  # (before the output existed: the error is about something else)
             raise
-        raise VideoError(f"{dst}: cannot write it ({exc.strerror or exc}); nothing was kept") from None
+        raise _write_failed(dst, exc) from None
     finally:
         if out is not None:
             try:
@@ -634,6 +634,13 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
 
 
 _END = object()
+
+
+def _write_failed(dst, exc, log="") -> VideoError:
+    """The one line for an output that could not be written (a full disk, a muxer's refusal),
+    naming ``dst`` rather than its temporary file, with FFmpeg's last log line where there is one."""
+    log = f"; FFmpeg: {log.strip()}" if log and log.strip() else ""
+    return VideoError(f"{dst}: cannot write it ({exc.strerror or exc}{log}); nothing was kept")
 
 
 def _run_pipeline(inp, vin, out, vout, copies, corrector, opts, summary, progress, decoder):
