@@ -23,7 +23,7 @@ from .gpu_jpeg import ENCODERS, JPEG_EXTENSIONS, HostShare, available, encode_on
 from .gpu_tiff import TiffItem, give_tiff_codec, read_tiff, take_tiff_codec
 from .jpeg_markers import JpegStream, read_header, with_segments, without_exif_thumbnail
 from .calibration import Calibration
-from .images import ImageError, image_extensions, read_image, write_image
+from .images import ImageError, check_png_level, image_extensions, read_image, write_image
 from .multi import CorrectorCache, DevicePool, fast_switching, resolve_devices
 from .progress import Progress
 from .tiff_file import TIFF_EXTENSIONS, NotForGpu, exif_entries
@@ -103,8 +103,7 @@ class BatchOptions:
             raise ValueError(f"jobs must be 0 (all cores) or more, got {self.jobs!r}")
         if not 1 <= int(self.quality) <= 100:
             raise ValueError(f"quality must be 1..100, got {self.quality!r}")
-        if not (isinstance(self.png_level, (int, np.integer)) and 0 <= self.png_level <= 9):
-            raise ValueError(f"png_level must be an integer 0..9, got {self.png_level!r}")
+        check_png_level(self.png_level)
         if self.memory is not None and not int(self.memory) >= 1:
             raise ValueError(f"memory must be a positive number of bytes, got {self.memory!r}")
         if any(int(n) < 1 for n in self.start_batches):

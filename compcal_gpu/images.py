@@ -172,6 +172,12 @@ def _read_subimage(inp, path, index) -> ImageData:
 PNG_SUB_LEVELS = range(0, 4)
 
 
+def check_png_level(value) -> None:
+    """``ValueError`` naming ``png_level`` unless ``value`` is an integer zlib level 0..9."""
+    if not (isinstance(value, (int, np.integer)) and 0 <= value <= 9):
+        raise ValueError(f"png_level must be an integer 0..9, got {value!r}")
+
+
 def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True, png_level: int = 1,
                 tiff_exif=None) -> None:
     """Write ``pixels`` (H, W, C) to ``path`` atomically (temporary name, then rename).
@@ -191,8 +197,7 @@ def write_image(path, pixels, like=None, quality: int = 95, sync: bool = True, p
             of ``like`` would be lost), added to the file before its rename.
     """
     path = os.fspath(path)
-    if not (isinstance(png_level, (int, np.integer)) and 0 <= png_level <= 9):
-        raise ValueError(f"png_level must be an integer 0..9, got {png_level!r}")
+    check_png_level(png_level)
     many = isinstance(pixels, (list, tuple))
     arrays = list(pixels) if many else [pixels]
     likes = list(like) if many and like is not None else [like] * len(arrays)
