@@ -98,12 +98,10 @@ def _partial_prefix(name: str, ext: str) -> str:
     temporary name (prefix, mkstemp's 8 characters, ``.part`` and ``ext``) would pass
     :data:`NAME_MAX` bytes (an output of a 249-character name failed: its temporary name was too long)."""
     try:
-        ext.encode("utf-8")
         name.encode("utf-8")
     except UnicodeEncodeError:  # (not UTF-8: OpenImageIO's bindings take no such name; its bytes as ASCII)
-        name = name.encode("utf-8", "surrogateescape").decode("ascii", "replace").replace("\ufffd", "_")
-        ext = ext.encode("utf-8", "surrogateescape").decode("ascii", "replace").replace("\ufffd", "_")
-    room = NAME_MAX - 2 - 8 - len(".part") - len(ext.encode())
+        name = os.fsencode(name).decode("ascii", "replace").replace("\ufffd", "_")
+    room = NAME_MAX - 2 - 8 - len(".part") - len(os.fsencode(ext))
     raw = name.encode()
     if len(raw) > room:
         name = raw[:room].decode(errors="ignore")
