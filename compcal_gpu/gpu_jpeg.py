@@ -32,13 +32,12 @@ import time
 
 import numpy as np
 
-from .jpeg_markers import SUBSAMPLINGS, subsampling_suffix
+from .jpeg_markers import JPEG_EXTENSIONS, SUBSAMPLINGS, subsampling_suffix
 from .multi import IdlePool
 
 __all__ = ["available", "encode_on_host", "HostShare", "JpegCodec", "take_codec", "give_codec", "JPEG_EXTENSIONS",
            "ENCODERS"]
 
-JPEG_EXTENSIONS = (".jpg", ".jpeg", ".jpe", ".jfif", ".jif", ".jfi")
 _module = {}
 _import_lock = threading.Lock()
 

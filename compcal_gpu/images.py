@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._io import atomic_output, check_input_file, reserve_space, worst_case_bytes
+from .jpeg_markers import JPEG_EXTENSIONS
 from .tiff_file import TIFF_EXTENSIONS, add_exif
 
 __all__ = ["ImageError", "ImageData", "read_image", "write_image", "image_extensions", "PIXEL_TYPES"]
@@ -268,7 +269,7 @@ def _page(path, pixels, like, quality, png_level=1):
             spec.channelformats = mixed  # (read as float: each channel back in its own type)
     else:
         spec = oiio.ImageSpec(w, h, c, fmt)
-    if os.path.splitext(path)[1].lower() in (".jpg", ".jpeg", ".jpe", ".jfif", ".jif", ".jfi", ".webp"):
+    if os.path.splitext(path)[1].lower() in JPEG_EXTENSIONS + (".webp",):
         if not str(spec.get_string_attribute("compression", "")).lower().startswith(("jpeg:", "webp:")):
             spec.attribute("compression", f"jpeg:{int(quality)}")
     elif os.path.splitext(path)[1].lower() == ".png":

@@ -11,9 +11,11 @@ import numpy as np
 
 from .tiff_file import int_values, read_ifd, read_tiff_header
 
-__all__ = ["FrameHeader", "JpegStream", "SUBSAMPLINGS", "app_segments", "frame_header", "read_header",
+__all__ = ["FrameHeader", "JPEG_EXTENSIONS", "JpegStream", "SUBSAMPLINGS", "app_segments", "frame_header", "read_header",
            "scan_damage", "subsampling_suffix", "with_segments", "without_exif_thumbnail"]
 
+#: file name extensions of JPEG (JFIF/EXIF) files, lower case
+JPEG_EXTENSIONS = (".jpg", ".jpeg", ".jpe", ".jfif", ".jif", ".jfi")
 _SOI, _SOS, _EOI = 0xD8, 0xDA, 0xD9
 _STANDALONE = {0x01} | set(range(0xD0, 0xD8))  # TEM, RSTn: no length field
 #: segments that may stand between the scans of a stream (progressive JPEG: tables, restart

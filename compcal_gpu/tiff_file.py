@@ -107,45 +107,33 @@ def read_layout(data, max_strip_bytes=None) -> TiffLayout:
         NotForGpu: not a TIFF, or one the GPU path does not take (see the module text).
     """
     mv = memoryview(data)
-    if len(mv) < 8 or bytes(mv[:2]) not in (b"II", b"MM"):
-        raise NotForGpu("not a TIFF file")
-    order = "<" if bytes(mv[:2]) == b"II" else ">"
-    magic, ifd = struct.unpack(order + "HI", mv[2:8])
-    if magic != 42:
-        raise NotForGpu("BigTIFF or not a TIFF file" if magic == 43 else "not a TIFF file")
-    if ifd + 2 > len(mv):
-        raise NotForGpu("the first IFD lies beyond the end of the file")
-    (n,) = struct.unpack(order + "H", mv[ifd:ifd + 2])
-    end = ifd + 2 + 12 * n
-    if end + 4 > len(mv):
-        raise NotForGpu("the IFD runs past the end of the file")
-    (next_ifd,) = struct.unpack(order + "I", mv[end:end + 4])
+
+    def read(at, n):
+        return bytes(mv[at:at + n])
+    try:
+        order, ifd = read_tiff_header(read)
+        items, next_ifd = read_ifd(read, order, ifd, len(mv), strict=True)
+    except (ValueError, struct.error) as exc:
+        raise NotForGpu(str(exc)) from None
     if next_ifd:
         raise NotForGpu("more than one image in the file")
     fields, entries, exif = {}, [], None
-    for k in range(n):
-        tag, typ, count = struct.unpack(order + "HHI", mv[ifd + 2 + 12 * k:ifd + 10 + 12 * k])
+    for tag, typ, count, raw in items:
         if tag in NOT_TAKEN:
             raise NotForGpu(NOT_TAKEN[tag])
-        if typ not in TYPE_SIZES:
-            raise NotForGpu(f"tag {tag} has field type {typ}")
-        size = TYPE_SIZES[typ] * count
-        at = ifd + 10 + 12 * k
-        if size > 4:
-            (at,) = struct.unpack(order + "I", mv[at:at + 4])
-            if at + size > len(mv):
-                raise NotForGpu(f"tag {tag}'s values lie beyond the end of the file")
-        raw = bytes(mv[at:at + size])
-        fields[tag] = (typ, count, raw)
         if tag == EXIF_IFD:  # a pointer: the IFD's entries are kept, to be written anew
             if typ not in (4, 13) or count != 1:
                 raise NotForGpu(f"an EXIF IFD pointer of type {typ} and count {count}")
             try:
-                exif = _exif_of(lambda a, m: bytes(mv[a:a + m]), order, (tag, typ, count, raw), len(mv))
+                exif = _exif_of(read, order, (tag, typ, count, raw), len(mv))
             except (ValueError, struct.error) as exc:
                 raise NotForGpu(f"the EXIF IFD: {exc}") from None
-        elif tag not in LAYOUT_TAGS:
-            entries.append((tag, typ, count, raw))
+        elif typ not in TYPE_SIZES:  # (an offset to an IFD this path would not move)
+            raise NotForGpu(f"tag {tag} has field type {typ}")
+        else:
+            fields[tag] = (typ, count, raw)
+            if tag not in LAYOUT_TAGS:
+                entries.append((tag, typ, count, raw))
 
     def ints(tag, default=None):
         if tag not in fields:
@@ -262,9 +250,11 @@ _UNITS = {1: 1, 2: 1, 3: 2, 4: 4, 5: 4, 6: 1, 7: 1, 8: 2, 9: 4, 10: 4, 11: 4, 12
 _SIZES = {**TYPE_SIZES, 13: 4}  # (13: IFD, an offset, TIFF tech note 1)
 
 
-def read_ifd(read, order, at, size):
+def read_ifd(read, order, at, size, strict=False):
     """([(tag, type, count, value bytes)], next IFD offset) of the IFD at ``at`` of a file of
-    ``size`` bytes that ``read(offset, n)`` reads; ``ValueError`` where it runs past the end."""
+    ``size`` bytes that ``read(offset, n)`` reads; ``ValueError`` where it runs past the end.
+    An entry of a field type this module does not know is left out, or with ``strict`` a
+    ``ValueError``."""
     head = read(at, 2)
     if len(head) < 2:
         raise ValueError("an IFD lies beyond the end of the file")
@@ -276,6 +266,8 @@ def read_ifd(read, order, at, size):
     for k in range(n):
         tag, typ, count = struct.unpack(order + "HHI", body[12 * k:12 * k + 8])
         if typ not in _SIZES:
+            if strict:
+                raise ValueError(f"tag {tag} has field type {typ}")
             continue  # (a type of a later TIFF version: not carried)
         size_v = _SIZES[typ] * count
         raw = body[12 * k + 8:12 * k + 8 + min(size_v, 4)]

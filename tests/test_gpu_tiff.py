@@ -236,6 +236,12 @@ def test_layouts_the_gpu_path_does_not_take(tmp_path, rng):
     multi = bytearray(ok)
     multi[ifd + 2 + 12 * n:ifd + 6 + 12 * n] = struct.pack("<I", 8)  # a second IFD pointer
     cases["more than one image"] = bytes(multi)
+    for typ in (13, 99):  # an IFD offset this path would not move; a type no TIFF version has
+        retyped = bytearray(ok)
+        for k in range(n):
+            if struct.unpack("<H", ok[ifd + 2 + 12 * k:ifd + 4 + 12 * k])[0] == 284:
+                retyped[ifd + 4 + 12 * k:ifd + 6 + 12 * k] = struct.pack("<H", typ)
+        cases[f"tag 284 has field type {typ}"] = bytes(retyped)
     for reason, data in cases.items():
         with pytest.raises(NotForGpu, match=reason):
             read_layout(data)
