@@ -1,5 +1,5 @@
 """Grid detection (issue 3): accuracy on rendered line grids, labelling over random renders, real
-photos and speed. Usage: python bench/bench_detect.py [--sections accuracy,chessboards,labelling,real,speed]"""
+photos and speed. Usage: python bench/bench_detect.py [--sections accuracy,chessboards,free_boards,labelling,real,speed]"""
 from __future__ import annotations
 
 import argparse
@@ -114,6 +114,44 @@ def chessboards():
     print(f"{'mean':<21} {sums[0] / n:>7.4f} {sums[1] / n:>13.4f} {sums[2] / n:>27.4f}")
 
 
+def free_boards():
+    """Chessboards without their count: whole boards and boards larger than the photo."""
+    import cv2
+
+    print("Chessboards without a count (compcal's own detector), rendered 1280x960, supersample 3: inner corners "
+          "found of those visible, mislabelled, rms against truth (px), time; OpenCV SB given the count")
+    rng = np.random.default_rng(11)
+    flags = cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_EXHAUSTIVE
+    tot = np.zeros(3)
+    for t in range(16):
+        cal, name = (paper_like(1280, 960), "paper") if t == 0 else (random_cal(rng, 1280, 960), f"random {t}")
+        noise, blur = ((0, 0), (5, 1), (5, 2), (10, 1))[t % 4]
+        spacing = (25.0, 50.0, 90.0)[t % 3]
+        whole = t % 2 == 0
+        half = (int(640 / spacing) - 2, int(480 / spacing) - 2)
+        extent = (-half[0], half[0], -half[1], half[1]) if whole else None
+        r = render(cal, RenderSpec("chessboard", (1280, 960), spacing, extent=extent, supersample=3, noise=noise,
+                                   blur=blur, seed=t))
+        if whole:
+            i0, i1, j0, j1 = extent
+            r.visible &= (r.indices[:, 0] > i0) & (r.indices[:, 0] < i1) & (r.indices[:, 1] > j0) & (r.indices[:, 1] < j1)
+        t0 = time.perf_counter()
+        det = detect(r.image, "chessboard")
+        dt = time.perf_counter() - t0
+        det.centroids = det.points
+        err, _, wrong, on = match(det, r)
+        rms = float(np.sqrt(np.mean(err ** 2)))
+        cv = ""
+        if whole:  # (cv2.findChessboardCornersSB(img, (2 * half[0] - 1, 2 * half[1] - 1), flags=ACCURACY | EXHAUSTIVE))
+            found, _ = cv2.findChessboardCornersSB(r.image, (2 * half[0] - 1, 2 * half[1] - 1), flags=flags)
+            cv = "found" if found else "not found"
+        tot += (on / r.visible.sum(), wrong, rms)
+        print(f"{name:<10} {'whole' if whole else 'larger':>6} squares {spacing:>4.0f} px noise {noise:>2} blur {blur}: "
+              f"{on:>4}/{int(r.visible.sum()):<4} {wrong} wrong, rms {rms:.4f} px, {dt * 1e3:5.0f} ms   cv2 SB: "
+              f"{cv or 'needs a whole board'}", flush=True)
+    print(f"mean share found {tot[0] / 16:.4f}, mislabelled {int(tot[1])}, mean rms {tot[2] / 16:.4f} px")
+
+
 def labelling(n=300):
     print(f"Labelling over {n} random renders (640x480 lines, spacing 32, 40 % crops, 10 % occluded, noise 3, blur 1)")
     wrong = found = visible = failed = 0
@@ -158,6 +196,19 @@ def real():
     print("  " + ", ".join(f"{n} {rms:.3f}" for n, rms, _ in rows))
     print(f"  projective+k2: rms <= 0.25 px in {sum(r[2] <= 0.25 for r in rows)} of {len(rows)}, "
           f"max {max(r[2] for r in rows):.3f} px")
+    free, times = [], []
+    for f in sorted(glob.glob(os.path.join(base, "*.jpg"))):
+        img = read_image(f)
+        ref = detect(img, "chessboard", grid=(9, 6))
+        t0 = time.perf_counter()
+        det = detect(img, "chessboard")
+        times.append(time.perf_counter() - t0)
+        d = np.hypot(ref.points[None, :, 0] - det.points[:, None, 0], ref.points[None, :, 1] - det.points[:, None, 1])
+        free.append((len(det.points), int((d.min(1) < 0.05).sum()), calibrate_detection(det, source_path=f).fit.rms))
+    print(f"  without the count (compcal's detector): {sum(n == 54 for n, _, _ in free)} of {len(free)} views with all "
+          f"54 corners, fewest {min(n for n, _, _ in free)}, {sum(n - m for n, m, _ in free)} points not among OpenCV's; "
+          f"projective rms <= 0.25 px in {sum(r <= 0.25 for _, _, r in free)}, median {np.median([r for *_, r in free]):.3f} "
+          f"px; median {1e3 * np.median(times):.0f} ms a view")
     f = os.path.join(DATA, "discorpy", "line_pattern_01.jpg")
     run = calibrate_image(f, "lines")
     g = cv2.imread(f, 0)
@@ -202,7 +253,7 @@ def speed():
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--sections", default="accuracy,chessboards,labelling,real,speed")
+    ap.add_argument("--sections", default="accuracy,chessboards,free_boards,labelling,real,speed")
     ap.add_argument("--renders", type=int, default=300)
     a = ap.parse_args()
     for s in a.sections.split(","):

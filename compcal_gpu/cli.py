@@ -161,8 +161,8 @@ def _cmd_synth(args) -> int:
     spec = RenderSpec(args.target, (w, h), args.spacing, line_width=args.line_width, blur=args.blur,
                       noise=args.noise, light=args.light, jpeg=args.jpeg, crop=crop, seed=args.seed,
                       supersample=args.supersample,
-                      extent=None if args.target == "lines" else (-args.cells, args.cells, -args.cells * 3 // 4,
-                                                                   args.cells * 3 // 4))
+                      extent=None if args.target == "lines" or args.cells == 0 else
+                      (-args.cells, args.cells, -args.cells * 3 // 4, args.cells * 3 // 4))
     truth = args.truth or os.path.splitext(args.output)[0] + ".truth.json"
     for path in (args.output, truth):
         _new_file(path, args.overwrite)
@@ -283,8 +283,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("image")
     c.add_argument("--target", choices=["lines", "chessboard", "dots"], default="lines")
     c.add_argument("--grid", type=_grid_arg,
-                   help="inner corners COLSxROWS (chessboard, required); dots COLSxROWS (optional: lets "
-                        "cv2.findCirclesGrid label a whole symmetric grid)")
+                   help="chessboard: inner corners COLSxROWS (optional: OpenCV's detector for a whole board of "
+                        "that count; without it, or where that finds none, compcal's own, which takes any count and "
+                        "boards running off the photo); dots COLSxROWS (optional: lets cv2.findCirclesGrid label a "
+                        "whole symmetric grid)")
     c.add_argument("--spacing", type=float, help="ideal grid spacing in px (default: the photo's, near its centre)")
     c.add_argument("--model", choices=FIT_MODELS + ["auto"], default="projective",
                    help="projective (default), projective+k2 (adds the r^4 lens term), projective+k2+k3 (and "
@@ -305,7 +307,8 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--size", type=_size_arg, default=(1280, 960))
     y.add_argument("--spacing", type=float, default=40.0)
     y.add_argument("--line-width", type=float, default=3.0)
-    y.add_argument("--cells", type=int, default=8, help="half-extent of chessboards and dot grids, in cells")
+    y.add_argument("--cells", type=int, default=8, help="half-extent of chessboards and dot grids, in cells (0: running off "
+                   "every edge of the photo, as line grids do)")
     y.add_argument("--model", choices=FIT_MODELS, default="projective")
     y.add_argument("--distortion", choices=["preset", "random", "none"], default="preset")
     y.add_argument("--seed", type=int, default=0)

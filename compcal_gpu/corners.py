@@ -28,10 +28,12 @@ median RMS drops from 0.20 to 0.15 px.
 """
 from __future__ import annotations
 
+import warnings
+
 import numba
 import numpy as np
 
-__all__ = ["symmetric_corners", "RADIUS_FRAC", "SMOOTH_SIGMA"]
+__all__ = ["lattice_near", "refine_corners", "symmetric_corners", "RADIUS_FRAC", "SMOOTH_SIGMA"]
 
 RADIUS_FRAC = 0.4  # disc radius, in distances to the nearest other corner
 SMOOTH_SIGMA = 1.2  # px, Gaussian smoothing of the image before sampling
@@ -108,6 +110,37 @@ def _gauss_newton(f, gx, gy, c, rad, steps, max_iter, tol):
     return good
 
 
+@numba.njit(cache=True, nogil=True)
+def _asymmetry(f, c, rad, steps):
+    """(K,) share of the image's variation around each corner of c (K, 2) that point symmetry
+    does not explain: sum_d [f(c + d) - f(c - d)]^2 over 2 sum_d of both samples' squared
+    deviations from their mean, over the offsets of :func:`_gauss_newton`. About 0 at a
+    chessboard's inner corner (an X-junction); 2/3 at a corner of a single square (an L-junction:
+    the outer corners of a board), 1/2 for unrelated samples, nan where flat."""
+    out = np.full(c.shape[0], np.nan)
+    zero = np.zeros_like(f)
+    for k in range(c.shape[0]):
+        step = steps[k]
+        m = int(rad[k] / step)
+        r2max = (rad[k] / step) ** 2
+        n = 0
+        s1 = s2 = res = 0.0
+        for j in range(0, m + 1):
+            for i in range(-m, m + 1):
+                if j == 0 and i <= 0 or i * i + j * j > r2max:
+                    continue
+                fp = _sample3(f, zero, zero, c[k, 0] + i * step, c[k, 1] + j * step)[0]
+                fm = _sample3(f, zero, zero, c[k, 0] - i * step, c[k, 1] - j * step)[0]
+                res += (fp - fm) ** 2
+                s1 += fp + fm
+                s2 += fp * fp + fm * fm
+                n += 2
+        var = s2 - s1 * s1 / max(n, 1)
+        if var > 1e-12 * max(s2, 1e-30):
+            out[k] = res / (2.0 * var)
+    return out
+
+
 def _nearest_other(grid):
     """(R * C,) distance from each corner of grid (R, C, 2) to the nearest of its 8 grid
     neighbours (a diagonal one is the nearest under strong shear)."""
@@ -118,6 +151,20 @@ def _nearest_other(grid):
                    for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj])  # (8, R, C, 2)
     d = np.hypot(nb[..., 0] - grid[..., 0], nb[..., 1] - grid[..., 1])
     return np.nanmin(d, axis=0).reshape(-1)
+
+
+def lattice_near(points, indices):
+    """(K,) distance from each of ``points`` (K, 2) to the nearest of its 8 lattice neighbours
+    among them, by their integer ``indices`` (K, 2) (i, j); nan for a point with none."""
+    idx = np.asarray(indices, dtype=np.int64)
+    lo = idx.min(axis=0)
+    n_i, n_j = idx.max(axis=0) - lo + 1
+    grid = np.full((n_j, n_i, 2), np.nan)
+    grid[idx[:, 1] - lo[1], idx[:, 0] - lo[0]] = points
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # (all-nan neighbourhoods: nan)
+        near = _nearest_other(grid).reshape(n_j, n_i)
+    return near[idx[:, 1] - lo[1], idx[:, 0] - lo[0]]
 
 
 def symmetric_corners(image, grid, *, radius_frac=RADIUS_FRAC, sigma=SMOOTH_SIGMA):
@@ -141,30 +188,53 @@ def symmetric_corners(image, grid, *, radius_frac=RADIUS_FRAC, sigma=SMOOTH_SIGM
     Raises:
         ValueError: bad ``image``, ``grid``, ``radius_frac`` or ``sigma`` (named with the value).
     """
-    import cv2
-
-    img = np.asarray(image)
-    if img.ndim != 2 or min(img.shape) < 3:
-        raise ValueError(f"image must be a 2-D grey image of at least 3x3 pixels, got shape {img.shape}")
     grid = np.asarray(grid, dtype=np.float64)
     if grid.ndim != 3 or grid.shape[2] != 2 or min(grid.shape[:2]) < 2:
         raise ValueError(f"grid must have shape (rows, cols, 2) with rows, cols >= 2, got {grid.shape}")
     if not np.isfinite(grid).all():
         raise ValueError("grid holds non-finite positions")
+    out, refined, _ = refine_corners(image, grid.reshape(-1, 2), _nearest_other(grid), radius_frac=radius_frac,
+                                     sigma=sigma)
+    return out, refined
+
+
+def refine_corners(image, points, near, *, radius_frac=RADIUS_FRAC, sigma=SMOOTH_SIGMA):
+    """Refine corner candidates to the centres of point symmetry of the image around them, each
+    within a disc of ``radius_frac * near`` px.
+
+    Args:
+        image: (H, W) grey image, any real dtype.
+        points: (K, 2) start positions (x, y), finite.
+        near: (K,) each point's distance to the nearest other corner, px (> 0).
+        radius_frac, sigma: as in :func:`symmetric_corners`.
+
+    Returns:
+        (points (K, 2) float64, refined (K,) bool, asymmetry (K,) float64): as
+        :func:`symmetric_corners`, with each refined corner's asymmetry at its result (see
+        :func:`_asymmetry`: about 0 at an X-junction, 2/3 at an L-junction; nan where not refined).
+    """
+    import cv2
+
+    img = np.asarray(image)
+    if img.ndim != 2 or min(img.shape) < 3:
+        raise ValueError(f"image must be a 2-D grey image of at least 3x3 pixels, got shape {img.shape}")
+    start = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    near = np.asarray(near, dtype=np.float64).reshape(-1)
+    if len(near) != len(start):
+        raise ValueError(f"near must have one distance a point ({len(start)}), got {len(near)}")
     if not 0.0 < radius_frac <= 0.5:
         raise ValueError(f"radius_frac must be in (0, 0.5], got {radius_frac!r}")
     if not sigma >= 0.0:
         raise ValueError(f"sigma must be >= 0, got {sigma!r}")
     h, w = img.shape
-    start = grid.reshape(-1, 2)
-    near = _nearest_other(grid)
+    asym = np.full(len(start), np.nan)
     # the disc stays inside the image, with a pixel to spare for the bilinear samples
     border = np.minimum.reduce([start[:, 0], w - 1 - start[:, 0], start[:, 1], h - 1 - start[:, 1]]) - 1.0
     rad = np.minimum(radius_frac * near, border)
     ok = rad >= MIN_RADIUS
     if not ok.any():
-        return start.copy(), np.zeros(len(start), bool)
-    # smoothed image and its gradient over the board's bounding box only (plus the discs, a
+        return start.copy(), np.zeros(len(start), bool), asym
+    # smoothed image and its gradient over the points' bounding box only (plus the discs, a
     # quarter spacing of movement and the smoothing's reach)
     reach = float(np.max(rad[ok] + 0.25 * near[ok])) + 3.0 * sigma + 3.0
     x_lo = max(int(np.floor(start[ok, 0].min() - reach)), 0)
@@ -179,7 +249,9 @@ def symmetric_corners(image, grid, *, radius_frac=RADIUS_FRAC, sigma=SMOOTH_SIGM
     origin = np.array([x_lo, y_lo], np.float64)
     c = start[ok] - origin  # positions in the crop
     r_ok = np.ascontiguousarray(rad[ok])
-    good = _gauss_newton(f, gx, gy, c, r_ok, np.maximum(STEP, r_ok / MAX_STEPS), MAX_ITER, TOL)
+    steps = np.maximum(STEP, r_ok / MAX_STEPS)
+    good = _gauss_newton(f, gx, gy, c, r_ok, steps, MAX_ITER, TOL)
+    a = _asymmetry(f, c, r_ok, steps)
     c += origin
     good &= np.isfinite(c).all(axis=1) & (np.hypot(*(c - start[ok]).T) <= 0.25 * near[ok])
     out = start.copy()
@@ -187,4 +259,5 @@ def symmetric_corners(image, grid, *, radius_frac=RADIUS_FRAC, sigma=SMOOTH_SIGM
     out[rows[good]] = c[good]
     refined = np.zeros(len(start), bool)
     refined[rows[good]] = True
-    return out, refined
+    asym[rows[good]] = a[good]
+    return out, refined, asym

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from compcal_gpu.corners import symmetric_corners
+from compcal_gpu.corners import _asymmetry, lattice_near, refine_corners, symmetric_corners
 from compcal_gpu.render import RenderSpec, render  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "bench"))
@@ -97,3 +97,38 @@ def test_bad_arguments(kwargs, match):
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         symmetric_corners(args.pop("image"), args.pop("grid"), **args)
+
+
+def test_bad_refine_corners_arguments():
+    with pytest.raises(ValueError, match="near must have one distance a point"):
+        refine_corners(np.zeros((50, 50)), np.array([[10.0, 10], [30, 10]]), np.array([20.0]))
+
+
+def test_asymmetry_of_x_and_l_junctions_and_texture():
+    """0 at an X-junction (a chessboard's inner corner), 2/3 at an L-junction (one dark quadrant:
+    the board's outer corners; half the pairs d, -d differ by the full contrast, over twice the
+    samples' variance 3/16), 1/2 for unrelated samples (E (a - b)^2 = 2 var over 2 var a sample)."""
+    y, x = np.mgrid[0:64, 0:64] - 31.5
+    c, rad, step = np.array([[31.5, 31.5]]), np.array([12.0]), np.array([1.0])
+    x_junction = ((x > 0) ^ (y > 0)) * 200.0
+    l_junction = ((x > 0) & (y > 0)) * 200.0
+    texture = np.random.default_rng(0).random((64, 64)) * 200.0
+    assert _asymmetry(x_junction, c, rad, step)[0] < 1e-12
+    assert abs(_asymmetry(l_junction, c, rad, step)[0] - 2.0 / 3.0) < 0.05
+    assert 0.4 < _asymmetry(texture, c, rad, step)[0] < 0.6
+    assert np.isnan(_asymmetry(np.full((64, 64), 7.0), c, rad, step)[0])  # flat: no variation to explain
+    # and as refine_corners reports it at its result
+    _, ok, asym = refine_corners(x_junction + 20.0 * np.tanh(x / 9.0), c + 0.6, np.array([30.0]))
+    assert ok[0] and asym[0] < 0.05
+
+
+def test_lattice_near_matches_a_brute_force_search(rng):
+    idx = np.array([(i, j) for j in range(-2, 3) for i in range(-3, 4) if (i, j) not in ((0, 0), (2, 1))])
+    pts = idx * np.array([30.0, 25.0]) + rng.normal(0, 2.0, (len(idx), 2))
+    pts[idx[:, 0] == 3] += [0, 14.0]  # a sheared column: a diagonal neighbour is the nearest
+    near = lattice_near(pts, idx)
+    for k, (i, j) in enumerate(idx):
+        nb = [m for m, (a, b) in enumerate(idx) if max(abs(a - i), abs(b - j)) == 1]
+        assert near[k] == pytest.approx(min(np.hypot(*(pts[m] - pts[k])) for m in nb), abs=1e-12)
+    lone = lattice_near(np.array([[0.0, 0], [100, 0]]), np.array([[0, 0], [5, 0]]))
+    assert np.isnan(lone).all()

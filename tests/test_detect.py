@@ -179,9 +179,65 @@ def test_chessboard_through_the_renderer(rng):
     assert len(det.points) == 63 and nearest_rms(det.points, truth) < 0.1
 
 
-def test_chessboard_needs_its_grid():
-    with pytest.raises(ValueError, match="grid=\\(cols, rows\\)"):
-        detect(np.zeros((100, 100), np.uint8), "chessboard")
+def _inner_corner_truth(r):
+    """The render's truth restricted to a chessboard's inner corners (a bounded board's outer
+    lattice points are the corners of single squares, not X-junctions)."""
+    if r.spec.extent is not None:
+        i0, i1, j0, j1 = r.spec.extent
+        inner = (r.indices[:, 0] > i0) & (r.indices[:, 0] < i1) & (r.indices[:, 1] > j0) & (r.indices[:, 1] < j1)
+        r.visible = r.visible & inner
+    return r
+
+
+@pytest.mark.parametrize("extent, spacing, noise, blur", [
+    ((-6, 6, -4, 4), 50.0, 5, 1.0),   # a whole board of 11x7 inner corners, no count given
+    (None, 50.0, 5, 1.0),             # a board larger than the photo: OpenCV finds nothing here
+    (None, 90.0, 10, 1.0),
+    ((-7, 7, -5, 5), 20.0, 5, 2.0),   # small squares, blurred
+])
+def test_chessboard_without_its_count(extent, spacing, noise, blur):
+    rng = np.random.default_rng(int(spacing) + noise)
+    cal = random_cal(rng, 1280, 960)
+    r = _inner_corner_truth(render(cal, RenderSpec("chessboard", (1280, 960), spacing, extent=extent, supersample=3,
+                                                   noise=noise, blur=blur, seed=noise)))
+    det = detect(r.image, "chessboard")
+    assert det.labeller == "compcal+symmetry"
+    det.centroids = det.points  # (match() compares centroids too)
+    err, _, wrong, on_visible = match(det, r)
+    assert wrong == 0 and len(det.points) == on_visible  # every point an inner corner, labelled right
+    assert on_visible >= 0.97 * r.visible.sum()
+    assert np.sqrt(np.mean(err ** 2)) < (0.06 if spacing < 30 else 0.04)
+    k0 = np.argmin(np.hypot(det.points[:, 0] - 639.5, det.points[:, 1] - 479.5))
+    assert tuple(det.indices[k0]) == (0, 0)
+    run = calibrate_detection(det)  # and it calibrates: the fit sees the truth's model
+    assert run.fit.success and run.fit.rms < 0.1
+
+
+def test_chessboard_larger_than_the_photo_with_a_count_falls_back_to_ours(rng):
+    cal = random_cal(rng, 800, 600)
+    r = render(cal, RenderSpec("chessboard", (800, 600), 60.0, supersample=3, noise=3))
+    det = detect(r.image, "chessboard", grid=(9, 6))  # OpenCV finds no whole 9x6 board in it
+    assert det.labeller == "compcal+symmetry" and len(det.points) >= 0.97 * r.visible.sum()
+    with pytest.raises(DetectionError, match="no 9x6 chessboard found, nor a lattice"):
+        detect(np.full((300, 300), 128, np.uint8), "chessboard", grid=(9, 6))
+
+
+def test_no_chessboard_in_texture_or_lines(rng):
+    import cv2
+
+    texture = cv2.GaussianBlur(rng.random((480, 640)).astype(np.float32) * 255, (0, 0), 2.0)
+    with pytest.raises(DetectionError, match="no chessboard found"):
+        detect(texture, "chessboard")
+    # a line grid has crossings but no X-junctions of two tones: not taken for a chessboard
+    lines = render(paper_like(640, 480), RenderSpec("lines", (640, 480), 40.0, supersample=2)).image
+    with pytest.raises(DetectionError, match="no chessboard found"):
+        detect(lines, "chessboard")
+
+
+@pytest.mark.parametrize("grid", [(1, 5), (9,)])
+def test_chessboard_grid_must_be_a_pair_of_counts(grid):
+    with pytest.raises(ValueError, match="grid must be \\(cols, rows\\) of inner corners"):
+        detect(np.zeros((100, 100), np.uint8), "chessboard", grid=grid)
 
 
 def test_no_grid_is_a_detection_error():
@@ -220,6 +276,27 @@ def test_opencv_sample_chessboards(shared_data):
     assert sum(r <= 0.25 for r in rms.values()) >= 24, rms
     assert np.median(list(rms.values())) < 0.17
     assert max(rms_k2.values()) <= 0.25, rms_k2
+
+
+def test_opencv_sample_chessboards_without_the_count(shared_data):
+    """Our own corner detector on OpenCV's 26 views (a room behind the board): in every view at
+    least 53 of the 54 corners that OpenCV's detector finds with the count, no other point, one
+    labelling offset between the two, the same positions to 0.05 px (both refined by point
+    symmetry, from different starts)."""
+    files = sorted(glob.glob(str(shared_data / "opencv-samples" / "*.jpg")))
+    assert len(files) == 26
+    whole = 0
+    for f in files:
+        img = read_image(f)
+        ref = detect(img, "chessboard", grid=(9, 6))
+        det = detect(img, "chessboard")
+        d = np.hypot(ref.points[None, :, 0] - det.points[:, None, 0], ref.points[None, :, 1] - det.points[:, None, 1])
+        assert d.min(1).max() < 0.05, os.path.basename(f)  # each of ours is one of OpenCV's
+        assert len(det.points) >= 53, os.path.basename(f)
+        offsets = ref.indices[d.argmin(1)] - det.indices
+        assert len(np.unique(offsets, axis=0)) == 1, os.path.basename(f)
+        whole += len(det.points) == 54
+    assert whole >= 24
 
 
 def test_discorpy_line_grid(shared_data):
@@ -262,6 +339,21 @@ def test_synth_then_calibrate_with_report(tmp_path):
     at = np.rint(run.ideal).astype(int)
     inside = (at[:, 0] >= 0) & (at[:, 0] < 640) & (at[:, 1] >= 0) & (at[:, 1] < 480)
     assert inside.sum() > 100 and fixed[at[inside, 1], at[inside, 0]].mean() < 0.5 * fixed.mean()
+
+
+def test_synth_and_calibrate_a_chessboard_larger_than_the_photo(tmp_path):
+    # the best view for one photo: the board fills the frame; no corner count needed
+    img = tmp_path / "board.png"
+    p = compcal("synth", str(img), "--target", "chessboard", "--cells", "0", "--size", "800x600", "--spacing", "50",
+                "--noise", "3", "--blur", "1")
+    assert p.returncode == 0, p.stderr
+    out = tmp_path / "calib.json"
+    p = compcal("calibrate", str(img), "--target", "chessboard", "-o", str(out), "--report", str(tmp_path / "rep"))
+    assert p.returncode == 0, p.stderr
+    assert "(labelled by compcal+symmetry)" in (tmp_path / "rep" / "summary.txt").read_text()
+    cal = cc.Calibration.load(out)
+    truth = json.loads((tmp_path / "board.truth.json").read_text())
+    assert cal.fit["rms"] < 0.05 and cal.fit["n_points"] >= 0.97 * sum(q["visible"] for q in truth["points"])
 
 
 @pytest.mark.parametrize("ext", [".tif", ".exr"])
