@@ -1,5 +1,6 @@
 """Grid detection (issue 3): accuracy on rendered line grids, labelling over random renders, real
-photos and speed. Usage: python bench/bench_detect.py [--sections accuracy,chessboards,free_boards,labelling,real,speed]"""
+photos and speed. Usage:
+python bench/bench_detect.py [--sections accuracy,hard_lines,chessboards,free_boards,labelling,real,speed]"""
 from __future__ import annotations
 
 import argparse
@@ -83,6 +84,32 @@ def accuracy():
             print(f"{name:<12} {noise:>5} {blur:>4} {len(det.points):>5}/{int(r.visible.sum()):<4} "
                   f"{np.sqrt(np.mean(err ** 2)):>8.4f} {err.max():>7.3f} {np.sqrt(np.mean(cen ** 2)):>12.3f}"
                   + (f"  {wrong} WRONG" if wrong else ""), flush=True)
+
+
+def hard_lines():
+    """Line grids on a small part of the photo (a printed grid on a table) and dim, noisy ones."""
+    print("Line grids, rendered 1280x960, spacing 40 px, lines 3 px, supersample 3: found of visible, mislabelled, rms px")
+    rng = np.random.default_rng(8)
+    for origin, extent in (((640, 480), (-4, 4, -3, 3)), ((300, 250), (-4, 4, -3, 3)), ((1000, 700), (-5, 3, -3, 3)),
+                           ((640, 480), (-8, 8, -6, 6))):
+        r = render(random_cal(rng, 1280, 960), RenderSpec("lines", (1280, 960), 40.0, origin=origin, extent=extent,
+                                                          supersample=3, noise=3, blur=1, seed=1))
+        det = detect(r.image, "lines")
+        err, _, wrong, on = match(det, r)
+        print(f"  {(extent[1] - extent[0]) + 1}x{(extent[3] - extent[2]) + 1} crossings at {origin}, noise 3 blur 1: "
+              f"{on}/{int(r.visible.sum())}, {wrong} wrong, rms {np.sqrt(np.mean(err ** 2)):.4f} px", flush=True)
+    base = render(paper_like(1280, 960), RenderSpec("lines", (1280, 960), 40.0, blur=1.0, supersample=3))
+    for contrast, noise in ((10, 1), (8, 2), (6, 2), (12, 3), (20, 5), (40, 10)):
+        a = base.image.astype(np.float64) * (contrast / 200.0) + 100
+        dim = np.clip(a + np.random.default_rng(3).normal(0, noise, a.shape), 0, 255).round().astype(np.uint8)
+        try:
+            det = detect(dim, "lines")
+        except DetectionError as exc:
+            print(f"  contrast {contrast} grey levels, noise {noise}: none found ({exc})")
+            continue
+        err, _, wrong, on = match(det, base)
+        print(f"  contrast {contrast} grey levels, noise {noise}: {on}/{int(base.visible.sum())}, {wrong} wrong, "
+              f"rms {np.sqrt(np.mean(err ** 2)):.4f} px", flush=True)
 
 
 def chessboards():
@@ -253,7 +280,7 @@ def speed():
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--sections", default="accuracy,chessboards,free_boards,labelling,real,speed")
+    ap.add_argument("--sections", default="accuracy,hard_lines,chessboards,free_boards,labelling,real,speed")
     ap.add_argument("--renders", type=int, default=300)
     a = ap.parse_args()
     for s in a.sections.split(","):

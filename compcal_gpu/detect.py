@@ -50,6 +50,14 @@ SKIP_SLACK = 0.1  # samples skipped around the neighbouring crossings: r_in plus
 DEG = 3  # degree of the polynomial fitted to a line's centres
 SE_K = 5.0  # a crossing whose standard error exceeds SE_K times the median and SE_FLOOR is dropped
 SE_FLOOR = 0.03  # px
+#: where no grid is found in the line mask, a second try thresholds a smoothed image, at least
+#: this many times its noise (:func:`_noise_sigma`): a grid on a small part of the photo, where
+#: 0.15 of the local contrast's spread is the noise's own size and the mask is mostly speckle, or
+#: a dim and noisy photo
+LINE_NOISE_K = 2.5
+SPECKLE_AREA = 12  # px; smaller pieces of such a mask are dropped
+LINES_RETRY = 12  # crossings; fewer from the line mask and the smoothed image's is tried too
+LINE_SMOOTH = 1.0  # px, the Gaussian smoothing of the image such a mask is thresholded from
 DOT_SMOOTH = 1.0  # Gaussian sigma (px) of the image the dot mask is thresholded from
 DOT_MIN_AREA = 12  # px; smaller components are speckle, left out of the typical dot size
 
@@ -180,14 +188,29 @@ def _scratch(name, shape, dtype):
     return a
 
 
-def _line_mask(g):
+def _noise_sigma(g) -> float:
+    """The image noise's standard deviation, from the median absolute difference of horizontal
+    neighbours (a line grid's edges are a minority of the pixels; flat paper and background the
+    rest): median |g(x + 1) - g(x)| / (0.6745 sqrt 2), on every fourth row."""
+    rows = g[::4]
+    return float(np.median(np.abs(rows[:, 1:] - rows[:, :-1]))) / (0.6745 * np.sqrt(2.0))
+
+
+def _line_mask(g, smooth=False):
+    """(mask (H, W) uint8 0/1 of the lines' pixels, polarity). ``smooth``: thresholded from the
+    image smoothed by LINE_SMOOTH px, at least LINE_NOISE_K times the noise left in it, with its
+    speckle dropped (for :func:`_lines`' second try)."""
     import cv2
 
     h, w = g.shape
     block = max(15, (min(h, w) // 16) | 1)
+    if smooth:
+        g = cv2.GaussianBlur(g, (0, 0), LINE_SMOOTH)
     diff = cv2.blur(g, (block, block), dst=_scratch("diff", g.shape, np.float32))
     cv2.subtract(g, diff, dst=diff)  # the image less its local mean
     c = max(3.0, 0.15 * float(cv2.meanStdDev(diff)[1][0, 0]))
+    if smooth:
+        c = max(c, LINE_NOISE_K * _noise_sigma(g))
     dark = np.less(diff, -c, out=_scratch("dark", g.shape, bool)).view(np.uint8)  # 0 or 1
     light = np.greater(diff, c, out=_scratch("light", g.shape, bool)).view(np.uint8)
     # the lines' side is the one with the long tail: the ink lies far from the local mean, the
@@ -195,7 +218,13 @@ def _line_mask(g):
     # sparser side, fails on faint photos: with 15 grey levels of contrast and noise of 1 the
     # paper's side is the sparser.)
     lo, hi = np.percentile(diff[::4, ::4], (0.5, 99.5))
-    return (dark, "dark") if -lo >= hi else (light, "light")
+    mask, polarity = (dark, "dark") if -lo >= hi else (light, "light")
+    if smooth:  # what speckle is left
+        n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_GRANA)
+        big = (stats[:, cv2.CC_STAT_AREA] >= SPECKLE_AREA).astype(np.uint8)
+        big[0] = 0
+        mask = big[labels]
+    return mask, polarity
 
 
 def _line_width(mask):
@@ -491,7 +520,25 @@ def _refine_lines(g, pts, indices, lw, polarity, only=None, along=ALONG, passes=
 
 
 def _lines(g):
-    mask, polarity = _line_mask(g)
+    """A line grid; where the line mask gives none (or under LINES_RETRY crossings), a second try
+    from a smoothed image's mask (a grid on a small part of the photo, or a dim and noisy one:
+    the mask was mostly speckle), the better of the two kept."""
+    try:
+        first = _lines_from(g, *_line_mask(g))
+    except DetectionError:
+        first = None
+    if first is not None and len(first.points) >= LINES_RETRY:
+        return first
+    try:
+        second = _lines_from(g, *_line_mask(g, smooth=True))
+    except DetectionError:
+        if first is None:
+            raise
+        return first
+    return second if first is None or len(second.points) > len(first.points) else first
+
+
+def _lines_from(g, mask, polarity):
     lw = _line_width(mask)
     cand = _junctions(mask, lw)
     if len(cand) < 5:

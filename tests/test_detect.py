@@ -70,6 +70,43 @@ def test_a_faint_line_grid_is_found(dark_lines):
     assert np.sqrt(np.mean(err ** 2)) < 0.15
 
 
+@pytest.mark.parametrize("origin, extent", [((640, 480), (-4, 4, -3, 3)), ((300, 250), (-4, 4, -3, 3)),
+                                            ((1000, 700), (-5, 3, -3, 3))])
+def test_a_line_grid_on_a_small_part_of_the_photo(origin, extent):
+    """A printed grid on a table: most of the photo is blank and noisy, so the line mask at its
+    usual threshold (0.15 of the local contrast's spread, here the noise's own size) was mostly
+    speckle and nothing was found; the second try, from a smoothed image, finds it."""
+    rng = np.random.default_rng(origin[0])
+    r = render(random_cal(rng, 1280, 960), RenderSpec("lines", (1280, 960), 40.0, origin=origin, extent=extent,
+                                                      supersample=3, noise=3, blur=1))
+    det = detect(r.image, "lines")
+    err, _, wrong, on_visible = match(det, r)
+    assert wrong == 0 and on_visible >= 0.9 * r.visible.sum()
+    assert np.sqrt(np.mean(err ** 2)) < 0.1
+
+
+@pytest.mark.parametrize("contrast, noise", [(12, 3), (20, 5)])
+def test_a_dim_noisy_line_grid_is_found(contrast, noise):
+    # a signal of 4 noise levels: found from the smoothed image's mask, refined on the photo itself
+    r = render(moderate(1280, 960), RenderSpec("lines", (1280, 960), 40.0, line_width=3.0, blur=1.0, supersample=3))
+    a = r.image.astype(np.float64) * (contrast / 200.0) + 100
+    dim = np.clip(a + np.random.default_rng(3).normal(0, noise, a.shape), 0, 255).round().astype(np.uint8)
+    det = detect(dim, "lines")
+    err, _, wrong, on_visible = match(det, r)
+    assert wrong == 0 and on_visible >= 0.95 * r.visible.sum()
+    assert np.sqrt(np.mean(err ** 2)) < 0.2
+
+
+def test_noise_sigma_estimate(rng):
+    from compcal_gpu.detect import _noise_sigma
+
+    flat = (100 + rng.normal(0, 4.0, (400, 600))).astype(np.float32)
+    assert _noise_sigma(flat) == pytest.approx(4.0, rel=0.05)
+    r = render(moderate(640, 480), RenderSpec("lines", (640, 480), 40.0, supersample=2)).image.astype(np.float32)
+    # (the lines' edges, 15 % of the neighbour pairs here, lift the median a little)
+    assert _noise_sigma(r + rng.normal(0, 4.0, r.shape).astype(np.float32)) == pytest.approx(4.0, rel=0.2)
+
+
 def test_line_fit_covariance_matches_numpy_polyfit(rng):
     # the line fits' coefficients and unscaled covariance against numpy.polyfit (weights enter
     # polyfit as the square roots: it weights residuals, we weight squared residuals)
