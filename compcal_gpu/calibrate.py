@@ -8,7 +8,7 @@ import numpy as np
 
 from ._io import atomic_imwrite, atomic_output
 from .calibration import Calibration
-from .detect import Detection, detect, grey_levels
+from .detect import TARGETS, Detection, DetectionError, detect, grey_levels
 from .fitting import FitResult, fit
 from .pictures import as_bgr, draw_crosses, side_by_side
 
@@ -17,6 +17,13 @@ __all__ = ["CalibrationRun", "auto_model", "calibrate_detection", "calibrate_ima
 
 #: Fit / bias-correction rounds for dot grids (the bias changes little once the model is close).
 DOT_ROUNDS = 3
+#: A fit whose rms residual exceeds this (px) is suspect (``compcal calibrate`` warns of it, and
+#: ``target="auto"`` prefers the targets that fit within it): a real target photographed in focus
+#: fits to 0.02-0.25 px (OpenCV's 26 sample views <= 0.25 px, discorpy's grid 0.07 px), so more is
+#: a wrong target type, points on something else, or a lens the model does not describe.
+FIT_RMS_WARN = 0.5
+#: what ``calibrate_image``'s ``target`` takes: a target, or "auto" (each tried)
+CALIBRATE_TARGETS = TARGETS + ("auto",)
 #: ``model="auto"``: take ``projective+k2`` when its k2 is at least this many standard errors from
 #: zero, else ``projective``.
 AUTO_K2_T = 3.0
@@ -113,15 +120,35 @@ def calibrate_image(path, target="lines", grid=None, spacing=None, model="projec
     """Detect the target in the photo at ``path`` and fit ``model`` to it: :func:`read_image`,
     :func:`~compcal_gpu.detect.detect`, then :func:`calibrate_detection` (see there).
 
+    ``target``: one of :data:`~compcal_gpu.detect.TARGETS`, or ``"auto"``: each of them is tried
+    and the calibration from the most points among those that fit within :data:`FIT_RMS_WARN`
+    is kept (else the one that fits best); the run's ``detection.target`` says which it was.
+
     Raises:
         ValueError (DetectionError included): unreadable image, no grid, too few points, no fit.
     """
+    if target not in CALIBRATE_TARGETS:
+        raise ValueError(f"target must be one of {CALIBRATE_TARGETS}, got {target!r}")
     img = read_image(path)
-    try:
-        det = detect(img, target, grid=grid)
-    except ValueError as exc:  # DetectionError, or an image detect cannot take (too small, ...)
-        raise type(exc)(f"{path}: {exc}") from None
-    return calibrate_detection(det, model, spacing, source_path=path)
+    if target != "auto":
+        try:
+            det = detect(img, target, grid=grid)
+        except ValueError as exc:  # DetectionError, or an image detect cannot take (too small, ...)
+            raise type(exc)(f"{path}: {exc}") from None
+        return calibrate_detection(det, model, spacing, source_path=path)
+    runs, why = [], []
+    for t in TARGETS:
+        try:
+            runs.append(calibrate_detection(detect(img, t, grid=grid if t != "lines" else None), model, spacing,
+                                            source_path=path))
+        except DetectionError as exc:
+            why.append(f"{t}: {exc}")
+        except ValueError as exc:  # a fit that did not converge: not this target
+            why.append(f"{t}: {str(exc).removeprefix(f'{path}: ')}")
+    if not runs:
+        raise DetectionError(f"{path}: no grid target found ({'; '.join(why)})")
+    good = [r for r in runs if r.fit.rms <= FIT_RMS_WARN]
+    return max(good, key=lambda r: len(r.detection.points)) if good else min(runs, key=lambda r: r.fit.rms)
 
 
 def calibrate_detection(det: Detection, model="projective", spacing=None, source_path=None) -> CalibrationRun:

@@ -102,15 +102,13 @@ def _warn_fold(cal, name, what="all") -> None:
               f"of the frame extends the fit", file=sys.stderr)
 
 
-#: A fit whose rms residual exceeds this (px) is warned about: a real target photographed in focus
-#: fits to 0.02-0.25 px (OpenCV's 26 sample views <= 0.25 px, discorpy's grid 0.07 px), so more
-#: is a wrong target type, points on something else, or a lens the model does not describe.
-FIT_RMS_WARN = 0.5
-
-
 def _warn_fit(run, image, target) -> None:
-    """One warning line where the fit is poor (:data:`FIT_RMS_WARN`), with what to check."""
+    """One warning line where the fit is poor (:data:`compcal_gpu.calibrate.FIT_RMS_WARN`), with
+    what to check."""
+    from .calibrate import FIT_RMS_WARN
+
     r = run.fit
+    target = run.detection.target if target == "auto" else target
     if r.rms > FIT_RMS_WARN:
         others = ", ".join(t for t in ("lines", "chessboard", "dots") if t != target)
         print(f"compcal: warning: {image}: the fit's rms is {r.rms:.2f} px over {len(run.detection.points)} points "
@@ -131,7 +129,8 @@ def _cmd_calibrate(args) -> int:
     _parent(args.output)
     run.calibration.save(args.output)
     r, t3 = run.fit, run.table3
-    print(f"{args.image}: {len(run.detection.points)} points, model {r.model.name}, rms {r.rms:.4f} px, "
+    found = f" of a {run.detection.target} target" if args.target == "auto" else ""
+    print(f"{args.image}: {len(run.detection.points)} points{found}, model {r.model.name}, rms {r.rms:.4f} px, "
           f"max {r.max:.4f} px -> {args.output}")
     print("Table 3: distorted mean {distorted_mean:.3f} / max {distorted_max:.3f} px; corrected mean "
           "{corrected_mean:.3f} / max {corrected_max:.3f} px; ratio {ratio_mean:.2f} % / {ratio_max:.2f} %".format(**t3))
@@ -281,7 +280,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Detect a line grid, chessboard or dot grid in IMAGE, fit the model and write "
                                    "the calibration file. Exit 2 with a one-line reason when no grid is found.")
     c.add_argument("image")
-    c.add_argument("--target", choices=["lines", "chessboard", "dots"], default="lines")
+    c.add_argument("--target", choices=["lines", "chessboard", "dots", "auto"], default="lines",
+                   help="the target photographed (default lines, the paper's); auto: each is tried and the one "
+                        "that fits most points within 0.5 px rms is kept")
     c.add_argument("--grid", type=_grid_arg,
                    help="chessboard: inner corners COLSxROWS (optional: OpenCV's detector for a whole board of "
                         "that count; without it, or where that finds none, compcal's own, which takes any count and "

@@ -697,7 +697,10 @@ def _dots(g, grid=None):
     if len(big) < 5:
         raise DetectionError("no dot grid found")
     med = np.median(big)
-    sel = np.flatnonzero((area > 0.3 * med) & (area < 3.0 * med)) + 1
+    # (a dot cut by the photo's edge: its centroid is not its centre's image)
+    x, y, bw, bh = (stats[1:, k] for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
+    whole = (x > 0) & (y > 0) & (x + bw < g.shape[1]) & (y + bh < g.shape[0])
+    sel = np.flatnonzero((area > 0.3 * med) & (area < 3.0 * med) & whole) + 1
     # intensity-weighted centroids inside each blob's bounding box
     h, w = g.shape
     pts, radii = [], []

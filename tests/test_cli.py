@@ -57,6 +57,7 @@ def test_cli_choices_match_the_library():
     """The command line lists its choices literally (so that it starts without importing the
     library); each list must equal the constant the library validates against."""
     from compcal_gpu.batch import CODECS, JPEG_ENCODERS
+    from compcal_gpu.calibrate import CALIBRATE_TARGETS
     from compcal_gpu.cli import build_parser
     from compcal_gpu.correct import BORDERS, INTERPS, WHATS
     from compcal_gpu.detect import TARGETS
@@ -71,7 +72,8 @@ def test_cli_choices_match_the_library():
     for name, sub in subs.choices.items():
         for action in sub._actions:
             for flag in set(action.option_strings) & set(want):
-                assert tuple(action.choices) == tuple(want[flag]), (name, flag)
+                expect = CALIBRATE_TARGETS if (name, flag) == ("calibrate", "--target") else want[flag]
+                assert tuple(action.choices) == tuple(expect), (name, flag)
                 seen.add(flag)
     assert seen == set(want)
 

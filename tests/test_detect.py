@@ -393,6 +393,32 @@ def test_synth_and_calibrate_a_chessboard_larger_than_the_photo(tmp_path):
     assert cal.fit["rms"] < 0.05 and cal.fit["n_points"] >= 0.97 * sum(q["visible"] for q in truth["points"])
 
 
+@pytest.mark.parametrize("target", ["lines", "chessboard", "dots"])
+def test_calibrate_with_the_target_found_automatically(tmp_path, target):
+    # each target tried; the one that fits the most points within 0.5 px is kept (a chessboard's
+    # squares also pass for dots, at half the count)
+    img = tmp_path / f"{target}.png"
+    p = compcal("synth", str(img), "--target", target, "--size", "640x480", "--spacing", "32", "--noise", "2",
+                "--blur", "1", "--cells", "0")
+    assert p.returncode == 0, p.stderr
+    run = calibrate_image(img, "auto")
+    assert run.detection.target == target and run.fit.rms < 0.5
+    ref = calibrate_image(img, target)
+    assert len(run.detection.points) == len(ref.detection.points) and run.fit.rms == pytest.approx(ref.fit.rms)
+    if target == "chessboard":
+        p = compcal("calibrate", str(img), "--target", "auto", "-o", str(tmp_path / "c.json"))
+        assert p.returncode == 0, p.stderr
+        assert "points of a chessboard target" in p.stdout and "warning" not in p.stderr
+
+
+def test_calibrate_auto_names_every_target_it_tried(tmp_path):
+    write_image(str(tmp_path / "blank.png"), np.full((200, 300), 200, np.uint8))
+    with pytest.raises(ValueError, match=r"target must be one of \('lines', 'chessboard', 'dots', 'auto'\), got 'grid'"):
+        calibrate_image(tmp_path / "blank.png", "grid")
+    with pytest.raises(DetectionError, match=r"blank.png: no grid target found \(lines: .*; chessboard: .*; dots: "):
+        calibrate_image(tmp_path / "blank.png", "auto")
+
+
 @pytest.mark.parametrize("ext", [".tif", ".exr"])
 def test_calibrate_and_report_a_float_image(tmp_path, rng, ext):
     # a float image in 0..1 (float TIFF / EXR convention): detected, fitted and previewed in 8 bits
@@ -542,6 +568,18 @@ def test_noisy_dot_grid_is_detected(rng):
     det = detect(r.image, "dots")
     err, _, wrong, on_visible = match(det, r)
     assert wrong == 0 and on_visible >= 0.9 * r.visible.sum() and np.sqrt(np.mean(err ** 2)) < 0.1
+
+
+def test_dots_cut_by_the_photos_edge_are_left_out(rng):
+    # a dot grid running off the photo: a cut dot's centroid lies inside the dot, pixels off its
+    # centre's image (the fit's largest residual was 4.3 px with them)
+    r = render(random_cal(rng, 640, 480), RenderSpec("dots", (640, 480), 32.0, dot_radius=7.0, supersample=3, noise=2,
+                                                     blur=1))
+    det = detect(r.image, "dots")
+    margin = np.minimum.reduce([det.points[:, 0], 639 - det.points[:, 0], det.points[:, 1], 479 - det.points[:, 1]])
+    assert margin.min() > 0.8 * det.radius
+    run = calibrate_detection(det)
+    assert run.fit.rms < 0.1 and run.fit.max < 0.5
 
 
 def test_dots_with_grid_size_use_find_circles_grid_labels(rng):
