@@ -327,7 +327,7 @@ class _Jpeg:
     shape: tuple
 
 
-def _gpu_jpeg_job(job) -> bool:
+def _jpeg_to_jpeg(job) -> bool:
     return (os.path.splitext(job.src)[1].lower() in JPEG_EXTENSIONS
             and os.path.splitext(job.dst)[1].lower() in JPEG_EXTENSIONS)
 
@@ -352,7 +352,7 @@ def _read_jpeg(job, size):
     return _Jpeg(data, head.subsampling, segments, (head.height, head.width, 3)), time.perf_counter() - t0
 
 
-def _gpu_tiff_job(job) -> bool:
+def _tiff_to_tiff(job) -> bool:
     return (os.path.splitext(job.src)[1].lower() in TIFF_EXTENSIONS
             and os.path.splitext(job.dst)[1].lower() in TIFF_EXTENSIONS)
 
@@ -412,9 +412,9 @@ def _encode(job, pixels, spec, opts):
     """Write one corrected image, or a list of pages with their specs."""
     t0 = time.perf_counter()
     os.makedirs(os.path.dirname(job.dst), exist_ok=True)
-    tiff = all(os.path.splitext(p)[1].lower() in TIFF_EXTENSIONS for p in (job.src, job.dst))
     write_image(job.dst, pixels, spec if opts.metadata else None, quality=opts.quality, sync=opts.sync,
-                png_level=opts.png_level, tiff_exif=exif_entries(job.src) if tiff and opts.metadata else None)
+                png_level=opts.png_level,
+                tiff_exif=exif_entries(job.src) if _tiff_to_tiff(job) and opts.metadata else None)
     return time.perf_counter() - t0
 
 
@@ -444,7 +444,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     batches are in memory at once. Failures are collected, never raised."""
     opts = opts or BatchOptions()
     todo = [j for j in jobs if j.action == "correct"]
-    if opts.codecs == "gpu" and not available() and any(_gpu_jpeg_job(j) for j in todo):
+    if opts.codecs == "gpu" and not available() and any(_jpeg_to_jpeg(j) for j in todo):
         raise ValueError("codecs='gpu' needs nvImageCodec for JPEGs (pip install compcal-gpu[nvimgcodec])")
     devices = resolve_devices(opts.device)
     cuda = all(d.is_cuda for d in devices)
@@ -453,7 +453,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     encoder = opts.jpeg_encoder if opts.jpeg_encoder != "auto" else ("warp" if cuda else "nvimgcodec")
     host_encode = gpu_jpeg and opts.host_encode and encoder == "nvimgcodec"  # the Warp encoder leaves no share
     threads = write_threads = opts.jobs or os.cpu_count() or 1
-    if not opts.jobs and gpu_jpeg and todo and all(_gpu_jpeg_job(j) for j in todo):
+    if not opts.jobs and gpu_jpeg and todo and all(_jpeg_to_jpeg(j) for j in todo):
         # only bytes to read and write on the host: a few threads, which leave the GIL to the codec
         # workers (see GPU_JPEG_THREADS); every core writes where the host encodes part of the
         # batches (libjpeg-turbo releases the GIL)
@@ -568,9 +568,9 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                 run_group(next(iter(groups)))  # many shapes: do not hold images forever
 
         for job in todo:
-            if gpu_jpeg and _gpu_jpeg_job(job):
+            if gpu_jpeg and _jpeg_to_jpeg(job):
                 decodes.append((job, dpool.submit(_read_jpeg, job, calibration.size)))
-            elif gpu_tiff and _gpu_tiff_job(job):
+            elif gpu_tiff and _tiff_to_tiff(job):
                 decodes.append((job, dpool.submit(_read_tiff, job, calibration.size, cuda)))
             else:
                 decodes.append((job, dpool.submit(_decode, job, calibration.size)))

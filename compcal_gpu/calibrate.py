@@ -139,8 +139,7 @@ def calibrate_image(path, target="lines", grid=None, spacing=None, model="projec
     runs, why = [], []
     for t in TARGETS:
         try:
-            runs.append(calibrate_detection(detect(img, t, grid=grid if t != "lines" else None), model, spacing,
-                                            source_path=path))
+            runs.append(calibrate_detection(detect(img, t, grid=grid), model, spacing, source_path=path))
         except DetectionError as exc:
             why.append(f"{t}: {exc}")
         except ValueError as exc:  # a fit that did not converge: not this target

@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .detect import COMPLETE_MARGIN, COMPLETE_ROUNDS, Detection, DetectionError, _oriented_grid
+from .detect import (COMPLETE_MARGIN, COMPLETE_ROUNDS, Detection, DetectionError, _open_neighbours,
+                     _oriented_grid)
 from .lattice import SpatialHash, label_lattice, nearest_neighbour_spacing, nearest_other_sq
 from .models import MODELS
 
@@ -156,11 +157,7 @@ def _complete_corners(g, pts, idx, resp):
     for _ in range(COMPLETE_ROUNDS * 4):
         if len(pts) < 12:
             break
-        lo = idx.min(axis=0) - 1
-        have = np.zeros(tuple(idx.max(axis=0) - lo + 2), bool)
-        have[idx[:, 0] - lo[0], idx[:, 1] - lo[1]] = True
-        nb = (idx[:, None, :] + np.array([(1, 0), (-1, 0), (0, 1), (0, -1)])).reshape(-1, 2)
-        new = np.unique(nb[~have[nb[:, 0] - lo[0], nb[:, 1] - lo[1]]], axis=0)
+        new, _, _ = _open_neighbours(idx)
         if not len(new):
             break
         try:

@@ -53,17 +53,29 @@ def _lerp(a, x0, y0, fx, fy):
 
 
 @numba.njit(cache=True, nogil=True)
-def _sample3(f, gx, gy, x, y):
-    """Bilinear samples of f, gx and gy (H, W each) at one position (x, y), clamped into
-    [0, W - 1] x [0, H - 1]: the taps and weights found once for the three."""
-    h, w = f.shape
+def _taps(h, w, x, y):
+    """(x0, y0, fx, fy): the top-left tap and weights of a bilinear sample of an (H, W) array at
+    (x, y), clamped into [0, W - 1] x [0, H - 1]."""
     x = min(max(x, 0.0), w - 1.0)
     y = min(max(y, 0.0), h - 1.0)
     x0 = min(int(x), w - 2)
     y0 = min(int(y), h - 2)
-    fx = x - x0
-    fy = y - y0
+    return x0, y0, x - x0, y - y0
+
+
+@numba.njit(cache=True, nogil=True)
+def _sample3(f, gx, gy, x, y):
+    """Bilinear samples of f, gx and gy (H, W each) at one position (x, y), clamped into
+    [0, W - 1] x [0, H - 1]: the taps and weights found once for the three."""
+    x0, y0, fx, fy = _taps(f.shape[0], f.shape[1], x, y)
     return _lerp(f, x0, y0, fx, fy), _lerp(gx, x0, y0, fx, fy), _lerp(gy, x0, y0, fx, fy)
+
+
+@numba.njit(cache=True, nogil=True)
+def _sample(f, x, y):
+    """The bilinear sample of f (H, W) at (x, y), clamped as :func:`_sample3`'s."""
+    x0, y0, fx, fy = _taps(f.shape[0], f.shape[1], x, y)
+    return _lerp(f, x0, y0, fx, fy)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -118,7 +130,6 @@ def _asymmetry(f, c, rad, steps):
     chessboard's inner corner (an X-junction); 2/3 at a corner of a single square (an L-junction:
     the outer corners of a board), 1/2 for unrelated samples, nan where flat."""
     out = np.full(c.shape[0], np.nan)
-    zero = np.zeros_like(f)
     for k in range(c.shape[0]):
         step = steps[k]
         m = int(rad[k] / step)
@@ -129,8 +140,8 @@ def _asymmetry(f, c, rad, steps):
             for i in range(-m, m + 1):
                 if j == 0 and i <= 0 or i * i + j * j > r2max:
                     continue
-                fp = _sample3(f, zero, zero, c[k, 0] + i * step, c[k, 1] + j * step)[0]
-                fm = _sample3(f, zero, zero, c[k, 0] - i * step, c[k, 1] - j * step)[0]
+                fp = _sample(f, c[k, 0] + i * step, c[k, 1] + j * step)
+                fm = _sample(f, c[k, 0] - i * step, c[k, 1] - j * step)
                 res += (fp - fm) ** 2
                 s1 += fp + fm
                 s2 += fp * fp + fm * fm

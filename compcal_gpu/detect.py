@@ -573,6 +573,17 @@ def _lines_from(g, mask, polarity):
     return Detection(pts[keep], idx[keep], "lines", (w, h), cents[keep], cand, spacing, polarity, stderr=se[keep])
 
 
+def _open_neighbours(idx):
+    """The unlabelled 4-neighbours of the lattice indices ``idx`` (K, 2) int: (new (M, 2) sorted by
+    (i, j), have: the labelled lattice as a bool array with a margin of one, lo: the index of its
+    element [0, 0])."""
+    lo = idx.min(axis=0) - 1
+    have = np.zeros(tuple(idx.max(axis=0) - lo + 2), bool)
+    have[idx[:, 0] - lo[0], idx[:, 1] - lo[1]] = True
+    nb = (idx[:, None, :] + np.array([(1, 0), (-1, 0), (0, 1), (0, -1)])).reshape(-1, 2)
+    return np.unique(nb[~have[nb[:, 0] - lo[0], nb[:, 1] - lo[1]]], axis=0), have, lo
+
+
 def _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical, x0=None, n_old=0):
     """Crossings the candidate stage missed (cut by the image border, or next to an occlusion):
     predict each unlabelled 4-neighbour of a labelled crossing from a model fitted to the labelled
@@ -591,14 +602,9 @@ def _complete(g, pts, idx, cents, se, lw, polarity, spacing, typical, x0=None, n
     if len(pts) < 12:
         return pts, idx, cents, se, None
     idx = np.asarray(idx, dtype=np.int64)
-    lo = idx.min(axis=0) - 1
-    have = np.zeros(tuple(idx.max(axis=0) - lo + 2), bool)  # the labelled lattice, with a margin
-    have[idx[:, 0] - lo[0], idx[:, 1] - lo[1]] = True
-    nb = (idx[:, None, :] + np.array([(1, 0), (-1, 0), (0, 1), (0, -1)])).reshape(-1, 2)
-    nb = nb[~have[nb[:, 0] - lo[0], nb[:, 1] - lo[1]]]
-    if not len(nb):
+    new, have, lo = _open_neighbours(idx)
+    if not len(new):
         return pts, idx, cents, se, x0
-    new = np.unique(nb, axis=0)  # the unlabelled 4-neighbours, sorted by (i, j)
     if n_old:  # only those near the crossings the last round added
         near = np.zeros_like(have)
         for di in range(-2, 3):
