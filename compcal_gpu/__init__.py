@@ -8,7 +8,8 @@ from .correct import Corrector, Yuv420Corrector, correct, correct_yuv420
 from .fitting import FitResult, StageResult, fit
 from .batch import BatchOptions, BatchSummary, correct_files, plan_jobs
 from .images import ImageError, read_image, write_image
-from .maps import remap_maps, stmap, write_stmap
+from .maps import ffmpeg_maps, remap_maps, stmap, write_ffmpeg_maps, write_opencv_maps, write_stmap
+from .uncertainty import UncertaintyMap, position_covariance, position_sigma, uncertainty_map
 from .multi import DevicePool, correct_batches, resolve_devices
 from .video import VideoError, VideoOptions, VideoSummary, correct_video
 from .models import MODELS, SLOT_ORDER, Model, get_model
@@ -22,6 +23,7 @@ __all__ = [
     "write_image", "Calibration", "CalibrationError", "CalibrationRun", "calibrate_detection",
     "calibrate_image", "Corrector", "Detection", "DetectionError", "FitResult", "Yuv420Corrector", "MODELS",
     "Model", "PAPER_START", "PAPER_TRUE", "SLOT_ORDER", "StageResult", "correct", "correct_yuv420", "detect",
-    "fit", "geometry", "get_model", "grid_points", "paper_case", "random_case", "remap_maps", "stmap",
-    "write_stmap",
+    "ffmpeg_maps", "fit", "geometry", "get_model", "grid_points", "paper_case", "random_case", "remap_maps", "stmap",
+    "write_ffmpeg_maps", "write_opencv_maps", "write_stmap", "UncertaintyMap", "position_covariance", "position_sigma",
+    "uncertainty_map",
 ]

@@ -10,7 +10,7 @@ from ._io import atomic_imwrite, atomic_output
 from .calibration import Calibration
 from .detect import TARGETS, Detection, DetectionError, detect, grey_levels
 from .fitting import FitResult, fit
-from .pictures import as_bgr, draw_crosses, side_by_side
+from .pictures import as_bgr, draw_crosses, side_by_side, uncertainty_picture
 
 __all__ = ["CalibrationRun", "auto_model", "calibrate_detection", "calibrate_image", "dot_centre_bias", "read_image",
            "table3", "write_report"]
@@ -195,14 +195,26 @@ def calibrate_detection(det: Detection, model="projective", spacing=None, source
     return CalibrationRun(cal, res, det, ideal, table3(ideal, det.points, cal))
 
 
+def uncertainty_line(umap, ideal=None) -> str:
+    """One line on :class:`~compcal_gpu.uncertainty.UncertaintyMap` ``umap``: within the hull of
+    the grid's ``ideal`` points (N, 2) where given, at the frame's centre, its median and its
+    largest value over the frame."""
+    grid = f"{umap.within(ideal):.3g} px at most within the grid's points, " if ideal is not None else ""
+    x, y = umap.max_at
+    return (f"correction uncertainty (1 sigma, from the fit's covariance): {grid}{umap.centre:.3g} px at the "
+            f"frame's centre, median {umap.median:.3g} px, max {umap.max:.3g} px at ({x:.0f}, {y:.0f})")
+
+
 def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     """Pictures and a summary: detected points with labels, magnified residual vectors, the
     corrected preview, before and after side by side (the after with the ideal lattice's points as
-    crosses, where the corrected grid's points should sit) and ``summary.txt``. Returns the paths
-    written (each atomically)."""
+    crosses, where the corrected grid's points should sit), the correction's uncertainty over the
+    frame (:mod:`compcal_gpu.uncertainty`) and ``summary.txt``. Returns the paths written (each
+    atomically)."""
     import cv2
 
     from .correct import correct
+    from .uncertainty import uncertainty_map
 
     os.makedirs(out_dir, exist_ok=True)
     img8 = image if image.dtype == np.uint8 else np.clip(grey_levels(image) + 0.5, 0, 255).astype(np.uint8)
@@ -227,6 +239,7 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     # the check: in the corrected image the grid's points should sit on the ideal lattice (crosses)
     check = draw_crosses(as_bgr(corrected), run.ideal, size=max(3, int(0.15 * run.calibration.spacing)))
     t3 = run.table3
+    umap = uncertainty_map(run.calibration)
     summary = "\n".join([
         f"source: {run.calibration.source['name']} (sha256 {run.calibration.source['sha256'][:16]}...)",
         f"target: {det.target}, points: {len(det.points)} labelled of {len(det.candidates)} candidates "
@@ -236,11 +249,13 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
         "Table 3 (px): distorted mean {distorted_mean:.3f} max {distorted_max:.3f}; corrected mean "
         "{corrected_mean:.3f} max {corrected_max:.3f}; ratio of calibration mean {ratio_mean:.2f} % "
         "max {ratio_max:.2f} %".format(**t3),
+        uncertainty_line(umap, run.ideal),
         "", res.summary(), ""])
     paths = []
     pics = (("detected.png", overlay), ("residuals.png", resid), ("corrected.png", corrected),
             ("before_after.png", side_by_side(base, check, ("before", "after (+ ideal grid)"),
-                                              half=base.shape[1] > 960)))
+                                              half=base.shape[1] > 960)),
+            ("uncertainty.png", uncertainty_picture(corrected, umap, run.ideal)))
     for name, pic in pics:
         path = os.path.join(out_dir, name)
         atomic_imwrite(path, pic)

@@ -117,8 +117,23 @@ def _warn_fit(run, image, target) -> None:
               f"at the detected points (--report DIR), or try --model projective+k2", file=sys.stderr)
 
 
+#: ``_warn_uncertain`` warns where the correction is uncertain by more than this somewhere in the frame (px).
+UNCERTAIN_WARN = 1.0
+
+
+def _warn_uncertain(umap, name) -> None:
+    """A warning line where the correction's 1-sigma uncertainty exceeds :data:`UNCERTAIN_WARN`
+    somewhere in the frame (a fit extrapolated far beyond its grid)."""
+    if umap.max > UNCERTAIN_WARN:
+        x, y = umap.max_at
+        print(f"compcal: warning: {name}: the correction is uncertain by up to {umap.max:.2g} px (1 sigma) at "
+              f"({x:.0f}, {y:.0f}), where the fit extrapolates beyond the grid; a grid photo that fills more of the "
+              f"frame pins it down (see uncertainty.png of --report)", file=sys.stderr)
+
+
 def _cmd_calibrate(args) -> int:
-    from .calibrate import calibrate_image, write_report
+    from .calibrate import calibrate_image, uncertainty_line, write_report
+    from .uncertainty import uncertainty_map
 
     _file_arg(args.output, "calibration")
     _new_file(args.output, args.overwrite)
@@ -134,6 +149,9 @@ def _cmd_calibrate(args) -> int:
           f"max {r.max:.4f} px -> {args.output}")
     print("Table 3: distorted mean {distorted_mean:.3f} / max {distorted_max:.3f} px; corrected mean "
           "{corrected_mean:.3f} / max {corrected_max:.3f} px; ratio {ratio_mean:.2f} % / {ratio_max:.2f} %".format(**t3))
+    umap = uncertainty_map(run.calibration)
+    print(uncertainty_line(umap, run.ideal))
+    _warn_uncertain(umap, args.image)
     if args.report:
         from .calibrate import read_image
 
@@ -241,6 +259,90 @@ def _cmd_video(args) -> int:
         print(f"{s.src} -> {s.dst}: {s.frames} frames ({s.path}, {s.pix_fmt}, {s.codec}) in {s.wall_s:.1f} s, "
               f"{s.fps:.1f} fps; correction {s.kernel_s:.1f} s", file=sys.stderr)
     return EXIT_PARTIAL if s.error else EXIT_OK
+
+
+#: What ``maps`` writes for each output extension.
+MAP_FORMATS = {".exr": "STMap", ".npz": "OpenCV maps", ".pgm": "FFmpeg remap maps"}
+
+
+def _map_paths(output) -> list:
+    """The files ``maps`` writes for OUT: itself, or for FFmpeg (``.pgm``) NAME_x.pgm and NAME_y.pgm."""
+    base, ext = os.path.splitext(output)
+    if ext.lower() not in MAP_FORMATS:
+        raise ValueError(f"{output}: the map format is picked by the extension: " +
+                         ", ".join(f"{e} ({what})" for e, what in MAP_FORMATS.items()))
+    return [base + "_x" + ext, base + "_y" + ext] if ext.lower() == ".pgm" else [output]
+
+
+def _cmd_maps(args) -> int:
+    from .calibration import Calibration
+    from .maps import write_ffmpeg_maps, write_opencv_maps, write_stmap
+
+    paths = _map_paths(args.output)
+    ext = os.path.splitext(args.output)[1].lower()
+    if args.direction == "backward" and ext != ".exr":
+        raise ValueError(f"{args.output}: --direction backward is written only as an STMap (.exr)")
+    for p in paths:
+        _file_arg(p, "map")
+        _new_file(p, args.overwrite)
+    cal = Calibration.load(args.calibration)
+    size = args.size or cal.size
+    _warn_fold(cal, args.calibration, args.what)
+    kw = dict(mode=args.mode, what=args.what)
+    _parent(args.output)
+    if ext == ".exr":
+        write_stmap(args.output, cal, size, args.direction, **kw)
+    elif ext == ".npz":
+        write_opencv_maps(args.output, cal, size, **kw)
+    else:
+        write_ffmpeg_maps(paths[0], paths[1], cal, size, **kw)
+    if not args.quiet:
+        print(f"wrote {', '.join(paths)}: {args.direction} {MAP_FORMATS[ext]} for {size[0]}x{size[1]} inputs "
+              f"(--mode {args.mode}, --what {args.what})", file=sys.stderr)
+        if ext == ".pgm":
+            print(f"use: ffmpeg -i IN -i {paths[0]} -i {paths[1]} -lavfi \"[0][1][2]remap\" OUT "
+                  f"(nearest pixel; compcal video samples bilinear)", file=sys.stderr)
+    return EXIT_OK
+
+
+def _cmd_info(args) -> int:
+    import numpy as np
+
+    from .calibrate import uncertainty_line
+    from .calibration import Calibration
+    from .geometry import output_geometry
+    from .uncertainty import uncertainty_map
+
+    cal = Calibration.load(args.calibration)
+    size = args.size or cal.size
+    fit, src = cal.fit or {}, cal.source or {}
+    where = f", from {src.get('name')} (sha256 {str(src.get('sha256', ''))[:16]}...)" if src else ""
+    pts = f"; fitted to {fit.get('n_points', '?')} points: rms {fit['rms']:.4g} px, max {fit['max']:.4g} px" if {"rms", "max"} <= set(fit) else ""
+    print(f"{args.calibration}: model {cal.model.name}{where}{pts}")
+    spacing = f"grid spacing {cal.spacing:.4g} px, " if cal.spacing else ""
+    print(f"ideal frame {cal.size[0]}x{cal.size[1]}, {spacing}lattice index (0, 0) at "
+          f"({cal.origin[0]:.6g}, {cal.origin[1]:.6g})")
+    err = fit.get("stderr", {}) if isinstance(fit.get("stderr"), dict) else {}
+    print("coefficients" + (" (+- 1 sigma)" if err else "") + ":")
+    for name, v in cal.coefficients.items():
+        print(f"  {name:>3} = {v: .10g}" + (f"  +- {err[name]:.3g}" if name in err else ""))
+    if cal.model.has_radial:
+        r = cal.valid_radius
+        print("radial part: " + (f"undistortion defined within {r:.6g} px of (xc, yc)" if np.isfinite(r) else
+                                 "undistortion defined everywhere (the radial factor does not turn back)"))
+    for what in ("all", "lens"):
+        used = cal.lens_only() if what == "lens" else cal
+        line = (f"--what {what} on {size[0]}x{size[1]} images: {100 * used.empty_fraction(size):.1f} % of the frame "
+                f"empty, folds over {100 * used.folded_fraction(size):.2g} %")
+        for mode in ("full", "crop"):
+            g = output_geometry(used.model, used.params, size, None, mode)
+            line += f"; --mode {mode}: {g.size[0]}x{g.size[1]}, scale {g.scale:.4g}"
+        print(line)
+    try:
+        print(uncertainty_line(uncertainty_map(cal, size)))
+    except ValueError as exc:  # a calibration written by hand has no covariance
+        print(f"correction uncertainty: unknown, {exc}")
+    return EXIT_OK
 
 
 def _cmd_demo(args) -> int:
@@ -382,6 +484,37 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--strict", action="store_true", help="write no output when the input is truncated or corrupt")
     v.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
     v.set_defaults(func=_cmd_video)
+
+    n = sub.add_parser("info", help="describe a calibration file",
+                       description="Print a calibration's model, coefficients with their standard errors, fit, the "
+                                   "output geometry of each --mode and --what, and the correction's uncertainty "
+                                   "over the frame.")
+    n.add_argument("calibration", metavar="CALIB.json")
+    n.add_argument("--size", type=_size_arg, help="WIDTHxHEIGHT of the images to correct (default: the "
+                   "calibration's)")
+    n.set_defaults(func=_cmd_info)
+
+    m = sub.add_parser("maps", help="export the correction as maps for other tools (STMap, OpenCV, FFmpeg)",
+                       description="Write the correction of CALIB.json as maps for tools that take them, the "
+                                   "format picked by OUT's extension: .exr a Nuke-style STMap (float EXR; R, G = "
+                                   "the input UV, origin bottom-left; forward: undistorting, backward: "
+                                   "redistorting), .npz OpenCV float maps (map_x, map_y for cv2.remap), .pgm "
+                                   "FFmpeg remap maps (NAME_x.pgm and NAME_y.pgm, 16-bit, nearest pixel). "
+                                   "Files are written under temporary names and renamed.")
+    m.add_argument("-c", "--calibration", required=True, metavar="CALIB.json")
+    m.add_argument("-o", "--output", required=True, metavar="OUT")
+    m.add_argument("--direction", choices=["forward", "backward"], default="forward",
+                   help="forward (default): output pixel -> input position, the correction; backward: input "
+                        "pixel -> output position (STMap only)")
+    m.add_argument("--size", type=_size_arg, help="WIDTHxHEIGHT of the images to correct (default: the "
+                   "calibration's)")
+    m.add_argument("--mode", choices=["same", "full", "crop"], default="same",
+                   help="output geometry, as for correct")
+    m.add_argument("--what", choices=["all", "lens"], default="all",
+                   help="all: the full rectification; lens: remove only the radial part")
+    m.add_argument("--overwrite", action="store_true", help="replace existing map files")
+    m.add_argument("--quiet", action="store_true", help="no summary line")
+    m.set_defaults(func=_cmd_maps)
 
     d = sub.add_parser("demo", help="the whole job on built-in data: render, calibrate, correct a photo and a clip",
                        description="Render a compound-distorted line-grid photo and a scene, calibrate from the grid, "

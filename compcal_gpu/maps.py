@@ -1,7 +1,9 @@
-"""Exporting the correction as maps for other tools: OpenCV float maps and Nuke-style STMaps.
+"""Exporting the correction as maps for other tools: OpenCV float maps, Nuke-style STMaps and
+FFmpeg's remap maps.
 
 The correction itself never builds these (the kernels evaluate the map inline); they are for
-tools that only take maps: ``cv2.remap``, NPP, Nuke's STMap node, game engines.
+tools that only take maps: ``cv2.remap``, NPP, Nuke's STMap node, game engines, FFmpeg's ``remap``
+filter (``compcal maps`` writes each).
 """
 from __future__ import annotations
 
@@ -13,7 +15,12 @@ from ._io import atomic_output
 from .calibration import Calibration
 from .geometry import output_geometry
 
-__all__ = ["remap_maps", "stmap", "write_stmap"]
+__all__ = ["FFMPEG_OUTSIDE", "ffmpeg_maps", "remap_maps", "stmap", "write_ffmpeg_maps", "write_opencv_maps",
+           "write_stmap"]
+
+#: The value of an FFmpeg remap map that names no input pixel (the filter fills every value at or
+#: beyond the input's width or height).
+FFMPEG_OUTSIDE = 65535
 
 
 def _lens_only(cal: Calibration, what: str):
@@ -40,6 +47,16 @@ def _size(input_size):
     return w, h
 
 
+def _forward_field(cal: Calibration, input_size, output_size, mode, scale, origin, what):
+    """((Ho, Wo, 2) float64 input positions, -1 where the model has no image; (Ho, Wo) mask of the
+    others) for the output geometry these arguments give."""
+    model, params = _lens_only(cal, what)
+    geom = output_geometry(model, params, _size(input_size), output_size, mode, scale, origin)
+    d, ok = _forward_or_outside(model, params, _ideal_grid(geom))
+    wo, ho = geom.size
+    return d.reshape(ho, wo, 2), ok.reshape(ho, wo)
+
+
 def remap_maps(cal: Calibration, input_size, output_size=None, mode="same", scale=None, origin=None, what="all"):
     """``(map_x, map_y)``, each (Ho, Wo) float32, for ``cv2.remap(img, map_x, map_y, ...)``: the
     input position that each output pixel samples (computed in float64); -1 where the model has
@@ -50,11 +67,28 @@ def remap_maps(cal: Calibration, input_size, output_size=None, mode="same", scal
         input_size: (width, height) of the images to correct.
         output_size, mode, scale, origin, what: as for :func:`compcal_gpu.correct`.
     """
-    model, params = _lens_only(cal, what)
-    geom = output_geometry(model, params, _size(input_size), output_size, mode, scale, origin)
-    d, _ = _forward_or_outside(model, params, _ideal_grid(geom))
-    wo, ho = geom.size
-    return d[:, 0].reshape(ho, wo).astype(np.float32), d[:, 1].reshape(ho, wo).astype(np.float32)
+    d, _ = _forward_field(cal, input_size, output_size, mode, scale, origin, what)
+    return d[..., 0].astype(np.float32), d[..., 1].astype(np.float32)
+
+
+def ffmpeg_maps(cal: Calibration, input_size, output_size=None, mode="same", scale=None, origin=None, what="all"):
+    """``(xmap, ymap)``, each (Ho, Wo) uint16, for FFmpeg's ``remap`` filter, which samples the
+    nearest pixel: each output pixel's input position rounded to the nearest pixel centre, and
+    :data:`FFMPEG_OUTSIDE` in both maps where that pixel is outside the input or the model has no
+    image (the filter then writes its fill colour). Arguments as for :func:`remap_maps`; the input
+    may be at most 65535 pixels a side.
+    """
+    w, h = _size(input_size)
+    if max(w, h) >= FFMPEG_OUTSIDE:
+        raise ValueError(f"input_size must be below {FFMPEG_OUTSIDE} pixels a side for FFmpeg's 16-bit maps, "
+                         f"got {input_size!r}")
+    d, ok = _forward_field(cal, (w, h), output_size, mode, scale, origin, what)
+    ix = np.floor(d[..., 0] + 0.5)
+    iy = np.floor(d[..., 1] + 0.5)
+    inside = ok & (ix >= 0) & (ix <= w - 1) & (iy >= 0) & (iy <= h - 1)
+    xmap = np.where(inside, ix, FFMPEG_OUTSIDE).astype(np.uint16)
+    ymap = np.where(inside, iy, FFMPEG_OUTSIDE).astype(np.uint16)
+    return xmap, ymap
 
 
 def _forward_or_outside(model, params, ideal):
@@ -115,8 +149,7 @@ def write_stmap(path, cal: Calibration, input_size, direction="forward", **kw) -
     in ``.exr``."""
     import OpenImageIO as oiio
 
-    if os.path.splitext(os.fspath(path))[1].lower() != ".exr":
-        raise ValueError(f"{path}: an STMap is a float EXR; give a name ending in .exr")
+    _need_extension(path, ".exr", "an STMap is a float EXR")
 
     img = stmap(cal, input_size, direction, **kw)
     h, w = img.shape[:2]
@@ -128,3 +161,33 @@ def write_stmap(path, cal: Calibration, input_size, direction="forward", **kw) -
         spec.attribute("compression", "zip")
         if not (out.open(tmp, spec) and out.write_image(img) and out.close()):
             raise OSError(f"{path}: writing the STMap failed ({out.geterror()})")
+
+
+def _need_extension(path, ext, what):
+    if os.path.splitext(os.fspath(path))[1].lower() != ext:
+        raise ValueError(f"{path}: {what}; give a name ending in {ext}")
+
+
+def write_opencv_maps(path, cal: Calibration, input_size, **kw) -> None:
+    """Write :func:`remap_maps` to ``path`` (``.npz``, atomically): arrays ``map_x`` and ``map_y``
+    (Ho, Wo) float32 for ``cv2.remap``, ``input_size`` and ``output_size`` (width, height)."""
+    _need_extension(path, ".npz", "OpenCV maps are written as a NumPy .npz archive")
+    mx, my = remap_maps(cal, input_size, **kw)
+    with atomic_output(path, ".npz") as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, map_x=mx, map_y=my, input_size=np.array(_size(input_size)),
+                     output_size=np.array(mx.shape[::-1]))
+
+
+def write_ffmpeg_maps(path_x, path_y, cal: Calibration, input_size, **kw) -> None:
+    """Write :func:`ffmpeg_maps` as two 16-bit PGM files (atomically), for
+    ``ffmpeg -i IN -i X.pgm -i Y.pgm -lavfi remap OUT``."""
+    import cv2
+
+    for p in (path_x, path_y):
+        _need_extension(p, ".pgm", "FFmpeg's remap maps are written as 16-bit PGM images")
+    maps = ffmpeg_maps(cal, input_size, **kw)
+    for p, m in zip((path_x, path_y), maps):
+        with atomic_output(p, ".pgm") as tmp:
+            if not cv2.imwrite(tmp, m):
+                raise OSError(f"{p}: writing the map failed")

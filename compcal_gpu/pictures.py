@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["as_bgr", "draw_crosses", "side_by_side"]
+__all__ = ["as_bgr", "draw_crosses", "side_by_side", "uncertainty_picture"]
 
 
 def as_bgr(image) -> np.ndarray:
@@ -38,3 +38,62 @@ def side_by_side(a, b, labels, half=True) -> np.ndarray:
         cv2.putText(img, label, (12, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (0, 0, 255), 2, cv2.LINE_AA)
         pics.append(img)
     return np.concatenate(pics, axis=1)
+
+
+def _levels(lo: float, hi: float) -> list:
+    """The 1-2-5 series of values from ``lo`` to ``hi`` (px)."""
+    out = []
+    for e in range(int(np.floor(np.log10(lo))), int(np.ceil(np.log10(hi))) + 1):
+        out += [m * 10.0 ** e for m in (1, 2, 5) if lo <= m * 10.0 ** e <= hi]
+    return out
+
+
+def uncertainty_picture(background, umap, points=None) -> np.ndarray:
+    """A heat map of ``umap`` (:class:`~compcal_gpu.uncertainty.UncertaintyMap`) over the 8-bit
+    ``background`` (H, W) or (H, W, C) of the output frame's size: colour on a log scale over the
+    whole decades the map spans (at least one), contour lines labelled at 1-2-5 values (px), grey
+    where the model has no image, ``points`` (N, 2) as crosses (the grid's ideal points), a title
+    and a colour bar."""
+    import cv2
+
+    base = as_bgr(background)
+    h, w = base.shape[:2]
+    sig = cv2.resize(umap.sigma.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    known = np.isfinite(sig)
+    fin = umap.sigma[np.isfinite(umap.sigma)]
+    lo = np.floor(np.log10(max(float(fin.min()), 1e-12)))
+    hi = max(np.ceil(np.log10(max(float(fin.max()), 1e-12))), lo + 1)
+
+    def colour(values):
+        t = (np.log10(np.clip(values, 10 ** lo, 10 ** hi)) - lo) / (hi - lo)
+        return cv2.applyColorMap(np.round(255 * t).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
+
+    heat = colour(np.where(known, sig, 10 ** lo))
+    grey = cv2.cvtColor(cv2.cvtColor(base, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)
+    out = np.where(known[..., None], (0.45 * grey + 0.55 * heat).astype(np.uint8), (0.5 * grey + 64).astype(np.uint8))
+    for level in _levels(10 ** lo, 10 ** hi):
+        mask = (known & (sig >= level)).astype(np.uint8)
+        if not mask.any() or mask.all():
+            continue
+        contours, _ = cv2.findContours(mask, cv2.RETR_LIST, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(out, contours, -1, (255, 255, 255), 1, cv2.LINE_AA)
+        # the label at the contour's point farthest inside the frame (clear of the title and the colour bar)
+        c = max(contours, key=len)[:, 0, :]
+        room = np.min([c[:, 0], w - 90 - c[:, 0], c[:, 1] - 40, h - 10 - c[:, 1]], axis=0)
+        x, y = c[int(np.argmax(room))]
+        cv2.putText(out, f"{level:g}", (int(x) + 3, int(y) - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1,
+                    cv2.LINE_AA)
+    if points is not None:
+        draw_crosses(out, points, size=3, colour=(0, 0, 255))
+    cv2.putText(out, f"1-sigma correction uncertainty (px): median {umap.median:.3g}, centre {umap.centre:.3g}, "
+                f"max {umap.max:.3g}", (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    # the colour bar on the right edge, its top the map's top decade
+    bh, bw = max(40, h // 3), 14
+    y0, x0 = 30, w - bw - 48
+    if x0 > 0 and y0 + bh < h:
+        out[y0:y0 + bh, x0:x0 + bw] = colour(np.repeat(10 ** np.linspace(hi, lo, bh)[:, None], bw, axis=1))
+        for e in range(int(lo), int(hi) + 1):
+            ty = int(y0 + (hi - e) / (hi - lo) * (bh - 1))
+            cv2.putText(out, f"{10.0 ** e:g}", (x0 + bw + 3, ty + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                        (255, 255, 255), 1, cv2.LINE_AA)
+    return out

@@ -97,3 +97,112 @@ def test_calibrate_and_synth_keep_existing_files_unless_overwrite(tmp_path, caps
     assert f"{cal}: exists already; pass --overwrite" in capsys.readouterr().err and cal.read_bytes() == b"precious"
     assert main(["calibrate", str(img), "-o", str(cal), "--overwrite"]) == 0
     assert json.loads(cal.read_text())["format"] == "compcal/1"
+
+
+def _saved_calibration(tmp_path, w=48, h=36):
+    import numpy as np
+
+    from test_correct import random_calibration
+
+    cal = random_calibration(np.random.default_rng(7), "projective+k2", w, h)
+    path = tmp_path / "c.json"
+    cal.save(path)
+    return cal, path
+
+
+def test_maps_writes_each_format_by_its_extension(tmp_path, capsys):
+    import numpy as np
+    import OpenImageIO as oiio
+
+    import compcal_gpu as cc
+
+    cal, c = _saved_calibration(tmp_path)
+    assert main(["maps", "-c", str(c), "-o", str(tmp_path / "st.exr"), "--direction", "backward"]) == 0
+    assert "backward STMap for 48x36 inputs" in capsys.readouterr().err
+    inp = oiio.ImageInput.open(str(tmp_path / "st.exr"))
+    np.testing.assert_array_equal(inp.read_image("float"), cc.stmap(cal, (48, 36), "backward"))
+    inp.close()
+    # --size: the images to correct (here larger than the calibration's), with --mode and --what
+    assert main(["maps", "-c", str(c), "-o", str(tmp_path / "m.npz"), "--size", "64x40", "--mode", "full",
+                 "--what", "lens"]) == 0
+    with np.load(tmp_path / "m.npz") as z:
+        mx, my = cc.remap_maps(cal, (64, 40), mode="full", what="lens")
+        np.testing.assert_array_equal(z["map_x"], mx)
+        np.testing.assert_array_equal(z["map_y"], my)
+    assert main(["maps", "-c", str(c), "-o", str(tmp_path / "ff.pgm")]) == 0
+    err = capsys.readouterr().err
+    assert f"-i {tmp_path / 'ff_x.pgm'} -i {tmp_path / 'ff_y.pgm'} -lavfi" in err
+    for name, want in zip(("ff_x.pgm", "ff_y.pgm"), cc.ffmpeg_maps(cal, (48, 36))):
+        np.testing.assert_array_equal(cv2.imread(str(tmp_path / name), cv2.IMREAD_UNCHANGED), want)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.json", "ff_x.pgm", "ff_y.pgm", "m.npz", "st.exr"]
+
+
+def test_maps_refusals_are_one_line_and_write_nothing(tmp_path, capsys):
+    _, c = _saved_calibration(tmp_path)
+    cases = [(["-o", str(tmp_path / "m.png")], "m.png: the map format is picked by the extension: .exr (STMap), "
+              ".npz (OpenCV maps), .pgm (FFmpeg remap maps)"),
+             (["-o", str(tmp_path / "m.npz"), "--direction", "backward"],
+              "m.npz: --direction backward is written only as an STMap (.exr)")]
+    for args, msg in cases:
+        assert main(["maps", "-c", str(c), *args]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and err.count("\n") == 1, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.json"]
+    # an existing output (here one of FFmpeg's two) is kept unless --overwrite, and nothing is written
+    (tmp_path / "f_y.pgm").write_bytes(b"precious")
+    assert main(["maps", "-c", str(c), "-o", str(tmp_path / "f.pgm")]) == 2
+    assert f"{tmp_path / 'f_y.pgm'}: exists already; pass --overwrite" in capsys.readouterr().err
+    assert (tmp_path / "f_y.pgm").read_bytes() == b"precious" and not (tmp_path / "f_x.pgm").exists()
+    assert main(["maps", "-c", str(c), "-o", str(tmp_path / "f.pgm"), "--overwrite"]) == 0
+    assert cv2.imread(str(tmp_path / "f_y.pgm"), cv2.IMREAD_UNCHANGED).shape == (36, 48)
+    capsys.readouterr()
+    # a calibration file with NaN: its one line, no output
+    bad = tmp_path / "bad.json"
+    d = json.loads(c.read_text())
+    d["coefficients"]["k"] = float("nan")
+    bad.write_text(json.dumps(d))  # (json writes NaN)
+    assert main(["maps", "-c", str(bad), "-o", str(tmp_path / "n.exr")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"compcal: error: {bad}") and err.count("\n") == 1, err
+    assert not (tmp_path / "n.exr").exists()
+
+
+def test_calibrate_warns_where_the_fit_extrapolates_and_info_describes_the_file(tmp_path, capsys):
+    import numpy as np
+
+    import compcal_gpu as cc
+    from compcal_gpu.uncertainty import uncertainty_map
+
+    # a small chessboard (6x6 squares of 40 px) in the middle of a 960x720 photo of a wide lens
+    img, c = tmp_path / "b.png", tmp_path / "c.json"
+    assert main(["synth", str(img), "--target", "chessboard", "--cells", "3", "--size", "960x720", "--spacing", "40",
+                 "--noise", "2"]) == 0
+    capsys.readouterr()
+    assert main(["calibrate", str(img), "--target", "chessboard", "-o", str(c), "--model", "projective+k2"]) == 0
+    out, err = capsys.readouterr()
+    cal = cc.Calibration.load(c)
+    um = uncertainty_map(cal)
+    assert um.max > 1.0
+    x, y = um.max_at
+    assert (f"b.png: the correction is uncertain by up to {um.max:.2g} px (1 sigma) at ({x:.0f}, {y:.0f}), where the "
+            f"fit extrapolates beyond the grid") in err
+    assert f"median {um.median:.3g} px, max {um.max:.3g} px" in out
+    assert main(["info", str(c)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"{c}: model projective+k2, from b.png (sha256 ")
+    assert f"fitted to {cal.fit['n_points']} points" in out and "ideal frame 960x720" in out
+    for name, v in cal.coefficients.items():
+        assert f"{name:>3} = {v: .10g}  +- {cal.fit['stderr'][name]:.3g}" in out
+    assert f"max {um.max:.3g} px at ({x:.0f}, {y:.0f})" in out
+    assert "--what all on 960x720 images:" in out and "--mode crop:" in out
+    # --size: the images it will correct
+    assert main(["info", str(c), "--size", "480x360"]) == 0
+    assert "--what lens on 480x360 images:" in capsys.readouterr().out
+    # a calibration without its fit's covariance (written by hand): the rest, and "unknown"
+    d = json.loads(c.read_text())
+    del d["fit"]
+    (tmp_path / "hand.json").write_text(json.dumps(d))
+    assert main(["info", str(tmp_path / "hand.json")]) == 0
+    out = capsys.readouterr().out
+    assert "correction uncertainty: unknown, no fit covariance in the calibration" in out and "+-" not in out
+    assert np.isfinite(um.centre)

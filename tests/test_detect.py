@@ -361,12 +361,17 @@ def test_synth_then_calibrate_with_report(tmp_path):
     p = compcal("calibrate", str(img), "-o", str(out), "--report", str(tmp_path / "rep"), "--device", "cpu")
     assert p.returncode == 0, p.stderr
     assert "Table 3" in p.stdout
+    # the grid fills the frame: the correction is certain everywhere (no warning), the line says how much
+    assert "correction uncertainty (1 sigma, from the fit's covariance): " in p.stdout and "compcal: warning" not in p.stderr
     cal = cc.Calibration.load(out)
     assert cal.fit["rms"] < 0.1 and cal.source["name"] == "grid.png"
     assert sorted(f.name for f in (tmp_path / "rep").iterdir()) == ["before_after.png", "corrected.png", "detected.png",
-                                                                    "residuals.png", "summary.txt"]
-    assert "(labelled by compcal)" in (tmp_path / "rep" / "summary.txt").read_text()
+                                                                    "residuals.png", "summary.txt", "uncertainty.png"]
+    summary = (tmp_path / "rep" / "summary.txt").read_text()
+    assert "(labelled by compcal)" in summary and "at most within the grid's points" in summary
     import cv2
+
+    assert cv2.imread(str(tmp_path / "rep" / "uncertainty.png")).shape == (480, 640, 3)
 
     both = cv2.imread(str(tmp_path / "rep" / "before_after.png"))
     assert both.shape == (480, 1280, 3)  # full size up to 960 px wide
