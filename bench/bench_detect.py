@@ -1,6 +1,6 @@
 """Grid detection (issue 3): accuracy on rendered line grids, labelling over random renders, real
 photos and speed. Usage:
-python bench/bench_detect.py [--sections accuracy,hard_lines,chessboards,free_boards,labelling,real,speed]"""
+python bench/bench_detect.py [--sections accuracy,hard_lines,chessboards,free_boards,uncertainty,labelling,real,speed]"""
 from __future__ import annotations
 
 import argparse
@@ -50,9 +50,9 @@ def nearest_rms(points, truth):
     return float(np.sqrt(np.mean(d ** 2)))
 
 
-def match(det, r):
-    """(errors of the detected points, errors of the paper-style centroids, labelling offsets)
-    against the truth, matching by lattice index up to one constant offset."""
+def truth_index(det, r):
+    """(N,) index into the render's points of each detected point (-1: none), matching by lattice
+    index up to one constant offset."""
     lut = {(int(i), int(j)): k for k, (i, j) in enumerate(r.indices)}
     vis = r.points[r.visible]
     # the offset between our labels and the truth: from the detected point nearest the truth's
@@ -61,7 +61,13 @@ def match(det, r):
     offsets = r.indices[r.visible][near] - det.indices
     vals, counts = np.unique(offsets, axis=0, return_counts=True)
     off = vals[np.argmax(counts)]
-    k = np.array([lut.get((int(i + off[0]), int(j + off[1])), -1) for i, j in det.indices])
+    return np.array([lut.get((int(i + off[0]), int(j + off[1])), -1) for i, j in det.indices])
+
+
+def match(det, r):
+    """(errors of the detected points, errors of the paper-style centroids, labelling offsets)
+    against the truth, matching by lattice index up to one constant offset."""
+    k = truth_index(det, r)
     truth = r.points[np.maximum(k, 0)]
     err = np.hypot(*(det.points - truth).T)
     cen = np.hypot(*(det.centroids - truth).T)
@@ -177,6 +183,51 @@ def free_boards():
               f"{on:>4}/{int(r.visible.sum()):<4} {wrong} wrong, rms {rms:.4f} px, {dt * 1e3:5.0f} ms   cv2 SB: "
               f"{cv or 'needs a whole board'}", flush=True)
     print(f"mean share found {tot[0] / 16:.4f}, mislabelled {int(tot[1])}, mean rms {tot[2] / 16:.4f} px")
+
+
+def uncertainty():
+    """The predicted uncertainty of the correction against its actual error on renders of known
+    distortion: each detection fitted against the render's own ideal points (the truth's frame), the
+    error |d_fit(x) - d_true(x)| and the predicted 1-sigma (worst direction) on a 32x32 grid of the
+    frame, inside and outside the hull of the grid's points."""
+    import cv2
+
+    from compcal_gpu.uncertainty import position_sigma
+
+    print("Uncertainty, rendered 1280x960 (supersample 3, noise 3, blur 1): actual error / predicted sigma over a "
+          "32x32 grid of the frame (for a Gaussian error: median about 0.7-1.2, 95th percentile about 2-2.5)")
+    rng = np.random.default_rng(21)
+    xs, ys = np.meshgrid(np.linspace(0, 1279, 32), np.linspace(0, 959, 32))
+    grid = np.column_stack([xs.ravel(), ys.ravel()])
+    cases = [("lines", 40.0, (-4, 4, -3, 3)), ("lines", 40.0, (-7, 7, -5, 5)), ("lines", 40.0, None),
+             ("chessboard", 50.0, (-3, 3, -2, 2)), ("chessboard", 50.0, (-6, 6, -4, 4)), ("chessboard", 50.0, None),
+             ("dots", 50.0, (-4, 4, -3, 3)), ("dots", 50.0, (-10, 10, -7, 7))]
+    for t, (target, spacing, extent) in enumerate(cases * 2):
+        model = "projective" if t < len(cases) else "projective+k2"
+        truth = random_cal(rng, 1280, 960)
+        r = render(truth, RenderSpec(target, (1280, 960), spacing, extent=extent, supersample=3, noise=3, blur=1,
+                                     seed=t))
+        try:
+            det = detect(r.image, target)
+        except DetectionError as exc:
+            print(f"  {target} {extent}: none found ({exc})")
+            continue
+        k = truth_index(det, r)
+        ok = (k >= 0) & (np.hypot(*(det.points - r.points[np.maximum(k, 0)]).T) < 0.5 * spacing)
+        res = cc.fit(r.ideal[k[ok]], det.points[ok], image_size=(1280, 960), model=model)
+        fit = cc.Calibration.from_fit(res, (1280, 960))
+        err = np.hypot(*(fit.distort(grid) - truth.distort(grid)).T)
+        sig = position_sigma(fit, grid)
+        hull = cv2.convexHull(r.ideal[k[ok]].astype(np.float32))
+        inside = np.array([cv2.pointPolygonTest(hull, (float(x), float(y)), False) >= 0 for x, y in grid])
+        z = err / sig
+        parts = []
+        for name, m in (("inside", inside), ("outside", ~inside)):
+            if m.any():
+                parts.append(f"{name} {int(m.sum()):>4}: error max {err[m].max():7.3f} px, sigma max {sig[m].max():7.3f}"
+                             f" px, ratio median {np.median(z[m]):5.2f} 95th {np.percentile(z[m], 95):5.2f}")
+        print(f"  {target:<10} {str(extent or 'whole frame'):<16} {model:<13} {int(ok.sum()):>4} points: "
+              + "; ".join(parts), flush=True)
 
 
 def labelling(n=300):
