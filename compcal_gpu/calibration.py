@@ -192,6 +192,46 @@ class Calibration:
             at = self.distort(pts)
         return float(1.0 - (self._in_photo(at) & has_image(self.model, self.params, pts)).mean())
 
+    def describe(self, size=None) -> dict:
+        """What ``compcal info`` prints, as a JSON-ready dict: model, source, fit statistics,
+        ideal frame, coefficients and their standard errors, the radial part's valid radius (None:
+        everywhere), and for images of ``size`` (width, height; default the calibration's) under
+        ``--what all`` and ``lens``: the empty and folded fractions of the frame and the output
+        geometry of ``--mode full`` and ``crop``; the correction's uncertainty
+        (:func:`compcal_gpu.uncertainty.uncertainty_map`; None where the file has no covariance)
+        and its one-line summary."""
+        from .calibrate import uncertainty_line
+        from .geometry import output_geometry
+        from .uncertainty import uncertainty_map
+
+        w, h = (int(v) for v in (size if size is not None else self.size))
+        fit = {k: self.fit[k] for k in ("rms", "max", "n_points", "sigma", "success", "message", "iterations")
+               if k in (self.fit or {})}
+        err = (self.fit or {}).get("stderr")
+        d = {"model": self.model.name, "source": self.source, "fit": fit,
+             "ideal": {"size": list(self.size), "spacing": self.spacing, "origin": list(self.origin)},
+             "coefficients": self.coefficients, "stderr": err if isinstance(err, dict) else None}
+        if self.model.has_radial:
+            r = self.valid_radius
+            d["valid_radius"] = r if math.isfinite(r) else None
+        d["input_size"] = [w, h]
+        d["what"] = {}
+        for what in ("all", "lens"):
+            used = self.lens_only() if what == "lens" else self
+            g = {"empty_fraction": used.empty_fraction((w, h)), "folded_fraction": used.folded_fraction((w, h))}
+            for mode in ("full", "crop"):
+                geo = output_geometry(used.model, used.params, (w, h), None, mode)
+                g[mode] = {"size": list(geo.size), "scale": geo.scale, "origin": list(geo.origin)}
+            d["what"][what] = g
+        try:
+            um = uncertainty_map(self, (w, h))
+        except ValueError as exc:  # no covariance: a calibration written by hand
+            d["uncertainty"], d["uncertainty_line"] = None, f"correction uncertainty: unknown, {exc}"
+        else:
+            d["uncertainty"] = {"centre": um.centre, "median": um.median, "max": um.max, "max_at": list(um.max_at)}
+            d["uncertainty_line"] = uncertainty_line(um)
+        return d
+
     def _in_photo(self, at) -> np.ndarray:
         """(N,) bool: which distorted positions (N, 2) fall inside the photo (``self.size``)."""
         iw, ih = self.size

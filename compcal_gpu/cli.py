@@ -306,42 +306,40 @@ def _cmd_maps(args) -> int:
 
 
 def _cmd_info(args) -> int:
-    import numpy as np
+    import json
 
-    from .calibrate import uncertainty_line
     from .calibration import Calibration
-    from .geometry import output_geometry
-    from .uncertainty import uncertainty_map
 
     cal = Calibration.load(args.calibration)
-    size = args.size or cal.size
-    fit, src = cal.fit or {}, cal.source or {}
+    d = cal.describe(args.size)
+    if args.json:
+        print(json.dumps({"file": args.calibration, **d}, indent=2))
+        return EXIT_OK
+    fit, src = d["fit"], d["source"]
     where = f", from {src.get('name')} (sha256 {str(src.get('sha256', ''))[:16]}...)" if src else ""
-    pts = f"; fitted to {fit.get('n_points', '?')} points: rms {fit['rms']:.4g} px, max {fit['max']:.4g} px" if {"rms", "max"} <= set(fit) else ""
-    print(f"{args.calibration}: model {cal.model.name}{where}{pts}")
-    spacing = f"grid spacing {cal.spacing:.4g} px, " if cal.spacing else ""
-    print(f"ideal frame {cal.size[0]}x{cal.size[1]}, {spacing}lattice index (0, 0) at "
-          f"({cal.origin[0]:.6g}, {cal.origin[1]:.6g})")
-    err = fit.get("stderr", {}) if isinstance(fit.get("stderr"), dict) else {}
+    pts = (f"; fitted to {fit.get('n_points', '?')} points: rms {fit['rms']:.4g} px, max {fit['max']:.4g} px"
+           if {"rms", "max"} <= set(fit) else "")
+    print(f"{args.calibration}: model {d['model']}{where}{pts}")
+    ideal = d["ideal"]
+    spacing = f"grid spacing {ideal['spacing']:.4g} px, " if ideal["spacing"] else ""
+    print(f"ideal frame {ideal['size'][0]}x{ideal['size'][1]}, {spacing}lattice index (0, 0) at "
+          f"({ideal['origin'][0]:.6g}, {ideal['origin'][1]:.6g})")
+    err = d["stderr"] or {}
     print("coefficients" + (" (+- 1 sigma)" if err else "") + ":")
-    for name, v in cal.coefficients.items():
+    for name, v in d["coefficients"].items():
         print(f"  {name:>3} = {v: .10g}" + (f"  +- {err[name]:.3g}" if name in err else ""))
-    if cal.model.has_radial:
-        r = cal.valid_radius
-        print("radial part: " + (f"undistortion defined within {r:.6g} px of (xc, yc)" if np.isfinite(r) else
+    if "valid_radius" in d:
+        r = d["valid_radius"]
+        print("radial part: " + (f"undistortion defined within {r:.6g} px of (xc, yc)" if r is not None else
                                  "undistortion defined everywhere (the radial factor does not turn back)"))
-    for what in ("all", "lens"):
-        used = cal.lens_only() if what == "lens" else cal
-        line = (f"--what {what} on {size[0]}x{size[1]} images: {100 * used.empty_fraction(size):.1f} % of the frame "
-                f"empty, folds over {100 * used.folded_fraction(size):.2g} %")
+    w, h = d["input_size"]
+    for what, g in d["what"].items():
+        line = (f"--what {what} on {w}x{h} images: {100 * g['empty_fraction']:.1f} % of the frame empty, folds over "
+                f"{100 * g['folded_fraction']:.2g} %")
         for mode in ("full", "crop"):
-            g = output_geometry(used.model, used.params, size, None, mode)
-            line += f"; --mode {mode}: {g.size[0]}x{g.size[1]}, scale {g.scale:.4g}"
+            line += f"; --mode {mode}: {g[mode]['size'][0]}x{g[mode]['size'][1]}, scale {g[mode]['scale']:.4g}"
         print(line)
-    try:
-        print(uncertainty_line(uncertainty_map(cal, size)))
-    except ValueError as exc:  # a calibration written by hand has no covariance
-        print(f"correction uncertainty: unknown, {exc}")
+    print(d["uncertainty_line"])
     return EXIT_OK
 
 
@@ -492,6 +490,8 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("calibration", metavar="CALIB.json")
     n.add_argument("--size", type=_size_arg, help="WIDTHxHEIGHT of the images to correct (default: the "
                    "calibration's)")
+    n.add_argument("--json", action="store_true", help="print the same as one JSON object (for scripts: e.g. "
+                   "refuse a calibration whose uncertainty max exceeds a limit)")
     n.set_defaults(func=_cmd_info)
 
     m = sub.add_parser("maps", help="export the correction as maps for other tools (STMap, OpenCV, FFmpeg)",

@@ -5,6 +5,7 @@ import sys
 import tempfile
 
 import cv2
+import pytest
 
 from compcal_gpu.cli import main
 
@@ -198,6 +199,14 @@ def test_calibrate_warns_where_the_fit_extrapolates_and_info_describes_the_file(
     # --size: the images it will correct
     assert main(["info", str(c), "--size", "480x360"]) == 0
     assert "--what lens on 480x360 images:" in capsys.readouterr().out
+    # --json: the same facts for scripts
+    assert main(["info", str(c), "--json"]) == 0
+    j = json.loads(capsys.readouterr().out)
+    assert j["file"] == str(c) and j["model"] == "projective+k2" and j["fit"]["n_points"] == cal.fit["n_points"]
+    assert j["coefficients"] == pytest.approx(cal.coefficients, rel=1e-12) and j["stderr"] == cal.fit["stderr"]
+    assert j["uncertainty"]["max"] == pytest.approx(um.max) and j["uncertainty"]["max_at"] == [x, y]
+    assert j["what"]["all"]["empty_fraction"] == pytest.approx(cal.empty_fraction())
+    assert j["what"]["lens"]["crop"]["size"] == [960, 720] and j["input_size"] == [960, 720]
     # a calibration without its fit's covariance (written by hand): the rest, and "unknown"
     d = json.loads(c.read_text())
     del d["fit"]
@@ -205,4 +214,7 @@ def test_calibrate_warns_where_the_fit_extrapolates_and_info_describes_the_file(
     assert main(["info", str(tmp_path / "hand.json")]) == 0
     out = capsys.readouterr().out
     assert "correction uncertainty: unknown, no fit covariance in the calibration" in out and "+-" not in out
+    assert main(["info", str(tmp_path / "hand.json"), "--json"]) == 0
+    j = json.loads(capsys.readouterr().out)
+    assert j["uncertainty"] is None and j["stderr"] is None and j["fit"] == {}
     assert np.isfinite(um.centre)
