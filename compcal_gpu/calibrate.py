@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -12,8 +12,8 @@ from .detect import TARGETS, Detection, DetectionError, detect, grey_levels
 from .fitting import FitResult, fit
 from .pictures import as_bgr, draw_crosses, side_by_side, uncertainty_picture
 
-__all__ = ["CalibrationRun", "auto_model", "calibrate_detection", "calibrate_image", "dot_centre_bias", "read_image",
-           "table3", "write_report"]
+__all__ = ["CalibrationRun", "auto_model", "calibrate_detection", "calibrate_image", "calibrate_images",
+           "dot_centre_bias", "read_image", "table3", "write_report"]
 
 #: Fit / bias-correction rounds for dot grids (the bias changes little once the model is close).
 DOT_ROUNDS = 3
@@ -48,9 +48,10 @@ class CalibrationRun:
 
     calibration: Calibration
     fit: FitResult
-    detection: Detection
+    detection: Detection  # (of the first photo, with several)
     ideal: np.ndarray  # (N, 2) ideal points of the detected ones
-    table3: dict
+    table3: dict  # (over every photo's points, with several)
+    views: list = field(default_factory=list)  # several photos: (path, Detection, (N_m, 2) ideal points) each
 
 
 def table3(ideal, observed, cal: Calibration) -> dict:
@@ -150,6 +151,71 @@ def calibrate_image(path, target="lines", grid=None, spacing=None, model="projec
     return max(good, key=lambda r: len(r.detection.points)) if good else min(runs, key=lambda r: r.fit.rms)
 
 
+def calibrate_images(paths, target="lines", grid=None, spacing=None, model="projective") -> CalibrationRun:
+    """One calibration from several photos of the same grid moved about on the plane the camera
+    looks at (:mod:`compcal_gpu.views`): each photo detected (``target`` as for
+    :func:`calibrate_image`, ``"auto"`` choosing per photo), the ideal frame the first photo's
+    (its spacing near the centre, or ``spacing``; its lattice index (0, 0) at the image centre),
+    the model (one of :data:`~compcal_gpu.views.VIEW_MODELS`, or ``"auto"``: ``projective+k2``
+    where its k2 is at least :data:`AUTO_K2_T` standard errors from zero) fitted to every photo's
+    points with each further grid's placement. The calibration's ``fit["views"]`` lists each
+    photo (name, sha256, points, rms, placement).
+
+    Raises:
+        ValueError (DetectionError included): fewer than two photos, a photo unreadable or without
+            a grid (named), photos of different sizes, or no fit.
+    """
+    from .calibration import file_sha256
+    from .views import VIEW_MODELS, fit_views, place
+
+    paths = list(paths)
+    if len(paths) < 2:
+        raise ValueError(f"paths must name at least two photos, got {len(paths)}")
+    if model not in VIEW_MODELS + ("auto",):
+        raise ValueError(f"model must be one of {VIEW_MODELS + ('auto',)} for several photos, got {model!r}")
+    dets = []
+    for p in paths:
+        det = calibrate_image(p, target, grid, spacing).detection if target == "auto" else None
+        if det is None:
+            img = read_image(p)
+            try:
+                det = detect(img, target, grid=grid)
+            except ValueError as exc:
+                raise type(exc)(f"{p}: {exc}") from None
+        if dets and det.image_size != dets[0].image_size:
+            raise ValueError(f"{p}: {det.image_size[0]}x{det.image_size[1]}, but {paths[0]} is "
+                             f"{dets[0].image_size[0]}x{dets[0].image_size[1]}: the photos must come from one camera")
+        dets.append(det)
+    w, h = dets[0].image_size
+    s = float(spacing) if spacing is not None else _local_spacing(dets[0])
+    if not (np.isfinite(s) and s > 0):
+        raise ValueError(f"spacing must be positive, got {spacing!r}")
+    origin = ((w - 1) / 2.0, (h - 1) / 2.0)
+    lattice = [d.indices * s for d in dets]
+    observed = [d.points for d in dets]
+    dots = all(d.target == "dots" and np.isfinite(d.radius) for d in dets)
+    for r in range(DOT_ROUNDS if dots else 1):
+        if model == "auto":
+            ext = fit_views(lattice, observed, "projective+k2", origin=origin, image_size=(w, h))
+            se = float(ext.fit.stderr[-1])
+            k2_ok = ext.fit.success and se > 0 and abs(float(ext.fit.params[-1])) >= AUTO_K2_T * se
+            vf = ext if k2_ok else fit_views(lattice, observed, "projective", origin=origin, image_size=(w, h))
+        else:
+            vf = fit_views(lattice, observed, model, origin=origin, image_size=(w, h))
+        if not vf.fit.success:
+            raise ValueError(f"{', '.join(map(str, paths))}: the joint fit did not converge ({vf.fit.message})")
+        cal = Calibration.from_fit(vf.fit, (w, h), s, origin, source_path=paths[0])
+        ideal = [place(q, po, origin) for q, po in zip(lattice, vf.poses)]
+        if r + 1 < (DOT_ROUNDS if dots else 1):
+            observed = [d.points - dot_centre_bias(cal, i, d.radius * s / d.spacing) for d, i in zip(dets, ideal)]
+    dets = [replace(d, points=o) for d, o in zip(dets, observed)] if dots else dets
+    cal.fit["views"] = [{"name": os.path.basename(str(p)), "sha256": file_sha256(p), "n_points": int(n),
+                         "rms": float(e), "pose": [float(v) for v in po]}
+                        for p, n, e, po in zip(paths, vf.view_points, vf.view_rms, vf.poses)]
+    t3 = table3(np.vstack(ideal), np.vstack([d.points for d in dets]), cal)
+    return CalibrationRun(cal, vf.fit, dets[0], ideal[0], t3, list(zip(paths, dets, ideal)))
+
+
 def calibrate_detection(det: Detection, model="projective", spacing=None, source_path=None) -> CalibrationRun:
     """Fit ``model`` (a model name, or ``"auto"``: :func:`auto_model` chooses from the points) to
     a detection, so that one detection can be fitted with several models.
@@ -209,7 +275,8 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     """Pictures and a summary: detected points with labels, magnified residual vectors, the
     corrected preview, before and after side by side (the after with the ideal lattice's points as
     crosses, where the corrected grid's points should sit), the correction's uncertainty over the
-    frame (:mod:`compcal_gpu.uncertainty`) and ``summary.txt``. Returns the paths written (each
+    frame (:mod:`compcal_gpu.uncertainty`), with several photos where each photo's grid lay
+    (``coverage.png``, on the first) and ``summary.txt``. Returns the paths written (each
     atomically)."""
     import cv2
 
@@ -240,6 +307,7 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     check = draw_crosses(as_bgr(corrected), run.ideal, size=max(3, int(0.15 * run.calibration.spacing)))
     t3 = run.table3
     umap = uncertainty_map(run.calibration)
+    every = np.vstack([v[2] for v in run.views]) if run.views else run.ideal
     summary = "\n".join([
         f"source: {run.calibration.source['name']} (sha256 {run.calibration.source['sha256'][:16]}...)",
         f"target: {det.target}, points: {len(det.points)} labelled of {len(det.candidates)} candidates "
@@ -249,13 +317,26 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
         "Table 3 (px): distorted mean {distorted_mean:.3f} max {distorted_max:.3f}; corrected mean "
         "{corrected_mean:.3f} max {corrected_max:.3f}; ratio of calibration mean {ratio_mean:.2f} % "
         "max {ratio_max:.2f} %".format(**t3),
-        uncertainty_line(umap, run.ideal),
+        uncertainty_line(umap, every)] + [
+        f"photo {k}: {os.path.basename(str(p))}, {len(d.points)} points, rms {v['rms']:.4f} px, grid placed at "
+        f"a {v['pose'][0]:.5f} b {v['pose'][1]:.5f} t ({v['pose'][2]:.2f}, {v['pose'][3]:.2f}) px"
+        for k, ((p, d, _), v) in enumerate(zip(run.views, run.calibration.fit.get("views", [])), start=1)] + [
         "", res.summary(), ""])
     paths = []
     pics = (("detected.png", overlay), ("residuals.png", resid), ("corrected.png", corrected),
             ("before_after.png", side_by_side(base, check, ("before", "after (+ ideal grid)"),
                                               half=base.shape[1] > 960)),
-            ("uncertainty.png", uncertainty_picture(corrected, umap, run.ideal)))
+            ("uncertainty.png", uncertainty_picture(corrected, umap, every)))
+    if run.views:  # where each photo's grid lay, drawn on the first photo
+        cover = base.copy()
+        colours = ((0, 0, 255), (0, 200, 0), (255, 80, 0), (0, 200, 255), (255, 0, 255), (255, 255, 0))
+        for k, (_, d, _) in enumerate(run.views):
+            c = colours[k % len(colours)]
+            for q in d.points:
+                cv2.circle(cover, tuple(int(round(v * 16)) for v in q), 3 * 16, c, 1, cv2.LINE_AA, 4)
+            cv2.putText(cover, f"photo {k + 1}: {len(d.points)} points", (10, 20 + 18 * k), cv2.FONT_HERSHEY_SIMPLEX,
+                        0.5, c, 1, cv2.LINE_AA)
+        pics += (("coverage.png", cover),)
     for name, pic in pics:
         path = os.path.join(out_dir, name)
         atomic_imwrite(path, pic)

@@ -111,7 +111,7 @@ def _warn_fit(run, image, target) -> None:
     target = run.detection.target if target == "auto" else target
     if r.rms > FIT_RMS_WARN:
         others = ", ".join(t for t in ("lines", "chessboard", "dots") if t != target)
-        print(f"compcal: warning: {image}: the fit's rms is {r.rms:.2f} px over {len(run.detection.points)} points "
+        print(f"compcal: warning: {image}: the fit's rms is {r.rms:.2f} px over {r.n_points} points "
               f"(a {target} target in focus fits to a few tenths of a pixel at most): the calibration is saved but "
               f"suspect; check that the target is {target} (else --target {others.replace(', ', ' or ')}) and look "
               f"at the detected points (--report DIR), or try --model projective+k2", file=sys.stderr)
@@ -132,35 +132,46 @@ def _warn_uncertain(umap, name) -> None:
 
 
 def _cmd_calibrate(args) -> int:
-    from .calibrate import calibrate_image, uncertainty_line, write_report
+    import numpy as np
+
+    from .calibrate import calibrate_image, calibrate_images, uncertainty_line, write_report
     from .uncertainty import uncertainty_map
 
     _file_arg(args.output, "calibration")
     _new_file(args.output, args.overwrite)
     _folder_arg(args.report)
-    run = calibrate_image(args.image, args.target, args.grid, args.spacing, args.model)
-    _warn_fold(run.calibration, args.image)
-    _warn_fit(run, args.image, args.target)
+    name = ", ".join(args.image)
+    if len(args.image) > 1:
+        run = calibrate_images(args.image, args.target, args.grid, args.spacing, args.model)
+    else:
+        run = calibrate_image(args.image[0], args.target, args.grid, args.spacing, args.model)
+    _warn_fold(run.calibration, name)
+    _warn_fit(run, name, args.target)
     _parent(args.output)
     run.calibration.save(args.output)
     r, t3 = run.fit, run.table3
     found = f" of a {run.detection.target} target" if args.target == "auto" else ""
-    print(f"{args.image}: {len(run.detection.points)} points{found}, model {r.model.name}, rms {r.rms:.4f} px, "
+    if run.views:
+        per = ", ".join(f"{v['n_points']} ({v['rms']:.3f} px)" for v in run.calibration.fit["views"])
+        found += f" in {len(run.views)} photos: {per}"
+    print(f"{name}: {r.n_points} points{found}, model {r.model.name}, rms {r.rms:.4f} px, "
           f"max {r.max:.4f} px -> {args.output}")
     print("Table 3: distorted mean {distorted_mean:.3f} / max {distorted_max:.3f} px; corrected mean "
           "{corrected_mean:.3f} / max {corrected_max:.3f} px; ratio {ratio_mean:.2f} % / {ratio_max:.2f} %".format(**t3))
     umap = uncertainty_map(run.calibration)
-    print(uncertainty_line(umap, run.ideal))
-    _warn_uncertain(umap, args.image)
+    print(uncertainty_line(umap, np.vstack([v[2] for v in run.views]) if run.views else run.ideal))
+    _warn_uncertain(umap, name)
     if args.report:
         from .calibrate import read_image
 
-        paths = write_report(run, read_image(args.image), args.report, device=args.device)
+        paths = write_report(run, read_image(args.image[0]), args.report, device=args.device)
         print(f"report: {', '.join(paths)}")
     return EXIT_OK
 
 
 def _cmd_synth(args) -> int:
+    import numpy as np
+
     from ._io import atomic_imwrite, atomic_write_bytes
     from .calibration import Calibration
     from .models import MODELS
@@ -175,7 +186,15 @@ def _cmd_synth(args) -> int:
         params = camera_distortion(m, w, h, args.seed if args.distortion == "random" else None)
     cal = Calibration(m, params, (w, h))
     crop = tuple(int(v) for v in args.crop.split(",")) if args.crop else None
-    spec = RenderSpec(args.target, (w, h), args.spacing, line_width=args.line_width, blur=args.blur,
+    at = None
+    if args.at:
+        try:
+            at = tuple(float(v) for v in args.at.split(","))
+        except ValueError:
+            at = ()
+        if len(at) != 2 or not all(np.isfinite(at)):
+            raise ValueError(f"--at must be X,Y (two numbers, ideal px), got {args.at!r}")
+    spec = RenderSpec(args.target, (w, h), args.spacing, origin=at, line_width=args.line_width, blur=args.blur,
                       noise=args.noise, light=args.light, jpeg=args.jpeg, crop=crop, seed=args.seed,
                       supersample=args.supersample,
                       extent=None if args.target == "lines" or args.cells == 0 else
@@ -378,8 +397,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("calibrate", help="detect a grid target in a photo and fit the distortion",
                        description="Detect a line grid, chessboard or dot grid in IMAGE, fit the model and write "
-                                   "the calibration file. Exit 2 with a one-line reason when no grid is found.")
-    c.add_argument("image")
+                                   "the calibration file. Several IMAGEs: photos of one grid moved about on the "
+                                   "plane a fixed camera looks at, fitted together (the first photo's grid sets "
+                                   "the ideal frame). Exit 2 with a one-line reason when no grid is found.")
+    c.add_argument("image", nargs="+", metavar="IMAGE")
     c.add_argument("--target", choices=["lines", "chessboard", "dots", "auto"], default="lines",
                    help="the target photographed (default lines, the paper's); auto: each is tried and the one "
                         "that fits most points within 0.5 px rms is kept")
@@ -410,6 +431,9 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--line-width", type=float, default=3.0)
     y.add_argument("--cells", type=int, default=8, help="half-extent of chessboards and dot grids, in cells (0: running off "
                    "every edge of the photo, as line grids do)")
+    y.add_argument("--at", metavar="X,Y", help="ideal position of the grid's lattice index (0, 0) (default: the image "
+                   "centre): with --cells, photos of one small grid moved about the plane, for calibrate with several "
+                   "photos")
     y.add_argument("--model", choices=FIT_MODELS, default="projective")
     y.add_argument("--distortion", choices=["preset", "random", "none"], default="preset")
     y.add_argument("--seed", type=int, default=0)

@@ -385,6 +385,20 @@ def fit(ideal, observed, model="projective", *, method="lm", center=None, image_
     return _finish(prob, model, best[1].params, stages, best[1], best[2])
 
 
+def covariance(jac, r):
+    """``(sigma^2 (J^T J)^-1, its rank, sigma^2)`` for the Jacobian ``jac`` (M, P) and residual
+    ``r`` (M,) at a least-squares solution, ``sigma^2 = r.r / (M - P)`` (NaN without spare
+    residuals); column-scaled, through an SVD, a pseudo-inverse where ``jac`` is rank deficient."""
+    m, p = jac.shape
+    sigma2 = float(r @ r) / (m - p) if m > p else np.nan
+    norms = np.sqrt(np.einsum("ij,ij->j", jac, jac))
+    d = np.where(norms > 0, norms, 1.0)
+    u, s, vt = np.linalg.svd(jac / d, full_matrices=False)
+    keep = s > 1e-12 * s[0] if s.size else s
+    s_inv2 = np.where(keep, 1.0 / np.where(keep, s, 1.0) ** 2, 0.0)
+    return (vt.T * s_inv2) @ vt / np.outer(d, d) * sigma2, int(np.count_nonzero(keep)), sigma2
+
+
 def _finish(prob: _Problem, model: Model, params, stages, last: StageResult, start: str) -> FitResult:
     ideal, observed = prob.ideal, prob.observed
     r, jac = model.residual_jacobian(params, ideal, observed)
@@ -392,17 +406,10 @@ def _finish(prob: _Problem, model: Model, params, stages, last: StageResult, sta
     dist = np.hypot(r[0::2], r[1::2])
     ok = bool(last.success and np.all(np.isfinite(params)) and np.all(np.isfinite(r)))
     message = last.message if np.all(np.isfinite(params)) else "non-finite parameters"
-    dof = 2 * n - model.n_params
-    sigma2 = float(r @ r) / dof if dof > 0 else np.nan
-    norms = np.sqrt(np.einsum("ij,ij->j", jac, jac))
-    d = np.where(norms > 0, norms, 1.0)
-    u, s, vt = np.linalg.svd(jac / d, full_matrices=False)
-    keep = s > 1e-12 * s[0] if s.size else s
-    s_inv2 = np.where(keep, 1.0 / np.where(keep, s, 1.0) ** 2, 0.0)
-    cov = (vt.T * s_inv2) @ vt / np.outer(d, d) * sigma2
+    cov, rank, sigma2 = covariance(jac, r)
     return FitResult(
         model=model, params=np.asarray(params, dtype=np.float64), success=ok, message=message,
         rms=float(np.sqrt(np.mean(dist ** 2))), max=float(dist.max()), cost=0.5 * float(r @ r),
         n_points=n, iterations=last.iterations, nfev=prob.nfev, residuals=r.reshape(n, 2),
-        covariance=cov, covariance_rank=int(np.count_nonzero(keep)), sigma=float(np.sqrt(sigma2)),
+        covariance=cov, covariance_rank=rank, sigma=float(np.sqrt(sigma2)),
         stages=stages, start=start)

@@ -218,3 +218,37 @@ def test_calibrate_warns_where_the_fit_extrapolates_and_info_describes_the_file(
     j = json.loads(capsys.readouterr().out)
     assert j["uncertainty"] is None and j["stderr"] is None and j["fit"] == {}
     assert np.isfinite(um.centre)
+
+
+def test_calibrate_from_several_photos_of_a_small_grid(tmp_path, capsys):
+    import compcal_gpu as cc
+
+    paths = []
+    for k, at in enumerate(["479.5,359.5", "200,150", "760,150", "200,570", "760,570"]):
+        paths.append(str(tmp_path / f"p{k}.png"))
+        assert main(["synth", paths[-1], "--target", "chessboard", "--cells", "3", "--size", "960x720", "--spacing",
+                     "40", "--at", at, "--noise", "2", "--model", "projective+k2"]) == 0
+    capsys.readouterr()
+    c = tmp_path / "c.json"
+    assert main(["calibrate", *paths, "--target", "chessboard", "--model", "projective+k2", "-o", str(c), "--report",
+                 str(tmp_path / "rep")]) == 0
+    out, err = capsys.readouterr()
+    cal = cc.Calibration.load(c)
+    per = ", ".join(f"{v['n_points']} ({v['rms']:.3f} px)" for v in cal.fit["views"])
+    assert f"{', '.join(paths)}: {cal.fit['n_points']} points in 5 photos: {per}, model projective+k2" in out
+    assert "compcal: warning" not in err and (tmp_path / "rep" / "coverage.png").exists()
+    assert all(v["n_points"] >= 15 for v in cal.fit["views"])
+    assert len(cal.fit["views"]) == 5 and cc.uncertainty_map(cal).max < 0.5
+    # the first photo alone: warned
+    assert main(["calibrate", paths[0], "--target", "chessboard", "--model", "projective+k2", "-o",
+                 str(tmp_path / "one.json")]) == 0
+    assert "the correction is uncertain by up to" in capsys.readouterr().err
+    # refusals: one line, exit 2, no calibration written
+    for args, msg in ((["--model", "paper"], "model must be one of ('projective', 'projective+k2', "
+                        "'projective+k2+k3', 'auto') for several photos, got 'paper'"),):
+        assert main(["calibrate", *paths[:2], "--target", "chessboard", "-o", str(tmp_path / "x.json"), *args]) == 2
+        e = capsys.readouterr().err
+        assert msg in e and e.count("\n") == 1, e
+    assert not (tmp_path / "x.json").exists()
+    assert main(["synth", str(tmp_path / "bad.png"), "--at", "1,2,3"]) == 2
+    assert "--at must be X,Y (two numbers, ideal px), got '1,2,3'" in capsys.readouterr().err

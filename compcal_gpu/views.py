@@ -1,0 +1,205 @@
+"""One calibration from several photos of a grid moved about on the same plane.
+
+A fixed camera looking at a plane (a conveyor, a table, a reader's platen) and a printed grid
+smaller than its view: one photo pins the correction down only where the grid is (beyond it the
+fit extrapolates; :mod:`compcal_gpu.uncertainty` says by how much). Photos of the same grid laid
+at other places on the plane share the camera's whole distortion, the plane's perspective
+included; only where the grid lies differs. So the joint model has the distortion's coefficients
+once and, for each photo after the first, the grid's placement in the first photo's ideal frame
+as a similarity (4 parameters: ``a, b, tx, ty``; a grid point at lattice position ``q`` (index
+times spacing, px) lies at ``origin + [[a, -b], [b, a]] q + (tx, ty)``; the first photo's is the
+identity). The scale is free, so grids printed at different sizes also serve.
+
+The fit starts from the first photo's own fit (projective) and each other photo's points
+undistorted through it and placed by linear least squares, solves the projective model jointly,
+then (``projective+k2``, ``+k3``) the requested model from that. The coefficients' covariance is
+the model's block of the joint covariance (the placements marginalised out).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .fitting import FitResult, StageResult, covariance, fit, validate_points
+from .inverse import radial_limit, undistort_points
+from .lm import levenberg_marquardt
+from .models import get_model
+
+__all__ = ["VIEW_MODELS", "ViewsFit", "fit_views", "place"]
+
+#: The models a joint fit of several photos takes (a planar part is needed to place the grids).
+VIEW_MODELS = ("projective", "projective+k2", "projective+k2+k3")
+
+
+@dataclass
+class ViewsFit:
+    """What :func:`fit_views` returns.
+
+    Attributes:
+        fit: the model's :class:`~compcal_gpu.fitting.FitResult` over every photo's points
+            (``residuals`` stacked in photo order, ``covariance`` the model's block).
+        poses: (M, 4) each photo's grid placement ``(a, b, tx, ty)`` (see the module text); row 0
+            is ``(1, 0, 0, 0)``.
+        view_rms: (M,) each photo's rms distance between fitted and observed points (px).
+        view_points: (M,) each photo's number of points.
+    """
+
+    fit: FitResult
+    poses: np.ndarray
+    view_rms: np.ndarray
+    view_points: np.ndarray
+
+
+def place(lattice, pose, origin) -> np.ndarray:
+    """Ideal positions (N, 2) of lattice positions ``lattice`` (N, 2) under ``pose`` (a, b, tx, ty)
+    in the frame whose lattice origin is ``origin`` (2,)."""
+    q = np.asarray(lattice, dtype=np.float64)
+    a, b, tx, ty = (float(v) for v in pose)
+    return np.column_stack([a * q[:, 0] - b * q[:, 1] + tx, b * q[:, 0] + a * q[:, 1] + ty]) + np.asarray(origin)
+
+
+def _pose_columns(q) -> np.ndarray:
+    """(N, 2, 4) derivative of :func:`place` with respect to (a, b, tx, ty)."""
+    n = len(q)
+    d = np.zeros((n, 2, 4))
+    d[:, 0, 0], d[:, 1, 0] = q[:, 0], q[:, 1]
+    d[:, 0, 1], d[:, 1, 1] = -q[:, 1], q[:, 0]
+    d[:, 0, 2] = 1.0
+    d[:, 1, 3] = 1.0
+    return d
+
+
+def _similarity(q, target) -> np.ndarray:
+    """(a, b, tx, ty) placing lattice positions q (N, 2) on target (N, 2) - origin, least squares."""
+    n = len(q)
+    a = np.zeros((2 * n, 4))
+    a[0::2, 0], a[0::2, 1], a[0::2, 2] = q[:, 0], -q[:, 1], 1.0
+    a[1::2, 0], a[1::2, 1], a[1::2, 3] = q[:, 1], q[:, 0], 1.0
+    sol, *_ = np.linalg.lstsq(a, target.reshape(-1), rcond=None)
+    return sol
+
+
+class _Joint:
+    """Every photo's points under one model and the photos' placements.
+
+    Two frames: pixels (``c0 = 0, s = 1``) and the normalised coordinates
+    ``(x - origin) / scale`` that :func:`~compcal_gpu.fitting.fit` solves in. Placements in a frame
+    are ``(a, b, tx / s, ty / s)``."""
+
+    def __init__(self, model, lattice, observed, origin, scale):
+        self.model = model
+        self.origin = np.asarray(origin, dtype=np.float64)
+        self.scale = float(scale)
+        self.q = [np.asarray(v, dtype=np.float64) for v in lattice]
+        self.obs = [np.asarray(v, dtype=np.float64) for v in observed]
+        self.p = model.n_params
+
+    def stack(self, params, poses, c0, s, jac=False):
+        """Residuals (fitted - observed) of every photo in the frame (c0, s) for the model's
+        ``params`` and the (M, 4) ``poses`` in that frame, and with ``jac`` their Jacobian with
+        respect to (params, poses[1:])."""
+        rs, js = [], []
+        off = (self.origin - c0) / s
+        for m, (q, obs) in enumerate(zip(self.q, self.obs)):
+            qs = q / s
+            src = place(qs, poses[m], off)
+            dst = (obs - c0) / s
+            if not jac:
+                rs.append((self.model.forward(params, src) - dst).reshape(-1))
+                continue
+            d, jp, jx = self.model.forward(params, src, jac=True)
+            rs.append((d - dst).reshape(-1))
+            j = np.zeros((2 * len(q), self.p + 4 * (len(self.q) - 1)))
+            j[:, :self.p] = jp.reshape(-1, self.p)
+            if m:
+                j[:, self.p + 4 * (m - 1):self.p + 4 * m] = np.einsum("nij,njk->nik", jx, _pose_columns(qs)).reshape(-1, 4)
+            js.append(j)
+        r = np.concatenate(rs)
+        return (r, np.vstack(js)) if jac else r
+
+    def solve(self, params, poses, max_iter):
+        """LM in the normalised frame from pixel-space ``params`` and ``poses``; returns (the
+        solver's result, params, poses) in pixel space."""
+        k = np.array([1.0, 1.0, self.scale, self.scale])
+        x0 = np.concatenate([self.model.normalize(params, self.origin, self.scale),
+                             (np.asarray(poses[1:], dtype=np.float64) / k).reshape(-1)])
+
+        def fun(x, jac):
+            poses_n = np.vstack([[1.0, 0.0, 0.0, 0.0], x[self.p:].reshape(-1, 4)])
+            return self.stack(x[:self.p], poses_n, self.origin, self.scale, jac)
+
+        res = levenberg_marquardt(fun, x0, max_iter=max_iter)
+        out = self.model.denormalize(res.x[:self.p], self.origin, self.scale)
+        return res, out, np.vstack([[1.0, 0.0, 0.0, 0.0], res.x[self.p:].reshape(-1, 4) * k])
+
+
+def fit_views(lattice, observed, model="projective", *, origin, image_size=None, max_iter=200) -> ViewsFit:
+    """Fit ``model`` (one of :data:`VIEW_MODELS`) to several photos of one grid on one plane.
+
+    Args:
+        lattice: M sequences (N_m, 2): each photo's points' lattice positions (index times the
+            ideal spacing, px), in each photo's own labelling.
+        observed: M sequences (N_m, 2): the same points in the photos (px).
+        origin: (2,) ideal position of the first photo's lattice index (0, 0).
+        image_size: (width, height) of the photos, for the start's distortion centre.
+        max_iter: solver step limit of each solve.
+
+    Returns:
+        :class:`ViewsFit`; its ``fit.success`` is False where the joint solve did not converge.
+
+    Raises:
+        ValueError: bad model, fewer than two photos, bad shapes or too few points, or a photo
+            whose grid cannot be placed (its points beyond the first fit's valid radius).
+    """
+    model = get_model(model)
+    if model.name not in VIEW_MODELS:
+        raise ValueError(f"model must be one of {VIEW_MODELS} for several photos, got {model.name!r}")
+    if len(lattice) != len(observed) or len(lattice) < 2:
+        raise ValueError(f"lattice and observed must hold the same number (>= 2) of photos, got {len(lattice)} and "
+                         f"{len(observed)}")
+    pairs = []
+    for m, (q, o) in enumerate(zip(lattice, observed), start=1):
+        try:  # the first photo starts the fit alone; each other needs 3 points to be placed
+            pairs.append(validate_points(q, o, get_model("projective").n_params if m == 1 else 4))
+        except ValueError as exc:
+            raise ValueError(f"photo {m}: {str(exc).replace('ideal', 'lattice')}") from None
+    origin = np.asarray(origin, dtype=np.float64)
+    if origin.shape != (2,) or not np.all(np.isfinite(origin)):
+        raise ValueError(f"origin must be two finite numbers, got {origin!r}")
+    base = get_model("projective")
+    first = fit(pairs[0][0] + origin, pairs[0][1], base, image_size=image_size, ideal_center=origin)
+    if not first.success:
+        raise ValueError(f"photo 1: the fit did not converge ({first.message})")
+    centre, lim = radial_limit(base, first.params)
+    poses = [np.array([1.0, 0.0, 0.0, 0.0])]
+    for m, (q, obs) in enumerate(pairs[1:], start=2):
+        ok = np.hypot(*(obs - centre).T) < lim
+        if ok.sum() < 3:
+            raise ValueError(f"photo {m}: its grid cannot be placed (its points lie beyond the first photo's fit)")
+        poses.append(_similarity(q[ok], undistort_points(base, first.params, obs[ok]) - origin))
+    allq = np.vstack([place(q, po, origin) for (q, _), po in zip(pairs, poses)])
+    scale = float(np.sqrt(np.mean(np.sum((allq - origin) ** 2, axis=1)))) or 1.0
+    stages, params = [], first.params
+    for stage in ([base, model] if model.name != base.name else [model]):
+        joint = _Joint(stage, [q for q, _ in pairs], [o for _, o in pairs], origin, scale)
+        start = np.concatenate([params, np.zeros(stage.n_params - len(params))])
+        res, params, pose_arr = joint.solve(start, np.array(poses), max_iter)
+        poses = list(pose_arr)
+        r, jac = joint.stack(params, pose_arr, np.zeros(2), 1.0, jac=True)
+        dist = np.hypot(r[0::2], r[1::2])
+        stages.append(StageResult(f"joint {stage.name}", stage, params, len(dist), float(np.sqrt(np.mean(dist ** 2))),
+                                  float(dist.max()), res.iterations, res.success, res.message))
+    cov, rank, sigma2 = covariance(jac, r)
+    p = model.n_params
+    ok = bool(res.success and np.all(np.isfinite(params)) and np.all(np.isfinite(r)))
+    n = len(dist)
+    result = FitResult(model=model, params=params, success=ok, message=res.message,
+                       rms=float(np.sqrt(np.mean(dist ** 2))), max=float(dist.max()), cost=0.5 * float(r @ r),
+                       n_points=n, iterations=res.iterations, nfev=res.nfev, residuals=r.reshape(n, 2),
+                       covariance=cov[:p, :p], covariance_rank=min(rank, p), sigma=float(np.sqrt(sigma2)),
+                       stages=stages, start="views")
+    counts = np.array([len(q) for q, _ in pairs])
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    view_rms = np.array([float(np.sqrt(np.mean(dist[bounds[i]:bounds[i + 1]] ** 2))) for i in range(len(pairs))])
+    return ViewsFit(result, np.array(poses), view_rms, counts)

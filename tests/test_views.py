@@ -1,0 +1,155 @@
+import numpy as np
+import pytest
+
+import compcal_gpu as cc
+from compcal_gpu.render import RenderSpec, render
+from compcal_gpu.views import _Joint, fit_views, place
+
+W, H = 1280, 960
+ORIGIN = np.array([(W - 1) / 2.0, (H - 1) / 2.0])
+
+
+def _truth():
+    m = cc.get_model("projective+k2")
+    r = 0.5 * np.hypot(W, H)
+    return cc.Calibration("projective+k2", m.pack({
+        "k": -0.1 / r ** 2, "xc": 650.0, "yc": 470.0, "a1": 0.03, "a2": -0.04, "a3": 5.0, "b1": 0.02, "b2": 0.05,
+        "b3": -8.0, "c1": 5e-5, "c2": -4e-5, "k2": 0.03 / r ** 4}), (W, H))
+
+
+# where the small grid lies in each photo: its centre and turn on the plane (the first: the frame's centre)
+PLACES = [(0.0, 0.0, 0.0), (-420.0, -300.0, 0.3), (430.0, 310.0, -0.2), (-400.0, 320.0, np.pi / 2), (420.0, -300.0, 0.1)]
+
+
+def _views(rng, noise=0.1):
+    truth = _truth()
+    ii, jj = np.meshgrid(np.arange(-3, 4), np.arange(-2, 3))
+    lattice, observed, poses = [], [], []
+    for k, (tx, ty, th) in enumerate(PLACES):
+        # each photo labels its own grid: its index (0, 0) is not the first photo's
+        q = (np.column_stack([ii.ravel(), jj.ravel()]) + rng.integers(-3, 4, 2)) * 40.0
+        pose = np.array([np.cos(th), np.sin(th), tx, ty])
+        if k == 0:
+            q = np.column_stack([ii.ravel(), jj.ravel()]) * 40.0
+            pose = np.array([1.0, 0.0, 0.0, 0.0])
+        ideal = place(q, pose, ORIGIN)
+        lattice.append(q)
+        observed.append(truth.distort(ideal) + rng.normal(0.0, noise, ideal.shape))
+        poses.append(pose)
+    return truth, lattice, observed, np.array(poses)
+
+
+def _frame():
+    xs, ys = np.meshgrid(np.linspace(0, W - 1, 33), np.linspace(0, H - 1, 25))
+    return np.column_stack([xs.ravel(), ys.ravel()])
+
+
+def test_photos_of_one_small_grid_moved_about_pin_down_the_whole_frame(rng):
+    truth, lattice, observed, poses = _views(rng)
+    vf = fit_views(lattice, observed, "projective+k2", origin=ORIGIN, image_size=(W, H))
+    assert vf.fit.success and vf.fit.n_points == 35 * 5 and list(vf.view_points) == [35] * 5
+    assert vf.fit.rms == pytest.approx(0.1 * np.sqrt(2), rel=0.25) and np.all(vf.view_rms < 0.25)
+    np.testing.assert_allclose(vf.poses[:, :2], poses[:, :2], atol=2e-3)  # each grid's turn and scale
+    np.testing.assert_allclose(place(lattice[3], vf.poses[3], ORIGIN), place(lattice[3], poses[3], ORIGIN), atol=0.5)
+    cal = cc.Calibration.from_fit(vf.fit, (W, H))
+    frame = _frame()
+    err = np.hypot(*(cal.distort(frame) - truth.distort(frame)).T)
+    assert err.max() < 1.0  # the corners too, beyond every grid
+    sigma = cc.position_sigma(cal, frame)
+    assert np.median(err / sigma) < 2.5
+    # the first photo alone: its fit extrapolates wildly beyond its grid (and says so)
+    single = cc.fit(lattice[0] + ORIGIN, observed[0], "projective+k2", image_size=(W, H), ideal_center=ORIGIN)
+    one = cc.Calibration.from_fit(single, (W, H))
+    assert np.hypot(*(one.distort(frame) - truth.distort(frame)).T).max() > 50 * err.max()
+    assert cc.uncertainty_map(one).max > 50 * cc.uncertainty_map(cal).max
+
+
+def test_joint_jacobian_matches_finite_differences(rng):
+    truth, lattice, observed, poses = _views(rng)
+    joint = _Joint(cc.get_model("projective+k2"), lattice, observed, ORIGIN, 300.0)
+    params = truth.params
+    r, jac = joint.stack(params, poses, np.zeros(2), 1.0, jac=True)
+    x = np.concatenate([params, poses[1:].reshape(-1)])
+
+    def resid(x):
+        return joint.stack(x[:12], np.vstack([[1.0, 0, 0, 0], x[12:].reshape(-1, 4)]), np.zeros(2), 1.0)
+
+    num = np.empty_like(jac)
+    for k in range(len(x)):
+        h = 1e-6 * max(abs(x[k]), 1e-6)
+        up, dn = x.copy(), x.copy()
+        up[k] += h
+        dn[k] -= h
+        num[:, k] = (resid(up) - resid(dn)) / (2 * h)
+    np.testing.assert_allclose(jac, num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
+
+
+def test_fit_views_refusals(rng):
+    _, lattice, observed, _ = _views(rng)
+    with pytest.raises(ValueError, match=r"model must be one of \('projective', 'projective\+k2', 'projective\+k2\+k3'\) "
+                                         r"for several photos, got 'paper'"):
+        fit_views(lattice, observed, "paper", origin=ORIGIN)
+    with pytest.raises(ValueError, match=r"the same number \(>= 2\) of photos, got 1 and 1"):
+        fit_views(lattice[:1], observed[:1], origin=ORIGIN)
+    with pytest.raises(ValueError, match="photo 2: too few points: 2 point"):
+        fit_views([lattice[0], lattice[1][:2]], [observed[0], observed[1][:2]], origin=ORIGIN)
+    with pytest.raises(ValueError, match=r"photo 3: lattice must have shape \(N, 2\)"):
+        fit_views([lattice[0], lattice[1], lattice[2][:, 0]], observed[:3], origin=ORIGIN)
+    with pytest.raises(ValueError, match="origin must be two finite numbers"):
+        fit_views(lattice, observed, origin=(np.nan, 1.0))
+
+
+def _photos(tmp_path, truth, places, size=(W, H)):
+    import cv2
+
+    paths = []
+    for k, (x, y) in enumerate(places):
+        r = render(truth, RenderSpec("chessboard", size, 50.0, origin=(x, y), extent=(-3, 3, -2, 2), noise=2,
+                                     blur=1, supersample=2, seed=k))
+        paths.append(tmp_path / f"p{k}.png")
+        cv2.imwrite(str(paths[-1]), r.image)
+    return paths
+
+
+def test_calibrate_images_on_rendered_photos(tmp_path):
+    truth = _truth()
+    paths = _photos(tmp_path, truth, [tuple(ORIGIN), (250, 200), (1030, 200), (250, 760), (1030, 760)])
+    run = cc.calibrate_images(paths, "chessboard", spacing=50.0, model="auto")
+    cal = run.calibration
+    assert run.fit.model.name == "projective+k2" and len(run.views) == 5  # the r^4 term is significant jointly
+    views = cal.fit["views"]
+    assert [v["name"] for v in views] == [p.name for p in paths] and all(v["n_points"] == 15 for v in views)
+    assert views[0]["pose"] == [1.0, 0.0, 0.0, 0.0]
+    for _, det, ideal in run.views:  # each photo's grid placed where it lay: the truth maps it onto its corners
+        assert np.hypot(*(truth.distort(ideal) - det.points).T).max() < 0.1
+    frame = _frame()
+    err = np.hypot(*(cal.distort(frame) - truth.distort(frame)).T)
+    assert err.max() < 0.2, err.max()
+    # saved and loaded, the views' record stays
+    cal.save(tmp_path / "c.json")
+    assert cc.Calibration.load(tmp_path / "c.json").fit["views"] == views
+    # the report shows where each photo's grid lay
+    from compcal_gpu.calibrate import read_image, write_report
+
+    names = [p.rsplit("/", 1)[-1] for p in write_report(run, read_image(paths[0]), tmp_path / "rep", device="cpu")]
+    assert "coverage.png" in names
+    assert "photo 5: p4.png, 15 points" in (tmp_path / "rep" / "summary.txt").read_text()
+
+
+def test_calibrate_images_refusals(tmp_path):
+    import cv2
+
+    truth = _truth()
+    paths = _photos(tmp_path, truth, [tuple(ORIGIN), (250, 200)])
+    with pytest.raises(ValueError, match="paths must name at least two photos, got 1"):
+        cc.calibrate_images(paths[:1], "chessboard")
+    with pytest.raises(ValueError, match=r"model must be one of .* for several photos, got 'radial'"):
+        cc.calibrate_images(paths, "chessboard", model="radial")
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((H, W), 200, np.uint8))
+    with pytest.raises(cc.DetectionError, match="blank.png: "):
+        cc.calibrate_images([paths[0], blank], "chessboard")
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), cv2.resize(cv2.imread(str(paths[1])), (640, 480)))
+    with pytest.raises(ValueError, match=r"small.png: 640x480, but .*p0.png is 1280x960: the photos must come from one"):
+        cc.calibrate_images([paths[0], small], "chessboard")
