@@ -151,15 +151,19 @@ def calibrate_image(path, target="lines", grid=None, spacing=None, model="projec
     return max(good, key=lambda r: len(r.detection.points)) if good else min(runs, key=lambda r: r.fit.rms)
 
 
-def calibrate_images(paths, target="lines", grid=None, spacing=None, model="projective") -> CalibrationRun:
+def calibrate_images(paths, target="lines", grid=None, spacing=None, model="projective",
+                     planes="same") -> CalibrationRun:
     """One calibration from several photos of the same grid moved about on the plane the camera
     looks at (:mod:`compcal_gpu.views`): each photo detected (``target`` as for
     :func:`calibrate_image`, ``"auto"`` choosing per photo), the ideal frame the first photo's
     (its spacing near the centre, or ``spacing``; its lattice index (0, 0) at the image centre),
     the model (one of :data:`~compcal_gpu.views.VIEW_MODELS`, or ``"auto"``: ``projective+k2``
     where its k2 is at least :data:`AUTO_K2_T` standard errors from zero) fitted to every photo's
-    points with each further grid's placement. The calibration's ``fit["views"]`` lists each
-    photo (name, sha256, points, rms, placement).
+    points with each further grid's placement (``planes="same"``), or with each photo's own
+    planar part (``"each"``: the grid held at other tilts; only the lens part is shared, the
+    calibration keeps the first photo's plane and Table 3 is the first photo's). The calibration's
+    ``fit["views"]`` lists each photo (name, sha256, points, rms, and its ``pose`` or ``planar``)
+    and ``fit["planes"]`` the mode.
 
     Raises:
         ValueError (DetectionError included): fewer than two photos, a photo unreadable or without
@@ -196,24 +200,43 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
     dots = all(d.target == "dots" and np.isfinite(d.radius) for d in dets)
     for r in range(DOT_ROUNDS if dots else 1):
         if model == "auto":
-            ext = fit_views(lattice, observed, "projective+k2", origin=origin, image_size=(w, h))
+            ext = fit_views(lattice, observed, "projective+k2", origin=origin, image_size=(w, h), planes=planes)
             se = float(ext.fit.stderr[-1])
             k2_ok = ext.fit.success and se > 0 and abs(float(ext.fit.params[-1])) >= AUTO_K2_T * se
-            vf = ext if k2_ok else fit_views(lattice, observed, "projective", origin=origin, image_size=(w, h))
+            vf = ext if k2_ok else fit_views(lattice, observed, "projective", origin=origin, image_size=(w, h),
+                                             planes=planes)
         else:
-            vf = fit_views(lattice, observed, model, origin=origin, image_size=(w, h))
+            vf = fit_views(lattice, observed, model, origin=origin, image_size=(w, h), planes=planes)
         if not vf.fit.success:
             raise ValueError(f"{', '.join(map(str, paths))}: the joint fit did not converge ({vf.fit.message})")
         cal = Calibration.from_fit(vf.fit, (w, h), s, origin, source_path=paths[0])
-        ideal = [place(q, po, origin) for q, po in zip(lattice, vf.poses)]
+        if planes == "same":
+            ideal = [place(q, po, origin) for q, po in zip(lattice, vf.poses)]
+            seen = [cal] * len(dets)
+        else:  # each photo's points in its own plane's ideal frame, seen through its own planar part
+            ideal = [q + np.asarray(origin) for q in lattice]
+            seen = [Calibration(cal.model, _with_planar(cal, po), (w, h)) for po in vf.poses]
         if r + 1 < (DOT_ROUNDS if dots else 1):
-            observed = [d.points - dot_centre_bias(cal, i, d.radius * s / d.spacing) for d, i in zip(dets, ideal)]
+            observed = [d.points - dot_centre_bias(c, i, d.radius * s / d.spacing)
+                        for d, i, c in zip(dets, ideal, seen)]
     dets = [replace(d, points=o) for d, o in zip(dets, observed)] if dots else dets
+    key = "pose" if planes == "same" else "planar"
+    cal.fit["planes"] = planes
     cal.fit["views"] = [{"name": os.path.basename(str(p)), "sha256": file_sha256(p), "n_points": int(n),
-                         "rms": float(e), "pose": [float(v) for v in po]}
+                         "rms": float(e), key: [float(v) for v in po]}
                         for p, n, e, po in zip(paths, vf.view_points, vf.view_rms, vf.poses)]
-    t3 = table3(np.vstack(ideal), np.vstack([d.points for d in dets]), cal)
+    if planes == "same":
+        t3 = table3(np.vstack(ideal), np.vstack([d.points for d in dets]), cal)
+    else:
+        t3 = table3(ideal[0], dets[0].points, cal)
     return CalibrationRun(cal, vf.fit, dets[0], ideal[0], t3, list(zip(paths, dets, ideal)))
+
+
+def _with_planar(cal: Calibration, planar) -> np.ndarray:
+    """``cal``'s parameters with the planar part (a1 ... c2) ``planar`` (8,)."""
+    p = np.array(cal.params, dtype=np.float64)
+    p[[cal.model.slots.index(n) for n in ("a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2")]] = planar
+    return p
 
 
 def calibrate_detection(det: Detection, model="projective", spacing=None, source_path=None) -> CalibrationRun:
@@ -307,7 +330,7 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     check = draw_crosses(as_bgr(corrected), run.ideal, size=max(3, int(0.15 * run.calibration.spacing)))
     t3 = run.table3
     umap = uncertainty_map(run.calibration)
-    every = np.vstack([v[2] for v in run.views]) if run.views else run.ideal
+    every = np.vstack([v[2] for v in run.views]) if run.calibration.fit.get("planes") == "same" else run.ideal
     summary = "\n".join([
         f"source: {run.calibration.source['name']} (sha256 {run.calibration.source['sha256'][:16]}...)",
         f"target: {det.target}, points: {len(det.points)} labelled of {len(det.candidates)} candidates "
@@ -318,8 +341,9 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
         "{corrected_mean:.3f} max {corrected_max:.3f}; ratio of calibration mean {ratio_mean:.2f} % "
         "max {ratio_max:.2f} %".format(**t3),
         uncertainty_line(umap, every)] + [
-        f"photo {k}: {os.path.basename(str(p))}, {len(d.points)} points, rms {v['rms']:.4f} px, grid placed at "
-        f"a {v['pose'][0]:.5f} b {v['pose'][1]:.5f} t ({v['pose'][2]:.2f}, {v['pose'][3]:.2f}) px"
+        f"photo {k}: {os.path.basename(str(p))}, {len(d.points)} points, rms {v['rms']:.4f} px, " + (
+            f"grid placed at a {v['pose'][0]:.5f} b {v['pose'][1]:.5f} t ({v['pose'][2]:.2f}, {v['pose'][3]:.2f}) px"
+            if "pose" in v else "its plane: " + " ".join(f"{x:.6g}" for x in v["planar"]))
         for k, ((p, d, _), v) in enumerate(zip(run.views, run.calibration.fit.get("views", [])), start=1)] + [
         "", res.summary(), ""])
     paths = []

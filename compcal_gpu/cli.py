@@ -142,7 +142,7 @@ def _cmd_calibrate(args) -> int:
     _folder_arg(args.report)
     name = ", ".join(args.image)
     if len(args.image) > 1:
-        run = calibrate_images(args.image, args.target, args.grid, args.spacing, args.model)
+        run = calibrate_images(args.image, args.target, args.grid, args.spacing, args.model, args.planes)
     else:
         run = calibrate_image(args.image[0], args.target, args.grid, args.spacing, args.model)
     _warn_fold(run.calibration, name)
@@ -159,7 +159,8 @@ def _cmd_calibrate(args) -> int:
     print("Table 3: distorted mean {distorted_mean:.3f} / max {distorted_max:.3f} px; corrected mean "
           "{corrected_mean:.3f} / max {corrected_max:.3f} px; ratio {ratio_mean:.2f} % / {ratio_max:.2f} %".format(**t3))
     umap = uncertainty_map(run.calibration)
-    print(uncertainty_line(umap, np.vstack([v[2] for v in run.views]) if run.views else run.ideal))
+    same = run.calibration.fit.get("planes") == "same"
+    print(uncertainty_line(umap, np.vstack([v[2] for v in run.views]) if same else run.ideal))
     _warn_uncertain(umap, name)
     if args.report:
         from .calibrate import read_image
@@ -414,6 +415,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="projective (default), projective+k2 (adds the r^4 lens term), projective+k2+k3 (and "
                         "r^6), paper, radial, radial+k2, radial+k2+k3, or auto (projective+k2 where its k2 is "
                         "significant, else projective)")
+    c.add_argument("--planes", choices=["same", "each"], default="same",
+                   help="several IMAGEs: same (default): the grid moved about one plane (a fixed camera's "
+                        "conveyor or table; the whole correction shared); each: the grid held at other tilts "
+                        "(only the lens part shared: correct other scenes with --what lens)")
     c.add_argument("-o", "--output", required=True, metavar="CALIB.json")
     c.add_argument("--overwrite", action="store_true", help="replace an existing CALIB.json")
     c.add_argument("--report", metavar="DIR", help="write detected points, residuals, corrected preview, summary")

@@ -10,6 +10,11 @@ as a similarity (4 parameters: ``a, b, tx, ty``; a grid point at lattice positio
 times spacing, px) lies at ``origin + [[a, -b], [b, a]] q + (tx, ty)``; the first photo's is the
 identity). The scale is free, so grids printed at different sizes also serve.
 
+A grid held at other tilts in each photo (a webcam user waving a printed chart) lies on another
+plane each time: then only the lens part (k, xc, yc, k2, k3) is shared and each photo has its own
+planar part (``planes="each"``); the calibration keeps the first photo's plane, and its lens part
+(``--what lens``) serves for any scene.
+
 The fit starts from the first photo's own fit (projective) and each other photo's points
 undistorted through it and placed by linear least squares, solves the projective model jointly,
 then (``projective+k2``, ``+k3``) the requested model from that. The coefficients' covariance is
@@ -26,7 +31,7 @@ from .inverse import radial_limit, undistort_points
 from .lm import levenberg_marquardt
 from .models import get_model
 
-__all__ = ["VIEW_MODELS", "ViewsFit", "fit_views", "place"]
+__all__ = ["PLANES", "VIEW_MODELS", "ViewsFit", "fit_views", "place"]
 
 #: The models a joint fit of several photos takes (a planar part is needed to place the grids).
 VIEW_MODELS = ("projective", "projective+k2", "projective+k2+k3")
@@ -39,16 +44,19 @@ class ViewsFit:
     Attributes:
         fit: the model's :class:`~compcal_gpu.fitting.FitResult` over every photo's points
             (``residuals`` stacked in photo order, ``covariance`` the model's block).
-        poses: (M, 4) each photo's grid placement ``(a, b, tx, ty)`` (see the module text); row 0
-            is ``(1, 0, 0, 0)``.
+        poses: ``planes="same"``: (M, 4) each photo's grid placement ``(a, b, tx, ty)`` (see the
+            module text; row 0 is ``(1, 0, 0, 0)``); ``"each"``: (M, 8) each photo's planar part
+            ``(a1, a2, a3, b1, b2, b3, c1, c2)`` (row 0 the result's).
         view_rms: (M,) each photo's rms distance between fitted and observed points (px).
         view_points: (M,) each photo's number of points.
+        planes: the ``planes`` of the fit.
     """
 
     fit: FitResult
     poses: np.ndarray
     view_rms: np.ndarray
     view_points: np.ndarray
+    planes: str = "same"
 
 
 def place(lattice, pose, origin) -> np.ndarray:
@@ -80,113 +88,174 @@ def _similarity(q, target) -> np.ndarray:
     return sol
 
 
+_PLANAR = ("a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2")
+#: How the photos' grids relate: ``"same"`` plane (a similarity each) or ``"each"`` its own plane
+#: (a planar part each; only the lens part is shared).
+PLANES = ("same", "each")
+
+
 class _Joint:
-    """Every photo's points under one model and the photos' placements.
+    """Every photo's points under one model and each further photo's own parameters (its
+    "extras": the similarity placing its grid for ``planes="same"``, the 8 planar coefficients of
+    its plane for ``"each"``).
 
-    Two frames: pixels (``c0 = 0, s = 1``) and the normalised coordinates
-    ``(x - origin) / scale`` that :func:`~compcal_gpu.fitting.fit` solves in. Placements in a frame
-    are ``(a, b, tx / s, ty / s)``."""
+    Two frames: pixels (``c0 = 0, s = 1``) and the normalised coordinates ``(x - origin) / scale``
+    that :func:`~compcal_gpu.fitting.fit` solves in. Extras in a frame: ``(a, b, tx / s, ty / s)``,
+    or the planar coefficients of the model's parameters normalised to it."""
 
-    def __init__(self, model, lattice, observed, origin, scale):
-        self.model = model
+    def __init__(self, model, lattice, observed, origin, scale, planes="same"):
+        self.model, self.planes = model, planes
         self.origin = np.asarray(origin, dtype=np.float64)
         self.scale = float(scale)
         self.q = [np.asarray(v, dtype=np.float64) for v in lattice]
         self.obs = [np.asarray(v, dtype=np.float64) for v in observed]
         self.p = model.n_params
+        self.k = 4 if planes == "same" else len(_PLANAR)
+        self.planar = np.array([model.slots.index(n) for n in _PLANAR])
 
-    def stack(self, params, poses, c0, s, jac=False):
+    def photo_params(self, params, extra):
+        """The model parameters photo ``extra`` sees (``"each"``: its own planar part)."""
+        if self.planes == "same":
+            return params
+        out = np.array(params, dtype=np.float64)
+        out[self.planar] = extra
+        return out
+
+    def to_frame(self, params, extras, c0, s):
+        """(params, extras) from pixels to the frame (c0, s); (``extras`` (M, K), row 0 unused)."""
+        if self.planes == "same":
+            return self.model.normalize(params, c0, s), np.asarray(extras, dtype=np.float64) / [1.0, 1.0, s, s]
+        return (self.model.normalize(params, c0, s),
+                np.array([self.model.normalize(self.photo_params(params, e), c0, s)[self.planar] for e in extras]))
+
+    def from_frame(self, params, extras, c0, s):
+        """Inverse of :meth:`to_frame`."""
+        if self.planes == "same":
+            return self.model.denormalize(params, c0, s), np.asarray(extras, dtype=np.float64) * [1.0, 1.0, s, s]
+        return (self.model.denormalize(params, c0, s),
+                np.array([self.model.denormalize(self.photo_params(params, e), c0, s)[self.planar] for e in extras]))
+
+    def stack(self, params, extras, c0, s, jac=False):
         """Residuals (fitted - observed) of every photo in the frame (c0, s) for the model's
-        ``params`` and the (M, 4) ``poses`` in that frame, and with ``jac`` their Jacobian with
-        respect to (params, poses[1:])."""
+        ``params`` and the photos' (M, K) ``extras`` in that frame (row 0: the first photo's,
+        ignored: the identity placement, or the model's own planar part), and with ``jac`` their
+        Jacobian with respect to (params, extras[1:])."""
         rs, js = [], []
         off = (self.origin - c0) / s
+        width = self.p + self.k * (len(self.q) - 1)
+        shared = np.setdiff1d(np.arange(self.p), self.planar) if self.planes == "each" else np.arange(self.p)
         for m, (q, obs) in enumerate(zip(self.q, self.obs)):
             qs = q / s
-            src = place(qs, poses[m], off)
+            if self.planes == "same":
+                src, pm = place(qs, extras[m] if m else (1.0, 0.0, 0.0, 0.0), off), params
+            else:
+                src, pm = qs + off, self.photo_params(params, extras[m]) if m else params
             dst = (obs - c0) / s
             if not jac:
-                rs.append((self.model.forward(params, src) - dst).reshape(-1))
+                rs.append((self.model.forward(pm, src) - dst).reshape(-1))
                 continue
-            d, jp, jx = self.model.forward(params, src, jac=True)
+            d, jp, jx = self.model.forward(pm, src, jac=True)
             rs.append((d - dst).reshape(-1))
-            j = np.zeros((2 * len(q), self.p + 4 * (len(self.q) - 1)))
-            j[:, :self.p] = jp.reshape(-1, self.p)
-            if m:
-                j[:, self.p + 4 * (m - 1):self.p + 4 * m] = np.einsum("nij,njk->nik", jx, _pose_columns(qs)).reshape(-1, 4)
+            j = np.zeros((2 * len(q), width))
+            block = slice(self.p + self.k * (m - 1), self.p + self.k * m)
+            if self.planes == "same":
+                j[:, :self.p] = jp.reshape(-1, self.p)
+                if m:
+                    j[:, block] = np.einsum("nij,njk->nik", jx, _pose_columns(qs)).reshape(-1, 4)
+            else:
+                jp = jp.reshape(-1, self.p)
+                j[:, shared] = jp[:, shared]
+                j[:, block if m else self.planar] = jp[:, self.planar]
             js.append(j)
         r = np.concatenate(rs)
         return (r, np.vstack(js)) if jac else r
 
-    def solve(self, params, poses, max_iter):
-        """LM in the normalised frame from pixel-space ``params`` and ``poses``; returns (the
-        solver's result, params, poses) in pixel space."""
-        k = np.array([1.0, 1.0, self.scale, self.scale])
-        x0 = np.concatenate([self.model.normalize(params, self.origin, self.scale),
-                             (np.asarray(poses[1:], dtype=np.float64) / k).reshape(-1)])
+    def solve(self, params, extras, max_iter):
+        """LM in the normalised frame from pixel-space ``params`` and ``extras``; returns (the
+        solver's result, params, extras) in pixel space."""
+        pn, en = self.to_frame(params, extras, self.origin, self.scale)
+        x0 = np.concatenate([pn, en[1:].reshape(-1)])
 
         def fun(x, jac):
-            poses_n = np.vstack([[1.0, 0.0, 0.0, 0.0], x[self.p:].reshape(-1, 4)])
-            return self.stack(x[:self.p], poses_n, self.origin, self.scale, jac)
+            ex = np.vstack([en[:1], x[self.p:].reshape(-1, self.k)])
+            return self.stack(x[:self.p], ex, self.origin, self.scale, jac)
 
         res = levenberg_marquardt(fun, x0, max_iter=max_iter)
-        out = self.model.denormalize(res.x[:self.p], self.origin, self.scale)
-        return res, out, np.vstack([[1.0, 0.0, 0.0, 0.0], res.x[self.p:].reshape(-1, 4) * k])
+        ex = np.vstack([en[:1], res.x[self.p:].reshape(-1, self.k)])
+        out, extras = self.from_frame(res.x[:self.p], ex, self.origin, self.scale)
+        if self.planes == "each":
+            extras[0] = out[self.planar]
+        return res, out, extras
 
 
-def fit_views(lattice, observed, model="projective", *, origin, image_size=None, max_iter=200) -> ViewsFit:
-    """Fit ``model`` (one of :data:`VIEW_MODELS`) to several photos of one grid on one plane.
+def fit_views(lattice, observed, model="projective", *, origin, image_size=None, planes="same",
+              max_iter=200) -> ViewsFit:
+    """Fit ``model`` (one of :data:`VIEW_MODELS`) to several photos of one grid.
 
     Args:
         lattice: M sequences (N_m, 2): each photo's points' lattice positions (index times the
             ideal spacing, px), in each photo's own labelling.
         observed: M sequences (N_m, 2): the same points in the photos (px).
-        origin: (2,) ideal position of the first photo's lattice index (0, 0).
+        origin: (2,) ideal position of every photo's lattice index (0, 0) before placement.
         image_size: (width, height) of the photos, for the start's distortion centre.
+        planes: ``"same"``: the grid moved about one plane (the whole distortion shared, a
+            similarity placing each further grid); ``"each"``: the grid on another plane in each
+            photo, held at other tilts (only the lens part k, xc, yc, k2, k3 shared, each photo
+            its own planar part; the result's planar part is the first photo's).
         max_iter: solver step limit of each solve.
 
     Returns:
         :class:`ViewsFit`; its ``fit.success`` is False where the joint solve did not converge.
 
     Raises:
-        ValueError: bad model, fewer than two photos, bad shapes or too few points, or a photo
-            whose grid cannot be placed (its points beyond the first fit's valid radius).
+        ValueError: bad model or planes, fewer than two photos, bad shapes or too few points, or
+            a photo whose grid cannot be placed (its points beyond the first fit's valid radius).
     """
     model = get_model(model)
     if model.name not in VIEW_MODELS:
         raise ValueError(f"model must be one of {VIEW_MODELS} for several photos, got {model.name!r}")
+    if planes not in PLANES:
+        raise ValueError(f"planes must be one of {PLANES}, got {planes!r}")
     if len(lattice) != len(observed) or len(lattice) < 2:
         raise ValueError(f"lattice and observed must hold the same number (>= 2) of photos, got {len(lattice)} and "
                          f"{len(observed)}")
+    base = get_model("projective")
     pairs = []
     for m, (q, o) in enumerate(zip(lattice, observed), start=1):
-        try:  # the first photo starts the fit alone; each other needs 3 points to be placed
-            pairs.append(validate_points(q, o, get_model("projective").n_params if m == 1 else 4))
+        try:  # the first photo starts the fit alone (each photo with its own planes); others need 3 points
+            pairs.append(validate_points(q, o, base.n_params if m == 1 or planes == "each" else 4))
         except ValueError as exc:
             raise ValueError(f"photo {m}: {str(exc).replace('ideal', 'lattice')}") from None
     origin = np.asarray(origin, dtype=np.float64)
     if origin.shape != (2,) or not np.all(np.isfinite(origin)):
         raise ValueError(f"origin must be two finite numbers, got {origin!r}")
-    base = get_model("projective")
     first = fit(pairs[0][0] + origin, pairs[0][1], base, image_size=image_size, ideal_center=origin)
     if not first.success:
         raise ValueError(f"photo 1: the fit did not converge ({first.message})")
-    centre, lim = radial_limit(base, first.params)
-    poses = [np.array([1.0, 0.0, 0.0, 0.0])]
-    for m, (q, obs) in enumerate(pairs[1:], start=2):
-        ok = np.hypot(*(obs - centre).T) < lim
-        if ok.sum() < 3:
-            raise ValueError(f"photo {m}: its grid cannot be placed (its points lie beyond the first photo's fit)")
-        poses.append(_similarity(q[ok], undistort_points(base, first.params, obs[ok]) - origin))
-    allq = np.vstack([place(q, po, origin) for (q, _), po in zip(pairs, poses)])
+    extras = [np.array([1.0, 0.0, 0.0, 0.0])] if planes == "same" else [first.params[3:11]]
+    if planes == "same":
+        centre, lim = radial_limit(base, first.params)
+        for m, (q, obs) in enumerate(pairs[1:], start=2):
+            ok = np.hypot(*(obs - centre).T) < lim
+            if ok.sum() < 3:
+                raise ValueError(f"photo {m}: its grid cannot be placed (its points lie beyond the first photo's fit)")
+            extras.append(_similarity(q[ok], undistort_points(base, first.params, obs[ok]) - origin))
+        allq = np.vstack([place(q, e, origin) for (q, _), e in zip(pairs, extras)])
+    else:  # each photo's own planar part, from its own fit
+        for m, (q, obs) in enumerate(pairs[1:], start=2):
+            own = fit(q + origin, obs, base, image_size=image_size, ideal_center=origin)
+            if not own.success:
+                raise ValueError(f"photo {m}: the fit did not converge ({own.message})")
+            extras.append(own.params[3:11])
+        allq = np.vstack([q + origin for q, _ in pairs])
     scale = float(np.sqrt(np.mean(np.sum((allq - origin) ** 2, axis=1)))) or 1.0
     stages, params = [], first.params
     for stage in ([base, model] if model.name != base.name else [model]):
-        joint = _Joint(stage, [q for q, _ in pairs], [o for _, o in pairs], origin, scale)
+        joint = _Joint(stage, [q for q, _ in pairs], [o for _, o in pairs], origin, scale, planes)
         start = np.concatenate([params, np.zeros(stage.n_params - len(params))])
-        res, params, pose_arr = joint.solve(start, np.array(poses), max_iter)
-        poses = list(pose_arr)
-        r, jac = joint.stack(params, pose_arr, np.zeros(2), 1.0, jac=True)
+        res, params, extras_arr = joint.solve(start, np.array(extras), max_iter)
+        extras = list(extras_arr)
+        r, jac = joint.stack(params, extras_arr, np.zeros(2), 1.0, jac=True)
         dist = np.hypot(r[0::2], r[1::2])
         stages.append(StageResult(f"joint {stage.name}", stage, params, len(dist), float(np.sqrt(np.mean(dist ** 2))),
                                   float(dist.max()), res.iterations, res.success, res.message))
@@ -198,8 +267,8 @@ def fit_views(lattice, observed, model="projective", *, origin, image_size=None,
                        rms=float(np.sqrt(np.mean(dist ** 2))), max=float(dist.max()), cost=0.5 * float(r @ r),
                        n_points=n, iterations=res.iterations, nfev=res.nfev, residuals=r.reshape(n, 2),
                        covariance=cov[:p, :p], covariance_rank=min(rank, p), sigma=float(np.sqrt(sigma2)),
-                       stages=stages, start="views")
+                       stages=stages, start=f"views ({planes} plane{'s' if planes == 'each' else ''})")
     counts = np.array([len(q) for q, _ in pairs])
     bounds = np.concatenate([[0], np.cumsum(counts)])
     view_rms = np.array([float(np.sqrt(np.mean(dist[bounds[i]:bounds[i + 1]] ** 2))) for i in range(len(pairs))])
-    return ViewsFit(result, np.array(poses), view_rms, counts)
+    return ViewsFit(result, np.array(extras), view_rms, counts, planes)

@@ -64,9 +64,11 @@ def test_cli_choices_match_the_library():
     from compcal_gpu.detect import TARGETS
     from compcal_gpu.geometry import MODES
     from compcal_gpu.video import DECODERS
+    from compcal_gpu.views import PLANES
 
     want = {"--interp": INTERPS, "--border": BORDERS, "--what": WHATS, "--target": TARGETS,
-            "--mode": MODES, "--codecs": CODECS, "--jpeg-encoder": JPEG_ENCODERS, "--decoder": DECODERS}
+            "--mode": MODES, "--codecs": CODECS, "--jpeg-encoder": JPEG_ENCODERS, "--decoder": DECODERS,
+            "--planes": PLANES}
     seen = set()
     parser = build_parser()
     subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)][0]

@@ -153,3 +153,121 @@ def test_calibrate_images_refusals(tmp_path):
     cv2.imwrite(str(small), cv2.resize(cv2.imread(str(paths[1])), (640, 480)))
     with pytest.raises(ValueError, match=r"small.png: 640x480, but .*p0.png is 1280x960: the photos must come from one"):
         cc.calibrate_images([paths[0], small], "chessboard")
+
+
+def _tilted_views(rng, noise=0.1):
+    """A lens (the truth's radial part) and 5 photos of a 9x7 grid, each on its own plane (a random
+    tilt and place): the truth's planar part for the first, random homographies for the others."""
+    truth = _truth()
+    full = truth.params.copy()
+    ii, jj = np.meshgrid(np.arange(-4, 5), np.arange(-3, 4))
+    q = np.column_stack([ii.ravel(), jj.ravel()]) * 40.0
+    lattice, observed, planars = [], [], []
+    for k in range(5):
+        p = full.copy()
+        if k:
+            p[3:11] = [rng.uniform(-0.15, 0.15), rng.uniform(-0.15, 0.15), rng.uniform(-350, 350),
+                       rng.uniform(-0.15, 0.15), rng.uniform(-0.15, 0.15), rng.uniform(-250, 250),
+                       rng.uniform(-3e-4, 3e-4), rng.uniform(-3e-4, 3e-4)]
+        lattice.append(q)
+        observed.append(cc.Calibration(truth.model, p, (W, H)).distort(q + ORIGIN) + rng.normal(0, noise, q.shape))
+        planars.append(p[3:11])
+    return truth, lattice, observed, np.array(planars)
+
+
+def test_photos_of_a_grid_at_other_tilts_share_the_lens(rng):
+    truth, lattice, observed, planars = _tilted_views(rng)
+    vf = fit_views(lattice, observed, "projective+k2", origin=ORIGIN, image_size=(W, H), planes="each")
+    assert vf.fit.success and vf.planes == "each" and vf.poses.shape == (5, 8)
+    assert vf.fit.rms == pytest.approx(0.1 * np.sqrt(2), rel=0.25)
+    np.testing.assert_allclose(vf.poses[1:, 6:], planars[1:, 6:], atol=1e-5)  # each photo's tilt
+    cal = cc.Calibration.from_fit(vf.fit, (W, H))
+    frame = _frame()
+    lens = np.hypot(*(cal.lens_only().distort(frame) - truth.lens_only().distort(frame)).T)
+    # one photo alone pins the lens down only where its grid is
+    single = cc.fit(lattice[0] + ORIGIN, observed[0], "projective+k2", image_size=(W, H), ideal_center=ORIGIN)
+    one = cc.Calibration.from_fit(single, (W, H))
+    lens1 = np.hypot(*(one.lens_only().distort(frame) - truth.lens_only().distort(frame)).T)
+    assert lens.max() < 2.0 and lens1.max() > 30 * lens.max(), (lens.max(), lens1.max())
+
+
+def test_joint_jacobian_of_other_planes_matches_finite_differences(rng):
+    truth, lattice, observed, planars = _tilted_views(rng)
+    joint = _Joint(cc.get_model("projective+k2"), lattice, observed, ORIGIN, 300.0, "each")
+    r, jac = joint.stack(truth.params, planars, np.zeros(2), 1.0, jac=True)
+    x = np.concatenate([truth.params, planars[1:].reshape(-1)])
+
+    def resid(x):
+        return joint.stack(x[:12], np.vstack([planars[:1], x[12:].reshape(-1, 8)]), np.zeros(2), 1.0)
+
+    num = np.empty_like(jac)
+    for k in range(len(x)):
+        h = 1e-6 * max(abs(x[k]), 1e-6)
+        up, dn = x.copy(), x.copy()
+        up[k] += h
+        dn[k] -= h
+        num[:, k] = (resid(up) - resid(dn)) / (2 * h)
+    np.testing.assert_allclose(jac, num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
+    with pytest.raises(ValueError, match=r"planes must be one of \('same', 'each'\), got 'tilted'"):
+        fit_views(lattice, observed, origin=ORIGIN, planes="tilted")
+
+
+def test_calibrate_images_of_a_grid_at_other_tilts(tmp_path):
+    # renders of one lens and a 9x7 line grid on a plane turned differently in each photo
+    import cv2
+
+    truth = _truth()
+    rng = np.random.default_rng(5)
+    paths, lens_truth = [], truth.lens_only()
+    for k in range(4):
+        p = truth.params.copy()
+        if k:
+            p[3:11] = [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(-300, 300), rng.uniform(-0.1, 0.1),
+                       rng.uniform(-0.1, 0.1), rng.uniform(-200, 200), rng.uniform(-2e-4, 2e-4),
+                       rng.uniform(-2e-4, 2e-4)]
+        r = render(cc.Calibration(truth.model, p, (W, H)), RenderSpec("lines", (W, H), 40.0, extent=(-5, 5, -4, 4),
+                                                                       noise=2, blur=1, supersample=2, seed=k))
+        paths.append(tmp_path / f"t{k}.png")
+        cv2.imwrite(str(paths[-1]), r.image)
+    run = cc.calibrate_images(paths, "lines", spacing=40.0, model="projective+k2", planes="each")
+    cal = run.calibration
+    assert cal.fit["planes"] == "each" and all("planar" in v for v in cal.fit["views"])
+    frame = _frame()
+    lens = np.hypot(*(cal.lens_only().distort(frame) - lens_truth.distort(frame)).T)
+    one = cc.calibrate_image(paths[0], "lines", spacing=40.0, model="projective+k2").calibration
+    lens1 = np.hypot(*(one.lens_only().distort(frame) - lens_truth.distort(frame)).T)
+    assert lens.max() < 1.0 and lens1.max() > 10 * lens.max(), (lens.max(), lens1.max())
+    assert all(v["rms"] < 0.1 for v in cal.fit["views"]) and run.table3["corrected_max"] < 0.2
+
+
+def test_lens_from_opencvs_13_left_views_matches_opencvs_own_calibration(shared_data):
+    # OpenCV's sample camera: 13 photos of a 9x6 chessboard at other tilts, and the intrinsics OpenCV's
+    # calibrateCamera found from them (left_intrinsics.yml). Our lens part from all 13 (planes
+    # "each") against OpenCV's distortion of the same undistorted pixels:
+    #   cv2.projectPoints([(x - c) / f, 0], 0, 0, K, D)
+    import glob
+
+    import cv2
+
+    d = shared_data / "opencv-samples"
+    fs = cv2.FileStorage(str(d / "left_intrinsics.yml"), cv2.FILE_STORAGE_READ)
+    k, dist = fs.getNode("camera_matrix").mat(), fs.getNode("distortion_coefficients").mat().ravel()
+    paths = sorted(glob.glob(str(d / "left*.jpg")))
+    assert len(paths) == 13
+    xs, ys = np.meshgrid(np.linspace(0, 639, 33), np.linspace(0, 479, 25))
+    grid = np.column_stack([xs.ravel(), ys.ravel()])
+    xn = (grid - k[:2, 2]) / k[0, 0]
+    ref, _ = cv2.projectPoints(np.column_stack([xn, np.zeros(len(xn))]).reshape(-1, 1, 3), np.zeros(3), np.zeros(3),
+                               k, dist)
+    ref = ref.reshape(-1, 2)
+    assert np.hypot(*(ref - grid).T).max() > 40  # a lens worth correcting: up to 52 px at the corners
+    run = cc.calibrate_images(paths, "chessboard", grid=(9, 6), model="projective+k2+k3", planes="each")
+    lens = run.calibration.lens_only()
+    err = np.hypot(*(lens.distort(grid) - ref).T)
+    near = np.hypot(*(grid - k[:2, 2]).T) < 200
+    assert np.median(err) < 0.4 and err[near].max() < 0.75, (np.median(err), err[near].max())
+    co = lens.coefficients
+    assert np.hypot(co["xc"] - k[0, 2], co["yc"] - k[1, 2]) < 3.0
+    # one photo alone pins the lens down less well
+    one = cc.calibrate_image(paths[0], "chessboard", grid=(9, 6), model="projective+k2").calibration.lens_only()
+    assert np.median(np.hypot(*(one.distort(grid) - ref).T)) > 2 * np.median(err)
