@@ -284,13 +284,14 @@ def calibrate_detection(det: Detection, model="projective", spacing=None, source
     return CalibrationRun(cal, res, det, ideal, table3(ideal, det.points, cal))
 
 
-def uncertainty_line(umap, ideal=None) -> str:
-    """One line on :class:`~compcal_gpu.uncertainty.UncertaintyMap` ``umap``: within the hull of
-    the grid's ``ideal`` points (N, 2) where given, at the frame's centre, its median and its
-    largest value over the frame."""
+def uncertainty_line(umap, ideal=None, what="all") -> str:
+    """One line on :class:`~compcal_gpu.uncertainty.UncertaintyMap` ``umap`` (of the correction
+    ``--what what``): within the hull of the grid's ``ideal`` points (N, 2) where given, at the
+    frame's centre, its median and its largest value over the frame."""
     grid = f"{umap.within(ideal):.3g} px at most within the grid's points, " if ideal is not None else ""
     x, y = umap.max_at
-    return (f"correction uncertainty (1 sigma, from the fit's covariance): {grid}{umap.centre:.3g} px at the "
+    name = "correction uncertainty" if what == "all" else "lens-only (--what lens) correction uncertainty"
+    return (f"{name} (1 sigma, from the fit's covariance): {grid}{umap.centre:.3g} px at the "
             f"frame's centre, median {umap.median:.3g} px, max {umap.max:.3g} px at ({x:.0f}, {y:.0f})")
 
 

@@ -199,7 +199,7 @@ class Calibration:
         ``--what all`` and ``lens``: the empty and folded fractions of the frame and the output
         geometry of ``--mode full`` and ``crop``; the correction's uncertainty
         (:func:`compcal_gpu.uncertainty.uncertainty_map`; None where the file has no covariance)
-        and its one-line summary."""
+        and its one-line summary, and the same of the lens-only correction (``uncertainty_lens``)."""
         from .calibrate import uncertainty_line
         from .geometry import output_geometry
         from .uncertainty import uncertainty_map
@@ -223,13 +223,14 @@ class Calibration:
                 geo = output_geometry(used.model, used.params, (w, h), None, mode)
                 g[mode] = {"size": list(geo.size), "scale": geo.scale, "origin": list(geo.origin)}
             d["what"][what] = g
-        try:
-            um = uncertainty_map(self, (w, h))
-        except ValueError as exc:  # no covariance: a calibration written by hand
-            d["uncertainty"], d["uncertainty_line"] = None, f"correction uncertainty: unknown, {exc}"
-        else:
-            d["uncertainty"] = {"centre": um.centre, "median": um.median, "max": um.max, "max_at": list(um.max_at)}
-            d["uncertainty_line"] = uncertainty_line(um)
+        for what, key in (("all", "uncertainty"), ("lens", "uncertainty_lens")):
+            try:
+                um = uncertainty_map(self, (w, h), what=what)
+            except ValueError as exc:  # no covariance: a calibration written by hand
+                d[key], d[key + "_line"] = None, f"correction uncertainty: unknown, {exc}"
+            else:
+                d[key] = {"centre": um.centre, "median": um.median, "max": um.max, "max_at": list(um.max_at)}
+                d[key + "_line"] = uncertainty_line(um, what=what)
         return d
 
     def _in_photo(self, at) -> np.ndarray:

@@ -121,12 +121,12 @@ def _warn_fit(run, image, target) -> None:
 UNCERTAIN_WARN = 1.0
 
 
-def _warn_uncertain(umap, name) -> None:
+def _warn_uncertain(umap, name, what="the correction") -> None:
     """A warning line where the correction's 1-sigma uncertainty exceeds :data:`UNCERTAIN_WARN`
     somewhere in the frame (a fit extrapolated far beyond its grid)."""
     if umap.max > UNCERTAIN_WARN:
         x, y = umap.max_at
-        print(f"compcal: warning: {name}: the correction is uncertain by up to {umap.max:.2g} px (1 sigma) at "
+        print(f"compcal: warning: {name}: {what} is uncertain by up to {umap.max:.2g} px (1 sigma) at "
               f"({x:.0f}, {y:.0f}), where the fit extrapolates beyond the grid; a grid photo that fills more of the "
               f"frame pins it down (see uncertainty.png of --report)", file=sys.stderr)
 
@@ -161,7 +161,12 @@ def _cmd_calibrate(args) -> int:
     umap = uncertainty_map(run.calibration)
     same = run.calibration.fit.get("planes") == "same"
     print(uncertainty_line(umap, np.vstack([v[2] for v in run.views]) if same else run.ideal))
-    _warn_uncertain(umap, name)
+    if run.views and not same:  # the grid's planes differ: what serves other scenes is the lens part
+        lens = uncertainty_map(run.calibration, what="lens")
+        print(uncertainty_line(lens, what="lens"))
+        _warn_uncertain(lens, name, "the lens-only correction (--what lens)")
+    else:
+        _warn_uncertain(umap, name)
     if args.report:
         from .calibrate import read_image
 
@@ -360,6 +365,8 @@ def _cmd_info(args) -> int:
             line += f"; --mode {mode}: {g[mode]['size'][0]}x{g[mode]['size'][1]}, scale {g[mode]['scale']:.4g}"
         print(line)
     print(d["uncertainty_line"])
+    if d["uncertainty_lens"] is not None:
+        print(d["uncertainty_lens_line"])
     return EXIT_OK
 
 

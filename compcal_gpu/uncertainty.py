@@ -35,24 +35,37 @@ def _covariance(cal: Calibration) -> np.ndarray:
     return cov
 
 
-def position_covariance(cal: Calibration, points) -> np.ndarray:
-    """(N, 2, 2) covariance (px^2) of the input position the correction samples for each ideal
-    point of ``points`` (N, 2): ``D S D^T`` (see the module text).
+#: The planar coefficients, which ``what="lens"`` leaves out.
+_PLANAR = ("a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2")
 
-    Raises ``ValueError`` where the calibration has no fit covariance or ``points`` is not (N, 2)."""
+
+def position_covariance(cal: Calibration, points, what: str = "all") -> np.ndarray:
+    """(N, 2, 2) covariance (px^2) of the input position the correction samples for each ideal
+    point of ``points`` (N, 2): ``D S D^T`` (see the module text). ``what="lens"``: of the
+    correction that removes only the lens part (``--what lens``): the lens-only map's Jacobian
+    with respect to the lens coefficients (k, xc, yc, k2, k3) and their block of ``S``.
+
+    Raises ``ValueError`` where the calibration has no fit covariance, ``points`` is not (N, 2)
+    or ``what`` is not "all" or "lens"."""
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2:
         raise ValueError(f"points must have shape (N, 2), got {pts.shape}")
+    if what not in ("all", "lens"):
+        raise ValueError(f"what must be 'all' or 'lens', got {what!r}")
     cov = _covariance(cal)
+    used = cal.lens_only() if what == "lens" else cal
     with np.errstate(all="ignore"):  # on the horizon the map divides by zero: NaN there
-        _, jp, _ = cal.model.forward(cal.params, pts, jac=True)
+        _, jp, _ = used.model.forward(used.params, pts, jac=True)
+    if what == "lens":
+        jp[:, :, [i for i, n in enumerate(cal.model.slots) if n in _PLANAR]] = 0.0
     return np.einsum("nip,pq,njq->nij", jp, cov, jp)
 
 
-def position_sigma(cal: Calibration, points) -> np.ndarray:
+def position_sigma(cal: Calibration, points, what: str = "all") -> np.ndarray:
     """(N,) 1-sigma uncertainty (px) of the sampled input position for each ideal point (N, 2) in
-    its worst direction: the square root of the larger eigenvalue of :func:`position_covariance`."""
-    c = position_covariance(cal, points)
+    its worst direction: the square root of the larger eigenvalue of :func:`position_covariance`
+    (``what`` as there)."""
+    c = position_covariance(cal, points, what)
     a, b, d = c[:, 0, 0], c[:, 0, 1], c[:, 1, 1]
     return np.sqrt(np.maximum(0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b), 0.0))
 
@@ -94,9 +107,9 @@ class UncertaintyMap:
         return float(v.max()) if v.size else float("nan")
 
 
-def uncertainty_map(cal: Calibration, size=None, samples: int = 64) -> UncertaintyMap:
-    """:func:`position_sigma` over an output frame (``size`` (width, height), default the
-    calibration's) on a ``samples`` x ``samples`` grid that includes the frame's edges."""
+def uncertainty_map(cal: Calibration, size=None, samples: int = 64, what: str = "all") -> UncertaintyMap:
+    """:func:`position_sigma` (``what`` as there) over an output frame (``size`` (width, height),
+    default the calibration's) on a ``samples`` x ``samples`` grid that includes the frame's edges."""
     w, h = (int(v) for v in (size if size is not None else cal.size))
     if w < 1 or h < 1:
         raise ValueError(f"size must be two positive integers (width, height), got {size!r}")
@@ -106,13 +119,14 @@ def uncertainty_map(cal: Calibration, size=None, samples: int = 64) -> Uncertain
     ys = np.linspace(0.0, h - 1.0, int(samples))
     xx, yy = np.meshgrid(xs, ys)
     pts = np.column_stack([xx.ravel(), yy.ravel()])
-    sig = position_sigma(cal, pts)
-    sig[~has_image(cal.model, cal.params, pts)] = np.nan
+    sig = position_sigma(cal, pts, what)
+    used = cal.lens_only() if what == "lens" else cal
+    sig[~has_image(used.model, used.params, pts)] = np.nan
     sig = sig.reshape(len(ys), len(xs))
     fin = np.isfinite(sig)
     if not fin.any():
         raise ValueError("the model has no image anywhere in the frame; no uncertainty to map")
     k = int(np.nanargmax(sig))
-    centre = float(position_sigma(cal, [[(w - 1) / 2.0, (h - 1) / 2.0]])[0])
+    centre = float(position_sigma(cal, [[(w - 1) / 2.0, (h - 1) / 2.0]], what)[0])
     return UncertaintyMap(xs, ys, sig, float(np.median(sig[fin])), float(sig.flat[k]),
                           (float(xx.flat[k]), float(yy.flat[k])), centre)

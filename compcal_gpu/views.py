@@ -16,7 +16,8 @@ planar part (``planes="each"``); the calibration keeps the first photo's plane, 
 (``--what lens``) serves for any scene.
 
 The fit starts from the first photo's own fit (projective) and each other photo's points
-undistorted through it and placed by linear least squares, solves the projective model jointly,
+undistorted through it (``"each"``: through its lens part) and placed by linear least squares (a
+homography by DLT), solves the projective model jointly,
 then (``projective+k2``, ``+k3``) the requested model from that. The coefficients' covariance is
 the model's block of the joint covariance (the placements marginalised out).
 """
@@ -27,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .fitting import FitResult, StageResult, covariance, fit, validate_points
+from .homography import dlt_homography, homography_to_params
 from .inverse import radial_limit, undistort_points
 from .lm import levenberg_marquardt
 from .models import get_model
@@ -188,6 +190,51 @@ class _Joint:
         return res, out, extras
 
 
+def _starts(model, params, pairs, origin, planes) -> list:
+    """Each photo's start extras from the first photo's fit (``model``, ``params``): its points
+    undistorted through it (``"each"``: through its lens part) and placed by linear least squares
+    (``"each"``: a homography by DLT)."""
+    if planes == "same":
+        extras = [np.array([1.0, 0.0, 0.0, 0.0])]
+        centre, lim = radial_limit(model, params)
+        for m, (q, obs) in enumerate(pairs[1:], start=2):
+            ok = np.hypot(*(obs - centre).T) < lim
+            if ok.sum() < 3:
+                raise ValueError(f"photo {m}: its grid cannot be placed (its points lie beyond the first photo's fit)")
+            extras.append(_similarity(q[ok], undistort_points(model, params, obs[ok]) - origin))
+        return extras
+    full = model.expand(params)
+    extras = [full[3:11].copy()]
+    full[3:11] = 0.0
+    lens = model.restrict(full)
+    centre, lim = radial_limit(model, lens)
+    for m, (q, obs) in enumerate(pairs[1:], start=2):
+        ok = np.hypot(*(obs - centre).T) < lim
+        if ok.sum() < 4:
+            raise ValueError(f"photo {m}: its plane cannot be found (its points lie beyond the first photo's fit)")
+        extras.append(homography_to_params(dlt_homography(q[ok] + origin, undistort_points(model, lens, obs[ok]))))
+    return extras
+
+
+def _chain(models, params, pairs, origin, planes, max_iter):
+    """Joint solves of ``models`` in turn from the first photo's fit ``params`` (of ``models[0]``):
+    (the last solver result, its cost, params, extras (M, K), residuals and Jacobian in pixels,
+    the stages)."""
+    extras = np.array(_starts(models[0], params, pairs, origin, planes))
+    allq = np.vstack([place(q, e, origin) if planes == "same" else q + origin for (q, _), e in zip(pairs, extras)])
+    scale = float(np.sqrt(np.mean(np.sum((allq - origin) ** 2, axis=1)))) or 1.0
+    stages = []
+    for stage in models:
+        joint = _Joint(stage, [q for q, _ in pairs], [o for _, o in pairs], origin, scale, planes)
+        start = np.concatenate([params, np.zeros(stage.n_params - len(params))])
+        res, params, extras = joint.solve(start, extras, max_iter)
+        r, jac = joint.stack(params, extras, np.zeros(2), 1.0, jac=True)
+        dist = np.hypot(r[0::2], r[1::2])
+        stages.append(StageResult(f"joint {stage.name}", stage, params, len(dist), float(np.sqrt(np.mean(dist ** 2))),
+                                  float(dist.max()), res.iterations, res.success, res.message))
+    return res, 0.5 * float(r @ r), params, extras, r, jac, stages
+
+
 def fit_views(lattice, observed, model="projective", *, origin, image_size=None, planes="same",
               max_iter=200) -> ViewsFit:
     """Fit ``model`` (one of :data:`VIEW_MODELS`) to several photos of one grid.
@@ -222,43 +269,35 @@ def fit_views(lattice, observed, model="projective", *, origin, image_size=None,
     base = get_model("projective")
     pairs = []
     for m, (q, o) in enumerate(zip(lattice, observed), start=1):
-        try:  # the first photo starts the fit alone (each photo with its own planes); others need 3 points
-            pairs.append(validate_points(q, o, base.n_params if m == 1 or planes == "each" else 4))
+        try:  # the first photo starts the fit alone; the others need 3 points for a placement, 5 for a plane
+            pairs.append(validate_points(q, o, base.n_params if m == 1 else 4 if planes == "same" else 8))
         except ValueError as exc:
             raise ValueError(f"photo {m}: {str(exc).replace('ideal', 'lattice')}") from None
     origin = np.asarray(origin, dtype=np.float64)
     if origin.shape != (2,) or not np.all(np.isfinite(origin)):
         raise ValueError(f"origin must be two finite numbers, got {origin!r}")
-    first = fit(pairs[0][0] + origin, pairs[0][1], base, image_size=image_size, ideal_center=origin)
-    if not first.success:
-        raise ValueError(f"photo 1: the fit did not converge ({first.message})")
-    extras = [np.array([1.0, 0.0, 0.0, 0.0])] if planes == "same" else [first.params[3:11]]
-    if planes == "same":
-        centre, lim = radial_limit(base, first.params)
-        for m, (q, obs) in enumerate(pairs[1:], start=2):
-            ok = np.hypot(*(obs - centre).T) < lim
-            if ok.sum() < 3:
-                raise ValueError(f"photo {m}: its grid cannot be placed (its points lie beyond the first photo's fit)")
-            extras.append(_similarity(q[ok], undistort_points(base, first.params, obs[ok]) - origin))
-        allq = np.vstack([place(q, e, origin) for (q, _), e in zip(pairs, extras)])
-    else:  # each photo's own planar part, from its own fit
-        for m, (q, obs) in enumerate(pairs[1:], start=2):
-            own = fit(q + origin, obs, base, image_size=image_size, ideal_center=origin)
-            if not own.success:
-                raise ValueError(f"photo {m}: the fit did not converge ({own.message})")
-            extras.append(own.params[3:11])
-        allq = np.vstack([q + origin for q, _ in pairs])
-    scale = float(np.sqrt(np.mean(np.sum((allq - origin) ** 2, axis=1)))) or 1.0
-    stages, params = [], first.params
-    for stage in ([base, model] if model.name != base.name else [model]):
-        joint = _Joint(stage, [q for q, _ in pairs], [o for _, o in pairs], origin, scale, planes)
-        start = np.concatenate([params, np.zeros(stage.n_params - len(params))])
-        res, params, extras_arr = joint.solve(start, np.array(extras), max_iter)
-        extras = list(extras_arr)
-        r, jac = joint.stack(params, extras_arr, np.zeros(2), 1.0, jac=True)
-        dist = np.hypot(r[0::2], r[1::2])
-        stages.append(StageResult(f"joint {stage.name}", stage, params, len(dist), float(np.sqrt(np.mean(dist ** 2))),
-                                  float(dist.max()), res.iterations, res.success, res.message))
+    # two chains where the model has lens terms beyond k: the projective joint fit, then the model from
+    # it; and the model from the first photo's own fit of it; the lower cost is kept
+    chains = [[base, model]] if model.name != base.name else [[model]]
+    if model.name != base.name:
+        chains.append([model])
+    best, why = None, ""
+    for chain in chains:
+        first = fit(pairs[0][0] + origin, pairs[0][1], chain[0], image_size=image_size, ideal_center=origin)
+        if not first.success:
+            why = f"photo 1: the fit did not converge ({first.message})"
+            continue
+        try:
+            got = _chain(chain, first.params, pairs, origin, planes, max_iter)
+        except ValueError as exc:  # a photo this start cannot place
+            why = str(exc)
+            continue
+        if best is None or (got[0].success, -got[1]) > (best[0].success, -best[1]):
+            best = got
+    if best is None:
+        raise ValueError(why)
+    res, _, params, extras, r, jac, stages = best
+    dist = np.hypot(r[0::2], r[1::2])
     cov, rank, sigma2 = covariance(jac, r)
     p = model.n_params
     ok = bool(res.success and np.all(np.isfinite(params)) and np.all(np.isfinite(r)))

@@ -92,3 +92,25 @@ def test_uncertainty_refusals(rng):
     odd = cc.Calibration(cal.model, cal.params, cal.size, fit={"covariance": [[1.0]]})
     with pytest.raises(ValueError, match=r"must be a finite 12x12 matrix, got shape \(1, 1\)"):
         position_sigma(odd, [[1.0, 2.0]])
+
+
+def test_lens_only_uncertainty_is_the_lens_block_carried_by_finite_differences(rng):
+    _, cal = _fitted(rng)
+    pts = np.array([[10.0, 20.0], [300.0, 310.0], [590.0, 5.0]])
+    lens = cal.lens_only()
+    slots = list(cal.model.slots)
+    radial = [slots.index(n) for n in ("k", "xc", "yc", "k2")]
+    d = np.zeros((len(pts), 2, len(slots)))
+    for k in radial:
+        h = 1e-6 * max(abs(lens.params[k]), 1e-6)
+        up, dn = lens.params.copy(), lens.params.copy()
+        up[k] += h
+        dn[k] -= h
+        d[:, :, k] = (cc.Calibration(cal.model, up, cal.size).distort(pts)
+                      - cc.Calibration(cal.model, dn, cal.size).distort(pts)) / (2 * h)
+    cov = np.asarray(cal.fit["covariance"])
+    want = np.einsum("nip,pq,njq->nij", d, cov, d)
+    np.testing.assert_allclose(position_covariance(cal, pts, "lens"), want, rtol=1e-4, atol=1e-12)
+    assert uncertainty_map(cal, what="lens").max < uncertainty_map(cal).max  # the plane's extrapolation left out
+    with pytest.raises(ValueError, match="what must be 'all' or 'lens', got 'planar'"):
+        position_covariance(cal, pts, "planar")

@@ -163,14 +163,18 @@ def _tilted_views(rng, noise=0.1):
     ii, jj = np.meshgrid(np.arange(-4, 5), np.arange(-3, 4))
     q = np.column_stack([ii.ravel(), jj.ravel()]) * 40.0
     lattice, observed, planars = [], [], []
-    for k in range(5):
+    while len(lattice) < 5:
         p = full.copy()
-        if k:
+        if lattice:
             p[3:11] = [rng.uniform(-0.15, 0.15), rng.uniform(-0.15, 0.15), rng.uniform(-350, 350),
                        rng.uniform(-0.15, 0.15), rng.uniform(-0.15, 0.15), rng.uniform(-250, 250),
                        rng.uniform(-3e-4, 3e-4), rng.uniform(-3e-4, 3e-4)]
-        lattice.append(q)
-        observed.append(cc.Calibration(truth.model, p, (W, H)).distort(q + ORIGIN) + rng.normal(0, noise, q.shape))
+        o = cc.Calibration(truth.model, p, (W, H)).distort(q + ORIGIN) + rng.normal(0, noise, q.shape)
+        seen = (o[:, 0] >= 0) & (o[:, 0] < W) & (o[:, 1] >= 0) & (o[:, 1] < H)  # what a photo shows
+        if seen.sum() < 30:
+            continue
+        lattice.append(q[seen])
+        observed.append(o[seen])
         planars.append(p[3:11])
     return truth, lattice, observed, np.array(planars)
 
@@ -271,3 +275,19 @@ def test_lens_from_opencvs_13_left_views_matches_opencvs_own_calibration(shared_
     # one photo alone pins the lens down less well
     one = cc.calibrate_image(paths[0], "chessboard", grid=(9, 6), model="projective+k2").calibration.lens_only()
     assert np.median(np.hypot(*(one.distort(grid) - ref).T)) > 2 * np.median(err)
+
+
+def test_tilted_photos_converge_and_their_lens_uncertainty_is_right():
+    # 25 random sets of 5 tilted photos: every joint fit converges to the noise (0.1 px), and the lens
+    # part's actual error over the frame, divided by its predicted sigma, is distributed as a Gaussian
+    # error's would be (median about 0.7-1.2, 95th percentile about 2-2.5)
+    rng = np.random.default_rng(9)
+    frame, z = _frame(), []
+    for _ in range(25):
+        truth, lattice, observed, _ = _tilted_views(rng)
+        vf = fit_views(lattice, observed, "projective+k2", origin=ORIGIN, image_size=(W, H), planes="each")
+        assert vf.fit.success and vf.fit.rms < 0.2, vf.fit.rms
+        cal = cc.Calibration.from_fit(vf.fit, (W, H))
+        err = np.hypot(*(cal.lens_only().distort(frame) - truth.lens_only().distort(frame)).T)
+        z.append(err / cc.position_sigma(cal, frame, "lens"))
+    assert 0.5 < np.median(z) < 1.5 and np.percentile(z, 95) < 3.5, (np.median(z), np.percentile(z, 95))
