@@ -10,6 +10,7 @@ from ._io import atomic_imwrite, atomic_output
 from .calibration import Calibration
 from .detect import TARGETS, Detection, DetectionError, detect, grey_levels
 from .fitting import FitResult, fit
+from .models import PLANAR_SLOTS
 from .pictures import as_bgr, draw_crosses, side_by_side, uncertainty_picture
 
 __all__ = ["CalibrationRun", "auto_model", "calibrate_detection", "calibrate_image", "calibrate_images",
@@ -235,7 +236,7 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
 def _with_planar(cal: Calibration, planar) -> np.ndarray:
     """``cal``'s parameters with the planar part (a1 ... c2) ``planar`` (8,)."""
     p = np.array(cal.params, dtype=np.float64)
-    p[[cal.model.slots.index(n) for n in ("a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2")]] = planar
+    p[[cal.model.slots.index(n) for n in PLANAR_SLOTS]] = planar
     return p
 
 

@@ -45,9 +45,11 @@ import numpy as np
 SLOT_ORDER = ("k", "xc", "yc", "a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2", "k2", "k3")
 K2, K3 = SLOT_ORDER.index("k2"), SLOT_ORDER.index("k3")
 _INDEX = {name: i for i, name in enumerate(SLOT_ORDER)}
-_PLANAR = ("a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2")
+#: The planar part's coefficients (the homography, or the paper's Eq. 1), in slot order.
+PLANAR_SLOTS = ("a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2")
+_PLANAR = PLANAR_SLOTS
 
-__all__ = ["Model", "MODELS", "SLOT_ORDER", "get_model", "planar_only"]
+__all__ = ["Model", "MODELS", "PLANAR_SLOTS", "SLOT_ORDER", "get_model", "planar_only"]
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ import numpy as np
 
 from .calibration import Calibration
 from .inverse import has_image
+from .models import PLANAR_SLOTS
 
 __all__ = ["UncertaintyMap", "position_covariance", "position_sigma", "uncertainty_map"]
 
@@ -33,10 +34,6 @@ def _covariance(cal: Calibration) -> np.ndarray:
     if cov.shape != (p, p) or not np.all(np.isfinite(cov)):
         raise ValueError(f"the calibration's fit covariance must be a finite {p}x{p} matrix, got shape {cov.shape}")
     return cov
-
-
-#: The planar coefficients, which ``what="lens"`` leaves out.
-_PLANAR = ("a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2")
 
 
 def position_covariance(cal: Calibration, points, what: str = "all") -> np.ndarray:
@@ -57,7 +54,7 @@ def position_covariance(cal: Calibration, points, what: str = "all") -> np.ndarr
     with np.errstate(all="ignore"):  # on the horizon the map divides by zero: NaN there
         _, jp, _ = used.model.forward(used.params, pts, jac=True)
     if what == "lens":
-        jp[:, :, [i for i, n in enumerate(cal.model.slots) if n in _PLANAR]] = 0.0
+        jp[:, :, [i for i, n in enumerate(cal.model.slots) if n in PLANAR_SLOTS]] = 0.0
     return np.einsum("nip,pq,njq->nij", jp, cov, jp)
 
 

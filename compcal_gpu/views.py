@@ -31,7 +31,7 @@ from .fitting import FitResult, StageResult, covariance, fit, validate_points
 from .homography import dlt_homography, homography_to_params
 from .inverse import radial_limit, undistort_points
 from .lm import levenberg_marquardt
-from .models import get_model
+from .models import PLANAR_SLOTS, get_model
 
 __all__ = ["PLANES", "VIEW_MODELS", "ViewsFit", "fit_views", "place"]
 
@@ -90,7 +90,6 @@ def _similarity(q, target) -> np.ndarray:
     return sol
 
 
-_PLANAR = ("a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2")
 #: How the photos' grids relate: ``"same"`` plane (a similarity each) or ``"each"`` its own plane
 #: (a planar part each; only the lens part is shared).
 PLANES = ("same", "each")
@@ -112,8 +111,8 @@ class _Joint:
         self.q = [np.asarray(v, dtype=np.float64) for v in lattice]
         self.obs = [np.asarray(v, dtype=np.float64) for v in observed]
         self.p = model.n_params
-        self.k = 4 if planes == "same" else len(_PLANAR)
-        self.planar = np.array([model.slots.index(n) for n in _PLANAR])
+        self.k = 4 if planes == "same" else len(PLANAR_SLOTS)
+        self.planar = np.array([model.slots.index(n) for n in PLANAR_SLOTS])
 
     def photo_params(self, params, extra):
         """The model parameters photo ``extra`` sees (``"each"``: its own planar part)."""
