@@ -65,3 +65,18 @@ def reference_correct(img, model, params, out_size=None, scale=1.0, origin=(0.0,
     ideal = np.column_stack([xx.ravel() * scale + origin[0], yy.ravel() * scale + origin[1]])
     d = model.forward(params, ideal)
     return sample(img, d[:, 0].reshape(ho, wo), d[:, 1].reshape(ho, wo), **kw)
+
+
+def central_differences(fun, x, columns=None, rel=1e-6):
+    """(M, P) Jacobian of ``fun`` (P,) -> (M,) at ``x`` by central differences, step ``rel`` times
+    each |x| (at least ``rel * 1e-6``); only ``columns`` (default all), the others 0."""
+    x = np.asarray(x, dtype=np.float64)
+    f0 = np.asarray(fun(x)).reshape(-1)
+    out = np.zeros((f0.size, x.size))
+    for k in (range(x.size) if columns is None else columns):
+        h = rel * max(abs(x[k]), 1e-6)
+        up, dn = x.copy(), x.copy()
+        up[k] += h
+        dn[k] -= h
+        out[:, k] = (np.asarray(fun(up)).reshape(-1) - np.asarray(fun(dn)).reshape(-1)) / (2 * h)
+    return out

@@ -4,6 +4,8 @@ import pytest
 import compcal_gpu as cc
 from compcal_gpu.uncertainty import position_covariance, position_sigma, uncertainty_map
 
+from reference import central_differences
+
 
 def _fitted(rng, model="projective+k2", sigma=0.2):
     case = cc.random_case(rng, model, (9, 9), sigma)
@@ -16,14 +18,8 @@ def test_position_covariance_is_the_covariance_carried_by_finite_differences(rng
     # D S D^T with D from central differences of Calibration.distort, not the model's analytic Jacobian
     _, cal = _fitted(rng)
     pts = np.array([[10.0, 20.0], [300.0, 310.0], [590.0, 5.0]])
-    d = np.empty((len(pts), 2, cal.model.n_params))
-    for k in range(cal.model.n_params):
-        h = 1e-6 * max(abs(cal.params[k]), 1e-6)
-        up, dn = cal.params.copy(), cal.params.copy()
-        up[k] += h
-        dn[k] -= h
-        d[:, :, k] = (cc.Calibration(cal.model, up, cal.size).distort(pts)
-                      - cc.Calibration(cal.model, dn, cal.size).distort(pts)) / (2 * h)
+    d = central_differences(lambda p: cc.Calibration(cal.model, p, cal.size).distort(pts), cal.params)
+    d = d.reshape(len(pts), 2, -1)
     cov = np.asarray(cal.fit["covariance"])
     want = np.einsum("nip,pq,njq->nij", d, cov, d)
     np.testing.assert_allclose(position_covariance(cal, pts), want, rtol=1e-4, atol=1e-12)
@@ -100,14 +96,8 @@ def test_lens_only_uncertainty_is_the_lens_block_carried_by_finite_differences(r
     lens = cal.lens_only()
     slots = list(cal.model.slots)
     radial = [slots.index(n) for n in ("k", "xc", "yc", "k2")]
-    d = np.zeros((len(pts), 2, len(slots)))
-    for k in radial:
-        h = 1e-6 * max(abs(lens.params[k]), 1e-6)
-        up, dn = lens.params.copy(), lens.params.copy()
-        up[k] += h
-        dn[k] -= h
-        d[:, :, k] = (cc.Calibration(cal.model, up, cal.size).distort(pts)
-                      - cc.Calibration(cal.model, dn, cal.size).distort(pts)) / (2 * h)
+    d = central_differences(lambda p: cc.Calibration(cal.model, p, cal.size).distort(pts), lens.params, radial)
+    d = d.reshape(len(pts), 2, -1)
     cov = np.asarray(cal.fit["covariance"])
     want = np.einsum("nip,pq,njq->nij", d, cov, d)
     np.testing.assert_allclose(position_covariance(cal, pts, "lens"), want, rtol=1e-4, atol=1e-12)

@@ -5,6 +5,8 @@ import compcal_gpu as cc
 from compcal_gpu.render import RenderSpec, render
 from compcal_gpu.views import _Joint, fit_views, place
 
+from reference import central_differences
+
 W, H = 1280, 960
 ORIGIN = np.array([(W - 1) / 2.0, (H - 1) / 2.0])
 
@@ -74,13 +76,7 @@ def test_joint_jacobian_matches_finite_differences(rng):
     def resid(x):
         return joint.stack(x[:12], np.vstack([[1.0, 0, 0, 0], x[12:].reshape(-1, 4)]), np.zeros(2), 1.0)
 
-    num = np.empty_like(jac)
-    for k in range(len(x)):
-        h = 1e-6 * max(abs(x[k]), 1e-6)
-        up, dn = x.copy(), x.copy()
-        up[k] += h
-        dn[k] -= h
-        num[:, k] = (resid(up) - resid(dn)) / (2 * h)
+    num = central_differences(resid, x)
     np.testing.assert_allclose(jac, num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
 
 
@@ -204,13 +200,7 @@ def test_joint_jacobian_of_other_planes_matches_finite_differences(rng):
     def resid(x):
         return joint.stack(x[:12], np.vstack([planars[:1], x[12:].reshape(-1, 8)]), np.zeros(2), 1.0)
 
-    num = np.empty_like(jac)
-    for k in range(len(x)):
-        h = 1e-6 * max(abs(x[k]), 1e-6)
-        up, dn = x.copy(), x.copy()
-        up[k] += h
-        dn[k] -= h
-        num[:, k] = (resid(up) - resid(dn)) / (2 * h)
+    num = central_differences(resid, x)
     np.testing.assert_allclose(jac, num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
     with pytest.raises(ValueError, match=r"planes must be one of \('same', 'each'\), got 'tilted'"):
         fit_views(lattice, observed, origin=ORIGIN, planes="tilted")
