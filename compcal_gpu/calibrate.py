@@ -13,8 +13,8 @@ from .fitting import FitResult, fit
 from .models import PLANAR_SLOTS
 from .pictures import as_bgr, draw_crosses, side_by_side, uncertainty_picture
 
-__all__ = ["CalibrationRun", "auto_model", "calibrate_detection", "calibrate_image", "calibrate_images",
-           "dot_centre_bias", "read_image", "table3", "write_report"]
+__all__ = ["CalibrationRun", "CheckResult", "auto_model", "calibrate_detection", "calibrate_image", "calibrate_images",
+           "check_image", "dot_centre_bias", "read_image", "table3", "write_report"]
 
 #: Fit / bias-correction rounds for dot grids (the bias changes little once the model is close).
 DOT_ROUNDS = 3
@@ -231,6 +231,53 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
     else:
         t3 = table3(ideal[0], dets[0].points, cal)
     return CalibrationRun(cal, vf.fit, dets[0], ideal[0], t3, list(zip(paths, dets, ideal)))
+
+
+@dataclass
+class CheckResult:
+    """What :func:`check_image` found: the photo's ``detection``, its grid's ``placement``
+    (:class:`~compcal_gpu.views.Placement`: residuals, rms, max) under the fixed calibration, and
+    whether the rms is within ``tolerance`` (px)."""
+
+    path: str
+    detection: Detection
+    placement: object
+    tolerance: float
+    within: bool
+
+
+def check_image(cal: Calibration, path, target="lines", grid=None, planes="same", tolerance=FIT_RMS_WARN) -> CheckResult:
+    """Does the camera still have ``cal``'s distortion? Detect the grid in the photo at ``path``
+    (``target`` and ``grid`` as for :func:`calibrate_image`), place it under the fixed calibration
+    (:func:`~compcal_gpu.views.place_grid`: on the calibration's plane with ``planes="same"``, on
+    its own with ``"each"``, which tests the lens part alone) and compare the residuals' rms with
+    ``tolerance`` (px; default :data:`FIT_RMS_WARN`). A camera that has moved, a lens refocused
+    or zoomed, or another camera leave residuals well above a fit's.
+
+    Raises:
+        ValueError (DetectionError included): unreadable image, no grid (named), a photo of
+            another size than the calibration's, a bad ``tolerance``.
+    """
+    from .views import place_grid
+
+    if not (isinstance(tolerance, (int, float)) and np.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"tolerance must be a positive number of px, got {tolerance!r}")
+    if target == "auto":
+        det = calibrate_image(path, target, grid, cal.spacing).detection
+    else:
+        try:
+            det = detect(read_image(path), target, grid=grid)
+        except ValueError as exc:
+            raise type(exc)(f"{path}: {exc}") from None
+    if tuple(det.image_size) != tuple(cal.size):
+        raise ValueError(f"{path}: {det.image_size[0]}x{det.image_size[1]}, but the calibration is of "
+                         f"{cal.size[0]}x{cal.size[1]} photos")
+    spacing = cal.spacing if cal.spacing else _local_spacing(det)
+    try:
+        pl = place_grid(cal, det.indices * spacing, det.points, planes)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    return CheckResult(str(path), det, pl, float(tolerance), bool(pl.success and pl.rms <= tolerance))
 
 
 def _with_planar(cal: Calibration, planar) -> np.ndarray:

@@ -1,7 +1,7 @@
 """The ``compcal`` command.
 
-Exit codes: 0 success; 1 some inputs failed (the rest were processed), or a video input was
-truncated or corrupt; 2 usage or configuration error (bad calibration file, unsafe output folder,
+Exit codes: 0 success; 1 some inputs failed (the rest were processed), a video input was
+truncated or corrupt, or ``check`` found a photo out of tolerance; 2 usage or configuration error (bad calibration file, unsafe output folder,
 existing outputs, unreadable video); 130 interrupted (Ctrl-C), 143 terminated (SIGTERM), each
 leaving no temporary file behind. Expected bad input prints one line ``compcal: error: ...`` naming the file and the problem,
 never a traceback.
@@ -370,6 +370,41 @@ def _cmd_info(args) -> int:
     return EXIT_OK
 
 
+def _cmd_check(args) -> int:
+    import json
+
+    from .calibrate import check_image
+    from .calibration import Calibration
+
+    cal = Calibration.load(args.calibration)
+    if not (args.tolerance > 0):
+        raise ValueError(f"--tolerance must be a positive number of px, got {args.tolerance}")
+    rows, bad = [], 0
+    for path in args.images:
+        try:
+            res = check_image(cal, path, args.target, args.grid, args.planes, args.tolerance)
+        except ValueError as exc:  # this photo: reported, the others go on
+            print(f"compcal: error: {exc}", file=sys.stderr)
+            rows.append({"image": path, "error": str(exc)})
+            bad += 1
+            continue
+        pl = res.placement
+        rows.append({"image": path, "points": len(res.detection.points), "rms": pl.rms, "max": pl.max,
+                     "within": res.within})
+        bad += not res.within
+        if not args.json:
+            verdict = (f"within the tolerance ({args.tolerance:g} px)" if res.within else
+                       f"OUT OF TOLERANCE (rms > {args.tolerance:g} px): the camera, its lens or "
+                       + ("the plane" if args.planes == "same" else "its focus") +
+                       " has changed since the calibration, or the target is another")
+            print(f"{path}: {len(res.detection.points)} points, rms {pl.rms:.4f} px, max {pl.max:.4f} px under "
+                  f"{args.calibration}: {verdict}")
+    if args.json:
+        print(json.dumps({"calibration": args.calibration, "tolerance": args.tolerance, "planes": args.planes,
+                          "images": rows}, indent=2))
+    return EXIT_PARTIAL if bad else EXIT_OK
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -518,6 +553,23 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--strict", action="store_true", help="write no output when the input is truncated or corrupt")
     v.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
     v.set_defaults(func=_cmd_video)
+
+    h = sub.add_parser("check", help="check new photos of the grid against a calibration (has the camera moved?)",
+                       description="Detect the grid in each IMAGE, place it under the fixed calibration and compare "
+                                   "the residuals' rms with --tolerance: exit 0 when every photo is within it, 1 "
+                                   "when one is not or could not be checked (each named).")
+    h.add_argument("images", nargs="+", metavar="IMAGE")
+    h.add_argument("-c", "--calibration", required=True, metavar="CALIB.json")
+    h.add_argument("--target", choices=["lines", "chessboard", "dots", "auto"], default="lines")
+    h.add_argument("--grid", type=_grid_arg, help="as for calibrate")
+    h.add_argument("--planes", choices=["same", "each"], default="same",
+                   help="same (default): the grid lies on the calibration's plane (checks the whole correction); "
+                        "each: anywhere, at any tilt (checks the lens part alone)")
+    h.add_argument("--tolerance", type=float, default=0.5, metavar="PX",
+                   help="largest rms residual (px) of a camera that has not changed (default 0.5; a fit of a "
+                        "sharp target is 0.02-0.25)")
+    h.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    h.set_defaults(func=_cmd_check)
 
     n = sub.add_parser("info", help="describe a calibration file",
                        description="Print a calibration's model, coefficients with their standard errors, fit, the "

@@ -33,7 +33,7 @@ from .inverse import radial_limit, undistort_points
 from .lm import levenberg_marquardt
 from .models import PLANAR_SLOTS, get_model
 
-__all__ = ["PLANES", "VIEW_MODELS", "ViewsFit", "fit_views", "place"]
+__all__ = ["PLANES", "VIEW_MODELS", "Placement", "ViewsFit", "fit_views", "place", "place_grid"]
 
 #: The models a joint fit of several photos takes (a planar part is needed to place the grids).
 VIEW_MODELS = ("projective", "projective+k2", "projective+k2+k3")
@@ -310,3 +310,62 @@ def fit_views(lattice, observed, model="projective", *, origin, image_size=None,
     bounds = np.concatenate([[0], np.cumsum(counts)])
     view_rms = np.array([float(np.sqrt(np.mean(dist[bounds[i]:bounds[i + 1]] ** 2))) for i in range(len(pairs))])
     return ViewsFit(result, np.array(extras), view_rms, counts, planes)
+
+
+@dataclass
+class Placement:
+    """What :func:`place_grid` returns.
+
+    Attributes:
+        pose: (4,) the grid's similarity ``(a, b, tx, ty)`` (``planes="same"``) or (8,) the planar
+            part of its own plane (``"each"``).
+        residuals: (N, 2) the calibration's image of the placed grid minus the observed points (px).
+        rms, max: of the residuals' lengths (px).
+        success, message: the solver's outcome.
+    """
+
+    pose: np.ndarray
+    residuals: np.ndarray
+    rms: float
+    max: float
+    success: bool
+    message: str
+
+
+def place_grid(cal, lattice, observed, planes="same", max_iter=200) -> Placement:
+    """Place a photo's grid under the fixed calibration ``cal``: the similarity (``planes="same"``:
+    the grid lies on the calibration's plane) or the planar part (``"each"``: on a plane of its
+    own; only the lens part is tested) that best maps the lattice positions ``lattice`` (N, 2,
+    index times spacing) onto the ``observed`` points (N, 2) through ``cal``. The residuals say
+    whether the camera still has the calibration's distortion (``compcal check``).
+
+    Raises ``ValueError`` for bad shapes, too few points or an unknown ``planes``, or where the
+    points lie beyond the calibration's valid radius."""
+    if planes not in PLANES:
+        raise ValueError(f"planes must be one of {PLANES}, got {planes!r}")
+    q, obs = validate_points(lattice, observed, 4 if planes == "same" else 8)
+    origin = np.asarray(cal.origin, dtype=np.float64)
+    model, params = cal.model, cal.params
+    try:
+        pose = _starts(model, params, [(q[:0], obs[:0]), (q, obs)], origin, planes)[1]
+    except ValueError:
+        raise ValueError("the grid's points lie beyond the calibration's valid radius: not this camera's "
+                         "distortion") from None
+    planar = [model.slots.index(n) for n in PLANAR_SLOTS]
+
+    def fun(x, jac):
+        if planes == "same":
+            ideal, p = place(q, x, origin), params
+        else:
+            ideal, p = q + origin, params.copy()
+            p[planar] = x
+        if not jac:
+            return (model.forward(p, ideal) - obs).reshape(-1)
+        d, jp, jx = model.forward(p, ideal, jac=True)
+        j = np.einsum("nij,njk->nik", jx, _pose_columns(q)) if planes == "same" else jp[:, :, planar]
+        return (d - obs).reshape(-1), j.reshape(-1, len(x))
+
+    res = levenberg_marquardt(fun, np.asarray(pose, dtype=np.float64), max_iter=max_iter)
+    r = res.residual.reshape(-1, 2)
+    dist = np.hypot(*r.T)
+    return Placement(res.x, r, float(np.sqrt(np.mean(dist ** 2))), float(dist.max()), bool(res.success), res.message)

@@ -75,7 +75,7 @@ def test_cli_choices_match_the_library():
     for name, sub in subs.choices.items():
         for action in sub._actions:
             for flag in set(action.option_strings) & set(want):
-                expect = CALIBRATE_TARGETS if (name, flag) == ("calibrate", "--target") else want[flag]
+                expect = CALIBRATE_TARGETS if (name in ("calibrate", "check") and flag == "--target") else want[flag]
                 assert tuple(action.choices) == tuple(expect), (name, flag)
                 seen.add(flag)
     assert seen == set(want)

@@ -281,3 +281,75 @@ def test_tilted_photos_converge_and_their_lens_uncertainty_is_right():
         err = np.hypot(*(cal.lens_only().distort(frame) - truth.lens_only().distort(frame)).T)
         z.append(err / cc.position_sigma(cal, frame, "lens"))
     assert 0.5 < np.median(z) < 1.5 and np.percentile(z, 95) < 3.5, (np.median(z), np.percentile(z, 95))
+
+
+def test_check_photos_against_a_calibration(tmp_path):
+    import cv2
+
+    from compcal_gpu.calibrate import check_image
+    from compcal_gpu.views import place_grid
+
+    truth = _truth()
+    places = [tuple(ORIGIN), (250, 200), (1030, 200), (250, 760), (1030, 760)]
+    paths = _photos(tmp_path, truth, places)
+    joint = cc.calibrate_images(paths, "chessboard", model="projective+k2").calibration
+    alone = cc.calibrate_image(paths[0], "chessboard", model="projective+k2").calibration
+    for p in paths:  # the camera unchanged: every photo of the grid on its plane fits the calibration
+        r = check_image(joint, p, "chessboard")
+        assert r.within and r.placement.rms < 0.05 and len(r.placement.residuals) == len(r.detection.points)
+    # the centre photo's calibration extrapolates: the grid near the corners does not fit it
+    assert check_image(alone, paths[0], "chessboard").within
+    assert not check_image(alone, paths[1], "chessboard").within
+    # another lens (the truth's k doubled): out of tolerance
+    other = cc.Calibration(truth.model, truth.params * np.where(np.arange(12) == 0, 2.0, 1.0), (W, H))
+    (tmp_path / "o").mkdir()
+    moved = _photos(tmp_path / "o", other, [(250, 200)])
+    r = check_image(joint, moved[0], "chessboard")
+    assert not r.within and r.placement.rms > 1.0
+    # a grid on a tilted plane: not the calibration's plane, but the same lens
+    tilt = truth.params.copy()
+    tilt[[9, 10]] = [2e-4, -1e-4]
+    (tmp_path / "t").mkdir()
+    tilted = _photos(tmp_path / "t", cc.Calibration(truth.model, tilt, (W, H)), [(300, 300)])
+    assert not check_image(joint, tilted[0], "chessboard").within
+    assert check_image(joint, tilted[0], "chessboard", planes="each").within
+    # refusals
+    with pytest.raises(ValueError, match="tolerance must be a positive number of px, got -1"):
+        check_image(joint, paths[0], "chessboard", tolerance=-1)
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), cv2.resize(cv2.imread(str(paths[0])), (640, 480)))
+    with pytest.raises(ValueError, match=r"small.png: 640x480, but the calibration is of 1280x960 photos"):
+        check_image(joint, small, "chessboard")
+    with pytest.raises(ValueError, match=r"planes must be one of \('same', 'each'\), got 'any'"):
+        place_grid(joint, np.zeros((5, 2)), np.zeros((5, 2)), "any")
+    with pytest.raises(ValueError, match="too few points: 2 point"):
+        place_grid(joint, np.zeros((2, 2)), np.zeros((2, 2)))
+
+
+def test_compcal_check_exit_codes_and_json(tmp_path, capsys):
+    import json
+
+    from compcal_gpu.cli import main
+
+    truth = _truth()
+    paths = [str(p) for p in _photos(tmp_path, truth, [tuple(ORIGIN), (250, 200), (1030, 760)])]
+    c = tmp_path / "c.json"
+    assert main(["calibrate", *paths, "--target", "chessboard", "--model", "projective+k2", "-o", str(c)]) == 0
+    capsys.readouterr()
+    assert main(["check", "-c", str(c), *paths, "--target", "chessboard"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("within the tolerance (0.5 px)") == 3
+    blank = tmp_path / "blank.png"
+    import cv2
+
+    cv2.imwrite(str(blank), np.full((H, W), 200, np.uint8))
+    assert main(["check", "-c", str(c), str(blank), paths[1], "--target", "chessboard", "--json"]) == 1
+    cap = capsys.readouterr()
+    assert cap.err.startswith(f"compcal: error: {blank}: ") and cap.err.count("\n") == 1
+    j = json.loads(cap.out)
+    assert j["tolerance"] == 0.5 and j["images"][0]["image"] == str(blank) and "error" in j["images"][0]
+    assert j["images"][1]["within"] is True and j["images"][1]["points"] > 10
+    assert main(["check", "-c", str(c), paths[1], "--target", "chessboard", "--tolerance", "0.0001"]) == 1
+    assert "OUT OF TOLERANCE (rms > 0.0001 px)" in capsys.readouterr().out
+    assert main(["check", "-c", str(c), paths[1], "--tolerance", "0"]) == 2
+    assert "--tolerance must be a positive number of px, got 0.0" in capsys.readouterr().err
