@@ -11,7 +11,7 @@ from .calibration import Calibration
 from .detect import TARGETS, Detection, DetectionError, detect, grey_levels
 from .fitting import FitResult, fit
 from .models import PLANAR_SLOTS
-from .pictures import as_bgr, draw_crosses, side_by_side, uncertainty_picture
+from .pictures import as_bgr, draw_crosses, residual_picture, side_by_side, uncertainty_picture
 
 __all__ = ["CalibrationRun", "CheckResult", "auto_model", "calibrate_detection", "calibrate_image", "calibrate_images",
            "check_image", "dot_centre_bias", "read_image", "table3", "write_report"]
@@ -366,14 +366,8 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
         if (i % 5 == 0 and j % 5 == 0) or len(det.points) < 150:
             cv2.putText(overlay, f"{i},{j}", (int(p[0]) + 4, int(p[1]) - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.3,
                         (0, 160, 0), 1, cv2.LINE_AA)
-    resid = base.copy()
-    mag = 0.25 * det.spacing / max(np.max(np.hypot(*res.residuals.T)), 1e-9) if np.isfinite(det.spacing) else 50.0
-    for p, r in zip(det.points, res.residuals):
-        a = tuple(int(round(v)) for v in p)
-        b = tuple(int(round(v)) for v in p + r * mag)
-        cv2.arrowedLine(resid, a, b, (0, 0, 255), 1, cv2.LINE_AA, tipLength=0.3)
-    cv2.putText(resid, f"residuals x{mag:.0f}, rms {res.rms:.3f} px, max {res.max:.3f} px", (10, 20),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 255), 1, cv2.LINE_AA)
+    resid = residual_picture(base, det.points, res.residuals[:len(det.points)], det.spacing,
+                             f"rms {res.rms:.3f} px, max {res.max:.3f} px")
     corrected = correct(img8, run.calibration, device=device)  # an 8-bit preview, whatever the depth
     # the check: in the corrected image the grid's points should sit on the ideal lattice (crosses)
     check = draw_crosses(as_bgr(corrected), run.ideal, size=max(3, int(0.15 * run.calibration.spacing)))

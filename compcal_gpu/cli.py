@@ -370,6 +370,26 @@ def _cmd_info(args) -> int:
     return EXIT_OK
 
 
+def _check_picture(res, folder) -> str:
+    """``NAME.check.png`` in ``folder``: the photo with its residuals under the calibration."""
+    from ._io import atomic_imwrite
+    from .calibrate import read_image
+    from .detect import grey_levels
+    from .pictures import residual_picture
+
+    import numpy as np
+
+    img = read_image(res.path)
+    img8 = img if img.dtype == np.uint8 else np.clip(grey_levels(img) + 0.5, 0, 255).astype(np.uint8)
+    pl = res.placement
+    pic = residual_picture(img8, res.detection.points, pl.residuals, res.detection.spacing,
+                           f"rms {pl.rms:.3f} px, max {pl.max:.3f} px: "
+                           + ("within" if res.within else "OUT OF") + f" tolerance {res.tolerance:g} px")
+    path = os.path.join(folder, os.path.splitext(os.path.basename(res.path))[0] + ".check.png")
+    atomic_imwrite(path, pic)
+    return path
+
+
 def _cmd_check(args) -> int:
     import json
 
@@ -379,6 +399,9 @@ def _cmd_check(args) -> int:
     cal = Calibration.load(args.calibration)
     if not (args.tolerance > 0):
         raise ValueError(f"--tolerance must be a positive number of px, got {args.tolerance}")
+    if args.report:
+        _folder_arg(args.report)
+        os.makedirs(args.report, exist_ok=True)
     rows, bad = [], 0
     for path in args.images:
         try:
@@ -391,6 +414,8 @@ def _cmd_check(args) -> int:
         pl = res.placement
         rows.append({"image": path, "points": len(res.detection.points), "rms": pl.rms, "max": pl.max,
                      "within": res.within})
+        if args.report:
+            rows[-1]["picture"] = _check_picture(res, args.report)
         bad += not res.within
         if not args.json:
             verdict = (f"within the tolerance ({args.tolerance:g} px)" if res.within else
@@ -569,6 +594,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="largest rms residual (px) of a camera that has not changed (default 0.5; a fit of a "
                         "sharp target is 0.02-0.25)")
     h.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    h.add_argument("--report", metavar="DIR", help="write NAME.check.png for each photo: its residuals, magnified")
     h.set_defaults(func=_cmd_check)
 
     n = sub.add_parser("info", help="describe a calibration file",

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["as_bgr", "draw_crosses", "side_by_side", "uncertainty_picture"]
+__all__ = ["as_bgr", "draw_crosses", "residual_picture", "side_by_side", "uncertainty_picture"]
 
 
 def as_bgr(image) -> np.ndarray:
@@ -25,6 +25,24 @@ def draw_crosses(image, points, size=4, colour=(0, 200, 0)) -> np.ndarray:
             cv2.drawMarker(image, (int(round(x)), int(round(y))), colour, cv2.MARKER_CROSS, 2 * size + 1, 1,
                            cv2.LINE_AA)
     return image
+
+
+def residual_picture(image, points, residuals, spacing, text) -> np.ndarray:
+    """A copy of the 8-bit ``image`` with each residual (N, 2) drawn as an arrow from its point
+    (N, 2), magnified so that the longest is a quarter of the grid ``spacing`` (px), and a title:
+    the magnification and ``text``."""
+    import cv2
+
+    out = as_bgr(image)
+    longest = float(np.max(np.hypot(*np.asarray(residuals).T))) if len(residuals) else 0.0
+    mag = 0.25 * spacing / max(longest, 1e-9) if np.isfinite(spacing) else 50.0
+    for p, r in zip(np.asarray(points), np.asarray(residuals)):
+        a = tuple(int(round(v)) for v in p)
+        b = tuple(int(round(v)) for v in p + r * mag)
+        cv2.arrowedLine(out, a, b, (0, 0, 255), 1, cv2.LINE_AA, tipLength=0.3)
+    cv2.putText(out, f"residuals x{mag:.0f}, {text}", (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 255), 1,
+                cv2.LINE_AA)
+    return out
 
 
 def side_by_side(a, b, labels, half=True) -> np.ndarray:

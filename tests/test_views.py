@@ -349,7 +349,9 @@ def test_compcal_check_exit_codes_and_json(tmp_path, capsys):
     j = json.loads(cap.out)
     assert j["tolerance"] == 0.5 and j["images"][0]["image"] == str(blank) and "error" in j["images"][0]
     assert j["images"][1]["within"] is True and j["images"][1]["points"] > 10
-    assert main(["check", "-c", str(c), paths[1], "--target", "chessboard", "--tolerance", "0.0001"]) == 1
+    assert main(["check", "-c", str(c), paths[1], "--target", "chessboard", "--tolerance", "0.0001", "--report",
+                 str(tmp_path / "rep")]) == 1
     assert "OUT OF TOLERANCE (rms > 0.0001 px)" in capsys.readouterr().out
+    assert cv2.imread(str(tmp_path / "rep" / "p1.check.png")).shape == (H, W, 3)
     assert main(["check", "-c", str(c), paths[1], "--tolerance", "0"]) == 2
     assert "--tolerance must be a positive number of px, got 0.0" in capsys.readouterr().err
