@@ -141,6 +141,9 @@ def _cmd_calibrate(args) -> int:
     _new_file(args.output, args.overwrite)
     _folder_arg(args.report)
     name = ", ".join(args.image)
+    if len(args.image) == 1 and args.planes != "same":
+        print(f"compcal: warning: --planes {args.planes} is for several photos; {args.image[0]} is fitted alone",
+              file=sys.stderr)
     if len(args.image) > 1:
         run = calibrate_images(args.image, args.target, args.grid, args.spacing, args.model, args.planes)
     else:

@@ -241,10 +241,12 @@ def test_calibrate_from_several_photos_of_a_small_grid(tmp_path, capsys):
     assert "compcal: warning" not in err and (tmp_path / "rep" / "coverage.png").exists()
     assert all(v["n_points"] >= 15 for v in cal.fit["views"])
     assert len(cal.fit["views"]) == 5 and cc.uncertainty_map(cal).max < 0.5
-    # the first photo alone: warned
+    # the first photo alone: warned (and that --planes needs several)
     assert main(["calibrate", paths[0], "--target", "chessboard", "--model", "projective+k2", "-o",
-                 str(tmp_path / "one.json")]) == 0
-    assert "the correction is uncertain by up to" in capsys.readouterr().err
+                 str(tmp_path / "one.json"), "--planes", "each"]) == 0
+    err = capsys.readouterr().err
+    assert "the correction is uncertain by up to" in err
+    assert f"--planes each is for several photos; {paths[0]} is fitted alone" in err
     # refusals: one line, exit 2, no calibration written
     for args, msg in ((["--model", "paper"], "model must be one of ('projective', 'projective+k2', "
                         "'projective+k2+k3', 'auto') for several photos, got 'paper'"),):
