@@ -374,6 +374,9 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     t3 = run.table3
     umap = uncertainty_map(run.calibration)
     every = np.vstack([v[2] for v in run.views]) if run.calibration.fit.get("planes") == "same" else run.ideal
+    # photos on planes of their own: the lens-only correction is what serves other scenes, so it is mapped
+    what = "lens" if run.calibration.fit.get("planes") == "each" else "all"
+    shown = uncertainty_map(run.calibration, what=what) if what == "lens" else umap
     summary = "\n".join([
         f"source: {run.calibration.source['name']} (sha256 {run.calibration.source['sha256'][:16]}...)",
         f"target: {det.target}, points: {len(det.points)} labelled of {len(det.candidates)} candidates "
@@ -383,7 +386,7 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
         "Table 3 (px): distorted mean {distorted_mean:.3f} max {distorted_max:.3f}; corrected mean "
         "{corrected_mean:.3f} max {corrected_max:.3f}; ratio of calibration mean {ratio_mean:.2f} % "
         "max {ratio_max:.2f} %".format(**t3),
-        uncertainty_line(umap, every)] + [
+        uncertainty_line(umap, every)] + ([uncertainty_line(shown, what="lens")] if what == "lens" else []) + [
         f"photo {k}: {os.path.basename(str(p))}, {len(d.points)} points, rms {v['rms']:.4f} px, " + (
             f"grid placed at a {v['pose'][0]:.5f} b {v['pose'][1]:.5f} t ({v['pose'][2]:.2f}, {v['pose'][3]:.2f}) px"
             if "pose" in v else "its plane: " + " ".join(f"{x:.6g}" for x in v["planar"]))
@@ -393,7 +396,8 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     pics = (("detected.png", overlay), ("residuals.png", resid), ("corrected.png", corrected),
             ("before_after.png", side_by_side(base, check, ("before", "after (+ ideal grid)"),
                                               half=base.shape[1] > 960)),
-            ("uncertainty.png", uncertainty_picture(corrected, umap, every)))
+            ("uncertainty.png", uncertainty_picture(corrected, shown, every,
+                                                    "lens-only correction" if what == "lens" else "correction")))
     if run.views:  # where each photo's grid lay, drawn on the first photo
         cover = base.copy()
         colours = ((0, 0, 255), (0, 200, 0), (255, 80, 0), (0, 200, 255), (255, 0, 255), (255, 255, 0))

@@ -66,12 +66,12 @@ def _levels(lo: float, hi: float) -> list:
     return out
 
 
-def uncertainty_picture(background, umap, points=None) -> np.ndarray:
+def uncertainty_picture(background, umap, points=None, what="correction") -> np.ndarray:
     """A heat map of ``umap`` (:class:`~compcal_gpu.uncertainty.UncertaintyMap`) over the 8-bit
     ``background`` (H, W) or (H, W, C) of the output frame's size: colour on a log scale over the
-    whole decades the map spans (at least one), contour lines labelled at 1-2-5 values (px), grey
+    whole decades the map spans (at least one, at most the top three), contour lines labelled at 1-2-5 values (px), grey
     where the model has no image, ``points`` (N, 2) as crosses (the grid's ideal points), a title
-    and a colour bar."""
+    naming ``what`` the map is of, and a colour bar."""
     import cv2
 
     base = as_bgr(background)
@@ -79,8 +79,9 @@ def uncertainty_picture(background, umap, points=None) -> np.ndarray:
     sig = cv2.resize(umap.sigma.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
     known = np.isfinite(sig)
     fin = umap.sigma[np.isfinite(umap.sigma)]
-    lo = np.floor(np.log10(max(float(fin.min()), 1e-12)))
-    hi = max(np.ceil(np.log10(max(float(fin.max()), 1e-12))), lo + 1)
+    top = np.ceil(np.log10(max(float(fin.max()), 1e-12)))
+    lo = max(np.floor(np.log10(max(float(fin.min()), 1e-12))), top - 3)  # at most 3 decades: no rings of nothing
+    hi = max(top, lo + 1)
 
     def colour(values):
         t = (np.log10(np.clip(values, 10 ** lo, 10 ** hi)) - lo) / (hi - lo)
@@ -89,21 +90,27 @@ def uncertainty_picture(background, umap, points=None) -> np.ndarray:
     heat = colour(np.where(known, sig, 10 ** lo))
     grey = cv2.cvtColor(cv2.cvtColor(base, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)
     out = np.where(known[..., None], (0.45 * grey + 0.55 * heat).astype(np.uint8), (0.5 * grey + 64).astype(np.uint8))
-    for level in _levels(10 ** lo, 10 ** hi):
+    for n, level in enumerate(_levels(10 ** lo, 10 ** hi)):
         mask = (known & (sig >= level)).astype(np.uint8)
         if not mask.any() or mask.all():
             continue
         contours, _ = cv2.findContours(mask, cv2.RETR_LIST, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(out, contours, -1, (255, 255, 255), 1, cv2.LINE_AA)
-        # the label at the contour's point farthest inside the frame (clear of the title and the colour bar)
+        # the label on the contour in a direction from its middle that turns with each level (so that the
+        # labels of nested rings do not pile up), where the frame leaves room (clear of the title and the
+        # colour bar), else at its point farthest inside the frame
         c = max(contours, key=len)[:, 0, :]
+        if np.ptp(c[:, 0]) < 60 and np.ptp(c[:, 1]) < 60:
+            continue  # a small ring: its label would cover the next ones
         room = np.min([c[:, 0], w - 90 - c[:, 0], c[:, 1] - 40, h - 10 - c[:, 1]], axis=0)
-        x, y = c[int(np.argmax(room))]
+        d = c - c.mean(axis=0)
+        turn = np.cos(np.arctan2(d[:, 1], d[:, 0]) - (np.pi / 2 + 0.6 * n))
+        x, y = c[int(np.argmax(np.where(room > 0, turn, turn - 10.0 + 1e-3 * room)))]
         cv2.putText(out, f"{level:g}", (int(x) + 3, int(y) - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1,
                     cv2.LINE_AA)
     if points is not None:
         draw_crosses(out, points, size=3, colour=(0, 0, 255))
-    cv2.putText(out, f"1-sigma correction uncertainty (px): median {umap.median:.3g}, centre {umap.centre:.3g}, "
+    cv2.putText(out, f"1-sigma {what} uncertainty (px): median {umap.median:.3g}, centre {umap.centre:.3g}, "
                 f"max {umap.max:.3g}", (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     # the colour bar on the right edge, its top the map's top decade
     bh, bw = max(40, h // 3), 14

@@ -232,6 +232,11 @@ def test_calibrate_images_of_a_grid_at_other_tilts(tmp_path):
     lens1 = np.hypot(*(one.lens_only().distort(frame) - lens_truth.distort(frame)).T)
     assert lens.max() < 1.0 and lens1.max() > 10 * lens.max(), (lens.max(), lens1.max())
     assert all(v["rms"] < 0.1 for v in cal.fit["views"]) and run.table3["corrected_max"] < 0.2
+    # the report maps the lens-only correction's uncertainty: what serves other scenes
+    from compcal_gpu.calibrate import read_image, write_report
+
+    write_report(run, read_image(paths[0]), tmp_path / "rep", device="cpu")
+    assert "lens-only (--what lens) correction uncertainty" in (tmp_path / "rep" / "summary.txt").read_text()
 
 
 def test_lens_from_opencvs_13_left_views_matches_opencvs_own_calibration(shared_data):
