@@ -10,7 +10,6 @@ from ._io import atomic_imwrite, atomic_output
 from .calibration import Calibration
 from .detect import TARGETS, Detection, DetectionError, detect, grey_levels
 from .fitting import FitResult, fit
-from .models import PLANAR_SLOTS
 from .pictures import as_bgr, draw_crosses, residual_picture, side_by_side, uncertainty_picture
 
 __all__ = ["CalibrationRun", "CheckResult", "auto_model", "calibrate_detection", "calibrate_image", "calibrate_images",
@@ -53,6 +52,14 @@ class CalibrationRun:
     ideal: np.ndarray  # (N, 2) ideal points of the detected ones
     table3: dict  # (over every photo's points, with several)
     views: list = field(default_factory=list)  # several photos: (path, Detection, (N_m, 2) ideal points) each
+
+    @property
+    def plane_points(self) -> np.ndarray:
+        """(N, 2) the grid points in the calibration's ideal frame: every photo's where they share
+        the plane (``planes="same"``), else the (first) photo's."""
+        if self.calibration.fit.get("planes") == "same":
+            return np.vstack([v[2] for v in self.views])
+        return self.ideal
 
 
 def table3(ideal, observed, cal: Calibration) -> dict:
@@ -171,7 +178,7 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
             a grid (named), photos of different sizes, or no fit.
     """
     from .calibration import file_sha256
-    from .views import VIEW_MODELS, fit_views, place
+    from .views import VIEW_MODELS, fit_views, place, with_planar
 
     paths = list(paths)
     if len(paths) < 2:
@@ -216,7 +223,7 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
             seen = [cal] * len(dets)
         else:  # each photo's points in its own plane's ideal frame, seen through its own planar part
             ideal = [q + np.asarray(origin) for q in lattice]
-            seen = [Calibration(cal.model, _with_planar(cal, po), (w, h)) for po in vf.poses]
+            seen = [Calibration(cal.model, with_planar(cal.model, cal.params, po), (w, h)) for po in vf.poses]
         if r + 1 < (DOT_ROUNDS if dots else 1):
             observed = [d.points - dot_centre_bias(c, i, d.radius * s / d.spacing)
                         for d, i, c in zip(dets, ideal, seen)]
@@ -278,13 +285,6 @@ def check_image(cal: Calibration, path, target="lines", grid=None, planes="same"
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
     return CheckResult(str(path), det, pl, float(tolerance), bool(pl.success and pl.rms <= tolerance))
-
-
-def _with_planar(cal: Calibration, planar) -> np.ndarray:
-    """``cal``'s parameters with the planar part (a1 ... c2) ``planar`` (8,)."""
-    p = np.array(cal.params, dtype=np.float64)
-    p[[cal.model.slots.index(n) for n in PLANAR_SLOTS]] = planar
-    return p
 
 
 def calibrate_detection(det: Detection, model="projective", spacing=None, source_path=None) -> CalibrationRun:
@@ -373,7 +373,7 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     check = draw_crosses(as_bgr(corrected), run.ideal, size=max(3, int(0.15 * run.calibration.spacing)))
     t3 = run.table3
     umap = uncertainty_map(run.calibration)
-    every = np.vstack([v[2] for v in run.views]) if run.calibration.fit.get("planes") == "same" else run.ideal
+    every = run.plane_points
     # photos on planes of their own: the lens-only correction is what serves other scenes, so it is mapped
     what = "lens" if run.calibration.fit.get("planes") == "each" else "all"
     shown = uncertainty_map(run.calibration, what=what) if what == "lens" else umap

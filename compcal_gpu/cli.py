@@ -132,8 +132,6 @@ def _warn_uncertain(umap, name, what="the correction") -> None:
 
 
 def _cmd_calibrate(args) -> int:
-    import numpy as np
-
     from .calibrate import calibrate_image, calibrate_images, uncertainty_line, write_report
     from .uncertainty import uncertainty_map
 
@@ -162,9 +160,8 @@ def _cmd_calibrate(args) -> int:
     print("Table 3: distorted mean {distorted_mean:.3f} / max {distorted_max:.3f} px; corrected mean "
           "{corrected_mean:.3f} / max {corrected_max:.3f} px; ratio {ratio_mean:.2f} % / {ratio_max:.2f} %".format(**t3))
     umap = uncertainty_map(run.calibration)
-    same = run.calibration.fit.get("planes") == "same"
-    print(uncertainty_line(umap, np.vstack([v[2] for v in run.views]) if same else run.ideal))
-    if run.views and not same:  # the grid's planes differ: what serves other scenes is the lens part
+    print(uncertainty_line(umap, run.plane_points))
+    if run.calibration.fit.get("planes") == "each":  # the grid's planes differ: the lens part serves other scenes
         lens = uncertainty_map(run.calibration, what="lens")
         print(uncertainty_line(lens, what="lens"))
         _warn_uncertain(lens, name, "the lens-only correction (--what lens)")

@@ -96,10 +96,13 @@ class UncertaintyMap:
         pts = np.asarray(points, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 3:
             raise ValueError(f"points must have shape (N, 2) with N >= 3, got {pts.shape}")
-        hull = cv2.convexHull(pts.astype(np.float32))
+        hull = cv2.convexHull(pts.astype(np.float32))[:, 0, :].astype(np.float64)
+        edge = np.roll(hull, -1, axis=0) - hull
         xx, yy = np.meshgrid(self.xs, self.ys)
-        inside = np.array([cv2.pointPolygonTest(hull, (float(x), float(y)), False) >= 0
-                           for x, y in zip(xx.ravel(), yy.ravel())]).reshape(self.sigma.shape)
+        g = np.column_stack([xx.ravel(), yy.ravel()])
+        # a sample is inside (or on) the hull where it lies on one side of every edge
+        side = edge[None, :, 0] * (g[:, None, 1] - hull[None, :, 1]) - edge[None, :, 1] * (g[:, None, 0] - hull[None, :, 0])
+        inside = ((side >= 0).all(axis=1) | (side <= 0).all(axis=1)).reshape(self.sigma.shape)
         v = self.sigma[inside & np.isfinite(self.sigma)]
         return float(v.max()) if v.size else float("nan")
 

@@ -17,9 +17,10 @@ planar part (``planes="each"``); the calibration keeps the first photo's plane, 
 
 The fit starts from the first photo's own fit (projective) and each other photo's points
 undistorted through it (``"each"``: through its lens part) and placed by linear least squares (a
-homography by DLT), solves the projective model jointly,
-then (``projective+k2``, ``+k3``) the requested model from that. The coefficients' covariance is
-the model's block of the joint covariance (the placements marginalised out).
+homography by DLT), solves the projective model jointly, then (``projective+k2``, ``+k3``) the
+requested model from that; for those models a second chain starts the same way from the first
+photo's own fit of the requested model, and the lower cost is kept. The coefficients' covariance
+is the model's block of the joint covariance (the placements marginalised out).
 """
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ from .inverse import radial_limit, undistort_points
 from .lm import levenberg_marquardt
 from .models import PLANAR_SLOTS, get_model
 
-__all__ = ["PLANES", "VIEW_MODELS", "Placement", "ViewsFit", "fit_views", "place", "place_grid"]
+__all__ = ["PLANES", "VIEW_MODELS", "Placement", "ViewsFit", "fit_views", "place", "place_grid", "with_planar"]
 
 #: The models a joint fit of several photos takes (a planar part is needed to place the grids).
 VIEW_MODELS = ("projective", "projective+k2", "projective+k2+k3")
@@ -67,6 +68,14 @@ def place(lattice, pose, origin) -> np.ndarray:
     q = np.asarray(lattice, dtype=np.float64)
     a, b, tx, ty = (float(v) for v in pose)
     return np.column_stack([a * q[:, 0] - b * q[:, 1] + tx, b * q[:, 0] + a * q[:, 1] + ty]) + np.asarray(origin)
+
+
+def with_planar(model, params, planar) -> np.ndarray:
+    """A copy of ``model``'s ``params`` (P,) with the planar part (:data:`~compcal_gpu.models.PLANAR_SLOTS`)
+    set to ``planar`` (8,): the same lens seeing another plane."""
+    out = np.array(params, dtype=np.float64)
+    out[[model.slots.index(n) for n in PLANAR_SLOTS]] = planar
+    return out
 
 
 def _pose_columns(q) -> np.ndarray:
@@ -116,11 +125,7 @@ class _Joint:
 
     def photo_params(self, params, extra):
         """The model parameters photo ``extra`` sees (``"each"``: its own planar part)."""
-        if self.planes == "same":
-            return params
-        out = np.array(params, dtype=np.float64)
-        out[self.planar] = extra
-        return out
+        return params if self.planes == "same" else with_planar(self.model, params, extra)
 
     def to_frame(self, params, extras, c0, s):
         """(params, extras) from pixels to the frame (c0, s); (``extras`` (M, K), row 0 unused)."""
@@ -357,8 +362,7 @@ def place_grid(cal, lattice, observed, planes="same", max_iter=200) -> Placement
         if planes == "same":
             ideal, p = place(q, x, origin), params
         else:
-            ideal, p = q + origin, params.copy()
-            p[planar] = x
+            ideal, p = q + origin, with_planar(model, params, x)
         if not jac:
             return (model.forward(p, ideal) - obs).reshape(-1)
         d, jp, jx = model.forward(p, ideal, jac=True)
