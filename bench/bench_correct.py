@@ -170,6 +170,16 @@ def main():
         t = gpu_time(lambda: cgd.launch(src, dst), wp, device, a.reps)
         row("compcal bilinear 4K RGB u8, strip kernel, guard variant (fold / horizon test)", n, t, nbytes_4k,
             copy_gbs)
+        # session 16's A/B candidate: q k formed once a thread (3 SASS instructions a pixel fewer,
+        # 40 registers against 32), on the default model and on projective+k2
+        for label, cal_, ext in (("projective", cal, False), ("projective+k2", demo_calibration(w, h, "projective+k2"),
+                                                              True)):
+            chs = cc.Corrector(cal_, (n, h, w, 3), np.uint8, device=device)
+            chs.fast = kernels_module("strip_u8").get_kernel_strip(3, "constant", chs.fast_frac, False, chs.strip,
+                                                                   False, True, ext, False, True)
+            t = gpu_time(lambda: chs.launch(src, dst), wp, device, a.reps)
+            row(f"compcal bilinear 4K RGB u8, strip kernel, {label}, q k once a thread (hoist variant)", n, t,
+                nbytes_4k, copy_gbs)
         cpf = cc.Corrector([cal] * n, (n, h, w, 3), np.uint8, device=device)
         t = gpu_time(lambda: cpf.launch(src, dst), wp, device, a.reps)
         row("compcal bilinear 4K RGB u8, strip kernel, per-frame coefficient rows", n, t, nbytes_4k, copy_gbs)

@@ -5,7 +5,8 @@ toolkit's, on PATH) assembles it and nvdisasm (``pip install nvidia-cuda-nvdisas
 toolkit's) lists it. Each straight-line block is printed with its size and its global and constant
 loads, so the per-thread and per-pixel paths can be added up (bench/RESULTS.md, session 15).
 
-    python bench/sass_strip.py [--channels 3] [--alpha] [--no-radial] [--border constant] [--arch 90]
+    python bench/sass_strip.py [--channels 3] [--alpha] [--no-radial] [--extended] [--guard] [--hoist]
+                               [--strip 4] [--border constant] [--arch 90]
 """
 import argparse
 import glob
@@ -59,6 +60,10 @@ def main():
     ap.add_argument("--channels", type=int, default=3)
     ap.add_argument("--alpha", action="store_true", help="rows with alpha terms (the paper model)")
     ap.add_argument("--no-radial", action="store_true", help="rows whose k is 0")
+    ap.add_argument("--extended", action="store_true", help="rows with a k2 or k3 term")
+    ap.add_argument("--guard", action="store_true", help="the fold / horizon test")
+    ap.add_argument("--hoist", action="store_true", help="q k formed once a thread (A/B candidate)")
+    ap.add_argument("--strip", type=int, default=None, help="pixels a thread (default strip_u8.STRIP)")
     ap.add_argument("--border", default="constant")
     ap.add_argument("--arch", type=int, default=90)
     a = ap.parse_args()
@@ -69,7 +74,8 @@ def main():
     wp.init()
     from kernels import strip_u8
 
-    k = strip_u8.get_kernel_strip(a.channels, a.border, 11, a.alpha, strip_u8.STRIP, False, not a.no_radial)
+    k = strip_u8.get_kernel_strip(a.channels, a.border, 11, a.alpha, a.strip or strip_u8.STRIP, False,
+                                  not a.no_radial, a.extended, a.guard, a.hoist)
     with tempfile.TemporaryDirectory() as tmp:
         (ptx,) = wp.compile_aot_module(k.module, arch=a.arch, module_dir=tmp, use_ptx=True)
         text = open(ptx).read()

@@ -202,7 +202,8 @@ def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int) ->
 
 @functools.lru_cache(maxsize=None)
 def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP,
-                     per_frame: bool = False, radial: bool = True, extended: bool = False, guard: bool = False):
+                     per_frame: bool = False, radial: bool = True, extended: bool = False, guard: bool = False,
+                     hoist: bool = False):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
@@ -214,7 +215,9 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     has no image (:func:`compcal_gpu.correct.reaches_no_image`: a pixel on or behind the horizon,
     ``de <= 0``, or beyond the radial fold, ``r2 >= fold2``, is then outside, as in
     :func:`kernels.remap.map_position`; three operations a pixel more), ``strip`` pixels a thread
-    (tuning), ``per_frame`` True to read row n of ``cf`` for frame n (else the ``co`` argument
+    (tuning), ``hoist`` True to form ``q k`` (and ``q k2``, ``q k3``) once a thread instead of
+    once a pixel (4 SASS instructions a pixel fewer; an A/B candidate, not yet timed on a GPU, so
+    not the default), ``per_frame`` True to read row n of ``cf`` for frame n (else the ``co`` argument
     serves every frame).
 
     Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
@@ -302,6 +305,13 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         s_base = n * sp.sn
         o_first = n * dp.sn + yo * dp.sy + x * wp.static(nch)
         x_first = x
+        qk = c.k
+        qk2 = c.k2
+        qk3 = c.k3
+        if wp.static(hoist):
+            qk = c.q * c.k
+            qk2 = c.q * c.k2
+            qk3 = c.q * c.k3
         step_nu = wp.static(float(LANES)) * c.bu[0]
         step_nv = wp.static(float(LANES)) * c.bv[0]
         step_de = wp.static(float(LANES)) * c.g[0]
@@ -326,10 +336,16 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                     r2 = u * u + v * v
                     if wp.static(guard):
                         no_image = no_image or r2 >= c.fold2
-                    kr = c.k
-                    if wp.static(extended):
-                        kr = c.k + (c.k2 + c.k3 * r2) * r2
-                    tr = c.q + c.q * kr * r2
+                    if wp.static(hoist):
+                        qkr = qk
+                        if wp.static(extended):
+                            qkr = qk + (qk2 + qk3 * r2) * r2
+                        tr = c.q + qkr * r2
+                    else:
+                        kr = c.k
+                        if wp.static(extended):
+                            kr = c.k + (c.k2 + c.k3 * r2) * r2
+                        tr = c.q + c.q * kr * r2
                     u = c.cx + tr * u
                     v = c.cy + tr * v
                 if wp.static(guard):

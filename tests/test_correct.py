@@ -288,6 +288,25 @@ def test_strip_uint8_kernel_equals_the_plain_kernel(channels, border, name, rng)
                                                               fill=40.0), np.uint8)
 
 
+@pytest.mark.parametrize("name", ["projective", "projective+k2+k3"])
+def test_strip_kernel_hoist_variant_keeps_the_accuracy(name, rng):
+    # the A/B candidate with q k formed once a thread (bench/bench_correct.py times it): the same
+    # values as the default build within one code value, and the float64 reference's accuracy
+    n, h, w = 2, 30, 75
+    frames = np.stack([smooth_image(rng, h, w, 3, np.uint8) for _ in range(n)])
+    cal = random_calibration(rng, name, w, h)
+    base = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0)
+    hoisted = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0)
+    ext = name != "projective"
+    hoisted.fast = kernels_module("strip_u8").get_kernel_strip(3, "constant", hoisted.fast_frac, False, hoisted.strip,
+                                                              False, True, ext, False, True)
+    assert hoisted.fast is not base.fast
+    a, b = hoisted(frames).astype(int), base(frames).astype(int)
+    assert np.abs(a - b).max() <= 1 and np.mean(a == b) > 0.98
+    for i in range(n):
+        assert_close(a[i].astype(np.uint8), reference_correct(frames[i], cal.model, cal.params, fill=40.0), np.uint8)
+
+
 @pytest.mark.parametrize("w", [32, 4100])  # 4100 px: one fixed-point bit fewer
 def test_strip_uint8_kernel_is_exact_for_identity_and_integer_shifts(w, rng):
     frames = smooth_image(rng, 24, w, 3, np.uint8)[None]
