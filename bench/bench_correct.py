@@ -336,6 +336,15 @@ def main():
             yc = cc.Yuv420Corrector(demo_calibration(fw, fh), fn_, fh, fw, layout, device=device)
             t = gpu_time(lambda: yc.launch(s_w, d_w), wp, device, a.reps)
             row(f"compcal 3840x2160 YUV 4:2:0 {layout} u8 bilinear", fn_, t, 2 * s_t.numel(), copy_gbs)
+            # session 16's A/B: longer strips for the planes (SASS, bench/sass_strip.py --channels 1:
+            # 84 instructions a luma sample at 4 px a thread, 75 at 8; 30 / 35 registers)
+            for strip in (8, 16):
+                for plane in (yc.luma, yc.chroma):
+                    plane.strip = strip
+                    plane._pick_fast()
+                t = gpu_time(lambda: yc.launch(s_w, d_w), wp, device, a.reps)
+                row(f"compcal 3840x2160 YUV 4:2:0 {layout} u8 bilinear, {strip} px/thread", fn_, t, 2 * s_t.numel(),
+                    copy_gbs)
             del s_t, d_t
 
 
