@@ -29,11 +29,12 @@ from compcal_gpu.models import MODELS  # noqa: E402
 
 def demo_calibration(w, h, model="projective"):
     """A realistic compound distortion for a w x h camera: 8 % barrel at the corners, a tilt
-    (``projective+k2``: and a 2 % r^4 term)."""
+    (``projective+k2``: and a 2 % r^4 term; ``+k3``, ``+p``: a 1 % r^6 term, decentring)."""
     m = MODELS[model]
     r = 0.5 * np.hypot(w, h)
     vals = {"k": -0.08 / r ** 2, "xc": w / 2 + 7.0, "yc": h / 2 - 5.0, "a1": 0.02, "a2": -0.015, "a3": 12.0,
-            "b1": 0.01, "b2": 0.025, "b3": -9.0, "c1": 2e-5 * 1920 / w, "c2": -1.5e-5 * 1080 / h, "k2": 0.02 / r ** 4}
+            "b1": 0.01, "b2": 0.025, "b3": -9.0, "c1": 2e-5 * 1920 / w, "c2": -1.5e-5 * 1080 / h, "k2": 0.02 / r ** 4,
+            "k3": -0.01 / r ** 6, "p1": 0.001 / r, "p2": -0.0015 / r}
     return cc.Calibration(model, m.pack({s_: vals[s_] for s_ in m.slots}), (w, h))
 
 
@@ -162,6 +163,10 @@ def main():
         ck2 = cc.Corrector(demo_calibration(w, h, "projective+k2"), (n, h, w, 3), np.uint8, device=device)
         t = gpu_time(lambda: ck2.launch(src, dst), wp, device, a.reps)
         row("compcal bilinear 4K RGB u8, strip kernel, projective+k2 model", n, t, nbytes_4k, copy_gbs)
+        # session 16: OpenCV's five-coefficient lens (k2, k3, p1, p2; SASS: 12 instructions a pixel more)
+        ck5 = cc.Corrector(demo_calibration(w, h, "projective+k2+k3+p"), (n, h, w, 3), np.uint8, device=device)
+        t = gpu_time(lambda: ck5.launch(src, dst), wp, device, a.reps)
+        row("compcal bilinear 4K RGB u8, strip kernel, projective+k2+k3+p model", n, t, nbytes_4k, copy_gbs)
         # the guard variant (built where a pixel may reach the radial fold or the horizon), forced
         # on the same calibration: what the no-image test costs a pixel
         cgd = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)

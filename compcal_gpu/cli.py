@@ -14,7 +14,8 @@ import sys
 
 EXIT_OK, EXIT_PARTIAL, EXIT_USAGE = 0, 1, 2
 #: The models `calibrate` and `synth` offer (the stage models are internal to a fit).
-FIT_MODELS = ["projective", "projective+k2", "projective+k2+k3", "paper", "radial", "radial+k2", "radial+k2+k3"]
+FIT_MODELS = ["projective", "projective+k2", "projective+k2+k3", "projective+k2+p", "projective+k2+k3+p", "paper",
+              "radial", "radial+k2", "radial+k2+k3", "radial+k2+p", "radial+k2+k3+p"]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -330,6 +331,38 @@ def _cmd_maps(args) -> int:
     return EXIT_OK
 
 
+def _cmd_import_opencv(args) -> int:
+    import cv2
+    import numpy as np
+
+    from .opencv_model import from_opencv, read_opencv_file
+
+    _file_arg(args.output, "calibration")
+    _new_file(args.output, args.overwrite)
+    k, d, size = read_opencv_file(args.file, args.camera)
+    size = args.size or size
+    if size is None:
+        raise ValueError(f"{args.file}: no image_width / image_height in it: give --size WIDTHxHEIGHT")
+    p = None
+    if args.alpha is not None:
+        if not 0.0 <= args.alpha <= 1.0:
+            raise ValueError(f"--alpha must lie in [0, 1], got {args.alpha:g}")
+        # as cv2.getOptimalNewCameraMatrix(K, D, size, alpha): 0 all pixels valid, 1 all source pixels kept
+        p, _ = cv2.getOptimalNewCameraMatrix(k, d, tuple(size), args.alpha)
+    try:
+        cal = from_opencv(k, d, size, p, args.tolerance, source_path=args.file)
+    except ValueError as exc:
+        raise ValueError(f"{args.file}: {exc}") from None
+    _parent(args.output)
+    cal.save(args.output)
+    o = cal.fit["opencv"]
+    terms = ", ".join(f"{n}={v:.6g}" for n, v in zip(("k1", "k2", "p1", "p2", "k3"), np.ravel(d)[:5]))
+    print(f"{args.file}: OpenCV camera fx={k[0, 0]:.6g} fy={k[1, 1]:.6g} c=({k[0, 2]:.6g}, {k[1, 2]:.6g}), {terms} "
+          f"-> model {cal.model.name}, within {o['max_deviation_px']:.2g} px of OpenCV's map over "
+          f"{size[0]}x{size[1]} -> {args.output}")
+    return EXIT_OK
+
+
 def _cmd_info(args) -> int:
     import json
 
@@ -480,8 +513,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--spacing", type=float, help="ideal grid spacing in px (default: the photo's, near its centre)")
     c.add_argument("--model", choices=FIT_MODELS + ["auto"], default="projective",
                    help="projective (default), projective+k2 (adds the r^4 lens term), projective+k2+k3 (and "
-                        "r^6), paper, radial, radial+k2, radial+k2+k3, or auto (projective+k2 where its k2 is "
-                        "significant, else projective)")
+                        "r^6), a +p ending (and the tangential terms p1, p2: OpenCV's five-coefficient lens with "
+                        "projective+k2+k3+p), paper, radial, radial+k2, radial+k2+k3, or auto (projective+k2 where "
+                        "its k2 is significant, else projective)")
     c.add_argument("--planes", choices=["same", "each"], default="same",
                    help="several IMAGEs: same (default): the grid moved about one plane (a fixed camera's "
                         "conveyor or table; the whole correction shared); each: the grid held at other tilts "
@@ -607,6 +641,27 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--json", action="store_true", help="print the same as one JSON object (for scripts: e.g. "
                    "refuse a calibration whose uncertainty max exceeds a limit)")
     n.set_defaults(func=_cmd_info)
+
+    o = sub.add_parser("import-opencv", help="make a calibration from OpenCV's camera matrix and distortion",
+                       description="Read a cv2.calibrateCamera result (camera matrix K and distortion k1, k2, p1, "
+                                   "p2[, k3]) from an OpenCV FileStorage file (YAML, XML or JSON; keys "
+                                   "camera_matrix / distortion_coefficients, cameraMatrix / distCoeffs, K / D, or "
+                                   "a stereo file's M1 / D1) and write the calibration that corrects like "
+                                   "cv2.undistort, measured against OpenCV's own map over every pixel; then "
+                                   "correct, video and maps take it.")
+    o.add_argument("file", metavar="OPENCV.yml")
+    o.add_argument("-o", "--output", required=True, metavar="CALIB.json")
+    o.add_argument("--camera", type=int, choices=[1, 2], help="a stereo file's camera (M1/D1 or M2/D2)")
+    o.add_argument("--size", type=_size_arg, help="WIDTHxHEIGHT of the photos (default: the file's image_width "
+                   "and image_height)")
+    o.add_argument("--alpha", type=float, help="the undistorted image's camera from "
+                   "cv2.getOptimalNewCameraMatrix with this alpha (0: only valid pixels, 1: every source pixel); "
+                   "default: the camera matrix itself, as cv2.undistort")
+    o.add_argument("--tolerance", type=float, default=0.1,
+                   help="largest distance from OpenCV's map allowed over the frame, px (default 0.1; non-square "
+                        "pixels and skew are approximated)")
+    o.add_argument("--overwrite", action="store_true", help="replace an existing CALIB.json")
+    o.set_defaults(func=_cmd_import_opencv)
 
     m = sub.add_parser("maps", help="export the correction as maps for other tools (STMap, OpenCV, FFmpeg)",
                        description="Write the correction of CALIB.json as maps for tools that take them, the "

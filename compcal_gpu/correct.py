@@ -16,7 +16,7 @@ from ._kernels import kernels_module
 from .calibration import Calibration
 from .geometry import MODES, OutputGeometry, output_geometry
 from .inverse import radial_fold
-from .models import K2, K3
+from .models import K2, K3, P1, P2
 
 __all__ = ["Corrector", "Yuv420Corrector", "check_options", "correct", "correct_yuv420", "resolve_device", "kernel_rows",
            "INTERPS", "BORDERS", "WHATS"]
@@ -61,7 +61,7 @@ def _dtypes():
 
 
 def kernel_rows(calibrations, geometry: OutputGeometry, sub=1, off=(0.0, 0.0)) -> np.ndarray:
-    """Folded coefficient rows (M, 22) float32 for :func:`kernels.remap.map_position`.
+    """Folded coefficient rows (M, 24) float32 for :func:`kernels.remap.map_position`.
 
     Folds, in float64, the output geometry (output pixel -> ideal point), the plane subsampling
     (plane pixel x -> luma pixel ``x * sub + off``, and back) and each model's planar part into
@@ -79,7 +79,7 @@ def kernel_rows(calibrations, geometry: OutputGeometry, sub=1, off=(0.0, 0.0)) -
     rows = []
     for cal in calibrations:
         full = cal.model.expand(cal.params)
-        k, xc, yc, k2, k3 = full[0], full[1], full[2], full[K2], full[K3]
+        k, xc, yc, k2, k3, p1, p2 = full[0], full[1], full[2], full[K2], full[K3], full[P1], full[P2]
         a1, a2, a3, b1, b2, b3, c1, c2 = full[3:11]
         gamma = np.array([c1, c2, 1.0]) @ t
         if cal.model.family == "projective":
@@ -93,17 +93,17 @@ def kernel_rows(calibrations, geometry: OutputGeometry, sub=1, off=(0.0, 0.0)) -
             beta_u = np.array([a1, a2, a3]) @ t
             beta_v = np.array([b1, b2, b3]) @ t
         if not cal.model.has_radial:
-            k = k2 = k3 = 0.0
+            k = k2 = k3 = p1 = p2 = 0.0
         fold = radial_fold(k, k2, k3)  # u is in luma pixels from the centre, like the model's radius
         rows.append(np.concatenate([alpha_u, beta_u, alpha_v, beta_v, gamma,
                                     [k, (xc - off[0]) / sub, (yc - off[1]) / sub, k2, 1.0 / sub, k3,
-                                     fold * fold]]))  # (inf where it never folds)
+                                     fold * fold, p1, p2]]))  # (inf where it never folds)
     return np.asarray(rows, dtype=np.float32)
 
 
 def reaches_no_image(rows, size) -> bool:
     """Does any output pixel of a plane of ``size`` (width, height) under these kernel ``rows``
-    ((M, 22), :func:`kernel_rows`) reach where the model has no image (the horizon, or within 10 %
+    ((M, 24), :func:`kernel_rows`) reach where the model has no image (the horizon, or within 10 %
     of the radial fold's radius)? Sampled in float64 on a 65 x 65 grid with the corners (where a
     projective row's denominator, linear, and radius, convex, take their extremes)."""
     w, h = (int(v) for v in size)
@@ -226,7 +226,7 @@ class Corrector:
         self.block_dim = int(self.block_dim or 256)
 
     def set_rows(self, rows: np.ndarray):
-        """Use these kernel coefficient rows ((1 or N, 22), see :func:`kernel_rows`) from now on."""
+        """Use these kernel coefficient rows ((1 or N, 24), see :func:`kernel_rows`) from now on."""
         wp = _wp()
         self.rows = np.asarray(rows, dtype=np.float32)
         self.coef = wp.array(self.rows, dtype=wp.float32, device=self.device)
@@ -235,18 +235,19 @@ class Corrector:
             self._pick_fast()
 
     def _pick_fast(self):
-        """The strip kernel for the current rows: without the alpha, radial or k2/k3 terms where
-        every row's are zero."""
+        """The strip kernel for the current rows: without the alpha, radial, k2/k3 or p1/p2 terms
+        where every row's are zero."""
         strip_u8, rm = kernels_module("strip_u8"), kernels_module("remap")
         _, h, w, ch = self.input_shape
         wo = self.geometry.size[0]
         alpha = bool(np.any(self.rows[:, list(rm.COLS_ALPHA)] != 0))
         extended = bool(np.any(self.rows[:, [rm.COL_K2, rm.COL_K3]] != 0))
-        radial = extended or bool(np.any(self.rows[:, rm.COL_K] != 0))
+        tangential = bool(np.any(self.rows[:, [rm.COL_P1, rm.COL_P2]] != 0))
+        radial = extended or tangential or bool(np.any(self.rows[:, rm.COL_K] != 0))
         lanes, strip, frac = strip_u8.LANES, int(self.strip), self.fast_frac
         guard = reaches_no_image(self.rows, self.geometry.size)
         self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, strip, bool(self.per_frame), radial,
-                                              extended, guard)
+                                              extended, guard, False, tangential)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(
             lambda rows_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac))

@@ -2,7 +2,7 @@
 Levenberg-Marquardt in normalised coordinates, and the fit's statistics."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -332,13 +332,27 @@ def fit(ideal, observed, model="projective", *, method="lm", center=None, image_
         return _finish(prob, model, st.params, [st], st, "x0")
 
     if model.base is not None:
-        # extension slots (k2, k3): the base model's whole fit, then one more stage from its optimum
+        # extension slots (k2, k3, p1, p2): the base model's whole fit, then one more stage from its optimum
         # with the extensions at zero (so this fit's cost is never above the base model's)
         first = fit(ideal, observed, model.base, method=method, center=center, ideal_center=ideal_center,
                     multistart=multistart, max_iter=max_iter)
         prob.nfev = first.nfev
         st = prob.stage("extension", model, _lift(model, first.model, first.params), all_idx)
-        return _finish(prob, model, st.params, list(first.stages) + [st], st, f"{first.start}, then {model.name}")
+        start = f"{first.start}, then {model.name}"
+        if multistart and method != "paper" and model.has_tangential and not get_model(model.base).has_tangential:
+            # adding p1, p2: the base fit can have moved its centre and bent its planar part
+            # towards what the tangential terms carry (a radial term about a shifted centre is
+            # nearly a tangential one), a basin the extension stage may not leave; so also this
+            # model's own staged fit (Algorithm 2's stages, then every slot at once), the lower
+            # cost kept
+            own = fit(ideal, observed, replace(model, base=None), method=method, center=center,
+                      ideal_center=ideal_center, multistart=multistart, max_iter=max_iter)
+            prob.nfev += own.nfev
+            ext_cost = float(np.sum((model.forward(st.params, ideal) - observed) ** 2))
+            if (own.success, -2.0 * own.cost) > (st.success, -ext_cost if np.isfinite(ext_cost) else -np.inf):
+                return _finish(prob, model, own.params, list(own.stages), own.stages[-1],
+                               f"{own.start} (own stages; the extension from {first.start} ended higher)")
+        return _finish(prob, model, st.params, list(first.stages) + [st], st, start)
 
     prev_model, prev, affine = None, None, None
     for name in _planar_chain(model):

@@ -3,6 +3,8 @@
 - radial part, one coefficient: closed form (Cardano / trigonometric root of the cubic
   ``k r^3 + r - r_d = 0``), polished by two Newton steps; with ``k2`` (and ``k3``): Newton's
   method on ``r (1 + k r^2 + k2 r^4 + k3 r^6) = r_d``, kept inside a bisection bracket;
+- tangential terms (``p1``, ``p2``): Newton's method on the lens part's 2x2 system, started from
+  the radial inverse (:func:`invert_lens`);
 - ``projective`` planar part: the inverse homography;
 - ``paper`` planar part (Eq. 1 is not projective): Newton's method on the 2x2 system.
 
@@ -18,10 +20,10 @@ from __future__ import annotations
 import numpy as np
 
 from .homography import params_to_homography
-from .models import K2, K3, MODELS, Model, planar_only
+from .models import K2, K3, LENS_TERMS, MODELS, P1, P2, Model, planar_only
 
-__all__ = ["before_fold", "has_image", "radial_fold", "radial_limit", "radial_valid_radius", "invert_radial",
-           "undistort_points"]
+__all__ = ["before_fold", "has_image", "radial_fold", "radial_limit", "radial_valid_radius", "invert_lens",
+           "invert_radial", "undistort_points"]
 
 
 def radial_fold(k: float, k2: float = 0.0, k3: float = 0.0) -> float:
@@ -206,6 +208,33 @@ def invert_radial(points, k: float, center, k2: float = 0.0, k3: float = 0.0) ->
     return d * scale[:, None] + center
 
 
+def invert_lens(points, full) -> np.ndarray:
+    """Undo the lens part (radial and tangential terms, :mod:`compcal_gpu.models`) of a full
+    parameter vector ``full`` (15,) at distorted ``points`` (N, 2): the radial inverse
+    (:func:`invert_radial`), then, with ``p1`` or ``p2``, Newton's method on the 2x2 system to
+    1e-10 px.
+
+    Raises:
+        ValueError: a point lies beyond the radial part's valid radius, or Newton's method did
+            not converge (the tangential terms fold the map there).
+    """
+    full = np.asarray(full, dtype=np.float64)
+    d = np.asarray(points, dtype=np.float64)
+    p = invert_radial(d, full[0], full[1:3], full[K2], full[K3])
+    if full[P1] == 0.0 and full[P2] == 0.0:
+        return p
+    lens = MODELS["radial+k2+k3+p"]
+    prm = lens.restrict(full)
+    for _ in range(50):
+        f, _, jx = lens.forward(prm, p, jac=True)
+        step = np.linalg.solve(jx, (f - d)[:, :, None])[:, :, 0]
+        p = p - step
+        if np.all(np.isfinite(step)) and np.max(np.abs(step), initial=0.0) < 1e-10 * max(1.0, np.max(np.abs(p))):
+            return p
+    raise ValueError(f"the lens inverse did not converge (tangential terms p1={full[P1]:.6g}, p2={full[P2]:.6g} "
+                     "fold the map there)")
+
+
 def _invert_paper_planar(model: Model, full, p):
     """Newton's method for the paper's Eq. 1 (no closed form)."""
     planar = MODELS["paper_perspective"]
@@ -227,8 +256,8 @@ def undistort_points(model: Model, params, points) -> np.ndarray:
     """Distorted -> ideal for ``model`` at ``params`` (P,); points (N, 2)."""
     pts = np.asarray(points, dtype=np.float64)
     full = model.expand(params)
-    radial = model.has_radial and bool(np.any(full[[0, K2, K3]] != 0.0))
-    p = invert_radial(pts, full[0], full[1:3], full[K2], full[K3]) if radial else pts
+    lens = model.has_radial and bool(np.any(full[list(LENS_TERMS)] != 0.0))
+    p = invert_lens(pts, full) if lens else pts
     if model.family == "projective":
         hinv = np.linalg.inv(params_to_homography(full[3:11]))
         xh = np.column_stack([p, np.ones(len(p))]) @ hinv.T

@@ -21,16 +21,23 @@ pixel coordinates (xd, yd) (pixels of the captured image), in two steps (SPEC.md
 
 2. a radial part with a free centre: the paper's Eq. 2-3 (one coefficient ``k``), optionally with
    the r^4 and r^6 extensions ``k2``, ``k3`` (models ``projective+k2``, ``radial+k2``,
-   ``projective+k2+k3``, ``radial+k2+k3``)::
+   ``projective+k2+k3``, ``radial+k2+k3``) and the tangential (decentring) extensions ``p1``,
+   ``p2`` (models ending ``+p``: Brown-Conrady's terms, as OpenCV writes them)::
 
        u = xp - xc,  v = yp - yc,  r2 = u**2 + v**2,  s = k r2 + k2 r2**2 + k3 r2**3
-       xd = xp + s u,  yd = yp + s v
+       xd = xp + s u + 2 p1 u v + p2 (r2 + 2 u**2)
+       yd = yp + s v + p1 (r2 + 2 v**2) + 2 p2 u v
+
+   The lens part is ``u -> u (1 + s) + t(u)``, about the centre (xc, yc); its first fold and the
+   radius inside which it is inverted in closed form come from the radial terms alone (the
+   tangential ones, about 1e-3 of the radial ones in real lenses, move neither by much).
 
 Parameter vectors follow the paper's Table 2 order ``[k, xc, yc, a1, a2, a3, b1, b2, b3, c1, c2]``,
-then SPEC's extensions ``k2, k3``, restricted to the slots a model uses (:data:`SLOT_ORDER`). Identity
-parameters are all zero except ``xc, yc`` (which do nothing while ``k = k2 = k3 = 0``). ``k`` has
-units px^-2, ``k2`` px^-4 and ``k3`` px^-6 (OpenCV's k1, k2, k3 for a focal length f are ``k f^2``,
-``k2 f^4`` and ``k3 f^6``).
+then SPEC's extensions ``k2, k3, p1, p2``, restricted to the slots a model uses (:data:`SLOT_ORDER`). Identity
+parameters are all zero except ``xc, yc`` (which do nothing while the lens terms are zero). ``k``
+has units px^-2, ``k2`` px^-4, ``k3`` px^-6 and ``p1``, ``p2`` px^-1 (OpenCV's k1, k2, k3, p1, p2 for
+a focal length f and a distortion centre at the principal point are ``k f^2``, ``k2 f^4``,
+``k3 f^6``, ``p1 f`` and ``p2 f``).
 
 Coordinates follow OpenCV: x to the right, y down, (0, 0) the centre of the top-left pixel.
 """
@@ -41,9 +48,12 @@ from functools import cached_property
 
 import numpy as np
 
-#: Every slot a model may use: the paper's Table 2 order, then SPEC's extension slots k2, k3.
-SLOT_ORDER = ("k", "xc", "yc", "a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2", "k2", "k3")
+#: Every slot a model may use: the paper's Table 2 order, then SPEC's extension slots k2, k3, p1, p2.
+SLOT_ORDER = ("k", "xc", "yc", "a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2", "k2", "k3", "p1", "p2")
 K2, K3 = SLOT_ORDER.index("k2"), SLOT_ORDER.index("k3")
+P1, P2 = SLOT_ORDER.index("p1"), SLOT_ORDER.index("p2")
+#: The lens part's coefficients besides the centre (zero: no lens part), in slot order.
+LENS_TERMS = (0, K2, K3, P1, P2)
 _INDEX = {name: i for i, name in enumerate(SLOT_ORDER)}
 #: The planar part's coefficients (the homography, or the paper's Eq. 1), in slot order.
 PLANAR_SLOTS = ("a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2")
@@ -61,8 +71,8 @@ class Model:
         family: ``"projective"`` (homography planar part) or ``"paper"`` (Eq. 1 planar part).
         slots: the parameter names, in :data:`SLOT_ORDER` order.
         description: one line for humans.
-        base: for a model with extension slots (``k2``, ``k3``), the model with one fewer: its
-            fit is the start of this model's fit.
+        base: for a model with extension slots (``k2``, ``k3``, ``p1``, ``p2``), the model
+            without the last of them: its fit is the start of this model's fit.
     """
 
     name: str
@@ -78,6 +88,10 @@ class Model:
     @property
     def has_radial(self) -> bool:
         return "k" in self.slots or "k2" in self.slots or "k3" in self.slots
+
+    @property
+    def has_tangential(self) -> bool:
+        return "p1" in self.slots
 
     @cached_property
     def _cols(self) -> np.ndarray:
@@ -108,13 +122,13 @@ class Model:
         return {s: float(v) for s, v in zip(self.slots, params)}
 
     def expand(self, params) -> np.ndarray:
-        """Full vector (13,) in :data:`SLOT_ORDER`; absent slots are zero."""
+        """Full vector (15,) in :data:`SLOT_ORDER`; absent slots are zero."""
         full = np.zeros(len(SLOT_ORDER))
         full[self._cols] = np.asarray(params, dtype=np.float64)
         return full
 
     def restrict(self, full) -> np.ndarray:
-        """This model's vector (P,) taken from a full vector (13,)."""
+        """This model's vector (P,) taken from a full vector (15,)."""
         return np.asarray(full, dtype=np.float64)[self._cols].copy()
 
     # -- the map ------------------------------------------------------------------------------
@@ -168,16 +182,17 @@ _EYE2 = np.eye(2)
 
 
 def planar_only(full) -> np.ndarray:
-    """A copy of the full vector (13,) with the radial coefficients (k, k2, k3) zeroed: the planar part."""
+    """A copy of the full vector (15,) with the lens coefficients (k, k2, k3, p1, p2) zeroed: the
+    planar part."""
     out = np.array(full, dtype=np.float64)
-    out[0] = out[K2] = out[K3] = 0.0
+    out[list(LENS_TERMS)] = 0.0
     return out
 
 
 def _forward_full(family, full, pts, jac, radial):
-    """Forward map with the full vector (13,). Returns (dist (N,2), J_params (N,2,13) or None,
+    """Forward map with the full vector (15,). Returns (dist (N,2), J_params (N,2,15) or None,
     J_points (N,2,2) or None)."""
-    k, k2, k3 = full[0], full[K2], full[K3]
+    k, k2, k3, p1, p2 = full[0], full[K2], full[K3], full[P1], full[P2]
     centre = full[1:3]
     a0 = np.array([[full[3], full[4]], [full[6], full[7]]])  # [[a1, a2], [b1, b2]]
     t = np.array([full[5], full[8]])
@@ -200,6 +215,11 @@ def _forward_full(family, full, pts, jac, radial):
         r2 = np.einsum("ij,ij->i", u, u)
         s = (k + (k2 + k3 * r2) * r2) * r2  # the radial factor minus one
         dist = p + s[:, None] * u
+        tangential = p1 != 0.0 or p2 != 0.0
+        if tangential:
+            uv2 = 2.0 * u[:, 0] * u[:, 1]
+            dist[:, 0] += p1 * uv2 + p2 * (r2 + 2.0 * u[:, 0] ** 2)
+            dist[:, 1] += p1 * (r2 + 2.0 * u[:, 1] ** 2) + p2 * uv2
     else:
         dist = p
     if not jac:
@@ -216,10 +236,20 @@ def _forward_full(family, full, pts, jac, radial):
         m = (2.0 * (k + (2.0 * k2 + 3.0 * k3 * r2) * r2))[:, None, None] * u[:, :, None] * u[:, None, :]
         m[:, 0, 0] += 1.0 + s
         m[:, 1, 1] += 1.0 + s
+        uu, vv = u[:, 0], u[:, 1]
+        if tangential:  # d t / d u
+            m[:, 0, 0] += 2.0 * p1 * vv + 6.0 * p2 * uu
+            m[:, 0, 1] += 2.0 * p1 * uu + 2.0 * p2 * vv
+            m[:, 1, 0] += 2.0 * p1 * uu + 2.0 * p2 * vv
+            m[:, 1, 1] += 6.0 * p1 * vv + 2.0 * p2 * uu
         jfull[:, :, 0] = u * r2[:, None]
         jfull[:, :, 1:3] = _EYE2 - m  # d/d(xc, yc)
         jfull[:, :, K2] = u * (r2 * r2)[:, None]
         jfull[:, :, K3] = u * (r2 * r2 * r2)[:, None]
+        jfull[:, 0, P1] = 2.0 * uu * vv
+        jfull[:, 1, P1] = r2 + 2.0 * vv * vv
+        jfull[:, 0, P2] = r2 + 2.0 * uu * uu
+        jfull[:, 1, P2] = 2.0 * uu * vv
     else:
         m = np.broadcast_to(_EYE2, (n, 2, 2))
         jfull[:, :, 0:3] = 0.0
@@ -237,11 +267,13 @@ def _forward_full(family, full, pts, jac, radial):
 
 def _conjugate(family, full, c0, s):
     """Full parameters of the map x_n -> (F(s x_n + c0) - c0) / s."""
-    k, xc, yc, a1, a2, a3, b1, b2, b3, c1, c2, k2, k3 = full
+    k, xc, yc, a1, a2, a3, b1, b2, b3, c1, c2, k2, k3, p1, p2 = full
     out = np.empty(len(SLOT_ORDER))
     out[0] = k * s * s
     out[K2] = k2 * s ** 4
     out[K3] = k3 * s ** 6
+    out[P1] = p1 * s
+    out[P2] = p2 * s
     out[1] = (xc - c0[0]) / s
     out[2] = (yc - c0[1]) / s
     if family == "projective":
@@ -284,6 +316,15 @@ MODELS = {
         Model("radial+k2", "projective", _RADIAL + ("k2",), "radial-only with the r^4 term k2", base="radial"),
         Model("radial+k2+k3", "projective", _RADIAL + ("k2", "k3"), "radial-only with the r^4 and r^6 terms",
               base="radial+k2"),
+        Model("projective+k2+p", "projective", _CORE + ("k2", "p1", "p2"),
+              "'projective+k2' with the tangential (decentring) terms p1, p2", base="projective+k2"),
+        Model("projective+k2+k3+p", "projective", _CORE + ("k2", "k3", "p1", "p2"),
+              "'projective+k2+k3' with the tangential terms p1, p2 (OpenCV's five-coefficient lens)",
+              base="projective+k2+k3"),
+        Model("radial+k2+p", "projective", _RADIAL + ("k2", "p1", "p2"), "radial+k2 with the tangential terms",
+              base="radial+k2"),
+        Model("radial+k2+k3+p", "projective", _RADIAL + ("k2", "k3", "p1", "p2"),
+              "radial+k2+k3 with the tangential terms", base="radial+k2+k3"),
         Model("translation", "projective", ("a3", "b3"), "stage 1: translation"),
         Model("affine", "projective", ("a1", "a2", "a3", "b1", "b2", "b3"), "stage 2: affine"),
         Model("perspective", "projective", _PLANAR, "stage 3 of 'projective': homography"),

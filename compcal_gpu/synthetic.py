@@ -82,6 +82,9 @@ def random_case(rng, model="projective", grid=(9, 9), sigma: float = 0.3) -> Syn
         values["k2"] = rng.uniform(-0.03, 0.03) / r_max ** 4
     if "k3" in model.slots:
         values["k3"] = rng.uniform(-0.01, 0.01) / r_max ** 6
+    if model.has_tangential:  # decentring of up to 0.3 % of the radius at the grid's edge
+        values["p1"] = rng.uniform(-0.003, 0.003) / r_max
+        values["p2"] = rng.uniform(-0.003, 0.003) / r_max
     params = model.pack({s: values[s] for s in model.slots})
     truth = model.forward(params, ideal)
     observed = truth + rng.normal(0.0, sigma, truth.shape)
@@ -99,7 +102,7 @@ def camera_distortion(model, w, h, seed=None):
     if seed is None:
         vals = {"k": -0.08 / r ** 2, "xc": w / 2, "yc": h / 2, "a1": 0.02, "a2": -0.03, "a3": 8.0, "b1": 0.02,
                 "b2": 0.01, "b3": -6.0, "c1": 4e-5 * 1280 / w, "c2": 3e-5 * 960 / h, "k2": 0.02 / r ** 4,
-                "k3": -0.01 / r ** 6}
+                "k3": -0.01 / r ** 6, "p1": 0.002 / r, "p2": -0.001 / r}
     else:
         rng = np.random.default_rng(seed)
         vals = {"k": rng.uniform(-0.12, 0.12) / r ** 2, "xc": w / 2 + rng.uniform(-20, 20),
@@ -108,4 +111,6 @@ def camera_distortion(model, w, h, seed=None):
                 "b3": rng.uniform(-10, 10), "c1": rng.uniform(-1e-4, 1e-4) * 1280 / w,
                 "c2": rng.uniform(-1e-4, 1e-4) * 960 / h, "k2": rng.uniform(-0.03, 0.03) / r ** 4,
                 "k3": rng.uniform(-0.01, 0.01) / r ** 6}
+        if m.has_tangential:
+            vals.update(p1=rng.uniform(-0.003, 0.003) / r, p2=rng.uniform(-0.003, 0.003) / r)
     return m.pack({k: vals[k] for k in m.slots})

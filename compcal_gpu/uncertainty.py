@@ -40,7 +40,7 @@ def position_covariance(cal: Calibration, points, what: str = "all") -> np.ndarr
     """(N, 2, 2) covariance (px^2) of the input position the correction samples for each ideal
     point of ``points`` (N, 2): ``D S D^T`` (see the module text). ``what="lens"``: of the
     correction that removes only the lens part (``--what lens``): the lens-only map's Jacobian
-    with respect to the lens coefficients (k, xc, yc, k2, k3) and their block of ``S``.
+    with respect to the lens coefficients (k, xc, yc, k2, k3, p1, p2) and their block of ``S``.
 
     Raises ``ValueError`` where the calibration has no fit covariance, ``points`` is not (N, 2)
     or ``what`` is not "all" or "lens"."""

@@ -14,8 +14,8 @@ For every output pixel (xo, yo) of every frame n the kernel
 No per-pixel map is stored. Kernels are specialised at build time (dtype, channels,
 interpolation, border) by :func:`get_kernel`, so the inner loops carry no run-time branches.
 
-Coefficient rows (``wp.array2d(dtype=float32)``, one row per batch or per frame), 22 floats:
-``[alpha_u(3), beta_u(3), alpha_v(3), beta_v(3), gamma(3), k, xc', yc', k2, q, k3, fold2]`` (see
+Coefficient rows (``wp.array2d(dtype=float32)``, one row per batch or per frame), 24 floats:
+``[alpha_u(3), beta_u(3), alpha_v(3), beta_v(3), gamma(3), k, xc', yc', k2, q, k3, fold2, p1, p2]`` (see
 :func:`map_position`).
 
 Where the model has no image, the map gives NaN, which every kernel treats as a position outside
@@ -38,9 +38,9 @@ LEAN = {"grid_stride": False} if "grid_stride" in inspect.signature(wp.kernel).p
 
 #: Row layout of the coefficient array: its length and the columns the host reads by name (the
 #: kernels' :func:`load_coef` is the layout's definition).
-COEF_LEN = 22
+COEF_LEN = 24
 COLS_ALPHA = (0, 1, 2, 6, 7, 8)  # alpha_u, alpha_v: zero for the projective family
-COL_K, COL_CX, COL_CY, COL_K2, COL_Q, COL_K3, COL_FOLD2 = 15, 16, 17, 18, 19, 20, 21
+COL_K, COL_CX, COL_CY, COL_K2, COL_Q, COL_K3, COL_FOLD2, COL_P1, COL_P2 = 15, 16, 17, 18, 19, 20, 21, 22, 23
 INTERPS = ("bilinear", "bicubic")
 BORDERS = ("constant", "replicate", "reflect")
 
@@ -61,6 +61,8 @@ class Coef:
     q: float
     k3: float
     fold2: float  # squared radius (of u) of the radial part's first fold; inf where it has none
+    p1: float  # tangential terms (px^-1 of u)
+    p2: float
 
 
 @wp.func
@@ -79,11 +81,13 @@ def load_coef(cf: wp.array2d(dtype=wp.float32), r: int) -> Coef:
     c.q = cf[r, 19]
     c.k3 = cf[r, 20]
     c.fold2 = cf[r, 21]
+    c.p1 = cf[r, 22]
+    c.p2 = cf[r, 23]
     return c
 
 
 def coef_struct(row) -> Coef:
-    """The :class:`Coef` of one 22-float coefficient row on the host (the layout :func:`load_coef`
+    """The :class:`Coef` of one 24-float coefficient row on the host (the layout :func:`load_coef`
     reads), for kernels that take the row as an argument."""
     r = [float(v) for v in row]
     c = Coef()
@@ -91,6 +95,7 @@ def coef_struct(row) -> Coef:
     c.bv, c.g = wp.vec3(*r[9:12]), wp.vec3(*r[12:15])
     c.k, c.cx, c.cy, c.k2, c.q, c.k3 = r[COL_K], r[COL_CX], r[COL_CY], r[COL_K2], r[COL_Q], r[COL_K3]
     c.fold2 = r[COL_FOLD2]
+    c.p1, c.p2 = r[COL_P1], r[COL_P2]
     return c
 
 
@@ -100,7 +105,8 @@ def map_position(c: Coef, xo: float, yo: float) -> wp.vec2:
 
     With X = (xo, yo, 1): ``u = alpha_u.X + beta_u.X / gamma.X`` (likewise v) is the planar
     position relative to the distortion centre, then the radial factor and the input
-    position is ``centre' + q u (1 + s)`` with ``s = (k + (k2 + k3 r2) r2) r2``, ``r2 = u^2 + v^2``. :func:`compcal_gpu.correct.kernel_rows` folds each
+    position is ``centre' + q (u (1 + s) + t)`` with ``s = (k + (k2 + k3 r2) r2) r2``, ``r2 = u^2 + v^2``
+    and the tangential terms ``t = (2 p1 u v + p2 (r2 + 2 u^2), p1 (r2 + 2 v^2) + 2 p2 u v)``. :func:`compcal_gpu.correct.kernel_rows` folds each
     model (``projective``: alpha = 0; ``paper``: alpha carries Eq. 1's ``+ x``), the output
     geometry and the chroma-plane subsampling into the row, in float64 on the host.
     NaN (outside) where the model has no image: ``gamma.X <= 0`` or ``r2 >= fold2``.
@@ -111,10 +117,13 @@ def map_position(c: Coef, xo: float, yo: float) -> wp.vec2:
     u = wp.dot(c.au, x) + wp.dot(c.bu, x) * inv
     v = wp.dot(c.av, x) + wp.dot(c.bv, x) * inv
     r2 = u * u + v * v
-    t = c.q * (1.0 + (c.k + (c.k2 + c.k3 * r2) * r2) * r2)
+    f = 1.0 + (c.k + (c.k2 + c.k3 * r2) * r2) * r2
+    uv2 = 2.0 * u * v
+    tu = c.p1 * uv2 + c.p2 * (r2 + 2.0 * u * u)
+    tv = c.p1 * (r2 + 2.0 * v * v) + c.p2 * uv2
     if den <= 0.0 or r2 >= c.fold2:
         return wp.vec2(wp.nan, wp.nan)
-    return wp.vec2(c.cx + t * u, c.cy + t * v)
+    return wp.vec2(c.cx + c.q * (f * u + tu), c.cy + c.q * (f * v + tv))
 
 
 #: Sample positions are clamped to +-POS_LIMIT pixels (NaN to -POS_LIMIT: outside) before their
@@ -260,7 +269,7 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
     Kernel arguments:
         src, sp: the flat input array and its :class:`Plane` (N, H, W, C with element strides).
         dst, dp: the flat output array and its plane; every output element is written.
-        cf: ``wp.array2d(float32)`` (1 or N, 22) coefficient rows.
+        cf: ``wp.array2d(float32)`` (1 or N, 24) coefficient rows.
         per_frame: 1 to use row n for frame n, 0 to use row 0 for all.
         fill: the constant border value.
         max_val: the largest output value (integer dtypes), unused for floats.

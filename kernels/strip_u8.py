@@ -203,7 +203,7 @@ def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int) ->
 @functools.lru_cache(maxsize=None)
 def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP,
                      per_frame: bool = False, radial: bool = True, extended: bool = False, guard: bool = False,
-                     hoist: bool = False):
+                     hoist: bool = False, tangential: bool = False):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
@@ -211,7 +211,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     terms are zero (the projective model: two additions a pixel fewer), ``radial`` False for rows
     whose k, k2 and k3 are zero (no radial factor: the centre and q are folded into the numerators
     once a thread, five operations a pixel fewer), ``extended`` True for rows with a k2 or k3 term
-    (two multiply-adds a pixel more), ``guard`` True where some pixel may reach where the model
+    (two multiply-adds a pixel more), ``tangential`` True for rows with a p1 or p2 term (about ten
+    operations a pixel more), ``guard`` True where some pixel may reach where the model
     has no image (:func:`compcal_gpu.correct.reaches_no_image`: a pixel on or behind the horizon,
     ``de <= 0``, or beyond the radial fold, ``r2 >= fold2``, is then outside, as in
     :func:`kernels.remap.map_position`; three operations a pixel more), ``strip`` pixels a thread
@@ -222,7 +223,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
 
     Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
     :class:`~kernels.remap.Plane` (pixels must be ``channels`` elements apart: ``sx`` is not
-    read), ``cf`` (rows, 22) coefficient rows and ``co`` one row as a :class:`~kernels.remap.Coef`,
+    read), ``cf`` (rows, 24) coefficient rows and ``co`` one row as a :class:`~kernels.remap.Coef`,
     ``fill`` (the constant border's code value, 0..255), ``row0`` (first output row of the launch), ``wo`` (output pixels a row) and
     ``ax`` = :func:`make_axes` (threads a row = ``LANES * ceil(wo / (LANES * strip))``, rows a
     launch, the input axes). The launch has frames * rows * threads-a-row threads.
@@ -346,8 +347,15 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                         if wp.static(extended):
                             kr = c.k + (c.k2 + c.k3 * r2) * r2
                         tr = c.q + c.q * kr * r2
-                    u = c.cx + tr * u
-                    v = c.cy + tr * v
+                    if wp.static(tangential):
+                        uv2 = 2.0 * u * v
+                        tu = c.p1 * uv2 + c.p2 * (r2 + 2.0 * u * u)
+                        tv = c.p1 * (r2 + 2.0 * v * v) + c.p2 * uv2
+                        u = c.cx + tr * u + c.q * tu
+                        v = c.cy + tr * v + c.q * tv
+                    else:
+                        u = c.cx + tr * u
+                        v = c.cy + tr * v
                 if wp.static(guard):
                     if no_image:
                         u = wp.nan

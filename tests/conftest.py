@@ -27,6 +27,8 @@ def random_params(rng, model):
         "c1": rng.uniform(-2e-4, 2e-4), "c2": rng.uniform(-2e-4, 2e-4), "k2": rng.uniform(-4e-12, 4e-12),
         "k3": rng.uniform(-4e-18, 4e-18),
     }
+    if model.has_tangential:  # drawn only here, so the other models' draws stay as they were
+        full.update(p1=rng.uniform(-1e-5, 1e-5), p2=rng.uniform(-1e-5, 1e-5))
     return model.pack({s: full[s] for s in model.slots})
 
 

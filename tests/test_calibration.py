@@ -7,7 +7,7 @@ import pytest
 
 import compcal_gpu as cc
 from compcal_gpu.calibration import CalibrationError
-from compcal_gpu.inverse import invert_radial, radial_valid_radius
+from compcal_gpu.inverse import invert_lens, invert_radial, radial_valid_radius
 from compcal_gpu.models import MODELS
 
 
@@ -115,6 +115,29 @@ def test_k2_radial_inverse_matches_opencv_undistort_points(rng):
     else:
         ref = cv2.undistortPoints(d[:, None], cam, dist, R=None, P=cam, criteria=crit)[:, 0]
     np.testing.assert_allclose(invert_radial(d, k, c, k2, k3), ref, atol=1e-6)
+
+
+def test_tangential_lens_inverse_matches_opencv_undistort_points(rng):
+    # OpenCV's k1, k2, p1, p2, k3 with focal f: ours with k = k1 / f^2, ..., p1 = p1' / f, p2 = p2' / f
+    k, k2, k3, p1, p2, c, f = -9e-7, 2e-12, -3e-18, 5e-6, -4e-6, np.array([320.0, 240.0]), 500.0
+    d = c + rng.uniform(-250, 250, (300, 2))
+    cam = np.array([[f, 0, c[0]], [0, f, c[1]], [0, 0, 1.0]])
+    # reference: cv2.undistortPointsIter(d, cam, [k1, k2, p1, p2, k3], None, cam, (COUNT + EPS, 200, 1e-14))
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-14)
+    dist = np.array([k * f ** 2, k2 * f ** 4, p1 * f, p2 * f, k3 * f ** 6])
+    if hasattr(cv2, "undistortPointsIter"):
+        ref = cv2.undistortPointsIter(d[:, None], cam, dist, None, cam, crit)[:, 0]
+    else:
+        ref = cv2.undistortPoints(d[:, None], cam, dist, R=None, P=cam, criteria=crit)[:, 0]
+    m = MODELS["radial+k2+k3+p"]
+    full = m.expand(m.pack({"k": k, "k2": k2, "k3": k3, "p1": p1, "p2": p2, "xc": c[0], "yc": c[1]}))
+    got = invert_lens(d, full)
+    assert np.abs(got - invert_radial(d, k, c, k2, k3)).max() > 0.5  # the tangential terms matter here
+    np.testing.assert_allclose(got, ref, atol=1e-6)
+    # a whole calibration with them: undistort then distort returns the points
+    cal = calib("projective+k2+k3+p", k=k, k2=k2, k3=k3, p1=p1, p2=p2)
+    dd = rng.uniform(0, 600, (500, 2))
+    np.testing.assert_allclose(cal.distort(cal.undistort(dd)), dd, atol=1e-8)
 
 
 def test_homography_inverse_matches_opencv(rng):

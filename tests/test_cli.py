@@ -249,7 +249,8 @@ def test_calibrate_from_several_photos_of_a_small_grid(tmp_path, capsys):
     assert f"--planes each is for several photos; {paths[0]} is fitted alone" in err
     # refusals: one line, exit 2, no calibration written
     for args, msg in ((["--model", "paper"], "model must be one of ('projective', 'projective+k2', "
-                        "'projective+k2+k3', 'auto') for several photos, got 'paper'"),):
+                        "'projective+k2+k3', 'projective+k2+p', 'projective+k2+k3+p', 'auto') for several "
+                        "photos, got 'paper'"),):
         assert main(["calibrate", *paths[:2], "--target", "chessboard", "-o", str(tmp_path / "x.json"), *args]) == 2
         e = capsys.readouterr().err
         assert msg in e and e.count("\n") == 1, e

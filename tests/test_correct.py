@@ -30,6 +30,8 @@ def random_calibration(rng, name, w, h):
             "b1": rng.uniform(-0.05, 0.05), "b2": rng.uniform(-0.05, 0.05), "b3": rng.uniform(-3, 3),
             "c1": rng.uniform(-1e-3, 1e-3) * 40 / w, "c2": rng.uniform(-1e-3, 1e-3) * 40 / h,
             "k2": rng.uniform(-0.05, 0.05) / r ** 4, "k3": rng.uniform(-0.02, 0.02) / r ** 6}
+    if m.has_tangential:  # drawn only here, so the other models' draws stay as they were
+        full.update(p1=rng.uniform(-0.01, 0.01) / r, p2=rng.uniform(-0.01, 0.01) / r)
     return cc.Calibration(name, m.pack({s: full[s] for s in m.slots}), (w, h))
 
 
@@ -56,6 +58,28 @@ def test_matches_float64_reference(dtype, channels, interp, border, rng):
     ref = reference_correct(img, cal.model, cal.params, interp=interp, border=border, fill=fill)
     assert out.shape == img.shape and out.dtype == img.dtype
     assert_close(out, ref, dtype)
+
+
+@pytest.mark.parametrize("dtype", list(DTYPES))
+@pytest.mark.parametrize("channels", [1, 3])
+@pytest.mark.parametrize("interp", ["bilinear", "bicubic"])
+def test_tangential_terms_match_float64_reference(dtype, channels, interp, rng):
+    # p1, p2 (decentring) in every kernel: the float kernels' map_position and the uint8 strip kernel
+    h, w = 41, 67
+    cal = random_calibration(rng, "projective+k2+k3+p", w, h)
+    c = cal.coefficients
+    cal = cc.Calibration(cal.model, cal.model.pack({**c, "p1": 0.012 / 40, "p2": -0.009 / 40}), (w, h))
+    img = smooth_image(rng, h, w, channels, dtype)
+    out = cc.correct(img, cal, device="cpu", interp=interp)
+    ref = reference_correct(img, cal.model, cal.params, interp=interp)
+    assert_close(out, ref, dtype)
+    # the terms move the picture: without them the reference differs by more than the tolerance
+    plain = MODELS["projective+k2+k3"]
+    ref0 = reference_correct(img, plain, plain.pack({s: c[s] for s in plain.slots}), interp=interp)
+    if np.issubdtype(dtype, np.integer):
+        assert np.abs(to_dtype(ref0, dtype).astype(int) - to_dtype(ref, dtype).astype(int)).max() > 3
+    else:
+        assert np.abs(ref0 - ref).max() > 1e-2 * np.abs(ref).max()
 
 
 @pytest.mark.parametrize("shape", [(1, 1), (1, 7), (5, 1), (2, 3)])
@@ -264,7 +288,8 @@ def test_yuv420_rejects_odd_sizes(rng):
 
 @pytest.mark.parametrize("channels", [1, 3, 4])
 @pytest.mark.parametrize("border", ["constant", "replicate", "reflect"])
-@pytest.mark.parametrize("name", ["paper", "projective", "perspective", "projective+k2", "projective+k2+k3"])
+@pytest.mark.parametrize("name", ["paper", "projective", "perspective", "projective+k2", "projective+k2+k3",
+                                  "projective+k2+k3+p"])
 def test_strip_uint8_kernel_equals_the_plain_kernel(channels, border, name, rng):
     # the strip kernel (fixed-point weights) against the one-pixel float kernel and the float64
     # reference: within one code value, and nearly always the same value; 75 px: a partial strip.
@@ -278,7 +303,8 @@ def test_strip_uint8_kernel_equals_the_plain_kernel(channels, border, name, rng)
     assert np.any(rows[:, list(rm.COLS_ALPHA)] != 0) == (name == "paper")
     assert np.any(rows[:, rm.COL_K] != 0) == (name != "perspective")
     assert np.any(rows[:, [rm.COL_K2, rm.COL_K3]] != 0) == name.startswith("projective+k2")
-    assert np.any(rows[:, rm.COL_K3] != 0) == (name == "projective+k2+k3")
+    assert np.any(rows[:, rm.COL_K3] != 0) == name.startswith("projective+k2+k3")
+    assert np.any(rows[:, [rm.COL_P1, rm.COL_P2]] != 0) == name.endswith("+p")
     slow = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0, vectorize=False)
     assert fast.fast is not None and slow.fast is None
     a, b = fast(frames).astype(int), slow(frames).astype(int)

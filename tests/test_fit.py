@@ -69,6 +69,40 @@ def test_noise_free_k3_case_recovers_every_coefficient():
         assert (abs(est) <= 1e-10) if true == 0 else (abs(est - true) <= 1e-5 * abs(true)), name
 
 
+def test_noise_free_tangential_case_recovers_every_coefficient():
+    m = MODELS["projective+k2+k3+p"]
+    th = m.pack(dict(cc.PAPER_TRUE, k2=2e-12, k3=-4e-18, p1=3e-6, p2=-2e-6))
+    ideal = cc.grid_points(13, 13, 40.0, (300.0, 300.0))
+    res = cc.fit(ideal, m.forward(th, ideal), m.name, image_size=(600, 600))
+    assert res.success, res.message
+    assert res.rms < 1e-8
+    for name, est, true in zip(m.slots, res.params, th):
+        assert (abs(est) <= 1e-10) if true == 0 else (abs(est - true) <= 1e-5 * abs(true)), name
+
+
+@pytest.mark.parametrize("name", ["projective+k2+p", "projective+k2+k3+p", "radial+k2+p"])
+def test_tangential_fits_reach_the_truth_from_random_starts(name):
+    # random compound distortions with decentring up to 0.3 % of the grid's radius (about 3 px at
+    # its edge): every fit within 0.2 px of the true map (the noise floor gives about 0.05), the
+    # same model without p1, p2 several times further off (it moves its centre to mimic them);
+    # with the extension stage alone (no own staged fit beside it) 1 in 5 such fits had stalled
+    # in the base model's basin, 2 px off
+    rng = np.random.default_rng(11)
+    m = MODELS[name]
+    plain = MODELS[m.base]
+    errors, plain_errors = [], []
+    for _ in range(12):
+        case = random_case(rng, name, grid=(15, 11), sigma=0.05)
+        res = cc.fit(case.ideal, case.observed, name)
+        assert res.success, res.message
+        errors.append(np.abs(m.forward(res.params, case.ideal) - case.truth).max())
+        assert errors[-1] < 0.2, res.start
+        base = cc.fit(case.ideal, case.observed, plain)
+        assert res.cost <= base.cost * (1 + 1e-9)
+        plain_errors.append(np.abs(plain.forward(base.params, case.ideal) - case.truth).max())
+    assert np.median(plain_errors) > 3 * np.median(errors)
+
+
 def test_k2_fit_is_never_worse_than_its_base_and_helps_where_k2_is_real(rng):
     m = MODELS["projective+k2"]
     ideal = cc.grid_points(11, 9, 50.0, (300.0, 250.0))

@@ -123,6 +123,24 @@ def test_k3_radial_part_matches_opencv_project_points(rng):
     np.testing.assert_allclose(got, ref[:, 0], atol=1e-9)
 
 
+def test_tangential_lens_part_matches_opencv_project_points(rng):
+    # OpenCV's five coefficients with focal f and the principal point at the distortion centre:
+    # k1 = k f^2, k2' = k2 f^4, k3' = k3 f^6, p1' = p1 f, p2' = p2 f
+    m = MODELS["radial+k2+k3+p"]
+    k, k2, k3, p1, p2, xc, yc, f = -8e-7, 3e-12, -4e-18, 4e-6, -3e-6, 310.0, 290.0, 400.0
+    pts = rng.uniform(0, 600, (100, 2))
+    obj = np.column_stack([(pts - [xc, yc]) / f, np.ones(len(pts))])
+    cam = np.array([[f, 0, xc], [0, f, yc], [0, 0, 1.0]])
+    # reference: cv2.projectPoints(obj, rvec=0, tvec=0, cam, [k1, k2, p1, p2, k3])
+    ref, _ = cv2.projectPoints(obj, np.zeros(3), np.zeros(3), cam,
+                               np.array([k * f ** 2, k2 * f ** 4, p1 * f, p2 * f, k3 * f ** 6]))
+    got = m.forward(m.pack({"k": k, "k2": k2, "k3": k3, "p1": p1, "p2": p2, "xc": xc, "yc": yc}), pts)
+    radial = MODELS["radial+k2+k3"]
+    without = radial.forward(radial.pack({"k": k, "k2": k2, "k3": k3, "xc": xc, "yc": yc}), pts)
+    assert np.abs(ref[:, 0] - without).max() > 0.5  # the tangential terms matter here
+    np.testing.assert_allclose(got, ref[:, 0], atol=1e-9)
+
+
 def test_paper_model_is_eq1_as_printed():
     m = MODELS["paper"]
     th = m.pack(cc.PAPER_TRUE)
@@ -137,11 +155,13 @@ def test_paper_model_is_eq1_as_printed():
 
 
 def test_slot_order_is_the_papers_table2_order():
-    # Table 2's order, then SPEC's extension slots k2, k3
-    assert SLOT_ORDER == ("k", "xc", "yc", "a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2", "k2", "k3")
+    # Table 2's order, then SPEC's extension slots k2, k3, p1, p2
+    assert SLOT_ORDER == ("k", "xc", "yc", "a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2", "k2", "k3", "p1", "p2")
     assert MODELS["projective"].slots == SLOT_ORDER[:11]
     assert MODELS["projective+k2"].slots == SLOT_ORDER[:12]
-    assert MODELS["projective+k2+k3"].slots == SLOT_ORDER
+    assert MODELS["projective+k2+k3"].slots == SLOT_ORDER[:13]
+    assert MODELS["projective+k2+k3+p"].slots == SLOT_ORDER
+    assert MODELS["projective+k2+p"].slots == SLOT_ORDER[:12] + ("p1", "p2")
     assert MODELS["radial"].slots == ("k", "xc", "yc")
 
 

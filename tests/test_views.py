@@ -80,10 +80,27 @@ def test_joint_jacobian_matches_finite_differences(rng):
     np.testing.assert_allclose(jac, num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
 
 
+@pytest.mark.parametrize("planes", ["same", "each"])
+def test_joint_jacobian_with_tangential_terms_matches_finite_differences(planes, rng):
+    truth, lattice, observed, poses = _views(rng) if planes == "same" else _tilted_views(rng)
+    m = cc.get_model("projective+k2+k3+p")
+    params = m.pack({**truth.coefficients, "k3": 2e-18, "p1": 2e-6, "p2": -1.5e-6})
+    joint = _Joint(m, lattice, observed, ORIGIN, 300.0, planes)
+    r, jac = joint.stack(params, poses, np.zeros(2), 1.0, jac=True)
+    x = np.concatenate([params, poses[1:].reshape(-1)])
+    p, k = m.n_params, poses.shape[1]
+
+    def resid(x):
+        return joint.stack(x[:p], np.vstack([poses[:1], x[p:].reshape(-1, k)]), np.zeros(2), 1.0)
+
+    num = central_differences(resid, x)
+    np.testing.assert_allclose(jac, num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
+
+
 def test_fit_views_refusals(rng):
     _, lattice, observed, _ = _views(rng)
-    with pytest.raises(ValueError, match=r"model must be one of \('projective', 'projective\+k2', 'projective\+k2\+k3'\) "
-                                         r"for several photos, got 'paper'"):
+    with pytest.raises(ValueError, match=r"model must be one of \('projective', 'projective\+k2', 'projective\+k2\+k3', "
+                                         r"'projective\+k2\+p', 'projective\+k2\+k3\+p'\) for several photos, got 'paper'"):
         fit_views(lattice, observed, "paper", origin=ORIGIN)
     with pytest.raises(ValueError, match=r"the same number \(>= 2\) of photos, got 1 and 1"):
         fit_views(lattice[:1], observed[:1], origin=ORIGIN)

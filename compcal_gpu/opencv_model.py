@@ -1,0 +1,202 @@
+"""OpenCV's pinhole camera in our model: import a ``cv2.calibrateCamera`` result as a calibration.
+
+OpenCV undistorts (``cv2.initUndistortRectifyMap(K, D, None, P, size, ...)``, ``cv2.undistort``)
+by mapping each output pixel ``x'`` to normalised coordinates ``n = P^-1 x'``, distorting them
+with ``D = (k1, k2, p1, p2[, k3])`` and taking them to the photo with ``K``. In our model that is:
+
+* the planar part ``p = K P^-1 x'`` (an affine map; the identity when ``P = K``), the undistorted
+  point in the photo's pixels;
+* the lens part about the principal point ``c = (cx, cy)`` with ``f = sqrt(fx fy)``: ``k = k1 /
+  f^2``, ``k2 = k2' / f^4``, ``k3 = k3' / f^6``, ``p1 = p1' / f``, ``p2 = p2' / f``
+  (:mod:`compcal_gpu.models`).
+
+This is exact for square pixels without skew (``fx = fy``, ``K[0, 1] = 0``, as
+``CALIB_FIX_ASPECT_RATIO`` gives). Otherwise OpenCV's lens acts on an ellipse where ours acts on a
+circle, and :func:`from_opencv` measures the difference against OpenCV's own maps over every
+pixel and refuses a calibration that differs by more than ``tolerance``. OpenCV's rational
+(k4..k6), thin-prism (s1..s4) and tilted-sensor (taux, tauy) terms have no counterpart: a
+distortion vector with any of them non-zero is refused.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .calibration import Calibration, file_sha256
+from .inverse import has_image
+from .models import MODELS
+
+__all__ = ["OPENCV_LENGTHS", "from_opencv", "opencv_deviation", "read_opencv_file"]
+
+#: Lengths of OpenCV's distortion vector: (k1, k2, p1, p2[, k3[, k4, k5, k6[, s1..s4[, taux, tauy]]]]).
+OPENCV_LENGTHS = (4, 5, 8, 12, 14)
+_EXTRA = ("k4", "k5", "k6", "s1", "s2", "s3", "s4", "taux", "tauy")
+#: Key pairs (camera matrix, distortion) :func:`read_opencv_file` looks for, in this order.
+FILE_KEYS = (("camera_matrix", "distortion_coefficients"), ("cameraMatrix", "distCoeffs"), ("K", "D"),
+             ("M1", "D1"), ("M2", "D2"))
+
+
+def _matrix(value, name):
+    k = np.asarray(value, dtype=np.float64)
+    if k.shape != (3, 3) or not np.all(np.isfinite(k)):
+        raise ValueError(f"{name} must be a finite 3x3 matrix, got shape {k.shape}")
+    if not (k[0, 0] > 0 and k[1, 1] > 0) or np.any(k[1:, 0] != 0) or k[2, 1] != 0 or k[2, 2] != 1:
+        raise ValueError(f"{name} must be a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, "
+                         f"got {k.tolist()}")
+    return k
+
+
+def _distortion(value):
+    d = np.asarray(value, dtype=np.float64).ravel()
+    if d.size not in OPENCV_LENGTHS or not np.all(np.isfinite(d)):
+        raise ValueError(f"dist_coeffs must be {', '.join(map(str, OPENCV_LENGTHS))} finite numbers (OpenCV's "
+                         f"layout), got {d.size}: {d.tolist()}")
+    extra = [f"{n}={v:g}" for n, v in zip(_EXTRA, d[5:]) if v != 0]
+    if extra:
+        raise ValueError(f"dist_coeffs has OpenCV terms this model lacks (rational, thin prism or tilt): "
+                         f"{', '.join(extra)}")
+    return np.concatenate([d[:5], np.zeros(5 - min(d.size, 5))])
+
+
+def _model_for(k1, k2, p1, p2, k3):
+    """The smallest of our projective models that holds these terms."""
+    tangential = p1 != 0 or p2 != 0
+    if k3 != 0:
+        return MODELS["projective+k2+k3+p" if tangential else "projective+k2+k3"]
+    if tangential:
+        return MODELS["projective+k2+p"]
+    return MODELS["projective+k2" if k2 != 0 else "projective"]
+
+
+def opencv_deviation(cal: Calibration, camera_matrix, dist_coeffs, new_camera_matrix=None, size=None):
+    """(max, rms) distance (px) between ``cal``'s input position and OpenCV's
+    (``cv2.initUndistortRectifyMap``, float maps) over every output pixel of ``size`` (default
+    ``cal.size``) where OpenCV's lands in the photo and ours has an image.
+
+    Args:
+        camera_matrix: (3, 3) ``K``.
+        dist_coeffs: OpenCV's distortion vector.
+        new_camera_matrix: (3, 3) ``P`` of the undistorted image (default ``K``).
+    """
+    import cv2
+
+    w, h = (int(v) for v in (size if size is not None else cal.size))
+    k = _matrix(camera_matrix, "camera_matrix")
+    p = k if new_camera_matrix is None else _matrix(new_camera_matrix, "new_camera_matrix")
+    # reference: cv2.initUndistortRectifyMap(K, D, None, P, (w, h), cv2.CV_32FC1)
+    mx, my = cv2.initUndistortRectifyMap(k, np.asarray(dist_coeffs, dtype=np.float64).ravel(), None, p, (w, h),
+                                         cv2.CV_32FC1)
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pts = np.column_stack([xs.ravel(), ys.ravel()])
+    ref = np.column_stack([mx.ravel(), my.ravel()]).astype(np.float64)
+    sw, sh = cal.size
+    ok = (ref[:, 0] >= 0) & (ref[:, 0] <= sw - 1) & (ref[:, 1] >= 0) & (ref[:, 1] <= sh - 1)
+    ok &= has_image(cal.model, cal.params, pts)
+    if not ok.any():
+        raise ValueError("no output pixel lands in the photo under OpenCV's map: nothing to compare")
+    d = np.hypot(*(cal.distort(pts[ok]) - ref[ok]).T)
+    return float(d.max()), float(np.sqrt(np.mean(d * d)))
+
+
+def from_opencv(camera_matrix, dist_coeffs, size, new_camera_matrix=None, tolerance: float = 0.1,
+                source_path=None) -> Calibration:
+    """A :class:`~compcal_gpu.calibration.Calibration` that corrects like OpenCV's undistortion.
+
+    Args:
+        camera_matrix: (3, 3) ``K`` of ``cv2.calibrateCamera``.
+        dist_coeffs: (4,), (5,), (8,), (12,) or (14,) OpenCV distortion vector; the terms beyond
+            k3 must be zero.
+        size: (width, height) of the photos, px (the corrected image has this size).
+        new_camera_matrix: (3, 3) ``P`` of the undistorted image (``cv2.getOptimalNewCameraMatrix``);
+            default ``K``, as ``cv2.undistort`` without one.
+        tolerance: largest distance (px) allowed between our map and OpenCV's over the frame
+            (:func:`opencv_deviation`): above it (non-square pixels, skew) ``ValueError``.
+        source_path: the file the values came from (recorded with its sha256).
+
+    Returns:
+        the calibration; its ``fit`` records ``"opencv"``: K, D, P and the measured deviation.
+
+    Raises:
+        ValueError: bad matrices, sizes or terms, or a deviation above ``tolerance``.
+    """
+    k = _matrix(camera_matrix, "camera_matrix")
+    p = k if new_camera_matrix is None else _matrix(new_camera_matrix, "new_camera_matrix")
+    k1, k2, p1, p2, k3 = _distortion(dist_coeffs)
+    try:
+        w, h = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise ValueError(f"size must be (width, height), got {size!r}") from None
+    if w < 1 or h < 1:
+        raise ValueError(f"size must be positive, got {w}x{h}")
+    if not (np.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"tolerance must be a positive number of pixels, got {tolerance!r}")
+    f = float(np.sqrt(k[0, 0] * k[1, 1]))
+    # the undistorted point in the photo's pixels: affine (the identity, exactly, without P)
+    hom = np.eye(3) if new_camera_matrix is None else k @ np.linalg.inv(p)
+    model = _model_for(k1, k2, p1, p2, k3)
+    values = {"k": k1 / f ** 2, "xc": k[0, 2], "yc": k[1, 2], "a1": hom[0, 0] - 1.0, "a2": hom[0, 1],
+              "a3": hom[0, 2], "b1": hom[1, 0], "b2": hom[1, 1] - 1.0, "b3": hom[1, 2], "c1": 0.0, "c2": 0.0,
+              "k2": k2 / f ** 4, "k3": k3 / f ** 6, "p1": p1 / f, "p2": p2 / f}
+    source = None
+    if source_path is not None:
+        source = {"name": os.path.basename(str(source_path)), "sha256": file_sha256(source_path)}
+    cal = Calibration(model, model.pack({s: values[s] for s in model.slots}), (w, h), None,
+                      ((w - 1) / 2.0, (h - 1) / 2.0), {}, source)
+    dmax, drms = opencv_deviation(cal, k, dist_coeffs, p, (w, h))
+    if dmax > tolerance:
+        raise ValueError(f"OpenCV's camera (fx/fy = {k[0, 0] / k[1, 1]:.6g}, skew {k[0, 1]:g}) differs from "
+                         f"model {model.name} by up to {dmax:.4g} px over the {w}x{h} frame (rms {drms:.3g}), above "
+                         f"the tolerance {tolerance:g} px")
+    cal.fit = {"opencv": {"camera_matrix": k.tolist(), "dist_coeffs": [float(v) for v in np.ravel(dist_coeffs)],
+                          "new_camera_matrix": p.tolist(), "max_deviation_px": dmax, "rms_deviation_px": drms}}
+    return cal
+
+
+def read_opencv_file(path, camera=None):
+    """``(K (3, 3), D, (width, height) or None)`` from an OpenCV FileStorage file (YAML, XML or
+    JSON, as ``cv2.FileStorage`` writes them): the first pair of :data:`FILE_KEYS` present
+    (``camera`` 1 or 2 picks a stereo file's M1/D1 or M2/D2), the size from ``image_width``,
+    ``image_height`` where present.
+
+    Raises:
+        ValueError: the file cannot be read or holds no camera matrix and distortion; the message
+            names the file.
+    """
+    import cv2
+
+    path = str(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: no such file")
+    try:
+        fs = cv2.FileStorage(path, cv2.FILE_STORAGE_READ)
+        opened = fs.isOpened()
+    except (cv2.error, SystemError) as exc:  # OpenCV's parser raises through a SystemError in places
+        cause = exc.__cause__ if isinstance(exc, SystemError) and exc.__cause__ is not None else exc
+        why = str(cause).strip().splitlines()[-1] if str(cause).strip() else type(cause).__name__
+        why = why.split("error: ", 1)[-1]
+        raise ValueError(f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON): {why}") from None
+    if not opened:
+        raise ValueError(f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON)")
+    try:
+        keys = FILE_KEYS if camera is None else ((f"M{camera}", f"D{camera}"),)
+        for km, kd in keys:
+            m, d = fs.getNode(km), fs.getNode(kd)
+            if not m.empty() and not d.empty():
+                break
+        else:
+            names = " / ".join(f"{a} + {b}" for a, b in keys)
+            raise ValueError(f"{path}: no camera matrix and distortion in it (looked for {names})")
+        kmat, dist = m.mat(), d.mat()
+        if kmat is None or dist is None:
+            raise ValueError(f"{path}: {km} or {kd} is not a matrix")
+        wn, hn = fs.getNode("image_width"), fs.getNode("image_height")
+        size = (int(wn.real()), int(hn.real())) if not wn.empty() and not hn.empty() else None
+    finally:
+        fs.release()
+    try:
+        _matrix(kmat, km)
+        _distortion(dist)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    return np.asarray(kmat, dtype=np.float64), np.asarray(dist, dtype=np.float64).ravel(), size

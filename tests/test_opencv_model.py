@@ -1,0 +1,165 @@
+"""Importing OpenCV's camera (K, distortion) as a calibration, against OpenCV's own maps."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+import compcal_gpu as cc
+from compcal_gpu.cli import main
+from compcal_gpu.inverse import has_image
+from compcal_gpu.opencv_model import from_opencv, opencv_deviation, read_opencv_file
+from test_correct import smooth_image
+
+
+def opencv_maps(k, d, p, size):
+    # reference: cv2.initUndistortRectifyMap(K, D, None, P, size, cv2.CV_32FC1)
+    return cv2.initUndistortRectifyMap(k, np.asarray(d, dtype=np.float64), None, p, size, cv2.CV_32FC1)
+
+
+def ours_against_maps(cal, mx, my):
+    """Largest distance between our input positions and OpenCV's map where it lands in the photo
+    (and our model has an image: OpenCV's map goes on beyond a lens's fold, showing the photo
+    mirrored, where the correction fills), and the number of such pixels."""
+    h, w = mx.shape
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    inside = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1) & imaged(cal, w, h)
+    ours = cal.distort(np.column_stack([xs[inside], ys[inside]]))
+    return float(np.hypot(ours[:, 0] - mx[inside], ours[:, 1] - my[inside]).max()), int(inside.sum())
+
+
+def imaged(cal, w, h):
+    """(h, w) bool: output pixels where the model has an image (before its fold)."""
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    return has_image(cal.model, cal.params, np.column_stack([xs.ravel(), ys.ravel()])).reshape(h, w)
+
+
+CAMERAS = [("left_intrinsics.yml", None), ("intrinsics.yml", 1), ("intrinsics.yml", 2)]
+
+
+@pytest.mark.parametrize("name, camera", CAMERAS)
+@pytest.mark.parametrize("alpha", [None, 1.0])
+def test_opencv_sample_cameras_correct_like_opencvs_undistortion(name, camera, alpha, shared_data):
+    path = shared_data / "opencv-samples" / name
+    k, d, size = read_opencv_file(path, camera)
+    size = size or (640, 480)
+    p = k if alpha is None else cv2.getOptimalNewCameraMatrix(k, d, size, alpha)[0]
+    cal = from_opencv(k, d, size, None if alpha is None else p, source_path=path)
+    assert cal.model.name == ("projective+k2+k3+p" if name == "left_intrinsics.yml" else "projective+k2")
+    mx, my = opencv_maps(k, d, p, size)
+    dmax, n = ours_against_maps(cal, mx, my)
+    assert n > 0.5 * size[0] * size[1]
+    assert dmax < 1e-3  # OpenCV's float32 maps: about 3e-5 px apart
+    assert cal.fit["opencv"]["max_deviation_px"] < 1e-3 and cal.source["name"] == name
+    # the distortion is real: up to tens of pixels from the identity
+    xs, ys = np.meshgrid(np.arange(size[0]), np.arange(size[1]))
+    assert np.hypot(mx - xs, my - ys).max() > 10
+    # the correction itself, against cv2.remap with OpenCV's maps, on a smooth picture
+    img = smooth_image(np.random.default_rng(0), size[1], size[0], 3, np.uint8)
+    ref = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    out = cc.correct(img, cal, device="cpu")
+    interior = (mx > 1) & (mx < size[0] - 2) & (my > 1) & (my < size[1] - 2) & imaged(cal, *size)
+    assert np.abs(out.astype(int) - ref.astype(int))[interior].max() <= 1
+
+
+def test_tangential_terms_and_a_new_camera_matrix_on_a_synthetic_camera(rng):
+    w, h = 320, 240
+    k = np.array([[300.0, 0, 165.0], [0, 300.0, 118.0], [0, 0, 1]])
+    d = np.array([-0.21, 0.05, 0.004, -0.003, -0.01])
+    p = np.array([[250.0, 0, 150.0], [0, 250.0, 125.0], [0, 0, 1]])
+    cal = from_opencv(k, d, (w, h), p)
+    assert cal.model.name == "projective+k2+k3+p"
+    assert ours_against_maps(cal, *opencv_maps(k, d, p, (w, h)))[0] < 1e-3
+    # and OpenCV's own point functions: cv2.projectPoints of P^-1 x' with (K, D) is our distort(x')
+    pts = rng.uniform([0, 0], [w - 1, h - 1], (200, 2))
+    n = (np.linalg.inv(p) @ np.column_stack([pts, np.ones(len(pts))]).T).T
+    ref, _ = cv2.projectPoints(n.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), k, d)
+    np.testing.assert_allclose(cal.distort(pts), ref[:, 0], atol=1e-9)
+    # the longer vectors are taken where their extra terms are zero
+    cal8 = from_opencv(k, np.concatenate([d, np.zeros(3)]), (w, h), p)
+    np.testing.assert_array_equal(cal8.params, cal.params)
+
+
+def test_non_square_pixels_are_measured_and_refused_beyond_the_tolerance():
+    w, h = 320, 240
+    d = np.array([-0.25, 0.06, 0.0, 0.0])
+    k = np.array([[300.0, 0, 160.0], [0, 300.0 / 1.02, 120.0], [0, 0, 1]])
+    with pytest.raises(ValueError, match=r"fx/fy = 1.02, skew 0\) differs from model projective\+k2 by up to "
+                                         r"0\.\d+ px over the 320x240 frame .*above the tolerance 0.1 px"):
+        from_opencv(k, d, (w, h))
+    cal = from_opencv(k, d, (w, h), tolerance=1.0)
+    dmax, _ = ours_against_maps(cal, *opencv_maps(k, d, k, (w, h)))
+    assert 0.1 < dmax < 0.5  # OpenCV's lens acts on an ellipse 2 % out of round, ours on a circle
+    assert cal.fit["opencv"]["max_deviation_px"] == pytest.approx(dmax, rel=1e-3)
+    assert opencv_deviation(cal, k, d)[0] == pytest.approx(dmax, rel=1e-3)
+
+
+@pytest.mark.parametrize("kw, pattern", [
+    ({"camera_matrix": np.eye(2)}, r"camera_matrix must be a finite 3x3 matrix, got shape \(2, 2\)"),
+    ({"camera_matrix": [[300, 0, 160], [0, -300, 120], [0, 0, 1]]}, "camera_matrix must be a camera matrix"),
+    ({"camera_matrix": [[300, 0, 160], [0, 300, 120], [0, 0, 2]]}, "camera_matrix must be a camera matrix"),
+    ({"dist_coeffs": [0.1, 0.0, 0.0]}, "dist_coeffs must be 4, 5, 8, 12, 14 finite numbers .*got 3"),
+    ({"dist_coeffs": [0.1, np.nan, 0.0, 0.0]}, "dist_coeffs must be .* finite numbers"),
+    ({"dist_coeffs": [0.1, 0.0, 0.0, 0.0, 0.0, 0.2, 0.0, 0.0]}, r"terms this model lacks .*: k4=0.2"),
+    ({"dist_coeffs": [0.1] + [0.0] * 12 + [0.01]}, "tauy=0.01"),
+    ({"size": (0, 240)}, "size must be positive, got 0x240"),
+    ({"size": 320}, r"size must be \(width, height\), got 320"),
+    ({"tolerance": 0.0}, "tolerance must be a positive number of pixels, got 0.0"),
+    ({"new_camera_matrix": np.ones((3, 3))}, "new_camera_matrix must be a camera matrix"),
+])
+def test_from_opencv_rejects_bad_arguments(kw, pattern):
+    args = {"camera_matrix": [[300, 0, 160], [0, 300, 120], [0, 0, 1]], "dist_coeffs": [-0.2, 0.05, 0, 0],
+            "size": (320, 240), **kw}
+    with pytest.raises(ValueError, match=pattern):
+        from_opencv(**args)
+
+
+def test_import_opencv_command(tmp_path, capsys, shared_data):
+    src = shared_data / "opencv-samples" / "left_intrinsics.yml"
+    out = tmp_path / "cam.json"
+    assert main(["import-opencv", str(src), "-o", str(out)]) == 0
+    line = capsys.readouterr().out
+    assert "model projective+k2+k3+p, within" in line and "640x480" in line
+    cal = cc.Calibration.load(out)
+    assert cal.size == (640, 480) and json.loads(out.read_text())["fit"]["opencv"]["dist_coeffs"][0] < -0.2
+    k, d, _ = read_opencv_file(src)
+    assert ours_against_maps(cal, *opencv_maps(k, d, k, (640, 480)))[0] < 1e-3
+    # a stereo file's second camera, whose file has no image size
+    stereo = shared_data / "opencv-samples" / "intrinsics.yml"
+    assert main(["import-opencv", str(stereo), "-o", str(tmp_path / "r.json"), "--camera", "2"]) == 2
+    assert "no image_width / image_height in it: give --size" in capsys.readouterr().err
+    assert main(["import-opencv", str(stereo), "-o", str(tmp_path / "r.json"), "--camera", "2", "--size",
+                 "640x480", "--alpha", "0"]) == 0
+    capsys.readouterr()
+    k2, d2, _ = read_opencv_file(stereo, 2)
+    p2 = cv2.getOptimalNewCameraMatrix(k2, d2, (640, 480), 0.0)[0]
+    assert ours_against_maps(cc.Calibration.load(tmp_path / "r.json"), *opencv_maps(k2, d2, p2, (640, 480)))[0] < 1e-3
+
+
+def test_import_opencv_refusals_are_one_line_and_write_nothing(tmp_path, capsys, shared_data):
+    src = shared_data / "opencv-samples" / "left_intrinsics.yml"
+    out = tmp_path / "cam.json"
+    bad = tmp_path / "bad.yml"
+    bad.write_text("foo: [1\n")
+    empty = tmp_path / "empty.yml"
+    empty.write_text("%YAML:1.0\nfoo: 1\n")
+    nan = tmp_path / "nan.yml"
+    fs = cv2.FileStorage(str(nan), cv2.FILE_STORAGE_WRITE)
+    fs.write("camera_matrix", np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]]))
+    fs.write("distortion_coefficients", np.array([[-0.2, np.nan, 0, 0]]))
+    fs.release()
+    photo = shared_data / "opencv-samples" / "left01.jpg"
+    for args, msg in (([str(tmp_path / "none.yml")], "none.yml: no such file"),
+                      ([str(photo)], "left01.jpg: not an OpenCV FileStorage file"),
+                      ([str(bad)], "bad.yml: not an OpenCV FileStorage file"),
+                      ([str(empty)], "empty.yml: no camera matrix and distortion in it"),
+                      ([str(nan)], "nan.yml: dist_coeffs must be 4, 5, 8, 12, 14 finite numbers"),
+                      ([str(src), "--alpha", "2"], "--alpha must lie in [0, 1], got 2"),
+                      ([str(src), "--tolerance", "-1"], "tolerance must be a positive number of pixels")):
+        assert main(["import-opencv", *args, "-o", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and err.count("\n") == 1, err
+        assert not out.exists()
+    out.write_text("{}")
+    assert main(["import-opencv", str(src), "-o", str(out)]) == 2
+    assert "exists already; pass --overwrite" in capsys.readouterr().err and out.read_text() == "{}"
