@@ -648,7 +648,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "camera_matrix / distortion_coefficients, cameraMatrix / distCoeffs, K / D, or "
                                    "a stereo file's M1 / D1) and write the calibration that corrects like "
                                    "cv2.undistort, measured against OpenCV's own map over every pixel; then "
-                                   "correct, video and maps take it.")
+                                   "correct, video and maps take it. Not for cv2.fisheye calibrations (another "
+                                   "model).")
     o.add_argument("file", metavar="OPENCV.yml")
     o.add_argument("-o", "--output", required=True, metavar="CALIB.json")
     o.add_argument("--camera", type=int, choices=[1, 2], help="a stereo file's camera (M1/D1 or M2/D2)")

@@ -15,7 +15,8 @@ This is exact for square pixels without skew (``fx = fy``, ``K[0, 1] = 0``, as
 circle, and :func:`from_opencv` measures the difference against OpenCV's own maps over every
 pixel and refuses a calibration that differs by more than ``tolerance``. OpenCV's rational
 (k4..k6), thin-prism (s1..s4) and tilted-sensor (taux, tauy) terms have no counterpart: a
-distortion vector with any of them non-zero is refused.
+distortion vector with any of them non-zero is refused. ``cv2.fisheye``'s model is another one
+altogether (its four coefficients are not k1, k2, p1, p2) and must not be imported.
 """
 from __future__ import annotations
 

@@ -261,8 +261,18 @@ def _yuv_reference(frame, cal, layout, siting, h, w, fills):
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
 @pytest.mark.parametrize("h, w", [(36, 50), (32, 48)])  # 48: the packed kernel on strided planes
 def test_yuv420_planes_are_sampled_at_their_own_sites(layout, siting, dtype, h, w, rng):
+    _check_yuv420(layout, siting, dtype, h, w, rng, "projective")
+
+
+@pytest.mark.parametrize("layout", ["i420", "nv12"])
+def test_yuv420_planes_with_tangential_terms(layout, rng):
+    # p1, p2 in the chroma rows: the terms are in luma pixels from the centre, the plane's scale after
+    _check_yuv420(layout, "left", np.uint8, 36, 50, rng, "projective+k2+k3+p")
+
+
+def _check_yuv420(layout, siting, dtype, h, w, rng, name):
     n = 2
-    cal = random_calibration(rng, "projective", w, h)
+    cal = random_calibration(rng, name, w, h)
     bits = 8 if dtype == np.uint8 else 10
     frames = np.stack([(smooth_image(rng, h * 3 // 2, w, 1, np.float32)[..., 0] * ((1 << bits) - 1)).astype(dtype)
                        for _ in range(n)])
