@@ -193,7 +193,8 @@ class Calibration:
         return float(1.0 - (self._in_photo(at) & has_image(self.model, self.params, pts)).mean())
 
     def describe(self, size=None) -> dict:
-        """What ``compcal info`` prints, as a JSON-ready dict: model, source, fit statistics,
+        """What ``compcal info`` prints, as a JSON-ready dict: model, source, fit statistics (or,
+        for a camera imported from OpenCV, its K, D and the measured deviation: ``fit["opencv"]``),
         ideal frame, coefficients and their standard errors, the radial part's valid radius (None:
         everywhere), and for images of ``size`` (width, height; default the calibration's) under
         ``--what all`` and ``lens``: the empty and folded fractions of the frame and the output
@@ -205,8 +206,8 @@ class Calibration:
         from .uncertainty import uncertainty_map
 
         w, h = (int(v) for v in (size if size is not None else self.size))
-        fit = {k: self.fit[k] for k in ("rms", "max", "n_points", "sigma", "success", "message", "iterations")
-               if k in (self.fit or {})}
+        fit = {k: self.fit[k] for k in ("rms", "max", "n_points", "sigma", "success", "message", "iterations",
+                                        "opencv") if k in (self.fit or {})}
         err = (self.fit or {}).get("stderr")
         d = {"model": self.model.name, "source": self.source, "fit": fit,
              "ideal": {"size": list(self.size), "spacing": self.spacing, "origin": list(self.origin)},

@@ -378,6 +378,10 @@ def _cmd_info(args) -> int:
     pts = (f"; fitted to {fit.get('n_points', '?')} points: rms {fit['rms']:.4g} px, max {fit['max']:.4g} px"
            if {"rms", "max"} <= set(fit) else "")
     print(f"{args.calibration}: model {d['model']}{where}{pts}")
+    if "opencv" in fit:
+        o = fit["opencv"]
+        print(f"imported from OpenCV's camera (compcal import-opencv): within {o['max_deviation_px']:.2g} px of "
+              f"OpenCV's map (rms {o['rms_deviation_px']:.2g}); distortion {o['dist_coeffs']}")
     ideal = d["ideal"]
     spacing = f"grid spacing {ideal['spacing']:.4g} px, " if ideal["spacing"] else ""
     print(f"ideal frame {ideal['size'][0]}x{ideal['size'][1]}, {spacing}lattice index (0, 0) at "
@@ -723,6 +727,12 @@ def main(argv=None) -> int:
         with LibraryLines():  # libpng's copies of the errors our one line reports: not printed
             try:
                 return args.func(args)
+            except BrokenPipeError:  # stdout closed early (``compcal info ... | head``): quietly, like cat
+                try:
+                    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+                except (OSError, ValueError):
+                    pass
+                return 128 + signal.SIGPIPE
             except (ValueError, OSError) as exc:
                 print(f"compcal: error: {exc}", file=sys.stderr)
                 return EXIT_USAGE

@@ -163,3 +163,28 @@ def test_import_opencv_refusals_are_one_line_and_write_nothing(tmp_path, capsys,
     out.write_text("{}")
     assert main(["import-opencv", str(src), "-o", str(out)]) == 2
     assert "exists already; pass --overwrite" in capsys.readouterr().err and out.read_text() == "{}"
+
+
+def test_info_of_an_import_and_a_closed_stdout(tmp_path, shared_data):
+    # `compcal info CALIB --json | head`: a reader that stops early ends the command quietly (exit
+    # 128 + SIGPIPE, nothing on stderr), not with an error line or a traceback
+    import os
+    import signal
+    import subprocess
+    import sys
+    import tempfile
+
+    out = tmp_path / "cam.json"
+    assert main(["import-opencv", str(shared_data / "opencv-samples" / "left_intrinsics.yml"), "-o", str(out)]) == 0
+    p = subprocess.run([sys.executable, "-m", "compcal_gpu.cli", "info", str(out)], capture_output=True, text=True,
+                       cwd=tempfile.gettempdir())
+    assert p.returncode == 0 and "imported from OpenCV's camera (compcal import-opencv): within" in p.stdout
+    r, w = os.pipe()
+    os.close(r)
+    try:
+        p = subprocess.run([sys.executable, "-m", "compcal_gpu.cli", "info", str(out), "--json"], stdout=w,
+                           stderr=subprocess.PIPE, text=True, cwd=tempfile.gettempdir())
+    finally:
+        os.close(w)
+    assert p.returncode == 128 + signal.SIGPIPE and p.stderr == "", p.stderr
+
