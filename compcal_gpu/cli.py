@@ -651,7 +651,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "p2[, k3]) from an OpenCV FileStorage file (YAML, XML or JSON; keys "
                                    "camera_matrix / distortion_coefficients, cameraMatrix / distCoeffs, K / D, or "
                                    "a stereo file's M1 / D1) and write the calibration that corrects like "
-                                   "cv2.undistort, measured against OpenCV's own map over every pixel; then "
+                                   "cv2.undistort, measured against OpenCV's own map over the frame; then "
                                    "correct, video and maps take it. Not for cv2.fisheye calibrations (another "
                                    "model).")
     o.add_argument("file", metavar="OPENCV.yml")

@@ -72,8 +72,10 @@ def _model_for(k1, k2, p1, p2, k3):
 
 def opencv_deviation(cal: Calibration, camera_matrix, dist_coeffs, new_camera_matrix=None, size=None):
     """(max, rms) distance (px) between ``cal``'s input position and OpenCV's
-    (``cv2.initUndistortRectifyMap``, float maps) over every output pixel of ``size`` (default
-    ``cal.size``) where OpenCV's lands in the photo and ours has an image.
+    (``cv2.initUndistortRectifyMap``, float maps) over the output pixels of ``size`` (default
+    ``cal.size``) where OpenCV's lands in the photo and ours has an image: every pixel up to a
+    megapixel, beyond it every s-th row and column (about a million pixels, the last row and
+    column always among them).
 
     Args:
         camera_matrix: (3, 3) ``K``.
@@ -88,9 +90,12 @@ def opencv_deviation(cal: Calibration, camera_matrix, dist_coeffs, new_camera_ma
     # reference: cv2.initUndistortRectifyMap(K, D, None, P, (w, h), cv2.CV_32FC1)
     mx, my = cv2.initUndistortRectifyMap(k, np.asarray(dist_coeffs, dtype=np.float64).ravel(), None, p, (w, h),
                                          cv2.CV_32FC1)
-    xs, ys = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    step = max(1, int(np.ceil(np.sqrt(w * h / 1e6))))
+    cols = np.unique(np.r_[np.arange(0, w, step), w - 1])
+    rows = np.unique(np.r_[np.arange(0, h, step), h - 1])
+    xs, ys = np.meshgrid(cols.astype(np.float64), rows.astype(np.float64))
     pts = np.column_stack([xs.ravel(), ys.ravel()])
-    ref = np.column_stack([mx.ravel(), my.ravel()]).astype(np.float64)
+    ref = np.column_stack([mx[np.ix_(rows, cols)].ravel(), my[np.ix_(rows, cols)].ravel()]).astype(np.float64)
     sw, sh = cal.size
     ok = (ref[:, 0] >= 0) & (ref[:, 0] <= sw - 1) & (ref[:, 1] >= 0) & (ref[:, 1] <= sh - 1)
     ok &= has_image(cal.model, cal.params, pts)
