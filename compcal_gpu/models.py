@@ -29,8 +29,8 @@ pixel coordinates (xd, yd) (pixels of the captured image), in two steps (SPEC.md
        yd = yp + s v + p1 (r2 + 2 v**2) + 2 p2 u v
 
    The lens part is ``u -> u (1 + s) + t(u)``, about the centre (xc, yc); its first fold and the
-   radius inside which it is inverted in closed form come from the radial terms alone (the
-   tangential ones, about 1e-3 of the radial ones in real lenses, move neither by much).
+   valid radius of its inverse come from the radial terms alone (the tangential ones, small in
+   real lenses, are left out of both: :mod:`compcal_gpu.inverse`).
 
 Parameter vectors follow the paper's Table 2 order ``[k, xc, yc, a1, a2, a3, b1, b2, b3, c1, c2]``,
 then SPEC's extensions ``k2, k3, p1, p2``, restricted to the slots a model uses (:data:`SLOT_ORDER`). Identity
