@@ -169,7 +169,9 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
     where its k2 is at least :data:`AUTO_K2_T` standard errors from zero) fitted to every photo's
     points with each further grid's placement (``planes="same"``), or with each photo's own
     planar part (``"each"``: the grid held at other tilts; only the lens part is shared, the
-    calibration keeps the first photo's plane and Table 3 is the first photo's). The calibration's
+    calibration keeps the first photo's plane and Table 3 is the first photo's), or ``"rigid"``:
+    as ``"each"`` with every photo's planar part ``K [r1 r2 t]`` of one pinhole camera
+    (:mod:`compcal_gpu.rigid`; ``fit["focal_px"]`` its focal length). The calibration's
     ``fit["views"]`` lists each photo (name, sha256, points, rms, and its ``pose`` or ``planar``)
     and ``fit["planes"]`` the mode.
 
@@ -230,6 +232,8 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
     dets = [replace(d, points=o) for d, o in zip(dets, observed)] if dots else dets
     key = "pose" if planes == "same" else "planar"
     cal.fit["planes"] = planes
+    if vf.focal is not None:
+        cal.fit["focal_px"] = vf.focal
     cal.fit["views"] = [{"name": os.path.basename(str(p)), "sha256": file_sha256(p), "n_points": int(n),
                          "rms": float(e), key: [float(v) for v in po]}
                         for p, n, e, po in zip(paths, vf.view_points, vf.view_rms, vf.poses)]
@@ -375,7 +379,7 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     umap = uncertainty_map(run.calibration)
     every = run.plane_points
     # photos on planes of their own: the lens-only correction is what serves other scenes, so it is mapped
-    what = "lens" if run.calibration.fit.get("planes") == "each" else "all"
+    what = "lens" if run.calibration.fit.get("planes") in ("each", "rigid") else "all"
     shown = uncertainty_map(run.calibration, what=what) if what == "lens" else umap
     summary = "\n".join([
         f"source: {run.calibration.source['name']} (sha256 {run.calibration.source['sha256'][:16]}...)",

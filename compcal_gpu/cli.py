@@ -158,11 +158,14 @@ def _cmd_calibrate(args) -> int:
         found += f" in {len(run.views)} photos: {per}"
     print(f"{name}: {r.n_points} points{found}, model {r.model.name}, rms {r.rms:.4f} px, "
           f"max {r.max:.4f} px -> {args.output}")
+    if run.calibration.fit.get("focal_px"):
+        print(f"one pinhole camera (--planes rigid): focal length {run.calibration.fit['focal_px']:.2f} px, principal "
+              f"point the lens centre ({r.coefficients['xc']:.2f}, {r.coefficients['yc']:.2f})")
     print("Table 3: distorted mean {distorted_mean:.3f} / max {distorted_max:.3f} px; corrected mean "
           "{corrected_mean:.3f} / max {corrected_max:.3f} px; ratio {ratio_mean:.2f} % / {ratio_max:.2f} %".format(**t3))
     umap = uncertainty_map(run.calibration)
     print(uncertainty_line(umap, run.plane_points))
-    if run.calibration.fit.get("planes") == "each":  # the grid's planes differ: the lens part serves other scenes
+    if run.calibration.fit.get("planes") in ("each", "rigid"):  # the grid's planes differ: the lens part serves other scenes
         lens = uncertainty_map(run.calibration, what="lens")
         print(uncertainty_line(lens, what="lens"))
         _warn_uncertain(lens, name, "the lens-only correction (--what lens)")
@@ -378,6 +381,8 @@ def _cmd_info(args) -> int:
     pts = (f"; fitted to {fit.get('n_points', '?')} points: rms {fit['rms']:.4g} px, max {fit['max']:.4g} px"
            if {"rms", "max"} <= set(fit) else "")
     print(f"{args.calibration}: model {d['model']}{where}{pts}")
+    if "focal_px" in fit:
+        print(f"one pinhole camera (--planes rigid): focal length {fit['focal_px']:.2f} px")
     if "opencv" in fit:
         o = fit["opencv"]
         print(f"imported from OpenCV's camera (compcal import-opencv): within {o['max_deviation_px']:.2g} px of "
@@ -520,10 +525,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "r^6), a +p ending (and the tangential terms p1, p2: OpenCV's five-coefficient lens with "
                         "projective+k2+k3+p), paper, radial, radial+k2, radial+k2+k3, or auto (projective+k2 where "
                         "its k2 is significant, else projective)")
-    c.add_argument("--planes", choices=["same", "each"], default="same",
+    c.add_argument("--planes", choices=["same", "each", "rigid"], default="same",
                    help="several IMAGEs: same (default): the grid moved about one plane (a fixed camera's "
                         "conveyor or table; the whole correction shared); each: the grid held at other tilts "
-                        "(only the lens part shared: correct other scenes with --what lens)")
+                        "(only the lens part shared: correct other scenes with --what lens); rigid: as each, "
+                        "every photo's plane seen by one pinhole camera (a pose each, one focal length: "
+                        "OpenCV's calibrateCamera model, which pins the lens's centre down better)")
     c.add_argument("-o", "--output", required=True, metavar="CALIB.json")
     c.add_argument("--overwrite", action="store_true", help="replace an existing CALIB.json")
     c.add_argument("--report", metavar="DIR", help="write detected points, residuals, corrected preview, summary")

@@ -13,7 +13,9 @@ identity). The scale is free, so grids printed at different sizes also serve.
 A grid held at other tilts in each photo (a webcam user waving a printed chart) lies on another
 plane each time: then only the lens part (k, xc, yc, k2, k3, p1, p2) is shared and each photo has its own
 planar part (``planes="each"``); the calibration keeps the first photo's plane, and its lens part
-(``--what lens``) serves for any scene.
+(``--what lens``) serves for any scene. With ``planes="rigid"`` each photo's planar part is
+moreover that of one pinhole camera, ``K [r1 r2 t]`` (:mod:`compcal_gpu.rigid`, started from the
+``"each"`` fit).
 
 The fit starts from the first photo's own fit (projective) and each other photo's points
 undistorted through it (``"each"``: through its lens part) and placed by linear least squares (a
@@ -34,7 +36,7 @@ from .inverse import radial_limit, undistort_points
 from .lm import levenberg_marquardt
 from .models import PLANAR_SLOTS, get_model
 
-__all__ = ["PLANES", "VIEW_MODELS", "Placement", "ViewsFit", "fit_views", "place", "place_grid", "with_planar"]
+__all__ = ["PLACE_PLANES", "PLANES", "VIEW_MODELS", "Placement", "ViewsFit", "fit_views", "place", "place_grid", "with_planar"]
 
 #: The models a joint fit of several photos takes (a planar part is needed to place the grids).
 VIEW_MODELS = ("projective", "projective+k2", "projective+k2+k3", "projective+k2+p", "projective+k2+k3+p")
@@ -48,11 +50,12 @@ class ViewsFit:
         fit: the model's :class:`~compcal_gpu.fitting.FitResult` over every photo's points
             (``residuals`` stacked in photo order, ``covariance`` the model's block).
         poses: ``planes="same"``: (M, 4) each photo's grid placement ``(a, b, tx, ty)`` (see the
-            module text; row 0 is ``(1, 0, 0, 0)``); ``"each"``: (M, 8) each photo's planar part
-            ``(a1, a2, a3, b1, b2, b3, c1, c2)`` (row 0 the result's).
+            module text; row 0 is ``(1, 0, 0, 0)``); ``"each"``, ``"rigid"``: (M, 8) each photo's
+            planar part ``(a1, a2, a3, b1, b2, b3, c1, c2)`` (row 0 the result's).
         view_rms: (M,) each photo's rms distance between fitted and observed points (px).
         view_points: (M,) each photo's number of points.
         planes: the ``planes`` of the fit.
+        focal: ``planes="rigid"``: the camera's focal length (px), else None.
     """
 
     fit: FitResult
@@ -60,6 +63,7 @@ class ViewsFit:
     view_rms: np.ndarray
     view_points: np.ndarray
     planes: str = "same"
+    focal: float | None = None
 
 
 def place(lattice, pose, origin) -> np.ndarray:
@@ -99,9 +103,13 @@ def _similarity(q, target) -> np.ndarray:
     return sol
 
 
-#: How the photos' grids relate: ``"same"`` plane (a similarity each) or ``"each"`` its own plane
-#: (a planar part each; only the lens part is shared).
-PLANES = ("same", "each")
+#: How the photos' grids relate: ``"same"`` plane (a similarity each), ``"each"`` its own plane
+#: (a planar part each; only the lens part is shared) or ``"rigid"``: its own plane seen by one
+#: pinhole camera (:mod:`compcal_gpu.rigid`: a pose each, one focal length).
+PLANES = ("same", "each", "rigid")
+#: The modes :func:`place_grid` (``compcal check``) takes: a rigid calibration's lens part is
+#: checked with ``"each"``.
+PLACE_PLANES = PLANES[:2]
 
 
 class _Joint:
@@ -252,7 +260,9 @@ def fit_views(lattice, observed, model="projective", *, origin, image_size=None,
         planes: ``"same"``: the grid moved about one plane (the whole distortion shared, a
             similarity placing each further grid); ``"each"``: the grid on another plane in each
             photo, held at other tilts (only the lens part k, xc, yc, k2, k3, p1, p2 shared, each photo
-            its own planar part; the result's planar part is the first photo's).
+            its own planar part; the result's planar part is the first photo's); ``"rigid"``: as
+            ``"each"``, each photo's planar part ``K [r1 r2 t]`` of one pinhole camera
+            (:mod:`compcal_gpu.rigid`; started from the ``"each"`` fit).
         max_iter: solver step limit of each solve.
 
     Returns:
@@ -285,6 +295,7 @@ def fit_views(lattice, observed, model="projective", *, origin, image_size=None,
     chains = [[base, model]] if model.name != base.name else [[model]]
     if model.name != base.name:
         chains.append([model])
+    rigid, planes = planes == "rigid", "each" if planes == "rigid" else planes  # rigid: from the "each" fit
     best, why = None, ""
     for chain in chains:
         first = fit(pairs[0][0] + origin, pairs[0][1], chain[0], image_size=image_size, ideal_center=origin)
@@ -301,8 +312,22 @@ def fit_views(lattice, observed, model="projective", *, origin, image_size=None,
     if best is None:
         raise ValueError(why)
     res, _, params, extras, r, jac, stages = best
-    dist = np.hypot(r[0::2], r[1::2])
     cov, rank, sigma2 = covariance(jac, r)
+    focal = None
+    if rigid:
+        from .rigid import refine_rigid
+
+        allq = np.vstack([q + origin for q, _ in pairs])
+        scale = float(np.sqrt(np.mean(np.sum((allq - origin) ** 2, axis=1)))) or 1.0
+        res, params, extras, focal, r, cov = refine_rigid(model, params, extras, [q for q, _ in pairs],
+                                                          [o for _, o in pairs], origin, scale, max_iter)
+        rank = int(np.linalg.matrix_rank(cov)) if np.all(np.isfinite(cov)) else 0
+        sigma2 = float(r @ r) / max(len(r) - len(res.x), 1)
+        d = np.hypot(r[0::2], r[1::2])
+        stages = stages + [StageResult("joint rigid", model, params, len(d), float(np.sqrt(np.mean(d ** 2))),
+                                       float(d.max()), res.iterations, res.success, res.message)]
+        planes = "rigid"
+    dist = np.hypot(r[0::2], r[1::2])
     p = model.n_params
     ok = bool(res.success and np.all(np.isfinite(params)) and np.all(np.isfinite(r)))
     n = len(dist)
@@ -310,11 +335,11 @@ def fit_views(lattice, observed, model="projective", *, origin, image_size=None,
                        rms=float(np.sqrt(np.mean(dist ** 2))), max=float(dist.max()), cost=0.5 * float(r @ r),
                        n_points=n, iterations=res.iterations, nfev=res.nfev, residuals=r.reshape(n, 2),
                        covariance=cov[:p, :p], covariance_rank=min(rank, p), sigma=float(np.sqrt(sigma2)),
-                       stages=stages, start=f"views ({planes} plane{'s' if planes == 'each' else ''})")
+                       stages=stages, start=f"views ({planes} plane{'s' if planes != 'same' else ''})")
     counts = np.array([len(q) for q, _ in pairs])
     bounds = np.concatenate([[0], np.cumsum(counts)])
     view_rms = np.array([float(np.sqrt(np.mean(dist[bounds[i]:bounds[i + 1]] ** 2))) for i in range(len(pairs))])
-    return ViewsFit(result, np.array(extras), view_rms, counts, planes)
+    return ViewsFit(result, np.array(extras), view_rms, counts, planes, focal)
 
 
 @dataclass
@@ -346,8 +371,8 @@ def place_grid(cal, lattice, observed, planes="same", max_iter=200) -> Placement
 
     Raises ``ValueError`` for bad shapes, too few points or an unknown ``planes``, or where the
     points lie beyond the calibration's valid radius."""
-    if planes not in PLANES:
-        raise ValueError(f"planes must be one of {PLANES}, got {planes!r}")
+    if planes not in PLACE_PLANES:
+        raise ValueError(f"planes must be one of {PLACE_PLANES}, got {planes!r}")
     q, obs = validate_points(lattice, observed, 4 if planes == "same" else 8)
     origin = np.asarray(cal.origin, dtype=np.float64)
     model, params = cal.model, cal.params

@@ -3,7 +3,7 @@ import pytest
 
 import compcal_gpu as cc
 from compcal_gpu.render import RenderSpec, render
-from compcal_gpu.views import _Joint, fit_views, place
+from compcal_gpu.views import _Joint, fit_views, place, with_planar
 
 from reference import central_differences
 
@@ -219,7 +219,7 @@ def test_joint_jacobian_of_other_planes_matches_finite_differences(rng):
 
     num = central_differences(resid, x)
     np.testing.assert_allclose(jac, num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
-    with pytest.raises(ValueError, match=r"planes must be one of \('same', 'each'\), got 'tilted'"):
+    with pytest.raises(ValueError, match=r"planes must be one of \('same', 'each', 'rigid'\), got 'tilted'"):
         fit_views(lattice, observed, origin=ORIGIN, planes="tilted")
 
 
@@ -377,3 +377,161 @@ def test_compcal_check_exit_codes_and_json(tmp_path, capsys):
     assert cv2.imread(str(tmp_path / "rep" / "p1.check.png")).shape == (H, W, 3)
     assert main(["check", "-c", str(c), paths[1], "--tolerance", "0"]) == 2
     assert "--tolerance must be a positive number of px, got 0.0" in capsys.readouterr().err
+
+
+def _pinhole_views(rng, truth, f, noise=0.1, photos=6):
+    """Photos of a 9x7 grid held at random tilts in front of one pinhole camera (focal ``f``,
+    principal point the truth's lens centre) with the truth's lens part: each photo's planar part
+    ``K [r1 r2 t]`` (grid points at their lattice positions, the camera ``f`` px from the plane)."""
+    import cv2
+
+    from compcal_gpu.homography import homography_to_params
+
+    co = truth.coefficients
+    k = np.array([[f, 0.0, co["xc"]], [0.0, f, co["yc"]], [0.0, 0.0, 1.0]])
+    ii, jj = np.meshgrid(np.arange(-4, 5), np.arange(-3, 4))
+    q = np.column_stack([ii.ravel(), jj.ravel()]) * 40.0
+    shift = np.array([[1.0, 0.0, -ORIGIN[0]], [0.0, 1.0, -ORIGIN[1]], [0.0, 0.0, 1.0]])  # ideal px -> lattice
+    lattice, observed, planars = [], [], []
+    while len(lattice) < photos:
+        rvec = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3)])
+        r = cv2.Rodrigues(rvec)[0]
+        t = np.array([rng.uniform(-0.3, 0.3) * f, rng.uniform(-0.25, 0.25) * f, f * rng.uniform(0.9, 1.3)])
+        planar = homography_to_params(k @ np.column_stack([r[:, 0], r[:, 1], t]) @ shift)
+        p = with_planar(truth.model, truth.params, planar)
+        o = cc.Calibration(truth.model, p, (W, H)).distort(q + ORIGIN) + rng.normal(0, noise, q.shape)
+        seen = (o[:, 0] >= 0) & (o[:, 0] < W) & (o[:, 1] >= 0) & (o[:, 1] < H)
+        if seen.sum() < 40:
+            continue
+        lattice.append(q[seen])
+        observed.append(o[seen])
+        planars.append(planar)
+    return lattice, observed, np.array(planars)
+
+
+def _decentred_truth():
+    m = cc.get_model("projective+k2+k3+p")
+    r = 0.5 * np.hypot(W, H)
+    return cc.Calibration(m, m.pack({**_truth().coefficients, "xc": 610.0, "yc": 500.0, "k3": -0.01 / r ** 6,
+                                     "p1": 0.002 / r, "p2": -0.0015 / r}), (W, H))
+
+
+def test_rigid_planar_part_and_its_jacobian(rng):
+    import cv2
+
+    from compcal_gpu.homography import params_to_homography
+    from compcal_gpu.rigid import rigid_planar
+
+    f, c, rvec, t = 900.0, (630.0, 470.0), np.array([0.3, -0.2, 0.1]), np.array([50.0, -30.0, 1000.0])
+    slots, jac = rigid_planar(f, c, rvec, t, jac=True)
+    # reference: K [r1 r2 t] from cv2.Rodrigues, scaled to a last entry of 1
+    r = cv2.Rodrigues(rvec)[0]
+    ref = np.array([[f, 0, c[0]], [0, f, c[1]], [0, 0, 1.0]]) @ np.column_stack([r[:, 0], r[:, 1], t])
+    np.testing.assert_allclose(params_to_homography(slots), ref / ref[2, 2], rtol=1e-12)
+    x = np.concatenate([[f], c, rvec, t])
+    num = central_differences(lambda v: rigid_planar(v[0], v[1:3], v[3:6], v[6:9]), x)
+    np.testing.assert_allclose(jac, num, rtol=1e-6, atol=1e-9 * np.abs(num).max())
+
+
+def test_rigid_joint_jacobian_matches_finite_differences(rng):
+    from compcal_gpu.rigid import _Rigid
+
+    truth = _decentred_truth()
+    lattice, observed, _ = _pinhole_views(rng, truth, 1000.0, photos=3)
+    solver = _Rigid(truth.model, lattice, observed, ORIGIN, 300.0)
+    lens_n = truth.model.normalize(truth.params, ORIGIN, 300.0)
+    x = np.concatenate([lens_n[solver.lens], [3.2], [0.2, -0.1, 0.05, 0.1, -0.2, 3.0] * 3])
+    r, jac = solver(x, True)
+    # (a step of 1e-4 relative: the tiny normalised k3 and p terms, in which the residual is
+    # linear, would otherwise lose the difference to rounding)
+    num = central_differences(lambda v: solver(v), x, rel=1e-4)
+    np.testing.assert_allclose(jac, num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
+
+
+def test_photos_of_one_pinhole_camera_pin_the_lens_down(rng):
+    truth = _decentred_truth()
+    f = 1000.0
+    lattice, observed, planars = _pinhole_views(rng, truth, f)
+    rigid = fit_views(lattice, observed, truth.model, origin=ORIGIN, image_size=(W, H), planes="rigid")
+    assert rigid.fit.success and rigid.planes == "rigid" and rigid.poses.shape == (6, 8)
+    assert rigid.fit.rms == pytest.approx(0.1 * np.sqrt(2), rel=0.25)
+    assert rigid.focal == pytest.approx(f, rel=0.01)
+    assert np.all(np.abs(rigid.poses - planars) <= 0.02 * np.abs(planars).max(axis=0) + 1e-6)  # each photo's plane
+    each = fit_views(lattice, observed, truth.model, origin=ORIGIN, image_size=(W, H), planes="each")
+    frame = _frame()
+    seen = np.vstack(observed)  # the lens part is compared where the photos' points lie
+    frame = frame[(frame[:, 0] > seen[:, 0].min()) & (frame[:, 0] < seen[:, 0].max())
+                  & (frame[:, 1] > seen[:, 1].min()) & (frame[:, 1] < seen[:, 1].max())]
+
+    def lens_error(vf):
+        cal = cc.Calibration.from_fit(vf.fit, (W, H))
+        return np.hypot(*(cal.lens_only().distort(frame) - truth.lens_only().distort(frame)).T)
+
+    # each photo's free homography lets the centre and the decentring trade against the tilts: the
+    # rigid camera pins them down (this case: 0.71 px at most against 1.31; other seeds 0.37-0.41
+    # against 15.8-17.4)
+    e_rigid, e_each = lens_error(rigid), lens_error(each)
+    assert e_rigid.max() < 1.0 and e_rigid.max() < e_each.max(), (e_rigid.max(), e_each.max())
+    co, tc = rigid.fit.coefficients, truth.coefficients
+    assert np.hypot(co["xc"] - tc["xc"], co["yc"] - tc["yc"]) < 5.0
+    assert np.all(np.isfinite(rigid.fit.covariance)) and rigid.fit.stderr[rigid.fit.model.slots.index("xc")] < 3.0
+
+
+def test_rigid_needs_tilted_photos(rng):
+    # grids square to the camera (each photo's plane a similarity of the first's) say nothing of
+    # the focal length
+    truth = _truth()
+    m = truth.model
+    flat = cc.Calibration(m, with_planar(m, truth.params, np.zeros(8)), (W, H))
+    _, lattice, _, poses = _views(rng)
+    observed = [flat.distort(place(q, po, ORIGIN)) + rng.normal(0, 0.1, q.shape) for q, po in zip(lattice, poses)]
+    with pytest.raises(ValueError, match="the photos' tilts do not determine the camera's focal length"):
+        fit_views(lattice, observed, "projective+k2", origin=ORIGIN, image_size=(W, H), planes="rigid")
+
+
+def test_rigid_fit_equals_opencvs_calibrate_camera_on_the_same_points(shared_data):
+    # OpenCV's 13 left views: our rigid fit against cv2.calibrateCamera (CALIB_FIX_ASPECT_RATIO)
+    # given the very points our detector found, the lens's distortion of a 33x25 grid of the frame
+    import glob
+
+    import cv2
+
+    paths = sorted(glob.glob(str(shared_data / "opencv-samples" / "left*.jpg")))
+    run = cc.calibrate_images(paths, "chessboard", grid=(9, 6), model="projective+k2+k3+p", planes="rigid")
+    cal = run.calibration
+    assert cal.fit["planes"] == "rigid"
+    obj = [np.column_stack([d.indices, np.zeros(len(d.indices))]).astype(np.float32) for _, d, _ in run.views]
+    img = [d.points.astype(np.float32) for _, d, _ in run.views]
+    # reference: cv2.calibrateCamera(obj, img, (640, 480), None, None, flags=cv2.CALIB_FIX_ASPECT_RATIO)
+    rms, k, dist, _, _ = cv2.calibrateCamera(obj, img, (640, 480), None, None, flags=cv2.CALIB_FIX_ASPECT_RATIO)
+    assert cal.fit["focal_px"] == pytest.approx(k[0, 0], abs=0.01)
+    assert np.hypot(cal.coefficients["xc"] - k[0, 2], cal.coefficients["yc"] - k[1, 2]) < 0.01
+    assert cal.fit["rms"] * np.sqrt(2) == pytest.approx(rms * np.sqrt(2), rel=1e-3)
+    xs, ys = np.meshgrid(np.linspace(0, 639, 33), np.linspace(0, 479, 25))
+    grid = np.column_stack([xs.ravel(), ys.ravel()])
+    xn = (grid - k[:2, 2]) / k[0, 0]
+    ref, _ = cv2.projectPoints(np.column_stack([xn, np.zeros(len(xn))]).reshape(-1, 1, 3), np.zeros(3), np.zeros(3),
+                               k, dist)
+    err = np.hypot(*(cal.lens_only().distort(grid) - ref.reshape(-1, 2)).T)
+    assert err.max() < 0.01, err.max()
+    # and OpenCV's own file (its detector's points): the centre within 2 px (15 px with planes "each" and p1, p2)
+    fs = cv2.FileStorage(str(shared_data / "opencv-samples" / "left_intrinsics.yml"), cv2.FILE_STORAGE_READ)
+    k0 = fs.getNode("camera_matrix").mat()
+    assert np.hypot(cal.coefficients["xc"] - k0[0, 2], cal.coefficients["yc"] - k0[1, 2]) < 2.0
+
+
+def test_calibrate_command_with_rigid_planes(tmp_path, capsys, shared_data):
+    import glob
+    import json
+
+    from compcal_gpu.cli import main
+
+    paths = sorted(glob.glob(str(shared_data / "opencv-samples" / "left*.jpg")))[:6]
+    out = tmp_path / "cam.json"
+    assert main(["calibrate", *paths, "--target", "chessboard", "--grid", "9x6", "--planes", "rigid", "--model",
+                 "projective+k2", "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "one pinhole camera (--planes rigid): focal length" in text
+    fit = json.loads(out.read_text())["fit"]
+    assert fit["planes"] == "rigid" and 500 < fit["focal_px"] < 570 and len(fit["views"]) == 6
+    assert main(["info", str(out)]) == 0 and "focal length" in capsys.readouterr().out
