@@ -13,7 +13,7 @@ from .uncertainty import UncertaintyMap, position_covariance, position_sigma, un
 from .multi import DevicePool, correct_batches, resolve_devices
 from .video import VideoError, VideoOptions, VideoSummary, correct_video
 from .models import MODELS, SLOT_ORDER, Model, get_model
-from .opencv_model import from_opencv, read_opencv_file
+from .opencv_model import from_opencv, read_opencv_file, to_opencv, write_opencv_file
 from .synthetic import PAPER_START, PAPER_TRUE, grid_points, paper_case, random_case
 
 __version__ = "0.1.0"
@@ -26,5 +26,5 @@ __all__ = [
     "Model", "PAPER_START", "PAPER_TRUE", "SLOT_ORDER", "StageResult", "correct", "correct_yuv420", "detect",
     "ffmpeg_maps", "fit", "geometry", "get_model", "grid_points", "paper_case", "random_case", "remap_maps", "stmap",
     "write_ffmpeg_maps", "write_opencv_maps", "write_stmap", "UncertaintyMap", "position_covariance", "position_sigma",
-    "uncertainty_map", "from_opencv", "read_opencv_file",
+    "uncertainty_map", "from_opencv", "read_opencv_file", "to_opencv", "write_opencv_file",
 ]

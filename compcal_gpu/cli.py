@@ -366,6 +366,34 @@ def _cmd_import_opencv(args) -> int:
     return EXIT_OK
 
 
+def _cmd_export_opencv(args) -> int:
+    import numpy as np
+
+    from .calibration import Calibration
+    from .opencv_model import to_opencv, write_opencv_file
+
+    _file_arg(args.output, "OpenCV camera")
+    _new_file(args.output, args.overwrite)
+    cal = Calibration.load(args.calibration)
+    size = args.size or cal.size
+    try:
+        k, d = to_opencv(cal, args.focal)
+    except ValueError as exc:
+        raise ValueError(f"{args.calibration}: {exc}") from None
+    _parent(args.output)
+    write_opencv_file(args.output, k, d, size)
+    fit = cal.fit or {}
+    whence = ("--focal" if args.focal else "--planes rigid's focal length" if fit.get("focal_px") else
+              "the imported camera's focal length" if fit.get("opencv") else "the frame's half diagonal, an arbitrary "
+              "focal length: the undistortion does not depend on it")
+    planar = np.any(cal.model.expand(cal.params)[3:11] != 0)
+    print(f"{args.calibration}: the lens part as OpenCV's camera, f = {k[0, 0]:.6g} px ({whence}), centre "
+          f"({k[0, 2]:.6g}, {k[1, 2]:.6g}), D = [{', '.join(f'{v:.6g}' for v in d)}] -> {args.output}"
+          + ("; cv2.undistort with it removes the lens only (--what lens): the planar part (perspective) is "
+             "not an OpenCV camera" if planar else ""))
+    return EXIT_OK
+
+
 def _cmd_info(args) -> int:
     import json
 
@@ -674,6 +702,22 @@ def build_parser() -> argparse.ArgumentParser:
                         "pixels and skew are approximated)")
     o.add_argument("--overwrite", action="store_true", help="replace an existing CALIB.json")
     o.set_defaults(func=_cmd_import_opencv)
+
+    x = sub.add_parser("export-opencv", help="write a calibration's lens part as OpenCV's camera matrix and "
+                       "distortion", description="Write CALIB.json's lens part as OpenCV's camera (camera_matrix "
+                       "with the principal point at the lens centre, distortion_coefficients k1, k2, p1, p2, k3, "
+                       "image_width, image_height) in a FileStorage file (.yml, .xml or .json), for tools built "
+                       "on OpenCV: cv2.undistort with it equals compcal correct --what lens. The planar part (a "
+                       "perspective) has no counterpart there.")
+    x.add_argument("calibration", metavar="CALIB.json")
+    x.add_argument("-o", "--output", required=True, metavar="OPENCV.yml")
+    x.add_argument("--focal", type=float, help="focal length in px (default: the calibration's, from --planes "
+                   "rigid or an OpenCV import; else the frame's half diagonal, which the undistortion does not "
+                   "depend on)")
+    x.add_argument("--size", type=_size_arg, help="image_width x image_height to record (default: the "
+                   "calibration's)")
+    x.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    x.set_defaults(func=_cmd_export_opencv)
 
     m = sub.add_parser("maps", help="export the correction as maps for other tools (STMap, OpenCV, FFmpeg)",
                        description="Write the correction of CALIB.json as maps for tools that take them, the "

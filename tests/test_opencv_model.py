@@ -188,3 +188,55 @@ def test_info_of_an_import_and_a_closed_stdout(tmp_path, shared_data):
         os.close(w)
     assert p.returncode == 128 + signal.SIGPIPE and p.stderr == "", p.stderr
 
+
+
+@pytest.mark.parametrize("focal", [None, 350.0])
+def test_export_gives_opencvs_camera_for_the_lens_only_correction(focal, rng):
+    # a fitted-like calibration with a perspective and OpenCV's five lens terms: OpenCV's undistortion
+    # with the exported (K, D) is our lens-only correction, whatever the focal length
+    from compcal_gpu.opencv_model import to_opencv
+    from compcal_gpu.synthetic import camera_distortion
+
+    w, h = 320, 240
+    m = cc.get_model("projective+k2+k3+p")
+    cal = cc.Calibration(m, camera_distortion(m, w, h), (w, h))
+    k, d = to_opencv(cal, focal)
+    assert k[0, 0] == (focal or 0.5 * np.hypot(w, h)) and k[0, 2] == cal.coefficients["xc"]
+    mx, my = opencv_maps(k, d, k, (w, h))
+    dmax, n = ours_against_maps(cal.lens_only(), mx, my)
+    assert n > 0.9 * w * h and dmax < 1e-3
+    # and an imported camera goes back out as it came in
+    k0 = np.array([[300.0, 0, 165.0], [0, 300.0, 118.0], [0, 0, 1]])
+    d0 = np.array([-0.21, 0.05, 0.004, -0.003, -0.01])
+    k1, d1 = to_opencv(from_opencv(k0, d0, (w, h)))
+    np.testing.assert_allclose(k1, k0, rtol=1e-12)
+    np.testing.assert_allclose(d1, d0, rtol=1e-10)
+
+
+def test_export_opencv_command(tmp_path, capsys):
+    from compcal_gpu.synthetic import camera_distortion
+
+    m = cc.get_model("projective+k2")
+    cal = cc.Calibration(m, camera_distortion(m, 320, 240), (320, 240))
+    src = tmp_path / "cal.json"
+    cal.save(src)
+    for ext in (".yml", ".xml", ".json"):
+        out = tmp_path / f"cam{ext}"
+        assert main(["export-opencv", str(src), "-o", str(out), "--focal", "400"]) == 0
+        line = capsys.readouterr().out
+        assert "f = 400 px (--focal)" in line and "the planar part (perspective) is not an OpenCV camera" in line
+        k, d, size = read_opencv_file(out)
+        assert size == (320, 240) and k[0, 0] == 400.0 and d.shape == (5,)
+        assert ours_against_maps(cal.lens_only(), *opencv_maps(k, d, k, size))[0] < 1e-3
+    # refusals: one line, exit 2, nothing written
+    paper = cc.Calibration("paper", cc.get_model("paper").pack(cc.PAPER_TRUE), (320, 240))
+    paper.save(tmp_path / "paper.json")
+    for args, msg in (([str(src), "-o", str(tmp_path / "c.txt")], "an OpenCV file must end .yml, .yaml, .xml or .json"),
+                      ([str(src), "-o", str(tmp_path / "c.yml"), "--focal", "-3"], "focal must be a positive number"),
+                      ([str(tmp_path / "paper.json"), "-o", str(tmp_path / "c.yml")], "is not OpenCV's camera"),
+                      ([str(src), "-o", str(tmp_path / "cam.yml")], "exists already; pass --overwrite")):
+        before = sorted(p.name for p in tmp_path.iterdir())
+        assert main(["export-opencv", *args]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and err.count("\n") == 1, err
+        assert sorted(p.name for p in tmp_path.iterdir()) == before
