@@ -11,9 +11,9 @@ times spacing, px) lies at ``origin + [[a, -b], [b, a]] q + (tx, ty)``; the firs
 identity). The scale is free, so grids printed at different sizes also serve.
 
 A grid held at other tilts in each photo (a webcam user waving a printed chart) lies on another
-plane each time: then only the lens part (k, xc, yc, k2, k3, p1, p2) is shared and each photo has its own
-planar part (``planes="each"``); the calibration keeps the first photo's plane, and its lens part
-(``--what lens``) serves for any scene. With ``planes="rigid"`` each photo's planar part is
+plane each time: then only the lens part (k, xc, yc, k2, k3, p1, p2) is shared and each photo has
+its own planar part (``planes="each"``); the calibration keeps the first photo's plane, and its lens
+part (``--what lens``) serves for any scene. With ``planes="rigid"`` each photo's planar part is
 moreover that of one pinhole camera, ``K [r1 r2 t]`` (:mod:`compcal_gpu.rigid`, started from the
 ``"each"`` fit).
 
@@ -36,7 +36,8 @@ from .inverse import radial_limit, undistort_points
 from .lm import levenberg_marquardt
 from .models import PLANAR_SLOTS, get_model
 
-__all__ = ["PLACE_PLANES", "PLANES", "VIEW_MODELS", "Placement", "ViewsFit", "fit_views", "place", "place_grid", "with_planar"]
+__all__ = ["PLACE_PLANES", "PLANES", "VIEW_MODELS", "Placement", "ViewsFit", "fit_views", "place", "place_grid",
+           "with_planar"]
 
 #: The models a joint fit of several photos takes (a planar part is needed to place the grids).
 VIEW_MODELS = ("projective", "projective+k2", "projective+k2+k3", "projective+k2+p", "projective+k2+k3+p")
@@ -259,8 +260,8 @@ def fit_views(lattice, observed, model="projective", *, origin, image_size=None,
         image_size: (width, height) of the photos, for the start's distortion centre.
         planes: ``"same"``: the grid moved about one plane (the whole distortion shared, a
             similarity placing each further grid); ``"each"``: the grid on another plane in each
-            photo, held at other tilts (only the lens part k, xc, yc, k2, k3, p1, p2 shared, each photo
-            its own planar part; the result's planar part is the first photo's); ``"rigid"``: as
+            photo, held at other tilts (only the lens part k, xc, yc, k2, k3, p1, p2 shared, each
+            photo its own planar part; the result's planar part is the first photo's); ``"rigid"``: as
             ``"each"``, each photo's planar part ``K [r1 r2 t]`` of one pinhole camera
             (:mod:`compcal_gpu.rigid`; started from the ``"each"`` fit).
         max_iter: solver step limit of each solve.
