@@ -179,6 +179,34 @@ def _cmd_calibrate(args) -> int:
     return EXIT_OK
 
 
+def _tilted(model, params, tilt, focal, size):
+    """``params`` with the planar part of the grid's plane turned by ``tilt`` ("RX,RY[,RZ]", degrees)
+    in front of a pinhole camera of focal length ``focal`` (px) whose principal point is the lens
+    centre: ``K [r1 r2 t]`` (:func:`compcal_gpu.rigid.rigid_planar`), the plane ``focal`` px away,
+    so that without a turn an ideal pixel is a photo pixel."""
+    import numpy as np
+
+    from .rigid import rigid_planar
+    from .homography import homography_to_params, params_to_homography
+    from .views import with_planar
+
+    try:
+        angles = [float(v) for v in tilt.split(",")]
+    except ValueError:
+        angles = []
+    if len(angles) not in (2, 3) or not all(np.isfinite(angles)) or max(abs(a) for a in angles[:2]) >= 80:
+        raise ValueError(f"--tilt must be RX,RY[,RZ] in degrees (turns about x and y below 80), got {tilt!r}")
+    if not (np.isfinite(focal) and focal > 0):
+        raise ValueError(f"--focal must be a positive number of px, got {focal:g}")
+    if "xc" not in model.slots or "a1" not in model.slots:
+        raise ValueError(f"--tilt needs a model with a planar part and a lens centre, not {model.name!r}")
+    co = model.unpack(params)
+    rvec = np.radians(angles + [0.0] * (3 - len(angles)))
+    plane = params_to_homography(rigid_planar(focal, (co["xc"], co["yc"]), rvec, (0.0, 0.0, focal)))
+    shift = np.array([[1.0, 0.0, -co["xc"]], [0.0, 1.0, -co["yc"]], [0.0, 0.0, 1.0]])  # ideal px -> plane
+    return with_planar(model, params, homography_to_params(plane @ shift))
+
+
 def _cmd_synth(args) -> int:
     import numpy as np
 
@@ -194,6 +222,8 @@ def _cmd_synth(args) -> int:
         params = m.identity(((w - 1) / 2, (h - 1) / 2))
     else:
         params = camera_distortion(m, w, h, args.seed if args.distortion == "random" else None)
+    if args.tilt:
+        params = _tilted(m, params, args.tilt, args.focal or float(w), (w, h))
     cal = Calibration(m, params, (w, h))
     crop = tuple(int(v) for v in args.crop.split(",")) if args.crop else None
     at = None
@@ -580,6 +610,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "centre): with --cells, photos of one small grid moved about the plane, for calibrate with several "
                    "photos")
     y.add_argument("--model", choices=FIT_MODELS, default="projective")
+    y.add_argument("--tilt", metavar="RX,RY[,RZ]", help="the grid's plane turned by these angles (degrees) in front "
+                   "of a pinhole camera (photos for calibrate --planes rigid; replaces the distortion's planar part; "
+                   "write --tilt=-20,0 where the first angle is negative)")
+    y.add_argument("--focal", type=float, help="that camera's focal length in px (default: the image width)")
     y.add_argument("--distortion", choices=["preset", "random", "none"], default="preset")
     y.add_argument("--seed", type=int, default=0)
     y.add_argument("--blur", type=float, default=0.0)

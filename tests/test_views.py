@@ -535,3 +535,31 @@ def test_calibrate_command_with_rigid_planes(tmp_path, capsys, shared_data):
     fit = json.loads(out.read_text())["fit"]
     assert fit["planes"] == "rigid" and 500 < fit["focal_px"] < 570 and len(fit["views"]) == 6
     assert main(["info", str(out)]) == 0 and "focal length" in capsys.readouterr().out
+
+
+def test_synth_tilted_photos_give_back_their_camera(tmp_path, capsys):
+    # `compcal synth --tilt` renders a chessboard turned in front of a pinhole camera (focal 700 px):
+    # calibrate --planes rigid finds that camera from four such photos
+    import json
+
+    from compcal_gpu.cli import main
+
+    paths = []
+    for i, tilt in enumerate(("0,0", "22,0", "0,22", "-16,-16,8")):
+        out = tmp_path / f"t{i}.png"
+        assert main(["synth", str(out), "--target", "chessboard", "--size", "640x480", "--model", "projective+k2",
+                     f"--tilt={tilt}", "--focal", "700", "--spacing", "30", "--cells", "5", "--noise", "1"]) == 0
+        paths.append(str(out))
+    truth = json.loads((tmp_path / "t0.truth.json").read_text())["calibration"]["coefficients"]
+    cal = tmp_path / "cam.json"
+    assert main(["calibrate", *paths, "--target", "chessboard", "--planes", "rigid", "--model", "projective+k2", "-o",
+                 str(cal)]) == 0
+    fit = json.loads(cal.read_text())["fit"]
+    co = json.loads(cal.read_text())["coefficients"]
+    assert fit["focal_px"] == pytest.approx(700.0, rel=0.01)
+    assert np.hypot(co["xc"] - truth["xc"], co["yc"] - truth["yc"]) < 3.0
+    capsys.readouterr()
+    for bad, msg in (("--tilt=1", "--tilt must be RX,RY[,RZ] in degrees"), ("--tilt=85,0", "below 80")):
+        assert main(["synth", str(tmp_path / "x.png"), bad]) == 2
+        assert msg in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()
