@@ -179,16 +179,12 @@ def _cmd_calibrate(args) -> int:
     return EXIT_OK
 
 
-def _tilted(model, params, tilt, focal, size):
-    """``params`` with the planar part of the grid's plane turned by ``tilt`` ("RX,RY[,RZ]", degrees)
-    in front of a pinhole camera of focal length ``focal`` (px) whose principal point is the lens
-    centre: ``K [r1 r2 t]`` (:func:`compcal_gpu.rigid.rigid_planar`), the plane ``focal`` px away,
-    so that without a turn an ideal pixel is a photo pixel."""
+def _tilted(model, params, tilt, focal):
+    """``--tilt`` "RX,RY[,RZ]" (degrees) and ``--focal`` checked, then
+    :func:`compcal_gpu.synthetic.tilted`."""
     import numpy as np
 
-    from .rigid import rigid_planar
-    from .homography import homography_to_params, params_to_homography
-    from .views import with_planar
+    from .synthetic import tilted
 
     try:
         angles = [float(v) for v in tilt.split(",")]
@@ -200,11 +196,7 @@ def _tilted(model, params, tilt, focal, size):
         raise ValueError(f"--focal must be a positive number of px, got {focal:g}")
     if "xc" not in model.slots or "a1" not in model.slots:
         raise ValueError(f"--tilt needs a model with a planar part and a lens centre, not {model.name!r}")
-    co = model.unpack(params)
-    rvec = np.radians(angles + [0.0] * (3 - len(angles)))
-    plane = params_to_homography(rigid_planar(focal, (co["xc"], co["yc"]), rvec, (0.0, 0.0, focal)))
-    shift = np.array([[1.0, 0.0, -co["xc"]], [0.0, 1.0, -co["yc"]], [0.0, 0.0, 1.0]])  # ideal px -> plane
-    return with_planar(model, params, homography_to_params(plane @ shift))
+    return tilted(model, params, angles, focal)
 
 
 def _cmd_synth(args) -> int:
@@ -223,7 +215,7 @@ def _cmd_synth(args) -> int:
     else:
         params = camera_distortion(m, w, h, args.seed if args.distortion == "random" else None)
     if args.tilt:
-        params = _tilted(m, params, args.tilt, args.focal or float(w), (w, h))
+        params = _tilted(m, params, args.tilt, args.focal or float(w))
     cal = Calibration(m, params, (w, h))
     crop = tuple(int(v) for v in args.crop.split(",")) if args.crop else None
     at = None

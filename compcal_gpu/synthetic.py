@@ -7,7 +7,8 @@ import numpy as np
 
 from .models import Model, get_model
 
-__all__ = ["PAPER_TRUE", "PAPER_START", "SyntheticCase", "camera_distortion", "grid_points", "paper_case", "random_case"]
+__all__ = ["PAPER_TRUE", "PAPER_START", "SyntheticCase", "camera_distortion", "grid_points", "paper_case", "random_case",
+           "tilted"]
 
 #: The paper's true coefficients (section IV.1), for its Eq. 1-3 (model ``paper``).
 PAPER_TRUE = {"k": -1e-6, "xc": 300.0, "yc": 300.0, "a1": 0.01, "a2": 0.0001, "a3": 20.0,
@@ -114,3 +115,21 @@ def camera_distortion(model, w, h, seed=None):
         if m.has_tangential:
             vals.update(p1=rng.uniform(-0.003, 0.003) / r, p2=rng.uniform(-0.003, 0.003) / r)
     return m.pack({k: vals[k] for k in m.slots})
+
+
+def tilted(model, params, angles, focal) -> np.ndarray:
+    """``params`` (P,) with the planar part of the grid's plane turned by ``angles`` (2 or 3
+    numbers, degrees, a Rodrigues vector) in front of a pinhole camera of focal length ``focal``
+    (px) whose principal point is the lens centre: ``K [r1 r2 t]``
+    (:func:`compcal_gpu.rigid.rigid_planar`) with the plane ``focal`` px away, so that without a turn
+    an ideal pixel is a photo pixel. Photos for ``calibrate --planes rigid``."""
+    from .homography import homography_to_params, params_to_homography
+    from .rigid import rigid_planar
+    from .views import with_planar
+
+    model = get_model(model)
+    co = model.unpack(params)
+    rvec = np.radians(list(angles) + [0.0] * (3 - len(angles)))
+    plane = params_to_homography(rigid_planar(float(focal), (co["xc"], co["yc"]), rvec, (0.0, 0.0, float(focal))))
+    shift = np.array([[1.0, 0.0, -co["xc"]], [0.0, 1.0, -co["yc"]], [0.0, 0.0, 1.0]])  # ideal px -> plane
+    return with_planar(model, params, homography_to_params(plane @ shift))
