@@ -386,7 +386,9 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
         f"target: {det.target}, points: {len(det.points)} labelled of {len(det.candidates)} candidates "
         f"(labelled by {det.labeller})",
         f"model: {res.model.name}, rms {res.rms:.4f} px, max {res.max:.4f} px, start {res.start}",
-        f"ideal grid: spacing {run.calibration.spacing:.3f} px, index (0, 0) at {run.calibration.origin}",
+        f"ideal grid: spacing {run.calibration.spacing:.3f} px, index (0, 0) at {run.calibration.origin}"] + (
+        [f"one pinhole camera (--planes rigid): focal length {run.calibration.fit['focal_px']:.3f} px"]
+        if run.calibration.fit.get("focal_px") else []) + [
         "Table 3 (px): distorted mean {distorted_mean:.3f} max {distorted_max:.3f}; corrected mean "
         "{corrected_mean:.3f} max {corrected_max:.3f}; ratio of calibration mean {ratio_mean:.2f} % "
         "max {ratio_max:.2f} %".format(**t3),

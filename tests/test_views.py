@@ -529,9 +529,10 @@ def test_calibrate_command_with_rigid_planes(tmp_path, capsys, shared_data):
     paths = sorted(glob.glob(str(shared_data / "opencv-samples" / "left*.jpg")))[:6]
     out = tmp_path / "cam.json"
     assert main(["calibrate", *paths, "--target", "chessboard", "--grid", "9x6", "--planes", "rigid", "--model",
-                 "projective+k2", "-o", str(out)]) == 0
+                 "projective+k2", "-o", str(out), "--report", str(tmp_path / "report")]) == 0
     text = capsys.readouterr().out
     assert "one pinhole camera (--planes rigid): focal length" in text
+    assert "one pinhole camera (--planes rigid): focal length" in (tmp_path / "report" / "summary.txt").read_text()
     fit = json.loads(out.read_text())["fit"]
     assert fit["planes"] == "rigid" and 500 < fit["focal_px"] < 570 and len(fit["views"]) == 6
     assert main(["info", str(out)]) == 0 and "focal length" in capsys.readouterr().out
