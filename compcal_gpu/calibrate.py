@@ -54,6 +54,12 @@ class CalibrationRun:
     views: list = field(default_factory=list)  # several photos: (path, Detection, (N_m, 2) ideal points) each
 
     @property
+    def planes_differ(self) -> bool:
+        """Each photo's grid on a plane of its own (``planes="each"`` or ``"rigid"``): the lens-only
+        correction (``--what lens``) is what serves other scenes."""
+        return self.calibration.fit.get("planes") in ("each", "rigid")
+
+    @property
     def plane_points(self) -> np.ndarray:
         """(N, 2) the grid points in the calibration's ideal frame: every photo's where they share
         the plane (``planes="same"``), else the (first) photo's."""
@@ -379,7 +385,7 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     umap = uncertainty_map(run.calibration)
     every = run.plane_points
     # photos on planes of their own: the lens-only correction is what serves other scenes, so it is mapped
-    what = "lens" if run.calibration.fit.get("planes") in ("each", "rigid") else "all"
+    what = "lens" if run.planes_differ else "all"
     shown = uncertainty_map(run.calibration, what=what) if what == "lens" else umap
     summary = "\n".join([
         f"source: {run.calibration.source['name']} (sha256 {run.calibration.source['sha256'][:16]}...)",

@@ -165,7 +165,7 @@ def _cmd_calibrate(args) -> int:
           "{corrected_mean:.3f} / max {corrected_max:.3f} px; ratio {ratio_mean:.2f} % / {ratio_max:.2f} %".format(**t3))
     umap = uncertainty_map(run.calibration)
     print(uncertainty_line(umap, run.plane_points))
-    if run.calibration.fit.get("planes") in ("each", "rigid"):  # the grid's planes differ: the lens part serves other scenes
+    if run.planes_differ:  # the lens part serves other scenes
         lens = uncertainty_map(run.calibration, what="lens")
         print(uncertainty_line(lens, what="lens"))
         _warn_uncertain(lens, name, "the lens-only correction (--what lens)")
@@ -392,7 +392,7 @@ def _cmd_export_opencv(args) -> int:
     import numpy as np
 
     from .calibration import Calibration
-    from .opencv_model import to_opencv, write_opencv_file
+    from .opencv_model import known_focal, to_opencv, write_opencv_file
 
     _file_arg(args.output, "OpenCV camera")
     _new_file(args.output, args.overwrite)
@@ -404,10 +404,10 @@ def _cmd_export_opencv(args) -> int:
         raise ValueError(f"{args.calibration}: {exc}") from None
     _parent(args.output)
     write_opencv_file(args.output, k, d, size)
-    fit = cal.fit or {}
-    whence = ("--focal" if args.focal else "--planes rigid's focal length" if fit.get("focal_px") else
-              "the imported camera's focal length" if fit.get("opencv") else "the frame's half diagonal, an arbitrary "
-              "focal length: the undistortion does not depend on it")
+    whence = "--focal" if args.focal else {
+        "rigid": "--planes rigid's focal length", "opencv": "the imported camera's focal length",
+        None: "the frame's half diagonal, an arbitrary focal length: the undistortion does not depend on it"}[
+        known_focal(cal)[1]]
     planar = np.any(cal.model.expand(cal.params)[3:11] != 0)
     print(f"{args.calibration}: the lens part as OpenCV's camera, f = {k[0, 0]:.6g} px ({whence}), centre "
           f"({k[0, 2]:.6g}, {k[1, 2]:.6g}), D = [{', '.join(f'{v:.6g}' for v in d)}] -> {args.output}"

@@ -92,8 +92,6 @@ def kernel_rows(calibrations, geometry: OutputGeometry, sub=1, off=(0.0, 0.0)) -
             alpha_v = t[1] - np.array([0.0, 0.0, yc])
             beta_u = np.array([a1, a2, a3]) @ t
             beta_v = np.array([b1, b2, b3]) @ t
-        if not cal.model.has_radial:
-            k = k2 = k3 = p1 = p2 = 0.0
         fold = radial_fold(k, k2, k3)  # u is in luma pixels from the centre, like the model's radius
         rows.append(np.concatenate([alpha_u, beta_u, alpha_v, beta_v, gamma,
                                     [k, (xc - off[0]) / sub, (yc - off[1]) / sub, k2, 1.0 / sub, k3,

@@ -29,7 +29,8 @@ from .calibration import Calibration, file_sha256
 from .inverse import has_image
 from .models import K2, K3, MODELS, P1, P2
 
-__all__ = ["OPENCV_LENGTHS", "from_opencv", "opencv_deviation", "read_opencv_file", "to_opencv", "write_opencv_file"]
+__all__ = ["OPENCV_LENGTHS", "from_opencv", "known_focal", "opencv_deviation", "read_opencv_file", "to_opencv",
+           "write_opencv_file"]
 
 #: Lengths of OpenCV's distortion vector: (k1, k2, p1, p2[, k3[, k4, k5, k6[, s1..s4[, taux, tauy]]]]).
 OPENCV_LENGTHS = (4, 5, 8, 12, 14)
@@ -209,34 +210,37 @@ def read_opencv_file(path, camera=None):
     return np.asarray(kmat, dtype=np.float64), np.asarray(dist, dtype=np.float64).ravel(), size
 
 
+def known_focal(cal: Calibration):
+    """``(f, source)``: the focal length (px) of ``cal``'s camera where the calibration knows it,
+    ``source`` ``"rigid"`` (``fit["focal_px"]`` of ``--planes rigid``) or ``"opencv"`` (an import's
+    camera matrix); ``(None, None)`` otherwise."""
+    fit = cal.fit or {}
+    if fit.get("focal_px"):
+        return float(fit["focal_px"]), "rigid"
+    if isinstance(fit.get("opencv"), dict):
+        k0 = np.asarray(fit["opencv"]["camera_matrix"], dtype=np.float64)
+        return float(np.sqrt(k0[0, 0] * k0[1, 1])), "opencv"
+    return None, None
+
+
 def to_opencv(cal: Calibration, focal=None):
     """OpenCV's camera for ``cal``'s lens part: ``(K (3, 3), D (5,) = (k1, k2, p1, p2, k3))`` with
     the principal point at the lens centre and ``cv2.initUndistortRectifyMap(K, D, None, K, size)``
     equal to the lens-only correction (``--what lens``) for any focal length, so ``focal``
     matters only to tools that also project with K: default the calibration's own
-    (``fit["focal_px"]`` of ``--planes rigid``, or an OpenCV import's), else the frame's half
-    diagonal, an arbitrary scale. The planar part (a perspective) has no counterpart in OpenCV's
+    (:func:`known_focal`), else the frame's half diagonal, an arbitrary scale. The planar part (a perspective) has no counterpart in OpenCV's
     camera and is left out.
 
     Raises ``ValueError`` for a ``paper``-family model or a non-positive ``focal``."""
     if cal.model.family != "projective":
         raise ValueError(f"model {cal.model.name!r} is not OpenCV's camera (only the projective family's lens is)")
-    fit = cal.fit or {}
     if focal is None:
-        if fit.get("focal_px"):
-            focal = float(fit["focal_px"])
-        elif isinstance(fit.get("opencv"), dict):
-            k0 = np.asarray(fit["opencv"]["camera_matrix"], dtype=np.float64)
-            focal = float(np.sqrt(k0[0, 0] * k0[1, 1]))
-        else:
-            focal = 0.5 * float(np.hypot(*cal.size))
+        focal = known_focal(cal)[0] or 0.5 * float(np.hypot(*cal.size))
     focal = float(focal)
     if not (np.isfinite(focal) and focal > 0):
         raise ValueError(f"focal must be a positive number of px, got {focal!r}")
-    full = cal.model.expand(cal.params)
+    full = cal.model.expand(cal.params)  # (a model without a slot has it zero)
     k, xc, yc, k2, k3, p1, p2 = full[0], full[1], full[2], full[K2], full[K3], full[P1], full[P2]
-    if not cal.model.has_radial:
-        k = k2 = k3 = p1 = p2 = 0.0
     kmat = np.array([[focal, 0.0, xc], [0.0, focal, yc], [0.0, 0.0, 1.0]])
     return kmat, np.array([k * focal ** 2, k2 * focal ** 4, p1 * focal, p2 * focal, k3 * focal ** 6])
 

@@ -114,6 +114,7 @@ class _Rigid:
         self.lens = np.setdiff1d(np.arange(model.n_params), self.planar)
         self.ixc, self.iyc = model.slots.index("xc"), model.slots.index("yc")
         self.nl = len(self.lens)
+        self.jxc, self.jyc = list(self.lens).index(self.ixc), list(self.lens).index(self.iyc)  # their columns
 
     def unpack(self, x):
         """(the model's normalised params with a zero planar part, f, poses (M, 6))."""
@@ -143,8 +144,8 @@ class _Rigid:
             chain = jp[:, self.planar] @ dslots  # (2N, 9): f, xc, yc, rvec, t
             j = np.zeros((len(jp), width))
             j[:, :self.nl] = jp[:, self.lens]
-            j[:, list(self.lens).index(self.ixc)] += chain[:, 1]
-            j[:, list(self.lens).index(self.iyc)] += chain[:, 2]
+            j[:, self.jxc] += chain[:, 1]  # the centre is the principal point too
+            j[:, self.jyc] += chain[:, 2]
             j[:, self.nl] = chain[:, 0]
             j[:, self.nl + 1 + 6 * m:self.nl + 7 + 6 * m] = chain[:, 3:]
             js.append(j)

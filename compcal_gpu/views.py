@@ -229,22 +229,32 @@ def _starts(model, params, pairs, origin, planes) -> list:
     return extras
 
 
+def _frame_scale(points, origin) -> float:
+    """The normalised frame's scale: the points' (N, 2) rms distance from ``origin`` (1 if none)."""
+    return float(np.sqrt(np.mean(np.sum((points - origin) ** 2, axis=1)))) or 1.0
+
+
+def _stage(label, model, params, r, res) -> StageResult:
+    """A :class:`~compcal_gpu.fitting.StageResult` of a joint solve from its pixel residuals ``r`` (2N,)."""
+    dist = np.hypot(r[0::2], r[1::2])
+    return StageResult(label, model, params, len(dist), float(np.sqrt(np.mean(dist ** 2))), float(dist.max()),
+                       res.iterations, res.success, res.message)
+
+
 def _chain(models, params, pairs, origin, planes, max_iter):
     """Joint solves of ``models`` in turn from the first photo's fit ``params`` (of ``models[0]``):
     (the last solver result, its cost, params, extras (M, K), residuals and Jacobian in pixels,
     the stages)."""
     extras = np.array(_starts(models[0], params, pairs, origin, planes))
-    allq = np.vstack([place(q, e, origin) if planes == "same" else q + origin for (q, _), e in zip(pairs, extras)])
-    scale = float(np.sqrt(np.mean(np.sum((allq - origin) ** 2, axis=1)))) or 1.0
+    scale = _frame_scale(np.vstack([place(q, e, origin) if planes == "same" else q + origin
+                                    for (q, _), e in zip(pairs, extras)]), origin)
     stages = []
     for stage in models:
         joint = _Joint(stage, [q for q, _ in pairs], [o for _, o in pairs], origin, scale, planes)
         start = np.concatenate([params, np.zeros(stage.n_params - len(params))])
         res, params, extras = joint.solve(start, extras, max_iter)
         r, jac = joint.stack(params, extras, np.zeros(2), 1.0, jac=True)
-        dist = np.hypot(r[0::2], r[1::2])
-        stages.append(StageResult(f"joint {stage.name}", stage, params, len(dist), float(np.sqrt(np.mean(dist ** 2))),
-                                  float(dist.max()), res.iterations, res.success, res.message))
+        stages.append(_stage(f"joint {stage.name}", stage, params, r, res))
     return res, 0.5 * float(r @ r), params, extras, r, jac, stages
 
 
@@ -313,21 +323,19 @@ def fit_views(lattice, observed, model="projective", *, origin, image_size=None,
     if best is None:
         raise ValueError(why)
     res, _, params, extras, r, jac, stages = best
-    cov, rank, sigma2 = covariance(jac, r)
     focal = None
     if rigid:
         from .rigid import refine_rigid
 
-        allq = np.vstack([q + origin for q, _ in pairs])
-        scale = float(np.sqrt(np.mean(np.sum((allq - origin) ** 2, axis=1)))) or 1.0
+        scale = _frame_scale(np.vstack([q + origin for q, _ in pairs]), origin)
         res, params, extras, focal, r, cov = refine_rigid(model, params, extras, [q for q, _ in pairs],
                                                           [o for _, o in pairs], origin, scale, max_iter)
         rank = int(np.linalg.matrix_rank(cov)) if np.all(np.isfinite(cov)) else 0
         sigma2 = float(r @ r) / max(len(r) - len(res.x), 1)
-        d = np.hypot(r[0::2], r[1::2])
-        stages = stages + [StageResult("joint rigid", model, params, len(d), float(np.sqrt(np.mean(d ** 2))),
-                                       float(d.max()), res.iterations, res.success, res.message)]
+        stages = stages + [_stage("joint rigid", model, params, r, res)]
         planes = "rigid"
+    else:
+        cov, rank, sigma2 = covariance(jac, r)
     dist = np.hypot(r[0::2], r[1::2])
     p = model.n_params
     ok = bool(res.success and np.all(np.isfinite(params)) and np.all(np.isfinite(r)))
