@@ -10,6 +10,7 @@ from .batch import BatchOptions, BatchSummary, correct_files, plan_jobs
 from .images import ImageError, read_image, write_image
 from .maps import ffmpeg_maps, remap_maps, stmap, write_ffmpeg_maps, write_opencv_maps, write_stmap
 from .uncertainty import UncertaintyMap, position_covariance, position_sigma, uncertainty_map
+from .compare import CalibrationDiff, compare_calibrations
 from .multi import DevicePool, correct_batches, resolve_devices
 from .video import VideoError, VideoOptions, VideoSummary, correct_video
 from .models import MODELS, SLOT_ORDER, Model, get_model
@@ -26,5 +27,5 @@ __all__ = [
     "Model", "PAPER_START", "PAPER_TRUE", "SLOT_ORDER", "StageResult", "correct", "correct_yuv420", "detect",
     "ffmpeg_maps", "fit", "geometry", "get_model", "grid_points", "paper_case", "random_case", "remap_maps", "stmap",
     "write_ffmpeg_maps", "write_opencv_maps", "write_stmap", "UncertaintyMap", "position_covariance", "position_sigma",
-    "uncertainty_map", "from_opencv", "read_opencv_file", "to_opencv", "write_opencv_file",
+    "uncertainty_map", "CalibrationDiff", "compare_calibrations", "from_opencv", "read_opencv_file", "to_opencv", "write_opencv_file",
 ]

@@ -52,6 +52,16 @@ class CalibrationRun:
     ideal: np.ndarray  # (N, 2) ideal points of the detected ones
     table3: dict  # (over every photo's points, with several)
     views: list = field(default_factory=list)  # several photos: (path, Detection, (N_m, 2) ideal points) each
+    _umaps: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def uncertainty(self, what: str = "all"):
+        """:func:`~compcal_gpu.uncertainty.uncertainty_map` of the calibration (``what`` "all" or
+        "lens"), computed once a run (the command line and the report both show it)."""
+        if what not in self._umaps:
+            from .uncertainty import uncertainty_map
+
+            self._umaps[what] = uncertainty_map(self.calibration, what=what)
+        return self._umaps[what]
 
     @property
     def planes_differ(self) -> bool:
@@ -363,7 +373,6 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     import cv2
 
     from .correct import correct
-    from .uncertainty import uncertainty_map
 
     os.makedirs(out_dir, exist_ok=True)
     img8 = image if image.dtype == np.uint8 else np.clip(grey_levels(image) + 0.5, 0, 255).astype(np.uint8)
@@ -382,11 +391,11 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     # the check: in the corrected image the grid's points should sit on the ideal lattice (crosses)
     check = draw_crosses(as_bgr(corrected), run.ideal, size=max(3, int(0.15 * run.calibration.spacing)))
     t3 = run.table3
-    umap = uncertainty_map(run.calibration)
+    umap = run.uncertainty()
     every = run.plane_points
     # photos on planes of their own: the lens-only correction is what serves other scenes, so it is mapped
     what = "lens" if run.planes_differ else "all"
-    shown = uncertainty_map(run.calibration, what=what) if what == "lens" else umap
+    shown = run.uncertainty(what)
     summary = "\n".join([
         f"source: {run.calibration.source['name']} (sha256 {run.calibration.source['sha256'][:16]}...)",
         f"target: {det.target}, points: {len(det.points)} labelled of {len(det.candidates)} candidates "

@@ -134,7 +134,6 @@ def _warn_uncertain(umap, name, what="the correction") -> None:
 
 def _cmd_calibrate(args) -> int:
     from .calibrate import calibrate_image, calibrate_images, uncertainty_line, write_report
-    from .uncertainty import uncertainty_map
 
     _file_arg(args.output, "calibration")
     _new_file(args.output, args.overwrite)
@@ -163,10 +162,10 @@ def _cmd_calibrate(args) -> int:
               f"point the lens centre ({r.coefficients['xc']:.2f}, {r.coefficients['yc']:.2f})")
     print("Table 3: distorted mean {distorted_mean:.3f} / max {distorted_max:.3f} px; corrected mean "
           "{corrected_mean:.3f} / max {corrected_max:.3f} px; ratio {ratio_mean:.2f} % / {ratio_max:.2f} %".format(**t3))
-    umap = uncertainty_map(run.calibration)
+    umap = run.uncertainty()
     print(uncertainty_line(umap, run.plane_points))
     if run.planes_differ:  # the lens part serves other scenes
-        lens = uncertainty_map(run.calibration, what="lens")
+        lens = run.uncertainty("lens")
         print(uncertainty_line(lens, what="lens"))
         _warn_uncertain(lens, name, "the lens-only correction (--what lens)")
     else:
@@ -522,6 +521,62 @@ def _cmd_check(args) -> int:
     return EXIT_PARTIAL if bad else EXIT_OK
 
 
+def _cmd_diff(args) -> int:
+    import json
+
+    import numpy as np
+
+    from .calibration import Calibration
+    from .compare import compare_calibrations
+
+    if args.tolerance is not None and not (args.tolerance > 0):
+        raise ValueError(f"--tolerance must be a positive number of px, got {args.tolerance}")
+    if args.picture:
+        _file_arg(args.picture, "picture")
+        _new_file(args.picture, args.overwrite)
+        if not args.picture.lower().endswith((".png", ".jpg", ".jpeg", ".tif", ".tiff")):
+            raise ValueError(f"{args.picture}: --picture must end in .png, .jpg or .tif")
+    a, b = Calibration.load(args.a), Calibration.load(args.b)
+    try:
+        d = compare_calibrations(a, b, args.what, args.fit, args.samples)
+    except ValueError as exc:
+        raise ValueError(f"{args.a} against {args.b}: {exc}") from None
+    within = args.tolerance is None or d.max <= args.tolerance
+    if args.picture:
+        from ._io import atomic_imwrite
+        from .pictures import heat_picture
+
+        if args.image:
+            from .calibrate import read_image
+            from .correct import correct
+
+            photo = read_image(args.image)
+            if photo.shape[1::-1] != tuple(a.size):
+                raise ValueError(f"{args.image}: {photo.shape[1]}x{photo.shape[0]} px, but {args.a} is for "
+                                 f"{a.size[0]}x{a.size[1]} photos")
+            if photo.dtype != np.uint8:
+                from .detect import grey_levels
+
+                photo = np.clip(grey_levels(photo) + 0.5, 0, 255).astype(np.uint8)
+            background = correct(photo, a.lens_only() if args.what == "lens" else a, device=args.device)
+        else:
+            background = np.full(a.size[::-1], 96, np.uint8)
+        what = "lens-only corrections" if args.what == "lens" else "corrections"
+        atomic_imwrite(args.picture, heat_picture(
+            background, d.distance, title=f"difference of the {what} (px): median {d.median:.3g}, max {d.max:.3g}"))
+    if args.json:
+        print(json.dumps({"a": args.a, "b": args.b, **d.to_dict(), "tolerance": args.tolerance, "within": within},
+                         indent=2))
+    else:
+        print(f"{args.b} against {args.a}: {d.summary()}")
+        if args.tolerance is not None:
+            print(f"within the tolerance ({args.tolerance:g} px)" if within else
+                  f"OUT OF TOLERANCE: the corrections differ by up to {d.max:.3g} px (> {args.tolerance:g} px)")
+        if args.picture:
+            print(f"picture: {args.picture}")
+    return EXIT_OK if within else EXIT_PARTIAL
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -695,6 +750,30 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--json", action="store_true", help="print the results as one JSON object")
     h.add_argument("--report", metavar="DIR", help="write NAME.check.png for each photo: its residuals, magnified")
     h.set_defaults(func=_cmd_check)
+
+    f = sub.add_parser("diff", help="how far apart two calibrations' corrections are, over the frame",
+                       description="Compare calibration B's correction with A's: for each output pixel (a grid of "
+                                   "--samples x --samples over A's frame), the distance between the photo positions "
+                                   "the two sample, px; in units of the two fits' noise where both files carry "
+                                   "their covariance (below about 3: they agree as well as their photos allow). "
+                                   "Exit 0, or 1 when --tolerance is given and exceeded.")
+    f.add_argument("a", metavar="A.json")
+    f.add_argument("b", metavar="B.json")
+    f.add_argument("--what", choices=["all", "lens"], default="all",
+                   help="all (default): the full corrections; lens: the lens-only ones (--what lens), e.g. of "
+                        "photos at other tilts")
+    f.add_argument("--fit", choices=["none", "homography"], default="none",
+                   help="none (default): output pixel x of A against x of B; homography: against B's pixel that "
+                        "fits best (the grid placed elsewhere on the plane makes another ideal frame)")
+    f.add_argument("--samples", type=int, default=64, help="grid samples a side (default 64)")
+    f.add_argument("--tolerance", type=float, metavar="PX", help="exit 1 when the corrections differ by more")
+    f.add_argument("--picture", metavar="OUT.png", help="write the difference as a heat map over the frame")
+    f.add_argument("--image", metavar="PHOTO", help="with --picture: draw it over this photo, corrected by A")
+    f.add_argument("--device", default=None, help="Warp device for --image's correction (default: CUDA if "
+                   "present, else cpu)")
+    f.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    f.add_argument("--overwrite", action="store_true", help="replace an existing --picture")
+    f.set_defaults(func=_cmd_diff)
 
     n = sub.add_parser("info", help="describe a calibration file",
                        description="Print a calibration's model, coefficients with their standard errors, fit, the "

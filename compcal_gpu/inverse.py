@@ -252,8 +252,10 @@ def _invert_paper_planar(model: Model, full, p):
     return x
 
 
-def undistort_points(model: Model, params, points) -> np.ndarray:
-    """Distorted -> ideal for ``model`` at ``params`` (P,); points (N, 2)."""
+def undistort_points(model: Model, params, points, beyond_horizon: str = "raise") -> np.ndarray:
+    """Distorted -> ideal for ``model`` at ``params`` (P,); points (N, 2). Points whose ideal
+    position lies beyond the perspective's horizon raise ``ValueError`` (``beyond_horizon="raise"``)
+    or come back NaN (``"nan"``)."""
     pts = np.asarray(points, dtype=np.float64)
     full = model.expand(params)
     lens = model.has_radial and bool(np.any(full[list(LENS_TERMS)] != 0.0))
@@ -265,6 +267,8 @@ def undistort_points(model: Model, params, points) -> np.ndarray:
     else:
         x = _invert_paper_planar(model, full, p)
     den = x @ full[9:11] + 1.0
+    if beyond_horizon == "nan":
+        return np.where((den > 0)[:, None], x, np.nan)
     if np.any(den <= 0):
         raise ValueError(f"{int(np.sum(den <= 0))} point(s) map beyond the horizon of the perspective "
                          "(c1 x + c2 y + 1 <= 0): no ideal position")

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["as_bgr", "draw_crosses", "residual_picture", "side_by_side", "uncertainty_picture"]
+__all__ = ["as_bgr", "draw_crosses", "residual_picture", "heat_picture", "side_by_side", "uncertainty_picture"]
 
 
 def as_bgr(image) -> np.ndarray:
@@ -68,17 +68,26 @@ def _levels(lo: float, hi: float) -> list:
 
 def uncertainty_picture(background, umap, points=None, what="correction") -> np.ndarray:
     """A heat map of ``umap`` (:class:`~compcal_gpu.uncertainty.UncertaintyMap`) over the 8-bit
-    ``background`` (H, W) or (H, W, C) of the output frame's size: colour on a log scale over the
-    whole decades the map spans (at least one, at most the top three), contour lines labelled at 1-2-5 values (px), grey
-    where the model has no image, ``points`` (N, 2) as crosses (the grid's ideal points), a title
-    naming ``what`` the map is of, and a colour bar."""
+    ``background`` (:func:`heat_picture`), titled with ``what`` the map is of."""
+    return heat_picture(background, umap.sigma, points,
+                        f"1-sigma {what} uncertainty (px): median {umap.median:.3g}, centre {umap.centre:.3g}, "
+                        f"max {umap.max:.3g}")
+
+
+def heat_picture(background, values, points=None, title="") -> np.ndarray:
+    """A heat map of ``values`` (Hs, Ws) (px, sampled on an even grid over the frame, edges
+    included; NaN: nothing there) over the 8-bit ``background`` (H, W) or (H, W, C) of the frame's
+    size: colour on a log scale over the whole decades the values span (at least one, at most the
+    top three), contour lines labelled at 1-2-5 values, grey where NaN, ``points`` (N, 2) as
+    crosses, the ``title`` and a colour bar."""
     import cv2
 
     base = as_bgr(background)
     h, w = base.shape[:2]
-    sig = cv2.resize(umap.sigma.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    values = np.asarray(values, dtype=np.float64)
+    sig = cv2.resize(values.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
     known = np.isfinite(sig)
-    fin = umap.sigma[np.isfinite(umap.sigma)]
+    fin = values[np.isfinite(values)]
     top = np.ceil(np.log10(max(float(fin.max()), 1e-12)))
     lo = max(np.floor(np.log10(max(float(fin.min()), 1e-12))), top - 3)  # at most 3 decades: no rings of nothing
     hi = max(top, lo + 1)
@@ -110,8 +119,7 @@ def uncertainty_picture(background, umap, points=None, what="correction") -> np.
                     cv2.LINE_AA)
     if points is not None:
         draw_crosses(out, points, size=3, colour=(0, 0, 255))
-    cv2.putText(out, f"1-sigma {what} uncertainty (px): median {umap.median:.3g}, centre {umap.centre:.3g}, "
-                f"max {umap.max:.3g}", (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(out, title, (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     # the colour bar on the right edge, its top the map's top decade
     bh, bw = max(40, h // 3), 14
     y0, x0 = 30, w - bw - 48
