@@ -15,7 +15,7 @@ import numpy as np
 from ._kernels import kernels_module
 from .calibration import Calibration
 from .geometry import MODES, OutputGeometry, output_geometry
-from .inverse import radial_fold
+from .inverse import lens_fold
 from .models import K2, K3, P1, P2
 
 __all__ = ["Corrector", "Yuv420Corrector", "check_options", "correct", "correct_yuv420", "resolve_device", "kernel_rows",
@@ -92,7 +92,7 @@ def kernel_rows(calibrations, geometry: OutputGeometry, sub=1, off=(0.0, 0.0)) -
             alpha_v = t[1] - np.array([0.0, 0.0, yc])
             beta_u = np.array([a1, a2, a3]) @ t
             beta_v = np.array([b1, b2, b3]) @ t
-        fold = radial_fold(k, k2, k3)  # u is in luma pixels from the centre, like the model's radius
+        fold = lens_fold(full)  # u is in luma pixels from the centre, like the model's radius
         rows.append(np.concatenate([alpha_u, beta_u, alpha_v, beta_v, gamma,
                                     [k, (xc - off[0]) / sub, (yc - off[1]) / sub, k2, 1.0 / sub, k3,
                                      fold * fold, p1, p2]]))  # (inf where it never folds)
@@ -102,7 +102,7 @@ def kernel_rows(calibrations, geometry: OutputGeometry, sub=1, off=(0.0, 0.0)) -
 def reaches_no_image(rows, size) -> bool:
     """Does any output pixel of a plane of ``size`` (width, height) under these kernel ``rows``
     ((M, 24), :func:`kernel_rows`) reach where the model has no image (the horizon, or within 10 %
-    of the radial fold's radius)? Sampled in float64 on a 65 x 65 grid with the corners (where a
+    of the lens fold's radius, :func:`~compcal_gpu.inverse.lens_fold`)? Sampled in float64 on a 65 x 65 grid with the corners (where a
     projective row's denominator, linear, and radius, convex, take their extremes)."""
     w, h = (int(v) for v in size)
     gx, gy = np.meshgrid(np.linspace(0.0, w - 1.0, 65), np.linspace(0.0, h - 1.0, 65))

@@ -13,16 +13,22 @@ The radial map ``g(r) = r (1 + k r^2 + k2 r^4 + k3 r^6)`` is monotonic only up t
 sqrt(-3 k)`` when ``k2 = k3 = 0`` and ``k < 0``; none, i.e. infinite, when g' has no positive
 root); the image of [0, fold) is the
 *valid radius* ``g(fold)``. Points beyond it have no inverse, and asking for one raises
-``ValueError``.
+``ValueError``. With tangential terms the fold is no circle: :func:`lens_fold` is the radius of
+the largest disk about the centre inside it (where the lens part's Jacobian determinant first
+turns non-positive along the nearest ray), and the valid radius is that circle's image's nearest
+approach to the centre. Outside the disk the model has no image (:func:`has_image`), which leaves
+out a thin crescent of the map that is not yet folded and shows nothing folded.
 """
 from __future__ import annotations
+
+from functools import lru_cache
 
 import numpy as np
 
 from .homography import params_to_homography
 from .models import K2, K3, LENS_TERMS, MODELS, P1, P2, Model, planar_only
 
-__all__ = ["before_fold", "has_image", "radial_fold", "radial_limit", "radial_valid_radius", "invert_lens",
+__all__ = ["before_fold", "has_image", "lens_fold", "radial_fold", "radial_limit", "radial_valid_radius", "invert_lens",
            "invert_radial", "undistort_points"]
 
 
@@ -42,17 +48,91 @@ def radial_fold(k: float, k2: float = 0.0, k3: float = 0.0) -> float:
     return float(np.sqrt(real.min())) if real.size else np.inf
 
 
+def _lens_det(r, c, s, k, k2, k3, p1, p2):
+    """The lens part's Jacobian determinant at radius ``r`` in direction (``c``, ``s``) (cos, sin)."""
+    x, y, r2 = r * c, r * s, r * r
+    g = 1.0 + (k + (k2 + k3 * r2) * r2) * r2
+    gp = k + (2.0 * k2 + 3.0 * k3 * r2) * r2  # d g / d r^2
+    xx = g + 2.0 * x * x * gp + 2.0 * p1 * y + 6.0 * p2 * x
+    yy = g + 2.0 * y * y * gp + 6.0 * p1 * y + 2.0 * p2 * x
+    xy = 2.0 * x * y * gp + 2.0 * p1 * x + 2.0 * p2 * y
+    return xx * yy - xy * xy
+
+
+def _ray_folds(theta, k, k2, k3, p1, p2, reach):
+    """(len(theta),) radius of the first sign change of :func:`_lens_det` along each ray, up to
+    ``reach`` (inf where none): a geometric scan, then bisection."""
+    c, s = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    r = reach * np.geomspace(1e-6, 1.0, 1200)[None, :]
+    bad = _lens_det(r, c, s, k, k2, k3, p1, p2) <= 0
+    hit = bad.any(axis=1)
+    j = np.argmax(bad, axis=1)
+    hi = np.where(hit, r[0, j], np.inf)
+    lo = np.where(hit & (j > 0), r[0, np.maximum(j - 1, 0)], 0.0)
+    c, s = c[:, 0], s[:, 0]
+    for _ in range(60):
+        mid = 0.5 * (lo + np.where(hit, hi, 0.0))
+        neg = _lens_det(mid, c, s, k, k2, k3, p1, p2) <= 0
+        hi = np.where(hit & neg, mid, hi)
+        lo = np.where(hit & ~neg, mid, lo)
+    return np.where(hit, lo, np.inf)
+
+
+@lru_cache(maxsize=256)
+def _tangential_fold(k, k2, k3, p1, p2) -> float:
+    rf = radial_fold(k, k2, k3)
+    scales = [1.0 / np.sqrt(abs(v)) ** (1.0 / e) for v, e in ((k, 1), (k2, 2), (k3, 3)) if v != 0.0]
+    scales += [1.0 / max(abs(p1), abs(p2))]
+    reach = 2.0 * rf if np.isfinite(rf) else 10.0 * max(scales)
+    theta = np.linspace(0.0, 2.0 * np.pi, 721)[:-1]
+    f = _ray_folds(theta, k, k2, k3, p1, p2, reach)
+    if not np.isfinite(f).any():
+        return np.inf
+    i = int(np.argmin(f))  # and finer about the closest ray
+    fine = _ray_folds(theta[i] + np.linspace(-1.0, 1.0, 201) * (theta[1] - theta[0]), k, k2, k3, p1, p2, reach)
+    return float(min(f[i], fine.min()))
+
+
+def lens_fold(full) -> float:
+    """Undistorted radius (px from the centre) of the largest disk on which the lens part of a
+    full parameter vector ``full`` (15,) is one-to-one: :func:`radial_fold` without tangential terms;
+    with ``p1`` or ``p2``, the nearest point where the lens part's Jacobian determinant (radial and
+    tangential terms) first turns non-positive along a ray from the centre (720 rays, refined about
+    the nearest; bisected to 1e-12 of the radius). ``inf`` if it never folds."""
+    k, k2, k3, p1, p2 = (float(full[i]) for i in LENS_TERMS)
+    if p1 == 0.0 and p2 == 0.0:
+        return radial_fold(k, k2, k3)
+    return _tangential_fold(k, k2, k3, p1, p2)
+
+
+def _lens_limit(full) -> tuple:
+    """(:func:`lens_fold`, the distorted radius inside which every point has an inverse within
+    it): without tangential terms :func:`_fold_and_limit`; with them the fold circle's image's
+    nearest approach to the centre (4096 points)."""
+    k, k2, k3, p1, p2 = (float(full[i]) for i in LENS_TERMS)
+    if p1 == 0.0 and p2 == 0.0:
+        return _fold_and_limit(k, k2, k3)
+    fold = lens_fold(full)
+    if not np.isfinite(fold):
+        return fold, np.inf
+    t = np.linspace(0.0, 2.0 * np.pi, 4097)[:-1]
+    u = fold * np.column_stack([np.cos(t), np.sin(t)])
+    lens = MODELS["radial+k2+k3+p"]
+    prm = lens.restrict(np.concatenate([[k, 0.0, 0.0], np.zeros(8), [k2, k3, p1, p2]]))
+    return fold, float(np.hypot(*lens.forward(prm, u).T).min())
+
+
 def has_image(model: Model, params, points) -> np.ndarray:
     """(N,) bool: which ideal points (N, 2) the model maps to an image point: in front of the
-    planar part's horizon (denominator ``c1 x + c2 y + 1 > 0``) and inside the radial part's first
-    fold (:func:`radial_fold`; beyond it the map turns back). The correction kernels treat the
+    planar part's horizon (denominator ``c1 x + c2 y + 1 > 0``) and inside the lens part's first
+    fold (:func:`lens_fold`; beyond it the map turns back). The correction kernels treat the
     others as outside the input (:mod:`kernels.remap`)."""
     pts = np.asarray(points, dtype=np.float64)
     full = model.expand(params)
     with np.errstate(all="ignore"):
         ok = pts @ full[9:11] + 1.0 > 0
         if model.has_radial:
-            fold = radial_fold(full[0], full[K2], full[K3])
+            fold = lens_fold(full)
             if np.isfinite(fold):
                 u = model.forward(model.restrict(planar_only(full)), pts) - full[1:3]
                 ok &= np.einsum("ij,ij->i", u, u) < fold * fold
@@ -77,11 +157,13 @@ def _fold_and_limit(k, k2, k3):
 
 
 def radial_limit(model: Model, params):
-    """(centre (2,), valid radius) of a model's radial part; the radius is ``inf`` without one."""
+    """(centre (2,), valid radius) of a model's lens part (radial and tangential terms: the
+    distorted radius inside which every point has an inverse, :func:`lens_fold`); the radius is
+    ``inf`` without a lens part."""
     full = model.expand(params)
     if not model.has_radial:
         return full[1:3], np.inf
-    return full[1:3], radial_valid_radius(full[0], full[K2], full[K3])
+    return full[1:3], _lens_limit(full)[1]
 
 
 def _radial_scale(w):
@@ -118,12 +200,13 @@ def _radial_scale(w):
 
 
 def before_fold(model: Model, params, ideal, margin: float = 1.0) -> np.ndarray:
-    """(N,) bool: ideal points whose planar position lies inside the radial fold
-    ``r < margin / sqrt(-3 k)`` (always true for k >= 0), where the forward map is one-to-one.
+    """(N,) bool: ideal points whose planar position lies inside ``margin`` times the lens fold
+    (:func:`lens_fold`; ``1 / sqrt(-3 k)`` for k alone, always true for k >= 0), where the forward
+    map is one-to-one.
     Beyond the fold, barrel distortion maps far points back into the picture."""
     full = model.expand(params)
     ideal = np.asarray(ideal, dtype=np.float64)
-    fold = radial_fold(full[0], full[K2], full[K3]) if model.has_radial else np.inf
+    fold = lens_fold(full) if model.has_radial else np.inf
     if not np.isfinite(fold):
         return np.ones(len(ideal), bool)
     p = model.forward(model.restrict(planar_only(full)), ideal)
@@ -220,9 +303,22 @@ def invert_lens(points, full) -> np.ndarray:
     """
     full = np.asarray(full, dtype=np.float64)
     d = np.asarray(points, dtype=np.float64)
-    p = invert_radial(d, full[0], full[1:3], full[K2], full[K3])
     if full[P1] == 0.0 and full[P2] == 0.0:
-        return p
+        return invert_radial(d, full[0], full[1:3], full[K2], full[K3])
+    fold, limit = _lens_limit(full)
+    off = d - full[1:3]
+    rd = np.hypot(off[:, 0], off[:, 1])
+    bad = rd > limit
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"{int(bad.sum())} point(s) lie outside the valid radius {limit:.6g} px of the lens "
+                         f"(with tangential terms p1={full[P1]:.6g}, p2={full[P2]:.6g}); first: "
+                         f"({d[i, 0]:.6g}, {d[i, 1]:.6g}) at {rd[i]:.6g} px")
+    # the radial inverse as the start, from within the radial part's own valid radius
+    rlim = _fold_and_limit(full[0], full[K2], full[K3])[1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        shrink = np.where(rd > 0.999 * rlim, 0.999 * rlim / rd, 1.0)
+    p = invert_radial(full[1:3] + off * shrink[:, None], full[0], full[1:3], full[K2], full[K3])
     lens = MODELS["radial+k2+k3+p"]
     prm = lens.restrict(full)
     for _ in range(50):
@@ -230,6 +326,8 @@ def invert_lens(points, full) -> np.ndarray:
         step = np.linalg.solve(jx, (f - d)[:, :, None])[:, :, 0]
         p = p - step
         if np.all(np.isfinite(step)) and np.max(np.abs(step), initial=0.0) < 1e-10 * max(1.0, np.max(np.abs(p))):
+            if np.isfinite(fold) and np.any(np.hypot(*(p - full[1:3]).T) > fold * (1 + 1e-9)):
+                break  # a root beyond the fold: not the inverse
             return p
     raise ValueError(f"the lens inverse did not converge (tangential terms p1={full[P1]:.6g}, p2={full[P2]:.6g} "
                      "fold the map there)")

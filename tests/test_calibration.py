@@ -288,6 +288,71 @@ def test_folded_fraction_matches_the_radial_fold(k):
     assert (want > 0) == (k < -2e-5)
 
 
+def _map_determinant(mx, my):
+    """(H-2, W-2) Jacobian determinant of a map (map_x, map_y) by central differences."""
+    jxx, jxy = (mx[1:-1, 2:] - mx[1:-1, :-2]) / 2, (mx[2:, 1:-1] - mx[:-2, 1:-1]) / 2
+    jyx, jyy = (my[1:-1, 2:] - my[1:-1, :-2]) / 2, (my[2:, 1:-1] - my[:-2, 1:-1]) / 2
+    return jxx * jyy - jxy * jyx
+
+
+@pytest.mark.parametrize("dist", [[-0.3, 0.0, 0.004, 0.002, 0.0], [-0.3, 0.05, -0.02, 0.015, 0.0]])
+def test_tangential_fold_is_where_opencvs_map_folds(dist):
+    # OpenCV's own map of a wide-angle camera with decentring terms: where it folds (its Jacobian's
+    # determinant, by central differences, is not positive) our model has no image, so the correction
+    # never shows the photo mirrored there; the second lens folds only through its tangential terms
+    from compcal_gpu.inverse import has_image, lens_fold, radial_fold
+
+    from test_opencv_model import opencv_maps
+
+    k_cam = np.array([[300.0, 0.0, 322.0], [0.0, 300.0, 237.0], [0.0, 0.0, 1.0]])
+    size = (640, 480)
+    mx, my = (m.astype(np.float64) for m in opencv_maps(k_cam, dist, k_cam, size))
+    folded = _map_determinant(mx, my) <= 0
+    assert folded.sum() > 30
+    cal = cc.from_opencv(k_cam, dist, size)
+    xs, ys = np.meshgrid(np.arange(1, size[0] - 1.0), np.arange(1, size[1] - 1.0))
+    img = has_image(cal.model, cal.params, np.column_stack([xs.ravel(), ys.ravel()])).reshape(folded.shape)
+    assert not (folded & img).any()
+    # the lens fold is a disk touching the fold (whose nearest point may lie beyond the frame's edge)
+    full = cal.model.expand(cal.params)
+    r = np.hypot(xs - full[1], ys - full[2])
+    fold = lens_fold(full)
+    assert np.all(r[folded] >= fold - 1) and r[folded].min() < fold + 10
+    assert fold < radial_fold(full[0], full[11], full[12])
+
+
+def test_lens_fold_touches_the_first_fold_of_the_tangential_map():
+    # along the circle just inside lens_fold every Jacobian determinant (central differences of the
+    # forward map) is positive; just outside, somewhere it is not; p -> 0 gives the radial fold back
+    from compcal_gpu.inverse import lens_fold, radial_fold
+
+    m = MODELS["radial+k2+k3+p"]
+    full = m.expand(m.pack({"k": -4e-6, "k2": 3e-12, "p1": 6e-5, "p2": -4e-5}))
+    fold = lens_fold(full)
+    t = np.linspace(0.0, 2 * np.pi, 20000, endpoint=False)
+    prm = m.restrict(full)
+
+    def det(radius):
+        u = radius * np.column_stack([np.cos(t), np.sin(t)])
+        h = 1e-4
+        jx = (m.forward(prm, u + [h, 0]) - m.forward(prm, u - [h, 0])) / (2 * h)
+        jy = (m.forward(prm, u + [0, h]) - m.forward(prm, u - [0, h])) / (2 * h)
+        return jx[:, 0] * jy[:, 1] - jx[:, 1] * jy[:, 0]
+
+    assert np.all(det(fold * (1 - 1e-4)) > 0) and np.any(det(fold * (1 + 1e-4)) <= 0)
+    small = m.expand(m.pack({"k": -4e-6, "k2": 3e-12, "p1": 1e-14}))
+    assert lens_fold(small) == pytest.approx(radial_fold(-4e-6, 3e-12), rel=1e-6)
+    # the inverse is defined inside the valid radius (the fold circle's image) and refused beyond it
+    cal = cc.Calibration("radial+k2+k3+p", prm, (600, 600))
+    limit = cal.valid_radius
+    assert limit < fold
+    d = 0.999 * limit * np.column_stack([np.cos(t[::50]), np.sin(t[::50])])
+    np.testing.assert_allclose(cal.distort(cal.undistort(d)), d, atol=1e-8)
+    assert np.all(np.hypot(*cal.undistort(d).T) < fold)
+    with pytest.raises(ValueError, match="valid radius"):
+        cal.undistort(1.01 * limit * np.column_stack([np.cos(t[::50]), np.sin(t[::50])]))
+
+
 def test_folded_calibration_is_a_warning_on_the_command_line(tmp_path, capsys):
     from compcal_gpu.cli import main
 

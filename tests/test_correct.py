@@ -473,7 +473,7 @@ def _masked_reference(img, cal, mask, **kw):
 
 
 @pytest.mark.parametrize("dtype, interp", [(np.uint8, "bilinear"), (np.uint8, "bicubic"), (np.float32, "bilinear")])
-@pytest.mark.parametrize("case", ["fold", "horizon"])
+@pytest.mark.parametrize("case", ["fold", "tangential fold", "horizon"])
 @pytest.mark.parametrize("border", ["constant", "replicate"])
 def test_no_image_beyond_the_fold_or_the_horizon(case, dtype, interp, border, rng):
     # beyond the radial map's fold (r > 1 / sqrt(-3 k): the map turns back) and on or behind the
@@ -485,6 +485,14 @@ def test_no_image_beyond_the_fold_or_the_horizon(case, dtype, interp, border, rn
         k = -1e-4
         cal = cc.Calibration("radial", MODELS["radial"].pack({"k": k, "xc": 79.5, "yc": 59.5}), (w, h))
         t = ((xs - 79.5) ** 2 + (ys - 59.5) ** 2) * (-3 * k)  # (r / fold)^2
+    elif case == "tangential fold":  # the decentring terms move the fold: the disk inside it (lens_fold)
+        from compcal_gpu.inverse import lens_fold
+
+        prm = MODELS["radial+k2+p"].pack({"k": -1e-4, "p1": 2e-3, "p2": -1e-3, "xc": 79.5, "yc": 59.5})
+        cal = cc.Calibration("radial+k2+p", prm, (w, h))
+        fold = lens_fold(MODELS["radial+k2+p"].expand(prm))
+        assert abs(fold - 1 / np.sqrt(3e-4)) > 2  # not the radial fold
+        t = ((xs - 79.5) ** 2 + (ys - 59.5) ** 2) / fold ** 2
     else:
         # behind the horizon (x > 110) the homography's sign flips bring the photo back in view
         cal = cc.Calibration("projective", MODELS["projective"].pack({"c1": -1 / 110.0, "a3": -200.0, "b2": -1.3,
