@@ -277,18 +277,26 @@ def check_image(cal: Calibration, path, target="lines", grid=None, planes="same"
     """Does the camera still have ``cal``'s distortion? Detect the grid in the photo at ``path``
     (``target`` and ``grid`` as for :func:`calibrate_image`), place it under the fixed calibration
     (:func:`~compcal_gpu.views.place_grid`: on the calibration's plane with ``planes="same"``, on
-    its own with ``"each"``, which tests the lens part alone) and compare the residuals' rms with
+    its own with ``"each"``, which tests the lens part alone, or ``"rigid"``: posed in front of the
+    calibration's pinhole camera, which tests the lens part and the focal length, of a
+    ``--planes rigid`` calibration or an OpenCV import) and compare the residuals' rms with
     ``tolerance`` (px; default :data:`FIT_RMS_WARN`). A camera that has moved, a lens refocused
     or zoomed, or another camera leave residuals well above a fit's.
 
     Raises:
         ValueError (DetectionError included): unreadable image, no grid (named), a photo of
-            another size than the calibration's, a bad ``tolerance``.
+            another size than the calibration's, a bad ``tolerance``, ``"rigid"`` for a
+            calibration without a focal length.
     """
+    from .opencv_model import known_focal
     from .views import place_grid
 
     if not (isinstance(tolerance, (int, float)) and np.isfinite(tolerance) and tolerance > 0):
         raise ValueError(f"tolerance must be a positive number of px, got {tolerance!r}")
+    focal = known_focal(cal)[0] if planes == "rigid" else None
+    if planes == "rigid" and focal is None:
+        raise ValueError("planes 'rigid' needs a calibration that knows its camera's focal length (made with "
+                         "--planes rigid, or imported from OpenCV); check this one with planes 'each'")
     if target == "auto":
         det = calibrate_image(path, target, grid, cal.spacing).detection
     else:
@@ -301,7 +309,7 @@ def check_image(cal: Calibration, path, target="lines", grid=None, planes="same"
                          f"{cal.size[0]}x{cal.size[1]} photos")
     spacing = cal.spacing if cal.spacing else _local_spacing(det)
     try:
-        pl = place_grid(cal, det.indices * spacing, det.points, planes)
+        pl = place_grid(cal, det.indices * spacing, det.points, planes, focal=focal)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
     return CheckResult(str(path), det, pl, float(tolerance), bool(pl.success and pl.rms <= tolerance))

@@ -490,6 +490,12 @@ def _cmd_check(args) -> int:
     cal = Calibration.load(args.calibration)
     if not (args.tolerance > 0):
         raise ValueError(f"--tolerance must be a positive number of px, got {args.tolerance}")
+    if args.planes == "rigid":
+        from .opencv_model import known_focal
+
+        if known_focal(cal)[0] is None:
+            raise ValueError(f"{args.calibration}: --planes rigid needs a calibration that knows its camera's focal "
+                             "length (made with --planes rigid, or imported from OpenCV); use --planes each")
     if args.report:
         _folder_arg(args.report)
         os.makedirs(args.report, exist_ok=True)
@@ -511,7 +517,7 @@ def _cmd_check(args) -> int:
         if not args.json:
             verdict = (f"within the tolerance ({args.tolerance:g} px)" if res.within else
                        f"OUT OF TOLERANCE (rms > {args.tolerance:g} px): the camera, its lens or "
-                       + ("the plane" if args.planes == "same" else "its focus") +
+                       + ("the plane" if args.planes == "same" else "its focus or zoom" if args.planes == "rigid" else "its focus") +
                        " has changed since the calibration, or the target is another")
             print(f"{path}: {len(res.detection.points)} points, rms {pl.rms:.4f} px, max {pl.max:.4f} px under "
                   f"{args.calibration}: {verdict}")
@@ -741,9 +747,11 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("-c", "--calibration", required=True, metavar="CALIB.json")
     h.add_argument("--target", choices=["lines", "chessboard", "dots", "auto"], default="lines")
     h.add_argument("--grid", type=_grid_arg, help="as for calibrate")
-    h.add_argument("--planes", choices=["same", "each"], default="same",
+    h.add_argument("--planes", choices=["same", "each", "rigid"], default="same",
                    help="same (default): the grid lies on the calibration's plane (checks the whole correction); "
-                        "each: anywhere, at any tilt (checks the lens part alone)")
+                        "each: anywhere, at any tilt (checks the lens part alone); rigid: anywhere, posed in front "
+                        "of the calibration's pinhole camera (checks the lens part and the focal length; for a "
+                        "--planes rigid calibration or an OpenCV import)")
     h.add_argument("--tolerance", type=float, default=0.5, metavar="PX",
                    help="largest rms residual (px) of a camera that has not changed (default 0.5; a fit of a "
                         "sharp target is 0.02-0.25)")

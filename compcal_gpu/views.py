@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .fitting import FitResult, StageResult, covariance, fit, validate_points
-from .homography import dlt_homography, homography_to_params
+from .homography import dlt_homography, homography_to_params, params_to_homography
 from .inverse import radial_limit, undistort_points
 from .lm import levenberg_marquardt
 from .models import PLANAR_SLOTS, get_model
@@ -110,7 +110,7 @@ def _similarity(q, target) -> np.ndarray:
 PLANES = ("same", "each", "rigid")
 #: The modes :func:`place_grid` (``compcal check``) takes: a rigid calibration's lens part is
 #: checked with ``"each"``.
-PLACE_PLANES = PLANES[:2]
+PLACE_PLANES = PLANES
 
 
 class _Joint:
@@ -356,8 +356,9 @@ class Placement:
     """What :func:`place_grid` returns.
 
     Attributes:
-        pose: (4,) the grid's similarity ``(a, b, tx, ty)`` (``planes="same"``) or (8,) the planar
-            part of its own plane (``"each"``).
+        pose: (4,) the grid's similarity ``(a, b, tx, ty)`` (``planes="same"``), (8,) the planar
+            part of its own plane (``"each"``) or (6,) its rotation (a Rodrigues vector) and
+            translation in front of the calibration's pinhole camera (``"rigid"``).
         residuals: (N, 2) the calibration's image of the placed grid minus the observed points (px).
         rms, max: of the residuals' lengths (px).
         success, message: the solver's outcome.
@@ -371,36 +372,54 @@ class Placement:
     message: str
 
 
-def place_grid(cal, lattice, observed, planes="same", max_iter=200) -> Placement:
+def place_grid(cal, lattice, observed, planes="same", max_iter=200, focal=None) -> Placement:
     """Place a photo's grid under the fixed calibration ``cal``: the similarity (``planes="same"``:
-    the grid lies on the calibration's plane) or the planar part (``"each"``: on a plane of its
-    own; only the lens part is tested) that best maps the lattice positions ``lattice`` (N, 2,
-    index times spacing) onto the ``observed`` points (N, 2) through ``cal``. The residuals say
-    whether the camera still has the calibration's distortion (``compcal check``).
+    the grid lies on the calibration's plane), the planar part (``"each"``: on a plane of its
+    own; only the lens part is tested) or the pose in front of the calibration's pinhole camera
+    (``"rigid"``: ``K [r1 r2 t]`` with ``K``'s focal length ``focal`` (px) and the lens centre as
+    principal point; tests the lens part and the focal length) that best maps the lattice
+    positions ``lattice`` (N, 2, index times spacing) onto the ``observed`` points (N, 2) through
+    ``cal``. The residuals say whether the camera still has the calibration's distortion
+    (``compcal check``).
 
-    Raises ``ValueError`` for bad shapes, too few points or an unknown ``planes``, or where the
-    points lie beyond the calibration's valid radius."""
+    Raises ``ValueError`` for bad shapes, too few points or an unknown ``planes``, ``"rigid"``
+    without a positive ``focal``, or where the points lie beyond the calibration's valid radius."""
     if planes not in PLACE_PLANES:
         raise ValueError(f"planes must be one of {PLACE_PLANES}, got {planes!r}")
+    if planes == "rigid" and not (isinstance(focal, (int, float)) and np.isfinite(focal) and focal > 0):
+        raise ValueError(f"planes 'rigid' needs the camera's focal length (a positive number of px), got {focal!r}")
     q, obs = validate_points(lattice, observed, 4 if planes == "same" else 8)
     origin = np.asarray(cal.origin, dtype=np.float64)
     model, params = cal.model, cal.params
     try:
-        pose = _starts(model, params, [(q[:0], obs[:0]), (q, obs)], origin, planes)[1]
+        pose = _starts(model, params, [(q[:0], obs[:0]), (q, obs)], origin, "each" if planes == "rigid" else planes)[1]
     except ValueError:
         raise ValueError("the grid's points lie beyond the calibration's valid radius: not this camera's "
                          "distortion") from None
     planar = [model.slots.index(n) for n in PLANAR_SLOTS]
+    if planes == "rigid":
+        from .rigid import pose_from_homography, rigid_planar
+
+        centre = (float(params[model.slots.index("xc")]), float(params[model.slots.index("yc")]))
+        pose = np.concatenate(pose_from_homography(params_to_homography(pose), float(focal), centre))
 
     def fun(x, jac):
         if planes == "same":
             ideal, p = place(q, x, origin), params
-        else:
+        elif planes == "each":
             ideal, p = q + origin, with_planar(model, params, x)
+        else:
+            got = rigid_planar(float(focal), centre, x[:3], x[3:], jac)
+            ideal, p = q + origin, with_planar(model, params, got[0] if jac else got)
         if not jac:
             return (model.forward(p, ideal) - obs).reshape(-1)
         d, jp, jx = model.forward(p, ideal, jac=True)
-        j = np.einsum("nij,njk->nik", jx, _pose_columns(q)) if planes == "same" else jp[:, :, planar]
+        if planes == "same":
+            j = np.einsum("nij,njk->nik", jx, _pose_columns(q))
+        elif planes == "each":
+            j = jp[:, :, planar]
+        else:  # through K [r1 r2 t]: the rotation's and translation's columns
+            j = jp[:, :, planar] @ got[1][:, 3:]
         return (d - obs).reshape(-1), j.reshape(-1, len(x))
 
     res = levenberg_marquardt(fun, np.asarray(pose, dtype=np.float64), max_iter=max_iter)

@@ -136,6 +136,27 @@ def test_import_opencv_command(tmp_path, capsys, shared_data):
     assert ours_against_maps(cc.Calibration.load(tmp_path / "r.json"), *opencv_maps(k2, d2, p2, (640, 480)))[0] < 1e-3
 
 
+def test_check_rigid_under_an_imported_camera(tmp_path, capsys, shared_data):
+    # OpenCV's left camera imported (it knows its focal length): its own photos posed in front of it fit
+    # as a sharp chessboard does; a calibration that knows no focal length is refused up front (exit 2)
+    d = shared_data / "opencv-samples"
+    cam = tmp_path / "cam.json"
+    assert main(["import-opencv", str(d / "left_intrinsics.yml"), "-o", str(cam)]) == 0
+    capsys.readouterr()
+    photos = [str(d / f"left0{i}.jpg") for i in (1, 2, 3)]
+    assert main(["check", "-c", str(cam), "--target", "chessboard", "--grid", "9x6", "--planes", "rigid", "--json",
+                 *photos]) == 0
+    rows = json.loads(capsys.readouterr().out)["images"]
+    assert all(r["within"] and r["rms"] < 0.25 for r in rows), rows
+    plain = tmp_path / "plain.json"
+    cal = cc.Calibration.load(cam)
+    cc.Calibration(cal.model, cal.params, cal.size).save(plain)
+    assert main(["check", "-c", str(plain), "--target", "chessboard", "--grid", "9x6", "--planes", "rigid",
+                 photos[0]]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(plain) in err and "focal length" in err
+
+
 def test_import_opencv_refusals_are_one_line_and_write_nothing(tmp_path, capsys, shared_data):
     src = shared_data / "opencv-samples" / "left_intrinsics.yml"
     out = tmp_path / "cam.json"

@@ -342,7 +342,7 @@ def test_check_photos_against_a_calibration(tmp_path):
     cv2.imwrite(str(small), cv2.resize(cv2.imread(str(paths[0])), (640, 480)))
     with pytest.raises(ValueError, match=r"small.png: 640x480, but the calibration is of 1280x960 photos"):
         check_image(joint, small, "chessboard")
-    with pytest.raises(ValueError, match=r"planes must be one of \('same', 'each'\), got 'any'"):
+    with pytest.raises(ValueError, match=r"planes must be one of \('same', 'each', 'rigid'\), got 'any'"):
         place_grid(joint, np.zeros((5, 2)), np.zeros((5, 2)), "any")
     with pytest.raises(ValueError, match="too few points: 2 point"):
         place_grid(joint, np.zeros((2, 2)), np.zeros((2, 2)))
@@ -475,6 +475,26 @@ def test_photos_of_one_pinhole_camera_pin_the_lens_down(rng):
     co, tc = rigid.fit.coefficients, truth.coefficients
     assert np.hypot(co["xc"] - tc["xc"], co["yc"] - tc["yc"]) < 5.0
     assert np.all(np.isfinite(rigid.fit.covariance)) and rigid.fit.stderr[rigid.fit.model.slots.index("xc")] < 3.0
+
+
+def test_rigid_check_sees_a_changed_focal_length(rng):
+    # photos of the same lens at other tilts: placed in front of the calibration's pinhole camera
+    # (planes "rigid": 6 unknowns a photo) they fit as well as with a free plane ("each": 8); a zoomed
+    # camera (f 1000 -> 800, the same lens part in px) passes "each" but not "rigid"
+    from compcal_gpu.views import place_grid
+
+    truth = _decentred_truth()
+    cal = cc.Calibration(truth.model, truth.params, (W, H), None, tuple(ORIGIN), {"focal_px": 1000.0})
+    lattice, observed, _ = _pinhole_views(rng, truth, 1000.0, photos=4)
+    for q, o in zip(lattice, observed):
+        rigid, each = place_grid(cal, q, o, "rigid", focal=1000.0), place_grid(cal, q, o, "each")
+        assert rigid.success and rigid.pose.shape == (6,) and rigid.rms < 0.2 and each.rms <= rigid.rms + 1e-9
+    zoomed = _pinhole_views(rng, truth, 800.0, photos=4)
+    rms = [(place_grid(cal, q, o, "rigid", focal=1000.0).rms, place_grid(cal, q, o, "each").rms)
+           for q, o in zip(*zoomed[:2])]
+    assert all(e < 0.2 for _, e in rms) and max(r for r, _ in rms) > 1.0, rms
+    with pytest.raises(ValueError, match="needs the camera's focal length"):
+        place_grid(cal, lattice[0], observed[0], "rigid")
 
 
 def test_rigid_needs_tilted_photos(rng):
