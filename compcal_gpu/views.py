@@ -108,8 +108,7 @@ def _similarity(q, target) -> np.ndarray:
 #: (a planar part each; only the lens part is shared) or ``"rigid"``: its own plane seen by one
 #: pinhole camera (:mod:`compcal_gpu.rigid`: a pose each, one focal length).
 PLANES = ("same", "each", "rigid")
-#: The modes :func:`place_grid` (``compcal check``) takes: a rigid calibration's lens part is
-#: checked with ``"each"``.
+#: The modes :func:`place_grid` (``compcal check``) takes: every mode of a fit.
 PLACE_PLANES = PLANES
 
 
