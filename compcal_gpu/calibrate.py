@@ -410,6 +410,9 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
         f"(labelled by {det.labeller})",
         f"model: {res.model.name}, rms {res.rms:.4f} px, max {res.max:.4f} px, start {res.start}",
         f"ideal grid: spacing {run.calibration.spacing:.3f} px, index (0, 0) at {run.calibration.origin}"] + (
+        [f"plane: grid pitch {run.calibration.pitch:g} {run.calibration.unit}, "
+         f"{run.calibration.spacing / run.calibration.pitch:.6g} px per {run.calibration.unit}"]
+        if run.calibration.pitch else []) + (
         [f"one pinhole camera (--planes rigid): focal length {run.calibration.fit['focal_px']:.3f} px"]
         if run.calibration.fit.get("focal_px") else []) + [
         "Table 3 (px): distorted mean {distorted_mean:.3f} max {distorted_max:.3f}; corrected mean "

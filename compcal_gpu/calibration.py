@@ -15,7 +15,11 @@ Example file::
 
 ``ideal.size`` is (width, height) of the corrected image; ``ideal.origin`` is the pixel position of
 lattice index (0, 0) and ``ideal.spacing`` the grid spacing in px, so the ideal point of index
-(i, j) is ``(i * spacing + origin[0], j * spacing + origin[1])`` (SPEC.md section 3).
+(i, j) is ``(i * spacing + origin[0], j * spacing + origin[1])`` (SPEC.md section 3). Optional
+``ideal.pitch`` and ``ideal.unit`` (``calibrate --pitch 5mm``) are the grid's spacing on the plane,
+say 5.0 and "mm": then an ideal point is at ``((x - origin[0]) / spacing * pitch, (y - origin[1]) /
+spacing * pitch)`` on the plane, from the grid's point of index (0, 0) along its rows and columns
+(:meth:`Calibration.to_plane`).
 """
 from __future__ import annotations
 
@@ -31,9 +35,11 @@ from ._io import atomic_write_bytes
 from .inverse import has_image, radial_limit, undistort_points
 from .models import Model, get_model, planar_only
 
-__all__ = ["Calibration", "CalibrationError", "FORMAT", "file_sha256"]
+__all__ = ["Calibration", "CalibrationError", "FORMAT", "UNITS", "file_sha256"]
 
 FORMAT = "compcal/1"
+#: The plane's length units ``ideal.unit`` may name.
+UNITS = ("um", "mm", "cm", "m", "in")
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
@@ -70,6 +76,8 @@ class Calibration:
         origin: (2,) ideal position of lattice index (0, 0), px.
         fit: fit statistics (``rms``, ``max``, ``n_points``, ``covariance``, ...).
         source: ``{"name": ..., "sha256": ...}`` of the calibration image, or None.
+        pitch: the grid's spacing on the plane in ``unit`` (None: not known).
+        unit: one of :data:`UNITS`.
     """
 
     model: Model
@@ -79,6 +87,8 @@ class Calibration:
     origin: tuple = (0.0, 0.0)
     fit: dict = field(default_factory=dict)
     source: dict | None = None
+    pitch: float | None = None
+    unit: str = "mm"
 
     def __post_init__(self):
         self.model = get_model(self.model)
@@ -96,6 +106,15 @@ class Calibration:
                                        for v in self.size)):
             raise CalibrationError(f"size must be two positive integers (width, height), got {self.size!r}")
         self.size = (int(self.size[0]), int(self.size[1]))
+        if self.unit not in UNITS:
+            raise CalibrationError(f"unit must be one of {', '.join(UNITS)}, got {self.unit!r}")
+        if self.pitch is not None:
+            if isinstance(self.pitch, bool) or not isinstance(self.pitch, (int, float)) or not (
+                    math.isfinite(self.pitch) and self.pitch > 0):
+                raise CalibrationError(f"pitch must be a positive number, got {self.pitch!r}")
+            if not self.spacing:
+                raise CalibrationError("a pitch needs the ideal grid's spacing (px), and this calibration has none")
+            self.pitch = float(self.pitch)
         self._check_planar()
 
     def _check_planar(self):
@@ -152,7 +171,33 @@ class Calibration:
         full = self.model.expand(self.params)
         full[3:11] = 0.0  # a1..c2
         return Calibration(self.model, self.model.restrict(full), self.size, self.spacing, self.origin,
-                           dict(self.fit), self.source)
+                           dict(self.fit), self.source, self.pitch, self.unit)
+
+    def _plane_scale(self) -> float:
+        """Plane units per ideal px; ``ValueError`` where the calibration knows no pitch or its
+        planar part is not one plane's."""
+        if self.pitch is None:
+            raise ValueError("the calibration knows no grid pitch on the plane (calibrate with --pitch, e.g. 5mm)")
+        if (self.fit or {}).get("planes") in ("each", "rigid"):
+            raise ValueError(f"the calibration's photos lay on planes of their own (--planes "
+                             f"{self.fit['planes']}): it measures no one plane")
+        return self.pitch / self.spacing
+
+    def to_plane(self, points) -> np.ndarray:
+        """Photo pixels (N, 2) -> positions on the calibration's plane (N, 2) in :attr:`unit`, from
+        the grid's point of index (0, 0) along its rows and columns (:meth:`undistort`, then the
+        ideal frame's scale).
+
+        Raises ``ValueError`` where the calibration knows no pitch (``calibrate --pitch``), was
+        fitted to photos on planes of their own, or a point has no ideal position."""
+        s = self._plane_scale()
+        return (self.undistort(points) - np.asarray(self.origin)) * s
+
+    def from_plane(self, points) -> np.ndarray:
+        """Positions on the plane (N, 2) in :attr:`unit` -> photo pixels (N, 2), the inverse of
+        :meth:`to_plane`."""
+        s = self._plane_scale()
+        return self.distort(_points(points) / s + np.asarray(self.origin))
 
     @property
     def valid_radius(self) -> float:
@@ -210,7 +255,8 @@ class Calibration:
                                         "opencv", "planes", "focal_px") if k in (self.fit or {})}
         err = (self.fit or {}).get("stderr")
         d = {"model": self.model.name, "source": self.source, "fit": fit,
-             "ideal": {"size": list(self.size), "spacing": self.spacing, "origin": list(self.origin)},
+             "ideal": {"size": list(self.size), "spacing": self.spacing, "origin": list(self.origin),
+                       **({"pitch": self.pitch, "unit": self.unit} if self.pitch is not None else {})},
              "coefficients": self.coefficients, "stderr": err if isinstance(err, dict) else None}
         if self.model.has_radial:
             r = self.valid_radius
@@ -246,6 +292,8 @@ class Calibration:
         d = {"format": FORMAT, "model": self.model.name, "coefficients": self.coefficients,
              "ideal": {"size": list(self.size), "spacing": self.spacing, "origin": [float(v) for v in self.origin]},
              "fit": self.fit, "source": self.source, "created_by": f"compcal-gpu {__version__}"}
+        if self.pitch is not None:
+            d["ideal"].update(pitch=self.pitch, unit=self.unit)
         return d
 
     def save(self, path) -> None:
@@ -299,6 +347,14 @@ class Calibration:
             if not (isinstance(origin, list) and len(origin) == 2):
                 raise CalibrationError(f"ideal.origin must be [x, y], got {origin!r}")
             origin = tuple(_finite_number(v, "ideal.origin") for v in origin)
+            pitch = ideal.get("pitch")
+            if pitch is not None:
+                pitch = _finite_number(pitch, "ideal.pitch")
+                if pitch <= 0:
+                    raise CalibrationError(f"ideal.pitch must be positive, got {pitch}")
+            unit = ideal.get("unit", "mm")
+            if unit not in UNITS:
+                raise CalibrationError(f"ideal.unit must be one of {', '.join(UNITS)}, got {unit!r}")
             fit = d.get("fit", {})
             if not isinstance(fit, dict):
                 raise CalibrationError("'fit' must be an object")
@@ -315,7 +371,7 @@ class Calibration:
             source = d.get("source")
             if source is not None and not isinstance(source, dict):
                 raise CalibrationError("'source' must be an object with 'name' and 'sha256'")
-            return cls(model, np.array(params), tuple(size), spacing, origin, fit, source)
+            return cls(model, np.array(params), tuple(size), spacing, origin, fit, source, pitch, unit)
         except CalibrationError as exc:
             raise CalibrationError(f"{where}: {exc}") from None
 

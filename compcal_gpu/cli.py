@@ -75,6 +75,39 @@ _grid_arg = _pair_arg("grid", "COLSxROWS (e.g. 9x6)", 2)
 _size_arg = _pair_arg("size", "WIDTHxHEIGHT", 8)
 
 
+def _pitch_arg(text):
+    """``--pitch``: a positive length with an optional unit of :data:`~compcal_gpu.calibration.UNITS`
+    (default mm): "5mm", "0.25in", "12.5"."""
+    import math
+    import re
+
+    from .calibration import UNITS
+
+    m = re.fullmatch(r"\s*([0-9.eE+-]+)\s*([a-z]*)\s*", text)
+    try:
+        value = float(m.group(1)) if m else math.nan
+    except ValueError:
+        value = math.nan
+    unit = (m.group(2) if m else "") or "mm"
+    if not (math.isfinite(value) and value > 0) or unit not in UNITS:
+        raise argparse.ArgumentTypeError(f"pitch must be a positive length with a unit of {', '.join(UNITS)} "
+                                         f"(e.g. 5mm), got {text!r}")
+    return value, unit
+
+
+def _point_arg(text):
+    """A photo pixel "X,Y"."""
+    import math
+
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        x = y = math.nan
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise argparse.ArgumentTypeError(f"a point must be X,Y (photo pixels), got {text!r}")
+    return x, y
+
+
 def _parent(path):
     """Create the folder an output file goes in (like ``correct`` creates OUTDIR)."""
     folder = os.path.dirname(os.path.abspath(path))
@@ -146,6 +179,14 @@ def _cmd_calibrate(args) -> int:
         run = calibrate_images(args.image, args.target, args.grid, args.spacing, args.model, args.planes)
     else:
         run = calibrate_image(args.image[0], args.target, args.grid, args.spacing, args.model)
+    if args.pitch:
+        if run.planes_differ:
+            print(f"compcal: warning: --pitch with --planes {args.planes}: the photos' planes differ, so the file "
+                  "measures no one plane; the pitch is left out", file=sys.stderr)
+        else:
+            from dataclasses import replace
+
+            run.calibration = replace(run.calibration, pitch=args.pitch[0], unit=args.pitch[1])
     _warn_fold(run.calibration, name)
     _warn_fit(run, name, args.target)
     _parent(args.output)
@@ -440,6 +481,9 @@ def _cmd_info(args) -> int:
     spacing = f"grid spacing {ideal['spacing']:.4g} px, " if ideal["spacing"] else ""
     print(f"ideal frame {ideal['size'][0]}x{ideal['size'][1]}, {spacing}lattice index (0, 0) at "
           f"({ideal['origin'][0]:.6g}, {ideal['origin'][1]:.6g})")
+    if ideal.get("pitch"):
+        print(f"plane: grid pitch {ideal['pitch']:g} {ideal['unit']}, so {ideal['spacing'] / ideal['pitch']:.6g} px "
+              f"per {ideal['unit']} in the corrected image (compcal measure)")
     err = d["stderr"] or {}
     print("coefficients" + (" (+- 1 sigma)" if err else "") + ":")
     for name, v in d["coefficients"].items():
@@ -583,6 +627,45 @@ def _cmd_diff(args) -> int:
     return EXIT_OK if within else EXIT_PARTIAL
 
 
+def _cmd_measure(args) -> int:
+    import json
+
+    import numpy as np
+
+    from .calibration import Calibration
+
+    cal = Calibration.load(args.calibration)
+    pts = list(args.points)
+    if args.file:
+        try:
+            rows = np.loadtxt(args.file, delimiter=None if not args.file.endswith(".csv") else ",", ndmin=2)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{args.file}: not a file of X Y rows ({exc})") from None
+        if rows.shape[1] != 2 or not np.all(np.isfinite(rows)):
+            raise ValueError(f"{args.file}: needs two finite columns (X, Y photo pixels), got {rows.shape[1]}")
+        pts += [tuple(r) for r in rows]
+    if not pts:
+        raise ValueError("no points: give X,Y arguments or --file")
+    photo = np.array(pts, dtype=np.float64)
+    try:
+        plane = cal.to_plane(photo)
+    except ValueError as exc:
+        raise ValueError(f"{args.calibration}: {exc}") from None
+    steps = np.hypot(*np.diff(plane, axis=0).T)
+    u = cal.unit
+    if args.json:
+        print(json.dumps({"calibration": args.calibration, "unit": u,
+                          "points": [{"photo": list(p), "plane": list(q)} for p, q in zip(photo.tolist(), plane.tolist())],
+                          "distances": steps.tolist()}, indent=2))
+        return EXIT_OK
+    for k, (p, q) in enumerate(zip(photo, plane)):
+        step = f"   {steps[k - 1]:.4g} {u} from the one before" if k else ""
+        print(f"({p[0]:.2f}, {p[1]:.2f}) px -> ({q[0]:.4f}, {q[1]:.4f}) {u}{step}")
+    if len(plane) > 2:
+        print(f"path length {steps.sum():.4g} {u}")
+    return EXIT_OK
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -631,6 +714,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "boards running off the photo); dots COLSxROWS (optional: lets cv2.findCirclesGrid label a "
                         "whole symmetric grid)")
     c.add_argument("--spacing", type=float, help="ideal grid spacing in px (default: the photo's, near its centre)")
+    c.add_argument("--pitch", type=_pitch_arg, metavar="LENGTH",
+                   help="the grid's spacing on the plane, e.g. 5mm (units: um, mm, cm, m, in): the file then "
+                        "measures the plane (compcal measure, info's scale)")
     c.add_argument("--model", choices=FIT_MODELS + ["auto"], default="projective",
                    help="projective (default), projective+k2 (adds the r^4 lens term), projective+k2+k3 (and "
                         "r^6), a +p ending (and the tangential terms p1, p2: OpenCV's five-coefficient lens with "
@@ -782,6 +868,16 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--json", action="store_true", help="print the results as one JSON object")
     f.add_argument("--overwrite", action="store_true", help="replace an existing --picture")
     f.set_defaults(func=_cmd_diff)
+
+    q = sub.add_parser("measure", help="photo pixels to positions on the calibrated plane (mm, ...)",
+                       description="Map photo pixels through a calibration that knows its grid's pitch (calibrate "
+                                   "--pitch) to positions on the plane, in its unit, from the grid's point of index "
+                                   "(0, 0) along its rows and columns, and the distances between consecutive points.")
+    q.add_argument("points", nargs="*", type=_point_arg, metavar="X,Y")
+    q.add_argument("-c", "--calibration", required=True, metavar="CALIB.json")
+    q.add_argument("--file", metavar="POINTS.csv", help="more points, two columns X Y a row (commas in a .csv)")
+    q.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    q.set_defaults(func=_cmd_measure)
 
     n = sub.add_parser("info", help="describe a calibration file",
                        description="Print a calibration's model, coefficients with their standard errors, fit, the "

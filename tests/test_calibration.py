@@ -400,3 +400,33 @@ def test_save_into_a_folder_name_is_a_clear_error(tmp_path):
     with pytest.raises(CalibrationError, match="d: is a folder; give the calibration file's name"):
         cal.save(tmp_path / "d")
     assert os.listdir(tmp_path / "d") == [] and sorted(os.listdir(tmp_path)) == ["d"]
+
+
+def test_plane_pitch_round_trips_and_is_validated(tmp_path):
+    cal = calib("projective", k=-1e-7)
+    with pytest.raises(ValueError, match="knows no grid pitch"):
+        cal.to_plane([[300.0, 300.0]])
+    p = cc.Calibration(cal.model, cal.params, cal.size, 50.0, (300.0, 300.0), {}, None, 2.5, "cm")
+    # index (i, j) of the ideal grid is (2.5 i, 2.5 j) cm on the plane, wherever the photo shows it
+    ij = np.array([[0, 0], [1, 0], [-3, 2], [4, 4]], dtype=np.float64)
+    photo = p.distort(ij * 50.0 + [300.0, 300.0])
+    np.testing.assert_allclose(p.to_plane(photo), 2.5 * ij, atol=1e-9)
+    np.testing.assert_allclose(p.from_plane(2.5 * ij), photo, atol=1e-9)
+    p.save(tmp_path / "p.json")
+    q = cc.Calibration.load(tmp_path / "p.json")
+    assert (q.pitch, q.unit) == (2.5, "cm") and q.lens_only().pitch == 2.5
+    assert cc.Calibration.load(tmp_path / "p.json").describe()["ideal"]["pitch"] == 2.5
+    with pytest.raises(CalibrationError, match="unit must be one of um, mm, cm, m, in, got 'ft'"):
+        cc.Calibration(cal.model, cal.params, cal.size, 50.0, (300.0, 300.0), {}, None, 2.5, "ft")
+    with pytest.raises(CalibrationError, match="pitch must be a positive number, got 0"):
+        cc.Calibration(cal.model, cal.params, cal.size, 50.0, (300.0, 300.0), {}, None, 0, "mm")
+    with pytest.raises(CalibrationError, match="needs the ideal grid's spacing"):
+        cc.Calibration(cal.model, cal.params, cal.size, None, (300.0, 300.0), {}, None, 1.0, "mm")
+    with pytest.raises(ValueError, match="planes of their own"):
+        cc.Calibration(cal.model, cal.params, cal.size, 50.0, (300.0, 300.0), {"planes": "each"}, None, 1.0).to_plane(
+            [[1.0, 2.0]])
+    d = json.loads((tmp_path / "p.json").read_text())
+    d["ideal"]["unit"] = "yd"
+    (tmp_path / "bad.json").write_text(json.dumps(d))
+    with pytest.raises(CalibrationError, match="bad.json: ideal.unit must be one of"):
+        cc.Calibration.load(tmp_path / "bad.json")

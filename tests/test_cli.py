@@ -258,3 +258,71 @@ def test_calibrate_from_several_photos_of_a_small_grid(tmp_path, capsys):
     assert not (tmp_path / "x.json").exists()
     assert main(["synth", str(tmp_path / "bad.png"), "--at", "1,2,3"]) == 2
     assert "--at must be X,Y (two numbers, ideal px), got '1,2,3'" in capsys.readouterr().err
+
+
+def test_measure_on_the_plane_of_a_rendered_grid(tmp_path, capsys):
+    # a rendered line grid calibrated with --pitch 5mm: the distance between any two of the truth's
+    # crossings, measured from their photo positions, is 5 mm times their lattice distance
+    import numpy as np
+
+    import compcal_gpu as cc
+
+    img, cal = tmp_path / "g.png", tmp_path / "c.json"
+    assert main(["synth", str(img), "--size", "640x480", "--spacing", "40"]) == 0
+    assert main(["calibrate", str(img), "--pitch", "5mm", "-o", str(cal)]) == 0
+    pts = [p for p in json.loads((tmp_path / "g.truth.json").read_text())["points"] if p["visible"]]
+    rng = np.random.default_rng(3)
+    pick = rng.choice(len(pts), 40, replace=False)
+    args = [f"{pts[k]['x']},{pts[k]['y']}" for k in pick]
+    capsys.readouterr()
+    assert main(["measure", "-c", str(cal), "--json", *args]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["unit"] == "mm"
+    want = [5.0 * np.hypot(pts[a]["i"] - pts[b]["i"], pts[a]["j"] - pts[b]["j"]) for a, b in zip(pick[:-1], pick[1:])]
+    np.testing.assert_allclose(got["distances"], want, atol=0.01)
+    assert main(["info", str(cal)]) == 0
+    assert "grid pitch 5 mm" in capsys.readouterr().out
+    # the plane's positions back to the photo
+    c = cc.Calibration.load(cal)
+    plane = np.array([p["plane"] for p in got["points"]])
+    np.testing.assert_allclose(c.from_plane(plane), [p["photo"] for p in got["points"]], atol=1e-6)
+    # points from a file, the plain output
+    f = tmp_path / "p.csv"
+    f.write_text("\n".join(a.replace(",", ", ") for a in args[:3]) + "\n")
+    assert main(["measure", "-c", str(cal), "--file", str(f)]) == 0
+    out = capsys.readouterr().out
+    assert out.count(" mm") >= 3 and "path length" in out
+
+
+def test_measure_refusals(tmp_path, capsys):
+    img, cal, bare = tmp_path / "g.png", tmp_path / "c.json", tmp_path / "b.json"
+    assert main(["synth", str(img), "--size", "320x240", "--spacing", "20"]) == 0
+    assert main(["calibrate", str(img), "-o", str(bare)]) == 0
+    capsys.readouterr()
+    assert main(["measure", "-c", str(bare), "10,10"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(bare) in err and "--pitch" in err
+    for bad in ("5furlong", "0mm", "mm", "nan"):
+        with pytest.raises(SystemExit) as exc:
+            main(["calibrate", str(img), "--pitch", bad, "-o", str(cal)])
+        assert exc.value.code == 2 and "pitch must be a positive length" in capsys.readouterr().err
+    assert not cal.exists()
+    assert main(["calibrate", str(img), "--pitch", "0.2in", "-o", str(cal)]) == 0
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["measure", "-c", str(cal), "10;10"])
+    assert "a point must be X,Y" in capsys.readouterr().err
+    assert main(["measure", "-c", str(cal)]) == 2
+    assert "no points" in capsys.readouterr().err
+    f = tmp_path / "p.txt"
+    f.write_text("1 2 3\n")
+    assert main(["measure", "-c", str(cal), "--file", str(f)]) == 2
+    assert f"{f}: needs two finite columns" in capsys.readouterr().err
+    # a NaN pitch in the file: refused on loading, naming the file
+    d = json.loads(cal.read_text())
+    assert d["ideal"]["pitch"] == 0.2 and d["ideal"]["unit"] == "in"
+    d["ideal"]["pitch"] = -1
+    cal.write_text(json.dumps(d))
+    assert main(["measure", "-c", str(cal), "10,10"]) == 2
+    err = capsys.readouterr().err
+    assert str(cal) in err and "ideal.pitch must be positive" in err
