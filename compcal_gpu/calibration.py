@@ -190,8 +190,12 @@ class Calibration:
 
         Raises ``ValueError`` where the calibration knows no pitch (``calibrate --pitch``), was
         fitted to photos on planes of their own, or a point has no ideal position."""
-        s = self._plane_scale()
-        return (self.undistort(points) - np.asarray(self.origin)) * s
+        return self.ideal_to_plane(self.undistort(points))
+
+    def ideal_to_plane(self, points) -> np.ndarray:
+        """Ideal pixels (N, 2) (those of an image corrected with ``mode="same"``, ``what="all"``)
+        -> positions on the plane (N, 2) in :attr:`unit` (:meth:`to_plane` without the undistortion)."""
+        return (_points(points) - np.asarray(self.origin)) * self._plane_scale()
 
     def from_plane(self, points) -> np.ndarray:
         """Positions on the plane (N, 2) in :attr:`unit` -> photo pixels (N, 2), the inverse of

@@ -648,14 +648,16 @@ def _cmd_measure(args) -> int:
         raise ValueError("no points: give X,Y arguments or --file")
     photo = np.array(pts, dtype=np.float64)
     try:
-        plane = cal.to_plane(photo)
+        # pixels of an image corrected with --mode same --what all are the ideal frame's own
+        plane = cal.ideal_to_plane(photo) if args.corrected else cal.to_plane(photo)
     except ValueError as exc:
         raise ValueError(f"{args.calibration}: {exc}") from None
     steps = np.hypot(*np.diff(plane, axis=0).T)
     u = cal.unit
     if args.json:
         print(json.dumps({"calibration": args.calibration, "unit": u,
-                          "points": [{"photo": list(p), "plane": list(q)} for p, q in zip(photo.tolist(), plane.tolist())],
+                          "points": [{"corrected" if args.corrected else "photo": list(p), "plane": list(q)}
+                                     for p, q in zip(photo.tolist(), plane.tolist())],
                           "distances": steps.tolist()}, indent=2))
         return EXIT_OK
     for k, (p, q) in enumerate(zip(photo, plane)):
@@ -876,6 +878,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("points", nargs="*", type=_point_arg, metavar="X,Y")
     q.add_argument("-c", "--calibration", required=True, metavar="CALIB.json")
     q.add_argument("--file", metavar="POINTS.csv", help="more points, two columns X Y a row (commas in a .csv)")
+    q.add_argument("--corrected", action="store_true", help="the points are pixels of an image corrected with the "
+                   "calibration (compcal correct's default --mode same --what all), not of a photo")
     q.add_argument("--json", action="store_true", help="print the results as one JSON object")
     q.set_defaults(func=_cmd_measure)
 

@@ -286,6 +286,14 @@ def test_measure_on_the_plane_of_a_rendered_grid(tmp_path, capsys):
     c = cc.Calibration.load(cal)
     plane = np.array([p["plane"] for p in got["points"]])
     np.testing.assert_allclose(c.from_plane(plane), [p["photo"] for p in got["points"]], atol=1e-6)
+    # crossings found in the corrected image (cc.correct's default geometry) measured with --corrected
+    fixed = cc.correct(cv2.imread(str(img), cv2.IMREAD_GRAYSCALE), c, device="cpu")
+    det = cc.detect(fixed if fixed.ndim == 2 else fixed[..., 0], "lines")
+    sel = rng.choice(len(det.points), 30, replace=False)
+    assert main(["measure", "-c", str(cal), "--corrected", "--json", *(f"{x},{y}" for x, y in det.points[sel])]) == 0
+    steps = json.loads(capsys.readouterr().out)["distances"]
+    lattice = [5.0 * np.hypot(*(det.indices[a] - det.indices[b])) for a, b in zip(sel[:-1], sel[1:])]
+    np.testing.assert_allclose(steps, lattice, atol=0.02)
     # points from a file, the plain output
     f = tmp_path / "p.csv"
     f.write_text("\n".join(a.replace(",", ", ") for a in args[:3]) + "\n")
