@@ -196,13 +196,11 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
             a grid (named), photos of different sizes, or no fit.
     """
     from .calibration import file_sha256
-    from .views import VIEW_MODELS, fit_views, place, with_planar
 
     paths = list(paths)
     if len(paths) < 2:
         raise ValueError(f"paths must name at least two photos, got {len(paths)}")
-    if model not in VIEW_MODELS + ("auto",):
-        raise ValueError(f"model must be one of {VIEW_MODELS + ('auto',)} for several photos, got {model!r}")
+    _check_view_model(model)
     dets = []
     for p in paths:
         det = calibrate_image(p, target, grid, spacing).detection if target == "auto" else None
@@ -216,6 +214,28 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
             raise ValueError(f"{p}: {det.image_size[0]}x{det.image_size[1]}, but {paths[0]} is "
                              f"{dets[0].image_size[0]}x{dets[0].image_size[1]}: the photos must come from one camera")
         dets.append(det)
+    return calibrate_views(dets, [str(p) for p in paths], [file_sha256(p) for p in paths], spacing, model, planes,
+                           source_path=paths[0])
+
+
+def _check_view_model(model) -> None:
+    from .views import VIEW_MODELS
+
+    if model not in VIEW_MODELS + ("auto",):
+        raise ValueError(f"model must be one of {VIEW_MODELS + ('auto',)} for several photos, got {model!r}")
+
+
+def calibrate_views(dets, names, hashes, spacing=None, model="projective", planes="same", source_path=None
+                    ) -> CalibrationRun:
+    """:func:`calibrate_images` from detections made already: ``dets`` (M >= 2) of photos of one
+    size, ``names`` and ``hashes`` (M) what ``fit["views"]`` records of each (a file's name and
+    sha256, or a video's frame), ``source_path`` the file the calibration names as its source.
+
+    Raises ``ValueError``: a bad model, or no fit."""
+    from .views import fit_views, place, with_planar
+
+    _check_view_model(model)
+    paths = list(names)
     w, h = dets[0].image_size
     s = float(spacing) if spacing is not None else _local_spacing(dets[0])
     if not (np.isfinite(s) and s > 0):
@@ -235,7 +255,7 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
             vf = fit_views(lattice, observed, model, origin=origin, image_size=(w, h), planes=planes)
         if not vf.fit.success:
             raise ValueError(f"{', '.join(map(str, paths))}: the joint fit did not converge ({vf.fit.message})")
-        cal = Calibration.from_fit(vf.fit, (w, h), s, origin, source_path=paths[0])
+        cal = Calibration.from_fit(vf.fit, (w, h), s, origin, source_path=source_path)
         if planes == "same":
             ideal = [place(q, po, origin) for q, po in zip(lattice, vf.poses)]
             seen = [cal] * len(dets)
@@ -250,9 +270,9 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
     cal.fit["planes"] = planes
     if vf.focal is not None:
         cal.fit["focal_px"] = vf.focal
-    cal.fit["views"] = [{"name": os.path.basename(str(p)), "sha256": file_sha256(p), "n_points": int(n),
+    cal.fit["views"] = [{"name": os.path.basename(str(p)), "sha256": hx, "n_points": int(n),
                          "rms": float(e), key: [float(v) for v in po]}
-                        for p, n, e, po in zip(paths, vf.view_points, vf.view_rms, vf.poses)]
+                        for p, hx, n, e, po in zip(paths, hashes, vf.view_points, vf.view_rms, vf.poses)]
     if planes == "same":
         t3 = table3(np.vstack(ideal), np.vstack([d.points for d in dets]), cal)
     else:

@@ -171,11 +171,32 @@ def _cmd_calibrate(args) -> int:
     _file_arg(args.output, "calibration")
     _new_file(args.output, args.overwrite)
     _folder_arg(args.report)
+    from .video_views import calibrate_video, is_video
+
     name = ", ".join(args.image)
-    if len(args.image) == 1 and args.planes != "same":
+    video = len(args.image) == 1 and is_video(args.image[0])
+    if len(args.image) == 1 and args.planes != "same" and not video:
         print(f"compcal: warning: --planes {args.planes} is for several photos; {args.image[0]} is fitted alone",
               file=sys.stderr)
-    if len(args.image) > 1:
+    preview = None
+    if video and args.frames < 2:
+        raise ValueError(f"--frames must be at least 2, got {args.frames}")
+    if video:  # frames of a clip
+        from .progress import Progress
+
+        shown = {}
+
+        def searched(done, total):
+            bar = shown.setdefault("bar", Progress(total, "frames", quiet=args.quiet, label="searched: "))
+            bar.update(done - bar.done)
+
+        try:
+            run, preview = calibrate_video(args.image[0], args.target, args.grid, args.spacing, args.model,
+                                           args.planes, max_frames=args.frames, progress=searched)
+        finally:
+            if "bar" in shown:
+                shown["bar"].close()
+    elif len(args.image) > 1:
         run = calibrate_images(args.image, args.target, args.grid, args.spacing, args.model, args.planes)
     else:
         run = calibrate_image(args.image[0], args.target, args.grid, args.spacing, args.model)
@@ -214,7 +235,7 @@ def _cmd_calibrate(args) -> int:
     if args.report:
         from .calibrate import read_image
 
-        paths = write_report(run, read_image(args.image[0]), args.report, device=args.device)
+        paths = write_report(run, preview if video else read_image(args.image[0]), args.report, device=args.device)
         print(f"report: {', '.join(paths)}")
     return EXIT_OK
 
@@ -705,7 +726,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Detect a line grid, chessboard or dot grid in IMAGE, fit the model and write "
                                    "the calibration file. Several IMAGEs: photos of one grid moved about on the "
                                    "plane a fixed camera looks at, fitted together (the first photo's grid sets "
-                                   "the ideal frame). Exit 2 with a one-line reason when no grid is found.")
+                                   "the ideal frame). One video IMAGE: its frames, as several photos (--frames). "
+                                   "Exit 2 with a one-line reason when no grid is found.")
     c.add_argument("image", nargs="+", metavar="IMAGE")
     c.add_argument("--target", choices=["lines", "chessboard", "dots", "auto"], default="lines",
                    help="the target photographed (default lines, the paper's); auto: each is tried and the one "
@@ -716,6 +738,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "boards running off the photo); dots COLSxROWS (optional: lets cv2.findCirclesGrid label a "
                         "whole symmetric grid)")
     c.add_argument("--spacing", type=float, help="ideal grid spacing in px (default: the photo's, near its centre)")
+    c.add_argument("--frames", type=int, default=20, metavar="N",
+                   help="a video IMAGE (.mp4, .mov, .mkv, ...): fit at most N of its frames (default 20), picked "
+                        "for where the grid lies and how it is turned among about 150 searched")
+    c.add_argument("--quiet", action="store_true", help="a video: no progress display")
     c.add_argument("--pitch", type=_pitch_arg, metavar="LENGTH",
                    help="the grid's spacing on the plane, e.g. 5mm (units: um, mm, cm, m, in): the file then "
                         "measures the plane (compcal measure, info's scale)")
