@@ -189,6 +189,10 @@ def plan_jobs(inputs, outdir, calibration_path=None, overwrite=False, resume=Fal
             ignored += n_ign
             pairs += [(f, os.path.join(outdir, os.path.relpath(f, item))) for f in files]
         elif os.path.isfile(item):
+            from .video_views import is_video
+
+            if is_video(item):
+                raise PlanError(f"{item}: is a video; compcal video corrects it (compcal correct takes images)")
             if _inside(outdir, os.path.dirname(os.path.abspath(item))) and not inside_ok:
                 raise PlanError(f"{outdir}: the output folder is the folder of the input {item}; "
                                 "choose another or pass --inside-input")

@@ -193,9 +193,9 @@ def compare_calibrations(a: Calibration, b: Calibration, what: str = "all", fit:
     try:
         from .uncertainty import position_covariance
 
-        s = position_covariance(a, pts, what) + position_covariance(b, q, what)
-        d = a_at - b_at
-        with np.errstate(all="ignore"):
+        with np.errstate(all="ignore"):  # NaN where a sample has no image
+            s = position_covariance(a, pts, what) + position_covariance(b, q, what)
+            d = a_at - b_at
             det = s[:, 0, 0] * s[:, 1, 1] - s[:, 0, 1] ** 2
             m2 = (d[:, 0] ** 2 * s[:, 1, 1] - 2 * d[:, 0] * d[:, 1] * s[:, 0, 1] + d[:, 1] ** 2 * s[:, 0, 0]) / det
         noise = np.where(ok & (det > 0), np.sqrt(np.maximum(m2, 0.0)), np.nan)

@@ -269,6 +269,9 @@ def test_plan_rejects_collisions_and_missing_inputs(tmp_path):
     assert [os.path.basename(j.dst) for j in jobs] == ["same.png"]
     with pytest.raises(PlanError, match="no such file or folder"):
         plan_jobs([tmp_path / "nope"], tmp_path / "out")
+    (tmp_path / "clip.mp4").write_bytes(b"\0" * 16)
+    with pytest.raises(PlanError, match="clip.mp4: is a video; compcal video corrects it"):
+        plan_jobs([tmp_path / "clip.mp4"], tmp_path / "out")
     (tmp_path / "empty").mkdir()
     with pytest.raises(PlanError, match="no image files"):
         plan_jobs([tmp_path / "empty"], tmp_path / "out")
