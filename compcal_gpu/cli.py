@@ -924,7 +924,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Read a cv2.calibrateCamera result (camera matrix K and distortion k1, k2, p1, "
                                    "p2[, k3]) from an OpenCV FileStorage file (YAML, XML or JSON; keys "
                                    "camera_matrix / distortion_coefficients, cameraMatrix / distCoeffs, K / D, or "
-                                   "a stereo file's M1 / D1) and write the calibration that corrects like "
+                                   "a stereo file's M1 / D1; or mrcal's .cameramodel of an OpenCV lens model) and "
+                                   "write the calibration that corrects like "
                                    "cv2.undistort, measured against OpenCV's own map over the frame; then "
                                    "correct, video and maps take it. Not for cv2.fisheye calibrations (another "
                                    "model).")
@@ -945,7 +946,8 @@ def build_parser() -> argparse.ArgumentParser:
     x = sub.add_parser("export-opencv", help="write a calibration's lens part as OpenCV's camera matrix and "
                        "distortion", description="Write CALIB.json's lens part as OpenCV's camera (camera_matrix "
                        "with the principal point at the lens centre, distortion_coefficients k1, k2, p1, p2, k3, "
-                       "image_width, image_height) in a FileStorage file (.yml, .xml or .json), for tools built "
+                       "image_width, image_height) in a FileStorage file (.yml, .xml or .json; .cameramodel: "
+                       "mrcal's LENSMODEL_OPENCV5), for tools built "
                        "on OpenCV: cv2.undistort with it equals compcal correct --what lens. The planar part (a "
                        "perspective) has no counterpart there.")
     x.add_argument("calibration", metavar="CALIB.json")

@@ -165,7 +165,8 @@ def read_opencv_file(path, camera=None):
     """``(K (3, 3), D, (width, height) or None)`` from an OpenCV FileStorage file (YAML, XML or
     JSON, as ``cv2.FileStorage`` writes them): the first pair of :data:`FILE_KEYS` present
     (``camera`` 1 or 2 picks a stereo file's M1/D1 or M2/D2), the size from ``image_width``,
-    ``image_height`` where present.
+    ``image_height`` where present; or from mrcal's ``.cameramodel`` of an OpenCV lens model
+    (:func:`compcal_gpu.mrcal_model.read_cameramodel`).
 
     Raises:
         ValueError: the file cannot be read or holds no camera matrix and distortion; the message
@@ -176,6 +177,18 @@ def read_opencv_file(path, camera=None):
     path = str(path)
     if not os.path.isfile(path):
         raise ValueError(f"{path}: no such file")
+    if path.lower().endswith(".cameramodel"):  # mrcal's file of an OpenCV lens model
+        from .mrcal_model import read_cameramodel
+
+        if camera is not None:
+            raise ValueError(f"{path}: an mrcal camera model holds one camera; --camera is for OpenCV's stereo files")
+        k, d, size = read_cameramodel(path)
+        try:
+            _matrix(k, "intrinsics")
+            _distortion(d)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
+        return k, d, size
     try:
         fs = cv2.FileStorage(path, cv2.FILE_STORAGE_READ)
         opened = fs.isOpened()
@@ -248,14 +261,19 @@ def to_opencv(cal: Calibration, focal=None):
 def write_opencv_file(path, camera_matrix, dist_coeffs, size) -> None:
     """Write ``camera_matrix``, ``distortion_coefficients``, ``image_width`` and ``image_height``
     as an OpenCV FileStorage file (YAML, XML or JSON by the extension of ``path``: what
-    :func:`read_opencv_file` and ``cv2.FileStorage`` read), atomically."""
+    :func:`read_opencv_file` and ``cv2.FileStorage`` read), or as mrcal's ``.cameramodel``
+    (:func:`compcal_gpu.mrcal_model.write_cameramodel`), atomically."""
     import cv2
 
     from ._io import atomic_output
 
     ext = os.path.splitext(str(path))[1].lower()
+    if ext == ".cameramodel":
+        from .mrcal_model import write_cameramodel
+
+        return write_cameramodel(path, camera_matrix, dist_coeffs, size)
     if ext not in (".yml", ".yaml", ".xml", ".json"):
-        raise ValueError(f"{path}: an OpenCV file must end .yml, .yaml, .xml or .json")
+        raise ValueError(f"{path}: an OpenCV file must end .yml, .yaml, .xml, .json (or mrcal's .cameramodel)")
     with atomic_output(path) as tmp:
         fs = cv2.FileStorage(tmp, cv2.FILE_STORAGE_WRITE)
         try:

@@ -261,3 +261,60 @@ def test_export_opencv_command(tmp_path, capsys):
         err = capsys.readouterr().err
         assert msg in err and err.count("\n") == 1, err
         assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+MRCAL_TEXT = """# generated on 2026-12-18 with mrcal-calibrate-cameras (hand-written here in its layout)
+{
+    'lensmodel':  'LENSMODEL_OPENCV8',
+    # intrinsics are fx,fy,cx,cy,distortion0,distortion1,....
+    'intrinsics': [ 535.9, 535.9, 342.3, 235.6, -0.2664, -0.0386, 0.00178, -0.00028, 0.2384, 0.0, 0.0, 0.0,],
+    'extrinsics': [ 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,],
+    'imagersize': [ 640, 480 ],
+    'optimization_inputs': b'AAAA',
+}
+"""
+
+
+def test_mrcal_cameramodel_import_and_export(tmp_path, capsys):
+    # mrcal's LENSMODEL_OPENCV8 is OpenCV's formula: the import corrects like OpenCV's own map of the
+    # same K and D, and an export to .cameramodel reads back as that camera
+    src = tmp_path / "cam.cameramodel"
+    src.write_text(MRCAL_TEXT)
+    out = tmp_path / "cam.json"
+    assert main(["import-opencv", str(src), "-o", str(out)]) == 0
+    assert "projective+k2+k3+p" in capsys.readouterr().out
+    k = np.array([[535.9, 0, 342.3], [0, 535.9, 235.6], [0, 0, 1.0]])
+    d = np.array([-0.2664, -0.0386, 0.00178, -0.00028, 0.2384])
+    cal = cc.Calibration.load(out)
+    assert ours_against_maps(cal, *opencv_maps(k, d, k, (640, 480)))[0] < 1e-3
+    back = tmp_path / "back.cameramodel"
+    assert main(["export-opencv", str(out), "-o", str(back)]) == 0
+    capsys.readouterr()
+    import ast
+
+    m = ast.literal_eval(back.read_text())
+    assert m["lensmodel"] == "LENSMODEL_OPENCV5" and m["imagersize"] == [640, 480]
+    np.testing.assert_allclose(m["intrinsics"], [535.9, 535.9, 342.3, 235.6, *d], rtol=1e-9, atol=1e-12)
+    k2, d2, size = read_opencv_file(back)
+    np.testing.assert_allclose(k2, k, rtol=1e-9)
+    np.testing.assert_allclose(d2, d, atol=1e-12)
+    assert size == (640, 480)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("{'lensmodel': 'LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=16_Ny=12_fov_x_deg=100', 'intrinsics': [1, 2],"
+     " 'imagersize': [640, 480]}", "is not one of OpenCV's"),
+    ("{'lensmodel': 'LENSMODEL_OPENCV4', 'intrinsics': [500, 500, 320], 'imagersize': [640, 480]}",
+     "needs 8 finite intrinsics, got 3"),
+    ("{'lensmodel': 'LENSMODEL_OPENCV8', 'intrinsics': [500, 500, 320, 240, -0.2, 0, 0, 0, 0, 0.1, 0, 0],"
+     " 'imagersize': [640, 480]}", "rational, thin prism or tilt"),
+    ("__import__('os').system('true')", "not an mrcal .cameramodel file"),
+    ("[1, 2, 3]", "not a dict"),
+])
+def test_mrcal_cameramodel_refusals(tmp_path, capsys, text, message):
+    src = tmp_path / "bad.cameramodel"
+    src.write_text(text)
+    assert main(["import-opencv", str(src), "-o", str(tmp_path / "c.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(src) in err and message in err
+    assert not (tmp_path / "c.json").exists()
