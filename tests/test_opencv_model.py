@@ -252,7 +252,7 @@ def test_export_opencv_command(tmp_path, capsys):
     # refusals: one line, exit 2, nothing written
     paper = cc.Calibration("paper", cc.get_model("paper").pack(cc.PAPER_TRUE), (320, 240))
     paper.save(tmp_path / "paper.json")
-    for args, msg in (([str(src), "-o", str(tmp_path / "c.txt")], "an OpenCV file must end .yml, .yaml, .xml or .json"),
+    for args, msg in (([str(src), "-o", str(tmp_path / "c.txt")], "an OpenCV file must end .yml, .yaml, .xml, .json (or mrcal"),
                       ([str(src), "-o", str(tmp_path / "c.yml"), "--focal", "-3"], "focal must be a positive number"),
                       ([str(tmp_path / "paper.json"), "-o", str(tmp_path / "c.yml")], "is not OpenCV's camera"),
                       ([str(src), "-o", str(tmp_path / "cam.yml")], "exists already; pass --overwrite")):
