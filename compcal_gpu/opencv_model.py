@@ -164,7 +164,8 @@ def from_opencv(camera_matrix, dist_coeffs, size, new_camera_matrix=None, tolera
 def read_opencv_file(path, camera=None):
     """``(K (3, 3), D, (width, height) or None)`` from an OpenCV FileStorage file (YAML, XML or
     JSON, as ``cv2.FileStorage`` writes them): the first pair of :data:`FILE_KEYS` present
-    (``camera`` 1 or 2 picks a stereo file's M1/D1 or M2/D2), the size from ``image_width``,
+    (``camera`` 1 or 2 picks a stereo file's M1/D1 or M2/D2; ROS camera_info's ``rows``, ``cols``,
+    ``data`` matrices too), the size from ``image_width``,
     ``image_height`` where present; or from mrcal's ``.cameramodel`` of an OpenCV lens model
     (:func:`compcal_gpu.mrcal_model.read_cameramodel`).
 
@@ -208,9 +209,13 @@ def read_opencv_file(path, camera=None):
         else:
             names = " / ".join(f"{a} + {b}" for a, b in keys)
             raise ValueError(f"{path}: no camera matrix and distortion in it (looked for {names})")
-        kmat, dist = m.mat(), d.mat()
+        kmat, dist = _node_matrix(m), _node_matrix(d)
         if kmat is None or dist is None:
             raise ValueError(f"{path}: {km} or {kd} is not a matrix")
+        model = fs.getNode("distortion_model")  # ROS's camera_info: plumb_bob, rational_polynomial, equidistant
+        if not model.empty() and model.isString() and model.string() not in ("plumb_bob", "rational_polynomial"):
+            raise ValueError(f"{path}: distortion_model {model.string()!r} is not OpenCV's pinhole lens "
+                             "(plumb_bob or rational_polynomial); a fisheye (equidistant) camera is another model")
         wn, hn = fs.getNode("image_width"), fs.getNode("image_height")
         size = (int(wn.real()), int(hn.real())) if not wn.empty() and not hn.empty() else None
     finally:
@@ -221,6 +226,29 @@ def read_opencv_file(path, camera=None):
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
     return np.asarray(kmat, dtype=np.float64), np.asarray(dist, dtype=np.float64).ravel(), size
+
+
+def _node_matrix(node):
+    """A FileStorage node as a float64 array: OpenCV's ``!!opencv-matrix``, ROS camera_info's map
+    of ``rows``, ``cols`` and ``data``, or a plain sequence of numbers; None where it is none."""
+    import cv2
+
+    if node.isMap() and not node.getNode("data").empty():
+        data, rows, cols = node.getNode("data"), node.getNode("rows"), node.getNode("cols")
+        if not data.isSeq() or not all(data.at(i).isReal() or data.at(i).isInt() for i in range(data.size())):
+            return None
+        values = np.array([data.at(i).real() for i in range(data.size())], dtype=np.float64)
+        if not rows.empty() and not cols.empty() and int(rows.real()) * int(cols.real()) == values.size:
+            return values.reshape(int(rows.real()), int(cols.real()))
+        return values
+    if node.isSeq():
+        if not all(node.at(i).isReal() or node.at(i).isInt() for i in range(node.size())):
+            return None
+        return np.array([node.at(i).real() for i in range(node.size())], dtype=np.float64)
+    try:
+        return node.mat()
+    except (cv2.error, SystemError):
+        return None
 
 
 def known_focal(cal: Calibration):

@@ -318,3 +318,43 @@ def test_mrcal_cameramodel_refusals(tmp_path, capsys, text, message):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(src) in err and message in err
     assert not (tmp_path / "c.json").exists()
+
+
+ROS_TEXT = """image_width: 640
+image_height: 480
+camera_name: narrow_stereo
+camera_matrix:
+  rows: 3
+  cols: 3
+  data: [535.9, 0, 342.3, 0, 535.9, 235.6, 0, 0, 1]
+distortion_model: plumb_bob
+distortion_coefficients:
+  rows: 1
+  cols: 5
+  data: [-0.2664, -0.0386, 0.00178, -0.00028, 0.2384]
+rectification_matrix:
+  rows: 3
+  cols: 3
+  data: [1, 0, 0, 0, 1, 0, 0, 0, 1]
+"""
+
+
+def test_ros_camera_info_import(tmp_path, capsys):
+    # ROS's camera_info YAML (camera_calibration_parsers' layout): matrices as rows, cols, data
+    src = tmp_path / "cam.yaml"
+    src.write_text(ROS_TEXT)
+    out = tmp_path / "cam.json"
+    assert main(["import-opencv", str(src), "-o", str(out)]) == 0
+    capsys.readouterr()
+    k = np.array([[535.9, 0, 342.3], [0, 535.9, 235.6], [0, 0, 1.0]])
+    d = np.array([-0.2664, -0.0386, 0.00178, -0.00028, 0.2384])
+    assert ours_against_maps(cc.Calibration.load(out), *opencv_maps(k, d, k, (640, 480)))[0] < 1e-3
+    for text, message in ((ROS_TEXT.replace("plumb_bob", "equidistant"), "a fisheye (equidistant) camera"),
+                          (ROS_TEXT.replace("data: [535.9, 0, 342.3, 0, 535.9, 235.6, 0, 0, 1]", "data: [a, b]"),
+                           "is not a matrix"),
+                          ("camera_matrix: 3\ndistortion_coefficients: x\n", "is not a matrix")):
+        src.write_text(text)
+        assert main(["import-opencv", str(src), "-o", str(tmp_path / "x.json")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and str(src) in err and message in err, err
+    assert not (tmp_path / "x.json").exists()
