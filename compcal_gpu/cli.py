@@ -457,6 +457,8 @@ def _cmd_export_opencv(args) -> int:
 
     _file_arg(args.output, "OpenCV camera")
     _new_file(args.output, args.overwrite)
+    if args.ros and not args.output.lower().endswith((".yaml", ".yml")):
+        raise ValueError(f"{args.output}: --ros writes YAML; name it .yaml")
     cal = Calibration.load(args.calibration)
     size = args.size or cal.size
     try:
@@ -464,7 +466,12 @@ def _cmd_export_opencv(args) -> int:
     except ValueError as exc:
         raise ValueError(f"{args.calibration}: {exc}") from None
     _parent(args.output)
-    write_opencv_file(args.output, k, d, size)
+    if args.ros:
+        from .opencv_model import write_ros_file
+
+        write_ros_file(args.output, k, d, size)
+    else:
+        write_opencv_file(args.output, k, d, size)
     whence = "--focal" if args.focal else {
         "rigid": "--planes rigid's focal length", "opencv": "the imported camera's focal length",
         None: "the frame's half diagonal, an arbitrary focal length: the undistortion does not depend on it"}[
@@ -957,6 +964,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "depend on)")
     x.add_argument("--size", type=_size_arg, help="image_width x image_height to record (default: the "
                    "calibration's)")
+    x.add_argument("--ros", action="store_true", help="write ROS's camera_info YAML (camera_calibration_parsers' "
+                   "layout) instead of OpenCV's FileStorage YAML")
     x.add_argument("--overwrite", action="store_true", help="replace an existing file")
     x.set_defaults(func=_cmd_export_opencv)
 

@@ -286,6 +286,28 @@ def to_opencv(cal: Calibration, focal=None):
     return kmat, np.array([k * focal ** 2, k2 * focal ** 4, p1 * focal, p2 * focal, k3 * focal ** 6])
 
 
+def write_ros_file(path, camera_matrix, dist_coeffs, size, name="compcal") -> None:
+    """Write OpenCV's camera as ROS's camera_info YAML (camera_calibration_parsers' layout:
+    ``camera_matrix``, ``distortion_model: plumb_bob``, ``distortion_coefficients``,
+    ``rectification_matrix`` (identity) and ``projection_matrix`` ``[K | 0]``, each as ``rows``,
+    ``cols``, ``data``), atomically."""
+    from ._io import atomic_write_bytes
+
+    k = np.asarray(camera_matrix, dtype=np.float64)
+    d = np.asarray(dist_coeffs, dtype=np.float64).ravel()
+    p = np.hstack([k, np.zeros((3, 1))])
+
+    def block(key, m):
+        m = np.atleast_2d(m)
+        return (f"{key}:\n  rows: {m.shape[0]}\n  cols: {m.shape[1]}\n  data: ["
+                + ", ".join(repr(float(v)) for v in m.ravel()) + "]\n")
+
+    text = (f"image_width: {int(size[0])}\nimage_height: {int(size[1])}\ncamera_name: {name}\n"
+            + block("camera_matrix", k) + "distortion_model: plumb_bob\n" + block("distortion_coefficients", d)
+            + block("rectification_matrix", np.eye(3)) + block("projection_matrix", p))
+    atomic_write_bytes(os.fspath(path), text.encode("utf-8"))
+
+
 def write_opencv_file(path, camera_matrix, dist_coeffs, size) -> None:
     """Write ``camera_matrix``, ``distortion_coefficients``, ``image_width`` and ``image_height``
     as an OpenCV FileStorage file (YAML, XML or JSON by the extension of ``path``: what

@@ -358,3 +358,15 @@ def test_ros_camera_info_import(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and str(src) in err and message in err, err
     assert not (tmp_path / "x.json").exists()
+    # and back out as ROS's layout, read again (by OpenCV's FileStorage) as the same camera
+    back = tmp_path / "back.yaml"
+    assert main(["export-opencv", str(out), "-o", str(back), "--ros"]) == 0
+    text = back.read_text()
+    assert "distortion_model: plumb_bob" in text and "projection_matrix:\n  rows: 3\n  cols: 4" in text
+    k2, d2, size = read_opencv_file(back)
+    np.testing.assert_allclose(k2, k, rtol=1e-9)
+    np.testing.assert_allclose(d2, d, atol=1e-12)
+    assert size == (640, 480)
+    capsys.readouterr()
+    assert main(["export-opencv", str(out), "-o", str(tmp_path / "r.xml"), "--ros"]) == 2
+    assert "--ros writes YAML" in capsys.readouterr().err and not (tmp_path / "r.xml").exists()
