@@ -93,6 +93,11 @@ def calibrate_video(path, target="chessboard", grid=None, spacing=None, model="p
     from .calibration import file_sha256
     from .detect import DetectionError, detect
 
+    from .detect import TARGETS
+
+    if target not in TARGETS:
+        raise ValueError(f"target must be one of {', '.join(TARGETS)} for a video (not {target!r}: name the grid "
+                         "it shows)")
     for name, v, least in (("max_frames", max_frames, 2), ("max_detect", max_detect, 2)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
             raise ValueError(f"{name} must be an integer of at least {least}, got {v!r}")

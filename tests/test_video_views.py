@@ -109,3 +109,5 @@ def test_video_refusals(tmp_path, capsys):
     assert not out.exists()
     with pytest.raises(ValueError, match="max_detect must be an integer of at least 2, got 0"):
         calibrate_video(blank, max_detect=0)
+    assert main(["calibrate", str(blank), "--target", "auto", "-o", str(out)]) == 2
+    assert "for a video (not 'auto'" in capsys.readouterr().err
