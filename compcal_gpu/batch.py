@@ -139,7 +139,9 @@ class BatchSummary:
         return json.dumps(d, indent=2)
 
 
-def _walk_images(folder, exclude):
+def walk_images(folder, exclude=()):
+    """(image files under ``folder``, recursively and sorted, hidden ones and folders in
+    ``exclude`` (real paths) skipped; the number of other files)."""
     exts = image_extensions()
     found, ignored = [], 0
     for root, dirs, files in os.walk(folder):
@@ -185,7 +187,7 @@ def plan_jobs(inputs, outdir, calibration_path=None, overwrite=False, resume=Fal
             if _inside(outdir, item) and not inside_ok:
                 raise PlanError(f"{outdir}: the output folder is inside the input folder {item}; "
                                 "choose another or pass --inside-input")
-            files, n_ign = _walk_images(item, {os.path.realpath(outdir)})
+            files, n_ign = walk_images(item, {os.path.realpath(outdir)})
             ignored += n_ign
             pairs += [(f, os.path.join(outdir, os.path.relpath(f, item))) for f in files]
         elif os.path.isfile(item):

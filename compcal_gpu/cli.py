@@ -173,6 +173,16 @@ def _cmd_calibrate(args) -> int:
     _folder_arg(args.report)
     from .video_views import calibrate_video, is_video
 
+    if any(os.path.isdir(p) for p in args.image):  # a folder: its photos, in name order
+        from .batch import walk_images
+
+        photos = []
+        for p in args.image:
+            found = walk_images(p)[0] if os.path.isdir(p) else [p]
+            if not found:
+                raise ValueError(f"{p}: a folder with no image files")
+            photos += found
+        args.image = photos
     name = ", ".join(args.image)
     video = len(args.image) == 1 and is_video(args.image[0])
     if len(args.image) == 1 and args.planes != "same" and not video:
@@ -733,7 +743,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Detect a line grid, chessboard or dot grid in IMAGE, fit the model and write "
                                    "the calibration file. Several IMAGEs: photos of one grid moved about on the "
                                    "plane a fixed camera looks at, fitted together (the first photo's grid sets "
-                                   "the ideal frame). One video IMAGE: its frames, as several photos (--frames). "
+                                   "the ideal frame). A folder: its photos in name order. One video IMAGE: its frames, "
+                                   "as several photos (--frames). "
                                    "Exit 2 with a one-line reason when no grid is found.")
     c.add_argument("image", nargs="+", metavar="IMAGE")
     c.add_argument("--target", choices=["lines", "chessboard", "dots", "auto"], default="lines",

@@ -579,6 +579,15 @@ def test_synth_tilted_photos_give_back_their_camera(tmp_path, capsys):
     co = json.loads(cal.read_text())["coefficients"]
     assert fit["focal_px"] == pytest.approx(700.0, rel=0.01)
     assert np.hypot(co["xc"] - truth["xc"], co["yc"] - truth["yc"]) < 3.0
+    # the folder of the photos (its truth files are no images) gives the same calibration
+    by_folder = tmp_path / "folder.json"
+    assert main(["calibrate", str(tmp_path), "--target", "chessboard", "--planes", "rigid", "--model",
+                 "projective+k2", "-o", str(by_folder)]) == 0
+    assert json.loads(by_folder.read_text())["fit"]["focal_px"] == pytest.approx(fit["focal_px"], rel=1e-9)
+    (tmp_path / "empty").mkdir()
+    capsys.readouterr()
+    assert main(["calibrate", str(tmp_path / "empty"), "-o", str(tmp_path / "e.json")]) == 2
+    assert "a folder with no image files" in capsys.readouterr().err
     capsys.readouterr()
     for bad, msg in (("--tilt=1", "--tilt must be RX,RY[,RZ] in degrees"), ("--tilt=85,0", "below 80")):
         assert main(["synth", str(tmp_path / "x.png"), bad]) == 2
