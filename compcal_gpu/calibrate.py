@@ -176,7 +176,7 @@ def calibrate_image(path, target="lines", grid=None, spacing=None, model="projec
 
 
 def calibrate_images(paths, target="lines", grid=None, spacing=None, model="projective",
-                     planes="same") -> CalibrationRun:
+                     planes="same", skipped=None) -> CalibrationRun:
     """One calibration from several photos of the same grid moved about on the plane the camera
     looks at (:mod:`compcal_gpu.views`): each photo detected (``target`` as for
     :func:`calibrate_image`, ``"auto"`` choosing per photo), the ideal frame the first photo's
@@ -189,7 +189,9 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
     as ``"each"`` with every photo's planar part ``K [r1 r2 t]`` of one pinhole camera
     (:mod:`compcal_gpu.rigid`; ``fit["focal_px"]`` its focal length). The calibration's
     ``fit["views"]`` lists each photo (name, sha256, points, rms, and its ``pose`` or ``planar``)
-    and ``fit["planes"]`` the mode.
+    and ``fit["planes"]`` the mode. ``skipped``: a list; where given, a photo that is unreadable,
+    shows no grid or is of another size than the first good one is left out and ``(path,
+    reason)`` appended to it, instead of raising (at least two photos must remain).
 
     Raises:
         ValueError (DetectionError included): fewer than two photos, a photo unreadable or without
@@ -201,21 +203,32 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
     if len(paths) < 2:
         raise ValueError(f"paths must name at least two photos, got {len(paths)}")
     _check_view_model(model)
-    dets = []
+    dets, used = [], []
     for p in paths:
-        det = calibrate_image(p, target, grid, spacing).detection if target == "auto" else None
-        if det is None:
-            img = read_image(p)
-            try:
-                det = detect(img, target, grid=grid)
-            except ValueError as exc:
-                raise type(exc)(f"{p}: {exc}") from None
-        if dets and det.image_size != dets[0].image_size:
-            raise ValueError(f"{p}: {det.image_size[0]}x{det.image_size[1]}, but {paths[0]} is "
-                             f"{dets[0].image_size[0]}x{dets[0].image_size[1]}: the photos must come from one camera")
+        try:
+            det = calibrate_image(p, target, grid, spacing).detection if target == "auto" else None
+            if det is None:
+                img = read_image(p)
+                try:
+                    det = detect(img, target, grid=grid)
+                except ValueError as exc:
+                    raise type(exc)(f"{p}: {exc}") from None
+            if dets and det.image_size != dets[0].image_size:
+                raise ValueError(f"{p}: {det.image_size[0]}x{det.image_size[1]}, but {used[0]} is "
+                                 f"{dets[0].image_size[0]}x{dets[0].image_size[1]}: the photos must come from one "
+                                 "camera")
+        except ValueError as exc:
+            if skipped is None:
+                raise
+            skipped.append((str(p), str(exc)))
+            continue
         dets.append(det)
-    return calibrate_views(dets, [str(p) for p in paths], [file_sha256(p) for p in paths], spacing, model, planes,
-                           source_path=paths[0])
+        used.append(p)
+    if len(used) < 2:
+        raise ValueError(f"{len(used)} of {len(paths)} photos could be used ({'; '.join(r for _, r in skipped)}); "
+                         "at least two are needed")
+    return calibrate_views(dets, [str(p) for p in used], [file_sha256(p) for p in used], spacing, model, planes,
+                           source_path=used[0])
 
 
 def _check_view_model(model) -> None:

@@ -188,7 +188,7 @@ def _cmd_calibrate(args) -> int:
     if len(args.image) == 1 and args.planes != "same" and not video:
         print(f"compcal: warning: --planes {args.planes} is for several photos; {args.image[0]} is fitted alone",
               file=sys.stderr)
-    preview = None
+    preview, skipped = None, []
     if video and args.frames < 2:
         raise ValueError(f"--frames must be at least 2, got {args.frames}")
     if video:  # frames of a clip
@@ -206,8 +206,10 @@ def _cmd_calibrate(args) -> int:
         finally:
             if "bar" in shown:
                 shown["bar"].close()
-    elif len(args.image) > 1:
-        run = calibrate_images(args.image, args.target, args.grid, args.spacing, args.model, args.planes)
+    elif len(args.image) > 1:  # a photo that fails is left out (named), the rest fitted: exit 1
+        run = calibrate_images(args.image, args.target, args.grid, args.spacing, args.model, args.planes, skipped)
+        for _, why in skipped:
+            print(f"compcal: warning: left out: {why}", file=sys.stderr)
     else:
         run = calibrate_image(args.image[0], args.target, args.grid, args.spacing, args.model)
     if args.pitch:
@@ -245,8 +247,13 @@ def _cmd_calibrate(args) -> int:
     if args.report:
         from .calibrate import read_image
 
-        paths = write_report(run, preview if video else read_image(args.image[0]), args.report, device=args.device)
+        first = run.views[0][0] if run.views else args.image[0]  # (the first photo fitted)
+        paths = write_report(run, preview if video else read_image(first), args.report, device=args.device)
         print(f"report: {', '.join(paths)}")
+    if skipped:
+        print(f"{len(skipped)} of {len(args.image)} photos left out (named above); the calibration is of the other "
+              f"{len(args.image) - len(skipped)}", file=sys.stderr)
+        return EXIT_PARTIAL
     return EXIT_OK
 
 

@@ -593,3 +593,36 @@ def test_synth_tilted_photos_give_back_their_camera(tmp_path, capsys):
         assert main(["synth", str(tmp_path / "x.png"), bad]) == 2
         assert msg in capsys.readouterr().err
     assert not (tmp_path / "x.png").exists()
+
+
+def test_calibrate_leaves_out_photos_that_fail_and_exits_1(tmp_path, capsys):
+    # several photos: one that is no image and one without a grid are named and left out, the rest
+    # fitted and written, exit 1 (some inputs failed); with fewer than two left, nothing is written
+    import json
+
+    import cv2
+
+    from compcal_gpu.cli import main
+
+    good = []
+    for i, tilt in enumerate(("0,0", "20,0", "0,-20")):
+        out = tmp_path / f"t{i}.png"
+        assert main(["synth", str(out), "--target", "chessboard", "--size", "480x360", f"--tilt={tilt}",
+                     "--focal", "500", "--spacing", "24", "--cells", "5"]) == 0
+        good.append(str(out))
+    junk, blank = tmp_path / "junk.png", tmp_path / "blank.png"
+    junk.write_bytes(b"not an image")
+    cv2.imwrite(str(blank), np.full((360, 480), 200, np.uint8))
+    cal = tmp_path / "c.json"
+    capsys.readouterr()
+    assert main(["calibrate", str(junk), good[0], str(blank), good[1], good[2], "--target", "chessboard",
+                 "--planes", "each", "-o", str(cal), "--report", str(tmp_path / "rep")]) == 1
+    err = capsys.readouterr().err
+    assert f"left out: {junk}" in err and f"left out: {blank}" in err and "2 of 5 photos left out" in err
+    views = json.loads(cal.read_text())["fit"]["views"]
+    assert [v["name"] for v in views] == ["t0.png", "t1.png", "t2.png"]
+    assert (tmp_path / "rep" / "coverage.png").exists()
+    cal2 = tmp_path / "c2.json"
+    assert main(["calibrate", str(junk), good[0], str(blank), "--target", "chessboard", "--planes", "each",
+                 "-o", str(cal2)]) == 2
+    assert "1 of 3 photos could be used" in capsys.readouterr().err and not cal2.exists()
