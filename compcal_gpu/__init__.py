@@ -3,7 +3,8 @@ target, and correct images and videos with it on the GPU (Han & Kim 2001, fixed 
 from .calibration import Calibration, CalibrationError
 from . import geometry
 from .detect import Detection, DetectionError, detect
-from .calibrate import CalibrationRun, calibrate_detection, calibrate_image, calibrate_images
+from .calibrate import CalibrationRun, calibrate_detection, calibrate_image, calibrate_images, calibrate_views
+from .video_views import calibrate_video
 from .correct import Corrector, Yuv420Corrector, correct, correct_yuv420
 from .fitting import FitResult, StageResult, fit
 from .batch import BatchOptions, BatchSummary, correct_files, plan_jobs
@@ -23,7 +24,7 @@ __all__ = [
     "BatchOptions", "BatchSummary", "DevicePool", "ImageError", "VideoError", "VideoOptions", "VideoSummary",
     "correct_batches", "correct_files", "correct_video", "plan_jobs", "read_image", "resolve_devices",
     "write_image", "Calibration", "CalibrationError", "CalibrationRun", "calibrate_detection",
-    "calibrate_image", "calibrate_images", "Corrector", "Detection", "DetectionError", "FitResult", "Yuv420Corrector", "MODELS",
+    "calibrate_image", "calibrate_images", "calibrate_video", "calibrate_views", "Corrector", "Detection", "DetectionError", "FitResult", "Yuv420Corrector", "MODELS",
     "Model", "PAPER_START", "PAPER_TRUE", "SLOT_ORDER", "StageResult", "correct", "correct_yuv420", "detect",
     "ffmpeg_maps", "fit", "geometry", "get_model", "grid_points", "paper_case", "random_case", "remap_maps", "stmap",
     "write_ffmpeg_maps", "write_opencv_maps", "write_stmap", "UncertaintyMap", "position_covariance", "position_sigma",
