@@ -244,11 +244,19 @@ def calibrate_views(dets, names, hashes, spacing=None, model="projective", plane
     size, ``names`` and ``hashes`` (M) what ``fit["views"]`` records of each (a file's name and
     sha256, or a video's frame), ``source_path`` the file the calibration names as its source.
 
-    Raises ``ValueError``: a bad model, or no fit."""
+    Raises ``ValueError``: fewer than two detections, detections of photos of other sizes, lists of
+    other lengths, a bad model, or no fit."""
     from .views import fit_views, place, with_planar
 
     _check_view_model(model)
     paths = list(names)
+    if len(dets) < 2 or not len(dets) == len(paths) == len(hashes):
+        raise ValueError(f"dets, names and hashes must be lists of one length of at least 2, got {len(dets)}, "
+                         f"{len(paths)} and {len(hashes)}")
+    sizes = sorted({tuple(d.image_size) for d in dets})
+    if len(sizes) > 1:
+        raise ValueError(f"the detections are of photos of several sizes ({', '.join(f'{a}x{b}' for a, b in sizes)}): "
+                         "the photos must come from one camera")
     w, h = dets[0].image_size
     s = float(spacing) if spacing is not None else _local_spacing(dets[0])
     if not (np.isfinite(s) and s > 0):

@@ -111,3 +111,19 @@ def test_video_refusals(tmp_path, capsys):
         calibrate_video(blank, max_detect=0)
     assert main(["calibrate", str(blank), "--target", "auto", "-o", str(out)]) == 2
     assert "for a video (not 'auto'" in capsys.readouterr().err
+
+
+def test_calibrate_views_refusals(clip):
+    from dataclasses import replace
+
+    from compcal_gpu.calibrate import calibrate_views
+    from compcal_gpu.detect import detect
+    from compcal_gpu.video_views import _frame
+
+    a, b = (detect(_frame(clip, n), "chessboard") for n in (0, 4))
+    with pytest.raises(ValueError, match="one length of at least 2, got 1, 1 and 1"):
+        calibrate_views([a], ["a"], ["h"])
+    with pytest.raises(ValueError, match="several sizes"):
+        calibrate_views([a, replace(b, image_size=(640, 480))], ["a", "b"], ["h", "h"])
+    with pytest.raises(ValueError, match="model must be one of"):
+        calibrate_views([a, b], ["a", "b"], ["h", "h"], model="paper")
