@@ -231,6 +231,20 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
                            source_path=used[0])
 
 
+def grid_tilt(planar, focal, centre) -> float:
+    """The angle (degrees) between a grid's plane and the image plane of a pinhole camera (focal
+    length ``focal`` px, principal point ``centre``) whose planar part (8,) ``planar`` images it:
+    the plane's normal against the camera's axis (:func:`~compcal_gpu.rigid.pose_from_homography`)."""
+    import cv2
+
+    from .homography import params_to_homography
+    from .rigid import pose_from_homography
+
+    rvec, _ = pose_from_homography(params_to_homography(planar), float(focal), centre)
+    r = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))[0]
+    return float(np.degrees(np.arccos(min(1.0, abs(r[2, 2])))))
+
+
 def _check_view_model(model) -> None:
     from .views import VIEW_MODELS
 
@@ -291,9 +305,13 @@ def calibrate_views(dets, names, hashes, spacing=None, model="projective", plane
     cal.fit["planes"] = planes
     if vf.focal is not None:
         cal.fit["focal_px"] = vf.focal
+        cal.fit["focal_stderr_px"] = vf.focal_stderr
     cal.fit["views"] = [{"name": os.path.basename(str(p)), "sha256": hx, "n_points": int(n),
                          "rms": float(e), key: [float(v) for v in po]}
                         for p, hx, n, e, po in zip(paths, hashes, vf.view_points, vf.view_rms, vf.poses)]
+    if vf.focal is not None:  # each grid's tilt from the camera's axis: what pins the focal length down
+        for v, po in zip(cal.fit["views"], vf.poses):
+            v["tilt_deg"] = grid_tilt(po, vf.focal, (cal.coefficients["xc"], cal.coefficients["yc"]))
     if planes == "same":
         t3 = table3(np.vstack(ideal), np.vstack([d.points for d in dets]), cal)
     else:

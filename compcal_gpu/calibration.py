@@ -256,7 +256,7 @@ class Calibration:
 
         w, h = (int(v) for v in (size if size is not None else self.size))
         fit = {k: self.fit[k] for k in ("rms", "max", "n_points", "sigma", "success", "message", "iterations",
-                                        "opencv", "planes", "focal_px") if k in (self.fit or {})}
+                                        "opencv", "planes", "focal_px", "focal_stderr_px") if k in (self.fit or {})}
         err = (self.fit or {}).get("stderr")
         d = {"model": self.model.name, "source": self.source, "fit": fit,
              "ideal": {"size": list(self.size), "spacing": self.spacing, "origin": list(self.origin),

@@ -151,6 +151,9 @@ def _warn_fit(run, image, target) -> None:
               f"at the detected points (--report DIR), or try --model projective+k2", file=sys.stderr)
 
 
+#: ``calibrate --planes rigid`` warns when the focal length's standard error exceeds this fraction of it.
+FOCAL_SE_WARN = 0.01
+
 #: ``_warn_uncertain`` warns where the correction is uncertain by more than this somewhere in the frame (px).
 UNCERTAIN_WARN = 1.0
 
@@ -232,8 +235,16 @@ def _cmd_calibrate(args) -> int:
     print(f"{name}: {r.n_points} points{found}, model {r.model.name}, rms {r.rms:.4f} px, "
           f"max {r.max:.4f} px -> {args.output}")
     if run.calibration.fit.get("focal_px"):
-        print(f"one pinhole camera (--planes rigid): focal length {run.calibration.fit['focal_px']:.2f} px, principal "
-              f"point the lens centre ({r.coefficients['xc']:.2f}, {r.coefficients['yc']:.2f})")
+        fit = run.calibration.fit
+        tilts = [v["tilt_deg"] for v in fit["views"]]
+        print(f"one pinhole camera (--planes rigid): focal length {fit['focal_px']:.2f} +- "
+              f"{fit['focal_stderr_px']:.2g} px, principal point the lens centre ({r.coefficients['xc']:.2f}, "
+              f"{r.coefficients['yc']:.2f}); the grids tilted {min(tilts):.1f}-{max(tilts):.1f} degrees from square "
+              "to the camera")
+        if fit["focal_stderr_px"] > FOCAL_SE_WARN * fit["focal_px"]:
+            print(f"compcal: warning: {name}: the focal length is uncertain by {fit['focal_stderr_px']:.2g} px (1 "
+                  f"sigma, {100 * fit['focal_stderr_px'] / fit['focal_px']:.1f} %); photos with the grid turned "
+                  f"further (20-45 degrees; these: {max(tilts):.0f} at most) pin it down", file=sys.stderr)
     print("Table 3: distorted mean {distorted_mean:.3f} / max {distorted_max:.3f} px; corrected mean "
           "{corrected_mean:.3f} / max {corrected_max:.3f} px; ratio {ratio_mean:.2f} % / {ratio_max:.2f} %".format(**t3))
     umap = run.uncertainty()
@@ -517,7 +528,8 @@ def _cmd_info(args) -> int:
            if {"rms", "max"} <= set(fit) else "")
     print(f"{args.calibration}: model {d['model']}{where}{pts}")
     if "focal_px" in fit:
-        print(f"one pinhole camera (--planes rigid): focal length {fit['focal_px']:.2f} px")
+        se = f" +- {fit['focal_stderr_px']:.2g}" if fit.get("focal_stderr_px") is not None else ""
+        print(f"one pinhole camera (--planes rigid): focal length {fit['focal_px']:.2f}{se} px")
     if "opencv" in fit:
         o = fit["opencv"]
         print(f"imported from OpenCV's camera (compcal import-opencv): within {o['max_deviation_px']:.2g} px of "

@@ -161,8 +161,9 @@ class _Rigid:
 def refine_rigid(model, params, extras, lattice, observed, origin, scale, max_iter):
     """The rigid solve from an ``"each"`` fit (``params`` (P,) pixel-space, ``extras`` (M, 8)
     each photo's planar part). Returns (the solver's result, params (P,) with the first photo's
-    plane, extras (M, 8), focal length f (px), residuals (2N,) and the covariance (P, P) of
-    ``params``: the joint covariance carried through the map from the unknowns to them).
+    plane, extras (M, 8), focal length f (px), residuals (2N,), the covariance (P, P) of
+    ``params``: the joint covariance carried through the map from the unknowns to them, and f's
+    standard error (px)).
 
     Raises ``ValueError`` where the tilts do not determine f (its standard error above 10 %).
 
@@ -214,4 +215,4 @@ def refine_rigid(model, params, extras, lattice, observed, origin, scale, max_it
         g[:, i] = (solver.pixel_params(xp)[0] - solver.pixel_params(xm)[0]) / (2 * h)
     cov = g @ cov_x @ g.T
     r_px = r * scale
-    return res, photos[0], photos[:, solver.planar], float(res.x[solver.nl] * scale), r_px, cov
+    return res, photos[0], photos[:, solver.planar], float(res.x[solver.nl] * scale), r_px, cov, se_f * scale

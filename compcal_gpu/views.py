@@ -57,6 +57,7 @@ class ViewsFit:
         view_points: (M,) each photo's number of points.
         planes: the ``planes`` of the fit.
         focal: ``planes="rigid"``: the camera's focal length (px), else None.
+        focal_stderr: its standard error (px), else None.
     """
 
     fit: FitResult
@@ -65,6 +66,7 @@ class ViewsFit:
     view_points: np.ndarray
     planes: str = "same"
     focal: float | None = None
+    focal_stderr: float | None = None
 
 
 def place(lattice, pose, origin) -> np.ndarray:
@@ -322,13 +324,13 @@ def fit_views(lattice, observed, model="projective", *, origin, image_size=None,
     if best is None:
         raise ValueError(why)
     res, _, params, extras, r, jac, stages = best
-    focal = None
+    focal = focal_se = None
     if rigid:
         from .rigid import refine_rigid
 
         scale = _frame_scale(np.vstack([q + origin for q, _ in pairs]), origin)
-        res, params, extras, focal, r, cov = refine_rigid(model, params, extras, [q for q, _ in pairs],
-                                                          [o for _, o in pairs], origin, scale, max_iter)
+        res, params, extras, focal, r, cov, focal_se = refine_rigid(model, params, extras, [q for q, _ in pairs],
+                                                                    [o for _, o in pairs], origin, scale, max_iter)
         rank = int(np.linalg.matrix_rank(cov)) if np.all(np.isfinite(cov)) else 0
         sigma2 = float(r @ r) / max(len(r) - len(res.x), 1)
         stages = stages + [_stage("joint rigid", model, params, r, res)]
@@ -347,7 +349,7 @@ def fit_views(lattice, observed, model="projective", *, origin, image_size=None,
     counts = np.array([len(q) for q, _ in pairs])
     bounds = np.concatenate([[0], np.cumsum(counts)])
     view_rms = np.array([float(np.sqrt(np.mean(dist[bounds[i]:bounds[i + 1]] ** 2))) for i in range(len(pairs))])
-    return ViewsFit(result, np.array(extras), view_rms, counts, planes, focal)
+    return ViewsFit(result, np.array(extras), view_rms, counts, planes, focal, focal_se)
 
 
 @dataclass

@@ -579,6 +579,13 @@ def test_synth_tilted_photos_give_back_their_camera(tmp_path, capsys):
     co = json.loads(cal.read_text())["coefficients"]
     assert fit["focal_px"] == pytest.approx(700.0, rel=0.01)
     assert np.hypot(co["xc"] - truth["xc"], co["yc"] - truth["yc"]) < 3.0
+    # each grid's tilt from square to the camera: the angle of the rendered turn's plane normal
+    import cv2
+
+    want = [np.degrees(np.arccos(abs(cv2.Rodrigues(np.radians([float(v) for v in t.split(",")] + [0.0] * (3 - len(
+        t.split(",")))).reshape(3, 1))[0][2, 2]))) for t in ("0,0", "22,0", "0,22", "-16,-16,8")]
+    np.testing.assert_allclose([v["tilt_deg"] for v in fit["views"]], want, atol=1.0)
+    assert "the grids tilted" in capsys.readouterr().out
     # the folder of the photos (its truth files are no images) gives the same calibration
     by_folder = tmp_path / "folder.json"
     assert main(["calibrate", str(tmp_path), "--target", "chessboard", "--planes", "rigid", "--model",
@@ -626,3 +633,29 @@ def test_calibrate_leaves_out_photos_that_fail_and_exits_1(tmp_path, capsys):
     assert main(["calibrate", str(junk), good[0], str(blank), "--target", "chessboard", "--planes", "each",
                  "-o", str(cal2)]) == 2
     assert "1 of 3 photos could be used" in capsys.readouterr().err and not cal2.exists()
+
+
+def test_rigid_warns_where_the_tilts_barely_fix_the_focal_length(tmp_path, capsys):
+    # three photos turned 1.5 degrees at most: the fit's f has a standard error of several per cent,
+    # said in a warning with the tilts; the truth lies within a few of those errors
+    import json
+
+    from compcal_gpu.cli import main
+
+    paths = []
+    for i, tilt in enumerate(("0,0", "1.5,0", "0,1.5")):
+        out = tmp_path / f"s{i}.png"
+        assert main(["synth", str(out), "--target", "chessboard", "--size", "480x360", "--model", "projective+k2",
+                     f"--tilt={tilt}", "--focal", "500", "--spacing", "24", "--cells", "5", "--noise", "4",
+                     "--blur", "1"]) == 0
+        paths.append(str(out))
+    cal = tmp_path / "c.json"
+    capsys.readouterr()
+    assert main(["calibrate", *paths, "--target", "chessboard", "--planes", "rigid", "--model", "projective+k2",
+                 "-o", str(cal)]) == 0
+    out = capsys.readouterr()
+    fit = json.loads(cal.read_text())["fit"]
+    assert fit["focal_stderr_px"] > 0.01 * fit["focal_px"]
+    assert abs(fit["focal_px"] - 500.0) < 4 * fit["focal_stderr_px"]
+    assert "the focal length is uncertain by" in out.err and "tilted 0." in out.out
+    assert max(v["tilt_deg"] for v in fit["views"]) < 2.0
