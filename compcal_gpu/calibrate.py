@@ -347,15 +347,8 @@ def check_image(cal: Calibration, path, target="lines", grid=None, planes="same"
             another size than the calibration's, a bad ``tolerance``, ``"rigid"`` for a
             calibration without a focal length.
     """
-    from .opencv_model import known_focal
-    from .views import place_grid
-
-    if not (isinstance(tolerance, (int, float)) and np.isfinite(tolerance) and tolerance > 0):
-        raise ValueError(f"tolerance must be a positive number of px, got {tolerance!r}")
-    focal = known_focal(cal)[0] if planes == "rigid" else None
-    if planes == "rigid" and focal is None:
-        raise ValueError("planes 'rigid' needs a calibration that knows its camera's focal length (made with "
-                         "--planes rigid, or imported from OpenCV); check this one with planes 'each'")
+    _check_tolerance(tolerance)
+    _check_focal(cal, planes)
     if target == "auto":
         det = calibrate_image(path, target, grid, cal.spacing).detection
     else:
@@ -363,6 +356,32 @@ def check_image(cal: Calibration, path, target="lines", grid=None, planes="same"
             det = detect(read_image(path), target, grid=grid)
         except ValueError as exc:
             raise type(exc)(f"{path}: {exc}") from None
+    return check_detection(cal, det, path, planes, tolerance)
+
+
+def _check_tolerance(tolerance) -> None:
+    if not (isinstance(tolerance, (int, float)) and np.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"tolerance must be a positive number of px, got {tolerance!r}")
+
+
+def _check_focal(cal: Calibration, planes):
+    """The focal length ``planes="rigid"`` needs (None for the other modes)."""
+    from .opencv_model import known_focal
+
+    focal = known_focal(cal)[0] if planes == "rigid" else None
+    if planes == "rigid" and focal is None:
+        raise ValueError("planes 'rigid' needs a calibration that knows its camera's focal length (made with "
+                         "--planes rigid, or imported from OpenCV); check this one with planes 'each'")
+    return focal
+
+
+def check_detection(cal: Calibration, det: Detection, path, planes="same", tolerance=FIT_RMS_WARN) -> CheckResult:
+    """:func:`check_image` of a detection made already (``path`` names its photo, or a video's
+    frame, in the result and in messages)."""
+    from .views import place_grid
+
+    _check_tolerance(tolerance)
+    focal = _check_focal(cal, planes)
     if tuple(det.image_size) != tuple(cal.size):
         raise ValueError(f"{path}: {det.image_size[0]}x{det.image_size[1]}, but the calibration is of "
                          f"{cal.size[0]}x{cal.size[1]} photos")

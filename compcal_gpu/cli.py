@@ -562,8 +562,31 @@ def _cmd_info(args) -> int:
     return EXIT_OK
 
 
-def _check_picture(res, folder) -> str:
-    """``NAME.check.png`` in ``folder``: the photo with its residuals under the calibration."""
+def _check_frames(cal, path, args):
+    """``check`` of a video: (``"NAME frame N"``, CheckResult or ValueError, the frame) for at most
+    ``--frames`` of the frames where the grid is found, evenly spaced among about 150 searched; a
+    ``ValueError`` where it is found in none."""
+    import numpy as np
+
+    from .calibrate import check_detection
+    from .video_views import search_frames
+
+    found = [(n, grey, det) for n, grey, det in search_frames(path, args.target, args.grid) if det is not None]
+    if not found:
+        raise ValueError(f"{path}: the grid ({args.target}) was found in none of the frames searched")
+    keep = np.unique(np.linspace(0, len(found) - 1, min(args.frames, len(found))).round().astype(int))
+    for k in keep:
+        n, grey, det = found[k]
+        name = f"{path} frame {n}"
+        try:
+            yield name, check_detection(cal, det, name, args.planes, args.tolerance), grey
+        except ValueError as exc:
+            yield name, exc, None
+
+
+def _check_picture(res, folder, image=None) -> str:
+    """``NAME.check.png`` in ``folder``: the photo (``image``, else read from ``res.path``) with
+    its residuals under the calibration."""
     from ._io import atomic_imwrite
     from .calibrate import read_image
     from .detect import grey_levels
@@ -571,13 +594,15 @@ def _check_picture(res, folder) -> str:
 
     import numpy as np
 
-    img = read_image(res.path)
+    img = read_image(res.path) if image is None else image
     img8 = img if img.dtype == np.uint8 else np.clip(grey_levels(img) + 0.5, 0, 255).astype(np.uint8)
     pl = res.placement
     pic = residual_picture(img8, res.detection.points, pl.residuals, res.detection.spacing,
                            f"rms {pl.rms:.3f} px, max {pl.max:.3f} px: "
                            + ("within" if res.within else "OUT OF") + f" tolerance {res.tolerance:g} px")
-    path = os.path.join(folder, os.path.splitext(os.path.basename(res.path))[0] + ".check.png")
+    stem = os.path.basename(res.path)
+    stem = stem.replace(" ", "_") if image is not None else os.path.splitext(stem)[0]  # "clip.mp4_frame_12"
+    path = os.path.join(folder, stem + ".check.png")
     atomic_imwrite(path, pic)
     return path
 
@@ -597,23 +622,40 @@ def _cmd_check(args) -> int:
         if known_focal(cal)[0] is None:
             raise ValueError(f"{args.calibration}: --planes rigid needs a calibration that knows its camera's focal "
                              "length (made with --planes rigid, or imported from OpenCV); use --planes each")
+    if args.frames < 1:
+        raise ValueError(f"--frames must be at least 1, got {args.frames}")
     if args.report:
         _folder_arg(args.report)
         os.makedirs(args.report, exist_ok=True)
+    from .video_views import is_video
+
+    def checked():
+        """(name, CheckResult or ValueError, the image for the report or None) of each photo, and of
+        each checked frame of each video."""
+        for path in args.images:
+            if not is_video(path):
+                try:
+                    yield path, check_image(cal, path, args.target, args.grid, args.planes, args.tolerance), None
+                except ValueError as exc:
+                    yield path, exc, None
+                continue
+            try:
+                yield from _check_frames(cal, path, args)
+            except ValueError as exc:
+                yield path, exc, None
+
     rows, bad = [], 0
-    for path in args.images:
-        try:
-            res = check_image(cal, path, args.target, args.grid, args.planes, args.tolerance)
-        except ValueError as exc:  # this photo: reported, the others go on
-            print(f"compcal: error: {exc}", file=sys.stderr)
-            rows.append({"image": path, "error": str(exc)})
+    for path, res, frame in checked():
+        if isinstance(res, ValueError):  # this photo: reported, the others go on
+            print(f"compcal: error: {res}", file=sys.stderr)
+            rows.append({"image": path, "error": str(res)})
             bad += 1
             continue
         pl = res.placement
         rows.append({"image": path, "points": len(res.detection.points), "rms": pl.rms, "max": pl.max,
                      "within": res.within})
         if args.report:
-            rows[-1]["picture"] = _check_picture(res, args.report)
+            rows[-1]["picture"] = _check_picture(res, args.report, frame)
         bad += not res.within
         if not args.json:
             verdict = (f"within the tolerance ({args.tolerance:g} px)" if res.within else
@@ -908,6 +950,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "sharp target is 0.02-0.25)")
     h.add_argument("--json", action="store_true", help="print the results as one JSON object")
     h.add_argument("--report", metavar="DIR", help="write NAME.check.png for each photo: its residuals, magnified")
+    h.add_argument("--frames", type=int, default=10, metavar="N",
+                   help="a video IMAGE: check N of the frames where the grid is found (default 10), evenly spaced")
     h.set_defaults(func=_cmd_check)
 
     f = sub.add_parser("diff", help="how far apart two calibrations' corrections are, over the frame",

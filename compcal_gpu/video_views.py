@@ -17,7 +17,7 @@ import os
 
 import numpy as np
 
-__all__ = ["VIDEO_EXTENSIONS", "calibrate_video", "is_video"]
+__all__ = ["VIDEO_EXTENSIONS", "calibrate_video", "is_video", "pick_frames", "search_frames"]
 
 #: File name endings ``compcal calibrate`` reads as a video.
 VIDEO_EXTENSIONS = (".mp4", ".m4v", ".mov", ".mkv", ".avi", ".webm", ".mpg", ".mpeg", ".ts", ".mts", ".wmv")
@@ -87,12 +87,8 @@ def calibrate_video(path, target="chessboard", grid=None, spacing=None, model="p
         ValueError: not a readable video (named), the grid found in fewer than two frames, bad
             ``max_frames`` or ``max_detect``, or no fit.
     """
-    import av
-
     from .calibrate import calibrate_views
     from .calibration import file_sha256
-    from .detect import DetectionError, detect
-
     from .detect import TARGETS
 
     if target not in TARGETS:
@@ -102,11 +98,42 @@ def calibrate_video(path, target="chessboard", grid=None, spacing=None, model="p
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
             raise ValueError(f"{name} must be an integer of at least {least}, got {v!r}")
     base = os.path.basename(str(path))
+    found, kept, searched = [], None, 0  # kept: (number, grey) of the first frame with the grid
+    for n, grey, det in search_frames(path, target, grid, max_detect, progress):
+        searched += 1
+        if det is not None:
+            found.append((n, det, _sharpness(grey, det)))
+            kept = kept or (n, grey)
+    if len(found) < 2:
+        raise ValueError(f"{path}: the grid ({target}) was found in {len(found)} of the {searched} frames searched; "
+                         "at least two are needed")
+    picked = [found[k] for k in pick_frames(found, found[0][1].image_size, int(max_frames))]
+    names = [f"{base} frame {n}" for n, _, _ in picked]
+    digest = file_sha256(path)
+    run = calibrate_views([d for _, d, _ in picked], names, [digest] * len(picked), spacing, model, planes,
+                          source_path=path)
+    n0 = picked[0][0]
+    # the first fitted frame, decoded again unless it is the first where the grid was found
+    return run, (kept[1] if kept[0] == n0 else _frame(path, n0))
+
+
+def search_frames(path, target, grid=None, max_detect: int = 150, progress=None):
+    """Yield ``(frame number, grey (H, W) uint8, Detection or None)`` for each of about
+    ``max_detect`` evenly spaced frames of the video at ``path``: the grid (``target``, ``grid`` as
+    for :func:`compcal_gpu.detect.detect`) where found with at least 8 points, else None;
+    ``progress(searched, to_search)`` after each frame searched (``to_search`` None where the
+    clip does not say its length). A clip cut short yields what it decoded.
+
+    Raises ``ValueError``: not a readable video, or no frame decodes (named)."""
+    import av
+
+    from .detect import DetectionError, detect
+
     try:
         container = av.open(str(path))
     except (av.error.FFmpegError, OSError) as exc:
         raise ValueError(f"{path}: not a readable video ({exc})") from None
-    found, searched, size, kept = [], 0, None, None  # kept: (number, grey) of the first frame with the grid
+    searched = 0
     try:
         if not container.streams.video:
             raise ValueError(f"{path}: has no video stream")
@@ -122,34 +149,20 @@ def calibrate_video(path, target="chessboard", grid=None, spacing=None, model="p
                 if n % step:
                     continue
                 grey = frame.to_ndarray(format="gray")
-                size = size or (grey.shape[1], grey.shape[0])
                 searched += 1
                 try:
                     det = detect(grey, target, grid=grid)
                 except DetectionError:
                     det = None
-                if det is not None and len(det.points) >= 8:
-                    found.append((n, det, _sharpness(grey, det)))
-                    kept = kept or (n, grey)
                 if progress is not None:
                     progress(searched, to_search)
+                yield n, grey, (det if det is not None and len(det.points) >= 8 else None)
         except av.error.FFmpegError as exc:
             if searched == 0:
                 raise ValueError(f"{path}: cannot decode its video ({exc})") from None
             # a cut file: the frames decoded so far serve
     finally:
         container.close()
-    if len(found) < 2:
-        raise ValueError(f"{path}: the grid ({target}) was found in {len(found)} of the {searched} frames searched; "
-                         "at least two are needed")
-    picked = [found[k] for k in pick_frames(found, size, int(max_frames))]
-    names = [f"{base} frame {n}" for n, _, _ in picked]
-    digest = file_sha256(path)
-    run = calibrate_views([d for _, d, _ in picked], names, [digest] * len(picked), spacing, model, planes,
-                          source_path=path)
-    n0 = picked[0][0]
-    # the first fitted frame, decoded again unless it is the first where the grid was found
-    return run, (kept[1] if kept[0] == n0 else _frame(path, n0))
 
 
 def _frame(path, number) -> np.ndarray:

@@ -127,3 +127,31 @@ def test_calibrate_views_refusals(clip):
         calibrate_views([a, replace(b, image_size=(640, 480))], ["a", "b"], ["h", "h"])
     with pytest.raises(ValueError, match="model must be one of"):
         calibrate_views([a, b], ["a", "b"], ["h", "h"], model="paper")
+
+
+def test_check_takes_a_video(clip, tmp_path, capsys):
+    # frames of the clip under the calibration from it are within the tolerance; under another lens
+    # (k tripled) they are not at a tolerance of 0.1 px (the fit's rms is 0.03); a frame's report picture is written
+    cam = tmp_path / "cam.json"
+    assert main(["calibrate", str(clip), "--target", "chessboard", "--planes", "rigid", "--model", "projective+k2",
+                 "--frames", "6", "-o", str(cam), "--quiet"]) == 0
+    capsys.readouterr()
+    rep = tmp_path / "rep"
+    assert main(["check", "-c", str(cam), "--target", "chessboard", "--planes", "rigid", "--frames", "3", "--json",
+                 "--report", str(rep), str(clip)]) == 0
+    rows = json.loads(capsys.readouterr().out)["images"]
+    assert len(rows) == 3 and all(r["within"] and r["image"].startswith(f"{clip} frame ") for r in rows)
+    assert len(list(rep.glob("board.mp4_frame_*.check.png"))) == 3
+    cal = cc.Calibration.load(cam)
+    other = tmp_path / "other.json"
+    p = cal.params.copy()
+    p[cal.model.slots.index("k")] *= 3.0
+    cc.Calibration(cal.model, p, cal.size, cal.spacing, cal.origin, dict(cal.fit)).save(other)
+    assert main(["check", "-c", str(other), "--target", "chessboard", "--planes", "rigid", "--frames", "3",
+                 "--tolerance", "0.1", "--json", str(clip)]) == 1
+    assert not all(r["within"] for r in json.loads(capsys.readouterr().out)["images"])
+    assert main(["check", "-c", str(other), "--target", "chessboard", "--planes", "rigid", "--frames", "3",
+                 "--tolerance", "0.1", str(clip)]) == 1
+    assert "OUT OF TOLERANCE" in capsys.readouterr().out
+    assert main(["check", "-c", str(cam), "--frames", "0", str(clip)]) == 2
+    assert "--frames must be at least 1" in capsys.readouterr().err
