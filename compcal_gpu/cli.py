@@ -530,6 +530,11 @@ def _cmd_info(args) -> int:
     if "focal_px" in fit:
         se = f" +- {fit['focal_stderr_px']:.2g}" if fit.get("focal_stderr_px") is not None else ""
         print(f"one pinhole camera (--planes rigid): focal length {fit['focal_px']:.2f}{se} px")
+    views = (cal.fit or {}).get("views") or []
+    if views:
+        print(f"{len(views)} photos (--planes {fit.get('planes', 'same')}): " + ", ".join(
+            f"{v['name']} {v['n_points']} points rms {v['rms']:.3g} px"
+            + (f" tilt {v['tilt_deg']:.0f} deg" if "tilt_deg" in v else "") for v in views))
     if "opencv" in fit:
         o = fit["opencv"]
         print(f"imported from OpenCV's camera (compcal import-opencv): within {o['max_deviation_px']:.2g} px of "

@@ -90,6 +90,9 @@ def test_calibrate_command_takes_a_video(clip, tmp_path, capsys):
     fit = json.loads(out.read_text())["fit"]
     assert len(fit["views"]) == 5 and abs(fit["focal_px"] - F) < 0.02 * F
     assert (rep / "coverage.png").exists() and "board.mp4 frame" in (rep / "summary.txt").read_text()
+    assert main(["info", str(out)]) == 0
+    info = capsys.readouterr().out
+    assert "5 photos (--planes rigid): board.mp4 frame " in info and " tilt 25 deg" in info
 
 
 def test_video_refusals(tmp_path, capsys):
