@@ -664,9 +664,9 @@ def _cmd_check(args) -> int:
         bad += not res.within
         if not args.json:
             verdict = (f"within the tolerance ({args.tolerance:g} px)" if res.within else
-                       f"OUT OF TOLERANCE (rms > {args.tolerance:g} px): the camera, its lens or "
-                       + ("the plane" if args.planes == "same" else "its focus or zoom" if args.planes == "rigid" else "its focus") +
-                       " has changed since the calibration, or the target is another")
+                       f"OUT OF TOLERANCE (rms > {args.tolerance:g} px): the camera, its lens "
+                       + {"same": "or the plane", "each": "or its focus", "rigid": "or its focus or zoom"}[args.planes]
+                       + " has changed since the calibration, or the target is another")
             print(f"{path}: {len(res.detection.points)} points, rms {pl.rms:.4f} px, max {pl.max:.4f} px under "
                   f"{args.calibration}: {verdict}")
     if args.json:
@@ -685,6 +685,8 @@ def _cmd_diff(args) -> int:
 
     if args.tolerance is not None and not (args.tolerance > 0):
         raise ValueError(f"--tolerance must be a positive number of px, got {args.tolerance}")
+    if args.image and not args.picture:
+        raise ValueError("--image is the background of --picture; give --picture OUT.png too")
     if args.picture:
         _file_arg(args.picture, "picture")
         _new_file(args.picture, args.overwrite)

@@ -158,3 +158,5 @@ def test_diff_command_refusals(tmp_path, capsys):
     assert "20x10" in err and not (tmp_path / "x.png").exists()
     assert main(["diff", str(a), str(a), "--picture", str(tmp_path / "x.txt")]) == 2
     assert "--picture must end" in capsys.readouterr().err
+    assert main(["diff", str(a), str(a), "--image", str(photo)]) == 2
+    assert "give --picture OUT.png too" in capsys.readouterr().err
