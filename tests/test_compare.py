@@ -160,3 +160,20 @@ def test_diff_command_refusals(tmp_path, capsys):
     assert "--picture must end" in capsys.readouterr().err
     assert main(["diff", str(a), str(a), "--image", str(photo)]) == 2
     assert "give --picture OUT.png too" in capsys.readouterr().err
+
+
+def test_compare_refuses_where_there_is_nothing_to_compare():
+    # a correction that samples nothing inside the photo, and a fit of the frame with too few points
+    # where both have an image
+    m = cc.get_model("projective+k2")
+    base = {s: 0.0 for s in m.slots}
+    base.update(xc=320.0, yc=240.0)
+    a = cc.Calibration(m, m.pack(base), SIZE)
+    off = cc.Calibration(m, m.pack({**base, "a3": 5000.0}), SIZE)  # every sample lands far right of the photo
+    with pytest.raises(ValueError, match="A's correction has no image anywhere"):
+        compare_calibrations(off, a)
+    with pytest.raises(ValueError, match="nowhere in the frame do both"):
+        compare_calibrations(a, off)
+    tight = cc.Calibration(m, m.pack({**base, "k": -1e-3}), SIZE)  # folds 18 px from its centre
+    with pytest.raises(ValueError, match="too few points where both calibrations have an image"):
+        compare_calibrations(a, tight, fit="homography")

@@ -310,6 +310,8 @@ def test_mrcal_cameramodel_import_and_export(tmp_path, capsys):
      " 'imagersize': [640, 480]}", "rational, thin prism or tilt"),
     ("__import__('os').system('true')", "not an mrcal .cameramodel file"),
     ("[1, 2, 3]", "not a dict"),
+    ("{'lensmodel': 'LENSMODEL_PINHOLE', 'intrinsics': [500, 500, 320, 240], 'imagersize': [640]}",
+     "'imagersize' must be [width, height]"),
 ])
 def test_mrcal_cameramodel_refusals(tmp_path, capsys, text, message):
     src = tmp_path / "bad.cameramodel"
@@ -370,3 +372,14 @@ def test_ros_camera_info_import(tmp_path, capsys):
     capsys.readouterr()
     assert main(["export-opencv", str(out), "-o", str(tmp_path / "r.xml"), "--ros"]) == 2
     assert "--ros writes YAML" in capsys.readouterr().err and not (tmp_path / "r.xml").exists()
+
+
+def test_mrcal_cameramodel_has_one_camera(tmp_path, capsys):
+    src = tmp_path / "cam.cameramodel"
+    src.write_text(MRCAL_TEXT)
+    assert main(["import-opencv", str(src), "--camera", "2", "-o", str(tmp_path / "c.json")]) == 2
+    assert "holds one camera" in capsys.readouterr().err
+    from compcal_gpu.mrcal_model import write_cameramodel
+
+    with pytest.raises(ValueError, match="must end .cameramodel"):
+        write_cameramodel(tmp_path / "x.txt", np.eye(3), np.zeros(5), (640, 480))

@@ -158,3 +158,19 @@ def test_check_takes_a_video(clip, tmp_path, capsys):
     assert "OUT OF TOLERANCE" in capsys.readouterr().out
     assert main(["check", "-c", str(cam), "--frames", "0", str(clip)]) == 2
     assert "--frames must be at least 1" in capsys.readouterr().err
+
+
+def test_a_file_without_video_is_refused(tmp_path):
+    import av
+
+    path = tmp_path / "sound.mp4"
+    with av.open(str(path), "w") as out:
+        a = out.add_stream("aac", rate=48000)
+        frame = av.AudioFrame.from_ndarray(np.zeros((1, 1024), np.float32), format="fltp", layout="mono")
+        frame.sample_rate = 48000
+        for p in a.encode(frame):
+            out.mux(p)
+        for p in a.encode():
+            out.mux(p)
+    with pytest.raises(ValueError, match="sound.mp4: has no video stream"):
+        calibrate_video(path)
