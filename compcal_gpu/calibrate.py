@@ -176,7 +176,7 @@ def calibrate_image(path, target="lines", grid=None, spacing=None, model="projec
 
 
 def calibrate_images(paths, target="lines", grid=None, spacing=None, model="projective",
-                     planes="same", skipped=None) -> CalibrationRun:
+                     planes="same", skipped=None, focal=None) -> CalibrationRun:
     """One calibration from several photos of the same grid moved about on the plane the camera
     looks at (:mod:`compcal_gpu.views`): each photo detected (``target`` as for
     :func:`calibrate_image`, ``"auto"`` choosing per photo), the ideal frame the first photo's
@@ -191,7 +191,8 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
     ``fit["views"]`` lists each photo (name, sha256, points, rms, and its ``pose`` or ``planar``)
     and ``fit["planes"]`` the mode. ``skipped``: a list; where given, a photo that is unreadable,
     shows no grid or is of another size than the first good one is left out and ``(path,
-    reason)`` appended to it, instead of raising (at least two photos must remain).
+    reason)`` appended to it, instead of raising (at least two photos must remain). ``focal``:
+    ``"rigid"`` with the camera's focal length (px) known and held fixed.
 
     Raises:
         ValueError (DetectionError included): fewer than two photos, a photo unreadable or without
@@ -228,7 +229,7 @@ def calibrate_images(paths, target="lines", grid=None, spacing=None, model="proj
         raise ValueError(f"{len(used)} of {len(paths)} photos could be used ({'; '.join(r for _, r in skipped)}); "
                          "at least two are needed")
     return calibrate_views(dets, [str(p) for p in used], [file_sha256(p) for p in used], spacing, model, planes,
-                           source_path=used[0])
+                           source_path=used[0], focal=focal)
 
 
 def grid_tilt(planar, focal, centre) -> float:
@@ -252,8 +253,8 @@ def _check_view_model(model) -> None:
         raise ValueError(f"model must be one of {VIEW_MODELS + ('auto',)} for several photos, got {model!r}")
 
 
-def calibrate_views(dets, names, hashes, spacing=None, model="projective", planes="same", source_path=None
-                    ) -> CalibrationRun:
+def calibrate_views(dets, names, hashes, spacing=None, model="projective", planes="same", source_path=None,
+                    focal=None) -> CalibrationRun:
     """:func:`calibrate_images` from detections made already: ``dets`` (M >= 2) of photos of one
     size, ``names`` and ``hashes`` (M) what ``fit["views"]`` records of each (a file's name and
     sha256, or a video's frame), ``source_path`` the file the calibration names as its source.
@@ -281,13 +282,14 @@ def calibrate_views(dets, names, hashes, spacing=None, model="projective", plane
     dots = all(d.target == "dots" and np.isfinite(d.radius) for d in dets)
     for r in range(DOT_ROUNDS if dots else 1):
         if model == "auto":
-            ext = fit_views(lattice, observed, "projective+k2", origin=origin, image_size=(w, h), planes=planes)
+            ext = fit_views(lattice, observed, "projective+k2", origin=origin, image_size=(w, h), planes=planes,
+                            focal=focal)
             se = float(ext.fit.stderr[-1])
             k2_ok = ext.fit.success and se > 0 and abs(float(ext.fit.params[-1])) >= AUTO_K2_T * se
             vf = ext if k2_ok else fit_views(lattice, observed, "projective", origin=origin, image_size=(w, h),
-                                             planes=planes)
+                                             planes=planes, focal=focal)
         else:
-            vf = fit_views(lattice, observed, model, origin=origin, image_size=(w, h), planes=planes)
+            vf = fit_views(lattice, observed, model, origin=origin, image_size=(w, h), planes=planes, focal=focal)
         if not vf.fit.success:
             raise ValueError(f"{', '.join(map(str, paths))}: the joint fit did not converge ({vf.fit.message})")
         cal = Calibration.from_fit(vf.fit, (w, h), s, origin, source_path=source_path)

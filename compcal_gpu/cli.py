@@ -192,6 +192,9 @@ def _cmd_calibrate(args) -> int:
         print(f"compcal: warning: --planes {args.planes} is for several photos; {args.image[0]} is fitted alone",
               file=sys.stderr)
     preview, skipped = None, []
+    if args.focal is not None and (args.planes != "rigid" or not (args.focal > 0)):
+        raise ValueError(f"--focal (the camera's known focal length, px) is for --planes rigid and must be positive, "
+                         f"got {args.focal:g} with --planes {args.planes}")
     if video and args.frames < 2:
         raise ValueError(f"--frames must be at least 2, got {args.frames}")
     if video:  # frames of a clip
@@ -205,12 +208,13 @@ def _cmd_calibrate(args) -> int:
 
         try:
             run, preview = calibrate_video(args.image[0], args.target, args.grid, args.spacing, args.model,
-                                           args.planes, max_frames=args.frames, progress=searched)
+                                           args.planes, max_frames=args.frames, progress=searched, focal=args.focal)
         finally:
             if "bar" in shown:
                 shown["bar"].close()
     elif len(args.image) > 1:  # a photo that fails is left out (named), the rest fitted: exit 1
-        run = calibrate_images(args.image, args.target, args.grid, args.spacing, args.model, args.planes, skipped)
+        run = calibrate_images(args.image, args.target, args.grid, args.spacing, args.model, args.planes, skipped,
+                               args.focal)
         for _, why in skipped:
             print(f"compcal: warning: left out: {why}", file=sys.stderr)
     else:
@@ -237,8 +241,8 @@ def _cmd_calibrate(args) -> int:
     if run.calibration.fit.get("focal_px"):
         fit = run.calibration.fit
         tilts = [v["tilt_deg"] for v in fit["views"]]
-        print(f"one pinhole camera (--planes rigid): focal length {fit['focal_px']:.2f} +- "
-              f"{fit['focal_stderr_px']:.2g} px, principal point the lens centre ({r.coefficients['xc']:.2f}, "
+        held = " (--focal, held)" if args.focal else f" +- {fit['focal_stderr_px']:.2g}"
+        print(f"one pinhole camera (--planes rigid): focal length {fit['focal_px']:.2f}{held} px, principal point the lens centre ({r.coefficients['xc']:.2f}, "
               f"{r.coefficients['yc']:.2f}); the grids tilted {min(tilts):.1f}-{max(tilts):.1f} degrees from square "
               "to the camera")
         if fit["focal_stderr_px"] > FOCAL_SE_WARN * fit["focal_px"]:
@@ -828,6 +832,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a video IMAGE (.mp4, .mov, .mkv, ...): fit at most N of its frames (default 20), picked "
                         "for where the grid lies and how it is turned among about 150 searched")
     c.add_argument("--quiet", action="store_true", help="a video: no progress display")
+    c.add_argument("--focal", type=float, metavar="PX",
+                   help="--planes rigid: the camera's focal length in px where known (the lens's focal length over "
+                        "the sensor's pixel pitch), held fixed: for photos whose tilts do not determine it")
     c.add_argument("--pitch", type=_pitch_arg, metavar="LENGTH",
                    help="the grid's spacing on the plane, e.g. 5mm (units: um, mm, cm, m, in): the file then "
                         "measures the plane (compcal measure, info's scale)")

@@ -158,7 +158,7 @@ class _Rigid:
         return np.array([self.model.denormalize(self.photo(params, f, p), self.origin, self.scale) for p in poses])
 
 
-def refine_rigid(model, params, extras, lattice, observed, origin, scale, max_iter):
+def refine_rigid(model, params, extras, lattice, observed, origin, scale, max_iter, focal=None):
     """The rigid solve from an ``"each"`` fit (``params`` (P,) pixel-space, ``extras`` (M, 8)
     each photo's planar part). Returns (the solver's result, params (P,) with the first photo's
     plane, extras (M, 8), focal length f (px), residuals (2N,), the covariance (P, P) of
@@ -166,6 +166,9 @@ def refine_rigid(model, params, extras, lattice, observed, origin, scale, max_it
     standard error (px)).
 
     Raises ``ValueError`` where the tilts do not determine f (its standard error above 10 %).
+    ``focal`` (px): the camera's focal length where it is known (a lens's focal length over the
+    sensor's pixel pitch), held fixed (its standard error 0), for photos whose tilts do not
+    determine it.
 
     Starts: :func:`focal_from_homographies` where it gives f, and a log grid of f with each
     photo's pose from its homography (:func:`pose_from_homography`); the two of lowest cost are
@@ -189,17 +192,32 @@ def refine_rigid(model, params, extras, lattice, observed, origin, scale, max_it
 
     # starts: Zhang's closed form where it gives a focal length, and a log grid of them (the "each"
     # fit's planes can be too far off for the closed form); the two cheapest are solved
-    fs = list(np.geomspace(0.1, 100.0, 19))
-    try:
-        fs.insert(0, focal_from_homographies(homs, centre_n))
-    except ValueError:
-        pass
+    fs = list(np.geomspace(0.1, 100.0, 19)) if focal is None else [float(focal) / scale]
+    if focal is None:
+        try:
+            fs.insert(0, focal_from_homographies(homs, centre_n))
+        except ValueError:
+            pass
     x0s = sorted((start(f) for f in fs), key=cost)[:2]
-    res = min((levenberg_marquardt(solver, x0, max_iter=max_iter) for x0 in x0s), key=lambda rr: (not rr.success,
-                                                                                                  rr.cost))
-    r, jac = solver(res.x, True)
-    cov_x, _, _ = covariance(jac, r)
-    f_n, se_f = float(res.x[solver.nl]), float(np.sqrt(max(cov_x[solver.nl, solver.nl], 0.0)))
+    nl = solver.nl
+    if focal is None:
+        res = min((levenberg_marquardt(solver, x0, max_iter=max_iter) for x0 in x0s),
+                  key=lambda rr: (not rr.success, rr.cost))
+        r, jac = solver(res.x, True)
+        cov_x, _, _ = covariance(jac, r)
+    else:  # f held: the solve without its column, the covariance with a zero row and column for it
+        f_fixed = fs[0]
+
+        def held(y, jac=False):
+            got = solver(np.insert(y, nl, f_fixed), jac)
+            return (got[0], np.delete(got[1], nl, axis=1)) if jac else got
+
+        res = levenberg_marquardt(held, np.delete(x0s[0], nl), max_iter=max_iter)
+        r, jac = held(res.x, True)
+        cov_y, _, _ = covariance(jac, r)
+        cov_x = np.insert(np.insert(cov_y, nl, 0.0, axis=0), nl, 0.0, axis=1)
+        res.x = np.insert(res.x, nl, f_fixed)
+    f_n, se_f = float(res.x[nl]), float(np.sqrt(max(cov_x[nl, nl], 0.0)))
     if not (np.isfinite(f_n) and f_n > 0 and np.isfinite(se_f) and se_f < 0.1 * f_n):
         raise ValueError(f"the photos' tilts do not determine the camera's focal length (f = {f_n * scale:.4g} "
                          f"+- {se_f * scale:.3g} px; grids held nearly square to the camera or parallel to each "

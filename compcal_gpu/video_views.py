@@ -73,10 +73,10 @@ def pick_frames(found, size, max_frames) -> list:
 
 
 def calibrate_video(path, target="chessboard", grid=None, spacing=None, model="projective", planes="rigid",
-                    max_frames: int = 20, max_detect: int = 150, progress=None):
+                    max_frames: int = 20, max_detect: int = 150, progress=None, focal=None):
     """Calibrate from the frames of the video at ``path`` (see the module text): ``target``,
     ``grid``, ``spacing``, ``model`` and ``planes`` as for
-    :func:`~compcal_gpu.calibrate.calibrate_images`; at most ``max_frames`` frames are fitted, of
+    :func:`~compcal_gpu.calibrate.calibrate_images` (and ``focal``); at most ``max_frames`` frames are fitted, of
     about ``max_detect`` searched. ``progress``: called with (frames searched, frames to search).
 
     Returns ``(run, preview)``: the :class:`~compcal_gpu.calibrate.CalibrationRun` (its views
@@ -111,7 +111,7 @@ def calibrate_video(path, target="chessboard", grid=None, spacing=None, model="p
     names = [f"{base} frame {n}" for n, _, _ in picked]
     digest = file_sha256(path)
     run = calibrate_views([d for _, d, _ in picked], names, [digest] * len(picked), spacing, model, planes,
-                          source_path=path)
+                          source_path=path, focal=focal)
     n0 = picked[0][0]
     # the first fitted frame, decoded again unless it is the first where the grid was found
     return run, (kept[1] if kept[0] == n0 else _frame(path, n0))

@@ -260,7 +260,7 @@ def _chain(models, params, pairs, origin, planes, max_iter):
 
 
 def fit_views(lattice, observed, model="projective", *, origin, image_size=None, planes="same",
-              max_iter=200) -> ViewsFit:
+              max_iter=200, focal=None) -> ViewsFit:
     """Fit ``model`` (one of :data:`VIEW_MODELS`) to several photos of one grid.
 
     Args:
@@ -276,6 +276,8 @@ def fit_views(lattice, observed, model="projective", *, origin, image_size=None,
             ``"each"``, each photo's planar part ``K [r1 r2 t]`` of one pinhole camera
             (:mod:`compcal_gpu.rigid`; started from the ``"each"`` fit).
         max_iter: solver step limit of each solve.
+        focal: ``planes="rigid"``: the camera's focal length (px) where known, held fixed
+            (:func:`~compcal_gpu.rigid.refine_rigid`); None: fitted.
 
     Returns:
         :class:`ViewsFit`; its ``fit.success`` is False where the joint solve did not converge.
@@ -324,13 +326,19 @@ def fit_views(lattice, observed, model="projective", *, origin, image_size=None,
     if best is None:
         raise ValueError(why)
     res, _, params, extras, r, jac, stages = best
-    focal = focal_se = None
+    if focal is not None and not (planes == "each" and rigid and np.isfinite(focal) and focal > 0):
+        raise ValueError(f"focal (the camera's known focal length) is for planes 'rigid' and must be a positive "
+                         f"number of px, got {focal!r}")
+    focal_se = None
+    if not rigid:
+        focal = None
     if rigid:
         from .rigid import refine_rigid
 
         scale = _frame_scale(np.vstack([q + origin for q, _ in pairs]), origin)
         res, params, extras, focal, r, cov, focal_se = refine_rigid(model, params, extras, [q for q, _ in pairs],
-                                                                    [o for _, o in pairs], origin, scale, max_iter)
+                                                                    [o for _, o in pairs], origin, scale, max_iter,
+                                                                    focal)
         rank = int(np.linalg.matrix_rank(cov)) if np.all(np.isfinite(cov)) else 0
         sigma2 = float(r @ r) / max(len(r) - len(res.x), 1)
         stages = stages + [_stage("joint rigid", model, params, r, res)]

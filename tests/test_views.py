@@ -497,6 +497,17 @@ def test_rigid_check_sees_a_changed_focal_length(rng):
         place_grid(cal, lattice[0], observed[0], "rigid")
 
 
+def test_fit_views_focal_is_for_rigid(rng):
+    truth = _decentred_truth()
+    lattice, observed, _ = _pinhole_views(rng, truth, 1000.0, photos=3)
+    with pytest.raises(ValueError, match="focal .* is for planes 'rigid' and must be a positive number of px, got 900"):
+        fit_views(lattice, observed, truth.model, origin=ORIGIN, image_size=(W, H), planes="each", focal=900.0)
+    with pytest.raises(ValueError, match="got -1"):
+        fit_views(lattice, observed, truth.model, origin=ORIGIN, image_size=(W, H), planes="rigid", focal=-1.0)
+    held = fit_views(lattice, observed, truth.model, origin=ORIGIN, image_size=(W, H), planes="rigid", focal=1000.0)
+    assert held.focal == 1000.0 and held.focal_stderr == 0.0 and held.fit.success
+
+
 def test_rigid_needs_tilted_photos(rng):
     # grids square to the camera (each photo's plane a similarity of the first's) say nothing of
     # the focal length
@@ -659,3 +670,16 @@ def test_rigid_warns_where_the_tilts_barely_fix_the_focal_length(tmp_path, capsy
     assert abs(fit["focal_px"] - 500.0) < 4 * fit["focal_stderr_px"]
     assert "the focal length is uncertain by" in out.err and "tilted 0." in out.out
     assert max(v["tilt_deg"] for v in fit["views"]) < 2.0
+    # the focal length known (--focal): held, no warning, the lens part as good as with f fitted
+    held = tmp_path / "held.json"
+    assert main(["calibrate", *paths, "--target", "chessboard", "--planes", "rigid", "--model", "projective+k2",
+                 "--focal", "500", "-o", str(held)]) == 0
+    out = capsys.readouterr()
+    h = json.loads(held.read_text())
+    assert h["fit"]["focal_px"] == 500.0 and h["fit"]["focal_stderr_px"] == 0.0
+    assert "(--focal, held)" in out.out and "the focal length is uncertain" not in out.err
+    truth = json.loads((tmp_path / "s0.truth.json").read_text())["calibration"]["coefficients"]
+    assert np.hypot(h["coefficients"]["xc"] - truth["xc"], h["coefficients"]["yc"] - truth["yc"]) < 3.0
+    assert main(["calibrate", *paths, "--target", "chessboard", "--planes", "each", "--focal", "500", "-o",
+                 str(tmp_path / "x.json")]) == 2
+    assert "--focal (the camera's known focal length, px) is for --planes rigid" in capsys.readouterr().err
