@@ -168,6 +168,21 @@ def _warn_uncertain(umap, name, what="the correction") -> None:
               f"frame pins it down (see uncertainty.png of --report)", file=sys.stderr)
 
 
+def _photos_of(paths, report=None) -> list:
+    """``paths`` with each folder replaced by its image files (recursively, in name order; not
+    those of the ``report`` folder, an earlier run's pictures). ``ValueError`` for a folder without
+    images."""
+    from .batch import walk_images
+
+    photos, skip = [], {os.path.realpath(report)} if report else set()
+    for p in paths:
+        found = walk_images(p, skip)[0] if os.path.isdir(p) else [p]
+        if not found:
+            raise ValueError(f"{p}: a folder with no image files")
+        photos += found
+    return photos
+
+
 def _cmd_calibrate(args) -> int:
     from .calibrate import calibrate_image, calibrate_images, uncertainty_line, write_report
 
@@ -176,16 +191,7 @@ def _cmd_calibrate(args) -> int:
     _folder_arg(args.report)
     from .video_views import calibrate_video, is_video
 
-    if any(os.path.isdir(p) for p in args.image):  # a folder: its photos, in name order
-        from .batch import walk_images
-
-        photos = []
-        for p in args.image:
-            found = walk_images(p)[0] if os.path.isdir(p) else [p]
-            if not found:
-                raise ValueError(f"{p}: a folder with no image files")
-            photos += found
-        args.image = photos
+    args.image = _photos_of(args.image, args.report)
     name = ", ".join(args.image)
     video = len(args.image) == 1 and is_video(args.image[0])
     if len(args.image) == 1 and args.planes != "same" and not video:
@@ -653,6 +659,7 @@ def _cmd_check(args) -> int:
             except ValueError as exc:
                 yield path, exc, None
 
+    args.images = _photos_of(args.images, args.report)
     rows, bad = [], 0
     for path, res, frame in checked():
         if isinstance(res, ValueError):  # this photo: reported, the others go on

@@ -1,3 +1,5 @@
+import os
+
 import numpy as np
 import pytest
 
@@ -377,6 +379,12 @@ def test_compcal_check_exit_codes_and_json(tmp_path, capsys):
     assert cv2.imread(str(tmp_path / "rep" / "p1.check.png")).shape == (H, W, 3)
     assert main(["check", "-c", str(c), paths[1], "--tolerance", "0"]) == 2
     assert "--tolerance must be a positive number of px, got 0.0" in capsys.readouterr().err
+    # a folder: its photos (the blank one among them fails, named); not the report folder's pictures
+    assert main(["check", "-c", str(c), str(tmp_path), "--target", "chessboard", "--json", "--report",
+                 str(tmp_path / "rep")]) == 1
+    rows = json.loads(capsys.readouterr().out)["images"]
+    assert sorted(os.path.basename(r["image"]) for r in rows) == sorted(["blank.png"] + [os.path.basename(p)
+                                                                                         for p in paths])
 
 
 def _pinhole_views(rng, truth, f, noise=0.1, photos=6):
@@ -597,10 +605,13 @@ def test_synth_tilted_photos_give_back_their_camera(tmp_path, capsys):
         t.split(",")))).reshape(3, 1))[0][2, 2]))) for t in ("0,0", "22,0", "0,22", "-16,-16,8")]
     np.testing.assert_allclose([v["tilt_deg"] for v in fit["views"]], want, atol=1.0)
     assert "the grids tilted" in capsys.readouterr().out
-    # the folder of the photos (its truth files are no images) gives the same calibration
+    # the folder of the photos (its truth files are no images) gives the same calibration, its report
+    # folder inside it left out (an earlier run's pictures are no photos of the grid)
     by_folder = tmp_path / "folder.json"
+    (tmp_path / "rep").mkdir()
+    cv2.imwrite(str(tmp_path / "rep" / "detected.png"), np.zeros((480, 640), np.uint8))
     assert main(["calibrate", str(tmp_path), "--target", "chessboard", "--planes", "rigid", "--model",
-                 "projective+k2", "-o", str(by_folder)]) == 0
+                 "projective+k2", "-o", str(by_folder), "--report", str(tmp_path / "rep")]) == 0
     assert json.loads(by_folder.read_text())["fit"]["focal_px"] == pytest.approx(fit["focal_px"], rel=1e-9)
     (tmp_path / "empty").mkdir()
     capsys.readouterr()
