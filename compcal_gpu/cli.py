@@ -584,14 +584,17 @@ def _check_frames(cal, path, args):
     import numpy as np
 
     from .calibrate import check_detection
-    from .video_views import search_frames
+    from .video_views import frames_at, search_frames
 
-    found = [(n, grey, det) for n, grey, det in search_frames(path, args.target, args.grid) if det is not None]
+    # the detections only (a long 4K clip's frames would not fit in memory); the report's frames decoded again
+    found = [(n, det) for n, _, det in search_frames(path, args.target, args.grid) if det is not None]
     if not found:
         raise ValueError(f"{path}: the grid ({args.target}) was found in none of the frames searched")
     keep = np.unique(np.linspace(0, len(found) - 1, min(args.frames, len(found))).round().astype(int))
+    frames = frames_at(path, [found[k][0] for k in keep]) if args.report else {}
     for k in keep:
-        n, grey, det = found[k]
+        n, det = found[k]
+        grey = frames.get(n)
         name = f"{path} frame {n}"
         try:
             yield name, check_detection(cal, det, name, args.planes, args.tolerance), grey

@@ -165,12 +165,24 @@ def search_frames(path, target, grid=None, max_detect: int = 150, progress=None)
         container.close()
 
 
-def _frame(path, number) -> np.ndarray:
-    """Frame ``number`` (decoding order) of the video at ``path``, grey (H, W) uint8."""
+def frames_at(path, numbers) -> dict:
+    """``{n: grey (H, W) uint8}`` of the frames ``numbers`` (decoding order) of the video at
+    ``path``, in one pass; ``ValueError`` where one is missing."""
     import av
 
+    want, got = set(int(n) for n in numbers), {}
     with av.open(str(path)) as container:
         for n, frame in enumerate(container.decode(container.streams.video[0])):
-            if n == number:
-                return frame.to_ndarray(format="gray")
-    raise ValueError(f"{path}: has no frame {number}")
+            if n in want:
+                got[n] = frame.to_ndarray(format="gray")
+                if len(got) == len(want):
+                    break
+    missing = sorted(want - set(got))
+    if missing:
+        raise ValueError(f"{path}: has no frame {missing[0]}")
+    return got
+
+
+def _frame(path, number) -> np.ndarray:
+    """Frame ``number`` (decoding order) of the video at ``path``, grey (H, W) uint8."""
+    return frames_at(path, [number])[number]
