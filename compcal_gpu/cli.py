@@ -989,9 +989,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--what", choices=["all", "lens"], default="all",
                    help="all (default): the full corrections; lens: the lens-only ones (--what lens), e.g. of "
                         "photos at other tilts")
-    f.add_argument("--fit", choices=["none", "homography"], default="none",
-                   help="none (default): output pixel x of A against x of B; homography: against B's pixel that "
-                        "fits best (the grid placed elsewhere on the plane makes another ideal frame)")
+    f.add_argument("--fit", choices=["none", "similarity", "homography"], default="none",
+                   help="none (default): output pixel x of A against x of B; similarity: against B's pixel under "
+                        "the turn, scale and shift of the frame that fits best (the grid placed elsewhere on the "
+                        "plane: what is left is the cameras' difference, a moved camera's included); homography: "
+                        "under the best homography (which also takes up any planar difference: the lenses' is left)")
     f.add_argument("--samples", type=int, default=64, help="grid samples a side (default 64)")
     f.add_argument("--tolerance", type=float, metavar="PX", help="exit 1 when the corrections differ by more")
     f.add_argument("--picture", metavar="OUT.png", help="write the difference as a heat map over the frame")

@@ -6,11 +6,13 @@ calibration A samples the photo at ``d_A(x)`` and that of B at ``d_B(T x)``; the
 ``|d_A(x) - d_B(T x)|`` in photo pixels. ``T`` is the identity (``fit="none"``: the same output
 pixel means the same ideal point in both, which holds for the lens-only correction, ``what="lens"``,
 and for two calibrations of one grid placement), or the homography of the output frame that brings
-B's correction closest to A's (``fit="homography"``: two calibrations of one fixed camera from grid
-photos placed differently on the plane have ideal frames that differ by such a transform; what is
-left is the difference of the cameras, and ``T`` says how the frames differ). The fit is least
+B's correction closest to A's: ``fit="similarity"`` (a turn, scale and shift: two calibrations of
+one fixed camera from the grid placed elsewhere on the plane have ideal frames that differ by just
+that, so what is left is the difference of the cameras, a changed tilt included: "has the camera
+moved?") or ``"homography"`` (which also absorbs any difference of the planar parts, a moved camera's
+among them, and leaves the lenses' difference). ``T`` says how the frames differ. The fit is least
 squares in photo pixels over the points where both have an image, started from the normalised DLT
-of ``x -> B^-1(d_A(x))``.
+(or the linear least-squares similarity) of ``x -> B^-1(d_A(x))``.
 
 Where both calibrations carry their fit's covariance, the difference is also given in units of its
 own noise: the Mahalanobis length ``sqrt(D^T (S_A + S_B)^-1 D)`` of ``D = d_A(x) - d_B(T x)`` with
@@ -35,7 +37,7 @@ from .lm import levenberg_marquardt
 __all__ = ["CalibrationDiff", "FITS", "compare_calibrations"]
 
 #: ``fit`` choices of :func:`compare_calibrations`.
-FITS = ("none", "homography")
+FITS = ("none", "similarity", "homography")
 
 
 @dataclass
@@ -78,9 +80,9 @@ class CalibrationDiff:
         noise = (f"; in units of the two fits' noise: median {self.noise_median:.3g}, max {self.noise_max:.3g}"
                  if self.noise is not None else "")
         frame = ""
-        if self.fit == "homography":
+        if self.fit != "none":
             t = self.transform
-            frame = (f"; B's frame fitted to A's (homography: shift {t[0, 2]:.3g}, {t[1, 2]:.3g} px, "
+            frame = (f"; B's frame fitted to A's ({self.fit}: shift {t[0, 2]:.3g}, {t[1, 2]:.3g} px, "
                      f"scale {np.sqrt(abs(np.linalg.det(t[:2, :2]))):.6g})")
         return (f"difference of the {'lens-only ' if self.what == 'lens' else ''}corrections over "
                 f"{100 * self.compared:.0f} % of the frame: median {self.median:.3g} px, rms {self.rms:.3g} px, "
@@ -123,9 +125,23 @@ def _homography_jacobian(p, pts):
     return j
 
 
-def _fit_frame(a_at, pts, b: Calibration):
-    """The homography T (3, 3) of the output frame with ``d_B(T x)`` closest to ``a_at`` (N, 2) =
-    ``d_A(x)`` for ideal ``pts`` (N, 2), in photo px (see the module text)."""
+def _similarity_jacobian(p, pts):
+    """(N, 2, 4) derivative of ``[[a, -b, tx], [b, a, ty]] x`` for ``p = (a, b, tx, ty)``."""
+    j = np.zeros((len(pts), 2, 4))
+    j[:, 0, 0], j[:, 0, 1], j[:, 0, 2] = pts[:, 0], -pts[:, 1], 1.0
+    j[:, 1, 0], j[:, 1, 1], j[:, 1, 3] = pts[:, 1], pts[:, 0], 1.0
+    return j
+
+
+def _similarity_matrix(p):
+    a, b, tx, ty = p
+    return np.array([[a, -b, tx], [b, a, ty], [0.0, 0.0, 1.0]])
+
+
+def _fit_frame(a_at, pts, b: Calibration, kind="homography"):
+    """The homography (``kind="homography"``) or similarity (``"similarity"``: turn, scale and
+    shift) T (3, 3) of the output frame with ``d_B(T x)`` closest to ``a_at`` (N, 2) = ``d_A(x)``
+    for ideal ``pts`` (N, 2), in photo px (see the module text)."""
     centre, limit = radial_limit(b.model, b.params)
     inside = np.hypot(*(a_at - centre).T) < 0.999 * limit if np.isfinite(limit) else np.ones(len(pts), bool)
     if inside.sum() < 8:
@@ -137,17 +153,24 @@ def _fit_frame(a_at, pts, b: Calibration):
     if keep.sum() < 8:
         raise ValueError("too few points where both calibrations have an image to fit the frame's homography")
     src, at, dst = src[keep], at[keep], dst[keep]
-    p0 = homography_to_params(dlt_homography(src, dst))
+    if kind == "homography":
+        p0, matrix, dmatrix = homography_to_params(dlt_homography(src, dst)), params_to_homography, _homography_jacobian
+    else:  # linear least squares for (a, b, tx, ty), then the same refinement in photo px
+        rows = np.zeros((2 * len(src), 4))
+        rows[0::2] = np.column_stack([src[:, 0], -src[:, 1], np.ones(len(src)), np.zeros(len(src))])
+        rows[1::2] = np.column_stack([src[:, 1], src[:, 0], np.zeros(len(src)), np.ones(len(src))])
+        p0 = np.linalg.lstsq(rows, dst.reshape(-1), rcond=None)[0]
+        matrix, dmatrix = _similarity_matrix, _similarity_jacobian
 
     def fun(p, jac):
-        q = _apply(params_to_homography(p), src)
+        q = _apply(matrix(p), src)
         if not jac:
             return (b.distort(q) - at).reshape(-1)
         d, _, jx = b.model.forward(b.params, q, jac=True)
-        return (d - at).reshape(-1), np.einsum("nij,njk->nik", jx, _homography_jacobian(p, src)).reshape(-1, 8)
+        return (d - at).reshape(-1), np.einsum("nij,njk->nik", jx, dmatrix(p, src)).reshape(-1, len(p))
 
     res = levenberg_marquardt(fun, p0, max_iter=100)
-    return params_to_homography(res.x)
+    return matrix(res.x)
 
 
 def compare_calibrations(a: Calibration, b: Calibration, what: str = "all", fit: str = "none",
@@ -158,7 +181,7 @@ def compare_calibrations(a: Calibration, b: Calibration, what: str = "all", fit:
     Args:
         a, b: calibrations of photos of one size.
         what: "all" (the full correction) or "lens" (the lens-only one, ``--what lens``).
-        fit: "none" or "homography" (:data:`FITS`).
+        fit: "none", "similarity" or "homography" (:data:`FITS`).
         samples: the grid has ``samples`` x ``samples`` output pixels, edges included (>= 2).
 
     Raises:
@@ -181,7 +204,7 @@ def compare_calibrations(a: Calibration, b: Calibration, what: str = "all", fit:
     a_at, a_ok = _usable(ua, pts)
     if not a_ok.any():
         raise ValueError("calibration A's correction has no image anywhere in its frame")
-    t = np.eye(3) if fit == "none" else _fit_frame(a_at[a_ok], pts[a_ok], ub)
+    t = np.eye(3) if fit == "none" else _fit_frame(a_at[a_ok], pts[a_ok], ub, fit)
     with np.errstate(all="ignore"):
         q = _apply(t, pts)
     b_at, b_ok = _usable(ub, q)

@@ -61,6 +61,26 @@ def test_homography_fit_recovers_a_moved_ideal_frame(rng):
     np.testing.assert_allclose(d.transform / d.transform[2, 2], t, atol=1e-8)
     # the lens-only corrections do not see the planar part at all
     assert compare_calibrations(a, b, what="lens").max == 0.0
+    # a similarity (the grid moved on the plane) is what --fit similarity takes up too
+    sim = compare_calibrations(a, b, fit="similarity")
+    assert sim.max < 1e-6
+    np.testing.assert_allclose(sim.transform, t, atol=1e-8)
+
+
+def test_similarity_fit_leaves_a_tilted_camera_visible(rng):
+    # B's planar part differs from A's by a homography with perspective (the camera tilted): the
+    # similarity fit (the grid's freedom on the plane) leaves that difference, the homography fit
+    # takes it up
+    case = cc.random_case(rng, "projective+k2", (9, 9), 0.0)
+    a = cc.Calibration(case.model, case.params, case.image_size)
+    t = np.array([[1.0, 0.01, 4.0], [-0.01, 1.0, -3.0], [2e-5, -1.5e-5, 1.0]])
+    planar = [case.model.slots.index(n) for n in ("a1", "a2", "a3", "b1", "b2", "b3", "c1", "c2")]
+    q = np.array(case.params, dtype=np.float64)
+    q[planar] = homography_to_params(params_to_homography(q[planar]) @ np.linalg.inv(t))
+    b = cc.Calibration(case.model, q, case.image_size)
+    sim, hom = compare_calibrations(a, b, fit="similarity"), compare_calibrations(a, b, fit="homography")
+    assert hom.max < 1e-6 and sim.max > 1.0, (sim.max, hom.max)
+    assert sim.max < compare_calibrations(a, b).max
 
 
 def test_noise_units_of_independent_fits_are_chi_distributed(rng):
