@@ -190,8 +190,9 @@ def detect_chessboard(g, grid=None) -> Detection:
 
     if grid is None:
         return _chessboard_free(g)
-    if len(grid) != 2 or min(grid) < 2:
-        raise ValueError(f"grid must be (cols, rows) of inner corners, each at least 2, or None; got {grid!r}")
+    if len(grid) != 2 or min(grid) < 3:  # OpenCV's chessboard detectors take 3x3 inner corners and more
+        raise ValueError(f"grid must be (cols, rows) of a chessboard's inner corners, each at least 3, or None; "
+                         f"got {tuple(grid)!r}")
     cols, rows = int(grid[0]), int(grid[1])
     img = np.clip(g, 0, 255).astype(np.uint8)
     found, corners = cv2.findChessboardCornersSB(img, (cols, rows), flags=cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_EXHAUSTIVE)

@@ -679,3 +679,20 @@ def test_power_sums_match_numpy(rng):
     np.testing.assert_allclose(atb, np.stack([(wgt * y * x ** k).sum(1) for k in range(4)], 1), rtol=1e-12,
                                atol=1e-9)
     np.testing.assert_array_equal(used, (wgt > 0).sum(1))
+
+
+def test_chessboard_grid_below_3x3_is_refused_in_one_line(tmp_path, capsys):
+    # OpenCV's chessboard detectors take 3x3 inner corners and more (below: an OpenCV assertion, which
+    # once came out as a traceback)
+    import cv2
+
+    from compcal_gpu.cli import main
+
+    img = np.full((120, 160), 200, np.uint8)
+    with pytest.raises(ValueError, match=r"each at least 3, or None; got \(2, 2\)"):
+        cc.detect(img, "chessboard", grid=(2, 2))
+    path = tmp_path / "g.png"
+    cv2.imwrite(str(path), img)
+    assert main(["calibrate", str(path), "--target", "chessboard", "--grid", "2x3", "-o", str(tmp_path / "c.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "each at least 3" in err
