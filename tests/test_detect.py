@@ -273,7 +273,7 @@ def test_no_chessboard_in_texture_or_lines(rng):
 
 @pytest.mark.parametrize("grid", [(1, 5), (9,)])
 def test_chessboard_grid_must_be_a_pair_of_counts(grid):
-    with pytest.raises(ValueError, match="grid must be \\(cols, rows\\) of inner corners"):
+    with pytest.raises(ValueError, match="grid must be \\(cols, rows\\) of a chessboard.s inner corners"):
         detect(np.zeros((100, 100), np.uint8), "chessboard", grid=grid)
 
 
