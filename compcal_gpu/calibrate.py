@@ -8,9 +8,9 @@ import numpy as np
 
 from ._io import atomic_imwrite, atomic_output
 from .calibration import Calibration
-from .detect import TARGETS, Detection, DetectionError, detect, grey_levels
+from .detect import TARGETS, Detection, DetectionError, detect
 from .fitting import FitResult, fit
-from .pictures import as_bgr, draw_crosses, residual_picture, side_by_side, uncertainty_picture
+from .pictures import as_8bit, as_bgr, draw_crosses, residual_picture, side_by_side, uncertainty_picture
 
 __all__ = ["CalibrationRun", "CheckResult", "auto_model", "calibrate_detection", "calibrate_image", "calibrate_images",
            "check_image", "dot_centre_bias", "read_image", "table3", "write_report"]
@@ -463,7 +463,7 @@ def write_report(run: CalibrationRun, image, out_dir, device=None) -> list:
     from .correct import correct
 
     os.makedirs(out_dir, exist_ok=True)
-    img8 = image if image.dtype == np.uint8 else np.clip(grey_levels(image) + 0.5, 0, 255).astype(np.uint8)
+    img8 = as_8bit(image)
     base = as_bgr(img8)
     det, res = run.detection, run.fit
     overlay = base.copy()

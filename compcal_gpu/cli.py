@@ -607,13 +607,9 @@ def _check_picture(res, folder, image=None) -> str:
     its residuals under the calibration."""
     from ._io import atomic_imwrite
     from .calibrate import read_image
-    from .detect import grey_levels
-    from .pictures import residual_picture
+    from .pictures import as_8bit, residual_picture
 
-    import numpy as np
-
-    img = read_image(res.path) if image is None else image
-    img8 = img if img.dtype == np.uint8 else np.clip(grey_levels(img) + 0.5, 0, 255).astype(np.uint8)
+    img8 = as_8bit(read_image(res.path) if image is None else image)
     pl = res.placement
     pic = residual_picture(img8, res.detection.points, pl.residuals, res.detection.spacing,
                            f"rms {pl.rms:.3f} px, max {pl.max:.3f} px: "
@@ -628,18 +624,16 @@ def _check_picture(res, folder, image=None) -> str:
 def _cmd_check(args) -> int:
     import json
 
-    from .calibrate import check_image
+    from .calibrate import _check_focal, check_image
     from .calibration import Calibration
 
     cal = Calibration.load(args.calibration)
     if not (args.tolerance > 0):
         raise ValueError(f"--tolerance must be a positive number of px, got {args.tolerance}")
-    if args.planes == "rigid":
-        from .opencv_model import known_focal
-
-        if known_focal(cal)[0] is None:
-            raise ValueError(f"{args.calibration}: --planes rigid needs a calibration that knows its camera's focal "
-                             "length (made with --planes rigid, or imported from OpenCV); use --planes each")
+    try:
+        _check_focal(cal, args.planes)  # before any photo is read
+    except ValueError as exc:
+        raise ValueError(f"{args.calibration}: {exc}") from None
     if args.frames < 1:
         raise ValueError(f"--frames must be at least 1, got {args.frames}")
     if args.report:
@@ -714,7 +708,7 @@ def _cmd_diff(args) -> int:
     within = args.tolerance is None or d.max <= args.tolerance
     if args.picture:
         from ._io import atomic_imwrite
-        from .pictures import heat_picture
+        from .pictures import as_8bit, heat_picture
 
         if args.image:
             from .calibrate import read_image
@@ -724,10 +718,7 @@ def _cmd_diff(args) -> int:
             if photo.shape[1::-1] != tuple(a.size):
                 raise ValueError(f"{args.image}: {photo.shape[1]}x{photo.shape[0]} px, but {args.a} is for "
                                  f"{a.size[0]}x{a.size[1]} photos")
-            if photo.dtype != np.uint8:
-                from .detect import grey_levels
-
-                photo = np.clip(grey_levels(photo) + 0.5, 0, 255).astype(np.uint8)
+            photo = as_8bit(photo)
             background = correct(photo, a.lens_only() if args.what == "lens" else a, device=args.device)
         else:
             background = np.full(a.size[::-1], 96, np.uint8)

@@ -233,18 +233,19 @@ def _node_matrix(node):
     of ``rows``, ``cols`` and ``data``, or a plain sequence of numbers; None where it is none."""
     import cv2
 
-    if node.isMap() and not node.getNode("data").empty():
-        data, rows, cols = node.getNode("data"), node.getNode("rows"), node.getNode("cols")
-        if not data.isSeq() or not all(data.at(i).isReal() or data.at(i).isInt() for i in range(data.size())):
+    def numbers(seq):  # a sequence node of numbers, else None
+        if not seq.isSeq() or not all(seq.at(i).isReal() or seq.at(i).isInt() for i in range(seq.size())):
             return None
-        values = np.array([data.at(i).real() for i in range(data.size())], dtype=np.float64)
-        if not rows.empty() and not cols.empty() and int(rows.real()) * int(cols.real()) == values.size:
+        return np.array([seq.at(i).real() for i in range(seq.size())], dtype=np.float64)
+
+    if node.isMap() and not node.getNode("data").empty():
+        values, rows, cols = numbers(node.getNode("data")), node.getNode("rows"), node.getNode("cols")
+        if values is not None and not rows.empty() and not cols.empty() and \
+                int(rows.real()) * int(cols.real()) == values.size:
             return values.reshape(int(rows.real()), int(cols.real()))
         return values
     if node.isSeq():
-        if not all(node.at(i).isReal() or node.at(i).isInt() for i in range(node.size())):
-            return None
-        return np.array([node.at(i).real() for i in range(node.size())], dtype=np.float64)
+        return numbers(node)
     try:
         return node.mat()
     except (cv2.error, SystemError):

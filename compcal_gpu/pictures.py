@@ -3,7 +3,17 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["as_bgr", "draw_crosses", "residual_picture", "heat_picture", "side_by_side", "uncertainty_picture"]
+__all__ = ["as_8bit", "as_bgr", "draw_crosses", "residual_picture", "heat_picture", "side_by_side", "uncertainty_picture"]
+
+
+def as_8bit(image) -> np.ndarray:
+    """An 8-bit image to draw on: ``image`` as it is where uint8, else its grey levels
+    (:func:`compcal_gpu.detect.grey_levels`) rounded and clamped to 0..255."""
+    if image.dtype == np.uint8:
+        return image
+    from .detect import grey_levels
+
+    return np.clip(grey_levels(image) + 0.5, 0, 255).astype(np.uint8)
 
 
 def as_bgr(image) -> np.ndarray:

@@ -125,10 +125,10 @@ def search_frames(path, target, grid=None, max_detect: int = 150, progress=None)
     clip does not say its length). A clip cut short yields what it decoded.
 
     Raises ``ValueError``: not a readable video, or no frame decodes (named)."""
-    import av
-
     from .detect import DetectionError, detect
+    from .video import _av, _expected_frames
 
+    av = _av()
     try:
         container = av.open(str(path))
     except (av.error.FFmpegError, OSError) as exc:
@@ -138,8 +138,7 @@ def search_frames(path, target, grid=None, max_detect: int = 150, progress=None)
         if not container.streams.video:
             raise ValueError(f"{path}: has no video stream")
         stream = container.streams.video[0]
-        total = stream.frames or int(float(stream.duration * stream.time_base) * float(stream.average_rate or 0)
-                                     if stream.duration and stream.average_rate else 0)
+        total = _expected_frames(container, stream) or 0  # (what compcal video counts on too)
         step = max(1, math.ceil(total / max_detect)) if total else 5
         to_search = math.ceil(total / step) if total else None
         if progress is not None:

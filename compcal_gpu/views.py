@@ -36,7 +36,7 @@ from .inverse import radial_limit, undistort_points
 from .lm import levenberg_marquardt
 from .models import PLANAR_SLOTS, get_model
 
-__all__ = ["PLACE_PLANES", "PLANES", "VIEW_MODELS", "Placement", "ViewsFit", "fit_views", "place", "place_grid",
+__all__ = ["PLANES", "VIEW_MODELS", "Placement", "ViewsFit", "fit_views", "place", "place_grid",
            "with_planar"]
 
 #: The models a joint fit of several photos takes (a planar part is needed to place the grids).
@@ -110,8 +110,6 @@ def _similarity(q, target) -> np.ndarray:
 #: (a planar part each; only the lens part is shared) or ``"rigid"``: its own plane seen by one
 #: pinhole camera (:mod:`compcal_gpu.rigid`: a pose each, one focal length).
 PLANES = ("same", "each", "rigid")
-#: The modes :func:`place_grid` (``compcal check``) takes: every mode of a fit.
-PLACE_PLANES = PLANES
 
 
 class _Joint:
@@ -310,6 +308,9 @@ def fit_views(lattice, observed, model="projective", *, origin, image_size=None,
     if model.name != base.name:
         chains.append([model])
     rigid, planes = planes == "rigid", "each" if planes == "rigid" else planes  # rigid: from the "each" fit
+    if focal is not None and not (rigid and np.isfinite(focal) and focal > 0):
+        raise ValueError(f"focal (the camera's known focal length) is for planes 'rigid' and must be a positive "
+                         f"number of px, got {focal!r}")
     best, why = None, ""
     for chain in chains:
         first = fit(pairs[0][0] + origin, pairs[0][1], chain[0], image_size=image_size, ideal_center=origin)
@@ -326,12 +327,7 @@ def fit_views(lattice, observed, model="projective", *, origin, image_size=None,
     if best is None:
         raise ValueError(why)
     res, _, params, extras, r, jac, stages = best
-    if focal is not None and not (planes == "each" and rigid and np.isfinite(focal) and focal > 0):
-        raise ValueError(f"focal (the camera's known focal length) is for planes 'rigid' and must be a positive "
-                         f"number of px, got {focal!r}")
     focal_se = None
-    if not rigid:
-        focal = None
     if rigid:
         from .rigid import refine_rigid
 
@@ -393,8 +389,8 @@ def place_grid(cal, lattice, observed, planes="same", max_iter=200, focal=None) 
 
     Raises ``ValueError`` for bad shapes, too few points or an unknown ``planes``, ``"rigid"``
     without a positive ``focal``, or where the points lie beyond the calibration's valid radius."""
-    if planes not in PLACE_PLANES:
-        raise ValueError(f"planes must be one of {PLACE_PLANES}, got {planes!r}")
+    if planes not in PLANES:
+        raise ValueError(f"planes must be one of {PLANES}, got {planes!r}")
     if planes == "rigid" and not (isinstance(focal, (int, float)) and np.isfinite(focal) and focal > 0):
         raise ValueError(f"planes 'rigid' needs the camera's focal length (a positive number of px), got {focal!r}")
     q, obs = validate_points(lattice, observed, 4 if planes == "same" else 8)

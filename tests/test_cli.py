@@ -64,7 +64,7 @@ def test_cli_choices_match_the_library():
     from compcal_gpu.detect import TARGETS
     from compcal_gpu.geometry import MODES
     from compcal_gpu.video import DECODERS
-    from compcal_gpu.views import PLACE_PLANES, PLANES
+    from compcal_gpu.views import PLANES
 
     want = {"--interp": INTERPS, "--border": BORDERS, "--what": WHATS, "--target": TARGETS,
             "--mode": MODES, "--codecs": CODECS, "--jpeg-encoder": JPEG_ENCODERS, "--decoder": DECODERS,
@@ -76,7 +76,6 @@ def test_cli_choices_match_the_library():
         for action in sub._actions:
             for flag in set(action.option_strings) & set(want):
                 expect = CALIBRATE_TARGETS if (name in ("calibrate", "check") and flag == "--target") else want[flag]
-                expect = PLACE_PLANES if (name == "check" and flag == "--planes") else expect
                 assert tuple(action.choices) == tuple(expect), (name, flag)
                 seen.add(flag)
     assert seen == set(want)
