@@ -23,7 +23,6 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import compcal_gpu as cc  # noqa: E402
-from compcal_gpu._kernels import kernels_module  # noqa: E402
 from compcal_gpu.models import MODELS  # noqa: E402
 
 
@@ -137,6 +136,13 @@ def main():
                 ref = to_dtype(reference_correct(small, scal.model, scal.params, interp=interp), np.uint8)
                 print(f"check {model} {interp}: max |gpu - float64 ref| = "
                       f"{np.abs(out.astype(int) - ref.astype(int)).max()} code values")
+        # frames a thread (session 18): the same bytes as one frame a thread, on a batch of 5
+        batch = rng.integers(0, 256, (5, 97, 131, 3), dtype=np.uint8)
+        scal = demo_calibration(131, 97, "projective+k2")
+        one = cc.Corrector(scal, batch.shape, np.uint8, device=device, frames_per_thread=1)(batch)
+        for fpt in (2, 4, 8):
+            many = cc.Corrector(scal, batch.shape, np.uint8, device=device, frames_per_thread=fpt)(batch)
+            print(f"check {fpt} frames/thread: max |out - 1 frame/thread| = {np.abs(many.astype(int) - one).max()}")
 
     nbytes_4k = 2 * n * h * w * 3
     copy_gbs = None
@@ -160,6 +166,14 @@ def main():
             t = gpu_time(lambda: cg.launch(src, dst), wp, device, a.reps)
             row(f"compcal bilinear 4K RGB u8, strip kernel, {strip} px/thread, {bd} threads/block", n, t, nbytes_4k,
                 copy_gbs)
+        # session 18's A/B: the map evaluated once for several frames of the batch (CPU device:
+        # 1.9x at 8 frames a thread); px a thread x frames a thread
+        for strip, fpt in ((4, 2), (4, 4), (4, 8), (2, 4), (2, 8), (1, 8), (8, 4)):
+            cf_ = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, strip=strip, frames_per_thread=fpt)
+            t = gpu_time(lambda: cf_.launch(src, dst), wp, device, a.reps)
+            results[f"fpt_{strip}_{fpt}"] = t
+            row(f"compcal bilinear 4K RGB u8, strip kernel, {strip} px/thread, {cf_.fast_frames} frames/thread", n, t,
+                nbytes_4k, copy_gbs)
         ck2 = cc.Corrector(demo_calibration(w, h, "projective+k2"), (n, h, w, 3), np.uint8, device=device)
         t = gpu_time(lambda: ck2.launch(src, dst), wp, device, a.reps)
         row("compcal bilinear 4K RGB u8, strip kernel, projective+k2 model", n, t, nbytes_4k, copy_gbs)
@@ -170,18 +184,15 @@ def main():
         # the guard variant (built where a pixel may reach the radial fold or the horizon), forced
         # on the same calibration: what the no-image test costs a pixel
         cgd = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)
-        cgd.fast = kernels_module("strip_u8").get_kernel_strip(3, "constant", cgd.fast_frac, False, cgd.strip,
-                                                               False, True, False, True)
+        cgd._pick_fast(guard=True)
         t = gpu_time(lambda: cgd.launch(src, dst), wp, device, a.reps)
         row("compcal bilinear 4K RGB u8, strip kernel, guard variant (fold / horizon test)", n, t, nbytes_4k,
             copy_gbs)
         # session 16's A/B candidate: q k formed once a thread (3 SASS instructions a pixel fewer,
         # 40 registers against 32), on the default model and on projective+k2
-        for label, cal_, ext in (("projective", cal, False), ("projective+k2", demo_calibration(w, h, "projective+k2"),
-                                                              True)):
+        for label, cal_ in (("projective", cal), ("projective+k2", demo_calibration(w, h, "projective+k2"))):
             chs = cc.Corrector(cal_, (n, h, w, 3), np.uint8, device=device)
-            chs.fast = kernels_module("strip_u8").get_kernel_strip(3, "constant", chs.fast_frac, False, chs.strip,
-                                                                   False, True, ext, False, True)
+            chs._pick_fast(hoist=True)
             t = gpu_time(lambda: chs.launch(src, dst), wp, device, a.reps)
             row(f"compcal bilinear 4K RGB u8, strip kernel, {label}, q k once a thread (hoist variant)", n, t,
                 nbytes_4k, copy_gbs)
@@ -331,6 +342,12 @@ def main():
             corr = cc.Corrector(demo_calibration(fw, fh), tuple(s_t.shape), npdt, device=device, interp=interp)
             t = gpu_time(lambda: corr.launch(s_w, d_w), wp, device, a.reps)
             row(f"compcal {label}", fn_, t, 2 * s_t.numel() * s_t.element_size(), copy_gbs)
+            if corr.fast is not None:
+                for fpt in (4, 8):
+                    corr.frames_per_thread = fpt
+                    corr._pick_fast()
+                    t = gpu_time(lambda: corr.launch(s_w, d_w), wp, device, a.reps)
+                    row(f"compcal {label}, {fpt} frames/thread", fn_, t, 2 * s_t.numel() * s_t.element_size(), copy_gbs)
             del s_t, d_t
         for layout in ("i420", "nv12"):
             fw, fh, fn_ = 3840, 2160, 2 * n
@@ -343,13 +360,13 @@ def main():
             row(f"compcal 3840x2160 YUV 4:2:0 {layout} u8 bilinear", fn_, t, 2 * s_t.numel(), copy_gbs)
             # session 16's A/B: longer strips for the planes (SASS, bench/sass_strip.py --channels 1:
             # 84 instructions a luma sample at 4 px a thread, 75 at 8; 30 / 35 registers)
-            for strip in (8, 16):
+            for strip, fpt in ((8, 1), (16, 1), (4, 4), (4, 8), (8, 4), (8, 8), (2, 8)):
                 for plane in (yc.luma, yc.chroma):
-                    plane.strip = strip
+                    plane.strip, plane.frames_per_thread = strip, fpt
                     plane._pick_fast()
                 t = gpu_time(lambda: yc.launch(s_w, d_w), wp, device, a.reps)
-                row(f"compcal 3840x2160 YUV 4:2:0 {layout} u8 bilinear, {strip} px/thread", fn_, t, 2 * s_t.numel(),
-                    copy_gbs)
+                row(f"compcal 3840x2160 YUV 4:2:0 {layout} u8 bilinear, {strip} px/thread, {fpt} frames/thread", fn_,
+                    t, 2 * s_t.numel(), copy_gbs)
             del s_t, d_t
 
 

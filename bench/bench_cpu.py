@@ -1,6 +1,6 @@
 """Warp's CPU device against cv2.remap with the same map, on this machine's cores (issue 4).
 
-Usage: python bench/bench_cpu.py [--size 1920x1080] [--reps N]"""
+Usage: python bench/bench_cpu.py [--size 1920x1080] [--reps N] [--batch 8]"""
 from __future__ import annotations
 
 import argparse
@@ -31,6 +31,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--size", default="1920x1080")
     ap.add_argument("--reps", type=int, default=10)
+    ap.add_argument("--batch", type=int, default=8, help="frames a batch for the frames-a-thread rows")
     a = ap.parse_args()
     w, h = (int(v) for v in a.size.split("x"))
     import warp as wp
@@ -53,6 +54,14 @@ def main():
         kind = f"strip kernel, {corr.strip} px/thread" if corr.fast is not None else "float kernel, 1 px/thread"
         rows[f"warp cpu, {kind} (kernel only)"] = median_time(
             lambda: corr.launch(src, dst), a.reps)
+    # a batch with shared rows: the map evaluated once for several frames (session 18), per frame
+    frames = np.random.default_rng(1).integers(0, 256, (a.batch, h, w, 3), dtype=np.uint8)
+    bsrc = wp.array(frames, dtype=wp.uint8, device="cpu")
+    for fpt in (1, None):
+        corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", frames_per_thread=fpt)
+        bdst = corr.empty_output()
+        rows[f"warp cpu, strip kernel, batch of {a.batch}, {corr.fast_frames} frames/thread"] = median_time(
+            lambda: corr.launch(bsrc, bdst), a.reps) / a.batch
     rows["cv2.remap float maps"] = median_time(lambda: cv2.remap(img, mx, my, cv2.INTER_LINEAR), a.reps)
     rows["cv2.remap fixed-point maps (CV_16SC2)"] = median_time(lambda: cv2.remap(img, m1, m2, cv2.INTER_LINEAR), a.reps)
     base = rows["cv2.remap float maps"]

@@ -30,6 +30,9 @@ WHATS = ("all", "lens")
 #: device, where each Warp thread is a loop iteration and longer strips amortise its set-up
 #: (1920x1080 RGB on the 2-core VM: 1 px 20.9, 4 px 33.2, 16 px 41.8 frames/s).
 STRIP_DEFAULT = {"cuda": 4, "cpu": 16}
+#: Frames a thread of the strip kernel samples at each position (batches with shared rows): 1 on
+#: a GPU until timed there (bench_correct.py's "frames a thread" rows), CPU: see bench/RESULTS.md
+FRAMES_DEFAULT = {"cuda": 1, "cpu": 8}
 
 
 def _wp():
@@ -151,6 +154,9 @@ class Corrector:
             (an integer ``fill``, inputs up to 2^16 pixels a side): the same weights in fixed
             point, several pixels a thread.
         strip: pixels a thread of that kernel (tuning; None: :data:`STRIP_DEFAULT` of the device).
+        frames_per_thread: frames a thread of that kernel samples at each position of its strip,
+            for rows shared by the batch (the map evaluated once for that many frames; tuning;
+            None: :data:`FRAMES_DEFAULT` of the device; per-frame rows always take 1).
         block_dim: CUDA threads per block (GPU tuning; None: 128 for the strip kernel, which
             measured fastest on an H200, and 256 for the others).
     """
@@ -170,6 +176,7 @@ class Corrector:
     vectorize: bool = True
     strip: int | None = None
     block_dim: int | None = None
+    frames_per_thread: int | None = None
     #: fixed-point bits of the strip kernel's input plane, None where the fast path does not apply
     #: (set in __post_init__; set_rows re-picks the strip kernel when it is not None)
     fast_frac: int | None = field(default=None, init=False, repr=False)
@@ -214,6 +221,10 @@ class Corrector:
             self.strip = STRIP_DEFAULT["cuda" if self.device.is_cuda else "cpu"]
         if int(self.strip) < 1:
             raise ValueError(f"strip must be at least 1, got {self.strip!r}")
+        if self.frames_per_thread is None:
+            self.frames_per_thread = FRAMES_DEFAULT["cuda" if self.device.is_cuda else "cpu"]
+        if int(self.frames_per_thread) < 1:
+            raise ValueError(f"frames_per_thread must be at least 1, got {self.frames_per_thread!r}")
         frac = kernels_module("strip_u8").frac_bits(w, h)
         if (self.vectorize and self.np_dtype == np.uint8 and self.interp == "bilinear" and frac is not None
                 and float(self.fill).is_integer()):
@@ -232,9 +243,10 @@ class Corrector:
         if self.fast_frac is not None:
             self._pick_fast()
 
-    def _pick_fast(self):
+    def _pick_fast(self, guard: bool | None = None, hoist: bool = False):
         """The strip kernel for the current rows: without the alpha, radial, k2/k3 or p1/p2 terms
-        where every row's are zero."""
+        where every row's are zero. ``guard`` (None: where :func:`reaches_no_image`) and
+        ``hoist`` force those build options (benchmark and test variants)."""
         strip_u8, rm = kernels_module("strip_u8"), kernels_module("remap")
         _, h, w, ch = self.input_shape
         wo = self.geometry.size[0]
@@ -243,12 +255,17 @@ class Corrector:
         tangential = bool(np.any(self.rows[:, [rm.COL_P1, rm.COL_P2]] != 0))
         radial = extended or tangential or bool(np.any(self.rows[:, rm.COL_K] != 0))
         lanes, strip, frac = strip_u8.LANES, int(self.strip), self.fast_frac
-        guard = reaches_no_image(self.rows, self.geometry.size)
-        self.fast = strip_u8.get_kernel_strip(ch, self.border, frac, alpha, strip, bool(self.per_frame), radial,
-                                              extended, guard, False, tangential)
+        guard = reaches_no_image(self.rows, self.geometry.size) if guard is None else bool(guard)
+        # frames a thread: never more than the batch has, 1 for per-frame rows
+        self.fast_frames = 1 if self.per_frame else max(1, min(int(self.frames_per_thread), self.input_shape[0]))
+        build = functools.partial(strip_u8.get_kernel_strip, ch, self.border, frac, alpha, strip, bool(self.per_frame),
+                                  radial, extended, guard, bool(hoist), tangential, self.fast_frames)
+        # a launch whose frames are whole groups takes the build without a test a frame
+        self.fast = build(whole=self.input_shape[0] % self.fast_frames == 0)
+        self.fast_build = build if self.fast_frames > 1 else (lambda whole: self.fast)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(
-            lambda rows_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac))
+            lambda rows_, n_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac, n_))
 
     def empty_output(self):
         wp = _wp()
@@ -268,9 +285,11 @@ class Corrector:
 
         def run(r0, r1):
             if fast:
-                kernel, dim = self.fast, n * (r1 - r0) * self.fast_width
+                groups = -(-n // self.fast_frames)
+                kernel = self.fast if n == self.input_shape[0] else self.fast_build(whole=n % self.fast_frames == 0)
+                dim = groups * (r1 - r0) * self.fast_width
                 inputs = [s_flat, sp, d_flat, dp, self.coef, self.coef_row0, self.fast_fill, r0, wo,
-                          self.fast_axes(r1 - r0)]
+                          self.fast_axes(r1 - r0, n)]
             else:
                 kernel, dim = self.kernel, n * (r1 - r0) * wo
                 inputs = [s_flat, sp, d_flat, dp, self.coef, self.per_frame, float(self.fill), float(self.max_val),

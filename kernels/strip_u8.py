@@ -186,11 +186,14 @@ class Axes:
     by: int
     py: float
     ipy: float
+    nf: int  # frames of the batch (a thread of a ``frames`` > 1 kernel skips those beyond)
 
 
-def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int) -> Axes:
-    """The :class:`Axes` argument of one launch."""
+def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int, n_frames: int = 1) -> Axes:
+    """The :class:`Axes` argument of one launch (``rows`` output rows a frame group, ``n_frames``
+    frames in the batch)."""
     a = Axes()
+    a.nf = int(n_frames)
     a.wd, a.wm, a.ws1, a.ws2 = divisor_magic(width_threads)
     a.rd, a.rm, a.rs1, a.rs2 = divisor_magic(rows)
     a.wl, a.hl = int(in_w) - 1, int(in_h) - 1
@@ -203,7 +206,7 @@ def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int) ->
 @functools.lru_cache(maxsize=None)
 def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP,
                      per_frame: bool = False, radial: bool = True, extended: bool = False, guard: bool = False,
-                     hoist: bool = False, tangential: bool = False):
+                     hoist: bool = False, tangential: bool = False, frames: int = 1, whole: bool = False):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
@@ -219,17 +222,26 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     (tuning), ``hoist`` True to form ``q k`` (and ``q k2``, ``q k3``) once a thread instead of
     once a pixel (4 SASS instructions a pixel fewer; an A/B candidate, not yet timed on a GPU, so
     not the default), ``per_frame`` True to read row n of ``cf`` for frame n (else the ``co`` argument
-    serves every frame).
+    serves every frame), ``frames`` the frames a thread (``frames`` > 1 needs rows shared by the
+    batch: a thread evaluates the map of its pixels once and samples that position in ``frames``
+    consecutive frames, which divides the map's cost, about a quarter of a pixel's instructions on
+    an H100 (bench/RESULTS.md, session 15), by ``frames``), ``whole`` True for launches whose frame
+    count is a multiple of ``frames`` (no test a frame: about 9 SASS instructions a pixel fewer at 4
+    frames a thread; a whole build on another count would write beyond the batch).
 
     Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
     :class:`~kernels.remap.Plane` (pixels must be ``channels`` elements apart: ``sx`` is not
     read), ``cf`` (rows, 24) coefficient rows and ``co`` one row as a :class:`~kernels.remap.Coef`,
     ``fill`` (the constant border's code value, 0..255), ``row0`` (first output row of the launch), ``wo`` (output pixels a row) and
     ``ax`` = :func:`make_axes` (threads a row = ``LANES * ceil(wo / (LANES * strip))``, rows a
-    launch, the input axes). The launch has frames * rows * threads-a-row threads.
+    launch, the input axes, the batch's frames). The launch has ceil(frames of the batch /
+    ``frames``) * rows * threads-a-row threads.
     """
     if border not in BORDERS:
         raise ValueError(f"no strip kernel for border={border!r}")
+    nfr = int(frames)
+    if nfr < 1 or (per_frame and nfr > 1):
+        raise ValueError(f"frames must be 1 with per-frame rows, else at least 1, got {frames!r}")
     nch = int(channels)
     b_const = border == "constant"
     b_refl = border == "reflect"
@@ -257,6 +269,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
 
     vec_c = wp.types.vector(length=nch, dtype=wp.int32)
     mat_sc = wp.types.matrix(shape=(int(strip), nch), dtype=wp.int32)
+    mat_fc = wp.types.matrix(shape=(nfr, nch), dtype=wp.int32)
 
     @wp.func
     def blend(src: wp.array(dtype=wp.uint8), a0: int, a1: int, b0: int, b1: int, w00: int, w10: int, w01: int,
@@ -303,8 +316,14 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         if wp.static(alpha):
             au = c.au[0] * xf + c.au[1] * yf + c.au[2]
             av = c.av[0] * xf + c.av[1] * yf + c.av[2]
-        s_base = n * sp.sn
-        o_first = n * dp.sn + yo * dp.sy + x * wp.static(nch)
+        s_base = n * wp.static(nfr) * sp.sn
+        o_first = n * wp.static(nfr) * dp.sn + yo * dp.sy + x * wp.static(nch)
+        if wp.static(nfr > 1):
+            # frames of this thread's group (a constant, so no test, for a whole build)
+            count = int(wp.static(nfr))
+            if wp.static(not whole):
+                count = wp.min(ax.nf - n * wp.static(nfr), wp.static(nfr))
+            fvals = mat_fc()
         x_first = x
         qk = c.k
         qk2 = c.k2
@@ -375,8 +394,17 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                     iy = wp.static(one) - ey
                     a0 = s_base + y0 * sp.sy + x0 * wp.static(nch)
                     b0 = a0 + sp.sy
-                    vals[p] = blend(src, a0, a0 + wp.static(nch), b0, b0 + wp.static(nch), ix * iy, ex * iy,
-                                    ix * ey, ex * ey, wp.static(half))
+                    if wp.static(nfr == 1):
+                        vals[p] = blend(src, a0, a0 + wp.static(nch), b0, b0 + wp.static(nch), ix * iy, ex * iy,
+                                        ix * ey, ex * ey, wp.static(half))
+                    else:
+                        # the same taps in each frame of the thread's group
+                        for f in range(wp.static(nfr)):
+                            if f < count:
+                                d = f * sp.sn
+                                fvals[f] = blend(src, a0 + d, a0 + d + wp.static(nch), b0 + d,
+                                                 b0 + d + wp.static(nch), ix * iy, ex * iy, ix * ey, ex * ey,
+                                                 wp.static(half))
                 else:
                     fx = fixed_position(u, ax.fw, ax.mx, ax.bx)
                     fy = fixed_position(v, ax.fh, ax.my, ax.by)
@@ -391,8 +419,22 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                     rb = s_base + wp.min(y0 + 1, ax.hl) * sp.sy
                     xa = wp.clamp(x0, 0, ax.wl) * wp.static(nch)
                     xb = wp.min(x0 + 1, ax.wl) * wp.static(nch)
-                    vals[p] = blend(src, ra + xa, ra + xb, rb + xa, rb + xb, wx0 * wy0, wx1 * wy0, wx0 * wy1,
-                                    wx1 * wy1, rnd)
+                    if wp.static(nfr == 1):
+                        vals[p] = blend(src, ra + xa, ra + xb, rb + xa, rb + xb, wx0 * wy0, wx1 * wy0,
+                                        wx0 * wy1, wx1 * wy1, rnd)
+                    else:
+                        for f in range(wp.static(nfr)):
+                            if f < count:
+                                d = f * sp.sn
+                                fvals[f] = blend(src, ra + xa + d, ra + xb + d, rb + xa + d, rb + xb + d,
+                                                 wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1, rnd)
+                if wp.static(nfr > 1):
+                    # this pixel's frames stored at once (each frame's loads came first)
+                    o = o_first + p * wp.static(LANES * nch)
+                    for f in range(wp.static(nfr)):
+                        if f < count:
+                            for ch in range(wp.static(nch)):
+                                store_u8(dst, o + f * dp.sn + ch, fvals[f, ch])
             x = x + wp.static(LANES)
             nu = nu + step_nu
             nv = nv + step_nv
@@ -400,12 +442,13 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
             if wp.static(alpha):
                 au = au + step_au
                 av = av + step_av
-        x = x_first
-        for p in range(wp.static(strip)):
-            if x < wo:
-                o = o_first + p * wp.static(LANES * nch)
-                for ch in range(wp.static(nch)):
-                    store_u8(dst, o + ch, vals[p, ch])
-            x = x + wp.static(LANES)
+        if wp.static(nfr == 1):
+            x = x_first
+            for p in range(wp.static(strip)):
+                if x < wo:
+                    o = o_first + p * wp.static(LANES * nch)
+                    for ch in range(wp.static(nch)):
+                        store_u8(dst, o + ch, vals[p, ch])
+                x = x + wp.static(LANES)
 
     return remap_strip

@@ -333,9 +333,7 @@ def test_strip_kernel_hoist_variant_keeps_the_accuracy(name, rng):
     cal = random_calibration(rng, name, w, h)
     base = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0)
     hoisted = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0)
-    ext = name != "projective"
-    hoisted.fast = kernels_module("strip_u8").get_kernel_strip(3, "constant", hoisted.fast_frac, False, hoisted.strip,
-                                                              False, True, ext, False, True)
+    hoisted._pick_fast(hoist=True)
     assert hoisted.fast is not base.fast
     a, b = hoisted(frames).astype(int), base(frames).astype(int)
     assert np.abs(a - b).max() <= 1 and np.mean(a == b) > 0.98
@@ -442,6 +440,58 @@ def test_strip_kernel_pixels_per_thread_keep_the_accuracy(channels, w, rng):
             assert_close(other[i], reference_correct(frames[i], cal.model, cal.params), np.uint8)
     with pytest.raises(ValueError, match="strip must be at least 1"):
         cc.Corrector(cal, frames.shape, np.uint8, device="cpu", strip=0)
+
+
+@pytest.mark.parametrize("channels, border", [(1, "constant"), (3, "replicate"), (4, "reflect"), (3, "constant")])
+def test_strip_kernel_frames_per_thread_gives_the_same_bytes(channels, border, rng):
+    # the map evaluated once for several frames: every frame of a batch whose size is no multiple
+    # of the frames a thread (7 = 4 + 3, 7 = 2 * 3 + 1) written (poisoned outputs), byte for byte
+    # as with one frame a thread, and within one code value of the float64 reference
+    n, h, w = 7, 23, 77
+    frames = np.stack([smooth_image(rng, h, w, channels, np.uint8) for _ in range(n)])
+    cal = random_calibration(rng, "projective+k2", w, h)
+    src = warp.array(frames, dtype=warp.uint8, device="cpu")
+    outs = {}
+    for fpt in (1, 2, 4, 8, 16):
+        corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0,
+                            frames_per_thread=fpt)
+        assert corr.fast is not None and corr.fast_frames == min(fpt, n)
+        dst = corr.empty_output()
+        poisoned = dst.numpy()  # a view of the CPU array: the fill reaches dst
+        for value in (0, 255):
+            poisoned[...] = value
+            corr.launch(src, dst)
+            outs.setdefault(fpt, []).append(dst.numpy().copy())
+        assert np.array_equal(outs[fpt][0], outs[fpt][1]), f"{fpt} frames a thread left pixels unwritten"
+    for fpt in (2, 4, 8, 16):
+        np.testing.assert_array_equal(outs[fpt][0], outs[1][0])
+    for i in range(n):
+        assert_close(outs[4][0][i], reference_correct(frames[i], cal.model, cal.params, border=border, fill=40.0),
+                     np.uint8)
+    # a launch on fewer frames than the Corrector was built for (as the JPEG path does): whole
+    # groups (4 of 4 a thread) and ragged ones (3, 5) both write exactly their frames
+    corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0, frames_per_thread=4)
+    for m in (3, 4, 5):
+        dst = warp.array(np.full((n,) + outs[1][0].shape[1:], 7, np.uint8), dtype=warp.uint8, device="cpu")
+        corr.launch(src[:m], dst[:m])
+        got = dst.numpy()
+        np.testing.assert_array_equal(got[:m], outs[1][0][:m])
+        assert (got[m:] == 7).all(), f"a launch on {m} frames wrote beyond them"
+
+
+def test_strip_kernel_frames_per_thread_is_one_for_per_frame_rows(rng):
+    # rows of their own per frame cannot share a map; frames_per_thread must be at least 1
+    frames = np.stack([smooth_image(rng, 12, 40, 3, np.uint8) for _ in range(3)])
+    cals = [random_calibration(rng, "projective", 40, 12) for _ in range(3)]
+    corr = cc.Corrector(cals, frames.shape, np.uint8, device="cpu", frames_per_thread=8)
+    assert corr.fast_frames == 1
+    out = corr(frames)
+    for i in range(3):
+        assert_close(out[i], reference_correct(frames[i], cals[i].model, cals[i].params), np.uint8)
+    with pytest.raises(ValueError, match="frames_per_thread must be at least 1, got 0"):
+        cc.Corrector(cals[0], frames.shape, np.uint8, device="cpu", frames_per_thread=0)
+    with pytest.raises(ValueError, match="frames must be 1 with per-frame rows"):
+        kernels_module("strip_u8").get_kernel_strip(3, "constant", 11, False, 4, True, frames=2)
 
 
 def test_magic_division_constants_divide_exactly(rng):
