@@ -246,6 +246,10 @@ def main():
             results["npp_4k"] = t
             row("NPP nppiRemap 8u C3 bilinear, float maps", n, t, nbytes_4k, copy_gbs)
             print(f"ratio compcal / NPP: {t / results['ours_4k']:.2f}")
+            fpts = {k_: v for k_, v in results.items() if k_.startswith("fpt_")}
+            if fpts:
+                best = min(fpts, key=fpts.get)
+                print(f"ratio compcal / NPP, best frames-a-thread row ({best}): {t / fpts[best]:.2f}")
         # torch grid_sample, uint8 -> float -> uint8, NHWC in and out
         gx = torch.from_numpy(2 * (mx + 0.5) / w - 1).cuda()
         gy = torch.from_numpy(2 * (my + 0.5) / h - 1).cuda()
@@ -325,8 +329,13 @@ def main():
               f"= {100 * (m * nb / t) / (nb / t_both):.1f} % of the measured PCIe round trip")
 
     if "formats" in sections:
-        if copy_gbs is None:
-            print("formats: run with 'resident' for the copy baseline")
+        if copy_gbs is None:  # the copy baseline in this run
+            c_src = rgb_batch(n, h, w)
+            c_dst = torch.empty_like(c_src)
+            cs_w, cd_w = wp.from_torch(c_src, dtype=wp.uint8), wp.from_torch(c_dst, dtype=wp.uint8)
+            t = gpu_time(lambda: wp.copy(cd_w, cs_w), wp, device, a.reps)
+            copy_gbs = row(f"device-to-device copy, {n}x 3840x2160x3 u8", n, t, nbytes_4k)
+            del c_src, c_dst, cs_w, cd_w
         for label, (fw, fh, fn_, c, tdt, npdt, interp) in {
             "1920x1080 RGB u8 bilinear": (1920, 1080, 4 * n, 3, torch.uint8, np.uint8, "bilinear"),
             "3840x2160 RGB u8 bicubic": (3840, 2160, n, 3, torch.uint8, np.uint8, "bicubic"),
@@ -339,15 +348,14 @@ def main():
             wdt = {torch.uint8: wp.uint8, torch.uint16: wp.uint16, torch.float32: wp.float32}[tdt]
             s_w = wp.array(ptr=s_t.data_ptr(), shape=tuple(s_t.shape), dtype=wdt, device=device)
             d_w = wp.array(ptr=d_t.data_ptr(), shape=tuple(d_t.shape), dtype=wdt, device=device)
-            corr = cc.Corrector(demo_calibration(fw, fh), tuple(s_t.shape), npdt, device=device, interp=interp)
-            t = gpu_time(lambda: corr.launch(s_w, d_w), wp, device, a.reps)
-            row(f"compcal {label}", fn_, t, 2 * s_t.numel() * s_t.element_size(), copy_gbs)
-            if corr.fast is not None:
-                for fpt in (4, 8):
-                    corr.frames_per_thread = fpt
-                    corr._pick_fast()
-                    t = gpu_time(lambda: corr.launch(s_w, d_w), wp, device, a.reps)
-                    row(f"compcal {label}, {fpt} frames/thread", fn_, t, 2 * s_t.numel() * s_t.element_size(), copy_gbs)
+            for fpt in (None, 4, 8):  # None: the default; then the map once for 4 or 8 frames (session 18)
+                corr = cc.Corrector(demo_calibration(fw, fh), tuple(s_t.shape), npdt, device=device, interp=interp,
+                                    frames_per_thread=fpt)
+                if fpt is not None and max(corr.frames, corr.fast_frames if corr.fast else 0) < fpt:
+                    continue  # a batch smaller than that
+                t = gpu_time(lambda: corr.launch(s_w, d_w), wp, device, a.reps)
+                extra = "" if fpt is None else f", {fpt} frames/thread"
+                row(f"compcal {label}{extra}", fn_, t, 2 * s_t.numel() * s_t.element_size(), copy_gbs)
             del s_t, d_t
         for layout in ("i420", "nv12"):
             fw, fh, fn_ = 3840, 2160, 2 * n

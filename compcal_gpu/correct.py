@@ -212,7 +212,13 @@ class Corrector:
         self.device = resolve_device(self.device)
         self.per_frame = 1 if len(cals) > 1 else 0
         self.set_rows(rows)
-        self.kernel = get_kernel(self.wp_dtype, ch, self.interp, self.border)
+        if self.frames_per_thread is None:
+            self.frames_per_thread = FRAMES_DEFAULT["cuda" if self.device.is_cuda else "cpu"]
+        if int(self.frames_per_thread) < 1:
+            raise ValueError(f"frames_per_thread must be at least 1, got {self.frames_per_thread!r}")
+        # frames a thread of the generic kernel: never more than the batch has, 1 for per-frame rows
+        self.frames = 1 if self.per_frame else min(int(self.frames_per_thread), n)
+        self.kernel = get_kernel(self.wp_dtype, ch, self.interp, self.border, self.frames)
         wo, ho = self.geometry.size
         self.output_shape = (n, ho, wo, ch)
         # the uint8 bilinear fast path
@@ -221,10 +227,6 @@ class Corrector:
             self.strip = STRIP_DEFAULT["cuda" if self.device.is_cuda else "cpu"]
         if int(self.strip) < 1:
             raise ValueError(f"strip must be at least 1, got {self.strip!r}")
-        if self.frames_per_thread is None:
-            self.frames_per_thread = FRAMES_DEFAULT["cuda" if self.device.is_cuda else "cpu"]
-        if int(self.frames_per_thread) < 1:
-            raise ValueError(f"frames_per_thread must be at least 1, got {self.frames_per_thread!r}")
         frac = kernels_module("strip_u8").frac_bits(w, h)
         if (self.vectorize and self.np_dtype == np.uint8 and self.interp == "bilinear" and frac is not None
                 and float(self.fill).is_integer()):
@@ -256,8 +258,7 @@ class Corrector:
         radial = extended or tangential or bool(np.any(self.rows[:, rm.COL_K] != 0))
         lanes, strip, frac = strip_u8.LANES, int(self.strip), self.fast_frac
         guard = reaches_no_image(self.rows, self.geometry.size) if guard is None else bool(guard)
-        # frames a thread: never more than the batch has, 1 for per-frame rows
-        self.fast_frames = 1 if self.per_frame else max(1, min(int(self.frames_per_thread), self.input_shape[0]))
+        self.fast_frames = 1 if self.per_frame else min(int(self.frames_per_thread), self.input_shape[0])
         build = functools.partial(strip_u8.get_kernel_strip, ch, self.border, frac, alpha, strip, bool(self.per_frame),
                                   radial, extended, guard, bool(hoist), tangential, self.fast_frames)
         # a launch whose frames are whole groups takes the build without a test a frame
@@ -291,9 +292,9 @@ class Corrector:
                 inputs = [s_flat, sp, d_flat, dp, self.coef, self.coef_row0, self.fast_fill, r0, wo,
                           self.fast_axes(r1 - r0, n)]
             else:
-                kernel, dim = self.kernel, n * (r1 - r0) * wo
+                kernel, dim = self.kernel, -(-n // self.frames) * (r1 - r0) * wo
                 inputs = [s_flat, sp, d_flat, dp, self.coef, self.per_frame, float(self.fill), float(self.max_val),
-                          r0, r1 - r0, wo]
+                          r0, r1 - r0, wo, n]
             wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=stream, block_dim=self.block_dim)
 
         chunks = _row_chunks(ho, self.device)

@@ -263,8 +263,12 @@ def border_funcs(border: str):
 
 
 @functools.lru_cache(maxsize=None)
-def get_kernel(dtype, channels: int, interp: str, border: str):
+def get_kernel(dtype, channels: int, interp: str, border: str, frames: int = 1):
     """The remap kernel specialised for one combination (cached).
+
+    ``frames`` > 1: a thread samples its pixel's position (the map, the taps and their weights
+    evaluated once) in that many consecutive frames, for coefficient rows shared by the batch
+    (``per_frame`` must then be 0).
 
     Kernel arguments:
         src, sp: the flat input array and its :class:`Plane` (N, H, W, C with element strides).
@@ -275,14 +279,18 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
         max_val: the largest output value (integer dtypes), unused for floats.
         row0, rows, width: the launch covers output rows row0 .. row0 + rows - 1 of every frame
             (so that CPU launches can be split over threads), ``width`` pixels a row; it is a 1-D
-            launch of N * rows * width threads (see :func:`unravel`).
+            launch of ceil(N / frames) * rows * width threads (see :func:`unravel`).
+        nf: N, the frames of the launch.
     """
     if interp not in INTERPS or border not in BORDERS:
         raise ValueError(f"no kernel for interp={interp!r}, border={border!r}")
+    if int(frames) < 1:
+        raise ValueError(f"frames must be at least 1, got {frames!r}")
     is_int = dtype in (wp.uint8, wp.uint16)
     bicubic = interp == "bicubic"
     b_const = border == "constant"
     nch = int(channels)
+    nfr = int(frames)
 
     tap_index, inside, bilinear_taps, bilinear = border_funcs(border)
 
@@ -296,40 +304,52 @@ def get_kernel(dtype, channels: int, interp: str, border: str):
     @wp.kernel(module="unique", module_options={"enable_backward": False}, **LEAN)
     def remap(src: wp.array(dtype=dtype), sp: Plane, dst: wp.array(dtype=dtype), dp: Plane,
               cf: wp.array2d(dtype=wp.float32), per_frame: int, fill: float, max_val: float, row0: int,
-              rows: int, width: int):
-        n, yo, xo = unravel(wp.tid(), rows, width)
+              rows: int, width: int, nf: int):
+        g, yo, xo = unravel(wp.tid(), rows, width)
         yo = yo + row0
-        r = n * per_frame
+        n0 = g * wp.static(nfr)
+        count = int(1)  # a constant for one frame a thread: its loops fold away
+        if wp.static(nfr > 1):
+            count = wp.min(nf - n0, wp.static(nfr))
         h = sp.h
         w = sp.w
-        out = n * dp.sn + yo * dp.sy + xo * dp.sx
-        d = map_position(load_coef(cf, r), float(xo), float(yo))
+        d = map_position(load_coef(cf, n0 * per_frame), float(xo), float(yo))
         xs = finite_position(d[0])
         ys = finite_position(d[1])
         if wp.static(not bicubic):
             # the paper's area weights d1..d4 of the four neighbours
             t = bilinear_taps(xs, ys, w, h)
-            for c in range(wp.static(nch)):
-                store(dst, out + c, bilinear(src, sp, n, t, c, fill), max_val)
+            for f in range(count):
+                n = n0 + f
+                out = n * dp.sn + yo * dp.sy + xo * dp.sx
+                for c in range(wp.static(nch)):
+                    store(dst, out + c, bilinear(src, sp, n, t, c, fill), max_val)
         else:
             x0, fx = floor_frac(xs)
             y0, fy = floor_frac(ys)
-            wxs = wp.vec4(cubic_weight(fx + 1.0), cubic_weight(fx), cubic_weight(1.0 - fx), cubic_weight(2.0 - fx))
-            wys = wp.vec4(cubic_weight(fy + 1.0), cubic_weight(fy), cubic_weight(1.0 - fy), cubic_weight(2.0 - fy))
-            for c in range(wp.static(nch)):
-                acc = float(0.0)
-                wsum = float(0.0)
-                for j in range(4):
-                    yy = y0 - 1 + j
-                    row = n * sp.sn + tap_index(yy, h) * sp.sy + c
-                    wy = wys[j] * inside(yy, h)
-                    for i in range(4):
-                        xx = x0 - 1 + i
-                        wgt = wxs[i] * wy * inside(xx, w)
-                        acc += wgt * float(src[row + tap_index(xx, w) * sp.sx])
-                        wsum += wgt
-                if wp.static(b_const):
-                    acc = acc + (1.0 - wsum) * fill
-                store(dst, out + c, acc, max_val)
+            # the 4 x 4 taps' offsets and weights (zero outside under the constant border), once
+            wxs = wp.vec4(cubic_weight(fx + 1.0) * inside(x0 - 1, w), cubic_weight(fx) * inside(x0, w),
+                          cubic_weight(1.0 - fx) * inside(x0 + 1, w), cubic_weight(2.0 - fx) * inside(x0 + 2, w))
+            wys = wp.vec4(cubic_weight(fy + 1.0) * inside(y0 - 1, h), cubic_weight(fy) * inside(y0, h),
+                          cubic_weight(1.0 - fy) * inside(y0 + 1, h), cubic_weight(2.0 - fy) * inside(y0 + 2, h))
+            xoff = wp.vec4i(tap_index(x0 - 1, w) * sp.sx, tap_index(x0, w) * sp.sx, tap_index(x0 + 1, w) * sp.sx,
+                            tap_index(x0 + 2, w) * sp.sx)
+            yoff = wp.vec4i(tap_index(y0 - 1, h) * sp.sy, tap_index(y0, h) * sp.sy, tap_index(y0 + 1, h) * sp.sy,
+                            tap_index(y0 + 2, h) * sp.sy)
+            rest = float(0.0)
+            if wp.static(b_const):
+                rest = (1.0 - (wxs[0] + wxs[1] + wxs[2] + wxs[3]) * (wys[0] + wys[1] + wys[2] + wys[3])) * fill
+            for f in range(count):
+                n = n0 + f
+                out = n * dp.sn + yo * dp.sy + xo * dp.sx
+                for c in range(wp.static(nch)):
+                    acc = float(0.0)
+                    for j in range(4):
+                        row = n * sp.sn + yoff[j] + c
+                        racc = float(0.0)
+                        for i in range(4):
+                            racc += wxs[i] * float(src[row + xoff[i]])
+                        acc += wys[j] * racc
+                    store(dst, out + c, acc + rest, max_val)
 
     return remap

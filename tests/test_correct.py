@@ -479,6 +479,36 @@ def test_strip_kernel_frames_per_thread_gives_the_same_bytes(channels, border, r
         assert (got[m:] == 7).all(), f"a launch on {m} frames wrote beyond them"
 
 
+@pytest.mark.parametrize("dtype, interp, border", [(np.uint16, "bilinear", "reflect"), (np.float32, "bicubic", "constant"),
+                                                   (np.uint8, "bicubic", "replicate")])
+def test_generic_kernel_frames_per_thread_gives_the_same_values(dtype, interp, border, rng):
+    # the float kernel's frame loop (map, taps and weights once a pixel): every frame of a ragged
+    # batch written (two poison values), the same values as one frame a thread, the reference's accuracy
+    n, h, w = 7, 17, 29
+    frames = np.stack([smooth_image(rng, h, w, 3, dtype) for _ in range(n)])
+    cal = random_calibration(rng, "projective+k2", w, h)
+    fill = 0.25 * DTYPES[dtype]
+    src = warp.array(frames, device="cpu")
+    outs = []
+    for fpt in (1, 3, 4, 8):
+        corr = cc.Corrector(cal, frames.shape, dtype, device="cpu", interp=interp, border=border, fill=fill,
+                            vectorize=False, frames_per_thread=fpt)
+        assert corr.fast is None and corr.frames == min(fpt, n)
+        dst = corr.empty_output()
+        got = []
+        for value in (0, 1):
+            dst.numpy()[...] = value
+            corr.launch(src, dst)
+            got.append(dst.numpy().copy())
+        np.testing.assert_array_equal(got[0], got[1])
+        outs.append(got[0])
+    for o in outs[1:]:
+        np.testing.assert_array_equal(o, outs[0])
+    for i in range(n):
+        assert_close(outs[2][i], reference_correct(frames[i], cal.model, cal.params, interp=interp, border=border,
+                                                   fill=fill), dtype)
+
+
 def test_strip_kernel_frames_per_thread_is_one_for_per_frame_rows(rng):
     # rows of their own per frame cannot share a map; frames_per_thread must be at least 1
     frames = np.stack([smooth_image(rng, 12, 40, 3, np.uint8) for _ in range(3)])
@@ -492,6 +522,13 @@ def test_strip_kernel_frames_per_thread_is_one_for_per_frame_rows(rng):
         cc.Corrector(cals[0], frames.shape, np.uint8, device="cpu", frames_per_thread=0)
     with pytest.raises(ValueError, match="frames must be 1 with per-frame rows"):
         kernels_module("strip_u8").get_kernel_strip(3, "constant", 11, False, 4, True, frames=2)
+    with pytest.raises(ValueError, match="frames must be at least 1, got 0"):
+        kernels_module("remap").get_kernel(warp.uint8, 3, "bilinear", "constant", 0)
+    slow = cc.Corrector(cals, frames.shape, np.uint8, device="cpu", frames_per_thread=8, vectorize=False)
+    assert slow.frames == 1
+    out = slow(frames)
+    for i in range(3):
+        assert_close(out[i], reference_correct(frames[i], cals[i].model, cals[i].params), np.uint8)
 
 
 def test_magic_division_constants_divide_exactly(rng):
