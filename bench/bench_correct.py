@@ -351,7 +351,7 @@ def main():
             for fpt in (None, 4, 8):  # None: the default; then the map once for 4 or 8 frames (session 18)
                 corr = cc.Corrector(demo_calibration(fw, fh), tuple(s_t.shape), npdt, device=device, interp=interp,
                                     frames_per_thread=fpt)
-                if fpt is not None and max(corr.frames, corr.fast_frames if corr.fast else 0) < fpt:
+                if fpt is not None and max(corr.kernel_frames, corr.fast_frames if corr.fast else 0) < fpt:
                     continue  # a batch smaller than that
                 t = gpu_time(lambda: corr.launch(s_w, d_w), wp, device, a.reps)
                 extra = "" if fpt is None else f", {fpt} frames/thread"

@@ -217,8 +217,8 @@ class Corrector:
         if int(self.frames_per_thread) < 1:
             raise ValueError(f"frames_per_thread must be at least 1, got {self.frames_per_thread!r}")
         # frames a thread of the generic kernel: never more than the batch has, 1 for per-frame rows
-        self.frames = 1 if self.per_frame else min(int(self.frames_per_thread), n)
-        self.kernel = get_kernel(self.wp_dtype, ch, self.interp, self.border, self.frames)
+        self.kernel_frames = 1 if self.per_frame else min(int(self.frames_per_thread), n)
+        self.kernel = get_kernel(self.wp_dtype, ch, self.interp, self.border, self.kernel_frames)
         wo, ho = self.geometry.size
         self.output_shape = (n, ho, wo, ch)
         # the uint8 bilinear fast path
@@ -292,7 +292,7 @@ class Corrector:
                 inputs = [s_flat, sp, d_flat, dp, self.coef, self.coef_row0, self.fast_fill, r0, wo,
                           self.fast_axes(r1 - r0, n)]
             else:
-                kernel, dim = self.kernel, -(-n // self.frames) * (r1 - r0) * wo
+                kernel, dim = self.kernel, -(-n // self.kernel_frames) * (r1 - r0) * wo
                 inputs = [s_flat, sp, d_flat, dp, self.coef, self.per_frame, float(self.fill), float(self.max_val),
                           r0, r1 - r0, wo, n]
             wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=stream, block_dim=self.block_dim)

@@ -493,7 +493,7 @@ def test_generic_kernel_frames_per_thread_gives_the_same_values(dtype, interp, b
     for fpt in (1, 3, 4, 8):
         corr = cc.Corrector(cal, frames.shape, dtype, device="cpu", interp=interp, border=border, fill=fill,
                             vectorize=False, frames_per_thread=fpt)
-        assert corr.fast is None and corr.frames == min(fpt, n)
+        assert corr.fast is None and corr.kernel_frames == min(fpt, n)
         dst = corr.empty_output()
         got = []
         for value in (0, 1):
@@ -525,7 +525,7 @@ def test_strip_kernel_frames_per_thread_is_one_for_per_frame_rows(rng):
     with pytest.raises(ValueError, match="frames must be at least 1, got 0"):
         kernels_module("remap").get_kernel(warp.uint8, 3, "bilinear", "constant", 0)
     slow = cc.Corrector(cals, frames.shape, np.uint8, device="cpu", frames_per_thread=8, vectorize=False)
-    assert slow.frames == 1
+    assert slow.kernel_frames == 1
     out = slow(frames)
     for i in range(3):
         assert_close(out[i], reference_correct(frames[i], cals[i].model, cals[i].params), np.uint8)
