@@ -143,6 +143,11 @@ def main():
         for fpt in (2, 4, 8):
             many = cc.Corrector(scal, batch.shape, np.uint8, device=device, frames_per_thread=fpt)(batch)
             print(f"check {fpt} frames/thread: max |out - 1 frame/thread| = {np.abs(many.astype(int) - one).max()}")
+        for fpt in (1, 4):
+            cw_ = cc.Corrector(scal, batch.shape, np.uint8, device=device, frames_per_thread=fpt)
+            cw_._pick_fast(words=True)
+            print(f"check words build, {fpt} frames/thread: max |out - default| = "
+                  f"{np.abs(cw_(batch).astype(int) - one).max()}")
 
     nbytes_4k = 2 * n * h * w * 3
     copy_gbs = None
@@ -173,6 +178,15 @@ def main():
             t = gpu_time(lambda: cf_.launch(src, dst), wp, device, a.reps)
             results[f"fpt_{strip}_{fpt}"] = t
             row(f"compcal bilinear 4K RGB u8, strip kernel, {strip} px/thread, {cf_.fast_frames} frames/thread", n, t,
+                nbytes_4k, copy_gbs)
+        # and the words build (an RGB row's two taps from 3 aligned word loads: half the L1 load
+        # requests, about 28 SASS instructions a pixel-frame more), at 1, 4 and 8 frames a thread
+        for fpt in (1, 4, 8):
+            cw_ = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, frames_per_thread=fpt)
+            cw_._pick_fast(words=True)
+            t = gpu_time(lambda: cw_.launch(src, dst), wp, device, a.reps)
+            results[f"fpt_words_4_{fpt}"] = t
+            row(f"compcal bilinear 4K RGB u8, strip kernel, 4 px/thread, {cw_.fast_frames} frames/thread, words", n, t,
                 nbytes_4k, copy_gbs)
         ck2 = cc.Corrector(demo_calibration(w, h, "projective+k2"), (n, h, w, 3), np.uint8, device=device)
         t = gpu_time(lambda: ck2.launch(src, dst), wp, device, a.reps)

@@ -245,10 +245,10 @@ class Corrector:
         if self.fast_frac is not None:
             self._pick_fast()
 
-    def _pick_fast(self, guard: bool | None = None, hoist: bool = False):
+    def _pick_fast(self, guard: bool | None = None, hoist: bool = False, words: bool = False):
         """The strip kernel for the current rows: without the alpha, radial, k2/k3 or p1/p2 terms
-        where every row's are zero. ``guard`` (None: where :func:`reaches_no_image`) and
-        ``hoist`` force those build options (benchmark and test variants)."""
+        where every row's are zero. ``guard`` (None: where :func:`reaches_no_image`), ``hoist``
+        and ``words`` force those build options (benchmark and test variants)."""
         strip_u8, rm = kernels_module("strip_u8"), kernels_module("remap")
         _, h, w, ch = self.input_shape
         wo = self.geometry.size[0]
@@ -260,7 +260,8 @@ class Corrector:
         guard = reaches_no_image(self.rows, self.geometry.size) if guard is None else bool(guard)
         self.fast_frames = 1 if self.per_frame else min(int(self.frames_per_thread), self.input_shape[0])
         build = functools.partial(strip_u8.get_kernel_strip, ch, self.border, frac, alpha, strip, bool(self.per_frame),
-                                  radial, extended, guard, bool(hoist), tangential, self.fast_frames)
+                                  radial, extended, guard, bool(hoist), tangential, self.fast_frames,
+                                  words=bool(words))
         # a launch whose frames are whole groups takes the build without a test a frame
         self.fast = build(whole=self.input_shape[0] % self.fast_frames == 0)
         self.fast_build = build if self.fast_frames > 1 else (lambda whole: self.fast)

@@ -69,6 +69,44 @@ def load_u8(src: wp.array(dtype=wp.uint8), off: int) -> int: ...
 def store_u8(dst: wp.array(dtype=wp.uint8), off: int, v: int): ...
 
 
+# word_lo / word_hi: bytes off..off+3 and off+4..off+7 of src as one little-endian int each, from
+# aligned 32-bit loads (the ``words`` build: an RGB pixel's two taps of a row, 6 bytes at any
+# alignment, in 3 loads instead of 6). Each word read holds at least one of the bytes off..off+5,
+# which the caller guarantees inside the array, so no read leaves their pages; bytes above off+5 in
+# word_hi are whatever the array (or its allocation's padding) holds there and are never used.
+@wp.func_native("""
+size_t a = (size_t)(src.data + off);
+const unsigned* w = (const unsigned*)(a & ~(size_t)3);
+unsigned s = (unsigned)(a & 3) * 8u;
+#if defined(__CUDA_ARCH__)
+return (int)__funnelshift_r(__ldg(w), __ldg(w + 1), s);
+#else
+unsigned w0, w1;
+memcpy(&w0, w, 4);
+memcpy(&w1, w + 1, 4);
+return (int)(s ? (w0 >> s) | (w1 << (32u - s)) : w0);
+#endif
+""")
+def word_lo(src: wp.array(dtype=wp.uint8), off: int) -> int: ...
+
+
+@wp.func_native("""
+size_t a = (size_t)(src.data + off);
+const unsigned* w = (const unsigned*)(a & ~(size_t)3) + 1;
+const unsigned* w2 = (const unsigned*)((a + 5) & ~(size_t)3);
+unsigned s = (unsigned)(a & 3) * 8u;
+#if defined(__CUDA_ARCH__)
+return (int)__funnelshift_r(__ldg(w), __ldg(w2), s);
+#else
+unsigned w0, w1;
+memcpy(&w0, w, 4);
+memcpy(&w1, w2, 4);
+return (int)(s ? (w0 >> s) | (w1 << (32u - s)) : w0);
+#endif
+""")
+def word_hi(src: wp.array(dtype=wp.uint8), off: int) -> int: ...
+
+
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
 float r;
@@ -206,7 +244,8 @@ def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int, n_
 @functools.lru_cache(maxsize=None)
 def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP,
                      per_frame: bool = False, radial: bool = True, extended: bool = False, guard: bool = False,
-                     hoist: bool = False, tangential: bool = False, frames: int = 1, whole: bool = False):
+                     hoist: bool = False, tangential: bool = False, frames: int = 1, whole: bool = False,
+                     words: bool = False):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
@@ -227,7 +266,10 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     consecutive frames, which divides the map's cost, about a quarter of a pixel's instructions on
     an H100 (bench/RESULTS.md, session 15), by ``frames``), ``whole`` True for launches whose frame
     count is a multiple of ``frames`` (no test a frame: about 9 SASS instructions a pixel fewer at 4
-    frames a thread; a whole build on another count would write beyond the batch).
+    frames a thread; a whole build on another count would write beyond the batch), ``words`` True
+    (RGB only) to read an interior pixel's two taps of a row, 6 bytes, with 3 aligned 32-bit loads
+    and byte extraction instead of 6 byte loads (:func:`word_lo`, :func:`word_hi`: half the L1
+    load requests for about 10 instructions a pixel more; an A/B candidate, untimed).
 
     Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
     :class:`~kernels.remap.Plane` (pixels must be ``channels`` elements apart: ``sx`` is not
@@ -242,6 +284,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     nfr = int(frames)
     if nfr < 1 or (per_frame and nfr > 1):
         raise ValueError(f"frames must be 1 with per-frame rows, else at least 1, got {frames!r}")
+    if words and int(channels) != 3:
+        raise ValueError(f"the words build is for 3 channels, got {channels!r}")
     nch = int(channels)
     b_const = border == "constant"
     b_refl = border == "reflect"
@@ -279,6 +323,27 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         for ch in range(wp.static(nch)):
             out[ch] = (rnd + load_u8(src, a0 + ch) * w00 + load_u8(src, a1 + ch) * w10
                        + load_u8(src, b0 + ch) * w01 + load_u8(src, b1 + ch) * w11) >> wp.static(shift)
+        return out
+
+    @wp.func
+    def blend_inner(src: wp.array(dtype=wp.uint8), a0: int, b0: int, w00: int, w10: int, w01: int,
+                    w11: int) -> vec_c:
+        """:func:`blend` of an interior pixel, taps at a0, a0 + channels (upper row) and b0, b0 +
+        channels (lower); with ``words``, an RGB row's 6 bytes from 3 aligned word loads."""
+        if wp.static(not words):
+            return blend(src, a0, a0 + wp.static(nch), b0, b0 + wp.static(nch), w00, w10, w01, w11,
+                         wp.static(half))
+        la = word_lo(src, a0)
+        ha = word_hi(src, a0)
+        lb = word_lo(src, b0)
+        hb = word_hi(src, b0)
+        out = vec_c()
+        out[0] = (wp.static(half) + (la & 255) * w00 + ((la >> 24) & 255) * w10 + (lb & 255) * w01
+                  + ((lb >> 24) & 255) * w11) >> wp.static(shift)
+        out[1] = (wp.static(half) + ((la >> 8) & 255) * w00 + (ha & 255) * w10 + ((lb >> 8) & 255) * w01
+                  + (hb & 255) * w11) >> wp.static(shift)
+        out[2] = (wp.static(half) + ((la >> 16) & 255) * w00 + ((ha >> 8) & 255) * w10 + ((lb >> 16) & 255) * w01
+                  + ((hb >> 8) & 255) * w11) >> wp.static(shift)
         return out
 
     @wp.kernel(module="unique", module_options={"enable_backward": False}, **LEAN)
@@ -395,16 +460,13 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                     a0 = s_base + y0 * sp.sy + x0 * wp.static(nch)
                     b0 = a0 + sp.sy
                     if wp.static(nfr == 1):
-                        vals[p] = blend(src, a0, a0 + wp.static(nch), b0, b0 + wp.static(nch), ix * iy, ex * iy,
-                                        ix * ey, ex * ey, wp.static(half))
+                        vals[p] = blend_inner(src, a0, b0, ix * iy, ex * iy, ix * ey, ex * ey)
                     else:
                         # the same taps in each frame of the thread's group
                         for f in range(wp.static(nfr)):
                             if f < count:
                                 d = f * sp.sn
-                                fvals[f] = blend(src, a0 + d, a0 + d + wp.static(nch), b0 + d,
-                                                 b0 + d + wp.static(nch), ix * iy, ex * iy, ix * ey, ex * ey,
-                                                 wp.static(half))
+                                fvals[f] = blend_inner(src, a0 + d, b0 + d, ix * iy, ex * iy, ix * ey, ex * ey)
                 else:
                     fx = fixed_position(u, ax.fw, ax.mx, ax.bx)
                     fy = fixed_position(v, ax.fh, ax.my, ax.by)

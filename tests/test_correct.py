@@ -479,6 +479,31 @@ def test_strip_kernel_frames_per_thread_gives_the_same_bytes(channels, border, r
         assert (got[m:] == 7).all(), f"a launch on {m} frames wrote beyond them"
 
 
+@pytest.mark.parametrize("fpt", [1, 4])
+def test_strip_kernel_words_variant_gives_the_same_bytes(fpt, rng):
+    # the A/B candidate reading an RGB row's two taps with aligned word loads: the same bytes as
+    # the byte loads, for taps at every alignment (odd width, and a source that starts 1..3 bytes
+    # past an aligned address), interior and border pixels, poisoned outputs
+    n, h, w = 4, 21, 53
+    frames = np.stack([smooth_image(rng, h, w, 3, np.uint8) for _ in range(n)])
+    cal = random_calibration(rng, "projective+k2", w, h)
+    base = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0, frames_per_thread=fpt)
+    words = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0, frames_per_thread=fpt)
+    words._pick_fast(words=True)
+    assert words.fast is not base.fast
+    ref = base(frames)
+    for shift in range(4):
+        buf = warp.array(np.zeros(frames.size + 8, np.uint8), dtype=warp.uint8, device="cpu")
+        buf.numpy()[shift:shift + frames.size] = frames.ravel()
+        src = warp.array(ptr=buf.ptr + shift, shape=frames.shape, dtype=warp.uint8, device="cpu")
+        dst = words.empty_output()
+        dst.numpy()[...] = 7
+        words.launch(src, dst)
+        np.testing.assert_array_equal(dst.numpy(), ref)
+    with pytest.raises(ValueError, match="the words build is for 3 channels"):
+        kernels_module("strip_u8").get_kernel_strip(4, "constant", 11, words=True)
+
+
 @pytest.mark.parametrize("dtype, interp, border", [(np.uint16, "bilinear", "reflect"), (np.float32, "bicubic", "constant"),
                                                    (np.uint8, "bicubic", "replicate")])
 def test_generic_kernel_frames_per_thread_gives_the_same_values(dtype, interp, border, rng):
