@@ -109,6 +109,16 @@ def word_hi(src: wp.array(dtype=wp.uint8), off: int) -> int: ...
 
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
+return (int)__byte_perm((unsigned)x, 0u, 0x4440u | (unsigned)k);
+#else
+return (int)(((unsigned)x >> (8 * k)) & 255u);
+#endif
+""")
+def byte_of(x: int, k: int) -> int: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
 float r;
 asm("rcp.approx.ftz.f32 %0, %1;" : "=f"(r) : "f"(x));
 return r;
@@ -338,12 +348,13 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         lb = word_lo(src, b0)
         hb = word_hi(src, b0)
         out = vec_c()
-        out[0] = (wp.static(half) + (la & 255) * w00 + ((la >> 24) & 255) * w10 + (lb & 255) * w01
-                  + ((lb >> 24) & 255) * w11) >> wp.static(shift)
-        out[1] = (wp.static(half) + ((la >> 8) & 255) * w00 + (ha & 255) * w10 + ((lb >> 8) & 255) * w01
-                  + (hb & 255) * w11) >> wp.static(shift)
-        out[2] = (wp.static(half) + ((la >> 16) & 255) * w00 + ((ha >> 8) & 255) * w10 + ((lb >> 16) & 255) * w01
-                  + ((hb >> 8) & 255) * w11) >> wp.static(shift)
+        # bytes 0-2 of la: the left tap's channels, byte 3 and bytes 0-1 of ha: the right tap's
+        out[0] = (wp.static(half) + byte_of(la, 0) * w00 + byte_of(la, 3) * w10 + byte_of(lb, 0) * w01
+                  + byte_of(lb, 3) * w11) >> wp.static(shift)
+        out[1] = (wp.static(half) + byte_of(la, 1) * w00 + byte_of(ha, 0) * w10 + byte_of(lb, 1) * w01
+                  + byte_of(hb, 0) * w11) >> wp.static(shift)
+        out[2] = (wp.static(half) + byte_of(la, 2) * w00 + byte_of(ha, 1) * w10 + byte_of(lb, 2) * w01
+                  + byte_of(hb, 1) * w11) >> wp.static(shift)
         return out
 
     @wp.kernel(module="unique", module_options={"enable_backward": False}, **LEAN)
