@@ -143,11 +143,14 @@ def main():
         for fpt in (2, 4, 8):
             many = cc.Corrector(scal, batch.shape, np.uint8, device=device, frames_per_thread=fpt)(batch)
             print(f"check {fpt} frames/thread: max |out - 1 frame/thread| = {np.abs(many.astype(int) - one).max()}")
+        wbatch = np.ascontiguousarray(batch[:, :, :128])  # the words build: rows of 384 bytes (multiples of 4)
+        wcal = demo_calibration(128, 97, "projective+k2")
+        wone = cc.Corrector(wcal, wbatch.shape, np.uint8, device=device)(wbatch)
         for fpt in (1, 4):
-            cw_ = cc.Corrector(scal, batch.shape, np.uint8, device=device, frames_per_thread=fpt)
+            cw_ = cc.Corrector(wcal, wbatch.shape, np.uint8, device=device, frames_per_thread=fpt)
             cw_._pick_fast(words=True)
             print(f"check words build, {fpt} frames/thread: max |out - default| = "
-                  f"{np.abs(cw_(batch).astype(int) - one).max()}")
+                  f"{np.abs(cw_(wbatch).astype(int) - wone).max()}")
 
     nbytes_4k = 2 * n * h * w * 3
     copy_gbs = None
@@ -180,7 +183,7 @@ def main():
             row(f"compcal bilinear 4K RGB u8, strip kernel, {strip} px/thread, {cf_.fast_frames} frames/thread", n, t,
                 nbytes_4k, copy_gbs)
         # and the words build (an RGB row's two taps from 3 aligned word loads: half the L1 load
-        # requests, about 28 SASS instructions a pixel-frame more), at 1, 4 and 8 frames a thread
+        # requests, about 18 SASS instructions a pixel-frame more), at 1, 4 and 8 frames a thread
         for fpt in (1, 4, 8):
             cw_ = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, frames_per_thread=fpt)
             cw_._pick_fast(words=True)

@@ -264,6 +264,7 @@ class Corrector:
                                   words=bool(words))
         # a launch whose frames are whole groups takes the build without a test a frame
         self.fast = build(whole=self.input_shape[0] % self.fast_frames == 0)
+        self.fast_words = bool(words)
         self.fast_build = build if self.fast_frames > 1 else (lambda whole: self.fast)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(
@@ -284,6 +285,9 @@ class Corrector:
         s_flat, sp = flat_plane(src)
         d_flat, dp = flat_plane(dst)
         fast = self.fast is not None and sp.sx == ch and dp.sx == ch
+        if fast and self.fast_words and (sp.sy % 4 or sp.sn % 4):
+            raise ValueError(f"the words build needs row and frame strides that are multiples of 4, got "
+                             f"{sp.sy} and {sp.sn} bytes")
 
         def run(r0, r1):
             if fast:

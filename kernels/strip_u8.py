@@ -69,42 +69,36 @@ def load_u8(src: wp.array(dtype=wp.uint8), off: int) -> int: ...
 def store_u8(dst: wp.array(dtype=wp.uint8), off: int, v: int): ...
 
 
-# word_lo / word_hi: bytes off..off+3 and off+4..off+7 of src as one little-endian int each, from
-# aligned 32-bit loads (the ``words`` build: an RGB pixel's two taps of a row, 6 bytes at any
-# alignment, in 3 loads instead of 6). Each word read holds at least one of the bytes off..off+5,
-# which the caller guarantees inside the array, so no read leaves their pages; bytes above off+5 in
-# word_hi are whatever the array (or its allocation's padding) holds there and are never used.
-@wp.func_native("""
-size_t a = (size_t)(src.data + off);
-const unsigned* w = (const unsigned*)(a & ~(size_t)3);
-unsigned s = (unsigned)(a & 3) * 8u;
-#if defined(__CUDA_ARCH__)
-return (int)__funnelshift_r(__ldg(w), __ldg(w + 1), s);
-#else
-unsigned w0, w1;
-memcpy(&w0, w, 4);
-memcpy(&w1, w + 1, 4);
-return (int)(s ? (w0 >> s) | (w1 << (32u - s)) : w0);
-#endif
-""")
-def word_lo(src: wp.array(dtype=wp.uint8), off: int) -> int: ...
+# The ``words`` build reads an RGB row's two taps, 6 bytes at any alignment, as 3 aligned 32-bit
+# words: word_start gives the byte offset of the word holding the first byte (so that src.data +
+# it is 4-aligned) and the first byte's place in it; with row and frame strides that are multiples
+# of 4 (the launch checks), the same place holds in every frame and in the lower row. Each word
+# read holds at least one of the 6 bytes, which the caller guarantees inside the array, so no read
+# leaves their pages; the bytes above the 6th are never used.
+@wp.func_native("return off - (int)((size_t)(src.data + off) & 3);")
+def word_start(src: wp.array(dtype=wp.uint8), off: int) -> int: ...
 
 
 @wp.func_native("""
-size_t a = (size_t)(src.data + off);
-const unsigned* w = (const unsigned*)(a & ~(size_t)3) + 1;
-const unsigned* w2 = (const unsigned*)((a + 5) & ~(size_t)3);
-unsigned s = (unsigned)(a & 3) * 8u;
 #if defined(__CUDA_ARCH__)
-return (int)__funnelshift_r(__ldg(w), __ldg(w2), s);
+return (int)__ldg((const unsigned*)(src.data + off));
 #else
-unsigned w0, w1;
-memcpy(&w0, w, 4);
-memcpy(&w1, w2, 4);
-return (int)(s ? (w0 >> s) | (w1 << (32u - s)) : w0);
+unsigned w;
+memcpy(&w, src.data + off, 4);
+return (int)w;
 #endif
 """)
-def word_hi(src: wp.array(dtype=wp.uint8), off: int) -> int: ...
+def load_word(src: wp.array(dtype=wp.uint8), off: int) -> int: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return (int)__funnelshift_r((unsigned)lo, (unsigned)hi, (unsigned)s);
+#else
+return (int)(s ? ((unsigned)lo >> s) | ((unsigned)hi << (32 - s)) : (unsigned)lo);
+#endif
+""")
+def funnel(lo: int, hi: int, s: int) -> int: ...
 
 
 @wp.func_native("""
@@ -277,9 +271,10 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     an H100 (bench/RESULTS.md, session 15), by ``frames``), ``whole`` True for launches whose frame
     count is a multiple of ``frames`` (no test a frame: about 9 SASS instructions a pixel fewer at 4
     frames a thread; a whole build on another count would write beyond the batch), ``words`` True
-    (RGB only) to read an interior pixel's two taps of a row, 6 bytes, with 3 aligned 32-bit loads
-    and byte extraction instead of 6 byte loads (:func:`word_lo`, :func:`word_hi`: half the L1
-    load requests for about 10 instructions a pixel more; an A/B candidate, untimed).
+    (RGB only; the launch's row and frame strides must be multiples of 4) to read an interior
+    pixel's two taps of a row, 6 bytes, with 3 aligned 32-bit loads and byte extraction instead of
+    6 byte loads (:func:`word_start`: half the L1 load requests for more instructions; an A/B
+    candidate, untimed).
 
     Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
     :class:`~kernels.remap.Plane` (pixels must be ``channels`` elements apart: ``sx`` is not
@@ -339,14 +334,20 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     def blend_inner(src: wp.array(dtype=wp.uint8), a0: int, b0: int, w00: int, w10: int, w01: int,
                     w11: int) -> vec_c:
         """:func:`blend` of an interior pixel, taps at a0, a0 + channels (upper row) and b0, b0 +
-        channels (lower); with ``words``, an RGB row's 6 bytes from 3 aligned word loads."""
-        if wp.static(not words):
-            return blend(src, a0, a0 + wp.static(nch), b0, b0 + wp.static(nch), w00, w10, w01, w11,
-                         wp.static(half))
-        la = word_lo(src, a0)
-        ha = word_hi(src, a0)
-        lb = word_lo(src, b0)
-        hb = word_hi(src, b0)
+        channels (lower)."""
+        return blend(src, a0, a0 + wp.static(nch), b0, b0 + wp.static(nch), w00, w10, w01, w11, wp.static(half))
+
+    @wp.func
+    def blend_words(src: wp.array(dtype=wp.uint8), wa: int, sb: int, s: int, o2: int, w00: int, w10: int,
+                    w01: int, w11: int) -> vec_c:
+        """The ``words`` build's :func:`blend_inner`: the upper row's 6 bytes start at byte ``s / 8`` of
+        the aligned word at ``wa``, the lower row's ``sb`` further; ``o2`` (4 or 8) is the offset of
+        the word holding the 6th byte."""
+        la = funnel(load_word(src, wa), load_word(src, wa + 4), s)
+        ha = funnel(load_word(src, wa + 4), load_word(src, wa + o2), s)
+        wb = wa + sb
+        lb = funnel(load_word(src, wb), load_word(src, wb + 4), s)
+        hb = funnel(load_word(src, wb + 4), load_word(src, wb + o2), s)
         out = vec_c()
         # bytes 0-2 of la: the left tap's channels, byte 3 and bytes 0-1 of ha: the right tap's
         out[0] = (wp.static(half) + byte_of(la, 0) * w00 + byte_of(la, 3) * w10 + byte_of(lb, 0) * w01
@@ -470,14 +471,28 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                     iy = wp.static(one) - ey
                     a0 = s_base + y0 * sp.sy + x0 * wp.static(nch)
                     b0 = a0 + sp.sy
+                    w00 = ix * iy
+                    w10 = ex * iy
+                    w01 = ix * ey
+                    w11 = ex * ey
+                    if wp.static(words):
+                        wa = word_start(src, a0)
+                        ws = (a0 - wa) * 8
+                        wo2 = wp.where(ws == 24, 8, 4)
                     if wp.static(nfr == 1):
-                        vals[p] = blend_inner(src, a0, b0, ix * iy, ex * iy, ix * ey, ex * ey)
+                        if wp.static(words):
+                            vals[p] = blend_words(src, wa, sp.sy, ws, wo2, w00, w10, w01, w11)
+                        else:
+                            vals[p] = blend_inner(src, a0, b0, w00, w10, w01, w11)
                     else:
                         # the same taps in each frame of the thread's group
                         for f in range(wp.static(nfr)):
                             if f < count:
                                 d = f * sp.sn
-                                fvals[f] = blend_inner(src, a0 + d, b0 + d, ix * iy, ex * iy, ix * ey, ex * ey)
+                                if wp.static(words):
+                                    fvals[f] = blend_words(src, wa + d, sp.sy, ws, wo2, w00, w10, w01, w11)
+                                else:
+                                    fvals[f] = blend_inner(src, a0 + d, b0 + d, w00, w10, w01, w11)
                 else:
                     fx = fixed_position(u, ax.fw, ax.mx, ax.bx)
                     fy = fixed_position(v, ax.fh, ax.my, ax.by)

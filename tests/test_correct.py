@@ -482,9 +482,9 @@ def test_strip_kernel_frames_per_thread_gives_the_same_bytes(channels, border, r
 @pytest.mark.parametrize("fpt", [1, 4])
 def test_strip_kernel_words_variant_gives_the_same_bytes(fpt, rng):
     # the A/B candidate reading an RGB row's two taps with aligned word loads: the same bytes as
-    # the byte loads, for taps at every alignment (odd width, and a source that starts 1..3 bytes
-    # past an aligned address), interior and border pixels, poisoned outputs
-    n, h, w = 4, 21, 53
+    # the byte loads, for taps at every alignment (pixels of 3 bytes, and a source that starts
+    # 1..3 bytes past an aligned address), interior and border pixels, poisoned outputs
+    n, h, w = 4, 21, 52  # rows of 156 bytes: the build needs strides that are multiples of 4
     frames = np.stack([smooth_image(rng, h, w, 3, np.uint8) for _ in range(n)])
     cal = random_calibration(rng, "projective+k2", w, h)
     base = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0, frames_per_thread=fpt)
@@ -500,6 +500,10 @@ def test_strip_kernel_words_variant_gives_the_same_bytes(fpt, rng):
         dst.numpy()[...] = 7
         words.launch(src, dst)
         np.testing.assert_array_equal(dst.numpy(), ref)
+    odd = cc.Corrector(cal, (n, h, w + 1, 3), np.uint8, device="cpu", frames_per_thread=fpt)  # rows of 159 bytes
+    odd._pick_fast(words=True)
+    with pytest.raises(ValueError, match="the words build needs row and frame strides that are multiples of 4, got 159"):
+        odd(np.zeros((n, h, w + 1, 3), np.uint8))
     with pytest.raises(ValueError, match="the words build is for 3 channels"):
         kernels_module("strip_u8").get_kernel_strip(4, "constant", 11, words=True)
 
