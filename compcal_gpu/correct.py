@@ -30,8 +30,9 @@ WHATS = ("all", "lens")
 #: device, where each Warp thread is a loop iteration and longer strips amortise its set-up
 #: (1920x1080 RGB on the 2-core VM: 1 px 20.9, 4 px 33.2, 16 px 41.8 frames/s).
 STRIP_DEFAULT = {"cuda": 4, "cpu": 16}
-#: Frames a thread of the strip kernel samples at each position (batches with shared rows): 1 on
-#: a GPU until timed there (bench_correct.py's "frames a thread" rows), CPU: see bench/RESULTS.md
+#: Frames a thread of either kernel samples at each position (batches with shared rows): 1 on a GPU
+#: until timed there (bench_correct.py's "frames/thread" rows); 8 on the CPU device (1080p RGB u8,
+#: batch of 8, 2-core VM: 59.9 -> 109.9 frames/s; bench/RESULTS.md, session 18)
 FRAMES_DEFAULT = {"cuda": 1, "cpu": 8}
 
 
@@ -154,9 +155,9 @@ class Corrector:
             (an integer ``fill``, inputs up to 2^16 pixels a side): the same weights in fixed
             point, several pixels a thread.
         strip: pixels a thread of that kernel (tuning; None: :data:`STRIP_DEFAULT` of the device).
-        frames_per_thread: frames a thread of that kernel samples at each position of its strip,
-            for rows shared by the batch (the map evaluated once for that many frames; tuning;
-            None: :data:`FRAMES_DEFAULT` of the device; per-frame rows always take 1).
+        frames_per_thread: frames a thread of either kernel samples at each of its positions, for
+            rows shared by the batch (the map, taps and weights evaluated once for that many
+            frames; tuning; None: :data:`FRAMES_DEFAULT` of the device; per-frame rows take 1).
         block_dim: CUDA threads per block (GPU tuning; None: 128 for the strip kernel, which
             measured fastest on an H200, and 256 for the others).
     """
