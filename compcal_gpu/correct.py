@@ -215,8 +215,9 @@ class Corrector:
         self.set_rows(rows)
         if self.frames_per_thread is None:
             self.frames_per_thread = FRAMES_DEFAULT["cuda" if self.device.is_cuda else "cpu"]
-        if int(self.frames_per_thread) < 1:
-            raise ValueError(f"frames_per_thread must be at least 1, got {self.frames_per_thread!r}")
+        if (isinstance(self.frames_per_thread, bool) or not isinstance(self.frames_per_thread, (int, np.integer))
+                or self.frames_per_thread < 1):
+            raise ValueError(f"frames_per_thread must be an integer of at least 1, got {self.frames_per_thread!r}")
         # frames a thread of the generic kernel: never more than the batch has, 1 for per-frame rows
         self.kernel_frames = 1 if self.per_frame else min(int(self.frames_per_thread), n)
         self.kernel = get_kernel(self.wp_dtype, ch, self.interp, self.border, self.kernel_frames)

@@ -547,8 +547,9 @@ def test_strip_kernel_frames_per_thread_is_one_for_per_frame_rows(rng):
     out = corr(frames)
     for i in range(3):
         assert_close(out[i], reference_correct(frames[i], cals[i].model, cals[i].params), np.uint8)
-    with pytest.raises(ValueError, match="frames_per_thread must be at least 1, got 0"):
-        cc.Corrector(cals[0], frames.shape, np.uint8, device="cpu", frames_per_thread=0)
+    for bad in (0, 2.5, "4", True):
+        with pytest.raises(ValueError, match=f"frames_per_thread must be an integer of at least 1, got {bad!r}"):
+            cc.Corrector(cals[0], frames.shape, np.uint8, device="cpu", frames_per_thread=bad)
     with pytest.raises(ValueError, match="frames must be 1 with per-frame rows"):
         kernels_module("strip_u8").get_kernel_strip(3, "constant", 11, False, 4, True, frames=2)
     with pytest.raises(ValueError, match="frames must be at least 1, got 0"):
