@@ -95,6 +95,8 @@ def main():
     ap.add_argument("--sections", default="check,resident,baselines,formats,host")
     ap.add_argument("--frames", type=int, default=8, help="4K frames per GPU batch")
     ap.add_argument("--reps", type=int, default=30)
+    ap.add_argument("--quick", action="store_true",
+                    help="only the rows that decide the frames-a-thread and words defaults, beside the copy and NPP")
     a = ap.parse_args()
     sections = set(a.sections.split(","))
 
@@ -161,22 +163,24 @@ def main():
         dst = wp.from_torch(dst_t, dtype=wp.uint8)
         t = gpu_time(lambda: wp.copy(dst, src), wp, device, a.reps)
         copy_gbs = row(f"device-to-device copy, {n}x 3840x2160x3 u8", n, t, nbytes_4k)
-        plain = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, vectorize=False)
-        t = gpu_time(lambda: plain.launch(src, dst), wp, device, a.reps)
-        row("compcal bilinear 4K RGB u8, 1 px/thread", n, t, nbytes_4k, copy_gbs)
+        if not a.quick:
+            plain = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, vectorize=False)
+            t = gpu_time(lambda: plain.launch(src, dst), wp, device, a.reps)
+            row("compcal bilinear 4K RGB u8, 1 px/thread", n, t, nbytes_4k, copy_gbs)
         corr = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)
         t = gpu_time(lambda: corr.launch(src, dst), wp, device, a.reps)
         results["ours_4k"] = t
         row(f"compcal bilinear 4K RGB u8, strip kernel, {corr.strip} px/thread, {corr.block_dim} threads/block "
             "(default)", n, t, nbytes_4k, copy_gbs)
-        for strip, bd in ((2, 128), (8, 128), (16, 128), (2, 64), (4, 64), (4, 256), (2, 256)):
-            cg = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, strip=strip, block_dim=bd)
-            t = gpu_time(lambda: cg.launch(src, dst), wp, device, a.reps)
-            row(f"compcal bilinear 4K RGB u8, strip kernel, {strip} px/thread, {bd} threads/block", n, t, nbytes_4k,
-                copy_gbs)
+        if not a.quick:
+            for strip, bd in ((2, 128), (8, 128), (16, 128), (2, 64), (4, 64), (4, 256), (2, 256)):
+                cg = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, strip=strip, block_dim=bd)
+                t = gpu_time(lambda: cg.launch(src, dst), wp, device, a.reps)
+                row(f"compcal bilinear 4K RGB u8, strip kernel, {strip} px/thread, {bd} threads/block", n, t, nbytes_4k,
+                    copy_gbs)
         # session 18's A/B: the map evaluated once for several frames of the batch (CPU device:
         # 1.9x at 8 frames a thread); px a thread x frames a thread
-        for strip, fpt in ((4, 2), (4, 4), (4, 8), (2, 4), (2, 8), (1, 8), (8, 4)):
+        for strip, fpt in ((4, 4), (4, 8), (2, 8)) if a.quick else ((4, 2), (4, 4), (4, 8), (2, 4), (2, 8), (1, 8), (8, 4)):
             cf_ = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, strip=strip, frames_per_thread=fpt)
             t = gpu_time(lambda: cf_.launch(src, dst), wp, device, a.reps)
             results[f"fpt_{strip}_{fpt}"] = t
@@ -184,54 +188,55 @@ def main():
                 nbytes_4k, copy_gbs)
         # and the words build (an RGB row's two taps from 3 aligned word loads: half the L1 load
         # requests, about 18 SASS instructions a pixel-frame more), at 1, 4 and 8 frames a thread
-        for fpt in (1, 4, 8):
+        for fpt in (4, 8) if a.quick else (1, 4, 8):
             cw_ = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, frames_per_thread=fpt)
             cw_._pick_fast(words=True)
             t = gpu_time(lambda: cw_.launch(src, dst), wp, device, a.reps)
             results[f"fpt_words_4_{fpt}"] = t
             row(f"compcal bilinear 4K RGB u8, strip kernel, 4 px/thread, {cw_.fast_frames} frames/thread, words", n, t,
                 nbytes_4k, copy_gbs)
-        ck2 = cc.Corrector(demo_calibration(w, h, "projective+k2"), (n, h, w, 3), np.uint8, device=device)
-        t = gpu_time(lambda: ck2.launch(src, dst), wp, device, a.reps)
-        row("compcal bilinear 4K RGB u8, strip kernel, projective+k2 model", n, t, nbytes_4k, copy_gbs)
-        # session 16: OpenCV's five-coefficient lens (k2, k3, p1, p2; SASS: 12 instructions a pixel more)
-        ck5 = cc.Corrector(demo_calibration(w, h, "projective+k2+k3+p"), (n, h, w, 3), np.uint8, device=device)
-        t = gpu_time(lambda: ck5.launch(src, dst), wp, device, a.reps)
-        row("compcal bilinear 4K RGB u8, strip kernel, projective+k2+k3+p model", n, t, nbytes_4k, copy_gbs)
-        # the guard variant (built where a pixel may reach the radial fold or the horizon), forced
-        # on the same calibration: what the no-image test costs a pixel
-        cgd = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)
-        cgd._pick_fast(guard=True)
-        t = gpu_time(lambda: cgd.launch(src, dst), wp, device, a.reps)
-        row("compcal bilinear 4K RGB u8, strip kernel, guard variant (fold / horizon test)", n, t, nbytes_4k,
-            copy_gbs)
-        # session 16's A/B candidate: q k formed once a thread (3 SASS instructions a pixel fewer,
-        # 40 registers against 32), on the default model and on projective+k2
-        for label, cal_ in (("projective", cal), ("projective+k2", demo_calibration(w, h, "projective+k2"))):
-            chs = cc.Corrector(cal_, (n, h, w, 3), np.uint8, device=device)
-            chs._pick_fast(hoist=True)
-            t = gpu_time(lambda: chs.launch(src, dst), wp, device, a.reps)
-            row(f"compcal bilinear 4K RGB u8, strip kernel, {label}, q k once a thread (hoist variant)", n, t,
-                nbytes_4k, copy_gbs)
-        cpf = cc.Corrector([cal] * n, (n, h, w, 3), np.uint8, device=device)
-        t = gpu_time(lambda: cpf.launch(src, dst), wp, device, a.reps)
-        row("compcal bilinear 4K RGB u8, strip kernel, per-frame coefficient rows", n, t, nbytes_4k, copy_gbs)
-        for border in ("replicate", "reflect"):
-            cb = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, border=border)
-            t = gpu_time(lambda: cb.launch(src, dst), wp, device, a.reps)
-            row(f"compcal bilinear 4K RGB u8, strip kernel, {border} border", n, t, nbytes_4k, copy_gbs)
-        pm = cc.Calibration("paper", MODELS["paper"].pack(dict(zip(MODELS["projective"].slots, cal.params))), (w, h))
-        cpm = cc.Corrector(pm, (n, h, w, 3), np.uint8, device=device)
-        t = gpu_time(lambda: cpm.launch(src, dst), wp, device, a.reps)
-        row("compcal bilinear 4K RGB u8, paper model (alpha terms)", n, t, nbytes_4k, copy_gbs)
-        hom = cc.Calibration("perspective", MODELS["perspective"].pack(
-            {s_: v for s_, v in zip(MODELS["projective"].slots, cal.params) if s_ in MODELS["perspective"].slots}),
-            (w, h))
-        for strip in (4, 8):
-            ch_ = cc.Corrector(hom, (n, h, w, 3), np.uint8, device=device, strip=strip)
-            t = gpu_time(lambda: ch_.launch(src, dst), wp, device, a.reps)
-            row(f"compcal bilinear 4K RGB u8, homography only (no radial term), {strip} px/thread", n, t, nbytes_4k,
+        if not a.quick:
+            ck2 = cc.Corrector(demo_calibration(w, h, "projective+k2"), (n, h, w, 3), np.uint8, device=device)
+            t = gpu_time(lambda: ck2.launch(src, dst), wp, device, a.reps)
+            row("compcal bilinear 4K RGB u8, strip kernel, projective+k2 model", n, t, nbytes_4k, copy_gbs)
+            # session 16: OpenCV's five-coefficient lens (k2, k3, p1, p2; SASS: 12 instructions a pixel more)
+            ck5 = cc.Corrector(demo_calibration(w, h, "projective+k2+k3+p"), (n, h, w, 3), np.uint8, device=device)
+            t = gpu_time(lambda: ck5.launch(src, dst), wp, device, a.reps)
+            row("compcal bilinear 4K RGB u8, strip kernel, projective+k2+k3+p model", n, t, nbytes_4k, copy_gbs)
+            # the guard variant (built where a pixel may reach the radial fold or the horizon), forced
+            # on the same calibration: what the no-image test costs a pixel
+            cgd = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)
+            cgd._pick_fast(guard=True)
+            t = gpu_time(lambda: cgd.launch(src, dst), wp, device, a.reps)
+            row("compcal bilinear 4K RGB u8, strip kernel, guard variant (fold / horizon test)", n, t, nbytes_4k,
                 copy_gbs)
+            # session 16's A/B candidate: q k formed once a thread (3 SASS instructions a pixel fewer,
+            # 40 registers against 32), on the default model and on projective+k2
+            for label, cal_ in (("projective", cal), ("projective+k2", demo_calibration(w, h, "projective+k2"))):
+                chs = cc.Corrector(cal_, (n, h, w, 3), np.uint8, device=device)
+                chs._pick_fast(hoist=True)
+                t = gpu_time(lambda: chs.launch(src, dst), wp, device, a.reps)
+                row(f"compcal bilinear 4K RGB u8, strip kernel, {label}, q k once a thread (hoist variant)", n, t,
+                    nbytes_4k, copy_gbs)
+            cpf = cc.Corrector([cal] * n, (n, h, w, 3), np.uint8, device=device)
+            t = gpu_time(lambda: cpf.launch(src, dst), wp, device, a.reps)
+            row("compcal bilinear 4K RGB u8, strip kernel, per-frame coefficient rows", n, t, nbytes_4k, copy_gbs)
+            for border in ("replicate", "reflect"):
+                cb = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, border=border)
+                t = gpu_time(lambda: cb.launch(src, dst), wp, device, a.reps)
+                row(f"compcal bilinear 4K RGB u8, strip kernel, {border} border", n, t, nbytes_4k, copy_gbs)
+            pm = cc.Calibration("paper", MODELS["paper"].pack(dict(zip(MODELS["projective"].slots, cal.params))), (w, h))
+            cpm = cc.Corrector(pm, (n, h, w, 3), np.uint8, device=device)
+            t = gpu_time(lambda: cpm.launch(src, dst), wp, device, a.reps)
+            row("compcal bilinear 4K RGB u8, paper model (alpha terms)", n, t, nbytes_4k, copy_gbs)
+            hom = cc.Calibration("perspective", MODELS["perspective"].pack(
+                {s_: v for s_, v in zip(MODELS["projective"].slots, cal.params) if s_ in MODELS["perspective"].slots}),
+                (w, h))
+            for strip in (4, 8):
+                ch_ = cc.Corrector(hom, (n, h, w, 3), np.uint8, device=device, strip=strip)
+                t = gpu_time(lambda: ch_.launch(src, dst), wp, device, a.reps)
+                row(f"compcal bilinear 4K RGB u8, homography only (no radial term), {strip} px/thread", n, t, nbytes_4k,
+                    copy_gbs)
 
     if "baselines" in sections:
         mx, my = cc.remap_maps(cal, (w, h))
@@ -267,35 +272,36 @@ def main():
             if fpts:
                 best = min(fpts, key=fpts.get)
                 print(f"ratio compcal / NPP, best frames-a-thread row ({best}): {t / fpts[best]:.2f}")
-        # torch grid_sample, uint8 -> float -> uint8, NHWC in and out
-        gx = torch.from_numpy(2 * (mx + 0.5) / w - 1).cuda()
-        gy = torch.from_numpy(2 * (my + 0.5) / h - 1).cuda()
-        grid = torch.stack([gx, gy], -1)[None].expand(n, h, w, 2)
+        if not a.quick:
+            # torch grid_sample, uint8 -> float -> uint8, NHWC in and out
+            gx = torch.from_numpy(2 * (mx + 0.5) / w - 1).cuda()
+            gy = torch.from_numpy(2 * (my + 0.5) / h - 1).cuda()
+            grid = torch.stack([gx, gy], -1)[None].expand(n, h, w, 2)
 
-        def torch_gs():
-            with torch.cuda.stream(tstream):
-                x = src_t.permute(0, 3, 1, 2).float()
-                y = torch.nn.functional.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-                dst_t.copy_(y.round_().clamp_(0, 255).to(torch.uint8).permute(0, 2, 3, 1))
+            def torch_gs():
+                with torch.cuda.stream(tstream):
+                    x = src_t.permute(0, 3, 1, 2).float()
+                    y = torch.nn.functional.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+                    dst_t.copy_(y.round_().clamp_(0, 255).to(torch.uint8).permute(0, 2, 3, 1))
 
-        t = gpu_time(torch_gs, wp, device, max(5, a.reps // 3))
-        row("torch grid_sample u8->f32->u8 (bilinear)", n, t, nbytes_4k, copy_gbs)
-        del grid, gx, gy
-        torch.cuda.empty_cache()
-        # cv2.remap on all host cores
-        import cv2
+            t = gpu_time(torch_gs, wp, device, max(5, a.reps // 3))
+            row("torch grid_sample u8->f32->u8 (bilinear)", n, t, nbytes_4k, copy_gbs)
+            del grid, gx, gy
+            torch.cuda.empty_cache()
+            # cv2.remap on all host cores
+            import cv2
 
-        cv2.setNumThreads(os.cpu_count())
-        img = np.random.default_rng(0).integers(0, 256, (h, w, 3), dtype=np.uint8)
-        m1, m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
-        for label, args in (("cv2.remap fixed-point maps (CV_16SC2)", (m1, m2)), ("cv2.remap float maps", (mx, my))):
-            cv2.remap(img, *args, cv2.INTER_LINEAR)
-            ts = []
-            for _ in range(10):
-                t0 = time.perf_counter()
-                cv2.remap(img, *args, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-                ts.append(time.perf_counter() - t0)
-            row(f"{label}, {os.cpu_count()} host threads", 1, statistics.median(ts), 2 * h * w * 3, copy_gbs)
+            cv2.setNumThreads(os.cpu_count())
+            img = np.random.default_rng(0).integers(0, 256, (h, w, 3), dtype=np.uint8)
+            m1, m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+            for label, args in (("cv2.remap fixed-point maps (CV_16SC2)", (m1, m2)), ("cv2.remap float maps", (mx, my))):
+                cv2.remap(img, *args, cv2.INTER_LINEAR)
+                ts = []
+                for _ in range(10):
+                    t0 = time.perf_counter()
+                    cv2.remap(img, *args, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+                    ts.append(time.perf_counter() - t0)
+                row(f"{label}, {os.cpu_count()} host threads", 1, statistics.median(ts), 2 * h * w * 3, copy_gbs)
 
     if "host" in sections:
         from compcal_gpu.stream import HostPipeline
@@ -353,7 +359,7 @@ def main():
             t = gpu_time(lambda: wp.copy(cd_w, cs_w), wp, device, a.reps)
             copy_gbs = row(f"device-to-device copy, {n}x 3840x2160x3 u8", n, t, nbytes_4k)
             del c_src, c_dst, cs_w, cd_w
-        for label, (fw, fh, fn_, c, tdt, npdt, interp) in {
+        for label, (fw, fh, fn_, c, tdt, npdt, interp) in {} if a.quick else {
             "1920x1080 RGB u8 bilinear": (1920, 1080, 4 * n, 3, torch.uint8, np.uint8, "bilinear"),
             "3840x2160 RGB u8 bicubic": (3840, 2160, n, 3, torch.uint8, np.uint8, "bicubic"),
             "3840x2160 RGB u16 bilinear": (3840, 2160, n // 2, 3, torch.uint16, np.uint16, "bilinear"),
@@ -385,7 +391,7 @@ def main():
             row(f"compcal 3840x2160 YUV 4:2:0 {layout} u8 bilinear", fn_, t, 2 * s_t.numel(), copy_gbs)
             # session 16's A/B: longer strips for the planes (SASS, bench/sass_strip.py --channels 1:
             # 84 instructions a luma sample at 4 px a thread, 75 at 8; 30 / 35 registers)
-            for strip, fpt in ((8, 1), (16, 1), (4, 4), (4, 8), (8, 4), (8, 8), (2, 8)):
+            for strip, fpt in ((4, 8), (8, 8)) if a.quick else ((8, 1), (16, 1), (4, 4), (4, 8), (8, 4), (8, 8), (2, 8)):
                 for plane in (yc.luma, yc.chroma):
                     plane.strip, plane.frames_per_thread = strip, fpt
                     plane._pick_fast()
