@@ -245,7 +245,7 @@ def bench_video(work, cal, maps, frames, device, batch):
             vout.time_base = vout.codec_context.time_base = vin.time_base
             summ = VideoSummary(clip, "p.mp4")
             _run_pipeline(inp, vin, o, vout, {}, _PassThrough(fmt or "yuv420p"), opts, summ,
-                          Progress(None, quiet=True))
+                          Progress(None, quiet=True), vin.codec_context)
         rows[f"PyAV decode + encode, same pipeline, no correction, decoder {dec}"] = time.perf_counter() - t0
         if (hw is not None) == (main_s.decoder == "gpu"):
             plain_row = list(rows)[-1]
