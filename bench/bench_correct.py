@@ -389,11 +389,14 @@ def main():
             yc = cc.Yuv420Corrector(demo_calibration(fw, fh), fn_, fh, fw, layout, device=device)
             t = gpu_time(lambda: yc.launch(s_w, d_w), wp, device, a.reps)
             row(f"compcal 3840x2160 YUV 4:2:0 {layout} u8 bilinear", fn_, t, 2 * s_t.numel(), copy_gbs)
-            # session 16's A/B: longer strips for the planes (SASS, bench/sass_strip.py --channels 1:
-            # 84 instructions a luma sample at 4 px a thread, 75 at 8; 30 / 35 registers)
+            # session 16's A/B, longer strips for the planes, and session 18's frames a thread (SASS,
+            # bench/sass_strip.py --channels 1: 84 instructions a luma sample at 4 px a thread, 75 at
+            # 8; about 28 at 4 px and 8 frames a thread)
             for strip, fpt in ((4, 8), (8, 8)) if a.quick else ((8, 1), (16, 1), (4, 4), (4, 8), (8, 4), (8, 8), (2, 8)):
+                yc = cc.Yuv420Corrector(demo_calibration(fw, fh), fn_, fh, fw, layout, device=device,
+                                        frames_per_thread=fpt)
                 for plane in (yc.luma, yc.chroma):
-                    plane.strip, plane.frames_per_thread = strip, fpt
+                    plane.strip = strip
                     plane._pick_fast()
                 t = gpu_time(lambda: yc.launch(s_w, d_w), wp, device, a.reps)
                 row(f"compcal 3840x2160 YUV 4:2:0 {layout} u8 bilinear, {strip} px/thread, {fpt} frames/thread", fn_,

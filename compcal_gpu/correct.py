@@ -435,13 +435,13 @@ class Yuv420Corrector:
         dtype: uint8, or uint16 for 9..16-bit video (``bit_depth`` sets the clamp).
         siting: ``"left"`` (MPEG-2, H.264, HEVC default), ``"center"`` (JPEG, MPEG-1) or ``"topleft"``.
         full_range: the constant border is black in full range (Y = 0) instead of limited (Y = 16).
-        device, interp, border, what, scale, origin: as for :class:`Corrector` (the output has the
-            input's size).
+        device, interp, border, what, scale, origin, frames_per_thread: as for :class:`Corrector`
+            (the output has the input's size; every plane takes the frames a thread).
     """
 
     def __init__(self, calibration, n, height, width, layout="i420", dtype=np.uint8, bit_depth=None, device=None,
                  interp="bilinear", border="constant", siting="left", full_range=False, what="all",
-                 scale=None, origin=None):
+                 scale=None, origin=None, frames_per_thread=None):
         _wp()
         if layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
@@ -458,14 +458,15 @@ class Yuv420Corrector:
         black = 0.0 if full_range else float(16 << (bits - 8))
         mid = float(128 << (bits - 8))
         self.luma = Corrector(calibration, (n, height, width, 1), dt, device, interp, border, black, what,
-                              None, "same", scale, origin)
+                              None, "same", scale, origin, frames_per_thread=frames_per_thread)
         self.luma.max_val = float((1 << bits) - 1)
         self.device = self.luma.device
         self.layout, self.n, self.height, self.width, self.np_dtype = layout, n, height, width, dt
         off = SITINGS[siting]
         # the chroma planes: the same kernels with rows folded for their own sample sites
         self.chroma = Corrector(self.luma.calibrations, (n, height // 2, width // 2, 1 if layout == "i420" else 2),
-                                dt, self.device, interp, border, mid, "all", None, "same", 1.0, (0.0, 0.0))
+                                dt, self.device, interp, border, mid, "all", None, "same", 1.0, (0.0, 0.0),
+                                frames_per_thread=frames_per_thread)
         self.chroma.set_rows(kernel_rows(self.luma.calibrations, self.luma.geometry, sub=2, off=off))
         self.chroma.max_val = self.luma.max_val
         self.shape = (n, height * 3 // 2, width)

@@ -538,6 +538,21 @@ def test_generic_kernel_frames_per_thread_gives_the_same_values(dtype, interp, b
                                                    fill=fill), dtype)
 
 
+@pytest.mark.parametrize("layout", ["i420", "nv12"])
+def test_yuv420_frames_per_thread_gives_the_same_planes(layout, rng):
+    # both planes' kernels sample each position in several frames: the same bytes as one frame a
+    # thread, on a batch of 5 (no multiple of 4)
+    n, h, w = 5, 18, 26
+    frames = rng.integers(0, 256, (n, h * 3 // 2, w), dtype=np.uint8)
+    cal = random_calibration(rng, "projective+k2", w, h)
+    one = cc.Yuv420Corrector(cal, n, h, w, layout, device="cpu", frames_per_thread=1)
+    four = cc.Yuv420Corrector(cal, n, h, w, layout, device="cpu", frames_per_thread=4)
+    assert (four.luma.fast_frames, four.chroma.fast_frames, one.luma.fast_frames) == (4, 4, 1)
+    np.testing.assert_array_equal(four(frames), one(frames))
+    with pytest.raises(ValueError, match="frames_per_thread must be an integer of at least 1, got 0"):
+        cc.Yuv420Corrector(cal, n, h, w, layout, device="cpu", frames_per_thread=0)
+
+
 def test_strip_kernel_frames_per_thread_is_one_for_per_frame_rows(rng):
     # rows of their own per frame cannot share a map; frames_per_thread must be at least 1
     frames = np.stack([smooth_image(rng, 12, 40, 3, np.uint8) for _ in range(3)])
