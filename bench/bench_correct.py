@@ -184,7 +184,7 @@ def main():
             cf_ = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, strip=strip, frames_per_thread=fpt)
             t = gpu_time(lambda: cf_.launch(src, dst), wp, device, a.reps)
             results[f"fpt_{strip}_{fpt}"] = t
-            row(f"compcal bilinear 4K RGB u8, strip kernel, {strip} px/thread, {cf_.fast_frames} frames/thread", n, t,
+            row(f"compcal bilinear 4K RGB u8, strip kernel, {strip} px/thread, {cf_.kernel_frames} frames/thread", n, t,
                 nbytes_4k, copy_gbs)
         # and the words build (an RGB row's two taps from 3 aligned word loads: half the L1 load
         # requests, about 18 SASS instructions a pixel-frame more), at 1, 4 and 8 frames a thread
@@ -193,7 +193,7 @@ def main():
             cw_._pick_fast(words=True)
             t = gpu_time(lambda: cw_.launch(src, dst), wp, device, a.reps)
             results[f"fpt_words_4_{fpt}"] = t
-            row(f"compcal bilinear 4K RGB u8, strip kernel, 4 px/thread, {cw_.fast_frames} frames/thread, words", n, t,
+            row(f"compcal bilinear 4K RGB u8, strip kernel, 4 px/thread, {cw_.kernel_frames} frames/thread, words", n, t,
                 nbytes_4k, copy_gbs)
         if not a.quick:
             ck2 = cc.Corrector(demo_calibration(w, h, "projective+k2"), (n, h, w, 3), np.uint8, device=device)
@@ -374,7 +374,7 @@ def main():
             for fpt in (None, 4, 8):  # None: the default; then the map once for 4 or 8 frames (session 18)
                 corr = cc.Corrector(demo_calibration(fw, fh), tuple(s_t.shape), npdt, device=device, interp=interp,
                                     frames_per_thread=fpt)
-                if fpt is not None and max(corr.kernel_frames, corr.fast_frames if corr.fast else 0) < fpt:
+                if fpt is not None and corr.kernel_frames < fpt:
                     continue  # a batch smaller than that
                 t = gpu_time(lambda: corr.launch(s_w, d_w), wp, device, a.reps)
                 extra = "" if fpt is None else f", {fpt} frames/thread"

@@ -60,7 +60,7 @@ def main():
     for fpt in (1, None):
         corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", frames_per_thread=fpt)
         bdst = corr.empty_output()
-        rows[f"warp cpu, strip kernel, batch of {a.batch}, {corr.fast_frames} frames/thread"] = median_time(
+        rows[f"warp cpu, strip kernel, batch of {a.batch}, {corr.kernel_frames} frames/thread"] = median_time(
             lambda: corr.launch(bsrc, bdst), a.reps) / a.batch
     rows["cv2.remap float maps"] = median_time(lambda: cv2.remap(img, mx, my, cv2.INTER_LINEAR), a.reps)
     rows["cv2.remap fixed-point maps (CV_16SC2)"] = median_time(lambda: cv2.remap(img, m1, m2, cv2.INTER_LINEAR), a.reps)

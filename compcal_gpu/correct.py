@@ -218,7 +218,7 @@ class Corrector:
         if (isinstance(self.frames_per_thread, bool) or not isinstance(self.frames_per_thread, (int, np.integer))
                 or self.frames_per_thread < 1):
             raise ValueError(f"frames_per_thread must be an integer of at least 1, got {self.frames_per_thread!r}")
-        # frames a thread of the generic kernel: never more than the batch has, 1 for per-frame rows
+        # frames a thread of either kernel: never more than the batch has, 1 for per-frame rows
         self.kernel_frames = 1 if self.per_frame else min(int(self.frames_per_thread), n)
         self.kernel = get_kernel(self.wp_dtype, ch, self.interp, self.border, self.kernel_frames)
         wo, ho = self.geometry.size
@@ -260,14 +260,14 @@ class Corrector:
         radial = extended or tangential or bool(np.any(self.rows[:, rm.COL_K] != 0))
         lanes, strip, frac = strip_u8.LANES, int(self.strip), self.fast_frac
         guard = reaches_no_image(self.rows, self.geometry.size) if guard is None else bool(guard)
-        self.fast_frames = 1 if self.per_frame else min(int(self.frames_per_thread), self.input_shape[0])
+        frames = self.kernel_frames
         build = functools.partial(strip_u8.get_kernel_strip, ch, self.border, frac, alpha, strip, bool(self.per_frame),
-                                  radial, extended, guard, bool(hoist), tangential, self.fast_frames,
-                                  words=bool(words))
-        # a launch whose frames are whole groups takes the build without a test a frame
-        self.fast = build(whole=self.input_shape[0] % self.fast_frames == 0)
+                                  radial, extended, guard, bool(hoist), tangential, frames, words=bool(words))
+        # a launch whose frames are whole groups takes the build without a test a frame (with one
+        # frame a thread there is none to leave out: one build)
+        self.fast_build = lambda whole: build(whole=whole and frames > 1)
+        self.fast = self.fast_build(self.input_shape[0] % frames == 0)
         self.fast_words = bool(words)
-        self.fast_build = build if self.fast_frames > 1 else (lambda whole: self.fast)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(
             lambda rows_, n_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac, n_))
@@ -291,15 +291,18 @@ class Corrector:
             raise ValueError(f"the words build needs row and frame strides that are multiples of 4, got "
                              f"{sp.sy} and {sp.sn} bytes")
 
+        groups = -(-n // self.kernel_frames)  # the threads' frame groups
+        kernel = self.kernel
+        if fast:
+            kernel = self.fast if n == self.input_shape[0] else self.fast_build(n % self.kernel_frames == 0)
+
         def run(r0, r1):
             if fast:
-                groups = -(-n // self.fast_frames)
-                kernel = self.fast if n == self.input_shape[0] else self.fast_build(whole=n % self.fast_frames == 0)
                 dim = groups * (r1 - r0) * self.fast_width
                 inputs = [s_flat, sp, d_flat, dp, self.coef, self.coef_row0, self.fast_fill, r0, wo,
                           self.fast_axes(r1 - r0, n)]
             else:
-                kernel, dim = self.kernel, -(-n // self.kernel_frames) * (r1 - r0) * wo
+                dim = groups * (r1 - r0) * wo
                 inputs = [s_flat, sp, d_flat, dp, self.coef, self.per_frame, float(self.fill), float(self.max_val),
                           r0, r1 - r0, wo, n]
             wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=stream, block_dim=self.block_dim)

@@ -233,4 +233,4 @@ def refine_rigid(model, params, extras, lattice, observed, origin, scale, max_it
         g[:, i] = (solver.pixel_params(xp)[0] - solver.pixel_params(xm)[0]) / (2 * h)
     cov = g @ cov_x @ g.T
     r_px = r * scale
-    return res, photos[0], photos[:, solver.planar], float(res.x[solver.nl] * scale), r_px, cov, se_f * scale
+    return res, photos[0], photos[:, solver.planar], f_n * scale, r_px, cov, se_f * scale

@@ -167,10 +167,10 @@ def search_frames(path, target, grid=None, max_detect: int = 150, progress=None)
 def frames_at(path, numbers) -> dict:
     """``{n: grey (H, W) uint8}`` of the frames ``numbers`` (decoding order) of the video at
     ``path``, in one pass; ``ValueError`` where one is missing."""
-    import av
+    from .video import _av
 
     want, got = set(int(n) for n in numbers), {}
-    with av.open(str(path)) as container:
+    with _av().open(str(path)) as container:
         for n, frame in enumerate(container.decode(container.streams.video[0])):
             if n in want:
                 got[n] = frame.to_ndarray(format="gray")

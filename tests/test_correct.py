@@ -455,7 +455,7 @@ def test_strip_kernel_frames_per_thread_gives_the_same_bytes(channels, border, r
     for fpt in (1, 2, 4, 8, 16):
         corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0,
                             frames_per_thread=fpt)
-        assert corr.fast is not None and corr.fast_frames == min(fpt, n)
+        assert corr.fast is not None and corr.kernel_frames == min(fpt, n)
         dst = corr.empty_output()
         poisoned = dst.numpy()  # a view of the CPU array: the fill reaches dst
         for value in (0, 255):
@@ -547,7 +547,7 @@ def test_yuv420_frames_per_thread_gives_the_same_planes(layout, rng):
     cal = random_calibration(rng, "projective+k2", w, h)
     one = cc.Yuv420Corrector(cal, n, h, w, layout, device="cpu", frames_per_thread=1)
     four = cc.Yuv420Corrector(cal, n, h, w, layout, device="cpu", frames_per_thread=4)
-    assert (four.luma.fast_frames, four.chroma.fast_frames, one.luma.fast_frames) == (4, 4, 1)
+    assert (four.luma.kernel_frames, four.chroma.kernel_frames, one.luma.kernel_frames) == (4, 4, 1)
     np.testing.assert_array_equal(four(frames), one(frames))
     with pytest.raises(ValueError, match="frames_per_thread must be an integer of at least 1, got 0"):
         cc.Yuv420Corrector(cal, n, h, w, layout, device="cpu", frames_per_thread=0)
@@ -558,7 +558,7 @@ def test_strip_kernel_frames_per_thread_is_one_for_per_frame_rows(rng):
     frames = np.stack([smooth_image(rng, 12, 40, 3, np.uint8) for _ in range(3)])
     cals = [random_calibration(rng, "projective", 40, 12) for _ in range(3)]
     corr = cc.Corrector(cals, frames.shape, np.uint8, device="cpu", frames_per_thread=8)
-    assert corr.fast_frames == 1
+    assert corr.kernel_frames == 1
     out = corr(frames)
     for i in range(3):
         assert_close(out[i], reference_correct(frames[i], cals[i].model, cals[i].params), np.uint8)
