@@ -11,6 +11,7 @@ Usage: python bench/bench_correct.py [--sections resident,baselines,formats,host
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import glob
 import os
@@ -24,6 +25,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import compcal_gpu as cc  # noqa: E402
 from compcal_gpu.models import MODELS  # noqa: E402
+from compcal_gpu.tune import label as tune_label  # noqa: E402
 
 
 def demo_calibration(w, h, model="projective"):
@@ -38,10 +40,18 @@ def demo_calibration(w, h, model="projective"):
 
 
 def gpu_time(fn, wp, device, reps=30, warm=5):
-    """Median seconds per call of fn() on the device, by events on Warp's stream."""
+    """Median seconds per call of fn() on the device, by events on Warp's stream (the CPU
+    device, for a dry run: wall clock)."""
     for _ in range(warm):
         fn()
     wp.synchronize_device(device)
+    if not device.is_cuda:
+        times = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return statistics.median(times)
     times = []
     for _ in range(reps):
         e0 = wp.Event(device, enable_timing=True)
@@ -97,6 +107,9 @@ def main():
     ap.add_argument("--reps", type=int, default=30)
     ap.add_argument("--quick", action="store_true",
                     help="only the rows that decide the frames-a-thread and words defaults, beside the copy and NPP")
+    ap.add_argument("--scale", type=float, default=1.0,
+                    help="frame sides times this (a dry run of every row on a machine without a GPU, e.g. "
+                         "--scale 0.1 --reps 1; the labels keep the full sizes)")
     a = ap.parse_args()
     sections = set(a.sections.split(","))
 
@@ -109,19 +122,23 @@ def main():
     import torch
 
     print(f"torch {torch.__version__}, card {torch.cuda.get_device_name(0) if torch.cuda.is_available() else '-'}")
-    stream = wp.get_stream(device)
+    stream = wp.get_stream(device) if device.is_cuda else None
     tstream = torch.cuda.ExternalStream(stream.cuda_stream) if device.is_cuda else None
 
-    w, h, n = 3840, 2160, a.frames
+    def side(v):  # a frame side at --scale (even: the YUV planes)
+        return max(2, 2 * round(v * a.scale / 2))
+
+    w, h, n = side(3840), side(2160), a.frames
     cal = demo_calibration(w, h)
-    g = torch.Generator(device="cuda").manual_seed(0)
+    tdev = "cuda" if device.is_cuda else "cpu"
+    g = torch.Generator(device=tdev).manual_seed(0)
 
     def rgb_batch(n_, h_, w_, c=3, dtype=torch.uint8):
         if dtype == torch.uint8:
-            return torch.randint(0, 256, (n_, h_, w_, c), dtype=torch.uint8, device="cuda", generator=g)
+            return torch.randint(0, 256, (n_, h_, w_, c), dtype=torch.uint8, device=tdev, generator=g)
         if dtype == torch.uint16:
-            return torch.randint(0, 65536, (n_, h_, w_, c), dtype=torch.int32, device="cuda", generator=g).to(torch.uint16)
-        return torch.rand((n_, h_, w_, c), dtype=dtype, device="cuda", generator=g)
+            return torch.randint(0, 65536, (n_, h_, w_, c), dtype=torch.int32, device=tdev, generator=g).to(torch.uint16)
+        return torch.rand((n_, h_, w_, c), dtype=dtype, device=tdev, generator=g)
 
     results = {}
     if "check" in sections:
@@ -153,6 +170,26 @@ def main():
             cw_._pick_fast(words=True)
             print(f"check words build, {fpt} frames/thread: max |out - default| = "
                   f"{np.abs(cw_(wbatch).astype(int) - wone).max()}")
+        # the word stores (session 19): rows of 140 pixels (420 bytes), so the last warp of a row
+        # is partly outside it and takes the byte stores; and an output 1 byte past an aligned
+        # address, which takes the byte build
+        sbatch = np.ascontiguousarray(batch[:, :, :140])
+        scal = demo_calibration(140, 97, "projective+k2")
+        sone = cc.Corrector(scal, sbatch.shape, np.uint8, device=device)(sbatch)
+        for fpt in (1, 4):
+            for wl, ws in ((False, True), (True, True)):
+                cs_ = cc.Corrector(scal, sbatch.shape, np.uint8, device=device)
+                cs_.configure(cs_.strip, fpt, wl, ws)
+                print(f"check wstore build, words {wl}, {fpt} frames/thread: max |out - default| = "
+                      f"{np.abs(cs_(sbatch).astype(int) - sone).max()}")
+                raw = wp.zeros(sbatch.size + 4, dtype=wp.uint8, device=device)
+                off = wp.array(ptr=raw.ptr + 1, shape=sbatch.shape, dtype=wp.uint8, device=device)
+                cs_.launch(wp.array(sbatch, dtype=wp.uint8, device=device), off)
+                print(f"check wstore build, output 1 byte past alignment: max |out - default| = "
+                      f"{np.abs(raw.numpy()[1:1 + sbatch.size].reshape(sbatch.shape).astype(int) - sone).max()}")
+        ct_ = cc.Corrector(wcal, wbatch.shape, np.uint8, device=device)
+        tres = ct_.tune(wbatch, reps=3, cache=False)
+        print(f"check tuned ({tune_label(tres.choice)}): max |out - default| = {np.abs(ct_(wbatch).astype(int) - wone).max()}")
 
     nbytes_4k = 2 * n * h * w * 3
     copy_gbs = None
@@ -178,9 +215,19 @@ def main():
                 t = gpu_time(lambda: cg.launch(src, dst), wp, device, a.reps)
                 row(f"compcal bilinear 4K RGB u8, strip kernel, {strip} px/thread, {bd} threads/block", n, t, nbytes_4k,
                     copy_gbs)
+        # session 19: Corrector.tune times strips 2 / 4 / 8 x 1 / 2 / 4 / 8 frames a thread and the
+        # words build, and keeps the fastest (every candidate's row printed)
+        tuned = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)
+        res = tuned.tune(src, reps=a.reps, cache=False)
+        for lab, t_ in sorted(res.seconds.items(), key=lambda kv: kv[1]):
+            row(f"tune candidate: 4K RGB u8, {lab}/thread", n, t_, nbytes_4k, copy_gbs)
+        print(f"tune: {res.message}" + (f"; failed: {res.failed}" if res.failed else ""))
+        t = gpu_time(lambda: tuned.launch(src, dst), wp, device, a.reps)
+        results["tuned_4k"] = t
+        row(f"compcal bilinear 4K RGB u8, tuned ({tune_label(res.choice)}/thread)", n, t, nbytes_4k, copy_gbs)
         # session 18's A/B: the map evaluated once for several frames of the batch (CPU device:
         # 1.9x at 8 frames a thread); px a thread x frames a thread
-        for strip, fpt in ((4, 4), (4, 8), (2, 8)) if a.quick else ((4, 2), (4, 4), (4, 8), (2, 4), (2, 8), (1, 8), (8, 4)):
+        for strip, fpt in () if a.quick else ((4, 2), (4, 4), (4, 8), (2, 4), (2, 8), (1, 8), (8, 4)):
             cf_ = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, strip=strip, frames_per_thread=fpt)
             t = gpu_time(lambda: cf_.launch(src, dst), wp, device, a.reps)
             results[f"fpt_{strip}_{fpt}"] = t
@@ -188,7 +235,7 @@ def main():
                 nbytes_4k, copy_gbs)
         # and the words build (an RGB row's two taps from 3 aligned word loads: half the L1 load
         # requests, about 18 SASS instructions a pixel-frame more), at 1, 4 and 8 frames a thread
-        for fpt in (4, 8) if a.quick else (1, 4, 8):
+        for fpt in () if a.quick else (1, 4, 8):
             cw_ = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, frames_per_thread=fpt)
             cw_._pick_fast(words=True)
             t = gpu_time(lambda: cw_.launch(src, dst), wp, device, a.reps)
@@ -248,8 +295,8 @@ def main():
             ctx = NppStreamContext()
             nppc.nppGetStreamContext(ctypes.byref(ctx))
             ctx.hStream = ctypes.c_void_p(stream.cuda_stream)
-            mxt = torch.from_numpy(mx).cuda()
-            myt = torch.from_numpy(my).cuda()
+            mxt = torch.from_numpy(mx).to(tdev)
+            myt = torch.from_numpy(my).to(tdev)
             fn = nppig.nppiRemap_8u_C3R_Ctx
             fn.restype = ctypes.c_int
             size, roi = NppiSize(w, h), NppiRect(0, 0, w, h)
@@ -268,18 +315,19 @@ def main():
             results["npp_4k"] = t
             row("NPP nppiRemap 8u C3 bilinear, float maps", n, t, nbytes_4k, copy_gbs)
             print(f"ratio compcal / NPP: {t / results['ours_4k']:.2f}")
+            print(f"ratio compcal tuned / NPP: {t / results['tuned_4k']:.2f}")
             fpts = {k_: v for k_, v in results.items() if k_.startswith("fpt_")}
             if fpts:
                 best = min(fpts, key=fpts.get)
                 print(f"ratio compcal / NPP, best frames-a-thread row ({best}): {t / fpts[best]:.2f}")
         if not a.quick:
             # torch grid_sample, uint8 -> float -> uint8, NHWC in and out
-            gx = torch.from_numpy(2 * (mx + 0.5) / w - 1).cuda()
-            gy = torch.from_numpy(2 * (my + 0.5) / h - 1).cuda()
+            gx = torch.from_numpy(2 * (mx + 0.5) / w - 1).to(tdev)
+            gy = torch.from_numpy(2 * (my + 0.5) / h - 1).to(tdev)
             grid = torch.stack([gx, gy], -1)[None].expand(n, h, w, 2)
 
             def torch_gs():
-                with torch.cuda.stream(tstream):
+                with torch.cuda.stream(tstream) if tstream is not None else contextlib.nullcontext():
                     x = src_t.permute(0, 3, 1, 2).float()
                     y = torch.nn.functional.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
                     dst_t.copy_(y.round_().clamp_(0, 255).to(torch.uint8).permute(0, 2, 3, 1))
@@ -287,7 +335,8 @@ def main():
             t = gpu_time(torch_gs, wp, device, max(5, a.reps // 3))
             row("torch grid_sample u8->f32->u8 (bilinear)", n, t, nbytes_4k, copy_gbs)
             del grid, gx, gy
-            torch.cuda.empty_cache()
+            if device.is_cuda:
+                torch.cuda.empty_cache()
             # cv2.remap on all host cores
             import cv2
 
@@ -360,11 +409,11 @@ def main():
             copy_gbs = row(f"device-to-device copy, {n}x 3840x2160x3 u8", n, t, nbytes_4k)
             del c_src, c_dst, cs_w, cd_w
         for label, (fw, fh, fn_, c, tdt, npdt, interp) in {} if a.quick else {
-            "1920x1080 RGB u8 bilinear": (1920, 1080, 4 * n, 3, torch.uint8, np.uint8, "bilinear"),
-            "3840x2160 RGB u8 bicubic": (3840, 2160, n, 3, torch.uint8, np.uint8, "bicubic"),
-            "3840x2160 RGB u16 bilinear": (3840, 2160, n // 2, 3, torch.uint16, np.uint16, "bilinear"),
-            "3840x2160 RGB f32 bilinear": (3840, 2160, n // 4, 3, torch.float32, np.float32, "bilinear"),
-            "3840x2160 RGBA u8 bilinear": (3840, 2160, n, 4, torch.uint8, np.uint8, "bilinear"),
+            "1920x1080 RGB u8 bilinear": (side(1920), side(1080), 4 * n, 3, torch.uint8, np.uint8, "bilinear"),
+            "3840x2160 RGB u8 bicubic": (w, h, n, 3, torch.uint8, np.uint8, "bicubic"),
+            "3840x2160 RGB u16 bilinear": (w, h, n // 2, 3, torch.uint16, np.uint16, "bilinear"),
+            "3840x2160 RGB f32 bilinear": (w, h, n // 4, 3, torch.float32, np.float32, "bilinear"),
+            "3840x2160 RGBA u8 bilinear": (w, h, n, 4, torch.uint8, np.uint8, "bilinear"),
         }.items():
             s_t = rgb_batch(fn_, fh, fw, c, tdt)
             d_t = torch.empty_like(s_t)
@@ -381,8 +430,8 @@ def main():
                 row(f"compcal {label}{extra}", fn_, t, 2 * s_t.numel() * s_t.element_size(), copy_gbs)
             del s_t, d_t
         for layout in ("i420", "nv12"):
-            fw, fh, fn_ = 3840, 2160, 2 * n
-            s_t = torch.randint(0, 256, (fn_, fh * 3 // 2, fw), dtype=torch.uint8, device="cuda", generator=g)
+            fw, fh, fn_ = w, h, 2 * n
+            s_t = torch.randint(0, 256, (fn_, fh * 3 // 2, fw), dtype=torch.uint8, device=tdev, generator=g)
             d_t = torch.empty_like(s_t)
             s_w = wp.from_torch(s_t, dtype=wp.uint8)
             d_w = wp.from_torch(d_t, dtype=wp.uint8)
@@ -392,12 +441,19 @@ def main():
             # session 16's A/B, longer strips for the planes, and session 18's frames a thread (SASS,
             # bench/sass_strip.py --channels 1: 84 instructions a luma sample at 4 px a thread, 75 at
             # 8; about 28 at 4 px and 8 frames a thread)
+            yt = cc.Yuv420Corrector(demo_calibration(fw, fh), fn_, fh, fw, layout, device=device)
+            yres = yt.tune(reps=a.reps, cache=False)
+            for plane, res in zip(("luma", "chroma"), yres):
+                print(f"tune {layout} {plane}: {res.message}; best candidates: " + ", ".join(
+                    f"{k_} {1e3 * v:.3f} ms" for k_, v in sorted(res.seconds.items(), key=lambda kv: kv[1])[:4]))
+            t = gpu_time(lambda: yt.launch(s_w, d_w), wp, device, a.reps)
+            row(f"compcal 3840x2160 YUV 4:2:0 {layout} u8 bilinear, tuned ({tune_label(yres[0].choice)} luma, "
+                f"{tune_label(yres[1].choice)} chroma)", fn_, t, 2 * s_t.numel(), copy_gbs)
             for strip, fpt in ((4, 8), (8, 8)) if a.quick else ((8, 1), (16, 1), (4, 4), (4, 8), (8, 4), (8, 8), (2, 8)):
                 yc = cc.Yuv420Corrector(demo_calibration(fw, fh), fn_, fh, fw, layout, device=device,
                                         frames_per_thread=fpt)
                 for plane in (yc.luma, yc.chroma):
-                    plane.strip = strip
-                    plane._pick_fast()
+                    plane.configure(strip, fpt)
                 t = gpu_time(lambda: yc.launch(s_w, d_w), wp, device, a.reps)
                 row(f"compcal 3840x2160 YUV 4:2:0 {layout} u8 bilinear, {strip} px/thread, {fpt} frames/thread", fn_,
                     t, 2 * s_t.numel(), copy_gbs)

@@ -2,12 +2,13 @@
 # Session 18's GPU measurements (after `source .dev/unpack.sh`): the frames-a-thread rows of the
 # strip kernel beside the default, the copy and NPP ("rgb": check, resident and baselines rows;
 # "formats": 1080p, RGBA, bicubic, u16, f32 and both YUV layouts), then session 16's other steps.
-# "quick": only the rows that decide the frames-a-thread and words defaults (4K RGB and YUV), with
+# "quick": only the rows that decide the frames-a-thread and words defaults (4K RGB and YUV: since
+# session 19 Corrector.tune over every candidate, about 16 builds for RGB and 13 a YUV plane), with
 # the check rows, the copy and NPP, for a machine with little device time left.
 # Usage: bash bench/device_session18.sh [STEP ...]   (steps: quick rgb formats host jpeg tiff video png)
 ARGS="$*"
 source "$(dirname "$0")/device_lib.sh"
-[[ " $ARGS " == *" quick "* ]] && step correct_quick 300 python3 bench/bench_correct.py --sections check,resident,baselines,formats --quick --reps 20
+[[ " $ARGS " == *" quick "* ]] && step correct_quick 540 python3 bench/bench_correct.py --sections check,resident,baselines,formats --quick --reps 20
 want rgb && step correct_rgb 420 python3 bench/bench_correct.py --sections check,resident,baselines
 want formats && step correct_formats 420 python3 bench/bench_correct.py --sections formats
 want host && step correct_host 120 python3 bench/bench_correct.py --sections host

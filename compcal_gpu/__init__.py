@@ -6,6 +6,7 @@ from .detect import Detection, DetectionError, detect
 from .calibrate import CalibrationRun, calibrate_detection, calibrate_image, calibrate_images, calibrate_views
 from .video_views import calibrate_video
 from .correct import Corrector, Yuv420Corrector, correct, correct_yuv420
+from .tune import TuneResult
 from .fitting import FitResult, StageResult, fit
 from .batch import BatchOptions, BatchSummary, correct_files, plan_jobs
 from .images import ImageError, read_image, write_image
@@ -24,7 +25,7 @@ __all__ = [
     "BatchOptions", "BatchSummary", "DevicePool", "ImageError", "VideoError", "VideoOptions", "VideoSummary",
     "correct_batches", "correct_files", "correct_video", "plan_jobs", "read_image", "resolve_devices",
     "write_image", "Calibration", "CalibrationError", "CalibrationRun", "calibrate_detection",
-    "calibrate_image", "calibrate_images", "calibrate_video", "calibrate_views", "Corrector", "Detection", "DetectionError", "FitResult", "Yuv420Corrector", "MODELS",
+    "calibrate_image", "calibrate_images", "calibrate_video", "calibrate_views", "Corrector", "TuneResult", "Detection", "DetectionError", "FitResult", "Yuv420Corrector", "MODELS",
     "Model", "PAPER_START", "PAPER_TRUE", "SLOT_ORDER", "StageResult", "correct", "correct_yuv420", "detect",
     "ffmpeg_maps", "fit", "geometry", "get_model", "grid_points", "paper_case", "random_case", "remap_maps", "stmap",
     "write_ffmpeg_maps", "write_opencv_maps", "write_stmap", "UncertaintyMap", "position_covariance", "position_sigma",

@@ -30,10 +30,15 @@ WHATS = ("all", "lens")
 #: device, where each Warp thread is a loop iteration and longer strips amortise its set-up
 #: (1920x1080 RGB on the 2-core VM: 1 px 20.9, 4 px 33.2, 16 px 41.8 frames/s).
 STRIP_DEFAULT = {"cuda": 4, "cpu": 16}
-#: Frames a thread of either kernel samples at each position (batches with shared rows): 1 on a GPU
-#: until timed there (bench_correct.py's "frames/thread" rows); 8 on the CPU device (1080p RGB u8,
-#: batch of 8, 2-core VM: 59.9 -> 109.9 frames/s; bench/RESULTS.md, session 18)
-FRAMES_DEFAULT = {"cuda": 1, "cpu": 8}
+#: Frames a thread of either kernel samples at each position (batches with shared rows): 4 on a GPU
+#: (H100, session 19: 4K RGB u8 with the word loads 22,387 -> 28,095 frames/s, YUV 4:2:0 about
+#: 1.7x, RGB u16 1.47x; bench/RESULTS.md); 8 on the CPU device (1080p RGB u8, batch of 8, 2-core
+#: VM: 59.9 -> 109.9 frames/s; session 18)
+FRAMES_DEFAULT = {"cuda": 4, "cpu": 8}
+#: Whether the uint8 RGB strip kernel reads a row's two taps as aligned 32-bit words (``words``):
+#: on a GPU, where the L1's load requests bound it (H100, session 19: with 4 frames a thread
+#: 1.27x the byte loads); not on the CPU device, where it costs more instructions than it saves
+WORDS_DEFAULT = {"cuda": True, "cpu": False}
 
 
 def _wp():
@@ -184,8 +189,6 @@ class Corrector:
 
     def __post_init__(self):
         _wp()
-        get_kernel = kernels_module("remap").get_kernel
-
         check_options(interp=self.interp, border=self.border, what=self.what, mode=self.mode, fill=self.fill)
         shape = tuple(int(v) for v in self.input_shape)
         if len(shape) != 4 or min(shape) < 1 or shape[3] > 4:
@@ -213,30 +216,47 @@ class Corrector:
         self.device = resolve_device(self.device)
         self.per_frame = 1 if len(cals) > 1 else 0
         self.set_rows(rows)
-        if self.frames_per_thread is None:
-            self.frames_per_thread = FRAMES_DEFAULT["cuda" if self.device.is_cuda else "cpu"]
-        if (isinstance(self.frames_per_thread, bool) or not isinstance(self.frames_per_thread, (int, np.integer))
-                or self.frames_per_thread < 1):
-            raise ValueError(f"frames_per_thread must be an integer of at least 1, got {self.frames_per_thread!r}")
-        # frames a thread of either kernel: never more than the batch has, 1 for per-frame rows
-        self.kernel_frames = 1 if self.per_frame else min(int(self.frames_per_thread), n)
-        self.kernel = get_kernel(self.wp_dtype, ch, self.interp, self.border, self.kernel_frames)
         wo, ho = self.geometry.size
         self.output_shape = (n, ho, wo, ch)
         # the uint8 bilinear fast path
         self.fast = None
-        if self.strip is None:
-            self.strip = STRIP_DEFAULT["cuda" if self.device.is_cuda else "cpu"]
-        if int(self.strip) < 1:
-            raise ValueError(f"strip must be at least 1, got {self.strip!r}")
         frac = kernels_module("strip_u8").frac_bits(w, h)
         if (self.vectorize and self.np_dtype == np.uint8 and self.interp == "bilinear" and frac is not None
                 and float(self.fill).is_integer()):
             self.fast_frac = frac
             self.fast_fill = int(min(max(float(self.fill), 0.0), 255.0))
             self.block_dim = self.block_dim or 128
-            self._pick_fast()
         self.block_dim = int(self.block_dim or 256)
+        self.configure(self.strip, self.frames_per_thread)
+
+    def configure(self, strip: int | None = None, frames_per_thread: int | None = None, words: bool | None = None,
+                  wstore: bool = False):
+        """Rebuild the kernels for ``strip`` pixels and ``frames_per_thread`` frames a thread (None:
+        the device's :data:`STRIP_DEFAULT` / :data:`FRAMES_DEFAULT`) and, for the uint8 strip
+        kernel on RGB, the ``words`` build (an interior pixel's taps of a row from aligned 32-bit
+        words; None: :data:`WORDS_DEFAULT` where it applies) and the ``wstore`` build (a warp's
+        pixels stored as aligned 32-bit words); a launch whose strides (or output pointer) are no
+        multiples of 4 takes the byte loads (stores). What :meth:`tune` sets; the output bytes
+        are the same for every choice."""
+        kind = "cuda" if self.device.is_cuda else "cpu"
+        strip = STRIP_DEFAULT[kind] if strip is None else strip
+        frames = FRAMES_DEFAULT[kind] if frames_per_thread is None else frames_per_thread
+        if words is None:
+            words = WORDS_DEFAULT[kind] and self.fast_frac is not None and self.input_shape[3] == 3
+        for name, value in (("strip", strip), ("frames_per_thread", frames)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be an integer of at least 1, got {value!r}")
+        for name, value in (("words", words), ("wstore", wstore)):
+            if value and (self.fast_frac is None or self.input_shape[3] != 3):
+                raise ValueError(f"{name} applies to the uint8 bilinear strip kernel on 3 channels only")
+        self.strip, self.frames_per_thread = int(strip), int(frames)
+        n, ch = self.input_shape[0], self.input_shape[3]
+        # frames a thread of either kernel: never more than the batch has, 1 for per-frame rows
+        self.kernel_frames = 1 if self.per_frame else min(self.frames_per_thread, n)
+        self.kernel = kernels_module("remap").get_kernel(self.wp_dtype, ch, self.interp, self.border,
+                                                         self.kernel_frames)
+        if self.fast_frac is not None:
+            self._pick_fast(words=words, wstore=wstore)
 
     def set_rows(self, rows: np.ndarray):
         """Use these kernel coefficient rows ((1 or N, 24), see :func:`kernel_rows`) from now on."""
@@ -245,12 +265,12 @@ class Corrector:
         self.coef = wp.array(self.rows, dtype=wp.float32, device=self.device)
         self.coef_row0 = kernels_module("remap").coef_struct(self.rows[0])
         if self.fast_frac is not None:
-            self._pick_fast()
+            self._pick_fast(words=self.fast_words, wstore=self.fast_wstore)
 
-    def _pick_fast(self, guard: bool | None = None, hoist: bool = False, words: bool = False):
+    def _pick_fast(self, guard: bool | None = None, hoist: bool = False, words: bool = False, wstore: bool = False):
         """The strip kernel for the current rows: without the alpha, radial, k2/k3 or p1/p2 terms
-        where every row's are zero. ``guard`` (None: where :func:`reaches_no_image`), ``hoist``
-        and ``words`` force those build options (benchmark and test variants)."""
+        where every row's are zero. ``guard`` (None: where :func:`reaches_no_image`), ``hoist``,
+        ``words`` and ``wstore`` force those build options (benchmark and test variants)."""
         strip_u8, rm = kernels_module("strip_u8"), kernels_module("remap")
         _, h, w, ch = self.input_shape
         wo = self.geometry.size[0]
@@ -262,15 +282,25 @@ class Corrector:
         guard = reaches_no_image(self.rows, self.geometry.size) if guard is None else bool(guard)
         frames = self.kernel_frames
         build = functools.partial(strip_u8.get_kernel_strip, ch, self.border, frac, alpha, strip, bool(self.per_frame),
-                                  radial, extended, guard, bool(hoist), tangential, frames, words=bool(words))
+                                  radial, extended, guard, bool(hoist), tangential, frames)
+        self.fast_words, self.fast_wstore = bool(words), bool(wstore)
         # a launch whose frames are whole groups takes the build without a test a frame (with one
-        # frame a thread there is none to leave out: one build)
-        self.fast_build = lambda whole: build(whole=whole and frames > 1)
+        # frame a thread there is none to leave out: one build); strides the words or wstore
+        # build cannot take get the byte loads or stores
+        self.fast_build = lambda whole, words_=self.fast_words, wstore_=self.fast_wstore: build(
+            whole=whole and frames > 1, words=words_, wstore=wstore_)
         self.fast = self.fast_build(self.input_shape[0] % frames == 0)
-        self.fast_words = bool(words)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(
             lambda rows_, n_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac, n_))
+
+    def tune(self, frames=None, reps: int = 10, choices=None, cache=True):
+        """Time the candidate builds on this device and keep the fastest (remembered in a cache
+        file for the next process); returns a :class:`compcal_gpu.tune.TuneResult`. See
+        :func:`compcal_gpu.tune.tune_corrector` for the arguments."""
+        from .tune import tune_corrector
+
+        return tune_corrector(self, frames, reps, choices, cache)
 
     def empty_output(self):
         wp = _wp()
@@ -287,14 +317,13 @@ class Corrector:
         s_flat, sp = flat_plane(src)
         d_flat, dp = flat_plane(dst)
         fast = self.fast is not None and sp.sx == ch and dp.sx == ch
-        if fast and self.fast_words and (sp.sy % 4 or sp.sn % 4):
-            raise ValueError(f"the words build needs row and frame strides that are multiples of 4, got "
-                             f"{sp.sy} and {sp.sn} bytes")
-
         groups = -(-n // self.kernel_frames)  # the threads' frame groups
         kernel = self.kernel
         if fast:
-            kernel = self.fast if n == self.input_shape[0] else self.fast_build(n % self.kernel_frames == 0)
+            words = self.fast_words and sp.sy % 4 == 0 and sp.sn % 4 == 0  # else the byte loads
+            wstore = self.fast_wstore and dp.sy % 4 == 0 and dp.sn % 4 == 0 and dst.ptr % 4 == 0  # else bytes
+            kernel = (self.fast if n == self.input_shape[0] and (words, wstore) == (self.fast_words, self.fast_wstore)
+                      else self.fast_build(n % self.kernel_frames == 0, words, wstore))
 
         def run(r0, r1):
             if fast:
@@ -473,6 +502,12 @@ class Yuv420Corrector:
         self.chroma.set_rows(kernel_rows(self.luma.calibrations, self.luma.geometry, sub=2, off=off))
         self.chroma.max_val = self.luma.max_val
         self.shape = (n, height * 3 // 2, width)
+
+    def tune(self, reps: int = 10, choices=None, cache=True):
+        """Tune both planes' kernels (:meth:`Corrector.tune`, each plane on a batch of its own
+        shape); returns the (luma, chroma) :class:`compcal_gpu.tune.TuneResult`."""
+        return (self.luma.tune(reps=reps, choices=choices, cache=cache),
+                self.chroma.tune(reps=reps, choices=choices, cache=cache))
 
     def planes(self, buf):
         """Warp views (Y, [U, V] or [UV]) of a packed (N, H*3/2, W) Warp array."""

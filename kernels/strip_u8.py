@@ -111,6 +111,29 @@ return (int)(((unsigned)x >> (8 * k)) & 255u);
 def byte_of(x: int, k: int) -> int: ...
 
 
+# The ``wstore`` build writes a warp's 32 RGB pixels (96 bytes, 4-aligned: the warp's first pixel
+# is a multiple of 32, and the launch checks the output's pointer and strides) as 24 aligned
+# 32-bit words instead of 96 byte stores: word j (lane j < 24) holds bytes 4j..4j+3, which start
+# at byte s = 4j - 3 p of pixel p = 4j / 3 and end in pixel p + 1, so two shuffles of the lanes'
+# packed pixels and a funnel shift form it. Every lane of the warp must call it (the caller's
+# test is the same for the whole warp). Warp's CPU device runs a thread at a time, with no lanes
+# to exchange with: there each lane stores its own 3 bytes.
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+unsigned packed = (unsigned)r | ((unsigned)g << 8) | ((unsigned)b << 16);
+int p = (4 * lane) / 3;
+unsigned v0 = __shfl_sync(0xffffffffu, packed, p & 31);
+unsigned v1 = __shfl_sync(0xffffffffu, packed, (p + 1) & 31);
+unsigned word = __funnelshift_r(v0 | (v1 << 24), v1 >> 8, 8 * (4 * lane - 3 * p));
+if (lane < 24) *((unsigned*)(dst.data + off0) + lane) = word;
+#else
+unsigned char* q = dst.data + off0 + 3 * lane;
+q[0] = (unsigned char)r; q[1] = (unsigned char)g; q[2] = (unsigned char)b;
+#endif
+""")
+def store_rgb_warp(dst: wp.array(dtype=wp.uint8), off0: int, lane: int, r: int, g: int, b: int): ...
+
+
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
 float r;
@@ -249,7 +272,7 @@ def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int, n_
 def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP,
                      per_frame: bool = False, radial: bool = True, extended: bool = False, guard: bool = False,
                      hoist: bool = False, tangential: bool = False, frames: int = 1, whole: bool = False,
-                     words: bool = False):
+                     words: bool = False, wstore: bool = False):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
@@ -273,8 +296,11 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     frames a thread; a whole build on another count would write beyond the batch), ``words`` True
     (RGB only; the launch's row and frame strides must be multiples of 4) to read an interior
     pixel's two taps of a row, 6 bytes, with 3 aligned 32-bit loads and byte extraction instead of
-    6 byte loads (:func:`word_start`: half the L1 load requests for more instructions; an A/B
-    candidate, untimed).
+    6 byte loads (:func:`word_start`: half the L1 load requests for more instructions; 1.23x the
+    default on an H100 at 4 frames a thread, session 19), ``wstore`` True (RGB only; the output's
+    pointer and strides must be multiples of 4) to store the pixels of a warp wholly inside its
+    row as 24 aligned words, exchanged by shuffles (:func:`store_rgb_warp`: a third of the store
+    requests and L2 sectors written).
 
     Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
     :class:`~kernels.remap.Plane` (pixels must be ``channels`` elements apart: ``sx`` is not
@@ -291,6 +317,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         raise ValueError(f"frames must be 1 with per-frame rows, else at least 1, got {frames!r}")
     if words and int(channels) != 3:
         raise ValueError(f"the words build is for 3 channels, got {channels!r}")
+    if wstore and int(channels) != 3:
+        raise ValueError(f"the wstore build is for 3 channels, got {channels!r}")
     nch = int(channels)
     b_const = border == "constant"
     b_refl = border == "reflect"
@@ -366,7 +394,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         n = divide(r, ax.rd, ax.rm, ax.rs1, ax.rs2)
         t = i - r * ax.wd
         yo = r - n * ax.rd + row0
-        x = (t >> 5) * wp.static(LANES * strip) + (t & wp.static(LANES - 1))
+        lane = t & wp.static(LANES - 1)
+        x = (t >> 5) * wp.static(LANES * strip) + lane
         h = sp.h
         w = sp.w
         c = co
@@ -519,10 +548,22 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                 if wp.static(nfr > 1):
                     # this pixel's frames stored at once (each frame's loads came first)
                     o = o_first + p * wp.static(LANES * nch)
-                    for f in range(wp.static(nfr)):
-                        if f < count:
-                            for ch in range(wp.static(nch)):
-                                store_u8(dst, o + f * dp.sn + ch, fvals[f, ch])
+                    if wp.static(wstore):
+                        if x - lane + wp.static(LANES - 1) < wo:  # the whole warp in the row
+                            for f in range(wp.static(nfr)):
+                                if f < count:
+                                    store_rgb_warp(dst, o - lane * 3 + f * dp.sn, lane, fvals[f, 0], fvals[f, 1],
+                                                   fvals[f, 2])
+                        else:
+                            for f in range(wp.static(nfr)):
+                                if f < count:
+                                    for ch in range(wp.static(nch)):
+                                        store_u8(dst, o + f * dp.sn + ch, fvals[f, ch])
+                    else:
+                        for f in range(wp.static(nfr)):
+                            if f < count:
+                                for ch in range(wp.static(nch)):
+                                    store_u8(dst, o + f * dp.sn + ch, fvals[f, ch])
             x = x + wp.static(LANES)
             nu = nu + step_nu
             nv = nv + step_nv
@@ -533,8 +574,14 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         if wp.static(nfr == 1):
             x = x_first
             for p in range(wp.static(strip)):
-                if x < wo:
-                    o = o_first + p * wp.static(LANES * nch)
+                o = o_first + p * wp.static(LANES * nch)
+                if wp.static(wstore):
+                    if x - lane + wp.static(LANES - 1) < wo:  # the whole warp in the row
+                        store_rgb_warp(dst, o - lane * 3, lane, vals[p, 0], vals[p, 1], vals[p, 2])
+                    elif x < wo:
+                        for ch in range(wp.static(nch)):
+                            store_u8(dst, o + ch, vals[p, ch])
+                elif x < wo:
                     for ch in range(wp.static(nch)):
                         store_u8(dst, o + ch, vals[p, ch])
                 x = x + wp.static(LANES)

@@ -87,6 +87,17 @@ def test_correct_mirrors_the_tree_with_formats_and_depths(tree, tmp_path, capsys
     assert summary["done"] == len(files) and summary["failed"] == [] and summary["total"] == len(files)
 
 
+def icc_profile() -> np.ndarray:
+    """(132,) uint8: an ICC profile with a well-formed header (size, class, colour space,
+    'acsp') and no tags. OpenImageIO 3.2.3 drops a JPEG's profile that lacks such a header."""
+    b = bytearray(132)
+    b[0:4] = (132).to_bytes(4, "big")
+    b[8:12] = bytes([4, 0x40, 0, 0])  # version 4.4
+    b[12:24] = b"mntrRGB XYZ "
+    b[36:40] = b"acsp"
+    return np.frombuffer(bytes(b), np.uint8)
+
+
 def test_metadata_is_kept(tmp_path, rng):
     import OpenImageIO as oiio
 
@@ -94,8 +105,8 @@ def test_metadata_is_kept(tmp_path, rng):
     spec.attribute("Orientation", 6)
     spec.attribute("Make", "Acme")
     spec.attribute("ImageDescription", "line 7")
-    icc = np.arange(64, dtype=np.uint8)
-    spec.attribute("ICCProfile", oiio.TypeDesc("uint8[64]"), icc)
+    icc = icc_profile()
+    spec.attribute("ICCProfile", oiio.TypeDesc(f"uint8[{icc.size}]"), icc)
     (tmp_path / "in").mkdir()
     write_image(tmp_path / "in" / "m.tif", smooth(rng, H, W, 3, np.uint16), spec)
     calibration().save(tmp_path / "c.json")
@@ -459,7 +470,7 @@ def _jpeg_with_metadata(path, pixels, subsampling="4:2:0"):
     spec.attribute("Orientation", 6)
     spec.attribute("Make", "Acme")
     spec.attribute("ImageDescription", "line 7")
-    spec.attribute("ICCProfile", oiio.TypeDesc("uint8[64]"), np.arange(64, dtype=np.uint8))
+    spec.attribute("ICCProfile", oiio.TypeDesc("uint8[132]"), icc_profile())
     spec.attribute("jpeg:subsampling", subsampling)
     write_image(path, pixels, spec)
 
@@ -536,7 +547,7 @@ def test_gpu_codec_path_matches_the_host_path(tmp_path, rng, host_encode, encode
         assert d.mean() < (2.0 if encoder == "warp" else 1.5) and np.percentile(d, 99) <= 12, (d.mean(), d.max())
         assert a.spec.get_int_attribute("Orientation") == 6 and a.spec.get_string_attribute("Make") == "Acme"
         assert a.spec.get_string_attribute("ImageDescription") == "line 7"
-        np.testing.assert_array_equal(np.asarray(a.spec.getattribute("ICCProfile"), np.uint8), np.arange(64))
+        np.testing.assert_array_equal(np.asarray(a.spec.getattribute("ICCProfile"), np.uint8), icc_profile())
         assert a.spec.get_string_attribute("jpeg:subsampling") == sub
         # the GPU codec path copies the input's application segments byte for byte (OpenImageIO
         # re-serialises them): so these files did take it

@@ -438,8 +438,9 @@ def test_strip_kernel_pixels_per_thread_keep_the_accuracy(channels, w, rng):
         assert np.mean(other == one) > 0.995
         for i in range(len(frames)):
             assert_close(other[i], reference_correct(frames[i], cal.model, cal.params), np.uint8)
-    with pytest.raises(ValueError, match="strip must be at least 1"):
-        cc.Corrector(cal, frames.shape, np.uint8, device="cpu", strip=0)
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match=f"strip must be an integer of at least 1, got {bad}"):
+            cc.Corrector(cal, frames.shape, np.uint8, device="cpu", strip=bad)
 
 
 @pytest.mark.parametrize("channels, border", [(1, "constant"), (3, "replicate"), (4, "reflect"), (3, "constant")])
@@ -480,32 +481,43 @@ def test_strip_kernel_frames_per_thread_gives_the_same_bytes(channels, border, r
 
 
 @pytest.mark.parametrize("fpt", [1, 4])
-def test_strip_kernel_words_variant_gives_the_same_bytes(fpt, rng):
-    # the A/B candidate reading an RGB row's two taps with aligned word loads: the same bytes as
-    # the byte loads, for taps at every alignment (pixels of 3 bytes, and a source that starts
-    # 1..3 bytes past an aligned address), interior and border pixels, poisoned outputs
+@pytest.mark.parametrize("words, wstore", [(True, False), (False, True), (True, True)])
+def test_strip_kernel_words_variant_gives_the_same_bytes(fpt, words, wstore, rng):
+    # the builds reading an RGB row's two taps with aligned word loads, and storing a warp's
+    # pixels as aligned words (on the CPU device: the same test of which warps are whole, with
+    # byte stores; the GPU's shuffles are checked by bench_correct.py's check rows): the same
+    # bytes as the byte loads and stores, for taps at every alignment (pixels of 3 bytes, and a
+    # source that starts 1..3 bytes past an aligned address), interior and border pixels, a row's
+    # last warp partly outside it (52 = 32 + 20 pixels), an output 1..3 bytes past an aligned
+    # address (the byte build), poisoned outputs
     n, h, w = 4, 21, 52  # rows of 156 bytes: the build needs strides that are multiples of 4
     frames = np.stack([smooth_image(rng, h, w, 3, np.uint8) for _ in range(n)])
     cal = random_calibration(rng, "projective+k2", w, h)
     base = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0, frames_per_thread=fpt)
-    words = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0, frames_per_thread=fpt)
-    words._pick_fast(words=True)
-    assert words.fast is not base.fast
+    variant = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0, frames_per_thread=fpt)
+    variant.configure(variant.strip, fpt, words, wstore)
+    assert variant.fast is not base.fast and (variant.fast_words, variant.fast_wstore) == (words, wstore)
     ref = base(frames)
     for shift in range(4):
         buf = warp.array(np.zeros(frames.size + 8, np.uint8), dtype=warp.uint8, device="cpu")
         buf.numpy()[shift:shift + frames.size] = frames.ravel()
         src = warp.array(ptr=buf.ptr + shift, shape=frames.shape, dtype=warp.uint8, device="cpu")
-        dst = words.empty_output()
-        dst.numpy()[...] = 7
-        words.launch(src, dst)
-        np.testing.assert_array_equal(dst.numpy(), ref)
-    odd = cc.Corrector(cal, (n, h, w + 1, 3), np.uint8, device="cpu", frames_per_thread=fpt)  # rows of 159 bytes
-    odd._pick_fast(words=True)
-    with pytest.raises(ValueError, match="the words build needs row and frame strides that are multiples of 4, got 159"):
-        odd(np.zeros((n, h, w + 1, 3), np.uint8))
+        out = warp.array(np.full(frames.size + 8, 7, np.uint8), dtype=warp.uint8, device="cpu")
+        dst = warp.array(ptr=out.ptr + shift, shape=frames.shape, dtype=warp.uint8, device="cpu")
+        variant.launch(src, dst)
+        np.testing.assert_array_equal(out.numpy()[shift:shift + frames.size].reshape(frames.shape), ref)
+        assert (out.numpy()[:shift] == 7).all() and (out.numpy()[shift + frames.size:] == 7).all()
+    # rows of 159 bytes: the words build cannot take them, so the launch takes the byte loads
+    wide = np.stack([smooth_image(rng, h, w + 1, 3, np.uint8) for _ in range(n)])
+    odd = cc.Corrector(cal, wide.shape, np.uint8, device="cpu", frames_per_thread=fpt)
+    odd.configure(odd.strip, fpt, words=words, wstore=wstore)
+    assert (odd.fast_words, odd.fast_wstore) == (words, wstore)
+    np.testing.assert_array_equal(odd(wide), cc.Corrector(cal, wide.shape, np.uint8, device="cpu",
+                                                          frames_per_thread=fpt)(wide))
     with pytest.raises(ValueError, match="the words build is for 3 channels"):
         kernels_module("strip_u8").get_kernel_strip(4, "constant", 11, words=True)
+    with pytest.raises(ValueError, match="the wstore build is for 3 channels"):
+        kernels_module("strip_u8").get_kernel_strip(1, "constant", 11, wstore=True)
 
 
 @pytest.mark.parametrize("dtype, interp, border", [(np.uint16, "bilinear", "reflect"), (np.float32, "bicubic", "constant"),

@@ -1,0 +1,261 @@
+"""Choosing a :class:`~compcal_gpu.correct.Corrector`'s kernel build by timing it on this device.
+
+Which build is fastest depends on the card (issue-bound or L1-bound, session 15), the frame size
+and the batch: pixels a thread (``strip``), frames a thread that share each map evaluation
+(``frames_per_thread``) and, for RGB uint8, the aligned-word loads (``words``) and stores
+(``wstore``). All of them write
+the same bytes (tests), so :func:`tune_corrector` times each candidate on a batch of the
+Corrector's own shape on its device, keeps the fastest, and remembers the choice in a small JSON
+cache (:func:`cache_path`), so that the next process on the same machine, card, Warp version and
+job skips the timing.
+
+Cache: ``$COMPCAL_TUNE_CACHE`` if set, else ``$XDG_CACHE_HOME/compcal-gpu/tune.json`` (default
+``~/.cache``). One entry a key (device, Warp and compcal versions, batch shape, dtype, options,
+model); an unreadable or foreign file is ignored and replaced whole (written atomically).
+"""
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["TuneResult", "cache_path", "candidates", "tune_corrector"]
+
+#: the cache file's format; entries of another version are ignored
+CACHE_VERSION = 1
+
+
+@dataclass
+class TuneResult:
+    """What :func:`tune_corrector` chose.
+
+    Attributes:
+        success: whether a candidate could be timed (else the Corrector keeps its build).
+        message: one line: the choice and its gain over the defaults, or why none was made.
+        choice: the adopted ``{"strip", "frames_per_thread", "words", "wstore"}``.
+        default: the device's default choice (the first candidate).
+        seconds: median seconds a launch of the whole batch, for each candidate timed
+            (keyed by :func:`label`); empty where the choice came from the cache.
+        speedup: the default's seconds over the choice's (1.0 where not timed now).
+        from_cache: the choice was read from the cache, nothing timed.
+        key: the cache key of this job.
+        failed: candidates whose build or launch failed, with the error.
+    """
+
+    success: bool
+    message: str
+    choice: dict
+    default: dict
+    seconds: dict = field(default_factory=dict)
+    speedup: float = 1.0
+    from_cache: bool = False
+    key: str = ""
+    failed: dict = field(default_factory=dict)
+
+
+def label(choice: dict) -> str:
+    """``"4 px, 8 frames, words, word stores"``: a candidate in words."""
+    text = f"{choice['strip']} px, {choice['frames_per_thread']} frames"
+    return text + (", words" if choice.get("words") else "") + (", word stores" if choice.get("wstore") else "")
+
+
+def cache_path() -> str:
+    """The tune cache's path (see the module's docstring)."""
+    if os.environ.get("COMPCAL_TUNE_CACHE"):
+        return os.environ["COMPCAL_TUNE_CACHE"]
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(root, "compcal-gpu", "tune.json")
+
+
+def candidates(corr) -> list:
+    """The builds worth timing for ``corr``, its device's defaults first: strips of half, one and
+    two times the default (uint8 strip kernel only) at 1, 2, 4 and 8 frames a thread (those the
+    batch has; 1 for per-frame rows), and the words and word-store builds (each, and both) at the default strip for RGB."""
+    from .correct import FRAMES_DEFAULT, STRIP_DEFAULT, WORDS_DEFAULT
+
+    kind = "cuda" if corr.device.is_cuda else "cpu"
+    n = corr.input_shape[0]
+    frames = [1] if corr.per_frame else [f for f in (1, 2, 4, 8) if f <= n] or [1]
+    rgb = corr.fast_frac is not None and corr.input_shape[3] == 3
+    default = {"strip": STRIP_DEFAULT[kind], "frames_per_thread": FRAMES_DEFAULT[kind],
+               "words": WORDS_DEFAULT[kind] and rgb, "wstore": False}
+    out = [default]
+    strips = [default["strip"]]
+    if corr.fast_frac is not None:
+        strips = [max(1, default["strip"] // 2), default["strip"], 2 * default["strip"]]
+    for s in strips:
+        for f in frames:
+            out.append({"strip": s, "frames_per_thread": f, "words": False, "wstore": False})
+    if rgb:
+        out += [{"strip": default["strip"], "frames_per_thread": f, "words": wl, "wstore": ws}
+                for wl, ws in ((True, False), (False, True), (True, True)) for f in frames]
+    return _effective(corr, out)
+
+
+def _effective(corr, choices) -> list:
+    """The choices as the Corrector would build them (frames a thread at most the batch, 1 for
+    per-frame rows), each once, in their order."""
+    n = corr.input_shape[0]
+    unique = []
+    for c in choices:
+        c = dict(c, frames_per_thread=1 if corr.per_frame else min(int(c["frames_per_thread"]), n))
+        if c not in unique:
+            unique.append(c)
+    return unique
+
+
+def cache_key(corr) -> str:
+    """The job a choice holds for: device and versions, batch, options and model."""
+    import warp as wp
+
+    from . import __version__
+
+    d = corr.device
+    dev = f"{d.name} sm_{d.arch}" if d.is_cuda else f"cpu x{os.cpu_count()}"
+    cal = corr.calibrations[0]
+    return "|".join(str(v) for v in (
+        dev, f"warp {wp.__version__}", f"compcal {__version__}", "x".join(map(str, corr.input_shape)),
+        corr.np_dtype.name, corr.interp, corr.border, corr.what, cal.model, "per-frame" if corr.per_frame else "shared",
+        "x".join(map(str, corr.output_shape[1:3])), f"block {corr.block_dim}", f"fast {corr.fast_frac is not None}"))
+
+
+def _read_cache(path) -> dict:
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(data, dict) or data.get("version") != CACHE_VERSION or not isinstance(data.get("entries"), dict):
+        return {}
+    return data["entries"]
+
+
+def _write_cache(path, entries) -> None:
+    from ._io import atomic_write_bytes
+
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    text = json.dumps({"version": CACHE_VERSION, "entries": entries}, indent=1, sort_keys=True)
+    atomic_write_bytes(path, text.encode("utf-8"), sync=False)
+
+
+def _valid_choice(choice, allowed) -> bool:
+    return isinstance(choice, dict) and choice in allowed
+
+
+def time_launch(corr, src, dst, reps: int, warm: int = 2) -> float:
+    """Median seconds of ``corr.launch(src, dst)`` over ``reps`` launches after ``warm`` (CUDA
+    events on the device's stream; the wall clock on the CPU device)."""
+    import warp as wp
+
+    for _ in range(warm):
+        corr.launch(src, dst)
+    wp.synchronize_device(corr.device)
+    times = []
+    for _ in range(reps):
+        if corr.device.is_cuda:
+            e0, e1 = wp.Event(corr.device, enable_timing=True), wp.Event(corr.device, enable_timing=True)
+            wp.record_event(e0)
+            corr.launch(src, dst)
+            wp.record_event(e1)
+            wp.synchronize_event(e1)
+            times.append(wp.get_event_elapsed_time(e0, e1) / 1e3)
+        else:
+            t0 = time.perf_counter()
+            corr.launch(src, dst)
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def tune_corrector(corr, frames=None, reps: int = 10, choices=None, cache: bool | str = True) -> TuneResult:
+    """Time ``corr``'s candidate builds on its device and adopt the fastest (:meth:`Corrector.configure`).
+
+    Args:
+        corr: the :class:`~compcal_gpu.correct.Corrector` (changed in place).
+        frames: a batch to time on: a Warp array of ``corr.input_shape`` on its device, or a numpy
+            array of that shape (uploaded); None: random frames of the dtype (the kernels' cost
+            does not depend on the values).
+        reps: timed launches a candidate (median), at least 1.
+        choices: the candidates (dicts of ``strip``, ``frames_per_thread``, ``words``, ``wstore``); None:
+            :func:`candidates`.
+        cache: True for :func:`cache_path`, a path, or False: no cache read or written.
+    """
+    import warp as wp
+
+    if isinstance(reps, bool) or not isinstance(reps, (int, np.integer)) or reps < 1:
+        raise ValueError(f"reps must be an integer of at least 1, got {reps!r}")
+    if choices is not None:
+        choices = list(choices)
+        if not choices:
+            raise ValueError("choices must hold at least one candidate, got none")
+        for c in choices:
+            if not isinstance(c, dict) or set(c) != {"strip", "frames_per_thread", "words", "wstore"}:
+                raise ValueError(f"a choice must be a dict of strip, frames_per_thread, words and wstore, got {c!r}")
+            if isinstance(c["frames_per_thread"], bool) or not isinstance(c["frames_per_thread"], (int, np.integer)):
+                raise ValueError(f"a choice's frames_per_thread must be an integer, got {c!r}")
+    allowed = candidates(corr) if choices is None else _effective(corr, choices)
+    default = candidates(corr)[0]
+    key = cache_key(corr) + "|" + ";".join(label(c) for c in allowed)
+    path = (cache_path() if cache is True else os.fspath(cache)) if cache else None
+    entries = _read_cache(path) if path else {}
+    hit = entries.get(key)
+    if isinstance(hit, dict) and _valid_choice(hit.get("choice"), allowed):
+        corr.configure(**_args(hit["choice"]))
+        return TuneResult(True, f"{label(hit['choice'])} a thread (from the tune cache {path})", dict(hit["choice"]),
+                          default, from_cache=True, key=key)
+    src = _tune_input(corr, frames)
+    dst = corr.empty_output()
+    before = {"strip": corr.strip, "frames_per_thread": corr.frames_per_thread,
+              "words": bool(getattr(corr, "fast_words", False)), "wstore": bool(getattr(corr, "fast_wstore", False))}
+    seconds, failed = {}, {}
+    for c in allowed:
+        try:
+            corr.configure(**_args(c))
+            seconds[label(c)] = time_launch(corr, src, dst, int(reps))
+        except (ValueError, RuntimeError) as exc:
+            failed[label(c)] = f"{type(exc).__name__}: {exc}"
+    if not seconds:
+        corr.configure(**_args(before))
+        return TuneResult(False, f"no candidate could be timed ({len(failed)} failed)", before, default,
+                          key=key, failed=failed)
+    best = min((c for c in allowed if label(c) in seconds), key=lambda c: seconds[label(c)])
+    corr.configure(**_args(best))
+    base = seconds.get(label(default))
+    speedup = base / seconds[label(best)] if base else 1.0
+    gain = f", {speedup:.2f}x the defaults ({label(default)})" if base else ""
+    if path:
+        entries[key] = {"choice": best, "seconds": seconds, "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        _write_cache(path, entries)
+    wp.synchronize_device(corr.device)
+    return TuneResult(True, f"{label(best)} a thread: {seconds[label(best)] * 1e3:.3f} ms a batch{gain}", dict(best),
+                      default, seconds, speedup, False, key, failed)
+
+
+def _args(choice) -> dict:
+    """:meth:`Corrector.configure`'s arguments for a choice."""
+    return {"strip": choice["strip"], "frames_per_thread": choice["frames_per_thread"], "words": choice["words"],
+            "wstore": choice["wstore"]}
+
+
+def _tune_input(corr, frames):
+    import warp as wp
+
+    if frames is None:
+        rng = np.random.default_rng(0)
+        if corr.np_dtype.kind == "f":
+            data = rng.random(corr.input_shape, dtype=np.float32).astype(corr.np_dtype)
+        else:
+            data = rng.integers(0, int(corr.max_val) + 1, corr.input_shape, dtype=np.int64).astype(corr.np_dtype)
+        return wp.array(data, dtype=corr.wp_dtype, device=corr.device)
+    if isinstance(frames, wp.array):
+        if tuple(frames.shape) != corr.input_shape or frames.dtype != corr.wp_dtype or frames.device != corr.device:
+            raise ValueError(f"frames must be {corr.input_shape} {corr.np_dtype} on {corr.device}, got "
+                             f"{tuple(frames.shape)} on {frames.device}")
+        return frames
+    arr = np.ascontiguousarray(frames)
+    if arr.shape != corr.input_shape or arr.dtype != corr.np_dtype:
+        raise ValueError(f"frames must be {corr.input_shape} {corr.np_dtype}, got {arr.shape} {arr.dtype}")
+    return wp.array(arr, dtype=corr.wp_dtype, device=corr.device)

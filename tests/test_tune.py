@@ -1,0 +1,154 @@
+"""Choosing a Corrector's build by timing it (compcal_gpu.tune), on Warp's CPU device."""
+import json
+
+import numpy as np
+import pytest
+
+import compcal_gpu as cc
+from compcal_gpu import tune
+
+from test_correct import random_calibration, smooth_image
+
+warp = pytest.importorskip("warp")
+
+# two builds this suite compiles anyway (CPU defaults: 16 px, 8 frames; and 1 frame a thread)
+TWO = [{"strip": 16, "frames_per_thread": 8, "words": False, "wstore": False}, {"strip": 16, "frames_per_thread": 1, "words": False, "wstore": False}]
+
+
+def rgb_job(rng, n=4, h=19, w=44):
+    frames = np.stack([smooth_image(rng, h, w, 3, np.uint8) for _ in range(n)])
+    return frames, random_calibration(rng, "projective+k2", w, h)
+
+
+def test_tune_keeps_the_fastest_and_the_bytes(rng, tmp_path):
+    frames, cal = rgb_job(rng)
+    ref = cc.Corrector(cal, frames.shape, np.uint8, device="cpu")(frames)
+    corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu")
+    path = tmp_path / "tune.json"
+    res = corr.tune(frames, reps=2, choices=TWO, cache=path)
+    assert res.success and not res.from_cache and not res.failed
+    assert all(t > 0 for t in res.seconds.values())
+    # frames a thread as built: at most the batch's 4
+    assert set(res.seconds) == {"16 px, 4 frames", "16 px, 1 frames"} and res.default == TWO[0] | {"frames_per_thread": 4}
+    best = min(({"strip": 16, "frames_per_thread": f, "words": False, "wstore": False} for f in (4, 1)),
+               key=lambda c: res.seconds[tune.label(c)])
+    assert res.choice == best
+    assert (corr.strip, corr.frames_per_thread, corr.fast_words) == (best["strip"], best["frames_per_thread"], False)
+    assert res.speedup == pytest.approx(res.seconds[tune.label(res.default)] / res.seconds[tune.label(best)])
+    np.testing.assert_array_equal(corr(frames), ref)
+    # the next Corrector of the same job reads the choice, times nothing
+    entry = json.loads(path.read_text())["entries"][res.key]
+    assert entry["choice"] == best
+    again = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", frames_per_thread=3)
+    hit = again.tune(reps=2, choices=TWO, cache=path)
+    assert hit.from_cache and hit.seconds == {} and hit.choice == best
+    assert again.frames_per_thread == best["frames_per_thread"]
+    np.testing.assert_array_equal(again(frames), ref)
+    # another job (another batch size) is another key: timed again, both kept
+    other = cc.Corrector(cal, (2,) + frames.shape[1:], np.uint8, device="cpu")
+    assert not other.tune(reps=1, choices=TWO, cache=path).from_cache
+    assert len(json.loads(path.read_text())["entries"]) == 2
+
+
+def test_tune_cache_that_is_corrupt_or_foreign_is_replaced(rng, tmp_path):
+    frames, cal = rgb_job(rng, n=2)
+    for text in ("{not json", json.dumps({"version": 0, "entries": {}}), json.dumps([1, 2])):
+        path = tmp_path / "tune.json"
+        path.write_text(text)
+        res = cc.Corrector(cal, frames.shape, np.uint8, device="cpu").tune(reps=1, choices=TWO[:1], cache=path)
+        assert res.success and not res.from_cache
+        data = json.loads(path.read_text())
+        assert data["version"] == tune.CACHE_VERSION and res.key in data["entries"]
+    # a cached choice that is no longer a candidate is not taken
+    data["entries"][res.key]["choice"] = {"strip": 5, "frames_per_thread": 1, "words": False, "wstore": False}
+    path.write_text(json.dumps(data))
+    assert not cc.Corrector(cal, frames.shape, np.uint8, device="cpu").tune(reps=1, choices=TWO[:1],
+                                                                           cache=path).from_cache
+
+
+def test_tune_without_cache_writes_nothing_and_the_default_path(rng, tmp_path, monkeypatch):
+    frames, cal = rgb_job(rng, n=2)
+    monkeypatch.setenv("COMPCAL_TUNE_CACHE", str(tmp_path / "env.json"))
+    assert tune.cache_path() == str(tmp_path / "env.json")
+    cc.Corrector(cal, frames.shape, np.uint8, device="cpu").tune(reps=1, choices=TWO[:1], cache=False)
+    assert not (tmp_path / "env.json").exists()
+    cc.Corrector(cal, frames.shape, np.uint8, device="cpu").tune(reps=1, choices=TWO[:1])
+    assert (tmp_path / "env.json").exists()
+    monkeypatch.delenv("COMPCAL_TUNE_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert tune.cache_path() == str(tmp_path / "xdg" / "compcal-gpu" / "tune.json")
+
+
+def test_tune_records_a_failing_candidate_and_takes_the_others(rng, tmp_path):
+    # the words build does not apply to the float kernel (uint16): that candidate fails, the
+    # other is timed and taken, and the values are the untuned Corrector's
+    h, w = 13, 21
+    frames = np.stack([smooth_image(rng, h, w, 3, np.uint16) for _ in range(3)])
+    cal = random_calibration(rng, "projective", w, h)
+    corr = cc.Corrector(cal, frames.shape, np.uint16, device="cpu")
+    ref = corr(frames)
+    res = corr.tune(reps=1, cache=False, choices=[{"strip": 16, "frames_per_thread": 3, "words": True, "wstore": False},
+                                                   {"strip": 16, "frames_per_thread": 2, "words": False, "wstore": False}])
+    assert res.success and res.choice["frames_per_thread"] == 2 and corr.kernel_frames == 2
+    assert list(res.failed) == ["16 px, 3 frames, words"] and "words applies to" in res.failed["16 px, 3 frames, words"]
+    np.testing.assert_array_equal(corr(frames), ref)
+    only_bad = corr.tune(reps=1, cache=False, choices=[{"strip": 16, "frames_per_thread": 3, "words": True, "wstore": False}])
+    assert not only_bad.success and "no candidate" in only_bad.message
+    assert corr.kernel_frames == 2  # the build it had
+
+
+def test_candidates_cover_strip_frames_and_words():
+    cal = cc.Calibration("projective", cc.MODELS["projective"].pack({"xc": 20.0, "yc": 10.0}), (40, 20))
+    rgb = cc.Corrector(cal, (8, 20, 40, 3), np.uint8, device="cpu")
+    cands = tune.candidates(rgb)
+    assert cands[0] == {"strip": 16, "frames_per_thread": 8, "words": False, "wstore": False}  # the CPU defaults first
+    assert len(cands) == 1 + 12 + 12 - 1  # the default is one of the 12 strip x frames builds
+    assert {(c["strip"], c["frames_per_thread"]) for c in cands if not c["words"]} == {
+        (s, f) for s in (8, 16, 32) for f in (1, 2, 4, 8)}
+    # the word loads, the word stores and both, at the default strip and each frame count
+    assert sorted((c["words"], c["wstore"], c["frames_per_thread"]) for c in cands if c["words"] or c["wstore"]) == [
+        (wl, ws, f) for wl, ws in ((False, True), (True, False), (True, True)) for f in (1, 2, 4, 8)]
+    assert {c["strip"] for c in cands if c["words"] or c["wstore"]} == {16}
+    assert len(cands) == len({tune.label(c) for c in cands})
+    grey = cc.Corrector(cal, (3, 20, 40, 1), np.uint8, device="cpu")  # no words; frames up to the batch
+    assert not any(c["words"] or c["wstore"] for c in tune.candidates(grey))
+    assert {c["frames_per_thread"] for c in tune.candidates(grey)} == {1, 2, 3}  # the default 8 is 3 here
+    per_frame = cc.Corrector([cal] * 3, (3, 20, 40, 3), np.uint8, device="cpu")
+    assert {c["frames_per_thread"] for c in tune.candidates(per_frame)} == {1}
+    floats = cc.Corrector(cal, (8, 20, 40, 3), np.float32, device="cpu")
+    assert {c["strip"] for c in tune.candidates(floats)} == {16} and not any(c["words"] for c in tune.candidates(floats))
+
+
+def test_tune_and_configure_refuse_bad_arguments(rng):
+    frames, cal = rgb_job(rng, n=2)
+    corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu")
+    for reps in (0, 1.5, True):
+        with pytest.raises(ValueError, match=f"reps must be an integer of at least 1, got {reps!r}"):
+            corr.tune(reps=reps, cache=False)
+    with pytest.raises(ValueError, match="choices must hold at least one candidate"):
+        corr.tune(choices=[], cache=False)
+    with pytest.raises(ValueError, match="a choice must be a dict of strip, frames_per_thread, words and wstore, got"):
+        corr.tune(choices=[{"strip": 4}], cache=False)
+    with pytest.raises(ValueError, match=r"frames must be \(2, 19, 44, 3\) uint8, got \(2, 19, 45, 3\)"):
+        corr.tune(np.zeros((2, 19, 45, 3), np.uint8), choices=TWO[:1], cache=False)
+    with pytest.raises(ValueError, match="strip must be an integer of at least 1, got 0"):
+        corr.configure(0, 1)
+    with pytest.raises(ValueError, match="frames_per_thread must be an integer of at least 1, got 0"):
+        corr.configure(4, 0)
+    grey = cc.Corrector(cal, (2, 19, 44, 1), np.uint8, device="cpu")
+    with pytest.raises(ValueError, match="words applies to the uint8 bilinear strip kernel on 3 channels only"):
+        grey.configure(4, 1, words=True)
+
+
+def test_yuv_tune_tunes_both_planes(rng, tmp_path):
+    n, h, w = 2, 16, 24
+    frames = rng.integers(0, 256, (n, h * 3 // 2, w), dtype=np.uint8)
+    cal = random_calibration(rng, "projective", w, h)
+    ref = cc.correct_yuv420(frames, cal, device="cpu")
+    yc = cc.Yuv420Corrector(cal, n, h, w, device="cpu")
+    luma, chroma = yc.tune(reps=1, cache=tmp_path / "t.json", choices=[
+        {"strip": 16, "frames_per_thread": f, "words": False, "wstore": False} for f in (2, 1)])
+    assert luma.success and chroma.success and luma.key != chroma.key
+    assert (yc.luma.frames_per_thread, yc.chroma.frames_per_thread) == (luma.choice["frames_per_thread"],
+                                                                        chroma.choice["frames_per_thread"])
+    np.testing.assert_array_equal(yc(frames), ref)
