@@ -216,7 +216,7 @@ def bench_video(work, cal, maps, frames, device, batch):
     opts = VideoOptions(device=device, crf=float(CRF), preset=PRESET, batch=batch)
     cc.correct_yuv420(np.zeros((batch, H * 3 // 2, W), np.uint8), cal, device=device)  # warm-up, untimed
     from compcal_gpu.progress import Progress
-    from compcal_gpu.video import _hwaccel
+    from compcal_gpu.video import _current_context, _hwaccel
 
     rows = {}
     decoded = {}
@@ -236,9 +236,11 @@ def bench_video(work, cal, maps, frames, device, batch):
         print(f"    outputs decoded with --decoder gpu vs cpu (first 60 frames): mean |d| {d:.4f}", flush=True)
     # the same pipeline (same decoder), correction left out
     for dec in decoders[-2:]:
-        hw, fmt = _hwaccel(dataclasses.replace(opts, decoder=dec), clip, "yuv420p")
+        hw, fmt, hw_dev = _hwaccel(dataclasses.replace(opts, decoder=dec), clip, "yuv420p")
         t0 = time.perf_counter()
-        with av.open(clip, hwaccel=hw) as inp, av.open(os.path.join(work, "p.mp4"), "w") as o:
+        with _current_context(hw_dev):
+            inp = av.open(clip, hwaccel=hw)
+        with inp, av.open(os.path.join(work, "p.mp4"), "w") as o:
             vin = inp.streams.video[0]
             vin.thread_type = "AUTO"
             vout = x264_stream(o, vin.average_rate, fmt or "yuv420p")

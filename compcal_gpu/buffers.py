@@ -26,12 +26,24 @@ class DeviceBuffers:
             b = self._buffers[name] = self.wp.empty(max(size, 1), dtype=dtype, device=self.device)
         return self.wp.array(ptr=b.ptr, dtype=dtype, shape=tuple(shape), device=self.device)
 
-    def upload(self, name, values, dtype):
-        """A device copy of the numpy array ``values`` in buffer ``name``."""
+    def upload(self, name, values, dtype, stream=None):
+        """A device copy of the numpy array ``values`` in buffer ``name``, made on ``stream`` (a
+        Warp stream of the device; None: the device's current stream). Workers in threads of
+        their own pass their stream: a device's current stream is one for every thread."""
         values = np.ascontiguousarray(values)
         dst = self.get(name, values.shape, dtype)
-        self.wp.copy(dst, self.wp.array(values, dtype=dtype, device="cpu"))
+        self.wp.copy(dst, self.wp.array(values, dtype=dtype, device="cpu"), stream=stream)
         return dst
+
+    def download(self, array, stream=None):
+        """A numpy copy of the device ``array``, copied on ``stream`` (None: the device's current
+        stream) and waited for."""
+        if not array.device.is_cuda:
+            return array.numpy().copy()
+        host = self.wp.empty(array.shape, dtype=array.dtype, device="cpu")
+        self.wp.copy(host, array, stream=stream)
+        self.wp.synchronize_stream(stream if stream is not None else self.wp.get_stream(array.device))
+        return host.numpy()
 
 
 class HostBlock:

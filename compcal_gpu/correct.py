@@ -263,6 +263,8 @@ class Corrector:
         wp = _wp()
         self.rows = np.asarray(rows, dtype=np.float32)
         self.coef = wp.array(self.rows, dtype=wp.float32, device=self.device)
+        if self.device.is_cuda:  # uploaded on the device's current stream; launches may name another
+            wp.synchronize_stream(wp.get_stream(self.device))
         self.coef_row0 = kernels_module("remap").coef_struct(self.rows[0])
         if self.fast_frac is not None:
             self._pick_fast(words=self.fast_words, wstore=self.fast_wstore)

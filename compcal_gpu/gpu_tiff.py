@@ -15,7 +15,6 @@ On Warp's CPU device the same kernels run (how CI tests this path).
 """
 from __future__ import annotations
 
-import contextlib
 import os
 import time
 from dataclasses import dataclass
@@ -159,24 +158,26 @@ class TiffCodec:
                 it.block.release()
 
     def _run(self, correctors, items, keep_tags):
+        # every copy and launch names the codec's stream: Warp's current stream of a device (what
+        # wp.ScopedStream sets, and what a launch without one takes) is one for all threads, so
+        # two workers on a device would run parts of their batches on each other's streams,
+        # unordered (H100, session 19: LZW streams libtiff could not read)
         wp, d = self.wp, self.device
-        scope = wp.ScopedStream(self.stream) if self.stream is not None else contextlib.nullcontext()
-        with scope:
-            t0 = time.perf_counter()
-            src, status = self._decode(items)
-            t1 = time.perf_counter()
-            self.stage_s["decode"] += t1 - t0
-            layout = items[0].layout
-            n, (h, w, c) = len(items), layout.shape
-            corr = correctors.get(d, (n, h, w, c), layout.dtype)
-            img = wp.array(ptr=src.ptr, dtype=corr.wp_dtype, shape=(n, h, w, c), device=d)
-            _, ho, wo, _ = corr.output_shape
-            dst = self.buf.get("dst", (n, ho, wo, c), corr.wp_dtype)
-            corr.launch(img, dst, stream=self.stream)
-            t2 = time.perf_counter()
-            self.stage_s["correct"] += t2 - t1
-            out = self._encode(items, dst, status, keep_tags)
-            self.stage_s["encode"] += time.perf_counter() - t2
+        t0 = time.perf_counter()
+        src, status = self._decode(items)
+        t1 = time.perf_counter()
+        self.stage_s["decode"] += t1 - t0
+        layout = items[0].layout
+        n, (h, w, c) = len(items), layout.shape
+        corr = correctors.get(d, (n, h, w, c), layout.dtype)
+        img = wp.array(ptr=src.ptr, dtype=corr.wp_dtype, shape=(n, h, w, c), device=d)
+        _, ho, wo, _ = corr.output_shape
+        dst = self.buf.get("dst", (n, ho, wo, c), corr.wp_dtype)
+        corr.launch(img, dst, stream=self.stream)
+        t2 = time.perf_counter()
+        self.stage_s["correct"] += t2 - t1
+        out = self._encode(items, dst, status, keep_tags)
+        self.stage_s["encode"] += time.perf_counter() - t2
         return out
 
     def _decode(self, items):
@@ -189,7 +190,7 @@ class TiffCodec:
         bases = np.concatenate([[0], np.cumsum(sizes)[:-1]])
         up = self.buf.get("up", (int(sizes.sum()),), wp.uint8)
         for it, b, s in zip(items, bases, sizes):
-            wp.copy(up, it.block.array, dest_offset=int(b), count=int(s))
+            wp.copy(up, it.block.array, dest_offset=int(b), count=int(s), stream=self.stream)
         src = self.buf.get("src", (n * h * row,), wp.uint8)
         rps = layout.rows_per_strip
         strips = -(-h // rps)
@@ -203,8 +204,8 @@ class TiffCodec:
             S = n * strips
             raw = self.buf.get("raw", (n * h * row,), wp.uint8)
             status = self.buf.get("status", (S,), int)
-            wp.launch(k.lzw_decode, dim=S, device=self.device,
-                      inputs=[up, *(self.buf.upload(name, a.astype(np.int32), int) for name, a in
+            wp.launch(k.lzw_decode, dim=S, device=self.device, stream=self.stream,
+                      inputs=[up, *(self.buf.upload(name, a.astype(np.int32), int, self.stream) for name, a in
                                     (("s_src", s_src), ("s_len", s_len), ("s_dst", s_dst), ("s_size", s_size))),
                               self.buf.get("dtable", (4096 * S,), wp.uint32)],
                       outputs=[raw, status])
@@ -214,8 +215,8 @@ class TiffCodec:
             row_src = np.concatenate([b + it.layout.offsets[r // rps] + (r % rps) * row
                                       for it, b in zip(items, bases)]).astype(np.int32)
             data, predictor, status = up, 1, None
-        wp.launch(k.rows_in, dim=n * h, device=self.device,
-                  inputs=[data, self.buf.upload("row_src", row_src, int), layout.width * layout.channels,
+        wp.launch(k.rows_in, dim=n * h, device=self.device, stream=self.stream,
+                  inputs=[data, self.buf.upload("row_src", row_src, int, self.stream), layout.width * layout.channels,
                           layout.channels, layout.bps, predictor, int(layout.big)], outputs=[src])
         return src, status
 
@@ -233,38 +234,38 @@ class TiffCodec:
         if layout.compression == 5:
             cap = _slot_bytes(rps * row)
             table = self.buf.get("etable", (k.HASH_SLOTS * S,), wp.uint32)
-            table.zero_()
+            wp.launch(k.zero_words, dim=table.size, device=self.device, stream=self.stream, inputs=[table])
             slots = self.buf.get("slots", (S * cap,), wp.uint8)
             slot_len = self.buf.get("slot_len", (S,), int)
-            wp.launch(k.lzw_encode, dim=S, device=self.device,
+            wp.launch(k.lzw_encode, dim=S, device=self.device, stream=self.stream,
                       inputs=[flat, ho, wo * c, c, bps, layout.predictor, int(layout.big), rps, strips, table, cap],
                       outputs=[slots, slot_len])
-            self._sync()
-            lengths = slot_len.numpy().reshape(n, strips).astype(np.int64)
+            lengths = self.buf.download(slot_len, self.stream).reshape(n, strips).astype(np.int64)
         else:
             lengths = np.tile(strip_bytes(ho, rps, row), (n, 1))
         bad = (lengths < 0).any(axis=1)
         if status is not None:
-            bad |= (status.numpy().reshape(n, -1) != 0).any(axis=1)
+            bad |= (self.buf.download(status, self.stream).reshape(n, -1) != 0).any(axis=1)
         lengths[bad] = 0
         offsets = np.concatenate([[0], np.cumsum(lengths.ravel())])
         total = int(offsets[-1])
         packed = self.buf.get("packed", (max(total, 1),), wp.uint8)
         if total and layout.compression == 5:
-            wp.launch(k.pack, dim=S * k.LANES, device=self.device,
-                      inputs=[slots, self.buf.upload("lens", lengths.ravel().astype(np.int32), int), cap,
-                              self.buf.upload("offs", offsets[:-1].astype(np.int32), int)], outputs=[packed])
+            wp.launch(k.pack, dim=S * k.LANES, device=self.device, stream=self.stream,
+                      inputs=[slots, self.buf.upload("lens", lengths.ravel().astype(np.int32), int, self.stream), cap,
+                              self.buf.upload("offs", offsets[:-1].astype(np.int32), int, self.stream)],
+                      outputs=[packed])
         elif total:  # uncompressed: no image is bad
             row_dst = (np.arange(n * ho) * row).astype(np.int32)
-            wp.launch(k.rows_out, dim=n * ho, device=self.device,
-                      inputs=[flat, wo * c, bps, int(layout.big), self.buf.upload("row_dst", row_dst, int)],
+            wp.launch(k.rows_out, dim=n * ho, device=self.device, stream=self.stream,
+                      inputs=[flat, wo * c, bps, int(layout.big), self.buf.upload("row_dst", row_dst, int, self.stream)],
                       outputs=[packed])
         good = int((~bad).sum())
         out = [None] * n
         if not good:
             return out
         block = self.pool.take(total, users=good)
-        wp.copy(block.array, packed, count=total)
+        wp.copy(block.array, packed, count=total, stream=self.stream)
         self._sync()
         for i, it in enumerate(items):
             if not bad[i]:

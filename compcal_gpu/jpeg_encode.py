@@ -156,6 +156,7 @@ class WarpJpegEncoder:
         self.k = kernels_module("jpeg_enc")
         self._const = {}
         self.buf = DeviceBuffers(wp, device)
+        self.stream = None  # the stream of the encode in progress (None: the device's current one)
         self.stage_s = None  # a dict to collect seconds a stage (synchronising between them)
         self._t = 0.0
 
@@ -166,6 +167,8 @@ class WarpJpegEncoder:
             wp, d = self.wp, self.device
             self._const[key] = (t, wp.array(t.qt, dtype=wp.float32, device=d),
                                 *(wp.array(a, dtype=int, device=d) for a in (t.dc_code, t.dc_len, t.ac_code, t.ac_len)))
+            if d.is_cuda:  # uploaded on the device's current stream; the launches may run on another
+                wp.synchronize_stream(wp.get_stream(d))
         return self._const[key]
 
     @staticmethod
@@ -205,7 +208,7 @@ class WarpJpegEncoder:
         bpi = mx * my * (hm * vm + 2)
         flat = wp.array(ptr=images.ptr, dtype=wp.uint8, shape=(n * h * w * 3,), device=self.device)
         coef = self.buf.get("coef", (n * bpi, 64), wp.int16)
-        wp.launch(self.k.fdct_quant, dim=n * bpi, device=self.device,
+        wp.launch(self.k.fdct_quant, dim=n * bpi, device=self.device, stream=self.stream,
                   inputs=[flat, h, w, mx, hm, vm, bpi, qt], outputs=[coef])
         return coef, mx, my, bpi
 
@@ -215,22 +218,30 @@ class WarpJpegEncoder:
         self._check(images)
         t, qt = self._tables(quality, subsampling)[:2]
         coef, mx, my, bpi = self._coefficients(images, t, qt)
-        return coef.numpy().reshape(images.shape[0], mx * my, -1, 64).copy()
+        return self.buf.download(coef, self.stream).reshape(images.shape[0], mx * my, -1, 64).copy()
 
     def encode(self, images, quality: int = 95, subsampling: str = "4:2:0", stream=None, as_parts=False) -> list:
         """Encode ``images``, a Warp array (N, H, W, 3) uint8 RGB, contiguous, on this device.
 
-        ``stream``: a Warp stream of the device to run on (None: its current stream).
+        ``stream``: a Warp stream of the device to run on (None: its current stream). Every copy
+        and launch names it: a device's current stream is one for every thread, so encoders in
+        threads of their own pass theirs.
         ``as_parts``: return :class:`JpegStream` objects instead of bytes (no joining on the host).
 
         Returns (N,) JPEG streams (bytes; a JFIF-free header: add metadata with
         :func:`compcal_gpu.jpeg_markers.with_segments`), None for an image whose entropy-coded data
         outgrew its slots (pure noise, say: encode that one elsewhere).
         """
-        if stream is not None:
-            with self.wp.ScopedStream(stream):
-                return self.encode(images, quality, subsampling, as_parts=as_parts)
+        self.stream = stream
+        try:
+            return self._encode(images, quality, subsampling, as_parts)
+        finally:
+            self.stream = None
+
+    def _encode(self, images, quality, subsampling, as_parts):
         wp, k = self.wp, self.k
+        stream = self.stream if self.stream is not None else (wp.get_stream(self.device) if self.device.is_cuda
+                                                              else None)
         self._check(images)
         n, h, w, _ = images.shape
         t, qt, dcc, dcl, acc, acl = self._tables(quality, subsampling)
@@ -242,7 +253,7 @@ class WarpJpegEncoder:
         if n > part:
             out = []
             for i in range(0, n, part):
-                out += self.encode(images[i:min(i + part, n)], quality, subsampling, as_parts=as_parts)
+                out += self._encode(images[i:min(i + part, n)], quality, subsampling, as_parts)
             return out
         prof = self.stage_s is not None
         tick = self._tick if prof else (lambda name: None)
@@ -255,12 +266,10 @@ class WarpJpegEncoder:
         cap = SLOT_BYTES_PER_BLOCK * r * (hm * vm + 2)
         seg = self.buf.get("seg", (n * n_seg * cap,), wp.uint8)
         seg_len = self.buf.get("seg_len", (n * n_seg,), int)
-        wp.launch(k.huffman, dim=n * n_seg, device=self.device,
+        wp.launch(k.huffman, dim=n * n_seg, device=self.device, stream=stream,
                   inputs=[coef, mcus, r, n_seg, hm, vm, bpi, dcc, dcl, acc, acl, cap], outputs=[seg, seg_len])
-        if self.device.is_cuda:
-            wp.synchronize_stream(wp.get_stream(self.device))
         tick("huffman")
-        lengths = seg_len.numpy().reshape(n, n_seg).astype(np.int64)
+        lengths = self.buf.download(seg_len, stream).reshape(n, n_seg).astype(np.int64)
         bad = (lengths < 0).any(axis=1)
         sizes = np.where(lengths < 0, 0, lengths)
         sizes[:, :-1] += 2  # the RST markers
@@ -271,16 +280,16 @@ class WarpJpegEncoder:
         if total:
             good_len = np.where(bad[:, None], 0, lengths).ravel().astype(np.int32)
             packed = self.buf.get("packed", (total,), wp.uint8)
-            wp.launch(k.pack, dim=n * n_seg, device=self.device,
-                      inputs=[seg, wp.array(good_len, dtype=int, device=self.device), cap, n_seg,
-                              wp.array(offsets[:-1].astype(np.int32), dtype=int, device=self.device)],
+            wp.launch(k.pack, dim=n * n_seg, device=self.device, stream=stream,
+                      inputs=[seg, self.buf.upload("good_len", good_len, int, stream), cap, n_seg,
+                              self.buf.upload("offsets", offsets[:-1].astype(np.int32), int, stream)],
                       outputs=[packed])
             tick("pack")
             block = None
             if self.device.is_cuda:  # into a pinned host block, for full-speed downloads
                 block = host_pool(True).take(total, users=max(1, int((~bad).sum())) if as_parts else 1)
-                wp.copy(block.array, packed, count=total)
-                wp.synchronize_stream(wp.get_stream(self.device))
+                wp.copy(block.array, packed, count=total, stream=stream)
+                wp.synchronize_stream(stream)
                 data = memoryview(block.view)
             else:
                 data = memoryview(packed.numpy()[:total].copy())

@@ -284,34 +284,53 @@ def frame_from(arr: np.ndarray, pix_fmt: str, layout: str):
 
 
 def _hwaccel(opts, src, pix_fmt):
-    """(the CUDA hwaccel to decode ``src`` with, the pixel format of its frames), or (None, None)
-    (see ``VideoOptions.decoder``); checked by decoding the first frame, which must come back as
-    4:2:0 planes the kernels take."""
+    """(the CUDA hwaccel to decode ``src`` with, the pixel format of its frames, the Warp device
+    whose context must be current where a container is opened with it, or None), or (None, None,
+    None) (see ``VideoOptions.decoder``); checked by decoding the first frame, which must come
+    back as 4:2:0 planes the kernels take."""
     from .multi import resolve_devices
 
     av = _av()
     if opts.decoder == "cpu" or (opts.decoder == "auto" and not AUTO_GPU_DECODE):
-        return None, None
+        return None, None, None
     devices = resolve_devices(opts.device)
     if opts.decoder == "auto" and not (all(d.is_cuda for d in devices) and pix_fmt in ("yuv420p", "yuvj420p")):
-        return None, None
+        return None, None, None
     try:
         from av.codec.hwaccel import HWAccel, hwdevices_available
 
         if "cuda" not in hwdevices_available():
-            return None, None
+            return None, None, None
         ordinal = str(devices[0].ordinal) if devices[0].is_cuda else None
-        # the device's primary context, which Warp uses too: with a context of its own (H100,
-        # session 8: 240 against 285 fps from the CPU decoder) FFmpeg's copies and our kernels
-        # may time-slice the card; with the primary context it is not measured yet
-        hw = HWAccel("cuda", device=ordinal, allow_software_fallback=False, options={"primary_ctx": "1"})
-        with av.open(src, hwaccel=hw) as c:
-            frame = next(c.decode(c.streams.video[0]), None)
-    except Exception:  # noqa: BLE001 - no driver, no NVDEC for this stream, an old PyAV: software
-        return None, None
-    if frame is None or frame.format.name not in YUV420:
-        return None, None
-    return hw, frame.format.name
+    except Exception:  # noqa: BLE001 - an old PyAV: software
+        return None, None, None
+    # Warp's own CUDA context, made current here ("current_ctx", FFmpeg >= 7), else the device's
+    # primary context (refused by FFmpeg where Warp made it with other scheduling flags: H100,
+    # session 19), else a context of FFmpeg's own (session 8: 240 against 285 fps from the CPU
+    # decoder, FFmpeg's copies and our kernels time-slicing the card)
+    for options in ({"current_ctx": "1"}, {"primary_ctx": "1"}, {}):
+        try:
+            hw = HWAccel("cuda", device=ordinal, allow_software_fallback=False, options=options)
+            with _current_context(devices[0] if options.get("current_ctx") else None):
+                with av.open(src, hwaccel=hw) as c:
+                    frame = next(c.decode(c.streams.video[0]), None)
+        except Exception:  # noqa: BLE001 - no driver, no NVDEC for this stream: the next, or software
+            continue
+        if frame is not None and frame.format.name in YUV420:
+            return hw, frame.format.name, devices[0] if options.get("current_ctx") else None
+    return None, None, None
+
+
+def _current_context(device):
+    """A context manager making the Warp CUDA ``device``'s context current in this thread (None:
+    nothing)."""
+    import contextlib
+
+    if device is None or not device.is_cuda:
+        return contextlib.nullcontext()
+    import warp as wp
+
+    return wp.ScopedDevice(device)
 
 
 #: VP8/VP9 with alpha (WebM's ``alpha_mode``): FFmpeg's own decoders drop the alpha plane, which
@@ -477,11 +496,13 @@ def correct_video(src, dst, calibration: Calibration, opts: VideoOptions | None 
     except av.error.FFmpegError as exc:
         raise VideoError(f"{src}: not a readable video ({exc.strerror or exc})") from None
     alpha_dec, alpha_fmt, alpha_note = _alpha_decoder(src, inp.streams.video[0]) if inp.streams.video else (None,) * 3
-    hw, hw_fmt = (_hwaccel(opts, src, inp.streams.video[0].codec_context.pix_fmt)
-                  if inp.streams.video and alpha_dec is None else (None, None))  # (NVDEC drops alpha too)
+    hw, hw_fmt, hw_dev = (_hwaccel(opts, src, inp.streams.video[0].codec_context.pix_fmt)
+                          if inp.streams.video and alpha_dec is None else (None,) * 3)  # (NVDEC drops alpha too)
     if hw is not None:
         inp.close()
-        inp = av.open(src, hwaccel=hw)
+        with _current_context(hw_dev):
+            inp = av.open(src, hwaccel=hw)
+            _ = inp.streams.video[0].codec_context
     t_start = time.perf_counter()
     summary = VideoSummary(src, dst)
     out = tmp = None

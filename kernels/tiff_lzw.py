@@ -190,6 +190,13 @@ def hash_slot(key: wp.uint32) -> int:
     return int((key * FIBONACCI) >> wp.uint32(32 - HASH_BITS))
 
 
+@wp.kernel
+def zero_words(a: wp.array(dtype=wp.uint32)):
+    """Clear ``a`` (launched on a worker's own stream: ``array.zero_()`` takes the device's current
+    stream, one for every thread)."""
+    a[wp.tid()] = wp.uint32(0)
+
+
 @wp.func
 def clear_table(table: wp.array(dtype=wp.uint32), n: int, i: int):
     for h in range(HASH_SLOTS):

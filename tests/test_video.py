@@ -371,8 +371,8 @@ def test_gpu_decoder_falls_back_to_software_where_it_cannot_open(tmp_path):
         cuda = False
     if cuda:
         pytest.skip("a CUDA device is present: the hwaccel may open here (measured in bench_pipeline instead)")
-    assert _hwaccel(VideoOptions(decoder="gpu", device="cpu"), str(src), "yuv420p") == (None, None)
-    assert _hwaccel(VideoOptions(decoder="auto", device="cpu"), str(src), "yuv420p") == (None, None)
+    assert _hwaccel(VideoOptions(decoder="gpu", device="cpu"), str(src), "yuv420p") == (None, None, None)
+    assert _hwaccel(VideoOptions(decoder="auto", device="cpu"), str(src), "yuv420p") == (None, None, None)
     outs = {}
     for dec in ("gpu", "cpu"):  # lossless output (FFV1): the corrected frames themselves, compared exactly
         s = correct_video(src, tmp_path / f"{dec}.mkv", cal, VideoOptions(device="cpu", decoder=dec, codec="ffv1"))
