@@ -25,7 +25,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import compcal_gpu as cc  # noqa: E402
 from compcal_gpu.models import MODELS  # noqa: E402
-from compcal_gpu.tune import label as tune_label  # noqa: E402
+from compcal_gpu.tune import label as tune_label, median_seconds  # noqa: E402
 
 
 def demo_calibration(w, h, model="projective"):
@@ -40,28 +40,9 @@ def demo_calibration(w, h, model="projective"):
 
 
 def gpu_time(fn, wp, device, reps=30, warm=5):
-    """Median seconds per call of fn() on the device, by events on Warp's stream (the CPU
-    device, for a dry run: wall clock)."""
-    for _ in range(warm):
-        fn()
-    wp.synchronize_device(device)
-    if not device.is_cuda:
-        times = []
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t0)
-        return statistics.median(times)
-    times = []
-    for _ in range(reps):
-        e0 = wp.Event(device, enable_timing=True)
-        e1 = wp.Event(device, enable_timing=True)
-        wp.record_event(e0)
-        fn()
-        wp.record_event(e1)
-        wp.synchronize_event(e1)
-        times.append(wp.get_event_elapsed_time(e0, e1) / 1e3)
-    return statistics.median(times)
+    """Median seconds per call of fn() on the device (CUDA events on Warp's stream; the CPU
+    device, for a dry run: wall clock): :func:`compcal_gpu.tune.median_seconds`."""
+    return median_seconds(fn, device, reps, warm)
 
 
 def row(label, frames, seconds, nbytes, copy_gbs=None):

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["TuneResult", "cache_path", "candidates", "tune_corrector"]
+__all__ = ["TuneResult", "cache_path", "candidates", "median_seconds", "tune_corrector"]
 
 #: the cache file's format; entries of another version are ignored
 CACHE_VERSION = 1
@@ -142,30 +142,27 @@ def _write_cache(path, entries) -> None:
     atomic_write_bytes(path, text.encode("utf-8"), sync=False)
 
 
-def _valid_choice(choice, allowed) -> bool:
-    return isinstance(choice, dict) and choice in allowed
-
-
-def time_launch(corr, src, dst, reps: int, warm: int = 2) -> float:
-    """Median seconds of ``corr.launch(src, dst)`` over ``reps`` launches after ``warm`` (CUDA
-    events on the device's stream; the wall clock on the CPU device)."""
+def median_seconds(fn, device, reps: int, warm: int = 2) -> float:
+    """Median seconds of ``fn()`` over ``reps`` calls after ``warm`` untimed ones, on the Warp
+    ``device``: CUDA events on its current stream around each call, the wall clock on the CPU
+    device (whose launches are synchronous)."""
     import warp as wp
 
     for _ in range(warm):
-        corr.launch(src, dst)
-    wp.synchronize_device(corr.device)
+        fn()
+    wp.synchronize_device(device)
     times = []
     for _ in range(reps):
-        if corr.device.is_cuda:
-            e0, e1 = wp.Event(corr.device, enable_timing=True), wp.Event(corr.device, enable_timing=True)
+        if device.is_cuda:
+            e0, e1 = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
             wp.record_event(e0)
-            corr.launch(src, dst)
+            fn()
             wp.record_event(e1)
             wp.synchronize_event(e1)
             times.append(wp.get_event_elapsed_time(e0, e1) / 1e3)
         else:
             t0 = time.perf_counter()
-            corr.launch(src, dst)
+            fn()
             times.append(time.perf_counter() - t0)
     return statistics.median(times)
 
@@ -202,7 +199,7 @@ def tune_corrector(corr, frames=None, reps: int = 10, choices=None, cache: bool 
     path = (cache_path() if cache is True else os.fspath(cache)) if cache else None
     entries = _read_cache(path) if path else {}
     hit = entries.get(key)
-    if isinstance(hit, dict) and _valid_choice(hit.get("choice"), allowed):
+    if isinstance(hit, dict) and isinstance(hit.get("choice"), dict) and hit["choice"] in allowed:
         corr.configure(**_args(hit["choice"]))
         return TuneResult(True, f"{label(hit['choice'])} a thread (from the tune cache {path})", dict(hit["choice"]),
                           default, from_cache=True, key=key)
@@ -214,7 +211,7 @@ def tune_corrector(corr, frames=None, reps: int = 10, choices=None, cache: bool 
     for c in allowed:
         try:
             corr.configure(**_args(c))
-            seconds[label(c)] = time_launch(corr, src, dst, int(reps))
+            seconds[label(c)] = median_seconds(lambda: corr.launch(src, dst), corr.device, int(reps))
         except (ValueError, RuntimeError) as exc:
             failed[label(c)] = f"{type(exc).__name__}: {exc}"
     if not seconds:
@@ -228,7 +225,10 @@ def tune_corrector(corr, frames=None, reps: int = 10, choices=None, cache: bool 
     gain = f", {speedup:.2f}x the defaults ({label(default)})" if base else ""
     if path:
         entries[key] = {"choice": best, "seconds": seconds, "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-        _write_cache(path, entries)
+        try:
+            _write_cache(path, entries)
+        except OSError as exc:  # a read-only home, say: the choice holds for this Corrector still
+            gain += f" (tune cache not written: {exc})"
     wp.synchronize_device(corr.device)
     return TuneResult(True, f"{label(best)} a thread: {seconds[label(best)] * 1e3:.3f} ms a batch{gain}", dict(best),
                       default, seconds, speedup, False, key, failed)

@@ -50,8 +50,9 @@ PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "sl
 #: CUDA and :data:`AUTO_GPU_DECODE`, else the CPU's), "gpu" (whenever FFmpeg has the CUDA
 #: hwaccel), "cpu" (FFmpeg's software decoder)
 DECODERS = ("auto", "gpu", "cpu")
-#: whether "auto" decodes on the GPU. Off: on an H100 host (session 8) compcal video ran 239.5 fps
-#: with NVDEC (FFmpeg's hwaccel in a CUDA context of its own) against 285.0 with the CPU decoder
+#: whether "auto" decodes on the GPU. Off: on H100 hosts compcal video ran 239.5 fps with NVDEC
+#: (FFmpeg's hwaccel in a CUDA context of its own) against 285.0 with the CPU decoder (session 8),
+#: and in Warp's own context 246.2-314.3 against 373.8-554.1 (session 19)
 AUTO_GPU_DECODE = False
 
 

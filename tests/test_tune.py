@@ -66,6 +66,15 @@ def test_tune_cache_that_is_corrupt_or_foreign_is_replaced(rng, tmp_path):
                                                                            cache=path).from_cache
 
 
+def test_tune_cache_that_cannot_be_written_is_named_and_the_choice_kept(rng, tmp_path):
+    frames, cal = rgb_job(rng, n=2)
+    (tmp_path / "file").write_text("x")  # a file where the cache's folder would be
+    corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu")
+    res = corr.tune(reps=1, choices=TWO, cache=tmp_path / "file" / "tune.json")
+    assert res.success and "tune cache not written" in res.message
+    assert corr.frames_per_thread == res.choice["frames_per_thread"]
+
+
 def test_tune_without_cache_writes_nothing_and_the_default_path(rng, tmp_path, monkeypatch):
     frames, cal = rgb_job(rng, n=2)
     monkeypatch.setenv("COMPCAL_TUNE_CACHE", str(tmp_path / "env.json"))
