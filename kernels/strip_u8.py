@@ -286,8 +286,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     ``de <= 0``, or beyond the radial fold, ``r2 >= fold2``, is then outside, as in
     :func:`kernels.remap.map_position`; three operations a pixel more), ``strip`` pixels a thread
     (tuning), ``hoist`` True to form ``q k`` (and ``q k2``, ``q k3``) once a thread instead of
-    once a pixel (4 SASS instructions a pixel fewer; an A/B candidate, not yet timed on a GPU, so
-    not the default), ``per_frame`` True to read row n of ``cf`` for frame n (else the ``co`` argument
+    once a pixel (4 SASS instructions a pixel fewer, 40 registers against 32; slower on an H100:
+    20,983 against 23,161 frames/s, session 19, so not the default), ``per_frame`` True to read row n of ``cf`` for frame n (else the ``co`` argument
     serves every frame), ``frames`` the frames a thread (``frames`` > 1 needs rows shared by the
     batch: a thread evaluates the map of its pixels once and samples that position in ``frames``
     consecutive frames, which divides the map's cost, about a quarter of a pixel's instructions on
@@ -300,7 +300,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     default on an H100 at 4 frames a thread, session 19), ``wstore`` True (RGB only; the output's
     pointer and strides must be multiples of 4) to store the pixels of a warp wholly inside its
     row as 24 aligned words, exchanged by shuffles (:func:`store_rgb_warp`: a third of the store
-    requests and L2 sectors written).
+    requests and L2 sectors written, for more instructions: slower on an H100, 23,446 against
+    25,625 frames/s with the word loads at 4 frames a thread, session 19; a tune candidate).
 
     Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
     :class:`~kernels.remap.Plane` (pixels must be ``channels`` elements apart: ``sx`` is not
