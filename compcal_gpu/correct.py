@@ -269,10 +269,12 @@ class Corrector:
         if self.fast_frac is not None:
             self._pick_fast(words=self.fast_words, wstore=self.fast_wstore)
 
-    def _pick_fast(self, guard: bool | None = None, hoist: bool = False, words: bool = False, wstore: bool = False):
+    def _pick_fast(self, guard: bool | None = None, hoist: bool = False, words: bool | None = None,
+                   wstore: bool | None = None):
         """The strip kernel for the current rows: without the alpha, radial, k2/k3 or p1/p2 terms
         where every row's are zero. ``guard`` (None: where :func:`reaches_no_image`), ``hoist``,
-        ``words`` and ``wstore`` force those build options (benchmark and test variants)."""
+        ``words`` and ``wstore`` (None: as built so far) force those build options (benchmark and
+        test variants)."""
         strip_u8, rm = kernels_module("strip_u8"), kernels_module("remap")
         _, h, w, ch = self.input_shape
         wo = self.geometry.size[0]
@@ -285,6 +287,10 @@ class Corrector:
         frames = self.kernel_frames
         build = functools.partial(strip_u8.get_kernel_strip, ch, self.border, frac, alpha, strip, bool(self.per_frame),
                                   radial, extended, guard, bool(hoist), tangential, frames)
+        if words is None:
+            words = getattr(self, "fast_words", False)
+        if wstore is None:
+            wstore = getattr(self, "fast_wstore", False)
         self.fast_words, self.fast_wstore = bool(words), bool(wstore)
         # a launch whose frames are whole groups takes the build without a test a frame (with one
         # frame a thread there is none to leave out: one build); strides the words or wstore
