@@ -242,12 +242,12 @@ class Corrector:
         strip = STRIP_DEFAULT[kind] if strip is None else strip
         frames = FRAMES_DEFAULT[kind] if frames_per_thread is None else frames_per_thread
         if words is None:
-            words = WORDS_DEFAULT[kind] and self.fast_frac is not None and self.input_shape[3] == 3
+            words = WORDS_DEFAULT[kind] and self.word_builds_apply
         for name, value in (("strip", strip), ("frames_per_thread", frames)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be an integer of at least 1, got {value!r}")
         for name, value in (("words", words), ("wstore", wstore)):
-            if value and (self.fast_frac is None or self.input_shape[3] != 3):
+            if value and not self.word_builds_apply:
                 raise ValueError(f"{name} applies to the uint8 bilinear strip kernel on 3 channels only")
         self.strip, self.frames_per_thread = int(strip), int(frames)
         n, ch = self.input_shape[0], self.input_shape[3]
@@ -257,6 +257,11 @@ class Corrector:
                                                          self.kernel_frames)
         if self.fast_frac is not None:
             self._pick_fast(words=words, wstore=wstore)
+
+    @property
+    def word_builds_apply(self) -> bool:
+        """Whether the ``words`` and ``wstore`` builds apply: the uint8 strip kernel on RGB."""
+        return self.fast_frac is not None and self.input_shape[3] == 3
 
     def set_rows(self, rows: np.ndarray):
         """Use these kernel coefficient rows ((1 or N, 24), see :func:`kernel_rows`) from now on."""
@@ -350,23 +355,24 @@ class Corrector:
         else:
             list(_cpu_pool().map(lambda c: run(*c), chunks))
 
-    def __call__(self, frames):
-        """Correct a batch: a numpy array (returned as numpy) or a Warp array (returned on its device)."""
+    def device_batch(self, frames):
+        """``frames`` (a numpy array, or a Warp array on any device) of this Corrector's input
+        shape and dtype as a Warp array on its device (ValueError naming the shape otherwise)."""
         wp = _wp()
         if isinstance(frames, wp.array):
             if tuple(frames.shape) != self.input_shape or frames.dtype != self.wp_dtype:
                 raise ValueError(f"frames must be {self.input_shape} {self.np_dtype}, got {tuple(frames.shape)}")
-            src = frames if frames.device == self.device else frames.to(self.device)
-            dst = self.empty_output()
-            self.launch(src, dst)
-            return dst
+            return frames if frames.device == self.device else frames.to(self.device)
         arr = np.ascontiguousarray(frames)
         if arr.shape != self.input_shape or arr.dtype != self.np_dtype:
             raise ValueError(f"frames must be {self.input_shape} {self.np_dtype}, got {arr.shape} {arr.dtype}")
-        src = wp.array(arr, dtype=self.wp_dtype, device=self.device)
+        return wp.array(arr, dtype=self.wp_dtype, device=self.device)
+
+    def __call__(self, frames):
+        """Correct a batch: a numpy array (returned as numpy) or a Warp array (returned on its device)."""
         dst = self.empty_output()
-        self.launch(src, dst)
-        return dst.numpy()
+        self.launch(self.device_batch(frames), dst)
+        return dst if isinstance(frames, _wp().array) else dst.numpy()
 
 
 def flat_plane(a):

@@ -156,7 +156,6 @@ class WarpJpegEncoder:
         self.k = kernels_module("jpeg_enc")
         self._const = {}
         self.buf = DeviceBuffers(wp, device)
-        self.stream = None  # the stream of the encode in progress (None: the device's current one)
         self.stage_s = None  # a dict to collect seconds a stage (synchronising between them)
         self._t = 0.0
 
@@ -199,8 +198,9 @@ class WarpJpegEncoder:
         if images.device != self.device:
             raise ValueError(f"images are on {images.device}, the encoder on {self.device}")
 
-    def _coefficients(self, images, t, qt):
-        """(coef (N * B, 64) int16 Warp array, MCUs across, MCUs down, blocks an image)."""
+    def _coefficients(self, images, t, qt, stream=None):
+        """(coef (N * B, 64) int16 Warp array, MCUs across, MCUs down, blocks an image), the DCT
+        launched on ``stream`` (None: the device's current one)."""
         wp = self.wp
         n, h, w, _ = images.shape
         hm, vm = t.factors
@@ -208,7 +208,7 @@ class WarpJpegEncoder:
         bpi = mx * my * (hm * vm + 2)
         flat = wp.array(ptr=images.ptr, dtype=wp.uint8, shape=(n * h * w * 3,), device=self.device)
         coef = self.buf.get("coef", (n * bpi, 64), wp.int16)
-        wp.launch(self.k.fdct_quant, dim=n * bpi, device=self.device, stream=self.stream,
+        wp.launch(self.k.fdct_quant, dim=n * bpi, device=self.device, stream=stream,
                   inputs=[flat, h, w, mx, hm, vm, bpi, qt], outputs=[coef])
         return coef, mx, my, bpi
 
@@ -218,7 +218,7 @@ class WarpJpegEncoder:
         self._check(images)
         t, qt = self._tables(quality, subsampling)[:2]
         coef, mx, my, bpi = self._coefficients(images, t, qt)
-        return self.buf.download(coef, self.stream).reshape(images.shape[0], mx * my, -1, 64).copy()
+        return self.buf.download(coef).reshape(images.shape[0], mx * my, -1, 64).copy()
 
     def encode(self, images, quality: int = 95, subsampling: str = "4:2:0", stream=None, as_parts=False) -> list:
         """Encode ``images``, a Warp array (N, H, W, 3) uint8 RGB, contiguous, on this device.
@@ -232,16 +232,9 @@ class WarpJpegEncoder:
         :func:`compcal_gpu.jpeg_markers.with_segments`), None for an image whose entropy-coded data
         outgrew its slots (pure noise, say: encode that one elsewhere).
         """
-        self.stream = stream
-        try:
-            return self._encode(images, quality, subsampling, as_parts)
-        finally:
-            self.stream = None
-
-    def _encode(self, images, quality, subsampling, as_parts):
         wp, k = self.wp, self.k
-        stream = self.stream if self.stream is not None else (wp.get_stream(self.device) if self.device.is_cuda
-                                                              else None)
+        if stream is None and self.device.is_cuda:
+            stream = wp.get_stream(self.device)
         self._check(images)
         n, h, w, _ = images.shape
         t, qt, dcc, dcl, acc, acl = self._tables(quality, subsampling)
@@ -253,12 +246,12 @@ class WarpJpegEncoder:
         if n > part:
             out = []
             for i in range(0, n, part):
-                out += self._encode(images[i:min(i + part, n)], quality, subsampling, as_parts)
+                out += self.encode(images[i:min(i + part, n)], quality, subsampling, stream, as_parts)
             return out
         prof = self.stage_s is not None
         tick = self._tick if prof else (lambda name: None)
         tick(None)
-        coef, mx, my, bpi = self._coefficients(images, t, qt)
+        coef, mx, my, bpi = self._coefficients(images, t, qt, stream)
         tick("dct")
         mcus = mx * my
         r = max(1, min(int(RESTART_MCUS), mcus))

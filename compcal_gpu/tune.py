@@ -80,7 +80,7 @@ def candidates(corr) -> list:
     kind = "cuda" if corr.device.is_cuda else "cpu"
     n = corr.input_shape[0]
     frames = [1] if corr.per_frame else [f for f in (1, 2, 4, 8) if f <= n] or [1]
-    rgb = corr.fast_frac is not None and corr.input_shape[3] == 3
+    rgb = corr.word_builds_apply
     default = {"strip": STRIP_DEFAULT[kind], "frames_per_thread": FRAMES_DEFAULT[kind],
                "words": WORDS_DEFAULT[kind] and rgb, "wstore": False}
     out = [default]
@@ -193,14 +193,15 @@ def tune_corrector(corr, frames=None, reps: int = 10, choices=None, cache: bool 
                 raise ValueError(f"a choice must be a dict of strip, frames_per_thread, words and wstore, got {c!r}")
             if isinstance(c["frames_per_thread"], bool) or not isinstance(c["frames_per_thread"], (int, np.integer)):
                 raise ValueError(f"a choice's frames_per_thread must be an integer, got {c!r}")
-    allowed = candidates(corr) if choices is None else _effective(corr, choices)
-    default = candidates(corr)[0]
+    listed = candidates(corr)
+    allowed = listed if choices is None else _effective(corr, choices)
+    default = listed[0]
     key = cache_key(corr) + "|" + ";".join(label(c) for c in allowed)
     path = (cache_path() if cache is True else os.fspath(cache)) if cache else None
     entries = _read_cache(path) if path else {}
     hit = entries.get(key)
     if isinstance(hit, dict) and isinstance(hit.get("choice"), dict) and hit["choice"] in allowed:
-        corr.configure(**_args(hit["choice"]))
+        corr.configure(**hit["choice"])
         return TuneResult(True, f"{label(hit['choice'])} a thread (from the tune cache {path})", dict(hit["choice"]),
                           default, from_cache=True, key=key)
     src = _tune_input(corr, frames)
@@ -210,16 +211,16 @@ def tune_corrector(corr, frames=None, reps: int = 10, choices=None, cache: bool 
     seconds, failed = {}, {}
     for c in allowed:
         try:
-            corr.configure(**_args(c))
+            corr.configure(**c)
             seconds[label(c)] = median_seconds(lambda: corr.launch(src, dst), corr.device, int(reps))
         except (ValueError, RuntimeError) as exc:
             failed[label(c)] = f"{type(exc).__name__}: {exc}"
     if not seconds:
-        corr.configure(**_args(before))
+        corr.configure(**before)
         return TuneResult(False, f"no candidate could be timed ({len(failed)} failed)", before, default,
                           key=key, failed=failed)
     best = min((c for c in allowed if label(c) in seconds), key=lambda c: seconds[label(c)])
-    corr.configure(**_args(best))
+    corr.configure(**best)
     base = seconds.get(label(default))
     speedup = base / seconds[label(best)] if base else 1.0
     gain = f", {speedup:.2f}x the defaults ({label(default)})" if base else ""
@@ -234,12 +235,6 @@ def tune_corrector(corr, frames=None, reps: int = 10, choices=None, cache: bool 
                       default, seconds, speedup, False, key, failed)
 
 
-def _args(choice) -> dict:
-    """:meth:`Corrector.configure`'s arguments for a choice."""
-    return {"strip": choice["strip"], "frames_per_thread": choice["frames_per_thread"], "words": choice["words"],
-            "wstore": choice["wstore"]}
-
-
 def _tune_input(corr, frames):
     import warp as wp
 
@@ -250,12 +245,7 @@ def _tune_input(corr, frames):
         else:
             data = rng.integers(0, int(corr.max_val) + 1, corr.input_shape, dtype=np.int64).astype(corr.np_dtype)
         return wp.array(data, dtype=corr.wp_dtype, device=corr.device)
-    if isinstance(frames, wp.array):
-        if tuple(frames.shape) != corr.input_shape or frames.dtype != corr.wp_dtype or frames.device != corr.device:
-            raise ValueError(f"frames must be {corr.input_shape} {corr.np_dtype} on {corr.device}, got "
-                             f"{tuple(frames.shape)} on {frames.device}")
-        return frames
-    arr = np.ascontiguousarray(frames)
-    if arr.shape != corr.input_shape or arr.dtype != corr.np_dtype:
-        raise ValueError(f"frames must be {corr.input_shape} {corr.np_dtype}, got {arr.shape} {arr.dtype}")
-    return wp.array(arr, dtype=corr.wp_dtype, device=corr.device)
+    if isinstance(frames, wp.array) and frames.device != corr.device:
+        raise ValueError(f"frames must be {corr.input_shape} {corr.np_dtype} on {corr.device}, got "
+                         f"{tuple(frames.shape)} on {frames.device}")
+    return corr.device_batch(frames)
