@@ -39,10 +39,15 @@ def demo_calibration(w, h, model="projective"):
     return cc.Calibration(model, m.pack({s_: vals[s_] for s_ in m.slots}), (w, h))
 
 
+#: calls of a timed sample (``--calls``): 1 adds the host's time to issue each call to the row
+CALLS = [1]
+
+
 def gpu_time(fn, wp, device, reps=30, warm=5):
-    """Median seconds per call of fn() on the device (CUDA events on Warp's stream; the CPU
-    device, for a dry run: wall clock): :func:`compcal_gpu.tune.median_seconds`."""
-    return median_seconds(fn, device, reps, warm)
+    """Median seconds per call of fn() on the device (CUDA events on Warp's stream around
+    ``--calls`` back-to-back calls; the CPU device, for a dry run: wall clock):
+    :func:`compcal_gpu.tune.median_seconds`."""
+    return median_seconds(fn, device, reps, warm, CALLS[0])
 
 
 def row(label, frames, seconds, nbytes, copy_gbs=None):
@@ -91,15 +96,19 @@ def main():
     ap.add_argument("--scale", type=float, default=1.0,
                     help="frame sides times this (a dry run of every row on a machine without a GPU, e.g. "
                          "--scale 0.1 --reps 1; the labels keep the full sizes)")
+    ap.add_argument("--calls", type=int, default=1,
+                    help="back-to-back calls a timed sample (1: each sample also holds the host's time to issue "
+                         "the call; 10: the throughput of a fed device)")
     a = ap.parse_args()
     sections = set(a.sections.split(","))
+    CALLS[0] = max(1, a.calls)
 
     import warp as wp
 
     wp.config.quiet = True
     wp.init()
     device = wp.get_device("cuda:0") if wp.is_cuda_available() else wp.get_device("cpu")
-    print(f"device: {device.name}; warp {wp.__version__}; host cores {os.cpu_count()}")
+    print(f"device: {device.name}; warp {wp.__version__}; host cores {os.cpu_count()}; calls a timed sample {CALLS[0]}")
     import torch
 
     print(f"torch {torch.__version__}, card {torch.cuda.get_device_name(0) if torch.cuda.is_available() else '-'}")
@@ -380,6 +389,52 @@ def main():
         t = time.perf_counter() - t0
         print(f"host-fed pipeline, pinned in/out, 3 streams: {m * nb / t:,.0f} 4K RGB u8 frames/s "
               f"= {100 * (m * nb / t) / (nb / t_both):.1f} % of the measured PCIe round trip")
+
+    if "bands" in sections:
+        # session 20: bands of output rows a block (the strip kernel's ``band`` build) at the
+        # default build, for threads a block 128 and 256, beside the copy and (with baselines) NPP
+        b_src = rgb_batch(n, h, w)
+        b_dst = torch.empty_like(b_src)
+        bs_w, bd_w = wp.from_torch(b_src, dtype=wp.uint8), wp.from_torch(b_dst, dtype=wp.uint8)
+        if copy_gbs is None:
+            t = gpu_time(lambda: wp.copy(bd_w, bs_w), wp, device, a.reps)
+            copy_gbs = row(f"device-to-device copy, {n}x 3840x2160x3 u8", n, t, nbytes_4k)
+        ref_out = None
+        for bd in (128, 256):
+            for band in (1, 2, 4, 8, 16):
+                cb_ = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, block_dim=bd)
+                cb_.configure(cb_.strip, cb_.frames_per_thread, band=band)
+                t = gpu_time(lambda: cb_.launch(bs_w, bd_w), wp, device, a.reps)
+                results[f"band_{bd}_{band}"] = t
+                if ref_out is None:
+                    ref_out = b_dst.cpu().numpy().astype(np.int16)
+                diff = int(np.abs(b_dst.cpu().numpy().astype(np.int16) - ref_out).max())
+                row(f"compcal bilinear 4K RGB u8, {tune_label(dict(strip=cb_.strip, frames_per_thread=cb_.kernel_frames, words=cb_.fast_words, wstore=False))}, "
+                    f"band {band}, {bd} threads/block (max |d| vs band 1: {diff})", n, t, nbytes_4k, copy_gbs)
+        del b_src, b_dst, bs_w, bd_w
+        if "npp_4k" in results:
+            bands = {k_: v for k_, v in results.items() if k_.startswith("band_")}
+            best = min(bands, key=bands.get)
+            print(f"ratio compcal / NPP, best band row ({best}): {results['npp_4k'] / bands[best]:.2f}")
+        for layout in ("i420", "nv12"):
+            fn_ = 2 * n
+            s_t = torch.randint(0, 256, (fn_, h * 3 // 2, w), dtype=torch.uint8, device=tdev, generator=g)
+            d_t = torch.empty_like(s_t)
+            s_w, d_w = wp.from_torch(s_t, dtype=wp.uint8), wp.from_torch(d_t, dtype=wp.uint8)
+            ref_out = None
+            for bd in (128, 256):
+                for band in (1, 2, 4, 8, 16):
+                    yc = cc.Yuv420Corrector(demo_calibration(w, h), fn_, h, w, layout, device=device)
+                    for plane in (yc.luma, yc.chroma):
+                        plane.block_dim = bd
+                        plane.configure(plane.strip, plane.frames_per_thread, band=band)
+                    t = gpu_time(lambda: yc.launch(s_w, d_w), wp, device, a.reps)
+                    if ref_out is None:
+                        ref_out = d_t.cpu().numpy().astype(np.int16)
+                    diff = int(np.abs(d_t.cpu().numpy().astype(np.int16) - ref_out).max())
+                    row(f"compcal 3840x2160 YUV 4:2:0 {layout} u8 bilinear, band {band}, {bd} threads/block "
+                        f"(max |d| vs band 1: {diff})", fn_, t, 2 * s_t.numel(), copy_gbs)
+            del s_t, d_t, s_w, d_w
 
     if "formats" in sections:
         if copy_gbs is None:  # the copy baseline in this run

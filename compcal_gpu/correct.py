@@ -39,6 +39,13 @@ FRAMES_DEFAULT = {"cuda": 4, "cpu": 8}
 #: on a GPU, where the L1's load requests bound it (H100, session 19: with 4 frames a thread
 #: 1.27x the byte loads); not on the CPU device, where it costs more instructions than it saves
 WORDS_DEFAULT = {"cuda": True, "cpu": False}
+#: Output rows a band of the uint8 strip kernel (``band``, a power of two): a block's warps take
+#: the same 128 pixels of ``band`` consecutive rows instead of neighbouring pieces of one row, so
+#: the input rows that neighbouring output rows share are read into one SM's L1 once. 1 (row by
+#: row) until measured on a GPU.
+BAND_DEFAULT = {"cuda": 1, "cpu": 1}
+#: Buffer pairs whose recorded launches a Corrector keeps (:meth:`Corrector.launch`).
+LAUNCH_CACHE = 16
 
 
 def _wp():
@@ -230,7 +237,7 @@ class Corrector:
         self.configure(self.strip, self.frames_per_thread)
 
     def configure(self, strip: int | None = None, frames_per_thread: int | None = None, words: bool | None = None,
-                  wstore: bool = False):
+                  wstore: bool = False, band: int | None = None):
         """Rebuild the kernels for ``strip`` pixels and ``frames_per_thread`` frames a thread (None:
         the device's :data:`STRIP_DEFAULT` / :data:`FRAMES_DEFAULT`) and, for the uint8 strip
         kernel on RGB, the ``words`` build (an interior pixel's taps of a row from aligned 32-bit
@@ -238,18 +245,22 @@ class Corrector:
         pixels stored as aligned 32-bit words); a launch whose strides (or output pointer) are no
         multiples of 4 takes the byte loads (stores). What :meth:`tune` sets; the output bytes
         are the same for every choice."""
+        self._launches = {}
         kind = "cuda" if self.device.is_cuda else "cpu"
         strip = STRIP_DEFAULT[kind] if strip is None else strip
         frames = FRAMES_DEFAULT[kind] if frames_per_thread is None else frames_per_thread
         if words is None:
             words = WORDS_DEFAULT[kind] and self.word_builds_apply
-        for name, value in (("strip", strip), ("frames_per_thread", frames)):
+        band = BAND_DEFAULT[kind] if band is None else band
+        for name, value in (("strip", strip), ("frames_per_thread", frames), ("band", band)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be an integer of at least 1, got {value!r}")
+        if band & (band - 1):
+            raise ValueError(f"band must be a power of two, got {band!r}")
         for name, value in (("words", words), ("wstore", wstore)):
             if value and not self.word_builds_apply:
                 raise ValueError(f"{name} applies to the uint8 bilinear strip kernel on 3 channels only")
-        self.strip, self.frames_per_thread = int(strip), int(frames)
+        self.strip, self.frames_per_thread, self.band = int(strip), int(frames), int(band)
         n, ch = self.input_shape[0], self.input_shape[3]
         # frames a thread of either kernel: never more than the batch has, 1 for per-frame rows
         self.kernel_frames = 1 if self.per_frame else min(self.frames_per_thread, n)
@@ -266,6 +277,7 @@ class Corrector:
     def set_rows(self, rows: np.ndarray):
         """Use these kernel coefficient rows ((1 or N, 24), see :func:`kernel_rows`) from now on."""
         wp = _wp()
+        self._launches = {}
         self.rows = np.asarray(rows, dtype=np.float32)
         self.coef = wp.array(self.rows, dtype=wp.float32, device=self.device)
         if self.device.is_cuda:  # uploaded on the device's current stream; launches may name another
@@ -280,6 +292,7 @@ class Corrector:
         where every row's are zero. ``guard`` (None: where :func:`reaches_no_image`), ``hoist``,
         ``words`` and ``wstore`` (None: as built so far) force those build options (benchmark and
         test variants)."""
+        self._launches = {}
         strip_u8, rm = kernels_module("strip_u8"), kernels_module("remap")
         _, h, w, ch = self.input_shape
         wo = self.geometry.size[0]
@@ -290,8 +303,9 @@ class Corrector:
         lanes, strip, frac = strip_u8.LANES, int(self.strip), self.fast_frac
         guard = reaches_no_image(self.rows, self.geometry.size) if guard is None else bool(guard)
         frames = self.kernel_frames
+        band = getattr(self, "band", 1)
         build = functools.partial(strip_u8.get_kernel_strip, ch, self.border, frac, alpha, strip, bool(self.per_frame),
-                                  radial, extended, guard, bool(hoist), tangential, frames)
+                                  radial, extended, guard, bool(hoist), tangential, frames, band=band)
         if words is None:
             words = getattr(self, "fast_words", False)
         if wstore is None:
@@ -305,7 +319,7 @@ class Corrector:
         self.fast = self.fast_build(self.input_shape[0] % frames == 0)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(
-            lambda rows_, n_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac, n_))
+            lambda rows_, n_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac, n_, band))
 
     def tune(self, frames=None, reps: int = 10, choices=None, cache=True):
         """Time the candidate builds on this device and keep the fastest (remembered in a cache
@@ -324,7 +338,26 @@ class Corrector:
         (any strides whose channels are consecutive).
 
         On the CPU device the rows are split over the host's cores (Warp runs one CPU launch on
-        one thread; the launches release the GIL)."""
+        one thread; the launches release the GIL). The launch commands of the last
+        :data:`LAUNCH_CACHE` pairs of buffers are kept (Warp's recorded launches: the arguments
+        packed once), so that a pipeline cycling over a few buffers pays the host's set-up of a
+        launch, about 90 us on an H100 host, once a buffer pair (session 20); a new build or new
+        rows drop them."""
+        key = (src.ptr, tuple(src.shape), tuple(src.strides), dst.ptr, tuple(dst.shape), tuple(dst.strides),
+               str(src.device), str(dst.device), src.dtype, dst.dtype, self.block_dim)
+        cmds = self._launches.get(key)
+        if cmds is None:
+            cmds = self._record(src, dst)
+            while len(self._launches) >= LAUNCH_CACHE:
+                self._launches.pop(next(iter(self._launches)))
+            self._launches[key] = cmds
+        if len(cmds) == 1:
+            cmds[0].launch(stream)
+        else:
+            list(_cpu_pool().map(lambda c: c.launch(stream), cmds))
+
+    def _record(self, src, dst):
+        """The recorded launches (one a row chunk) of this build on these buffers."""
         wp = _wp()
         n, ho, wo, ch = dst.shape
         s_flat, sp = flat_plane(src)
@@ -338,7 +371,7 @@ class Corrector:
             kernel = (self.fast if n == self.input_shape[0] and (words, wstore) == (self.fast_words, self.fast_wstore)
                       else self.fast_build(n % self.kernel_frames == 0, words, wstore))
 
-        def run(r0, r1):
+        def record(r0, r1):
             if fast:
                 dim = groups * (r1 - r0) * self.fast_width
                 inputs = [s_flat, sp, d_flat, dp, self.coef, self.coef_row0, self.fast_fill, r0, wo,
@@ -347,13 +380,10 @@ class Corrector:
                 dim = groups * (r1 - r0) * wo
                 inputs = [s_flat, sp, d_flat, dp, self.coef, self.per_frame, float(self.fill), float(self.max_val),
                           r0, r1 - r0, wo, n]
-            wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=stream, block_dim=self.block_dim)
+            return wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, block_dim=self.block_dim,
+                             record_cmd=True)
 
-        chunks = _row_chunks(ho, self.device)
-        if len(chunks) == 1:
-            run(0, ho)
-        else:
-            list(_cpu_pool().map(lambda c: run(*c), chunks))
+        return [record(r0, r1) for r0, r1 in _row_chunks(ho, self.device)]
 
     def device_batch(self, frames):
         """``frames`` (a numpy array, or a Warp array on any device) of this Corrector's input
@@ -516,12 +546,23 @@ class Yuv420Corrector:
         self.chroma.set_rows(kernel_rows(self.luma.calibrations, self.luma.geometry, sub=2, off=off))
         self.chroma.max_val = self.luma.max_val
         self.shape = (n, height * 3 // 2, width)
+        self._plane_views = {}
 
     def tune(self, reps: int = 10, choices=None, cache=True):
         """Tune both planes' kernels (:meth:`Corrector.tune`, each plane on a batch of its own
         shape); returns the (luma, chroma) :class:`compcal_gpu.tune.TuneResult`."""
         return (self.luma.tune(reps=reps, choices=choices, cache=cache),
                 self.chroma.tune(reps=reps, choices=choices, cache=cache))
+
+    def _views(self, buf):
+        key = (buf.ptr, tuple(buf.shape), tuple(buf.strides), str(buf.device), buf.dtype)
+        views = self._plane_views.get(key)
+        if views is None:
+            views = self.planes(buf)
+            while len(self._plane_views) >= 2 * LAUNCH_CACHE:
+                self._plane_views.pop(next(iter(self._plane_views)))
+            self._plane_views[key] = views
+        return views
 
     def planes(self, buf):
         """Warp views (Y, [U, V] or [UV]) of a packed (N, H*3/2, W) Warp array."""
@@ -540,9 +581,11 @@ class Yuv420Corrector:
         return y, [uv]
 
     def launch(self, src, dst, stream=None):
-        """Correct packed Warp arrays ``src`` -> ``dst`` (both (N, H*3/2, W), contiguous, on the device)."""
-        ys, cs = self.planes(src)
-        yd, cd = self.planes(dst)
+        """Correct packed Warp arrays ``src`` -> ``dst`` (both (N, H*3/2, W), contiguous, on the device).
+        The plane views of the last :data:`LAUNCH_CACHE` buffers are kept (with the planes'
+        recorded launches, :meth:`Corrector.launch`)."""
+        ys, cs = self._views(src)
+        yd, cd = self._views(dst)
         self.luma.launch(ys, yd, stream=stream)
         for a, b in zip(cs, cd):
             self.chroma.launch(a, b, stream=stream)

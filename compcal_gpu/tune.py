@@ -142,10 +142,13 @@ def _write_cache(path, entries) -> None:
     atomic_write_bytes(path, text.encode("utf-8"), sync=False)
 
 
-def median_seconds(fn, device, reps: int, warm: int = 2) -> float:
-    """Median seconds of ``fn()`` over ``reps`` calls after ``warm`` untimed ones, on the Warp
-    ``device``: CUDA events on its current stream around each call, the wall clock on the CPU
-    device (whose launches are synchronous)."""
+def median_seconds(fn, device, reps: int, warm: int = 2, calls: int = 1) -> float:
+    """Median seconds a call of ``fn()`` over ``reps`` samples after ``warm`` untimed calls, on the
+    Warp ``device``: CUDA events on its current stream around each sample of ``calls``
+    back-to-back calls (divided by ``calls``), the wall clock on the CPU device (whose launches
+    are synchronous). With ``calls`` 1 a sample holds the host's time to issue the call before
+    the device starts on it; with more, that time overlaps the previous call's device work, as in
+    a pipeline that keeps the device fed (the throughput)."""
     import warp as wp
 
     for _ in range(warm):
@@ -156,14 +159,16 @@ def median_seconds(fn, device, reps: int, warm: int = 2) -> float:
         if device.is_cuda:
             e0, e1 = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
             wp.record_event(e0)
-            fn()
+            for _ in range(calls):
+                fn()
             wp.record_event(e1)
             wp.synchronize_event(e1)
-            times.append(wp.get_event_elapsed_time(e0, e1) / 1e3)
+            times.append(wp.get_event_elapsed_time(e0, e1) / 1e3 / calls)
         else:
             t0 = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t0)
+            for _ in range(calls):
+                fn()
+            times.append((time.perf_counter() - t0) / calls)
     return statistics.median(times)
 
 

@@ -252,13 +252,25 @@ class Axes:
     py: float
     ipy: float
     nf: int  # frames of the batch (a thread of a ``frames`` > 1 kernel skips those beyond)
+    gd: int  # warps a frame group (rows x warps a row) and its magic-division constants (band builds)
+    gm: wp.uint32
+    gs1: int
+    gs2: int
+    bd: int  # warps a band (band x warps a row) and theirs
+    bm: wp.uint32
+    bs1: int
+    bs2: int
 
 
-def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int, n_frames: int = 1) -> Axes:
+def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int, n_frames: int = 1,
+              band: int = 1) -> Axes:
     """The :class:`Axes` argument of one launch (``rows`` output rows a frame group, ``n_frames``
-    frames in the batch)."""
+    frames in the batch, ``band`` rows a band of a ``band`` build)."""
     a = Axes()
     a.nf = int(n_frames)
+    warps_row = int(width_threads) // LANES
+    a.gd, a.gm, a.gs1, a.gs2 = divisor_magic(int(rows) * warps_row)
+    a.bd, a.bm, a.bs1, a.bs2 = divisor_magic(int(band) * warps_row)
     a.wd, a.wm, a.ws1, a.ws2 = divisor_magic(width_threads)
     a.rd, a.rm, a.rs1, a.rs2 = divisor_magic(rows)
     a.wl, a.hl = int(in_w) - 1, int(in_h) - 1
@@ -272,7 +284,7 @@ def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int, n_
 def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP,
                      per_frame: bool = False, radial: bool = True, extended: bool = False, guard: bool = False,
                      hoist: bool = False, tangential: bool = False, frames: int = 1, whole: bool = False,
-                     words: bool = False, wstore: bool = False):
+                     words: bool = False, wstore: bool = False, band: int = 1):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
@@ -320,6 +332,10 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         raise ValueError(f"the words build is for 3 channels, got {channels!r}")
     if wstore and int(channels) != 3:
         raise ValueError(f"the wstore build is for 3 channels, got {channels!r}")
+    band = int(band)
+    if band < 1 or band & (band - 1):
+        raise ValueError(f"band must be a power of two, got {band!r}")
+    band_shift = band.bit_length() - 1
     nch = int(channels)
     b_const = border == "constant"
     b_refl = border == "reflect"
@@ -391,12 +407,31 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     def remap_strip(src: wp.array(dtype=wp.uint8), sp: Plane, dst: wp.array(dtype=wp.uint8), dp: Plane,
                     cf: wp.array2d(dtype=wp.float32), co: Coef, fill: int, row0: int, wo: int, ax: Axes):
         i = wp.tid()
-        r = divide(i, ax.wd, ax.wm, ax.ws1, ax.ws2)
-        n = divide(r, ax.rd, ax.rm, ax.rs1, ax.rs2)
-        t = i - r * ax.wd
-        yo = r - n * ax.rd + row0
-        lane = t & wp.static(LANES - 1)
-        x = (t >> 5) * wp.static(LANES * strip) + lane
+        lane = i & wp.static(LANES - 1)
+        if wp.static(band == 1):
+            # row-major: consecutive warps along a row, then the next row
+            r = divide(i, ax.wd, ax.wm, ax.ws1, ax.ws2)
+            n = divide(r, ax.rd, ax.rm, ax.rs1, ax.rs2)
+            t = i - r * ax.wd
+            yo = r - n * ax.rd + row0
+            x = (t >> 5) * wp.static(LANES * strip) + lane
+        else:
+            # bands of ``band`` rows: consecutive warps go down a band's rows, then to the next
+            # column of warps, so that a block's warps read overlapping input rows (one SM's L1)
+            wi = i >> 5
+            n = divide(wi, ax.gd, ax.gm, ax.gs1, ax.gs2)
+            wg = wi - n * ax.gd
+            bi = divide(wg, ax.bd, ax.bm, ax.bs1, ax.bs2)
+            wb = wg - bi * ax.bd
+            rb = bi * wp.static(band)
+            col = wb >> wp.static(band_shift)
+            rr = wb & wp.static(band - 1)
+            if rb + wp.static(band) > ax.rd:  # the launch's last band, short of rows
+                short = ax.rd - rb
+                col = wb // short
+                rr = wb - col * short
+            yo = rb + rr + row0
+            x = col * wp.static(LANES * strip) + lane
         h = sp.h
         w = sp.w
         c = co
