@@ -41,9 +41,10 @@ FRAMES_DEFAULT = {"cuda": 4, "cpu": 8}
 WORDS_DEFAULT = {"cuda": True, "cpu": False}
 #: Output rows a band of the uint8 strip kernel (``band``, a power of two): a block's warps take
 #: the same 128 pixels of ``band`` consecutive rows instead of neighbouring pieces of one row, so
-#: the input rows that neighbouring output rows share are read into one SM's L1 once. 1 (row by
-#: row) until measured on a GPU.
-BAND_DEFAULT = {"cuda": 1, "cpu": 1}
+#: the input rows that neighbouring output rows share are read into one SM's L1 once. 8 on a GPU
+#: (H100, session 20, 10 launches a sample: 4K RGB 39,047 -> 40,274 frames/s, YUV 4:2:0
+#: 54,036 -> 57,339; L2 throughput 83 -> 77 %); 1 on the CPU device, one thread at a time
+BAND_DEFAULT = {"cuda": 8, "cpu": 1}
 #: Buffer pairs whose recorded launches a Corrector keeps (:meth:`Corrector.launch`).
 LAUNCH_CACHE = 16
 
@@ -243,8 +244,9 @@ class Corrector:
         kernel on RGB, the ``words`` build (an interior pixel's taps of a row from aligned 32-bit
         words; None: :data:`WORDS_DEFAULT` where it applies) and the ``wstore`` build (a warp's
         pixels stored as aligned 32-bit words); a launch whose strides (or output pointer) are no
-        multiples of 4 takes the byte loads (stores). What :meth:`tune` sets; the output bytes
-        are the same for every choice."""
+        multiples of 4 takes the byte loads (stores), and ``band`` output rows a band of the strip
+        kernel (a power of two; None: :data:`BAND_DEFAULT`). What :meth:`tune` sets; the output
+        bytes are the same for every choice."""
         self._launches = {}
         kind = "cuda" if self.device.is_cuda else "cpu"
         strip = STRIP_DEFAULT[kind] if strip is None else strip

@@ -2,8 +2,8 @@
 
 Which build is fastest depends on the card (issue-bound or L1-bound, session 15), the frame size
 and the batch: pixels a thread (``strip``), frames a thread that share each map evaluation
-(``frames_per_thread``) and, for RGB uint8, the aligned-word loads (``words``) and stores
-(``wstore``). All of them write
+(``frames_per_thread``), output rows a band of the uint8 strip kernel (``band``) and, for RGB
+uint8, the aligned-word loads (``words``) and stores (``wstore``). All of them write
 the same bytes (tests), so :func:`tune_corrector` times each candidate on a batch of the
 Corrector's own shape on its device, keeps the fastest, and remembers the choice in a small JSON
 cache (:func:`cache_path`), so that the next process on the same machine, card, Warp version and
@@ -26,7 +26,7 @@ import numpy as np
 __all__ = ["TuneResult", "cache_path", "candidates", "median_seconds", "tune_corrector"]
 
 #: the cache file's format; entries of another version are ignored
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: choices hold "band"
 
 
 @dataclass
@@ -36,7 +36,7 @@ class TuneResult:
     Attributes:
         success: whether a candidate could be timed (else the Corrector keeps its build).
         message: one line: the choice and its gain over the defaults, or why none was made.
-        choice: the adopted ``{"strip", "frames_per_thread", "words", "wstore"}``.
+        choice: the adopted ``{"strip", "frames_per_thread", "words", "wstore", "band"}``.
         default: the device's default choice (the first candidate).
         seconds: median seconds a launch of the whole batch, for each candidate timed
             (keyed by :func:`label`); empty where the choice came from the cache.
@@ -58,9 +58,10 @@ class TuneResult:
 
 
 def label(choice: dict) -> str:
-    """``"4 px, 8 frames, words, word stores"``: a candidate in words."""
+    """``"4 px, 8 frames, words, word stores, band 8"``: a candidate in words (no band: band 1)."""
     text = f"{choice['strip']} px, {choice['frames_per_thread']} frames"
-    return text + (", words" if choice.get("words") else "") + (", word stores" if choice.get("wstore") else "")
+    text += (", words" if choice.get("words") else "") + (", word stores" if choice.get("wstore") else "")
+    return text + (f", band {choice['band']}" if choice.get("band", 1) != 1 else "")
 
 
 def cache_path() -> str:
@@ -74,35 +75,44 @@ def cache_path() -> str:
 def candidates(corr) -> list:
     """The builds worth timing for ``corr``, its device's defaults first: strips of half, one and
     two times the default (uint8 strip kernel only) at 1, 2, 4 and 8 frames a thread (those the
-    batch has; 1 for per-frame rows), and the words and word-store builds (each, and both) at the default strip for RGB."""
-    from .correct import FRAMES_DEFAULT, STRIP_DEFAULT, WORDS_DEFAULT
+    batch has; 1 for per-frame rows), the words and word-store builds (each, and both) at the
+    default strip for RGB, each at the device's default band, and the default build at bands of
+    1, 2, 4, 8 and 16 rows (strip kernel only)."""
+    from .correct import BAND_DEFAULT, FRAMES_DEFAULT, STRIP_DEFAULT, WORDS_DEFAULT
 
     kind = "cuda" if corr.device.is_cuda else "cpu"
     n = corr.input_shape[0]
     frames = [1] if corr.per_frame else [f for f in (1, 2, 4, 8) if f <= n] or [1]
     rgb = corr.word_builds_apply
     default = {"strip": STRIP_DEFAULT[kind], "frames_per_thread": FRAMES_DEFAULT[kind],
-               "words": WORDS_DEFAULT[kind] and rgb, "wstore": False}
+               "words": WORDS_DEFAULT[kind] and rgb, "wstore": False, "band": BAND_DEFAULT[kind]}
     out = [default]
     strips = [default["strip"]]
     if corr.fast_frac is not None:
         strips = [max(1, default["strip"] // 2), default["strip"], 2 * default["strip"]]
     for s in strips:
         for f in frames:
-            out.append({"strip": s, "frames_per_thread": f, "words": False, "wstore": False})
+            out.append(dict(default, strip=s, frames_per_thread=f, words=False))
     if rgb:
-        out += [{"strip": default["strip"], "frames_per_thread": f, "words": wl, "wstore": ws}
+        out += [dict(default, frames_per_thread=f, words=wl, wstore=ws)
                 for wl, ws in ((True, False), (False, True), (True, True)) for f in frames]
+    if corr.fast_frac is not None:
+        out += [dict(default, band=b) for b in (1, 2, 4, 8, 16)]
     return _effective(corr, out)
 
 
 def _effective(corr, choices) -> list:
     """The choices as the Corrector would build them (frames a thread at most the batch, 1 for
-    per-frame rows), each once, in their order."""
+    per-frame rows; a missing band the device's default, band 1 where the strip kernel does not
+    apply), each once, in their order."""
+    from .correct import BAND_DEFAULT
+
     n = corr.input_shape[0]
+    band = BAND_DEFAULT["cuda" if corr.device.is_cuda else "cpu"]
     unique = []
     for c in choices:
-        c = dict(c, frames_per_thread=1 if corr.per_frame else min(int(c["frames_per_thread"]), n))
+        c = dict(c, frames_per_thread=1 if corr.per_frame else min(int(c["frames_per_thread"]), n),
+                 band=int(c.get("band", band)) if corr.fast_frac is not None else 1)
         if c not in unique:
             unique.append(c)
     return unique
@@ -151,6 +161,9 @@ def median_seconds(fn, device, reps: int, warm: int = 2, calls: int = 1) -> floa
     a pipeline that keeps the device fed (the throughput)."""
     import warp as wp
 
+    for name, value, least in (("reps", reps, 1), ("warm", warm, 0), ("calls", calls, 1)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+            raise ValueError(f"{name} must be an integer of at least {least}, got {value!r}")
     for _ in range(warm):
         fn()
     wp.synchronize_device(device)
@@ -181,8 +194,8 @@ def tune_corrector(corr, frames=None, reps: int = 10, choices=None, cache: bool 
             array of that shape (uploaded); None: random frames of the dtype (the kernels' cost
             does not depend on the values).
         reps: timed launches a candidate (median), at least 1.
-        choices: the candidates (dicts of ``strip``, ``frames_per_thread``, ``words``, ``wstore``); None:
-            :func:`candidates`.
+        choices: the candidates (dicts of ``strip``, ``frames_per_thread``, ``words``, ``wstore`` and,
+            optionally, ``band``); None: :func:`candidates`.
         cache: True for :func:`cache_path`, a path, or False: no cache read or written.
     """
     import warp as wp
@@ -194,10 +207,13 @@ def tune_corrector(corr, frames=None, reps: int = 10, choices=None, cache: bool 
         if not choices:
             raise ValueError("choices must hold at least one candidate, got none")
         for c in choices:
-            if not isinstance(c, dict) or set(c) != {"strip", "frames_per_thread", "words", "wstore"}:
-                raise ValueError(f"a choice must be a dict of strip, frames_per_thread, words and wstore, got {c!r}")
-            if isinstance(c["frames_per_thread"], bool) or not isinstance(c["frames_per_thread"], (int, np.integer)):
-                raise ValueError(f"a choice's frames_per_thread must be an integer, got {c!r}")
+            keys = {"strip", "frames_per_thread", "words", "wstore"}
+            if not isinstance(c, dict) or not keys <= set(c) <= keys | {"band"}:
+                raise ValueError("a choice must be a dict of strip, frames_per_thread, words, wstore and "
+                                 f"optionally band, got {c!r}")
+            for name in ("frames_per_thread", "band"):
+                if name in c and (isinstance(c[name], bool) or not isinstance(c[name], (int, np.integer))):
+                    raise ValueError(f"a choice's {name} must be an integer, got {c!r}")
     listed = candidates(corr)
     allowed = listed if choices is None else _effective(corr, choices)
     default = listed[0]
@@ -212,7 +228,8 @@ def tune_corrector(corr, frames=None, reps: int = 10, choices=None, cache: bool 
     src = _tune_input(corr, frames)
     dst = corr.empty_output()
     before = {"strip": corr.strip, "frames_per_thread": corr.frames_per_thread,
-              "words": bool(getattr(corr, "fast_words", False)), "wstore": bool(getattr(corr, "fast_wstore", False))}
+              "words": bool(getattr(corr, "fast_words", False)), "wstore": bool(getattr(corr, "fast_wstore", False)),
+              "band": corr.band}
     seconds, failed = {}, {}
     for c in allowed:
         try:

@@ -146,6 +146,32 @@ return 1.0f / x;
 def reciprocal(x: float) -> float: ...
 
 
+# The map's arithmetic in explicitly rounded operations: CUDA's compiler may otherwise fuse a
+# multiply and an add into one multiply-add (one rounding instead of two) where it likes, and it
+# did so differently in builds that differ only in their thread-to-pixel order (the band builds on
+# an H100 gave 0.4 % of the bytes one code value apart, at positions within 0.02 of a half). With
+# every product that feeds a sum written as fma_rn or mul_rn, each build rounds the same way.
+# Warp's CPU device evaluates the plain expression.
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return __fmaf_rn(a, b, c);
+#else
+return a * b + c;
+#endif
+""")
+def fma_rn(a: float, b: float, c: float) -> float: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return __fmul_rn(a, b);
+#else
+return a * b;
+#endif
+""")
+def mul_rn(a: float, b: float) -> float: ...
+
+
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
 float c = fminf(fmaxf(v, -1.0f), hi);
@@ -313,7 +339,14 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     pointer and strides must be multiples of 4) to store the pixels of a warp wholly inside its
     row as 24 aligned words, exchanged by shuffles (:func:`store_rgb_warp`: a third of the store
     requests and L2 sectors written, for more instructions: slower on an H100, 23,446 against
-    25,625 frames/s with the word loads at 4 frames a thread, session 19; a tune candidate).
+    25,625 frames/s with the word loads at 4 frames a thread, session 19; a tune candidate),
+    ``band`` (a power of two) output rows a band: 1 puts a launch's consecutive warps along a row,
+    then on the next row; a larger band puts them down the ``band`` rows of a column of
+    ``LANES * strip`` pixels, then on the next column, and the launch's last band of fewer rows
+    takes as many (neighbouring output rows read overlapping input rows, which a block's warps
+    then find in one SM's L1: H100, session 20, band 8 gave 1.03x band 1 for 4K RGB, 1.06x for
+    YUV 4:2:0; the same bytes as band 1, since the map's arithmetic is explicitly rounded,
+    :func:`fma_rn`).
 
     Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
     :class:`~kernels.remap.Plane` (pixels must be ``channels`` elements apart: ``sx`` is not
@@ -357,9 +390,20 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     def fold(v: float, period: float, inv_period: float, last: float) -> float:
         """Reflect-101 of a position into [0, last] (identity for the other borders)."""
         if wp.static(b_refl):
-            m = v - period * wp.floor(v * inv_period)
+            m = fma_rn(-period, wp.floor(mul_rn(v, inv_period)), v)
             return wp.where(m > last, period - m, m)
         return v
+
+    @wp.func
+    def linear(a: wp.vec3, x: float, y: float) -> float:
+        """a[0] x + a[1] y + a[2] in explicitly rounded operations (see fma_rn)."""
+        return fma_rn(a[0], x, fma_rn(a[1], y, a[2]))
+
+    @wp.func
+    def scale_add(q: float, a: wp.vec3, s: float, b: wp.vec3) -> wp.vec3:
+        """q a + s b, componentwise, in explicitly rounded operations (see fma_rn)."""
+        return wp.vec3(fma_rn(q, a[0], mul_rn(s, b[0])), fma_rn(q, a[1], mul_rn(s, b[1])),
+                       fma_rn(q, a[2], mul_rn(s, b[2])))
 
     vec_c = wp.types.vector(length=nch, dtype=wp.int32)
     mat_sc = wp.types.matrix(shape=(int(strip), nch), dtype=wp.int32)
@@ -440,24 +484,24 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         if wp.static(not radial):
             # position = centre + q u: fold q and the centre into the linear terms, once
             if wp.static(alpha):
-                c.au = c.q * c.au + wp.vec3(0.0, 0.0, c.cx)
-                c.av = c.q * c.av + wp.vec3(0.0, 0.0, c.cy)
+                c.au = scale_add(c.q, c.au, c.cx, wp.vec3(0.0, 0.0, 1.0))
+                c.av = scale_add(c.q, c.av, c.cy, wp.vec3(0.0, 0.0, 1.0))
                 c.bu = c.q * c.bu
                 c.bv = c.q * c.bv
             else:
-                c.bu = c.q * c.bu + c.cx * c.g
-                c.bv = c.q * c.bv + c.cy * c.g
+                c.bu = scale_add(c.q, c.bu, c.cx, c.g)
+                c.bv = scale_add(c.q, c.bv, c.cy, c.g)
         xf = float(x)
         yf = float(yo)
         # map terms at the strip's first pixel; each later pixel adds LANES * (x coefficient)
-        nu = c.bu[0] * xf + c.bu[1] * yf + c.bu[2]
-        nv = c.bv[0] * xf + c.bv[1] * yf + c.bv[2]
-        de = c.g[0] * xf + c.g[1] * yf + c.g[2]
+        nu = linear(c.bu, xf, yf)
+        nv = linear(c.bv, xf, yf)
+        de = linear(c.g, xf, yf)
         au = float(0.0)
         av = float(0.0)
         if wp.static(alpha):
-            au = c.au[0] * xf + c.au[1] * yf + c.au[2]
-            av = c.av[0] * xf + c.av[1] * yf + c.av[2]
+            au = linear(c.au, xf, yf)
+            av = linear(c.av, xf, yf)
         s_base = n * wp.static(nfr) * sp.sn
         o_first = n * wp.static(nfr) * dp.sn + yo * dp.sy + x * wp.static(nch)
         if wp.static(nfr > 1):
@@ -486,37 +530,38 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
             # slower on an H100, bench/h100_run7_ab2.log)
             if x < wo:
                 inv = reciprocal(de)
-                u = nu * inv
-                v = nv * inv
                 if wp.static(alpha):
-                    u = u + au
-                    v = v + av
+                    u = fma_rn(nu, inv, au)
+                    v = fma_rn(nv, inv, av)
+                else:
+                    u = mul_rn(nu, inv)
+                    v = mul_rn(nv, inv)
                 no_image = False
                 if wp.static(guard):
                     no_image = de <= 0.0
                 if wp.static(radial):
-                    r2 = u * u + v * v
+                    r2 = fma_rn(u, u, mul_rn(v, v))
                     if wp.static(guard):
                         no_image = no_image or r2 >= c.fold2
                     if wp.static(hoist):
                         qkr = qk
                         if wp.static(extended):
-                            qkr = qk + (qk2 + qk3 * r2) * r2
-                        tr = c.q + qkr * r2
+                            qkr = fma_rn(fma_rn(qk3, r2, qk2), r2, qk)
+                        tr = fma_rn(qkr, r2, c.q)
                     else:
                         kr = c.k
                         if wp.static(extended):
-                            kr = c.k + (c.k2 + c.k3 * r2) * r2
-                        tr = c.q + c.q * kr * r2
+                            kr = fma_rn(fma_rn(c.k3, r2, c.k2), r2, c.k)
+                        tr = fma_rn(mul_rn(c.q, kr), r2, c.q)
                     if wp.static(tangential):
-                        uv2 = 2.0 * u * v
-                        tu = c.p1 * uv2 + c.p2 * (r2 + 2.0 * u * u)
-                        tv = c.p1 * (r2 + 2.0 * v * v) + c.p2 * uv2
-                        u = c.cx + tr * u + c.q * tu
-                        v = c.cy + tr * v + c.q * tv
+                        uv2 = mul_rn(2.0 * u, v)
+                        tu = fma_rn(c.p1, uv2, mul_rn(c.p2, fma_rn(2.0 * u, u, r2)))
+                        tv = fma_rn(c.p1, fma_rn(2.0 * v, v, r2), mul_rn(c.p2, uv2))
+                        u = fma_rn(c.q, tu, fma_rn(tr, u, c.cx))
+                        v = fma_rn(c.q, tv, fma_rn(tr, v, c.cy))
                     else:
-                        u = c.cx + tr * u
-                        v = c.cy + tr * v
+                        u = fma_rn(tr, u, c.cx)
+                        v = fma_rn(tr, v, c.cy)
                 if wp.static(guard):
                     if no_image:
                         u = wp.nan

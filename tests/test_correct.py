@@ -1,4 +1,6 @@
 """The correction kernels on Warp's CPU device against independent float64 references."""
+import sys
+
 import cv2
 import numpy as np
 import pytest
@@ -518,6 +520,97 @@ def test_strip_kernel_words_variant_gives_the_same_bytes(fpt, words, wstore, rng
         kernels_module("strip_u8").get_kernel_strip(4, "constant", 11, words=True)
     with pytest.raises(ValueError, match="the wstore build is for 3 channels"):
         kernels_module("strip_u8").get_kernel_strip(1, "constant", 11, wstore=True)
+
+
+@pytest.mark.parametrize("channels, border", [(1, "constant"), (3, "replicate"), (4, "reflect")])
+def test_strip_kernel_band_builds_give_the_same_bytes(channels, border, rng):
+    # warps going down bands of rows (the GPU default is 8) write the same bytes as warps going
+    # along a row: heights no multiple of the band (23 = 2 * 8 + 7: a short last band; 150 rows
+    # split into the CPU device's row chunks, each with a short band at its end), a band taller
+    # than the image (32), 7 frames at 4 a thread (a ragged group), poisoned outputs; and within
+    # one code value of the float64 reference
+    for h, w in ((23, 77), (150, 40)):
+        frames = np.stack([smooth_image(rng, h, w, channels, np.uint8) for _ in range(7)])
+        cal = random_calibration(rng, "projective+k2", w, h)
+        src = warp.array(frames, dtype=warp.uint8, device="cpu")
+        outs = {}
+        for band in (1, 2, 8, 32):
+            corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0,
+                                frames_per_thread=4)
+            corr.configure(corr.strip, 4, band=band)
+            assert corr.band == band and corr.fast is not None
+            dst = corr.empty_output()
+            poisoned = dst.numpy()  # a view of the CPU array
+            got = []
+            for value in (0, 255):
+                poisoned[...] = value
+                corr.launch(src, dst)
+                got.append(dst.numpy().copy())
+            assert np.array_equal(got[0], got[1]), f"band {band} left pixels of {h}x{w} unwritten"
+            outs[band] = got[0]
+        for band in (2, 8, 32):
+            np.testing.assert_array_equal(outs[band], outs[1], err_msg=f"band {band}, {h}x{w}")
+        for i in (0, 6):
+            assert_close(outs[8][i], reference_correct(frames[i], cal.model, cal.params, border=border, fill=40.0),
+                         np.uint8)
+
+
+@pytest.mark.parametrize("layout", ["i420", "nv12"])
+def test_yuv420_band_builds_give_the_same_planes(layout, rng):
+    n, h, w = 5, 34, 26  # chroma planes of 17 rows
+    frames = rng.integers(0, 256, (n, h * 3 // 2, w), dtype=np.uint8)
+    cal = random_calibration(rng, "projective+k2", w, h)
+    ref = cc.Yuv420Corrector(cal, n, h, w, layout, device="cpu", frames_per_thread=4)(frames)
+    for band in (4, 16):
+        yc = cc.Yuv420Corrector(cal, n, h, w, layout, device="cpu", frames_per_thread=4)
+        for plane in (yc.luma, yc.chroma):
+            plane.configure(plane.strip, plane.frames_per_thread, band=band)
+        assert (yc.luma.band, yc.chroma.band) == (band, band)
+        np.testing.assert_array_equal(yc(frames), ref, err_msg=f"band {band}")
+
+
+def test_launch_cache_replays_only_what_still_holds(rng):
+    # a buffer pair seen before replays its recorded launches: they read the buffers' current
+    # contents; new rows (set_rows) and a new build (configure) record anew; at most LAUNCH_CACHE
+    # pairs are kept, the oldest dropped
+    limit = sys.modules["compcal_gpu.correct"].LAUNCH_CACHE
+    n, h, w = 2, 20, 48
+    frames = np.stack([smooth_image(rng, h, w, 3, np.uint8) for _ in range(n)])
+    cal_a, cal_b = random_calibration(rng, "projective+k2", w, h), random_calibration(rng, "paper", w, h)
+    corr = cc.Corrector(cal_a, frames.shape, np.uint8, device="cpu")
+    want_a = cc.Corrector(cal_a, frames.shape, np.uint8, device="cpu")
+    want_b = cc.Corrector(cal_b, frames.shape, np.uint8, device="cpu")
+    src = warp.array(frames, dtype=warp.uint8, device="cpu")
+    dst = corr.empty_output()
+    corr.launch(src, dst)
+    np.testing.assert_array_equal(dst.numpy(), want_a(frames))
+    assert len(corr._launches) == 1
+    src.numpy()[...] = frames[::-1]  # new contents, same buffer: the replay reads them
+    corr.launch(src, dst)
+    assert len(corr._launches) == 1
+    np.testing.assert_array_equal(dst.numpy(), want_a(frames[::-1]))
+    corr.set_rows(want_b.rows)  # new rows: not the old rows' launch
+    corr.launch(src, dst)
+    np.testing.assert_array_equal(dst.numpy(), want_b(frames[::-1]))
+    corr.configure(corr.strip, 1)
+    assert corr._launches == {}
+    outs = [corr.empty_output() for _ in range(limit + 3)]
+    for o in outs:
+        corr.launch(src, o)
+    assert len(corr._launches) == limit
+    for o in outs:
+        np.testing.assert_array_equal(o.numpy(), want_b(frames[::-1]))
+    assert (src.ptr, tuple(src.shape), tuple(src.strides), outs[0].ptr) not in {k[:4] for k in corr._launches}
+    # the YUV corrector's plane views: kept a buffer, the launches right for new contents
+    yuv = rng.integers(0, 256, (n, h * 3 // 2, w), dtype=np.uint8)
+    yc = cc.Yuv420Corrector(cal_a, n, h, w, device="cpu")
+    ysrc = warp.array(yuv, dtype=warp.uint8, device="cpu")
+    ydst = warp.empty(yuv.shape, dtype=warp.uint8, device="cpu")
+    for data in (yuv, yuv[::-1]):
+        ysrc.numpy()[...] = data
+        yc.launch(ysrc, ydst)
+        np.testing.assert_array_equal(ydst.numpy(), cc.correct_yuv420(data, cal_a, device="cpu"))
+    assert len(yc._plane_views) == 2
 
 
 @pytest.mark.parametrize("dtype, interp, border", [(np.uint16, "bilinear", "reflect"), (np.float32, "bicubic", "constant"),

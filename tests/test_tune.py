@@ -6,6 +6,7 @@ import pytest
 
 import compcal_gpu as cc
 from compcal_gpu import tune
+from compcal_gpu._kernels import kernels_module
 
 from test_correct import random_calibration, smooth_image
 
@@ -29,8 +30,9 @@ def test_tune_keeps_the_fastest_and_the_bytes(rng, tmp_path):
     assert res.success and not res.from_cache and not res.failed
     assert all(t > 0 for t in res.seconds.values())
     # frames a thread as built: at most the batch's 4
-    assert set(res.seconds) == {"16 px, 4 frames", "16 px, 1 frames"} and res.default == TWO[0] | {"frames_per_thread": 4}
-    best = min(({"strip": 16, "frames_per_thread": f, "words": False, "wstore": False} for f in (4, 1)),
+    assert set(res.seconds) == {"16 px, 4 frames", "16 px, 1 frames"}
+    assert res.default == TWO[0] | {"frames_per_thread": 4, "band": 1}
+    best = min(({"strip": 16, "frames_per_thread": f, "words": False, "wstore": False, "band": 1} for f in (4, 1)),
                key=lambda c: res.seconds[tune.label(c)])
     assert res.choice == best
     assert (corr.strip, corr.frames_per_thread, corr.fast_words) == (best["strip"], best["frames_per_thread"], False)
@@ -110,10 +112,15 @@ def test_candidates_cover_strip_frames_and_words():
     cal = cc.Calibration("projective", cc.MODELS["projective"].pack({"xc": 20.0, "yc": 10.0}), (40, 20))
     rgb = cc.Corrector(cal, (8, 20, 40, 3), np.uint8, device="cpu")
     cands = tune.candidates(rgb)
-    assert cands[0] == {"strip": 16, "frames_per_thread": 8, "words": False, "wstore": False}  # the CPU defaults first
-    assert len(cands) == 1 + 12 + 12 - 1  # the default is one of the 12 strip x frames builds
+    # the CPU defaults first
+    assert cands[0] == {"strip": 16, "frames_per_thread": 8, "words": False, "wstore": False, "band": 1}
+    # the default is one of the 12 strip x frames builds, and one of the 5 bands
+    assert len(cands) == 1 + 12 + 12 + 5 - 2
     assert {(c["strip"], c["frames_per_thread"]) for c in cands if not c["words"]} == {
         (s, f) for s in (8, 16, 32) for f in (1, 2, 4, 8)}
+    # the bands: the default build at each, every other candidate at the default band
+    assert sorted(c["band"] for c in cands if c["band"] != 1) == [2, 4, 8, 16]
+    assert all(dict(c, band=1) == cands[0] for c in cands if c["band"] != 1)
     # the word loads, the word stores and both, at the default strip and each frame count
     assert sorted((c["words"], c["wstore"], c["frames_per_thread"]) for c in cands if c["words"] or c["wstore"]) == [
         (wl, ws, f) for wl, ws in ((False, True), (True, False), (True, True)) for f in (1, 2, 4, 8)]
@@ -126,6 +133,7 @@ def test_candidates_cover_strip_frames_and_words():
     assert {c["frames_per_thread"] for c in tune.candidates(per_frame)} == {1}
     floats = cc.Corrector(cal, (8, 20, 40, 3), np.float32, device="cpu")
     assert {c["strip"] for c in tune.candidates(floats)} == {16} and not any(c["words"] for c in tune.candidates(floats))
+    assert {c["band"] for c in tune.candidates(floats)} == {1}  # the band is the strip kernel's
 
 
 def test_tune_and_configure_refuse_bad_arguments(rng):
@@ -136,14 +144,27 @@ def test_tune_and_configure_refuse_bad_arguments(rng):
             corr.tune(reps=reps, cache=False)
     with pytest.raises(ValueError, match="choices must hold at least one candidate"):
         corr.tune(choices=[], cache=False)
-    with pytest.raises(ValueError, match="a choice must be a dict of strip, frames_per_thread, words and wstore, got"):
-        corr.tune(choices=[{"strip": 4}], cache=False)
+    for bad in ({"strip": 4}, TWO[0] | {"rows": 2}):
+        with pytest.raises(ValueError, match="a choice must be a dict of strip, frames_per_thread, words, wstore and "
+                                             "optionally band, got"):
+            corr.tune(choices=[bad], cache=False)
+    for name, value in (("frames_per_thread", 2.0), ("band", True), ("band", "8")):
+        with pytest.raises(ValueError, match=f"a choice's {name} must be an integer, got"):
+            corr.tune(choices=[TWO[0] | {name: value}], cache=False)
     with pytest.raises(ValueError, match=r"frames must be \(2, 19, 44, 3\) uint8, got \(2, 19, 45, 3\)"):
         corr.tune(np.zeros((2, 19, 45, 3), np.uint8), choices=TWO[:1], cache=False)
     with pytest.raises(ValueError, match="strip must be an integer of at least 1, got 0"):
         corr.configure(0, 1)
     with pytest.raises(ValueError, match="frames_per_thread must be an integer of at least 1, got 0"):
         corr.configure(4, 0)
+    for band in (0, True, 2.0):
+        with pytest.raises(ValueError, match=f"band must be an integer of at least 1, got {band!r}"):
+            corr.configure(4, 1, band=band)
+    for band in (3, 12):
+        with pytest.raises(ValueError, match=f"band must be a power of two, got {band}"):
+            corr.configure(4, 1, band=band)
+    with pytest.raises(ValueError, match="band must be a power of two, got 6"):
+        kernels_module("strip_u8").get_kernel_strip(3, "constant", 11, band=6)
     grey = cc.Corrector(cal, (2, 19, 44, 1), np.uint8, device="cpu")
     with pytest.raises(ValueError, match="words applies to the uint8 bilinear strip kernel on 3 channels only"):
         grey.configure(4, 1, words=True)
@@ -161,3 +182,36 @@ def test_yuv_tune_tunes_both_planes(rng, tmp_path):
     assert (yc.luma.frames_per_thread, yc.chroma.frames_per_thread) == (luma.choice["frames_per_thread"],
                                                                         chroma.choice["frames_per_thread"])
     np.testing.assert_array_equal(yc(frames), ref)
+
+
+def test_tune_times_the_bands_and_a_choice_without_band_takes_the_default(rng):
+    # a choice with a band: configured so; without: the device's default band (1 on the CPU)
+    frames, cal = rgb_job(rng, n=2)
+    corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu")
+    ref = corr(frames)
+    res = corr.tune(reps=1, cache=False, choices=[TWO[1] | {"band": 4}, TWO[1] | {"band": 3}])
+    assert res.success and res.choice == TWO[1] | {"band": 4} and corr.band == 4
+    assert list(res.failed) == ["16 px, 1 frames, band 3"] and "power of two" in res.failed["16 px, 1 frames, band 3"]
+    np.testing.assert_array_equal(corr(frames), ref)
+    res = corr.tune(reps=1, cache=False, choices=[TWO[1]])
+    assert res.choice == TWO[1] | {"band": 1} and corr.band == 1
+    assert tune.label(TWO[1] | {"band": 8}) == "16 px, 1 frames, band 8" and tune.label(TWO[1]) == "16 px, 1 frames"
+
+
+def test_median_seconds_times_calls_back_to_back_and_checks_its_counts():
+    # CPU device: the wall clock around each sample of `calls` calls, divided by `calls`
+    import time
+
+    calls = []
+
+    def fn():
+        calls.append(1)
+        time.sleep(0.002)
+
+    t = tune.median_seconds(fn, warp.get_device("cpu"), reps=3, warm=1, calls=4)
+    assert len(calls) == 1 + 3 * 4
+    assert 0.002 <= t < 0.05  # a call's time, not a sample's
+    for name, kwargs in (("reps", {"reps": 0}), ("warm", {"reps": 1, "warm": -1}), ("calls", {"reps": 1, "calls": 0}),
+                         ("calls", {"reps": 1, "calls": 1.5})):
+        with pytest.raises(ValueError, match=f"{name} must be an integer of at least"):
+            tune.median_seconds(fn, warp.get_device("cpu"), **kwargs)
