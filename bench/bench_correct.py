@@ -177,6 +177,16 @@ def main():
                 cs_.launch(wp.array(sbatch, dtype=wp.uint8, device=device), off)
                 print(f"check wstore build, output 1 byte past alignment: max |out - default| = "
                       f"{np.abs(raw.numpy()[1:1 + sbatch.size].reshape(sbatch.shape).astype(int) - sone).max()}")
+        # the band builds (session 20): 97 rows, no multiple of a band; the same bytes as band 1
+        for bcal, bb in ((wcal, wbatch), (scal, sbatch)):
+            b1 = cc.Corrector(bcal, bb.shape, np.uint8, device=device)
+            b1.configure(b1.strip, b1.frames_per_thread, band=1)
+            ref1 = b1(bb)
+            for band in (2, 8, 32):
+                cb_ = cc.Corrector(bcal, bb.shape, np.uint8, device=device)
+                cb_.configure(cb_.strip, cb_.frames_per_thread, band=band)
+                print(f"check band {band}, {bb.shape[2]} px rows: max |out - band 1| = "
+                      f"{np.abs(cb_(bb).astype(int) - ref1).max()}")
         ct_ = cc.Corrector(wcal, wbatch.shape, np.uint8, device=device)
         tres = ct_.tune(wbatch, reps=3, cache=False)
         print(f"check tuned ({tune_label(tres.choice)}): max |out - default| = {np.abs(ct_(wbatch).astype(int) - wone).max()}")
@@ -197,8 +207,8 @@ def main():
         corr = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device)
         t = gpu_time(lambda: corr.launch(src, dst), wp, device, a.reps)
         results["ours_4k"] = t
-        row(f"compcal bilinear 4K RGB u8, strip kernel, {corr.strip} px/thread, {corr.block_dim} threads/block "
-            "(default)", n, t, nbytes_4k, copy_gbs)
+        row(f"compcal bilinear 4K RGB u8, strip kernel, {corr.strip} px/thread, {corr.kernel_frames} frames, "
+            f"band {corr.band}, {corr.block_dim} threads/block (default)", n, t, nbytes_4k, copy_gbs)
         if not a.quick:
             for strip, bd in ((2, 128), (8, 128), (16, 128), (2, 64), (4, 64), (4, 256), (2, 256)):
                 cg = cc.Corrector(cal, (n, h, w, 3), np.uint8, device=device, strip=strip, block_dim=bd)

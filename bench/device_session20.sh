@@ -4,7 +4,9 @@
 # and Nsight Compute on band 1 against band 4 and 8 ("ncu").
 # "launch": the host time a launch adds to a one-call sample; "calls": the bands run with 10
 # back-to-back calls a sample; "formats": the other formats so.
-# Usage: bash bench/device_session20.sh [STEP ...]   (steps: bands ncu launch calls formats diagband calls1)
+# "final": the checks and the 4K RGB rows with the band-8 default, then the other formats and the
+# host's pipeline stages, 10 calls a sample.
+# Usage: bash bench/device_session20.sh [STEP ...]   (steps: bands ncu launch calls formats diagband calls1 final regs)
 ARGS="$*"
 source "$(dirname "$0")/device_lib.sh"
 want bands && step correct_bands 420 python3 bench/bench_correct.py --sections check,resident,baselines,bands --quick --reps 20
@@ -21,3 +23,9 @@ want calls && step correct_calls10 420 python3 bench/bench_correct.py --sections
 want formats && step correct_formats_calls10 420 python3 bench/bench_correct.py --sections formats --reps 20 --calls 10
 want diagband && step diag_band 200 python3 bench/diag_band.py
 want calls1 && step correct_calls1 300 python3 bench/bench_correct.py --sections resident,baselines --quick --reps 20 --calls 1
+if want final; then
+  step final_correct 200 python3 bench/bench_correct.py --sections check,resident,baselines --quick --reps 20 --calls 10
+  step final_formats 280 python3 bench/bench_correct.py --sections formats --reps 20 --calls 10
+  step final_host 100 python3 bench/bench_correct.py --sections host --reps 20 --calls 10
+fi
+want regs && step diag_regs 200 python3 bench/diag_regs.py

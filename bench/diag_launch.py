@@ -5,8 +5,8 @@ structs, a flat view of each array) runs on the host after the first event, befo
 can start, so a row of one call a sample adds that host time to the kernel's. This script times
 the default build, the device copy and NPP (8 calls a batch) with 1 and 10 back-to-back calls a
 sample, a CUDA graph of one launch replayed, and the host's microseconds a ``launch`` call
-(since session 20 a Corrector keeps its recorded launches a buffer pair; the first, recording
-call of a pair is timed too).
+(since session 20 a Corrector records a buffer pair's launch at its second call and replays it
+later; the first, plain call and the second, recording call of a pair are timed too).
 """
 import os
 import sys
@@ -47,26 +47,33 @@ with wp.ScopedCapture(dev) as cap:
 for calls in (1, 10):
     show("compcal default, CUDA graph of one launch replayed", lambda: wp.capture_launch(cap.graph), calls)
 wp.synchronize_device(dev)
+
+
+def host_us(label, call, before=None):
+    """The host's microseconds a ``call()`` (mean of 100), each after an untimed ``before()``."""
+    spent = 0.0
+    for _ in range(100):
+        if before is not None:
+            before()
+        t0 = time.perf_counter()
+        call()
+        spent += time.perf_counter() - t0
+    wp.synchronize_device(dev)
+    print(f"host time a {label}: {spent / 100 * 1e6:.1f} us")
+
+
+def second_of_pair():
+    corr._forget_launches()
+    corr.launch(src, dst)
+
+
 for _ in range(3):
-    t0 = time.perf_counter()
-    for _ in range(100):
-        corr.launch(src, dst)
-    t1 = time.perf_counter()
-    wp.synchronize_device(dev)
-    print(f"host time a Corrector.launch call (recorded launch): {(t1 - t0) / 100 * 1e6:.1f} us")
-    t0 = time.perf_counter()
-    for _ in range(100):
-        corr._launches.clear()
-        corr.launch(src, dst)
-    t1 = time.perf_counter()
-    wp.synchronize_device(dev)
-    print(f"host time a Corrector.launch call (first of a buffer pair: recorded then): {(t1 - t0) / 100 * 1e6:.1f} us")
-    t0 = time.perf_counter()
-    for _ in range(100):
-        wp.copy(dst, src)
-    t1 = time.perf_counter()
-    wp.synchronize_device(dev)
-    print(f"host time a wp.copy call: {(t1 - t0) / 100 * 1e6:.1f} us")
+    host_us("Corrector.launch call (recorded launch)", lambda: corr.launch(src, dst))
+    host_us("Corrector.launch call (a buffer pair's first: plain launch)", lambda: corr.launch(src, dst),
+            corr._forget_launches)
+    host_us("Corrector.launch call (a pair's second: recorded, then launched)", lambda: corr.launch(src, dst),
+            second_of_pair)
+    host_us("wp.copy call", lambda: wp.copy(dst, src))
 corr.launch(src, dst)
 check = dst.numpy()
 with wp.ScopedCapture(dev) as cap2:

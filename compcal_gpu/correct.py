@@ -246,8 +246,8 @@ class Corrector:
         pixels stored as aligned 32-bit words); a launch whose strides (or output pointer) are no
         multiples of 4 takes the byte loads (stores), and ``band`` output rows a band of the strip
         kernel (a power of two; None: :data:`BAND_DEFAULT`). What :meth:`tune` sets; the output
-        bytes are the same for every choice."""
-        self._launches = {}
+        bytes are the same for every choice but the strip (another strip: within one code value)."""
+        self._forget_launches()
         kind = "cuda" if self.device.is_cuda else "cpu"
         strip = STRIP_DEFAULT[kind] if strip is None else strip
         frames = FRAMES_DEFAULT[kind] if frames_per_thread is None else frames_per_thread
@@ -279,7 +279,7 @@ class Corrector:
     def set_rows(self, rows: np.ndarray):
         """Use these kernel coefficient rows ((1 or N, 24), see :func:`kernel_rows`) from now on."""
         wp = _wp()
-        self._launches = {}
+        self._forget_launches()
         self.rows = np.asarray(rows, dtype=np.float32)
         self.coef = wp.array(self.rows, dtype=wp.float32, device=self.device)
         if self.device.is_cuda:  # uploaded on the device's current stream; launches may name another
@@ -294,7 +294,7 @@ class Corrector:
         where every row's are zero. ``guard`` (None: where :func:`reaches_no_image`), ``hoist``,
         ``words`` and ``wstore`` (None: as built so far) force those build options (benchmark and
         test variants)."""
-        self._launches = {}
+        self._forget_launches()
         strip_u8, rm = kernels_module("strip_u8"), kernels_module("remap")
         _, h, w, ch = self.input_shape
         wo = self.geometry.size[0]
@@ -340,26 +340,31 @@ class Corrector:
         (any strides whose channels are consecutive).
 
         On the CPU device the rows are split over the host's cores (Warp runs one CPU launch on
-        one thread; the launches release the GIL). The launch commands of the last
-        :data:`LAUNCH_CACHE` pairs of buffers are kept (Warp's recorded launches: the arguments
-        packed once), so that a pipeline cycling over a few buffers pays the host's set-up of a
-        launch, about 90 us on an H100 host, once a buffer pair (session 20); a new build or new
-        rows drop them."""
+        one thread; the launches release the GIL). A buffer pair's second launch records its
+        launch commands (Warp's recorded launches: the arguments packed once) and later ones
+        replay them, for the last :data:`LAUNCH_CACHE` pairs, so that a pipeline cycling over a
+        few buffers pays the host's set-up of a launch, about 90 us on an H100 host, once a pair
+        (session 20); a pair seen once is launched plainly (recording costs more than a launch);
+        a new build or new rows drop them."""
         key = (src.ptr, tuple(src.shape), tuple(src.strides), dst.ptr, tuple(dst.shape), tuple(dst.strides),
                str(src.device), str(dst.device), src.dtype, dst.dtype, self.block_dim)
         cmds = self._launches.get(key)
         if cmds is None:
-            cmds = self._record(src, dst)
-            while len(self._launches) >= LAUNCH_CACHE:
-                self._launches.pop(next(iter(self._launches)))
-            self._launches[key] = cmds
-        if len(cmds) == 1:
-            cmds[0].launch(stream)
-        else:
-            list(_cpu_pool().map(lambda c: c.launch(stream), cmds))
+            if self._seen.pop(key, None) is None:
+                _bounded_put(self._seen, key, True, 4 * LAUNCH_CACHE)
+                self._dispatch(src, dst, stream)
+                return
+            cmds = self._dispatch(src, dst, record=True)
+            _bounded_put(self._launches, key, cmds, LAUNCH_CACHE)
+        _run_chunks([lambda c=c: c.launch(stream) for c in cmds])
 
-    def _record(self, src, dst):
-        """The recorded launches (one a row chunk) of this build on these buffers."""
+    def _forget_launches(self):
+        """Drop the recorded launches and the buffer pairs seen once (a new build or new rows)."""
+        self._launches, self._seen = {}, {}
+
+    def _dispatch(self, src, dst, stream=None, record=False):
+        """This build on these buffers, one launch a row chunk: launched on ``stream``, or, with
+        ``record``, the recorded launch commands returned unlaunched."""
         wp = _wp()
         n, ho, wo, ch = dst.shape
         s_flat, sp = flat_plane(src)
@@ -373,7 +378,7 @@ class Corrector:
             kernel = (self.fast if n == self.input_shape[0] and (words, wstore) == (self.fast_words, self.fast_wstore)
                       else self.fast_build(n % self.kernel_frames == 0, words, wstore))
 
-        def record(r0, r1):
+        def one(r0, r1):
             if fast:
                 dim = groups * (r1 - r0) * self.fast_width
                 inputs = [s_flat, sp, d_flat, dp, self.coef, self.coef_row0, self.fast_fill, r0, wo,
@@ -383,9 +388,13 @@ class Corrector:
                 inputs = [s_flat, sp, d_flat, dp, self.coef, self.per_frame, float(self.fill), float(self.max_val),
                           r0, r1 - r0, wo, n]
             return wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, block_dim=self.block_dim,
-                             record_cmd=True)
+                             stream=None if record else stream, record_cmd=record)
 
-        return [record(r0, r1) for r0, r1 in _row_chunks(ho, self.device)]
+        chunks = _row_chunks(ho, self.device)
+        if record:
+            return [one(r0, r1) for r0, r1 in chunks]
+        _run_chunks([functools.partial(one, r0, r1) for r0, r1 in chunks])
+        return None
 
     def device_batch(self, frames):
         """``frames`` (a numpy array, or a Warp array on any device) of this Corrector's input
@@ -431,6 +440,22 @@ def _cpu_pool():
     from concurrent.futures import ThreadPoolExecutor
 
     return ThreadPoolExecutor(max_workers=os.cpu_count() or 1, thread_name_prefix="compcal-cpu")
+
+
+def _run_chunks(calls):
+    """Run the zero-argument ``calls`` (a launch a row chunk): in this thread if one, else on the
+    CPU pool."""
+    if len(calls) == 1:
+        calls[0]()
+    else:
+        list(_cpu_pool().map(lambda c: c(), calls))
+
+
+def _bounded_put(cache: dict, key, value, limit: int):
+    """``cache[key] = value``, dropping the oldest entries beyond ``limit``."""
+    while len(cache) >= limit:
+        cache.pop(next(iter(cache)))
+    cache[key] = value
 
 
 def _row_chunks(rows, device):
@@ -561,9 +586,7 @@ class Yuv420Corrector:
         views = self._plane_views.get(key)
         if views is None:
             views = self.planes(buf)
-            while len(self._plane_views) >= 2 * LAUNCH_CACHE:
-                self._plane_views.pop(next(iter(self._plane_views)))
-            self._plane_views[key] = views
+            _bounded_put(self._plane_views, key, views, 2 * LAUNCH_CACHE)
         return views
 
     def planes(self, buf):

@@ -3,8 +3,10 @@
 Which build is fastest depends on the card (issue-bound or L1-bound, session 15), the frame size
 and the batch: pixels a thread (``strip``), frames a thread that share each map evaluation
 (``frames_per_thread``), output rows a band of the uint8 strip kernel (``band``) and, for RGB
-uint8, the aligned-word loads (``words``) and stores (``wstore``). All of them write
-the same bytes (tests), so :func:`tune_corrector` times each candidate on a batch of the
+uint8, the aligned-word loads (``words``) and stores (``wstore``). For a given strip all of
+them write the same bytes (tests; on an H100 too, bench/RESULTS.md session 20); another strip
+evaluates the map incrementally at other pixels, within one code value of the float64 reference
+like every build. So :func:`tune_corrector` times each candidate on a batch of the
 Corrector's own shape on its device, keeps the fastest, and remembers the choice in a small JSON
 cache (:func:`cache_path`), so that the next process on the same machine, card, Warp version and
 job skips the timing.

@@ -30,12 +30,19 @@ Bytes are read and written through small native helpers (no wrap-around of negat
 """
 
 import functools
+import inspect
 
 import warp as wp
 
 from .remap import LEAN, Coef, Plane, load_coef
 
 wp.set_module_options({"enable_backward": False})
+
+#: A cap on the strip kernel's registers a thread (CUDA ``__maxnreg__``; None: the compiler's
+#: choice, 40 for the RGB default, so 75 % occupancy), read when a build is made: an experiment's
+#: knob (bench/diag_regs.py), not a default.
+MAX_REGISTERS = None
+_REGS_OPTION = "cuda_max_registers" in inspect.signature(wp.kernel).parameters
 
 #: Pixels a thread, and their spacing along the row (the warp width).
 STRIP = 4
@@ -447,7 +454,11 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                   + byte_of(hb, 1) * w11) >> wp.static(shift)
         return out
 
-    @wp.kernel(module="unique", module_options={"enable_backward": False}, **LEAN)
+    regs = {}
+    if MAX_REGISTERS and _REGS_OPTION:  # (a name of its own: a cached binary of another cap is not reused)
+        regs = {"cuda_max_registers": int(MAX_REGISTERS), "name": f"remap_strip_regs{int(MAX_REGISTERS)}"}
+
+    @wp.kernel(module="unique", module_options={"enable_backward": False}, **LEAN, **regs)
     def remap_strip(src: wp.array(dtype=wp.uint8), sp: Plane, dst: wp.array(dtype=wp.uint8), dp: Plane,
                     cf: wp.array2d(dtype=wp.float32), co: Coef, fill: int, row0: int, wo: int, ax: Axes):
         i = wp.tid()

@@ -570,9 +570,9 @@ def test_yuv420_band_builds_give_the_same_planes(layout, rng):
 
 
 def test_launch_cache_replays_only_what_still_holds(rng):
-    # a buffer pair seen before replays its recorded launches: they read the buffers' current
-    # contents; new rows (set_rows) and a new build (configure) record anew; at most LAUNCH_CACHE
-    # pairs are kept, the oldest dropped
+    # a buffer pair's first launch is plain, its second records, later ones replay the record:
+    # they read the buffers' current contents; new rows (set_rows) and a new build (configure)
+    # record anew; at most LAUNCH_CACHE pairs are kept, the oldest dropped
     limit = sys.modules["compcal_gpu.correct"].LAUNCH_CACHE
     n, h, w = 2, 20, 48
     frames = np.stack([smooth_image(rng, h, w, 3, np.uint8) for _ in range(n)])
@@ -584,18 +584,23 @@ def test_launch_cache_replays_only_what_still_holds(rng):
     dst = corr.empty_output()
     corr.launch(src, dst)
     np.testing.assert_array_equal(dst.numpy(), want_a(frames))
-    assert len(corr._launches) == 1
-    src.numpy()[...] = frames[::-1]  # new contents, same buffer: the replay reads them
-    corr.launch(src, dst)
-    assert len(corr._launches) == 1
-    np.testing.assert_array_equal(dst.numpy(), want_a(frames[::-1]))
+    assert len(corr._launches) == 0  # seen once: launched, not recorded
+    for data in (frames[::-1], frames):  # new contents, same buffers: the record, then its replay
+        src.numpy()[...] = data
+        dst.numpy()[...] = 7
+        corr.launch(src, dst)
+        assert len(corr._launches) == 1
+        np.testing.assert_array_equal(dst.numpy(), want_a(data))
     corr.set_rows(want_b.rows)  # new rows: not the old rows' launch
-    corr.launch(src, dst)
-    np.testing.assert_array_equal(dst.numpy(), want_b(frames[::-1]))
+    for _ in range(3):
+        dst.numpy()[...] = 7
+        corr.launch(src, dst)
+        np.testing.assert_array_equal(dst.numpy(), want_b(frames))
+    src.numpy()[...] = frames[::-1]
     corr.configure(corr.strip, 1)
     assert corr._launches == {}
     outs = [corr.empty_output() for _ in range(limit + 3)]
-    for o in outs:
+    for o in outs + outs:
         corr.launch(src, o)
     assert len(corr._launches) == limit
     for o in outs:
