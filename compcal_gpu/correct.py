@@ -344,8 +344,9 @@ class Corrector:
         launch commands (Warp's recorded launches: the arguments packed once) and later ones
         replay them, for the last :data:`LAUNCH_CACHE` pairs, so that a pipeline cycling over a
         few buffers pays the host's set-up of a launch, about 90 us on an H100 host, once a pair
-        (session 20); a pair seen once is launched plainly (recording costs more than a launch);
-        a new build or new rows drop them."""
+        (session 20: 7 us a replayed call against 92-98 us); a pair seen once is launched
+        plainly, so that one-shot buffers do not crowd out the pairs in use; a new build or new
+        rows drop them."""
         key = (src.ptr, tuple(src.shape), tuple(src.strides), dst.ptr, tuple(dst.shape), tuple(dst.strides),
                str(src.device), str(dst.device), src.dtype, dst.dtype, self.block_dim)
         cmds = self._launches.get(key)
