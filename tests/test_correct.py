@@ -528,7 +528,8 @@ def test_strip_kernel_band_builds_give_the_same_bytes(channels, border, rng):
     # along a row: heights no multiple of the band (23 = 2 * 8 + 7: a short last band; 150 rows
     # split into the CPU device's row chunks, each with a short band at its end), a band taller
     # than the image (32), 7 frames at 4 a thread (a ragged group), poisoned outputs; and within
-    # one code value of the float64 reference
+    # one code value of the float64 reference. One pixel a thread, so that a row holds several
+    # warps (77 px: 3, 40 px: 2) and a band several columns of warps
     for h, w in ((23, 77), (150, 40)):
         frames = np.stack([smooth_image(rng, h, w, channels, np.uint8) for _ in range(7)])
         cal = random_calibration(rng, "projective+k2", w, h)
@@ -537,8 +538,8 @@ def test_strip_kernel_band_builds_give_the_same_bytes(channels, border, rng):
         for band in (1, 2, 8, 32):
             corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0,
                                 frames_per_thread=4)
-            corr.configure(corr.strip, 4, band=band)
-            assert corr.band == band and corr.fast is not None
+            corr.configure(1, 4, band=band)
+            assert corr.band == band and corr.fast is not None and corr.fast_width // 32 == -(-w // 32)
             dst = corr.empty_output()
             poisoned = dst.numpy()  # a view of the CPU array
             got = []
