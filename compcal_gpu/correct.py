@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import os
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -194,6 +195,9 @@ class Corrector:
     #: fixed-point bits of the strip kernel's input plane, None where the fast path does not apply
     #: (set in __post_init__; set_rows re-picks the strip kernel when it is not None)
     fast_frac: int | None = field(default=None, init=False, repr=False)
+    #: the strip kernel's word loads and word stores as built (:meth:`configure`; False without it)
+    fast_words: bool = field(default=False, init=False, repr=False)
+    fast_wstore: bool = field(default=False, init=False, repr=False)
 
     def __post_init__(self):
         _wp()
@@ -305,14 +309,11 @@ class Corrector:
         lanes, strip, frac = strip_u8.LANES, int(self.strip), self.fast_frac
         guard = reaches_no_image(self.rows, self.geometry.size) if guard is None else bool(guard)
         frames = self.kernel_frames
-        band = getattr(self, "band", 1)
+        band = self.band
         build = functools.partial(strip_u8.get_kernel_strip, ch, self.border, frac, alpha, strip, bool(self.per_frame),
                                   radial, extended, guard, bool(hoist), tangential, frames, band=band)
-        if words is None:
-            words = getattr(self, "fast_words", False)
-        if wstore is None:
-            wstore = getattr(self, "fast_wstore", False)
-        self.fast_words, self.fast_wstore = bool(words), bool(wstore)
+        self.fast_words = bool(self.fast_words if words is None else words)
+        self.fast_wstore = bool(self.fast_wstore if wstore is None else wstore)
         # a launch whose frames are whole groups takes the build without a test a frame (with one
         # frame a thread there is none to leave out: one build); strides the words or wstore
         # build cannot take get the byte loads or stores
@@ -351,17 +352,17 @@ class Corrector:
                str(src.device), str(dst.device), src.dtype, dst.dtype, self.block_dim)
         cmds = self._launches.get(key)
         if cmds is None:
-            if self._seen.pop(key, None) is None:
-                _bounded_put(self._seen, key, True, 4 * LAUNCH_CACHE)
+            if self._seen.pop(key) is None:
+                self._seen.put(key, True)
                 self._dispatch(src, dst, stream)
                 return
             cmds = self._dispatch(src, dst, record=True)
-            _bounded_put(self._launches, key, cmds, LAUNCH_CACHE)
+            self._launches.put(key, cmds)
         _run_chunks([lambda c=c: c.launch(stream) for c in cmds])
 
     def _forget_launches(self):
         """Drop the recorded launches and the buffer pairs seen once (a new build or new rows)."""
-        self._launches, self._seen = {}, {}
+        self._launches, self._seen = _Recent(LAUNCH_CACHE), _Recent(4 * LAUNCH_CACHE)
 
     def _dispatch(self, src, dst, stream=None, record=False):
         """This build on these buffers, one launch a row chunk: launched on ``stream``, or, with
@@ -452,11 +453,37 @@ def _run_chunks(calls):
         list(_cpu_pool().map(lambda c: c(), calls))
 
 
-def _bounded_put(cache: dict, key, value, limit: int):
-    """``cache[key] = value``, dropping the oldest entries beyond ``limit``."""
-    while len(cache) >= limit:
-        cache.pop(next(iter(cache)))
-    cache[key] = value
+class _Recent:
+    """At most ``limit`` entries by key, the oldest put dropped first. A Corrector is shared by
+    the worker threads of a device (:class:`~compcal_gpu.multi.CorrectorCache`), so each
+    operation holds a lock: an eviction racing another thread's put would otherwise pop a key
+    twice or iterate a dict that changes size."""
+
+    def __init__(self, limit: int):
+        self.limit, self._items, self._lock = int(limit), {}, threading.Lock()
+
+    def get(self, key):
+        with self._lock:
+            return self._items.get(key)
+
+    def pop(self, key):
+        with self._lock:
+            return self._items.pop(key, None)
+
+    def put(self, key, value):
+        with self._lock:
+            self._items.pop(key, None)
+            while len(self._items) >= self.limit:
+                self._items.pop(next(iter(self._items)))
+            self._items[key] = value
+
+    def __len__(self):
+        with self._lock:
+            return len(self._items)
+
+    def __iter__(self):
+        with self._lock:
+            return iter(list(self._items))
 
 
 def _row_chunks(rows, device):
@@ -574,7 +601,7 @@ class Yuv420Corrector:
         self.chroma.set_rows(kernel_rows(self.luma.calibrations, self.luma.geometry, sub=2, off=off))
         self.chroma.max_val = self.luma.max_val
         self.shape = (n, height * 3 // 2, width)
-        self._plane_views = {}
+        self._plane_views = _Recent(2 * LAUNCH_CACHE)
 
     def tune(self, reps: int = 10, choices=None, cache=True):
         """Tune both planes' kernels (:meth:`Corrector.tune`, each plane on a batch of its own
@@ -587,7 +614,7 @@ class Yuv420Corrector:
         views = self._plane_views.get(key)
         if views is None:
             views = self.planes(buf)
-            _bounded_put(self._plane_views, key, views, 2 * LAUNCH_CACHE)
+            self._plane_views.put(key, views)
         return views
 
     def planes(self, buf):

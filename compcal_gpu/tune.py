@@ -230,7 +230,7 @@ def tune_corrector(corr, frames=None, reps: int = 10, choices=None, cache: bool 
     src = _tune_input(corr, frames)
     dst = corr.empty_output()
     before = {"strip": corr.strip, "frames_per_thread": corr.frames_per_thread,
-              "words": bool(getattr(corr, "fast_words", False)), "wstore": bool(getattr(corr, "fast_wstore", False)),
+              "words": corr.fast_words, "wstore": corr.fast_wstore,
               "band": corr.band}
     seconds, failed = {}, {}
     for c in allowed:

@@ -599,7 +599,7 @@ def test_launch_cache_replays_only_what_still_holds(rng):
         np.testing.assert_array_equal(dst.numpy(), want_b(frames))
     src.numpy()[...] = frames[::-1]
     corr.configure(corr.strip, 1)
-    assert corr._launches == {}
+    assert len(corr._launches) == 0
     outs = [corr.empty_output() for _ in range(limit + 3)]
     for o in outs + outs:
         corr.launch(src, o)
@@ -617,6 +617,35 @@ def test_launch_cache_replays_only_what_still_holds(rng):
         yc.launch(ysrc, ydst)
         np.testing.assert_array_equal(ydst.numpy(), cc.correct_yuv420(data, cal_a, device="cpu"))
     assert len(yc._plane_views) == 2
+
+
+def test_launch_cache_is_shared_safely_by_threads(rng):
+    # the worker threads of a device share a Corrector (multi.CorrectorCache): launches from 6
+    # threads on buffers of their own, more pairs than the cache keeps (evictions racing puts),
+    # each output right. (The race the cache's lock closes sits between two bytecodes under the
+    # GIL: a lock-free cache passed this too; it guards the outputs of shared use.)
+    from concurrent.futures import ThreadPoolExecutor
+
+    limit = sys.modules["compcal_gpu.correct"].LAUNCH_CACHE
+    n, h, w = 1, 12, 40
+    frames = np.stack([smooth_image(rng, h, w, 3, np.uint8) for _ in range(n)])
+    cal = random_calibration(rng, "projective+k2", w, h)
+    corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu")
+    want = cc.Corrector(cal, frames.shape, np.uint8, device="cpu")(frames)
+    src = warp.array(frames, dtype=warp.uint8, device="cpu")
+
+    def work(_):
+        outs = [corr.empty_output() for _ in range(limit // 2)]
+        for _ in range(4):
+            for o in outs:
+                o.numpy()[...] = 7
+                corr.launch(src, o)
+                np.testing.assert_array_equal(o.numpy(), want)
+        return len(outs)
+
+    with ThreadPoolExecutor(6) as pool:
+        assert sum(pool.map(work, range(6))) == 6 * (limit // 2)
+    assert len(corr._launches) == limit
 
 
 @pytest.mark.parametrize("dtype, interp, border", [(np.uint16, "bilinear", "reflect"), (np.float32, "bicubic", "constant"),
