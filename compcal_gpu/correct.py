@@ -46,6 +46,10 @@ WORDS_DEFAULT = {"cuda": True, "cpu": False}
 #: (H100, session 20, 10 launches a sample: 4K RGB 39,047 -> 40,274 frames/s, YUV 4:2:0
 #: 54,036 -> 57,339; L2 throughput 83 -> 77 %); 1 on the CPU device, one thread at a time
 BAND_DEFAULT = {"cuda": 8, "cpu": 1}
+#: Whether one-channel uint8 planes (grey images, the planes of I420 video) take the strip
+#: kernel's ``quad`` build (4 consecutive pixels a thread, a quad's input rows read as aligned
+#: words once for its four pixels, the output stored as one word); strips of whole quads only
+QUAD_DEFAULT = {"cuda": False, "cpu": False}
 #: Buffer pairs whose recorded launches a Corrector keeps (:meth:`Corrector.launch`).
 LAUNCH_CACHE = 16
 
@@ -198,6 +202,7 @@ class Corrector:
     #: the strip kernel's word loads and word stores as built (:meth:`configure`; False without it)
     fast_words: bool = field(default=False, init=False, repr=False)
     fast_wstore: bool = field(default=False, init=False, repr=False)
+    fast_quad: bool = field(default=False, init=False, repr=False)
 
     def __post_init__(self):
         _wp()
@@ -242,15 +247,18 @@ class Corrector:
         self.configure(self.strip, self.frames_per_thread)
 
     def configure(self, strip: int | None = None, frames_per_thread: int | None = None, words: bool | None = None,
-                  wstore: bool = False, band: int | None = None):
+                  wstore: bool = False, band: int | None = None, quad: bool | None = None):
         """Rebuild the kernels for ``strip`` pixels and ``frames_per_thread`` frames a thread (None:
         the device's :data:`STRIP_DEFAULT` / :data:`FRAMES_DEFAULT`) and, for the uint8 strip
         kernel on RGB, the ``words`` build (an interior pixel's taps of a row from aligned 32-bit
         words; None: :data:`WORDS_DEFAULT` where it applies) and the ``wstore`` build (a warp's
         pixels stored as aligned 32-bit words); a launch whose strides (or output pointer) are no
         multiples of 4 takes the byte loads (stores), and ``band`` output rows a band of the strip
-        kernel (a power of two; None: :data:`BAND_DEFAULT`). What :meth:`tune` sets; the output
-        bytes are the same for every choice but the strip (another strip: within one code value)."""
+        kernel (a power of two; None: :data:`BAND_DEFAULT`), and for one channel the ``quad`` build
+        (None: :data:`QUAD_DEFAULT` where the strip is whole quads; strides or an output pointer no
+        multiples of 4 take the plain build). What :meth:`tune` sets; the output bytes are the same
+        for every choice but the strip and the quad build (which evaluate the map incrementally at
+        other pixels: within one code value)."""
         self._forget_launches()
         kind = "cuda" if self.device.is_cuda else "cpu"
         strip = STRIP_DEFAULT[kind] if strip is None else strip
@@ -258,6 +266,9 @@ class Corrector:
         if words is None:
             words = WORDS_DEFAULT[kind] and self.word_builds_apply
         band = BAND_DEFAULT[kind] if band is None else band
+        if quad is None:
+            quad = QUAD_DEFAULT[kind] and self.quad_build_applies and isinstance(strip, (int, np.integer)) \
+                and strip % 4 == 0
         for name, value in (("strip", strip), ("frames_per_thread", frames), ("band", band)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be an integer of at least 1, got {value!r}")
@@ -266,6 +277,9 @@ class Corrector:
         for name, value in (("words", words), ("wstore", wstore)):
             if value and not self.word_builds_apply:
                 raise ValueError(f"{name} applies to the uint8 bilinear strip kernel on 3 channels only")
+        if quad and not (self.quad_build_applies and strip % 4 == 0):
+            raise ValueError(f"quad applies to the uint8 bilinear strip kernel on 1 channel with a strip of "
+                             f"whole quads only, got {self.input_shape[3]} channels, strip {strip!r}")
         self.strip, self.frames_per_thread, self.band = int(strip), int(frames), int(band)
         n, ch = self.input_shape[0], self.input_shape[3]
         # frames a thread of either kernel: never more than the batch has, 1 for per-frame rows
@@ -273,7 +287,12 @@ class Corrector:
         self.kernel = kernels_module("remap").get_kernel(self.wp_dtype, ch, self.interp, self.border,
                                                          self.kernel_frames)
         if self.fast_frac is not None:
-            self._pick_fast(words=words, wstore=wstore)
+            self._pick_fast(words=words, wstore=wstore, quad=bool(quad))
+
+    @property
+    def quad_build_applies(self) -> bool:
+        """Whether the ``quad`` build applies: the uint8 strip kernel on one channel."""
+        return self.fast_frac is not None and self.input_shape[3] == 1
 
     @property
     def word_builds_apply(self) -> bool:
@@ -290,13 +309,13 @@ class Corrector:
             wp.synchronize_stream(wp.get_stream(self.device))
         self.coef_row0 = kernels_module("remap").coef_struct(self.rows[0])
         if self.fast_frac is not None:
-            self._pick_fast(words=self.fast_words, wstore=self.fast_wstore)
+            self._pick_fast(words=self.fast_words, wstore=self.fast_wstore, quad=self.fast_quad)
 
     def _pick_fast(self, guard: bool | None = None, hoist: bool = False, words: bool | None = None,
-                   wstore: bool | None = None):
+                   wstore: bool | None = None, quad: bool | None = None):
         """The strip kernel for the current rows: without the alpha, radial, k2/k3 or p1/p2 terms
         where every row's are zero. ``guard`` (None: where :func:`reaches_no_image`), ``hoist``,
-        ``words`` and ``wstore`` (None: as built so far) force those build options (benchmark and
+        ``words``, ``wstore`` and ``quad`` (None: as built so far) force those build options (benchmark and
         test variants)."""
         self._forget_launches()
         strip_u8, rm = kernels_module("strip_u8"), kernels_module("remap")
@@ -314,11 +333,12 @@ class Corrector:
                                   radial, extended, guard, bool(hoist), tangential, frames, band=band)
         self.fast_words = bool(self.fast_words if words is None else words)
         self.fast_wstore = bool(self.fast_wstore if wstore is None else wstore)
+        self.fast_quad = bool(self.fast_quad if quad is None else quad)
         # a launch whose frames are whole groups takes the build without a test a frame (with one
-        # frame a thread there is none to leave out: one build); strides the words or wstore
+        # frame a thread there is none to leave out: one build); strides the words, wstore or quad
         # build cannot take get the byte loads or stores
-        self.fast_build = lambda whole, words_=self.fast_words, wstore_=self.fast_wstore: build(
-            whole=whole and frames > 1, words=words_, wstore=wstore_)
+        self.fast_build = lambda whole, words_=self.fast_words, wstore_=self.fast_wstore, quad_=self.fast_quad: build(
+            whole=whole and frames > 1, words=words_, wstore=wstore_, quad=quad_)
         self.fast = self.fast_build(self.input_shape[0] % frames == 0)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(
@@ -376,9 +396,12 @@ class Corrector:
         kernel = self.kernel
         if fast:
             words = self.fast_words and sp.sy % 4 == 0 and sp.sn % 4 == 0  # else the byte loads
-            wstore = self.fast_wstore and dp.sy % 4 == 0 and dp.sn % 4 == 0 and dst.ptr % 4 == 0  # else bytes
-            kernel = (self.fast if n == self.input_shape[0] and (words, wstore) == (self.fast_words, self.fast_wstore)
-                      else self.fast_build(n % self.kernel_frames == 0, words, wstore))
+            aligned = dp.sy % 4 == 0 and dp.sn % 4 == 0 and dst.ptr % 4 == 0
+            wstore = self.fast_wstore and aligned  # else bytes
+            quad = self.fast_quad and aligned and sp.sy % 4 == 0 and sp.sn % 4 == 0  # else the plain build
+            kernel = (self.fast if n == self.input_shape[0] and (words, wstore, quad) == (
+                self.fast_words, self.fast_wstore, self.fast_quad)
+                else self.fast_build(n % self.kernel_frames == 0, words, wstore, quad))
 
         def one(r0, r1):
             if fast:

@@ -141,6 +141,82 @@ q[0] = (unsigned char)r; q[1] = (unsigned char)g; q[2] = (unsigned char)b;
 def store_rgb_warp(dst: wp.array(dtype=wp.uint8), off0: int, lane: int, r: int, g: int, b: int): ...
 
 
+# The ``quad`` build (one channel) corrects 4 consecutive pixels a thread, so that a warp reads and
+# writes 128 consecutive bytes an instruction. Where the quad's four pixels have all their taps
+# inside, within 2 input rows of each other and within 8 bytes of a row from one aligned word
+# (nearly everywhere for a correction, whose scale is near 1), it reads those rows as aligned
+# words once for the four: row_dot picks a pixel's two taps of a row out of the word pair
+# (``sel``: their byte places, as __byte_perm's selector) and weighs them with the packed 1-D
+# weights ``wx`` = (1 - ex) | ex << 16 by one 2-way dot product (__dp2a_lo); mix3 adds the rows
+# with their weights scaled so that the rounded result lands in the top byte, which pack_top
+# gathers for four sums into the output word. Integer sums as the byte path's, to the bit.
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return (int)__dp2a_lo((unsigned)wx, __byte_perm((unsigned)lo, (unsigned)hi, (unsigned)sel), 0u);
+#else
+unsigned long long v = (unsigned long long)(unsigned)lo | ((unsigned long long)(unsigned)hi << 32);
+unsigned p0 = (unsigned)(v >> (8 * (sel & 7))) & 255u, p1 = (unsigned)(v >> (8 * ((sel >> 4) & 7))) & 255u;
+return (int)(p0 * ((unsigned)wx & 0xffffu) + p1 * ((unsigned)wx >> 16));
+#endif
+""")
+def row_dot(lo: int, hi: int, sel: int, wx: int) -> int: ...
+
+
+@wp.func_native("return (int)(8388608u + (unsigned)r0 * (unsigned)w0 + (unsigned)r1 * (unsigned)w1 "
+                "+ (unsigned)r2 * (unsigned)w2);")
+def mix3(r0: int, r1: int, r2: int, w0: int, w1: int, w2: int) -> int: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return (int)__byte_perm(__byte_perm((unsigned)a, (unsigned)b, 0x73u), __byte_perm((unsigned)c, (unsigned)d, 0x73u),
+                        0x5410u);
+#else
+return (int)(((unsigned)a >> 24) | (((unsigned)b >> 24) << 8) | (((unsigned)c >> 24) << 16) | ((unsigned)d >> 24 << 24));
+#endif
+""")
+def pack_top(a: int, b: int, c: int, d: int) -> int: ...
+
+
+@wp.func_native("return (unsigned long long)(a.data + off);")
+def address(a: wp.array(dtype=wp.uint8), off: int) -> wp.uint64: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return (int)__ldg((const unsigned*)(p + k));
+#else
+unsigned w;
+memcpy(&w, (const void*)(p + k), 4);
+return (int)w;
+#endif
+""")
+def load_word_at(p: wp.uint64, k: int) -> int: ...
+
+
+@wp.func_native("""
+unsigned w = 0u;
+#if defined(__CUDA_ARCH__)
+if (q) w = __ldg((const unsigned*)(p + k));
+#else
+if (q) memcpy(&w, (const void*)(p + k), 4);
+#endif
+return (int)w;
+""")
+def load_word_at_if(p: wp.uint64, k: int, q: bool) -> int: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+*(unsigned*)p = (unsigned)v;
+#else
+unsigned w = (unsigned)v;
+memcpy((void*)p, &w, 4);
+#endif
+""")
+def store_word_at(p: wp.uint64, v: int): ...
+
+
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
 float r;
@@ -317,7 +393,7 @@ def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int, n_
 def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP,
                      per_frame: bool = False, radial: bool = True, extended: bool = False, guard: bool = False,
                      hoist: bool = False, tangential: bool = False, frames: int = 1, whole: bool = False,
-                     words: bool = False, wstore: bool = False, band: int = 1):
+                     words: bool = False, wstore: bool = False, band: int = 1, quad: bool = False):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
@@ -372,6 +448,9 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         raise ValueError(f"the words build is for 3 channels, got {channels!r}")
     if wstore and int(channels) != 3:
         raise ValueError(f"the wstore build is for 3 channels, got {channels!r}")
+    if quad and (int(channels) != 1 or int(strip) % 4 or words or wstore):
+        raise ValueError(f"the quad build is for 1 channel, strips of whole quads and no word builds, got "
+                         f"channels={channels!r}, strip={strip!r}")
     band = int(band)
     if band < 1 or band & (band - 1):
         raise ValueError(f"band must be a power of two, got {band!r}")
@@ -413,6 +492,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                        fma_rn(q, a[2], mul_rn(s, b[2])))
 
     vec_c = wp.types.vector(length=nch, dtype=wp.int32)
+    vec4i = wp.types.vector(length=4, dtype=wp.int32)
+    vec4f = wp.types.vector(length=4, dtype=wp.float32)
     mat_sc = wp.types.matrix(shape=(int(strip), nch), dtype=wp.int32)
     mat_fc = wp.types.matrix(shape=(nfr, nch), dtype=wp.int32)
 
@@ -454,6 +535,53 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                   + byte_of(hb, 1) * w11) >> wp.static(shift)
         return out
 
+    @wp.func
+    def position(c: Coef, nu: float, nv: float, de: float, au: float, av: float, qk: float, qk2: float, qk3: float,
+                 ax: Axes):
+        """The input position (u, v) of the pixel whose map numerators are nu, nv (and au, av: the
+        alpha terms) over the denominator de, reflected into the image for the reflect border; NaN
+        where the model has no image (``guard``)."""
+        inv = reciprocal(de)
+        if wp.static(alpha):
+            u = fma_rn(nu, inv, au)
+            v = fma_rn(nv, inv, av)
+        else:
+            u = mul_rn(nu, inv)
+            v = mul_rn(nv, inv)
+        no_image = False
+        if wp.static(guard):
+            no_image = de <= 0.0
+        if wp.static(radial):
+            r2 = fma_rn(u, u, mul_rn(v, v))
+            if wp.static(guard):
+                no_image = no_image or r2 >= c.fold2
+            if wp.static(hoist):
+                qkr = qk
+                if wp.static(extended):
+                    qkr = fma_rn(fma_rn(qk3, r2, qk2), r2, qk)
+                tr = fma_rn(qkr, r2, c.q)
+            else:
+                kr = c.k
+                if wp.static(extended):
+                    kr = fma_rn(fma_rn(c.k3, r2, c.k2), r2, c.k)
+                tr = fma_rn(mul_rn(c.q, kr), r2, c.q)
+            if wp.static(tangential):
+                uv2 = mul_rn(2.0 * u, v)
+                tu = fma_rn(c.p1, uv2, mul_rn(c.p2, fma_rn(2.0 * u, u, r2)))
+                tv = fma_rn(c.p1, fma_rn(2.0 * v, v, r2), mul_rn(c.p2, uv2))
+                u = fma_rn(c.q, tu, fma_rn(tr, u, c.cx))
+                v = fma_rn(c.q, tv, fma_rn(tr, v, c.cy))
+            else:
+                u = fma_rn(tr, u, c.cx)
+                v = fma_rn(tr, v, c.cy)
+        if wp.static(guard):
+            if no_image:
+                u = wp.nan
+                v = wp.nan
+        u = fold(u, ax.px, ax.ipx, ax.fwl)
+        v = fold(v, ax.py, ax.ipy, ax.fhl)
+        return u, v
+
     regs = {}
     if MAX_REGISTERS and _REGS_OPTION:  # (a name of its own: a cached binary of another cap is not reused)
         regs = {"cuda_max_registers": int(MAX_REGISTERS), "name": f"remap_strip_regs{int(MAX_REGISTERS)}"}
@@ -487,6 +615,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                 rr = wb - col * short
             yo = rb + rr + row0
             x = col * wp.static(LANES * strip) + lane
+        if wp.static(quad):
+            x = x + 3 * lane  # the lane's 4 consecutive pixels
         h = sp.h
         w = sp.w
         c = co
@@ -534,148 +664,230 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         step_de = wp.static(float(LANES)) * c.g[0]
         step_au = wp.static(float(LANES)) * c.au[0]
         step_av = wp.static(float(LANES)) * c.av[0]
-        # every pixel's loads first, then every store (no load waits behind a store)
-        vals = mat_sc()
-        for p in range(wp.static(strip)):
-            # (an end-of-row test even where the width is whole strips: without it this ran 11 %
-            # slower on an H100, bench/h100_run7_ab2.log)
-            if x < wo:
-                inv = reciprocal(de)
-                if wp.static(alpha):
-                    u = fma_rn(nu, inv, au)
-                    v = fma_rn(nv, inv, av)
-                else:
-                    u = mul_rn(nu, inv)
-                    v = mul_rn(nv, inv)
-                no_image = False
-                if wp.static(guard):
-                    no_image = de <= 0.0
-                if wp.static(radial):
-                    r2 = fma_rn(u, u, mul_rn(v, v))
-                    if wp.static(guard):
-                        no_image = no_image or r2 >= c.fold2
-                    if wp.static(hoist):
-                        qkr = qk
-                        if wp.static(extended):
-                            qkr = fma_rn(fma_rn(qk3, r2, qk2), r2, qk)
-                        tr = fma_rn(qkr, r2, c.q)
-                    else:
-                        kr = c.k
-                        if wp.static(extended):
-                            kr = fma_rn(fma_rn(c.k3, r2, c.k2), r2, c.k)
-                        tr = fma_rn(mul_rn(c.q, kr), r2, c.q)
-                    if wp.static(tangential):
-                        uv2 = mul_rn(2.0 * u, v)
-                        tu = fma_rn(c.p1, uv2, mul_rn(c.p2, fma_rn(2.0 * u, u, r2)))
-                        tv = fma_rn(c.p1, fma_rn(2.0 * v, v, r2), mul_rn(c.p2, uv2))
-                        u = fma_rn(c.q, tu, fma_rn(tr, u, c.cx))
-                        v = fma_rn(c.q, tv, fma_rn(tr, v, c.cy))
-                    else:
-                        u = fma_rn(tr, u, c.cx)
-                        v = fma_rn(tr, v, c.cy)
-                if wp.static(guard):
-                    if no_image:
-                        u = wp.nan
-                        v = wp.nan
-                u = fold(u, ax.px, ax.ipx, ax.fwl)
-                v = fold(v, ax.py, ax.ipy, ax.fhl)
-                # unclamped fixed point serves the interior test (see fixed_unclamped)
-                fx = fixed_unclamped(u, ax.mx, ax.bx)
-                fy = fixed_unclamped(v, ax.my, ax.by)
-                x0 = fx >> wp.static(frac)
-                y0 = fy >> wp.static(frac)
-                if both_below(x0, ax.wl, y0, ax.hl):
-                    # all four taps inside: row pointers plus constant offsets, no border
-                    ex = fx & wp.static(mask)
-                    ey = fy & wp.static(mask)
-                    ix = wp.static(one) - ex
-                    iy = wp.static(one) - ey
-                    a0 = s_base + y0 * sp.sy + x0 * wp.static(nch)
-                    b0 = a0 + sp.sy
-                    w00 = ix * iy
-                    w10 = ex * iy
-                    w01 = ix * ey
-                    w11 = ex * ey
-                    if wp.static(words):
-                        wa = word_start(src, a0)
-                        ws = (a0 - wa) * 8
-                        wo2 = wp.where(ws == 24, 8, 4)
-                    if wp.static(nfr == 1):
-                        if wp.static(words):
-                            vals[p] = blend_words(src, wa, sp.sy, ws, wo2, w00, w10, w01, w11)
-                        else:
-                            vals[p] = blend_inner(src, a0, b0, w00, w10, w01, w11)
-                    else:
-                        # the same taps in each frame of the thread's group
+        if wp.static(quad):
+            qcount = int(1)
+            if wp.static(nfr > 1):
+                qcount = count
+            for qi in range(wp.static(strip // 4)):
+                if x < wo:
+                    # the quad's positions (the map's terms step one pixel along the row)
+                    pu = vec4f()
+                    pv = vec4f()
+                    x0s = vec4i()
+                    y0s = vec4i()
+                    exs = vec4i()
+                    eys = vec4i()
+                    qnu = nu
+                    qnv = nv
+                    qde = de
+                    qau = au
+                    qav = av
+                    inside = True
+                    for p in range(4):
+                        u, v = position(c, qnu, qnv, qde, qau, qav, qk, qk2, qk3, ax)
+                        pu[p] = u
+                        pv[p] = v
+                        fx = fixed_unclamped(u, ax.mx, ax.bx)
+                        fy = fixed_unclamped(v, ax.my, ax.by)
+                        x0s[p] = fx >> wp.static(frac)
+                        y0s[p] = fy >> wp.static(frac)
+                        exs[p] = fx & wp.static(mask)
+                        eys[p] = fy & wp.static(mask)
+                        inside = inside and both_below(x0s[p], ax.wl, y0s[p], ax.hl)
+                        qnu = qnu + c.bu[0]
+                        qnv = qnv + c.bv[0]
+                        qde = qde + c.g[0]
+                        if wp.static(alpha):
+                            qau = qau + c.au[0]
+                            qav = qav + c.av[0]
+                    r_lo = wp.min(wp.min(y0s[0], y0s[1]), wp.min(y0s[2], y0s[3]))
+                    r_hi = wp.max(wp.max(y0s[0], y0s[1]), wp.max(y0s[2], y0s[3]))
+                    off0 = s_base + r_lo * sp.sy + x0s[0]
+                    wa = word_start(src, off0)
+                    lead = off0 - wa - x0s[0]  # a pixel's first tap's place in the words: x0 + lead
+                    o_lo = wp.min(wp.min(x0s[0], x0s[1]), wp.min(x0s[2], x0s[3])) + lead
+                    o_hi = wp.max(wp.max(x0s[0], x0s[1]), wp.max(x0s[2], x0s[3])) + lead
+                    if inside and r_hi - r_lo <= 1 and o_lo >= 0 and o_hi <= 6 and x + 3 < wo:
+                        need_hi = o_hi >= 3
+                        sels = vec4i()
+                        wxs = vec4i()
+                        w0s = vec4i()
+                        w1s = vec4i()
+                        w2s = vec4i()
+                        for p in range(4):
+                            o = x0s[p] + lead
+                            sels[p] = o | ((o + 1) << 4)
+                            wxs[p] = (wp.static(one) - exs[p]) | (exs[p] << 16)
+                            up = (wp.static(one) - eys[p]) << wp.static(24 - shift)
+                            dn = eys[p] << wp.static(24 - shift)
+                            if y0s[p] == r_lo:
+                                w0s[p] = up
+                                w1s[p] = dn
+                                w2s[p] = 0
+                            else:
+                                w0s[p] = 0
+                                w1s[p] = up
+                                w2s[p] = dn
+                        # the quad's rows (a third one, clamped into the image, weighs 0 where unused)
+                        pa = address(src, wa)
+                        pb = pa + wp.uint64(sp.sy)
+                        pc = pa + wp.uint64(wp.min(r_lo + 2, ax.hl) - r_lo) * wp.uint64(sp.sy)
+                        po = address(dst, o_first)
+                        sn = wp.uint64(sp.sn)
+                        dsn = wp.uint64(dp.sn)
                         for f in range(wp.static(nfr)):
-                            if f < count:
-                                d = f * sp.sn
-                                if wp.static(words):
-                                    fvals[f] = blend_words(src, wa + d, sp.sy, ws, wo2, w00, w10, w01, w11)
-                                else:
-                                    fvals[f] = blend_inner(src, a0 + d, b0 + d, w00, w10, w01, w11)
-                else:
-                    fx = fixed_position(u, ax.fw, ax.mx, ax.bx)
-                    fy = fixed_position(v, ax.fh, ax.my, ax.by)
+                            if f < qcount:
+                                a_lo = load_word_at(pa, 0)
+                                a_hi = load_word_at_if(pa, 4, need_hi)
+                                b_lo = load_word_at(pb, 0)
+                                b_hi = load_word_at_if(pb, 4, need_hi)
+                                c_lo = load_word_at(pc, 0)
+                                c_hi = load_word_at_if(pc, 4, need_hi)
+                                sums = vec4i()
+                                for p in range(4):
+                                    sums[p] = mix3(row_dot(a_lo, a_hi, sels[p], wxs[p]),
+                                                   row_dot(b_lo, b_hi, sels[p], wxs[p]),
+                                                   row_dot(c_lo, c_hi, sels[p], wxs[p]), w0s[p], w1s[p], w2s[p])
+                                store_word_at(po, pack_top(sums[0], sums[1], sums[2], sums[3]))
+                                pa = pa + sn
+                                pb = pb + sn
+                                pc = pc + sn
+                                po = po + dsn
+                    else:
+                        # a quad at a border, across more rows or wider: pixel by pixel
+                        for p in range(4):
+                            if x + p < wo:
+                                fx = fixed_position(pu[p], ax.fw, ax.mx, ax.bx)
+                                fy = fixed_position(pv[p], ax.fh, ax.my, ax.by)
+                                x0 = fx >> wp.static(frac)
+                                y0 = fy >> wp.static(frac)
+                                wx0, wx1 = weights(fx & wp.static(mask), x0, w)
+                                wy0, wy1 = weights(fy & wp.static(mask), y0, h)
+                                rnd = wp.static(half)
+                                if wp.static(b_const):
+                                    rnd = rnd + fill * (wp.static(total) - (wx0 + wx1) * (wy0 + wy1))
+                                ra = s_base + wp.clamp(y0, 0, ax.hl) * sp.sy
+                                rb = s_base + wp.min(y0 + 1, ax.hl) * sp.sy
+                                xa = wp.clamp(x0, 0, ax.wl)
+                                xb = wp.min(x0 + 1, ax.wl)
+                                for f in range(wp.static(nfr)):
+                                    if f < qcount:
+                                        d = f * sp.sn
+                                        val = blend(src, ra + xa + d, ra + xb + d, rb + xa + d, rb + xb + d,
+                                                    wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1, rnd)
+                                        store_u8(dst, o_first + p + f * dp.sn, val[0])
+                x = x + wp.static(4 * LANES)
+                o_first = o_first + wp.static(4 * LANES)
+                nu = nu + wp.static(4.0) * step_nu
+                nv = nv + wp.static(4.0) * step_nv
+                de = de + wp.static(4.0) * step_de
+                if wp.static(alpha):
+                    au = au + wp.static(4.0) * step_au
+                    av = av + wp.static(4.0) * step_av
+        else:
+            # every pixel's loads first, then every store (no load waits behind a store)
+            vals = mat_sc()
+            for p in range(wp.static(strip)):
+                # (an end-of-row test even where the width is whole strips: without it this ran 11 %
+                # slower on an H100, bench/h100_run7_ab2.log)
+                if x < wo:
+                    u, v = position(c, nu, nv, de, au, av, qk, qk2, qk3, ax)
+                    # unclamped fixed point serves the interior test (see fixed_unclamped)
+                    fx = fixed_unclamped(u, ax.mx, ax.bx)
+                    fy = fixed_unclamped(v, ax.my, ax.by)
                     x0 = fx >> wp.static(frac)
                     y0 = fy >> wp.static(frac)
-                    wx0, wx1 = weights(fx & wp.static(mask), x0, w)
-                    wy0, wy1 = weights(fy & wp.static(mask), y0, h)
-                    rnd = wp.static(half)
-                    if wp.static(b_const):
-                        rnd = rnd + fill * (wp.static(total) - (wx0 + wx1) * (wy0 + wy1))
-                    ra = s_base + wp.clamp(y0, 0, ax.hl) * sp.sy
-                    rb = s_base + wp.min(y0 + 1, ax.hl) * sp.sy
-                    xa = wp.clamp(x0, 0, ax.wl) * wp.static(nch)
-                    xb = wp.min(x0 + 1, ax.wl) * wp.static(nch)
-                    if wp.static(nfr == 1):
-                        vals[p] = blend(src, ra + xa, ra + xb, rb + xa, rb + xb, wx0 * wy0, wx1 * wy0,
-                                        wx0 * wy1, wx1 * wy1, rnd)
-                    else:
-                        for f in range(wp.static(nfr)):
-                            if f < count:
-                                d = f * sp.sn
-                                fvals[f] = blend(src, ra + xa + d, ra + xb + d, rb + xa + d, rb + xb + d,
-                                                 wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1, rnd)
-                if wp.static(nfr > 1):
-                    # this pixel's frames stored at once (each frame's loads came first)
-                    o = o_first + p * wp.static(LANES * nch)
-                    if wp.static(wstore):
-                        if x - lane + wp.static(LANES - 1) < wo:  # the whole warp in the row
+                    if both_below(x0, ax.wl, y0, ax.hl):
+                        # all four taps inside: row pointers plus constant offsets, no border
+                        ex = fx & wp.static(mask)
+                        ey = fy & wp.static(mask)
+                        ix = wp.static(one) - ex
+                        iy = wp.static(one) - ey
+                        a0 = s_base + y0 * sp.sy + x0 * wp.static(nch)
+                        b0 = a0 + sp.sy
+                        w00 = ix * iy
+                        w10 = ex * iy
+                        w01 = ix * ey
+                        w11 = ex * ey
+                        if wp.static(words):
+                            wa = word_start(src, a0)
+                            ws = (a0 - wa) * 8
+                            wo2 = wp.where(ws == 24, 8, 4)
+                        if wp.static(nfr == 1):
+                            if wp.static(words):
+                                vals[p] = blend_words(src, wa, sp.sy, ws, wo2, w00, w10, w01, w11)
+                            else:
+                                vals[p] = blend_inner(src, a0, b0, w00, w10, w01, w11)
+                        else:
+                            # the same taps in each frame of the thread's group
                             for f in range(wp.static(nfr)):
                                 if f < count:
-                                    store_rgb_warp(dst, o - lane * 3 + f * dp.sn, lane, fvals[f, 0], fvals[f, 1],
-                                                   fvals[f, 2])
+                                    d = f * sp.sn
+                                    if wp.static(words):
+                                        fvals[f] = blend_words(src, wa + d, sp.sy, ws, wo2, w00, w10, w01, w11)
+                                    else:
+                                        fvals[f] = blend_inner(src, a0 + d, b0 + d, w00, w10, w01, w11)
+                    else:
+                        fx = fixed_position(u, ax.fw, ax.mx, ax.bx)
+                        fy = fixed_position(v, ax.fh, ax.my, ax.by)
+                        x0 = fx >> wp.static(frac)
+                        y0 = fy >> wp.static(frac)
+                        wx0, wx1 = weights(fx & wp.static(mask), x0, w)
+                        wy0, wy1 = weights(fy & wp.static(mask), y0, h)
+                        rnd = wp.static(half)
+                        if wp.static(b_const):
+                            rnd = rnd + fill * (wp.static(total) - (wx0 + wx1) * (wy0 + wy1))
+                        ra = s_base + wp.clamp(y0, 0, ax.hl) * sp.sy
+                        rb = s_base + wp.min(y0 + 1, ax.hl) * sp.sy
+                        xa = wp.clamp(x0, 0, ax.wl) * wp.static(nch)
+                        xb = wp.min(x0 + 1, ax.wl) * wp.static(nch)
+                        if wp.static(nfr == 1):
+                            vals[p] = blend(src, ra + xa, ra + xb, rb + xa, rb + xb, wx0 * wy0, wx1 * wy0,
+                                            wx0 * wy1, wx1 * wy1, rnd)
+                        else:
+                            for f in range(wp.static(nfr)):
+                                if f < count:
+                                    d = f * sp.sn
+                                    fvals[f] = blend(src, ra + xa + d, ra + xb + d, rb + xa + d, rb + xb + d,
+                                                     wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1, rnd)
+                    if wp.static(nfr > 1):
+                        # this pixel's frames stored at once (each frame's loads came first)
+                        o = o_first + p * wp.static(LANES * nch)
+                        if wp.static(wstore):
+                            if x - lane + wp.static(LANES - 1) < wo:  # the whole warp in the row
+                                for f in range(wp.static(nfr)):
+                                    if f < count:
+                                        store_rgb_warp(dst, o - lane * 3 + f * dp.sn, lane, fvals[f, 0], fvals[f, 1],
+                                                       fvals[f, 2])
+                            else:
+                                for f in range(wp.static(nfr)):
+                                    if f < count:
+                                        for ch in range(wp.static(nch)):
+                                            store_u8(dst, o + f * dp.sn + ch, fvals[f, ch])
                         else:
                             for f in range(wp.static(nfr)):
                                 if f < count:
                                     for ch in range(wp.static(nch)):
                                         store_u8(dst, o + f * dp.sn + ch, fvals[f, ch])
-                    else:
-                        for f in range(wp.static(nfr)):
-                            if f < count:
-                                for ch in range(wp.static(nch)):
-                                    store_u8(dst, o + f * dp.sn + ch, fvals[f, ch])
-            x = x + wp.static(LANES)
-            nu = nu + step_nu
-            nv = nv + step_nv
-            de = de + step_de
-            if wp.static(alpha):
-                au = au + step_au
-                av = av + step_av
-        if wp.static(nfr == 1):
-            x = x_first
-            for p in range(wp.static(strip)):
-                o = o_first + p * wp.static(LANES * nch)
-                if wp.static(wstore):
-                    if x - lane + wp.static(LANES - 1) < wo:  # the whole warp in the row
-                        store_rgb_warp(dst, o - lane * 3, lane, vals[p, 0], vals[p, 1], vals[p, 2])
+                x = x + wp.static(LANES)
+                nu = nu + step_nu
+                nv = nv + step_nv
+                de = de + step_de
+                if wp.static(alpha):
+                    au = au + step_au
+                    av = av + step_av
+            if wp.static(nfr == 1):
+                x = x_first
+                for p in range(wp.static(strip)):
+                    o = o_first + p * wp.static(LANES * nch)
+                    if wp.static(wstore):
+                        if x - lane + wp.static(LANES - 1) < wo:  # the whole warp in the row
+                            store_rgb_warp(dst, o - lane * 3, lane, vals[p, 0], vals[p, 1], vals[p, 2])
+                        elif x < wo:
+                            for ch in range(wp.static(nch)):
+                                store_u8(dst, o + ch, vals[p, ch])
                     elif x < wo:
                         for ch in range(wp.static(nch)):
                             store_u8(dst, o + ch, vals[p, ch])
-                elif x < wo:
-                    for ch in range(wp.static(nch)):
-                        store_u8(dst, o + ch, vals[p, ch])
-                x = x + wp.static(LANES)
-
+                    x = x + wp.static(LANES)
     return remap_strip

@@ -556,6 +556,125 @@ def test_strip_kernel_band_builds_give_the_same_bytes(channels, border, rng):
                          np.uint8)
 
 
+def poisoned_runs(corr, src, dst):
+    """``corr.launch(src, dst)`` into outputs poisoned with 0 and with 255: the two results, which
+    are equal where every pixel was written."""
+    got = []
+    for value in (0, 255):
+        dst.numpy()[...] = value  # a view of the CPU array
+        corr.launch(src, dst)
+        got.append(dst.numpy().copy())
+    return got
+
+
+@pytest.mark.parametrize("border", ["constant", "replicate", "reflect"])
+def test_strip_kernel_quad_build_keeps_the_accuracy(border, rng):
+    # one channel, 4 consecutive pixels a thread (the quad build): within one code value of the
+    # byte build and of the float64 reference, nearly always the byte build's value, every pixel
+    # written; widths of whole quads (132: a warp of 128 px and a quad of the next; 64), a height
+    # with a short band (23), 7 frames at 4 and 1 a thread, strips of 1 and 2 quads
+    for h, w in ((23, 132), (40, 64)):
+        frames = np.stack([smooth_image(rng, h, w, 1, np.uint8) for _ in range(7)])
+        cal = random_calibration(rng, "projective+k2", w, h)
+        src = warp.array(frames, dtype=warp.uint8, device="cpu")
+        base = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0)
+        base.configure(4, 4, quad=False)
+        ref = base(frames).astype(int)
+        for strip, fpt, band in ((4, 4, 1), (8, 1, 8), (4, 4, 8)):
+            corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0)
+            corr.configure(strip, fpt, band=band, quad=True)
+            assert corr.fast_quad and corr.fast is not base.fast
+            got = poisoned_runs(corr, src, corr.empty_output())
+            assert np.array_equal(got[0], got[1]), f"quad {strip} px {fpt} frames left pixels unwritten"
+            d = np.abs(got[0].astype(int) - ref)
+            assert d.max() <= 1 and np.mean(d == 0) > 0.99, (strip, fpt, d.max(), np.mean(d == 0))
+            for i in (0, 6):
+                assert_close(got[0][i], reference_correct(frames[i], cal.model, cal.params, border=border,
+                                                          fill=40.0), np.uint8)
+
+
+def test_strip_kernel_quad_build_equals_the_byte_build_where_positions_are_exact(rng):
+    # a translation by a quarter and a half pixel: every position is exact in float32, so the quad
+    # build's word path (each quad inside, on two rows) must give the byte build's bytes exactly,
+    # and both the float64 reference's within one code value
+    n, h, w = 5, 21, 68
+    frames = np.stack([smooth_image(rng, h, w, 1, np.uint8) for _ in range(n)])
+    cal = cc.Calibration("projective", MODELS["projective"].pack({"a3": 1.25, "b3": -0.5, "xc": w / 2, "yc": 10}),
+                         (w, h))
+    for border in ("constant", "replicate"):
+        outs = {}
+        for quad in (False, True):
+            corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=9.0)
+            corr.configure(4, 4, quad=quad)
+            assert corr.fast_quad == quad
+            outs[quad] = corr(frames)
+        np.testing.assert_array_equal(outs[True], outs[False])
+        assert_close(outs[True][2], reference_correct(frames[2], cal.model, cal.params, border=border, fill=9.0),
+                     np.uint8)
+
+
+def test_strip_kernel_quad_build_on_views_with_a_ragged_last_quad(rng):
+    # views whose rows are 130 px of a 136-px stride: the strides take the quad build, whose last
+    # quad of a row (2 px) goes pixel by pixel; the padding beyond the view stays untouched.
+    # Strides no multiples of 4 (a 131-px row) fall back to the byte build with the same values
+    n, h = 3, 19
+    full = np.stack([smooth_image(rng, h, 136, 1, np.uint8) for _ in range(n)])
+    cal = random_calibration(rng, "projective+k2", 130, h)
+    src = warp.array(full, dtype=warp.uint8, device="cpu")
+    src_view = warp.array(ptr=src.ptr, shape=(n, h, 130, 1), strides=src.strides, dtype=warp.uint8, device="cpu")
+    out = warp.empty((n, h, 136, 1), dtype=warp.uint8, device="cpu")
+    out_view = warp.array(ptr=out.ptr, shape=(n, h, 130, 1), strides=out.strides, dtype=warp.uint8, device="cpu")
+    corr = cc.Corrector(cal, (n, h, 130, 1), np.uint8, device="cpu")
+    corr.configure(4, 4, quad=True)
+    got = poisoned_runs(corr, src_view, out_view)
+    assert np.array_equal(got[0][..., :130, :], got[1][..., :130, :]), "pixels of the last quads left unwritten"
+    assert np.all(got[0][..., 130:, :] == 0) and np.all(got[1][..., 130:, :] == 255), "wrote beyond the view"
+    for i in range(n):
+        assert_close(got[0][i, :, :130], reference_correct(full[i, :, :130], cal.model, cal.params), np.uint8)
+    plain = cc.Corrector(cal, (n, h, 130, 1), np.uint8, device="cpu")
+    plain.configure(4, 4, quad=False)
+    d = np.abs(plain(np.ascontiguousarray(full[:, :, :130])).astype(int) - got[0][..., :130, :])
+    assert d.max() <= 1 and np.mean(d == 0) > 0.99
+    odd = np.stack([smooth_image(rng, h, 131, 1, np.uint8) for _ in range(n)])
+    cal_odd = random_calibration(rng, "projective+k2", 131, h)
+    a = cc.Corrector(cal_odd, odd.shape, np.uint8, device="cpu")
+    a.configure(4, 4, quad=True)
+    b = cc.Corrector(cal_odd, odd.shape, np.uint8, device="cpu")
+    b.configure(4, 4, quad=False)
+    np.testing.assert_array_equal(a(odd), b(odd))
+
+
+def test_quad_build_rejects_what_it_cannot_take(rng):
+    frames = np.zeros((1, 8, 16, 3), np.uint8)
+    cal = random_calibration(rng, "projective", 16, 8)
+    with pytest.raises(ValueError, match="quad applies to the uint8 bilinear strip kernel on 1 channel"):
+        cc.Corrector(cal, frames.shape, np.uint8, device="cpu").configure(4, 1, quad=True)
+    with pytest.raises(ValueError, match="strip 6"):
+        cc.Corrector(cal, (1, 8, 16, 1), np.uint8, device="cpu").configure(6, 1, quad=True)
+    with pytest.raises(ValueError, match="quad applies"):
+        cc.Corrector(cal, (1, 8, 16, 1), np.uint16, device="cpu").configure(4, 1, quad=True)
+    with pytest.raises(ValueError, match="the quad build is for 1 channel"):
+        kernels_module("strip_u8").get_kernel_strip(3, "constant", 11, quad=True)
+    with pytest.raises(ValueError, match="the quad build is for 1 channel"):
+        kernels_module("strip_u8").get_kernel_strip(1, "constant", 11, strip=2, quad=True)
+
+
+@pytest.mark.parametrize("layout", ["i420", "nv12"])
+def test_yuv420_quad_builds_keep_the_planes(layout, rng):
+    # the one-channel planes (I420: all three, NV12: luma) in the quad build: within one code
+    # value of the byte build's planes, nearly always equal
+    n, h, w = 5, 34, 40  # chroma planes of 17 x 20
+    frames = rng.integers(0, 256, (n, h * 3 // 2, w), dtype=np.uint8)
+    cal = random_calibration(rng, "projective+k2", w, h)
+    ref = cc.Yuv420Corrector(cal, n, h, w, layout, device="cpu", frames_per_thread=4)(frames).astype(int)
+    yc = cc.Yuv420Corrector(cal, n, h, w, layout, device="cpu", frames_per_thread=4)
+    for plane in (yc.luma, yc.chroma):
+        plane.configure(4, 4, quad=plane.quad_build_applies)
+    assert yc.luma.fast_quad and yc.chroma.fast_quad == (layout == "i420")
+    d = np.abs(yc(frames).astype(int) - ref)
+    assert d.max() <= 1 and np.mean(d == 0) > 0.99
+
+
 @pytest.mark.parametrize("layout", ["i420", "nv12"])
 def test_yuv420_band_builds_give_the_same_planes(layout, rng):
     n, h, w = 5, 34, 26  # chroma planes of 17 rows
