@@ -3,8 +3,9 @@
 Which build is fastest depends on the card (issue-bound or L1-bound, session 15), the frame size
 and the batch: pixels a thread (``strip``), frames a thread that share each map evaluation
 (``frames_per_thread``), output rows a band of the uint8 strip kernel (``band``) and, for RGB
-uint8, the aligned-word loads (``words``) and stores (``wstore``). For a given strip all of
-them write the same bytes (tests; on an H100 too, bench/RESULTS.md session 20); another strip
+uint8, the aligned-word loads (``words``) and stores (``wstore``), for one-channel uint8 the
+``quad`` build (4 consecutive pixels a thread). For a given strip all but the quad build write
+the same bytes (tests; on an H100 too, bench/RESULTS.md session 20); another strip
 evaluates the map incrementally at other pixels, within one code value of the float64 reference
 like every build. So :func:`tune_corrector` times each candidate on a batch of the
 Corrector's own shape on its device, keeps the fastest, and remembers the choice in a small JSON
@@ -28,7 +29,7 @@ import numpy as np
 __all__ = ["TuneResult", "cache_path", "candidates", "median_seconds", "tune_corrector"]
 
 #: the cache file's format; entries of another version are ignored
-CACHE_VERSION = 2  # 2: choices hold "band"
+CACHE_VERSION = 3  # 2: choices hold "band"; 3: and "quad"
 
 
 @dataclass
@@ -38,7 +39,7 @@ class TuneResult:
     Attributes:
         success: whether a candidate could be timed (else the Corrector keeps its build).
         message: one line: the choice and its gain over the defaults, or why none was made.
-        choice: the adopted ``{"strip", "frames_per_thread", "words", "wstore", "band"}``.
+        choice: the adopted ``{"strip", "frames_per_thread", "words", "wstore", "band", "quad"}``.
         default: the device's default choice (the first candidate).
         seconds: median seconds a launch of the whole batch, for each candidate timed
             (keyed by :func:`label`); empty where the choice came from the cache.
@@ -63,6 +64,7 @@ def label(choice: dict) -> str:
     """``"4 px, 8 frames, words, word stores, band 8"``: a candidate in words (no band: band 1)."""
     text = f"{choice['strip']} px, {choice['frames_per_thread']} frames"
     text += (", words" if choice.get("words") else "") + (", word stores" if choice.get("wstore") else "")
+    text += ", quad" if choice.get("quad") else ""
     return text + (f", band {choice['band']}" if choice.get("band", 1) != 1 else "")
 
 
@@ -78,26 +80,31 @@ def candidates(corr) -> list:
     """The builds worth timing for ``corr``, its device's defaults first: strips of half, one and
     two times the default (uint8 strip kernel only) at 1, 2, 4 and 8 frames a thread (those the
     batch has; 1 for per-frame rows), the words and word-store builds (each, and both) at the
-    default strip for RGB, each at the device's default band, and the default build at bands of
-    1, 2, 4, 8 and 16 rows (strip kernel only)."""
-    from .correct import BAND_DEFAULT, FRAMES_DEFAULT, STRIP_DEFAULT, WORDS_DEFAULT
+    default strip for RGB, the quad build at strips of 4 and 8 at 1 to 16 frames for one channel,
+    each at the device's default band, and the default build at bands of 1, 2, 4, 8 and 16 rows
+    (strip kernel only)."""
+    from .correct import BAND_DEFAULT, FRAMES_DEFAULT, QUAD_DEFAULT, STRIP_DEFAULT, WORDS_DEFAULT
 
     kind = "cuda" if corr.device.is_cuda else "cpu"
     n = corr.input_shape[0]
     frames = [1] if corr.per_frame else [f for f in (1, 2, 4, 8) if f <= n] or [1]
     rgb = corr.word_builds_apply
     default = {"strip": STRIP_DEFAULT[kind], "frames_per_thread": FRAMES_DEFAULT[kind],
-               "words": WORDS_DEFAULT[kind] and rgb, "wstore": False, "band": BAND_DEFAULT[kind]}
+               "words": WORDS_DEFAULT[kind] and rgb, "wstore": False, "band": BAND_DEFAULT[kind],
+               "quad": bool(QUAD_DEFAULT[kind] and corr.quad_build_applies and STRIP_DEFAULT[kind] % 4 == 0)}
     out = [default]
     strips = [default["strip"]]
     if corr.fast_frac is not None:
         strips = [max(1, default["strip"] // 2), default["strip"], 2 * default["strip"]]
     for s in strips:
         for f in frames:
-            out.append(dict(default, strip=s, frames_per_thread=f, words=False))
+            out.append(dict(default, strip=s, frames_per_thread=f, words=False, quad=False))
     if rgb:
         out += [dict(default, frames_per_thread=f, words=wl, wstore=ws)
                 for wl, ws in ((True, False), (False, True), (True, True)) for f in frames]
+    if corr.quad_build_applies:
+        more = [16] if n >= 16 and not corr.per_frame else []
+        out += [dict(default, strip=s, frames_per_thread=f, quad=True) for s in (4, 8) for f in frames + more]
     if corr.fast_frac is not None:
         out += [dict(default, band=b) for b in (1, 2, 4, 8, 16)]
     return _effective(corr, out)
@@ -106,15 +113,17 @@ def candidates(corr) -> list:
 def _effective(corr, choices) -> list:
     """The choices as the Corrector would build them (frames a thread at most the batch, 1 for
     per-frame rows; a missing band the device's default, band 1 where the strip kernel does not
-    apply), each once, in their order."""
-    from .correct import BAND_DEFAULT
+    apply; a missing quad the device's default where it applies), each once, in their order."""
+    from .correct import BAND_DEFAULT, QUAD_DEFAULT
 
     n = corr.input_shape[0]
-    band = BAND_DEFAULT["cuda" if corr.device.is_cuda else "cpu"]
+    kind = "cuda" if corr.device.is_cuda else "cpu"
+    band = BAND_DEFAULT[kind]
     unique = []
     for c in choices:
+        quad = c.get("quad", QUAD_DEFAULT[kind] and corr.quad_build_applies and int(c["strip"]) % 4 == 0)
         c = dict(c, frames_per_thread=1 if corr.per_frame else min(int(c["frames_per_thread"]), n),
-                 band=int(c.get("band", band)) if corr.fast_frac is not None else 1)
+                 band=int(c.get("band", band)) if corr.fast_frac is not None else 1, quad=bool(quad))
         if c not in unique:
             unique.append(c)
     return unique
@@ -197,7 +206,7 @@ def tune_corrector(corr, frames=None, reps: int = 10, choices=None, cache: bool 
             does not depend on the values).
         reps: timed launches a candidate (median), at least 1.
         choices: the candidates (dicts of ``strip``, ``frames_per_thread``, ``words``, ``wstore`` and,
-            optionally, ``band``); None: :func:`candidates`.
+            optionally, ``band`` and ``quad``); None: :func:`candidates`.
         cache: True for :func:`cache_path`, a path, or False: no cache read or written.
     """
     import warp as wp
@@ -210,9 +219,9 @@ def tune_corrector(corr, frames=None, reps: int = 10, choices=None, cache: bool 
             raise ValueError("choices must hold at least one candidate, got none")
         for c in choices:
             keys = {"strip", "frames_per_thread", "words", "wstore"}
-            if not isinstance(c, dict) or not keys <= set(c) <= keys | {"band"}:
+            if not isinstance(c, dict) or not keys <= set(c) <= keys | {"band", "quad"}:
                 raise ValueError("a choice must be a dict of strip, frames_per_thread, words, wstore and "
-                                 f"optionally band, got {c!r}")
+                                 f"optionally band and quad, got {c!r}")
             for name in ("frames_per_thread", "band"):
                 if name in c and (isinstance(c[name], bool) or not isinstance(c[name], (int, np.integer))):
                     raise ValueError(f"a choice's {name} must be an integer, got {c!r}")
@@ -231,7 +240,7 @@ def tune_corrector(corr, frames=None, reps: int = 10, choices=None, cache: bool 
     dst = corr.empty_output()
     before = {"strip": corr.strip, "frames_per_thread": corr.frames_per_thread,
               "words": corr.fast_words, "wstore": corr.fast_wstore,
-              "band": corr.band}
+              "band": corr.band, "quad": corr.fast_quad}
     seconds, failed = {}, {}
     for c in allowed:
         try:

@@ -31,8 +31,9 @@ def test_tune_keeps_the_fastest_and_the_bytes(rng, tmp_path):
     assert all(t > 0 for t in res.seconds.values())
     # frames a thread as built: at most the batch's 4
     assert set(res.seconds) == {"16 px, 4 frames", "16 px, 1 frames"}
-    assert res.default == TWO[0] | {"frames_per_thread": 4, "band": 1}
-    best = min(({"strip": 16, "frames_per_thread": f, "words": False, "wstore": False, "band": 1} for f in (4, 1)),
+    assert res.default == TWO[0] | {"frames_per_thread": 4, "band": 1, "quad": False}
+    best = min(({"strip": 16, "frames_per_thread": f, "words": False, "wstore": False, "band": 1, "quad": False}
+                for f in (4, 1)),
                key=lambda c: res.seconds[tune.label(c)])
     assert res.choice == best
     assert (corr.strip, corr.frames_per_thread, corr.fast_words) == (best["strip"], best["frames_per_thread"], False)
@@ -113,7 +114,7 @@ def test_candidates_cover_strip_frames_and_words():
     rgb = cc.Corrector(cal, (8, 20, 40, 3), np.uint8, device="cpu")
     cands = tune.candidates(rgb)
     # the CPU defaults first
-    assert cands[0] == {"strip": 16, "frames_per_thread": 8, "words": False, "wstore": False, "band": 1}
+    assert cands[0] == {"strip": 16, "frames_per_thread": 8, "words": False, "wstore": False, "band": 1, "quad": False}
     # the default is one of the 12 strip x frames builds, and one of the 5 bands
     assert len(cands) == 1 + 12 + 12 + 5 - 2
     assert {(c["strip"], c["frames_per_thread"]) for c in cands if not c["words"]} == {
@@ -129,6 +130,13 @@ def test_candidates_cover_strip_frames_and_words():
     grey = cc.Corrector(cal, (3, 20, 40, 1), np.uint8, device="cpu")  # no words; frames up to the batch
     assert not any(c["words"] or c["wstore"] for c in tune.candidates(grey))
     assert {c["frames_per_thread"] for c in tune.candidates(grey)} == {1, 2, 3}  # the default 8 is 3 here
+    # one channel: the quad build at strips of 4 and 8 and each frame count (16 for 16 frames)
+    assert not any(c["quad"] for c in cands)
+    assert sorted((c["strip"], c["frames_per_thread"]) for c in tune.candidates(grey) if c["quad"]) == [
+        (s, f) for s in (4, 8) for f in (1, 2)]
+    grey16 = cc.Corrector(cal, (16, 20, 40, 1), np.uint8, device="cpu")
+    assert sorted((c["strip"], c["frames_per_thread"]) for c in tune.candidates(grey16) if c["quad"]) == [
+        (s, f) for s in (4, 8) for f in (1, 2, 4, 8, 16)]
     per_frame = cc.Corrector([cal] * 3, (3, 20, 40, 3), np.uint8, device="cpu")
     assert {c["frames_per_thread"] for c in tune.candidates(per_frame)} == {1}
     floats = cc.Corrector(cal, (8, 20, 40, 3), np.float32, device="cpu")
@@ -146,7 +154,7 @@ def test_tune_and_configure_refuse_bad_arguments(rng):
         corr.tune(choices=[], cache=False)
     for bad in ({"strip": 4}, TWO[0] | {"rows": 2}):
         with pytest.raises(ValueError, match="a choice must be a dict of strip, frames_per_thread, words, wstore and "
-                                             "optionally band, got"):
+                                             "optionally band and quad, got"):
             corr.tune(choices=[bad], cache=False)
     for name, value in (("frames_per_thread", 2.0), ("band", True), ("band", "8")):
         with pytest.raises(ValueError, match=f"a choice's {name} must be an integer, got"):
@@ -190,11 +198,11 @@ def test_tune_times_the_bands_and_a_choice_without_band_takes_the_default(rng):
     corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu")
     ref = corr(frames)
     res = corr.tune(reps=1, cache=False, choices=[TWO[1] | {"band": 4}, TWO[1] | {"band": 3}])
-    assert res.success and res.choice == TWO[1] | {"band": 4} and corr.band == 4
+    assert res.success and res.choice == TWO[1] | {"band": 4, "quad": False} and corr.band == 4
     assert list(res.failed) == ["16 px, 1 frames, band 3"] and "power of two" in res.failed["16 px, 1 frames, band 3"]
     np.testing.assert_array_equal(corr(frames), ref)
     res = corr.tune(reps=1, cache=False, choices=[TWO[1]])
-    assert res.choice == TWO[1] | {"band": 1} and corr.band == 1
+    assert res.choice == TWO[1] | {"band": 1, "quad": False} and corr.band == 1
     assert tune.label(TWO[1] | {"band": 8}) == "16 px, 1 frames, band 8" and tune.label(TWO[1]) == "16 px, 1 frames"
 
 
@@ -215,3 +223,23 @@ def test_median_seconds_times_calls_back_to_back_and_checks_its_counts():
                          ("calls", {"reps": 1, "calls": 1.5})):
         with pytest.raises(ValueError, match=f"{name} must be an integer of at least"):
             tune.median_seconds(fn, warp.get_device("cpu"), **kwargs)
+
+
+def test_tune_times_the_quad_build_where_it_applies(rng):
+    # a one-channel job: a quad choice is configured so and keeps the values within one code
+    # value; a quad choice it cannot take (a strip of 6) fails and is recorded; on RGB a quad
+    # choice fails the same way
+    frames = np.stack([smooth_image(rng, 19, 44, 1, np.uint8) for _ in range(4)])
+    cal = random_calibration(rng, "projective+k2", 44, 19)
+    corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu")
+    ref = corr(frames).astype(int)
+    quad = {"strip": 4, "frames_per_thread": 4, "words": False, "wstore": False, "quad": True}
+    res = corr.tune(reps=1, cache=False, choices=[quad, quad | {"strip": 6}])
+    assert res.success and res.choice == quad | {"band": 1} and corr.fast_quad and corr.strip == 4
+    assert list(res.failed) == ["6 px, 4 frames, quad"] and "quad applies" in res.failed["6 px, 4 frames, quad"]
+    assert tune.label(quad) == "4 px, 4 frames, quad"
+    d = np.abs(corr(frames).astype(int) - ref)
+    assert d.max() <= 1 and np.mean(d == 0) > 0.99
+    rgb, rcal = rgb_job(rng, n=2)
+    bad = cc.Corrector(rcal, rgb.shape, np.uint8, device="cpu").tune(reps=1, cache=False, choices=[quad])
+    assert not bad.success and "quad applies" in bad.failed["4 px, 2 frames, quad"]  # frames: at most the batch
