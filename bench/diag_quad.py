@@ -1,7 +1,7 @@
 """The strip kernel's ``quad`` build (one channel: 4 consecutive pixels a thread, a quad's input
 rows read as aligned words once for its four pixels, one word stored a frame) against the byte
 build on a 4K luma plane and on whole 4K YUV 4:2:0 batches, beside a device copy of the same
-bytes; every row's output compared with the byte build's (session 21).
+bytes, and on 4K RGBA; every row's output compared with the byte build's (session 21).
 
     python bench/diag_quad.py [--reps 20] [--calls 10] [--n 16]
 """
@@ -63,6 +63,22 @@ for strip, frames, band, quad in ((4, 4, 8, False), (4, 8, 8, False), (4, 4, 8, 
         ref = out.astype(np.int16)
     else:
         compare("bytes", out, ref)
+# -- 4K RGBA (the quad build: one pixel a unit) ------------------------------------------------
+ashape = (8, h, w, 4)
+asrc = wp.array(rng.integers(0, 256, ashape, dtype=np.uint8), device=dev)
+adst = wp.empty(ashape, dtype=wp.uint8, device=dev)
+acopy = row(f"device copy, 8x {w}x{h} RGBA u8", 8, timed(lambda: wp.copy(adst, asrc)), 2 * asrc.size)
+aref = None
+for frames, quad in ((4, False), (4, True), (8, True)):
+    corr = cc.Corrector(cal, ashape, np.uint8, device=dev)
+    corr.configure(4, frames, quad=quad)
+    row(f"RGBA 4 px, {frames} frames{', quad' if quad else ''}", 8, timed(lambda: corr.launch(asrc, adst)),
+        2 * asrc.size, acopy)
+    out = adst.numpy()
+    if aref is None:
+        aref = out.astype(np.int16)
+    else:
+        compare("bytes", out, aref)
 # -- whole YUV 4:2:0 batches ------------------------------------------------------------------
 for layout in ("i420", "nv12"):
     yshape = (n, h * 3 // 2, w)

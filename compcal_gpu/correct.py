@@ -46,9 +46,10 @@ WORDS_DEFAULT = {"cuda": True, "cpu": False}
 #: (H100, session 20, 10 launches a sample: 4K RGB 39,047 -> 40,274 frames/s, YUV 4:2:0
 #: 54,036 -> 57,339; L2 throughput 83 -> 77 %); 1 on the CPU device, one thread at a time
 BAND_DEFAULT = {"cuda": 8, "cpu": 1}
-#: Whether one-channel uint8 planes (grey images, the planes of I420 video) take the strip
-#: kernel's ``quad`` build (4 consecutive pixels a thread, a quad's input rows read as aligned
-#: words once for its four pixels, the output stored as one word); strips of whole quads only
+#: Whether uint8 planes of 1, 2 or 4 channels (grey images, the planes of I420 and NV12 video,
+#: RGBA) take the strip kernel's ``quad`` build (4 consecutive output bytes a thread, their input
+#: rows read as aligned words once for them, the output stored as one word); strips of whole
+#: 4-byte units only
 QUAD_DEFAULT = {"cuda": False, "cpu": False}
 #: Buffer pairs whose recorded launches a Corrector keeps (:meth:`Corrector.launch`).
 LAUNCH_CACHE = 16
@@ -254,8 +255,8 @@ class Corrector:
         words; None: :data:`WORDS_DEFAULT` where it applies) and the ``wstore`` build (a warp's
         pixels stored as aligned 32-bit words); a launch whose strides (or output pointer) are no
         multiples of 4 takes the byte loads (stores), and ``band`` output rows a band of the strip
-        kernel (a power of two; None: :data:`BAND_DEFAULT`), and for one channel the ``quad`` build
-        (None: :data:`QUAD_DEFAULT` where the strip is whole quads; strides or an output pointer no
+        kernel (a power of two; None: :data:`BAND_DEFAULT`), and for 1, 2 or 4 channels the ``quad``
+        build (None: :data:`QUAD_DEFAULT` where the strip is whole 4-byte units; strides or an output pointer no
         multiples of 4 take the plain build). What :meth:`tune` sets; the output bytes are the same
         for every choice but the strip and the quad build (which evaluate the map incrementally at
         other pixels: within one code value)."""
@@ -268,7 +269,7 @@ class Corrector:
         band = BAND_DEFAULT[kind] if band is None else band
         if quad is None:
             quad = QUAD_DEFAULT[kind] and self.quad_build_applies and isinstance(strip, (int, np.integer)) \
-                and strip % 4 == 0
+                and strip % (4 // self.input_shape[3]) == 0
         for name, value in (("strip", strip), ("frames_per_thread", frames), ("band", band)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be an integer of at least 1, got {value!r}")
@@ -277,9 +278,9 @@ class Corrector:
         for name, value in (("words", words), ("wstore", wstore)):
             if value and not self.word_builds_apply:
                 raise ValueError(f"{name} applies to the uint8 bilinear strip kernel on 3 channels only")
-        if quad and not (self.quad_build_applies and strip % 4 == 0):
-            raise ValueError(f"quad applies to the uint8 bilinear strip kernel on 1 channel with a strip of "
-                             f"whole quads only, got {self.input_shape[3]} channels, strip {strip!r}")
+        if quad and not (self.quad_build_applies and strip % (4 // self.input_shape[3]) == 0):
+            raise ValueError(f"quad applies to the uint8 bilinear strip kernel on 1, 2 or 4 channels with a strip "
+                             f"of whole 4-byte units only, got {self.input_shape[3]} channels, strip {strip!r}")
         self.strip, self.frames_per_thread, self.band = int(strip), int(frames), int(band)
         n, ch = self.input_shape[0], self.input_shape[3]
         # frames a thread of either kernel: never more than the batch has, 1 for per-frame rows
@@ -291,8 +292,8 @@ class Corrector:
 
     @property
     def quad_build_applies(self) -> bool:
-        """Whether the ``quad`` build applies: the uint8 strip kernel on one channel."""
-        return self.fast_frac is not None and self.input_shape[3] == 1
+        """Whether the ``quad`` build applies: the uint8 strip kernel on 1, 2 or 4 channels."""
+        return self.fast_frac is not None and self.input_shape[3] in (1, 2, 4)
 
     @property
     def word_builds_apply(self) -> bool:

@@ -448,9 +448,10 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         raise ValueError(f"the words build is for 3 channels, got {channels!r}")
     if wstore and int(channels) != 3:
         raise ValueError(f"the wstore build is for 3 channels, got {channels!r}")
-    if quad and (int(channels) != 1 or int(strip) % 4 or words or wstore):
-        raise ValueError(f"the quad build is for 1 channel, strips of whole quads and no word builds, got "
-                         f"channels={channels!r}, strip={strip!r}")
+    qp = 4 // int(channels) if int(channels) in (1, 2, 4) else 0  # pixels a unit of the quad build
+    if quad and (not qp or int(strip) % qp or words or wstore):
+        raise ValueError(f"the quad build is for 1, 2 or 4 channels, strips of whole 4-byte units and no word "
+                         f"builds, got channels={channels!r}, strip={strip!r}")
     band = int(band)
     if band < 1 or band & (band - 1):
         raise ValueError(f"band must be a power of two, got {band!r}")
@@ -493,7 +494,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
 
     vec_c = wp.types.vector(length=nch, dtype=wp.int32)
     vec4i = wp.types.vector(length=4, dtype=wp.int32)
-    vec4f = wp.types.vector(length=4, dtype=wp.float32)
+    vec_pi = wp.types.vector(length=max(qp, 1), dtype=wp.int32)
+    vec_pf = wp.types.vector(length=max(qp, 1), dtype=wp.float32)
     mat_sc = wp.types.matrix(shape=(int(strip), nch), dtype=wp.int32)
     mat_fc = wp.types.matrix(shape=(nfr, nch), dtype=wp.int32)
 
@@ -616,7 +618,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
             yo = rb + rr + row0
             x = col * wp.static(LANES * strip) + lane
         if wp.static(quad):
-            x = x + 3 * lane  # the lane's 4 consecutive pixels
+            x = x + wp.static(qp - 1) * lane  # the lane's qp consecutive pixels (4 bytes)
         h = sp.h
         w = sp.w
         c = co
@@ -668,22 +670,22 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
             qcount = int(1)
             if wp.static(nfr > 1):
                 qcount = count
-            for qi in range(wp.static(strip // 4)):
+            for qi in range(wp.static(strip // qp)):
                 if x < wo:
-                    # the quad's positions (the map's terms step one pixel along the row)
-                    pu = vec4f()
-                    pv = vec4f()
-                    x0s = vec4i()
-                    y0s = vec4i()
-                    exs = vec4i()
-                    eys = vec4i()
+                    # the unit's positions (the map's terms step one pixel along the row)
+                    pu = vec_pf()
+                    pv = vec_pf()
+                    x0s = vec_pi()
+                    y0s = vec_pi()
+                    exs = vec_pi()
+                    eys = vec_pi()
                     qnu = nu
                     qnv = nv
                     qde = de
                     qau = au
                     qav = av
                     inside = True
-                    for p in range(4):
+                    for p in range(wp.static(qp)):
                         u, v = position(c, qnu, qnv, qde, qau, qav, qk, qk2, qk3, ax)
                         pu[p] = u
                         pv[p] = v
@@ -700,23 +702,32 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                         if wp.static(alpha):
                             qau = qau + c.au[0]
                             qav = qav + c.av[0]
-                    r_lo = wp.min(wp.min(y0s[0], y0s[1]), wp.min(y0s[2], y0s[3]))
-                    r_hi = wp.max(wp.max(y0s[0], y0s[1]), wp.max(y0s[2], y0s[3]))
-                    off0 = s_base + r_lo * sp.sy + x0s[0]
+                    r_lo = y0s[0]
+                    r_hi = y0s[0]
+                    x_lo = x0s[0]
+                    x_hi = x0s[0]
+                    for p in range(1, wp.static(qp)):
+                        r_lo = wp.min(r_lo, y0s[p])
+                        r_hi = wp.max(r_hi, y0s[p])
+                        x_lo = wp.min(x_lo, x0s[p])
+                        x_hi = wp.max(x_hi, x0s[p])
+                    off0 = s_base + r_lo * sp.sy + x0s[0] * wp.static(nch)
                     wa = word_start(src, off0)
-                    lead = off0 - wa - x0s[0]  # a pixel's first tap's place in the words: x0 + lead
-                    o_lo = wp.min(wp.min(x0s[0], x0s[1]), wp.min(x0s[2], x0s[3])) + lead
-                    o_hi = wp.max(wp.max(x0s[0], x0s[1]), wp.max(x0s[2], x0s[3])) + lead
-                    if inside and r_hi - r_lo <= 1 and o_lo >= 0 and o_hi <= 6 and x + 3 < wo:
-                        need_hi = o_hi >= 3
+                    lead = off0 - wa - x0s[0] * wp.static(nch)  # a pixel's first tap's byte: nch x0 + lead
+                    o_lo = x_lo * wp.static(nch) + lead
+                    o_hi = x_hi * wp.static(nch) + lead
+                    if (inside and r_hi - r_lo <= 1 and o_lo >= 0 and o_hi <= wp.static(8 - 2 * nch)
+                            and x + wp.static(qp - 1) < wo):
+                        need_hi = o_hi >= wp.static(5 - 2 * nch)
                         sels = vec4i()
-                        wxs = vec4i()
-                        w0s = vec4i()
-                        w1s = vec4i()
-                        w2s = vec4i()
-                        for p in range(4):
-                            o = x0s[p] + lead
-                            sels[p] = o | ((o + 1) << 4)
+                        wxs = vec_pi()
+                        w0s = vec_pi()
+                        w1s = vec_pi()
+                        w2s = vec_pi()
+                        for p in range(wp.static(qp)):
+                            o = x0s[p] * wp.static(nch) + lead
+                            for ch in range(wp.static(nch)):
+                                sels[p * wp.static(nch) + ch] = (o + ch) | ((o + ch + wp.static(nch)) << 4)
                             wxs[p] = (wp.static(one) - exs[p]) | (exs[p] << 16)
                             up = (wp.static(one) - eys[p]) << wp.static(24 - shift)
                             dn = eys[p] << wp.static(24 - shift)
@@ -728,7 +739,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                                 w0s[p] = 0
                                 w1s[p] = up
                                 w2s[p] = dn
-                        # the quad's rows (a third one, clamped into the image, weighs 0 where unused)
+                        # the unit's rows (a third one, clamped into the image, weighs 0 where unused)
                         pa = address(src, wa)
                         pb = pa + wp.uint64(sp.sy)
                         pc = pa + wp.uint64(wp.min(r_lo + 2, ax.hl) - r_lo) * wp.uint64(sp.sy)
@@ -744,18 +755,19 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                                 c_lo = load_word_at(pc, 0)
                                 c_hi = load_word_at_if(pc, 4, need_hi)
                                 sums = vec4i()
-                                for p in range(4):
-                                    sums[p] = mix3(row_dot(a_lo, a_hi, sels[p], wxs[p]),
-                                                   row_dot(b_lo, b_hi, sels[p], wxs[p]),
-                                                   row_dot(c_lo, c_hi, sels[p], wxs[p]), w0s[p], w1s[p], w2s[p])
+                                for k in range(4):
+                                    p = k // wp.static(nch)
+                                    sums[k] = mix3(row_dot(a_lo, a_hi, sels[k], wxs[p]),
+                                                   row_dot(b_lo, b_hi, sels[k], wxs[p]),
+                                                   row_dot(c_lo, c_hi, sels[k], wxs[p]), w0s[p], w1s[p], w2s[p])
                                 store_word_at(po, pack_top(sums[0], sums[1], sums[2], sums[3]))
                                 pa = pa + sn
                                 pb = pb + sn
                                 pc = pc + sn
                                 po = po + dsn
                     else:
-                        # a quad at a border, across more rows or wider: pixel by pixel
-                        for p in range(4):
+                        # a unit at a border, across more rows or wider: pixel by pixel
+                        for p in range(wp.static(qp)):
                             if x + p < wo:
                                 fx = fixed_position(pu[p], ax.fw, ax.mx, ax.bx)
                                 fy = fixed_position(pv[p], ax.fh, ax.my, ax.by)
@@ -768,22 +780,23 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                                     rnd = rnd + fill * (wp.static(total) - (wx0 + wx1) * (wy0 + wy1))
                                 ra = s_base + wp.clamp(y0, 0, ax.hl) * sp.sy
                                 rb = s_base + wp.min(y0 + 1, ax.hl) * sp.sy
-                                xa = wp.clamp(x0, 0, ax.wl)
-                                xb = wp.min(x0 + 1, ax.wl)
+                                xa = wp.clamp(x0, 0, ax.wl) * wp.static(nch)
+                                xb = wp.min(x0 + 1, ax.wl) * wp.static(nch)
                                 for f in range(wp.static(nfr)):
                                     if f < qcount:
                                         d = f * sp.sn
                                         val = blend(src, ra + xa + d, ra + xb + d, rb + xa + d, rb + xb + d,
                                                     wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1, rnd)
-                                        store_u8(dst, o_first + p + f * dp.sn, val[0])
-                x = x + wp.static(4 * LANES)
+                                        for ch in range(wp.static(nch)):
+                                            store_u8(dst, o_first + p * wp.static(nch) + ch + f * dp.sn, val[ch])
+                x = x + wp.static(qp * LANES)
                 o_first = o_first + wp.static(4 * LANES)
-                nu = nu + wp.static(4.0) * step_nu
-                nv = nv + wp.static(4.0) * step_nv
-                de = de + wp.static(4.0) * step_de
+                nu = nu + wp.static(float(qp)) * step_nu
+                nv = nv + wp.static(float(qp)) * step_nv
+                de = de + wp.static(float(qp)) * step_de
                 if wp.static(alpha):
-                    au = au + wp.static(4.0) * step_au
-                    av = av + wp.static(4.0) * step_av
+                    au = au + wp.static(float(qp)) * step_au
+                    av = av + wp.static(float(qp)) * step_av
         else:
             # every pixel's loads first, then every store (no load waits behind a store)
             vals = mat_sc()

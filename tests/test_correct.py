@@ -567,14 +567,15 @@ def poisoned_runs(corr, src, dst):
     return got
 
 
-@pytest.mark.parametrize("border", ["constant", "replicate", "reflect"])
-def test_strip_kernel_quad_build_keeps_the_accuracy(border, rng):
-    # one channel, 4 consecutive pixels a thread (the quad build): within one code value of the
-    # byte build and of the float64 reference, nearly always the byte build's value, every pixel
-    # written; widths of whole quads (132: a warp of 128 px and a quad of the next; 64), a height
-    # with a short band (23), 7 frames at 4 and 1 a thread, strips of 1 and 2 quads
+@pytest.mark.parametrize("channels, border", [(1, "constant"), (1, "replicate"), (1, "reflect"), (2, "constant"),
+                                               (4, "replicate")])
+def test_strip_kernel_quad_build_keeps_the_accuracy(channels, border, rng):
+    # 4 consecutive output bytes a thread (the quad build: 4, 2 or 1 pixels): within one code
+    # value of the byte build and of the float64 reference, nearly always the byte build's
+    # value, every pixel written; widths of whole units (132: a warp of 128 bytes and more; 64),
+    # a height with a short band (23), 7 frames at 4 and 1 a thread, strips of 1 and 2 quads
     for h, w in ((23, 132), (40, 64)):
-        frames = np.stack([smooth_image(rng, h, w, 1, np.uint8) for _ in range(7)])
+        frames = np.stack([smooth_image(rng, h, w, channels, np.uint8) for _ in range(7)])
         cal = random_calibration(rng, "projective+k2", w, h)
         src = warp.array(frames, dtype=warp.uint8, device="cpu")
         base = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0)
@@ -593,12 +594,13 @@ def test_strip_kernel_quad_build_keeps_the_accuracy(border, rng):
                                                           fill=40.0), np.uint8)
 
 
-def test_strip_kernel_quad_build_equals_the_byte_build_where_positions_are_exact(rng):
+@pytest.mark.parametrize("channels", [1, 2, 4])
+def test_strip_kernel_quad_build_equals_the_byte_build_where_positions_are_exact(channels, rng):
     # a translation by a quarter and a half pixel: every position is exact in float32, so the quad
-    # build's word path (each quad inside, on two rows) must give the byte build's bytes exactly,
+    # build's word path (each unit inside, on two rows) must give the byte build's bytes exactly,
     # and both the float64 reference's within one code value
     n, h, w = 5, 21, 68
-    frames = np.stack([smooth_image(rng, h, w, 1, np.uint8) for _ in range(n)])
+    frames = np.stack([smooth_image(rng, h, w, channels, np.uint8) for _ in range(n)])
     cal = cc.Calibration("projective", MODELS["projective"].pack({"a3": 1.25, "b3": -0.5, "xc": w / 2, "yc": 10}),
                          (w, h))
     for border in ("constant", "replicate"):
@@ -647,22 +649,24 @@ def test_strip_kernel_quad_build_on_views_with_a_ragged_last_quad(rng):
 def test_quad_build_rejects_what_it_cannot_take(rng):
     frames = np.zeros((1, 8, 16, 3), np.uint8)
     cal = random_calibration(rng, "projective", 16, 8)
-    with pytest.raises(ValueError, match="quad applies to the uint8 bilinear strip kernel on 1 channel"):
+    with pytest.raises(ValueError, match="quad applies to the uint8 bilinear strip kernel on 1, 2 or 4 channels"):
         cc.Corrector(cal, frames.shape, np.uint8, device="cpu").configure(4, 1, quad=True)
     with pytest.raises(ValueError, match="strip 6"):
         cc.Corrector(cal, (1, 8, 16, 1), np.uint8, device="cpu").configure(6, 1, quad=True)
+    with pytest.raises(ValueError, match="2 channels, strip 3"):
+        cc.Corrector(cal, (1, 8, 16, 2), np.uint8, device="cpu").configure(3, 1, quad=True)
     with pytest.raises(ValueError, match="quad applies"):
         cc.Corrector(cal, (1, 8, 16, 1), np.uint16, device="cpu").configure(4, 1, quad=True)
-    with pytest.raises(ValueError, match="the quad build is for 1 channel"):
+    with pytest.raises(ValueError, match="the quad build is for 1, 2 or 4 channels"):
         kernels_module("strip_u8").get_kernel_strip(3, "constant", 11, quad=True)
-    with pytest.raises(ValueError, match="the quad build is for 1 channel"):
+    with pytest.raises(ValueError, match="the quad build is for 1, 2 or 4 channels"):
         kernels_module("strip_u8").get_kernel_strip(1, "constant", 11, strip=2, quad=True)
 
 
 @pytest.mark.parametrize("layout", ["i420", "nv12"])
 def test_yuv420_quad_builds_keep_the_planes(layout, rng):
-    # the one-channel planes (I420: all three, NV12: luma) in the quad build: within one code
-    # value of the byte build's planes, nearly always equal
+    # every plane (one channel; NV12's chroma two) in the quad build: within one code value of the
+    # byte build's planes, nearly always equal
     n, h, w = 5, 34, 40  # chroma planes of 17 x 20
     frames = rng.integers(0, 256, (n, h * 3 // 2, w), dtype=np.uint8)
     cal = random_calibration(rng, "projective+k2", w, h)
@@ -670,7 +674,7 @@ def test_yuv420_quad_builds_keep_the_planes(layout, rng):
     yc = cc.Yuv420Corrector(cal, n, h, w, layout, device="cpu", frames_per_thread=4)
     for plane in (yc.luma, yc.chroma):
         plane.configure(4, 4, quad=plane.quad_build_applies)
-    assert yc.luma.fast_quad and yc.chroma.fast_quad == (layout == "i420")
+    assert yc.luma.fast_quad and yc.chroma.fast_quad
     d = np.abs(yc(frames).astype(int) - ref)
     assert d.max() <= 1 and np.mean(d == 0) > 0.99
 
