@@ -141,11 +141,12 @@ q[0] = (unsigned char)r; q[1] = (unsigned char)g; q[2] = (unsigned char)b;
 def store_rgb_warp(dst: wp.array(dtype=wp.uint8), off0: int, lane: int, r: int, g: int, b: int): ...
 
 
-# The ``quad`` build (one channel) corrects 4 consecutive pixels a thread, so that a warp reads and
-# writes 128 consecutive bytes an instruction. Where the quad's four pixels have all their taps
-# inside, within 2 input rows of each other and within 8 bytes of a row from one aligned word
-# (nearly everywhere for a correction, whose scale is near 1), it reads those rows as aligned
-# words once for the four: row_dot picks a pixel's two taps of a row out of the word pair
+# The ``quad`` build corrects 4 consecutive output bytes a thread (a unit: 4 pixels of one
+# channel, 2 of two, 1 of four), so that a warp reads and writes 128 consecutive bytes an
+# instruction. Where the unit's pixels have all their taps inside, within 2 input rows of each
+# other and within 8 bytes of a row from one aligned word (nearly everywhere for a correction,
+# whose scale is near 1), it reads those rows as aligned words once for the unit: row_dot picks
+# a channel's two taps of a row out of the word pair
 # (``sel``: their byte places, as __byte_perm's selector) and weighs them with the packed 1-D
 # weights ``wx`` = (1 - ex) | ex << 16 by one 2-way dot product (__dp2a_lo); mix3 adds the rows
 # with their weights scaled so that the rounded result lands in the top byte, which pack_top
@@ -429,7 +430,14 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     takes as many (neighbouring output rows read overlapping input rows, which a block's warps
     then find in one SM's L1: H100, session 20, band 8 gave 1.03x band 1 for 4K RGB, 1.06x for
     YUV 4:2:0; the same bytes as band 1, since the map's arithmetic is explicitly rounded,
-    :func:`fma_rn`).
+    :func:`fma_rn`), ``quad`` True (1, 2 or 4 channels; ``strip`` a multiple of the unit's
+    pixels, 4 // channels; the launch's row and frame strides and output pointer must be
+    multiples of 4) for units of 4 consecutive output bytes a thread (see :func:`row_dot`): a
+    unit's 2 or 3 input rows read as 6 aligned words a frame (1.5 a byte instead of 4 byte
+    loads), one word stored a frame; a unit at a border, across more than 2 rows or wider than
+    8 bytes a row goes pixel by pixel; the map steps one pixel at a time, so values within one
+    code value of the other builds (SASS, sm_90, one channel, 8 frames: about 20 instructions a
+    pixel-frame against 25).
 
     Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
     :class:`~kernels.remap.Plane` (pixels must be ``channels`` elements apart: ``sx`` is not
@@ -583,6 +591,26 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         u = fold(u, ax.px, ax.ipx, ax.fwl)
         v = fold(v, ax.py, ax.ipy, ax.fhl)
         return u, v
+
+    @wp.func
+    def border_taps(u: float, v: float, s_base: int, sy: int, w: int, h: int, fill: int, ax: Axes):
+        """The taps (upper left, upper right, lower left, lower right byte offsets) and area
+        weights of a pixel at (u, v) anywhere, and the rounding term, which under the constant
+        border also adds the fill value's share of the weight of taps outside."""
+        fx = fixed_position(u, ax.fw, ax.mx, ax.bx)
+        fy = fixed_position(v, ax.fh, ax.my, ax.by)
+        x0 = fx >> wp.static(frac)
+        y0 = fy >> wp.static(frac)
+        wx0, wx1 = weights(fx & wp.static(mask), x0, w)
+        wy0, wy1 = weights(fy & wp.static(mask), y0, h)
+        rnd = wp.static(half)
+        if wp.static(b_const):
+            rnd = rnd + fill * (wp.static(total) - (wx0 + wx1) * (wy0 + wy1))
+        ra = s_base + wp.clamp(y0, 0, ax.hl) * sy
+        rb = s_base + wp.min(y0 + 1, ax.hl) * sy
+        xa = wp.clamp(x0, 0, ax.wl) * wp.static(nch)
+        xb = wp.min(x0 + 1, ax.wl) * wp.static(nch)
+        return ra + xa, ra + xb, rb + xa, rb + xb, wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1, rnd
 
     regs = {}
     if MAX_REGISTERS and _REGS_OPTION:  # (a name of its own: a cached binary of another cap is not reused)
@@ -769,24 +797,12 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                         # a unit at a border, across more rows or wider: pixel by pixel
                         for p in range(wp.static(qp)):
                             if x + p < wo:
-                                fx = fixed_position(pu[p], ax.fw, ax.mx, ax.bx)
-                                fy = fixed_position(pv[p], ax.fh, ax.my, ax.by)
-                                x0 = fx >> wp.static(frac)
-                                y0 = fy >> wp.static(frac)
-                                wx0, wx1 = weights(fx & wp.static(mask), x0, w)
-                                wy0, wy1 = weights(fy & wp.static(mask), y0, h)
-                                rnd = wp.static(half)
-                                if wp.static(b_const):
-                                    rnd = rnd + fill * (wp.static(total) - (wx0 + wx1) * (wy0 + wy1))
-                                ra = s_base + wp.clamp(y0, 0, ax.hl) * sp.sy
-                                rb = s_base + wp.min(y0 + 1, ax.hl) * sp.sy
-                                xa = wp.clamp(x0, 0, ax.wl) * wp.static(nch)
-                                xb = wp.min(x0 + 1, ax.wl) * wp.static(nch)
+                                t00, t10, t01, t11, w00, w10, w01, w11, rnd = border_taps(pu[p], pv[p], s_base, sp.sy,
+                                                                                          w, h, fill, ax)
                                 for f in range(wp.static(nfr)):
                                     if f < qcount:
                                         d = f * sp.sn
-                                        val = blend(src, ra + xa + d, ra + xb + d, rb + xa + d, rb + xb + d,
-                                                    wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1, rnd)
+                                        val = blend(src, t00 + d, t10 + d, t01 + d, t11 + d, w00, w10, w01, w11, rnd)
                                         for ch in range(wp.static(nch)):
                                             store_u8(dst, o_first + p * wp.static(nch) + ch + f * dp.sn, val[ch])
                 x = x + wp.static(qp * LANES)
@@ -841,28 +857,14 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                                     else:
                                         fvals[f] = blend_inner(src, a0 + d, b0 + d, w00, w10, w01, w11)
                     else:
-                        fx = fixed_position(u, ax.fw, ax.mx, ax.bx)
-                        fy = fixed_position(v, ax.fh, ax.my, ax.by)
-                        x0 = fx >> wp.static(frac)
-                        y0 = fy >> wp.static(frac)
-                        wx0, wx1 = weights(fx & wp.static(mask), x0, w)
-                        wy0, wy1 = weights(fy & wp.static(mask), y0, h)
-                        rnd = wp.static(half)
-                        if wp.static(b_const):
-                            rnd = rnd + fill * (wp.static(total) - (wx0 + wx1) * (wy0 + wy1))
-                        ra = s_base + wp.clamp(y0, 0, ax.hl) * sp.sy
-                        rb = s_base + wp.min(y0 + 1, ax.hl) * sp.sy
-                        xa = wp.clamp(x0, 0, ax.wl) * wp.static(nch)
-                        xb = wp.min(x0 + 1, ax.wl) * wp.static(nch)
+                        t00, t10, t01, t11, w00, w10, w01, w11, rnd = border_taps(u, v, s_base, sp.sy, w, h, fill, ax)
                         if wp.static(nfr == 1):
-                            vals[p] = blend(src, ra + xa, ra + xb, rb + xa, rb + xb, wx0 * wy0, wx1 * wy0,
-                                            wx0 * wy1, wx1 * wy1, rnd)
+                            vals[p] = blend(src, t00, t10, t01, t11, w00, w10, w01, w11, rnd)
                         else:
                             for f in range(wp.static(nfr)):
                                 if f < count:
                                     d = f * sp.sn
-                                    fvals[f] = blend(src, ra + xa + d, ra + xb + d, rb + xa + d, rb + xb + d,
-                                                     wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1, rnd)
+                                    fvals[f] = blend(src, t00 + d, t10 + d, t01 + d, t11 + d, w00, w10, w01, w11, rnd)
                     if wp.static(nfr > 1):
                         # this pixel's frames stored at once (each frame's loads came first)
                         o = o_first + p * wp.static(LANES * nch)
