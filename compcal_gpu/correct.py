@@ -50,7 +50,14 @@ BAND_DEFAULT = {"cuda": 8, "cpu": 1}
 #: RGBA) take the strip kernel's ``quad`` build (4 consecutive output bytes a thread, their input
 #: rows read as aligned words once for them, the output stored as one word); strips of whole
 #: 4-byte units only
-QUAD_DEFAULT = {"cuda": False, "cpu": False}
+#: (H100, session 21, 16-frame batches, 10 launches a sample: 4K luma 89,362 -> 119,607 frames/s at
+#: 8 frames a thread, YUV 4:2:0 I420 57,057 -> 75,882, NV12 57,786 -> 79,388, RGBA 23,567 ->
+#: 38,087 at 4; bench/h100_s21_run1_diag_quad.log); not on the CPU device (2-core VM: 384x216
+#: luma 3,181 -> 2,543 frames/s), where the byte loads cost no more than the word picking
+QUAD_DEFAULT = {"cuda": True, "cpu": False}
+#: Frames a thread of the quad build (where :data:`QUAD_DEFAULT` picks it and no frames are
+#: given): 8 on a GPU (H100, session 21: 4K luma 96,223 at 4, 119,607 at 8, 122,006 at 16)
+QUAD_FRAMES_DEFAULT = {"cuda": 8, "cpu": 8}
 #: Buffer pairs whose recorded launches a Corrector keeps (:meth:`Corrector.launch`).
 LAUNCH_CACHE = 16
 
@@ -263,13 +270,13 @@ class Corrector:
         self._forget_launches()
         kind = "cuda" if self.device.is_cuda else "cpu"
         strip = STRIP_DEFAULT[kind] if strip is None else strip
-        frames = FRAMES_DEFAULT[kind] if frames_per_thread is None else frames_per_thread
         if words is None:
             words = WORDS_DEFAULT[kind] and self.word_builds_apply
         band = BAND_DEFAULT[kind] if band is None else band
         if quad is None:
             quad = QUAD_DEFAULT[kind] and self.quad_build_applies and isinstance(strip, (int, np.integer)) \
                 and strip % (4 // self.input_shape[3]) == 0
+        frames = (QUAD_FRAMES_DEFAULT if quad else FRAMES_DEFAULT)[kind] if frames_per_thread is None else frames_per_thread
         for name, value in (("strip", strip), ("frames_per_thread", frames), ("band", band)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be an integer of at least 1, got {value!r}")
