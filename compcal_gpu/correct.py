@@ -56,8 +56,9 @@ BAND_DEFAULT = {"cuda": 8, "cpu": 1}
 #: luma 3,181 -> 2,543 frames/s), where the byte loads cost no more than the word picking
 QUAD_DEFAULT = {"cuda": True, "cpu": False}
 #: Frames a thread of the quad build (where :data:`QUAD_DEFAULT` picks it and no frames are
-#: given): 8 on a GPU (H100, session 21: 4K luma 96,223 at 4, 119,607 at 8, 122,006 at 16)
-QUAD_FRAMES_DEFAULT = {"cuda": 8, "cpu": 8}
+#: given; at most the batch's): 16 on a GPU (H100, session 21, 16-frame batches: 4K luma 96,223
+#: at 4, 119,607 at 8, 122,006 at 16; the tune chose 16 for luma, chroma planes equal at 8 and 16)
+QUAD_FRAMES_DEFAULT = {"cuda": 16, "cpu": 8}
 #: Buffer pairs whose recorded launches a Corrector keeps (:meth:`Corrector.launch`).
 LAUNCH_CACHE = 16
 
@@ -345,12 +346,12 @@ class Corrector:
         # a launch whose frames are whole groups takes the build without a test a frame (with one
         # frame a thread there is none to leave out: one build); strides the words, wstore or quad
         # build cannot take get the byte loads or stores
-        self.fast_build = lambda whole, words_=self.fast_words, wstore_=self.fast_wstore, quad_=self.fast_quad: build(
-            whole=whole and frames > 1, words=words_, wstore=wstore_, quad=quad_)
+        self.fast_build = lambda whole, words_=self.fast_words, wstore_=self.fast_wstore, quad_=self.fast_quad, \
+            planes=1: build(whole=whole and frames > 1, words=words_, wstore=wstore_, quad=quad_, planes=planes)
         self.fast = self.fast_build(self.input_shape[0] % frames == 0)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(
-            lambda rows_, n_: strip_u8.make_axes(self.fast_width, rows_, w, h, frac, n_, band))
+            lambda rows_, n_, pitch=0: strip_u8.make_axes(self.fast_width, rows_, w, h, frac, n_, band, (pitch, pitch)))
 
     def tune(self, frames=None, reps: int = 10, choices=None, cache=True):
         """Time the candidate builds on this device and keep the fastest (remembered in a cache
@@ -376,15 +377,29 @@ class Corrector:
         (session 20: 7 us a replayed call against 92-98 us); a pair seen once is launched
         plainly, so that one-shot buffers do not crowd out the pairs in use; a new build or new
         rows drop them."""
+        self._launch_cached(src, dst, stream, 0)
+
+    def launch_pair(self, src, dst, pitch: int, stream=None):
+        """:meth:`launch` on two planes of this Corrector's shape in each frame, the second
+        ``pitch`` elements after the first in both ``src`` and ``dst`` (I420's V plane after its
+        U plane): with the strip kernel's quad build one launch whose map evaluations serve both
+        planes (``planes`` 2), else one launch a plane. ``src`` and ``dst`` are views of the first
+        planes; the memory ``pitch`` elements on must hold the second ones."""
+        if isinstance(pitch, bool) or not isinstance(pitch, (int, np.integer)) or pitch < 1:
+            raise ValueError(f"pitch must be a positive integer of elements, got {pitch!r}")
+        self._launch_cached(src, dst, stream, int(pitch))
+
+    def _launch_cached(self, src, dst, stream, pitch):
+        """Launch through the recorded launches (see :meth:`launch`); ``pitch``: see :meth:`launch_pair`."""
         key = (src.ptr, tuple(src.shape), tuple(src.strides), dst.ptr, tuple(dst.shape), tuple(dst.strides),
-               str(src.device), str(dst.device), src.dtype, dst.dtype, self.block_dim)
+               str(src.device), str(dst.device), src.dtype, dst.dtype, self.block_dim, pitch)
         cmds = self._launches.get(key)
         if cmds is None:
             if self._seen.pop(key) is None:
                 self._seen.put(key, True)
-                self._dispatch(src, dst, stream)
+                self._dispatch(src, dst, stream, pitch=pitch)
                 return
-            cmds = self._dispatch(src, dst, record=True)
+            cmds = self._dispatch(src, dst, record=True, pitch=pitch)
             self._launches.put(key, cmds)
         _run_chunks([lambda c=c: c.launch(stream) for c in cmds])
 
@@ -392,30 +407,41 @@ class Corrector:
         """Drop the recorded launches and the buffer pairs seen once (a new build or new rows)."""
         self._launches, self._seen = _Recent(LAUNCH_CACHE), _Recent(4 * LAUNCH_CACHE)
 
-    def _dispatch(self, src, dst, stream=None, record=False):
+    def _dispatch(self, src, dst, stream=None, record=False, pitch=0):
         """This build on these buffers, one launch a row chunk: launched on ``stream``, or, with
-        ``record``, the recorded launch commands returned unlaunched."""
+        ``record``, the recorded launch commands returned unlaunched; ``pitch``: a second plane
+        (:meth:`launch_pair`), in the same launch with the quad build, else in launches of its own."""
         wp = _wp()
         n, ho, wo, ch = dst.shape
-        s_flat, sp = flat_plane(src)
-        d_flat, dp = flat_plane(dst)
+        s_flat, sp = flat_plane(src, pitch)
+        d_flat, dp = flat_plane(dst, pitch)
         fast = self.fast is not None and sp.sx == ch and dp.sx == ch
         groups = -(-n // self.kernel_frames)  # the threads' frame groups
         kernel = self.kernel
+        quad = False
         if fast:
             words = self.fast_words and sp.sy % 4 == 0 and sp.sn % 4 == 0  # else the byte loads
             aligned = dp.sy % 4 == 0 and dp.sn % 4 == 0 and dst.ptr % 4 == 0
             wstore = self.fast_wstore and aligned  # else bytes
             quad = self.fast_quad and aligned and sp.sy % 4 == 0 and sp.sn % 4 == 0  # else the plain build
+            quad = quad and (not pitch or pitch % 4 == 0)
             kernel = (self.fast if n == self.input_shape[0] and (words, wstore, quad) == (
-                self.fast_words, self.fast_wstore, self.fast_quad)
-                else self.fast_build(n % self.kernel_frames == 0, words, wstore, quad))
+                self.fast_words, self.fast_wstore, self.fast_quad) and not pitch
+                else self.fast_build(n % self.kernel_frames == 0, words, wstore, quad, 2 if pitch and quad else 1))
+        if pitch and not quad:  # one launch a plane
+            es = np.dtype(wp.dtype_to_numpy(src.dtype)).itemsize
+            cmds = []
+            for k in range(2):
+                views = [wp.array(ptr=a.ptr + k * pitch * es, shape=a.shape, strides=a.strides, dtype=a.dtype,
+                                  device=a.device) for a in (src, dst)]
+                cmds += self._dispatch(*views, stream, record) or []
+            return cmds if record else None
 
         def one(r0, r1):
             if fast:
                 dim = groups * (r1 - r0) * self.fast_width
                 inputs = [s_flat, sp, d_flat, dp, self.coef, self.coef_row0, self.fast_fill, r0, wo,
-                          self.fast_axes(r1 - r0, n)]
+                          self.fast_axes(r1 - r0, n, pitch)]
             else:
                 dim = groups * (r1 - r0) * wo
                 inputs = [s_flat, sp, d_flat, dp, self.coef, self.per_frame, float(self.fill), float(self.max_val),
@@ -449,8 +475,9 @@ class Corrector:
         return dst if isinstance(frames, _wp().array) else dst.numpy()
 
 
-def flat_plane(a):
-    """A flat 1-D view of a 4-D Warp array (N, H, W, C) and its :class:`kernels.remap.Plane`.
+def flat_plane(a, extra: int = 0):
+    """A flat 1-D view of a 4-D Warp array (N, H, W, C) and its :class:`kernels.remap.Plane`
+    (``extra`` elements more at the end: a second plane's, see :meth:`Corrector.launch_pair`).
 
     Raises ``ValueError`` for a layout whose channels are not consecutive, or one too large for
     32-bit element offsets (split the batch)."""
@@ -460,7 +487,7 @@ def flat_plane(a):
     sn, sy, sx, sc = (int(v) // es for v in a.strides)
     if sc != 1 and c > 1:
         raise ValueError(f"the channels of a pixel must be consecutive, got strides {a.strides}")
-    span = 1 + (n - 1) * sn + (h - 1) * sy + (w - 1) * sx + (c - 1)
+    span = 1 + (n - 1) * sn + (h - 1) * sy + (w - 1) * sx + (c - 1) + int(extra)
     if span >= 2 ** 31:
         raise ValueError(f"a batch of {span} elements is too large for one launch; split it (< 2**31)")
     plane = kernels_module("remap").Plane()
@@ -671,8 +698,10 @@ class Yuv420Corrector:
         ys, cs = self._views(src)
         yd, cd = self._views(dst)
         self.luma.launch(ys, yd, stream=stream)
-        for a, b in zip(cs, cd):
-            self.chroma.launch(a, b, stream=stream)
+        if self.layout == "i420":  # U and V: one launch where the quad build serves both
+            self.chroma.launch_pair(cs[0], cd[0], (self.height // 2) * (self.width // 2), stream=stream)
+        else:
+            self.chroma.launch(cs[0], cd[0], stream=stream)
 
     def __call__(self, frames):
         """Correct a packed numpy batch (N, H*3/2, W); returns numpy of the same shape and dtype."""

@@ -370,13 +370,17 @@ class Axes:
     bm: wp.uint32
     bs1: int
     bs2: int
+    pps: int  # a ``planes`` = 2 build's second plane: its offset in a frame of the input and output
+    ppd: int
 
 
 def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int, n_frames: int = 1,
-              band: int = 1) -> Axes:
+              band: int = 1, pitch: tuple = (0, 0)) -> Axes:
     """The :class:`Axes` argument of one launch (``rows`` output rows a frame group, ``n_frames``
-    frames in the batch, ``band`` rows a band of a ``band`` build)."""
+    frames in the batch, ``band`` rows a band of a ``band`` build, ``pitch`` the offsets of a
+    ``planes`` = 2 build's second plane in the input and the output)."""
     a = Axes()
+    a.pps, a.ppd = int(pitch[0]), int(pitch[1])
     a.nf = int(n_frames)
     warps_row = int(width_threads) // LANES
     a.gd, a.gm, a.gs1, a.gs2 = divisor_magic(int(rows) * warps_row)
@@ -394,7 +398,8 @@ def make_axes(width_threads: int, rows: int, in_w: int, in_h: int, frac: int, n_
 def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, strip: int = STRIP,
                      per_frame: bool = False, radial: bool = True, extended: bool = False, guard: bool = False,
                      hoist: bool = False, tangential: bool = False, frames: int = 1, whole: bool = False,
-                     words: bool = False, wstore: bool = False, band: int = 1, quad: bool = False):
+                     words: bool = False, wstore: bool = False, band: int = 1, quad: bool = False,
+                     planes: int = 1):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
@@ -437,7 +442,9 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     loads), one word stored a frame; a unit at a border, across more than 2 rows or wider than
     8 bytes a row goes pixel by pixel; the map steps one pixel at a time, so values within one
     code value of the other builds (SASS, sm_90, one channel, 8 frames: about 20 instructions a
-    pixel-frame against 25).
+    pixel-frame against 25), ``planes`` 2 (quad builds) to correct a second plane of the same
+    geometry and coefficients with each map evaluation, ``ax.pps`` / ``ax.ppd`` bytes after the
+    first in each frame of the input / output (I420's V plane after its U plane).
 
     Kernel arguments: ``src``, ``sp``, ``dst``, ``dp`` flat arrays and their
     :class:`~kernels.remap.Plane` (pixels must be ``channels`` elements apart: ``sx`` is not
@@ -460,6 +467,9 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     if quad and (not qp or int(strip) % qp or words or wstore):
         raise ValueError(f"the quad build is for 1, 2 or 4 channels, strips of whole 4-byte units and no word "
                          f"builds, got channels={channels!r}, strip={strip!r}")
+    planes = int(planes)
+    if planes not in (1, 2) or (planes == 2 and not quad):
+        raise ValueError(f"planes must be 1, or 2 with the quad build, got {planes!r}")
     band = int(band)
     if band < 1 or band & (band - 1):
         raise ValueError(f"band must be a power of two, got {band!r}")
@@ -611,6 +621,24 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         xa = wp.clamp(x0, 0, ax.wl) * wp.static(nch)
         xb = wp.min(x0 + 1, ax.wl) * wp.static(nch)
         return ra + xa, ra + xb, rb + xa, rb + xb, wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1, rnd
+
+    @wp.func
+    def unit_frame(pa: wp.uint64, pb: wp.uint64, pc: wp.uint64, po: wp.uint64, need_hi: bool, sels: vec4i,
+                   wxs: vec_pi, w0s: vec_pi, w1s: vec_pi, w2s: vec_pi):
+        """One frame of a quad build's unit on its word path: the rows at pa, pb, pc (2 aligned
+        words each; the second only where ``need_hi``), the output word at po."""
+        a_lo = load_word_at(pa, 0)
+        a_hi = load_word_at_if(pa, 4, need_hi)
+        b_lo = load_word_at(pb, 0)
+        b_hi = load_word_at_if(pb, 4, need_hi)
+        c_lo = load_word_at(pc, 0)
+        c_hi = load_word_at_if(pc, 4, need_hi)
+        sums = vec4i()
+        for k in range(4):
+            p = k // wp.static(nch)
+            sums[k] = mix3(row_dot(a_lo, a_hi, sels[k], wxs[p]), row_dot(b_lo, b_hi, sels[k], wxs[p]),
+                           row_dot(c_lo, c_hi, sels[k], wxs[p]), w0s[p], w1s[p], w2s[p])
+        store_word_at(po, pack_top(sums[0], sums[1], sums[2], sums[3]))
 
     regs = {}
     if MAX_REGISTERS and _REGS_OPTION:  # (a name of its own: a cached binary of another cap is not reused)
@@ -776,19 +804,11 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                         dsn = wp.uint64(dp.sn)
                         for f in range(wp.static(nfr)):
                             if f < qcount:
-                                a_lo = load_word_at(pa, 0)
-                                a_hi = load_word_at_if(pa, 4, need_hi)
-                                b_lo = load_word_at(pb, 0)
-                                b_hi = load_word_at_if(pb, 4, need_hi)
-                                c_lo = load_word_at(pc, 0)
-                                c_hi = load_word_at_if(pc, 4, need_hi)
-                                sums = vec4i()
-                                for k in range(4):
-                                    p = k // wp.static(nch)
-                                    sums[k] = mix3(row_dot(a_lo, a_hi, sels[k], wxs[p]),
-                                                   row_dot(b_lo, b_hi, sels[k], wxs[p]),
-                                                   row_dot(c_lo, c_hi, sels[k], wxs[p]), w0s[p], w1s[p], w2s[p])
-                                store_word_at(po, pack_top(sums[0], sums[1], sums[2], sums[3]))
+                                unit_frame(pa, pb, pc, po, need_hi, sels, wxs, w0s, w1s, w2s)
+                                if wp.static(planes == 2):
+                                    ps = wp.uint64(ax.pps)
+                                    unit_frame(pa + ps, pb + ps, pc + ps, po + wp.uint64(ax.ppd), need_hi, sels, wxs,
+                                               w0s, w1s, w2s)
                                 pa = pa + sn
                                 pb = pb + sn
                                 pc = pc + sn
@@ -801,10 +821,13 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                                                                                           w, h, fill, ax)
                                 for f in range(wp.static(nfr)):
                                     if f < qcount:
-                                        d = f * sp.sn
-                                        val = blend(src, t00 + d, t10 + d, t01 + d, t11 + d, w00, w10, w01, w11, rnd)
-                                        for ch in range(wp.static(nch)):
-                                            store_u8(dst, o_first + p * wp.static(nch) + ch + f * dp.sn, val[ch])
+                                        for k in range(wp.static(planes)):
+                                            d = f * sp.sn + k * ax.pps
+                                            val = blend(src, t00 + d, t10 + d, t01 + d, t11 + d, w00, w10, w01, w11,
+                                                        rnd)
+                                            for ch in range(wp.static(nch)):
+                                                store_u8(dst, o_first + p * wp.static(nch) + ch + f * dp.sn
+                                                         + k * ax.ppd, val[ch])
                 x = x + wp.static(qp * LANES)
                 o_first = o_first + wp.static(4 * LANES)
                 nu = nu + wp.static(float(qp)) * step_nu

@@ -679,6 +679,47 @@ def test_yuv420_quad_builds_keep_the_planes(layout, rng):
     assert d.max() <= 1 and np.mean(d == 0) > 0.99
 
 
+@pytest.mark.parametrize("quad", [True, False])
+def test_launch_pair_corrects_both_planes_as_two_launches_do(quad, rng):
+    # I420's U and V planes in one launch (the quad build's planes = 2: each map evaluation serves
+    # both planes) or, without the quad build, a launch each: the bytes of one launch a plane, in
+    # both planes, every pixel written, nothing written past the second plane; 7 frames at 4 a
+    # thread (a ragged group), the planes at one pitch in a packed buffer with a frame stride of its own
+    n, h, w = 7, 17, 40
+    pitch = h * w
+    frame = 2 * pitch + 24  # a gap after the V plane
+    buf = rng.integers(0, 256, n * frame, dtype=np.uint8)
+    cal = random_calibration(rng, "projective+k2", w, h)
+    corr = cc.Corrector(cal, (n, h, w, 1), np.uint8, device="cpu", border="replicate")
+    corr.configure(4, 4, quad=quad)
+    src = warp.array(buf, dtype=warp.uint8, device="cpu")
+    out = warp.empty(n * frame, dtype=warp.uint8, device="cpu")
+
+    def view(a, k):
+        return warp.array(ptr=a.ptr + k * pitch, shape=(n, h, w, 1), strides=(frame, w, 1, 1), dtype=warp.uint8,
+                          device="cpu")
+
+    want = np.zeros((2, n, h, w, 1), np.uint8)
+    for k in range(2):
+        one = corr.empty_output()
+        corr.launch(view(src, k), one)
+        want[k] = one.numpy()
+    got = []
+    for value in (0, 255):
+        out.numpy()[...] = value
+        corr.launch_pair(view(src, 0), view(out, 0), pitch)
+        got.append(out.numpy().reshape(n, frame).copy())
+    for g in got:
+        for k in range(2):
+            np.testing.assert_array_equal(g[:, k * pitch:(k + 1) * pitch].reshape(n, h, w, 1), want[k])
+    assert np.all(got[0][:, 2 * pitch:] == 0) and np.all(got[1][:, 2 * pitch:] == 255), "wrote past the planes"
+    for bad in (0, -3, 2.0, True):
+        with pytest.raises(ValueError, match=f"pitch must be a positive integer of elements, got {bad!r}"):
+            corr.launch_pair(view(src, 0), view(out, 0), bad)
+    with pytest.raises(ValueError, match="planes must be 1, or 2 with the quad build, got 2"):
+        kernels_module("strip_u8").get_kernel_strip(1, "constant", 11, planes=2)
+
+
 @pytest.mark.parametrize("layout", ["i420", "nv12"])
 def test_yuv420_band_builds_give_the_same_planes(layout, rng):
     n, h, w = 5, 34, 26  # chroma planes of 17 rows
