@@ -56,11 +56,21 @@ BAND_DEFAULT = {"cuda": 8, "cpu": 1}
 #: luma 3,181 -> 2,543 frames/s), where the byte loads cost no more than the word picking
 QUAD_DEFAULT = {"cuda": True, "cpu": False}
 #: Frames a thread of the quad build (where :data:`QUAD_DEFAULT` picks it and no frames are
-#: given; at most the batch's): 16 on a GPU (H100, session 21, 16-frame batches: 4K luma 96,223
-#: at 4, 119,607 at 8, 122,006 at 16; the tune chose 16 for luma, chroma planes equal at 8 and 16)
-QUAD_FRAMES_DEFAULT = {"cuda": 16, "cpu": 8}
+#: given; at most the batch's): on a GPU 16 for planes of :data:`QUAD_LARGE_PLANE` pixels or more,
+#: else 8 (H100, session 21, 16-frame batches: 4K luma 96,223 frames/s at 4, 119,607-120,307 at 8,
+#: 121,677-122,006 at 16; the 1920x1080 chroma planes of 4K YUV 0.045 / 0.046 ms (I420) and 0.075 /
+#: 0.078 ms (NV12) a batch at 8 / 16: fewer threads, so fewer waves to hide a launch's tail)
+QUAD_FRAMES_DEFAULT = {"cuda": (8, 16), "cpu": (8, 8)}
+QUAD_LARGE_PLANE = 3840 * 2160
 #: Buffer pairs whose recorded launches a Corrector keeps (:meth:`Corrector.launch`).
 LAUNCH_CACHE = 16
+
+
+def quad_frames_default(kind: str, shape) -> int:
+    """The quad build's frames a thread for batches of ``shape`` (N, H, W, C) on a ``kind``
+    ("cuda" or "cpu") device: :data:`QUAD_FRAMES_DEFAULT`."""
+    small, large = QUAD_FRAMES_DEFAULT[kind]
+    return large if int(shape[1]) * int(shape[2]) >= QUAD_LARGE_PLANE else small
 
 
 def _wp():
@@ -277,7 +287,9 @@ class Corrector:
         if quad is None:
             quad = QUAD_DEFAULT[kind] and self.quad_build_applies and isinstance(strip, (int, np.integer)) \
                 and strip % (4 // self.input_shape[3]) == 0
-        frames = (QUAD_FRAMES_DEFAULT if quad else FRAMES_DEFAULT)[kind] if frames_per_thread is None else frames_per_thread
+        frames = frames_per_thread
+        if frames is None:
+            frames = quad_frames_default(kind, self.input_shape) if quad else FRAMES_DEFAULT[kind]
         for name, value in (("strip", strip), ("frames_per_thread", frames), ("band", band)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be an integer of at least 1, got {value!r}")

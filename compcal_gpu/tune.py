@@ -83,14 +83,14 @@ def candidates(corr) -> list:
     default strip for RGB, the quad build at strips of 4 and 8 at 1 to 16 frames for one channel,
     each at the device's default band, and the default build at bands of 1, 2, 4, 8 and 16 rows
     (strip kernel only)."""
-    from .correct import BAND_DEFAULT, FRAMES_DEFAULT, QUAD_DEFAULT, QUAD_FRAMES_DEFAULT, STRIP_DEFAULT, WORDS_DEFAULT
+    from .correct import BAND_DEFAULT, FRAMES_DEFAULT, QUAD_DEFAULT, STRIP_DEFAULT, WORDS_DEFAULT, quad_frames_default
 
     kind = "cuda" if corr.device.is_cuda else "cpu"
     n = corr.input_shape[0]
     frames = [1] if corr.per_frame else [f for f in (1, 2, 4, 8) if f <= n] or [1]
     rgb = corr.word_builds_apply
     quad = bool(QUAD_DEFAULT[kind] and corr.quad_build_applies and STRIP_DEFAULT[kind] % 4 == 0)
-    default = {"strip": STRIP_DEFAULT[kind], "frames_per_thread": (QUAD_FRAMES_DEFAULT if quad else FRAMES_DEFAULT)[kind],
+    default = {"strip": STRIP_DEFAULT[kind], "frames_per_thread": quad_frames_default(kind, corr.input_shape) if quad else FRAMES_DEFAULT[kind],
                "words": WORDS_DEFAULT[kind] and rgb, "wstore": False, "band": BAND_DEFAULT[kind], "quad": quad}
     out = [default]
     strips = [default["strip"]]

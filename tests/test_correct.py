@@ -968,3 +968,14 @@ def test_guarded_strip_kernel_only_where_needed(rng):
     for _ in range(20):  # the random models of the reference tests keep the unguarded kernel
         w, h = int(rng.integers(20, 200)), int(rng.integers(20, 200))
         assert not needs(random_calibration(rng, "projective+k2", w, h))
+
+
+def test_quad_frames_default_follows_the_plane_size():
+    # the quad build's frames a thread on a GPU: 16 for 4K planes and larger, 8 for smaller ones
+    # (H100, session 21); 8 on the CPU device
+    correct_mod = sys.modules["compcal_gpu.correct"]
+    assert correct_mod.quad_frames_default("cuda", (16, 2160, 3840, 1)) == 16
+    assert correct_mod.quad_frames_default("cuda", (16, 2160, 4096, 2)) == 16
+    assert correct_mod.quad_frames_default("cuda", (16, 1080, 1920, 1)) == 8
+    assert correct_mod.quad_frames_default("cuda", (16, 2159, 3840, 1)) == 8
+    assert correct_mod.quad_frames_default("cpu", (16, 2160, 3840, 1)) == 8
