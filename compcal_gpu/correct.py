@@ -56,11 +56,13 @@ BAND_DEFAULT = {"cuda": 8, "cpu": 1}
 #: luma 3,181 -> 2,543 frames/s), where the byte loads cost no more than the word picking
 QUAD_DEFAULT = {"cuda": True, "cpu": False}
 #: Frames a thread of the quad build (where :data:`QUAD_DEFAULT` picks it and no frames are
-#: given; at most the batch's): on a GPU 16 for planes of :data:`QUAD_LARGE_PLANE` pixels or more,
-#: else 8 (H100, session 21, 16-frame batches: 4K luma 96,223 frames/s at 4, 119,607-120,307 at 8,
-#: 121,677-122,006 at 16; the 1920x1080 chroma planes of 4K YUV 0.045 / 0.046 ms (I420) and 0.075 /
-#: 0.078 ms (NV12) a batch at 8 / 16: fewer threads, so fewer waves to hide a launch's tail)
-QUAD_FRAMES_DEFAULT = {"cuda": (8, 16), "cpu": (8, 8)}
+#: given; at most the batch's), for 1 and 2 channels (planes below, at or above
+#: :data:`QUAD_LARGE_PLANE` pixels) and for 4: on a GPU 8 / 16 and 4 (H100, session 21, 16-frame
+#: batches: 4K luma 96,223 frames/s at 4, 119,607-120,307 at 8, 121,677-122,006 at 16; the
+#: 1920x1080 chroma planes of 4K YUV 0.045 / 0.046 ms (I420) and 0.075 / 0.078 ms (NV12) a batch
+#: at 8 / 16: fewer threads, so fewer waves to hide a launch's tail; 4K RGBA, batch 8: 37,827-38,087
+#: at 4, 36,476-36,695 at 8)
+QUAD_FRAMES_DEFAULT = {"cuda": ((8, 16), 4), "cpu": ((8, 8), 8)}
 QUAD_LARGE_PLANE = 3840 * 2160
 #: Buffer pairs whose recorded launches a Corrector keeps (:meth:`Corrector.launch`).
 LAUNCH_CACHE = 16
@@ -69,7 +71,9 @@ LAUNCH_CACHE = 16
 def quad_frames_default(kind: str, shape) -> int:
     """The quad build's frames a thread for batches of ``shape`` (N, H, W, C) on a ``kind``
     ("cuda" or "cpu") device: :data:`QUAD_FRAMES_DEFAULT`."""
-    small, large = QUAD_FRAMES_DEFAULT[kind]
+    (small, large), four = QUAD_FRAMES_DEFAULT[kind]
+    if int(shape[3]) == 4:
+        return four
     return large if int(shape[1]) * int(shape[2]) >= QUAD_LARGE_PLANE else small
 
 

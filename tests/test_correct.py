@@ -971,11 +971,13 @@ def test_guarded_strip_kernel_only_where_needed(rng):
 
 
 def test_quad_frames_default_follows_the_plane_size():
-    # the quad build's frames a thread on a GPU: 16 for 4K planes and larger, 8 for smaller ones
-    # (H100, session 21); 8 on the CPU device
+    # the quad build's frames a thread on a GPU: 16 for 4K planes and larger, 8 for smaller ones,
+    # 4 for RGBA (H100, session 21); 8 on the CPU device
     correct_mod = sys.modules["compcal_gpu.correct"]
     assert correct_mod.quad_frames_default("cuda", (16, 2160, 3840, 1)) == 16
     assert correct_mod.quad_frames_default("cuda", (16, 2160, 4096, 2)) == 16
     assert correct_mod.quad_frames_default("cuda", (16, 1080, 1920, 1)) == 8
     assert correct_mod.quad_frames_default("cuda", (16, 2159, 3840, 1)) == 8
+    assert correct_mod.quad_frames_default("cuda", (8, 2160, 3840, 4)) == 4
     assert correct_mod.quad_frames_default("cpu", (16, 2160, 3840, 1)) == 8
+    assert correct_mod.quad_frames_default("cpu", (8, 2160, 3840, 4)) == 8
