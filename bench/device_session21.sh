@@ -3,10 +3,12 @@
 # one-channel planes against the byte build, on a 4K luma plane and whole 4K YUV 4:2:0 batches
 # ("quad"); "ncu": Nsight Compute on both builds of the luma plane; "formats": bench_correct's
 # other formats with the defaults as committed; "resident": the 4K RGB rows beside copy and NPP.
-# Usage: bash bench/device_session21.sh [STEP ...]   (steps: quad ncu formats resident)
+# "pair": I420 with U and V in one launch, the chroma planes' frames a thread and band varied.
+# Usage: bash bench/device_session21.sh [STEP ...]   (steps: quad pair ncu formats resident)
 ARGS="$*"
 source "$(dirname "$0")/device_lib.sh"
 want quad && step diag_quad 300 python3 bench/diag_quad.py --reps 20 --calls 10
+want pair && step diag_quad_pair 200 python3 bench/diag_quad.py --pair --reps 20 --calls 10
 if want ncu; then
   NCU=$(command -v ncu || echo /usr/local/cuda/bin/ncu)
   for args in "--channels 1" "--channels 1 --quad"; do

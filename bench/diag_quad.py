@@ -23,6 +23,7 @@ ap.add_argument("--reps", type=int, default=20)
 ap.add_argument("--calls", type=int, default=10)
 ap.add_argument("--n", type=int, default=16)
 ap.add_argument("--small", action="store_true", help="a 384x216 plane (a dry run on the CPU device)")
+ap.add_argument("--pair", action="store_true", help="only I420 with the chroma planes' frames a thread varied")
 a = ap.parse_args()
 wp.config.quiet = True
 wp.init()
@@ -42,6 +43,19 @@ def compare(label, got, ref):
 
 
 print(f"device {dev.name if dev.is_cuda else 'cpu'}; {n} frames a batch, {a.calls} calls a sample, median of {a.reps}")
+if a.pair:  # I420, U and V in one launch: the chroma planes' frames a thread (luma at its default)
+    yshape = (n, h * 3 // 2, w)
+    ysrc = wp.array(rng.integers(0, 256, yshape, dtype=np.uint8), device=dev)
+    ydst = wp.empty(yshape, dtype=wp.uint8, device=dev)
+    ycopy = row(f"device copy, {n}x {w}x{h} YUV 4:2:0", n, timed(lambda: wp.copy(ydst, ysrc)), 2 * ysrc.size)
+    for frames, band in ((2, 8), (4, 8), (8, 8), (16, 8), (4, 4), (8, 16)):
+        yc = cc.Yuv420Corrector(cal, n, h, w, "i420", device=dev)
+        yc.chroma.configure(yc.chroma.strip, frames, band=band)
+        pair = timed(lambda: yc.chroma.launch_pair(*[yc._views(b_)[1][0] for b_ in (ysrc, ydst)], (h // 2) * (w // 2)))
+        t = timed(lambda: yc.launch(ysrc, ydst))
+        row(f"i420, luma {yc.luma.kernel_frames} frames; chroma {frames} frames, band {band}: U+V launch "
+            f"{pair * 1e3:.4f} ms", n, t, 2 * ysrc.size, ycopy)
+    sys.exit(0)
 # -- one luma plane ---------------------------------------------------------------------------
 shape = (n, h, w, 1)
 src = wp.array(rng.integers(0, 256, shape, dtype=np.uint8), device=dev)
