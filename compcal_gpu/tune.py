@@ -3,8 +3,8 @@
 Which build is fastest depends on the card (issue-bound or L1-bound, session 15), the frame size
 and the batch: pixels a thread (``strip``), frames a thread that share each map evaluation
 (``frames_per_thread``), output rows a band of the uint8 strip kernel (``band``) and, for RGB
-uint8, the aligned-word loads (``words``) and stores (``wstore``), for one-channel uint8 the
-``quad`` build (4 consecutive pixels a thread). For a given strip all but the quad build write
+uint8, the aligned-word loads (``words``) and stores (``wstore``), for uint8 of 1, 2 or 4
+channels the ``quad`` build (4 consecutive output bytes a thread). For a given strip all but the quad build write
 the same bytes (tests; on an H100 too, bench/RESULTS.md session 20); another strip
 evaluates the map incrementally at other pixels, within one code value of the float64 reference
 like every build. So :func:`tune_corrector` times each candidate on a batch of the
@@ -80,9 +80,9 @@ def candidates(corr) -> list:
     """The builds worth timing for ``corr``, its device's defaults first: strips of half, one and
     two times the default (uint8 strip kernel only) at 1, 2, 4 and 8 frames a thread (those the
     batch has; 1 for per-frame rows), the words and word-store builds (each, and both) at the
-    default strip for RGB, the quad build at strips of 4 and 8 at 1 to 16 frames for one channel,
-    each at the device's default band, and the default build at bands of 1, 2, 4, 8 and 16 rows
-    (strip kernel only)."""
+    default strip for RGB, the quad build at strips of 4 and 8 at 1 to 16 frames for 1, 2 or 4
+    channels, each at the device's default band, and the default build at bands of 1, 2, 4, 8 and
+    16 rows (strip kernel only)."""
     from .correct import BAND_DEFAULT, FRAMES_DEFAULT, QUAD_DEFAULT, STRIP_DEFAULT, WORDS_DEFAULT, quad_frames_default
 
     kind = "cuda" if corr.device.is_cuda else "cpu"
