@@ -11,7 +11,7 @@ want quad && step diag_quad 300 python3 bench/diag_quad.py --reps 20 --calls 10
 want pair && step diag_quad_pair 200 python3 bench/diag_quad.py --pair --reps 20 --calls 10
 if want ncu; then
   NCU=$(command -v ncu || echo /usr/local/cuda/bin/ncu)
-  for args in "--channels 1" "--channels 1 --quad"; do
+  for args in "--channels 1 --quad 0" "--channels 1 --quad 1"; do
     step "ncu_${args//[^a-z0-9]/_}" 120 "$NCU" --kernel-name regex:remap_strip --launch-skip 3 --launch-count 1 \
       --section SpeedOfLight --section MemoryWorkloadAnalysis --section SchedulerStats --section Occupancy \
       --section ComputeWorkloadAnalysis python3 bench/diag_strip.py $args
