@@ -108,8 +108,8 @@ for layout in ("i420", "nv12"):
         for plane in (yc.luma, yc.chroma):
             plane.configure(plane.strip, frames, quad=quad and plane.quad_build_applies)
         t = timed(lambda: yc.launch(ysrc, ydst))
-        row(f"{layout} {frames} frames{', quad' if quad else ''} (luma {yc.luma.fast_quad}, chroma {yc.chroma.fast_quad})",
-            n, t, ybytes, ycopy)
+        row(f"{layout} {frames} frames{', quad' if quad else ''} (luma {yc.luma.fast_quad}, "
+            f"chroma {yc.chroma.fast_quad})", n, t, ybytes, ycopy)
         out = ydst.numpy()
         if yref is None:
             yref = out.astype(np.int16)

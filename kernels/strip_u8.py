@@ -173,7 +173,8 @@ def mix3(r0: int, r1: int, r2: int, w0: int, w1: int, w2: int) -> int: ...
 return (int)__byte_perm(__byte_perm((unsigned)a, (unsigned)b, 0x73u), __byte_perm((unsigned)c, (unsigned)d, 0x73u),
                         0x5410u);
 #else
-return (int)(((unsigned)a >> 24) | (((unsigned)b >> 24) << 8) | (((unsigned)c >> 24) << 16) | ((unsigned)d >> 24 << 24));
+return (int)(((unsigned)a >> 24) | (((unsigned)b >> 24) << 8) | (((unsigned)c >> 24) << 16)
+             | ((unsigned)d & 0xff000000u));
 #endif
 """)
 def pack_top(a: int, b: int, c: int, d: int) -> int: ...
