@@ -149,8 +149,9 @@ def store_rgb_warp(dst: wp.array(dtype=wp.uint8), off0: int, lane: int, r: int, 
 # a channel's two taps of a row out of the word pair
 # (``sel``: their byte places, as __byte_perm's selector) and weighs them with the packed 1-D
 # weights ``wx`` = (1 - ex) | ex << 16 by one 2-way dot product (__dp2a_lo); mix3 adds the rows
-# with their weights scaled so that the rounded result lands in the top byte, which pack_top
-# gathers for four sums into the output word. Integer sums as the byte path's, to the bit.
+# with their weights scaled by 2^(24 - 2F) and the rounding half 2^23, so that the rounded result
+# lands in the top byte (at most 255 * 2^24 + 2^23 < 2^32, unsigned), which pack_top gathers for
+# four sums into the output word. Integer sums as the byte path's, to the bit.
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
 return (int)__dp2a_lo((unsigned)wx, __byte_perm((unsigned)lo, (unsigned)hi, (unsigned)sel), 0u);
