@@ -429,8 +429,8 @@ class Corrector:
         (:meth:`launch_pair`), in the same launch with the quad build, else in launches of its own."""
         wp = _wp()
         n, ho, wo, ch = dst.shape
-        s_flat, sp = flat_plane(src, pitch)
-        d_flat, dp = flat_plane(dst, pitch)
+        s_flat, sp = flat_plane(src)
+        d_flat, dp = flat_plane(dst)
         fast = self.fast is not None and sp.sx == ch and dp.sx == ch
         groups = -(-n // self.kernel_frames)  # the threads' frame groups
         kernel = self.kernel
@@ -452,6 +452,8 @@ class Corrector:
                                   device=a.device) for a in (src, dst)]
                 cmds += self._dispatch(*views, stream, record) or []
             return cmds if record else None
+        if pitch:  # one launch for both planes: the flat views reach over the second
+            (s_flat, _), (d_flat, _) = flat_plane(src, pitch), flat_plane(dst, pitch)
 
         def one(r0, r1):
             if fast:
