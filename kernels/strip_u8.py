@@ -705,9 +705,9 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
             av = linear(c.av, xf, yf)
         s_base = n * wp.static(nfr) * sp.sn
         o_first = n * wp.static(nfr) * dp.sn + yo * dp.sy + x * wp.static(nch)
+        # frames of this thread's group (a constant, so no test, for a whole build)
+        count = int(wp.static(nfr))
         if wp.static(nfr > 1):
-            # frames of this thread's group (a constant, so no test, for a whole build)
-            count = int(wp.static(nfr))
             if wp.static(not whole):
                 count = wp.min(ax.nf - n * wp.static(nfr), wp.static(nfr))
             fvals = mat_fc()
@@ -725,9 +725,6 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         step_au = wp.static(float(LANES)) * c.au[0]
         step_av = wp.static(float(LANES)) * c.av[0]
         if wp.static(quad):
-            qcount = int(1)
-            if wp.static(nfr > 1):
-                qcount = count
             for qi in range(wp.static(strip // qp)):
                 if x < wo:
                     # the unit's positions (the map's terms step one pixel along the row)
@@ -805,7 +802,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                         sn = wp.uint64(sp.sn)
                         dsn = wp.uint64(dp.sn)
                         for f in range(wp.static(nfr)):
-                            if f < qcount:
+                            if f < count:
                                 unit_frame(pa, pb, pc, po, need_hi, sels, wxs, w0s, w1s, w2s)
                                 if wp.static(planes == 2):
                                     ps = wp.uint64(ax.pps)
@@ -822,7 +819,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                                 t00, t10, t01, t11, w00, w10, w01, w11, rnd = border_taps(pu[p], pv[p], s_base, sp.sy,
                                                                                           w, h, fill, ax)
                                 for f in range(wp.static(nfr)):
-                                    if f < qcount:
+                                    if f < count:
                                         for k in range(wp.static(planes)):
                                             d = f * sp.sn + k * ax.pps
                                             val = blend(src, t00 + d, t10 + d, t01 + d, t11 + d, w00, w10, w01, w11,
