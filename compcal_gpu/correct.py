@@ -289,8 +289,7 @@ class Corrector:
             words = WORDS_DEFAULT[kind] and self.word_builds_apply
         band = BAND_DEFAULT[kind] if band is None else band
         if quad is None:
-            quad = QUAD_DEFAULT[kind] and self.quad_build_applies and isinstance(strip, (int, np.integer)) \
-                and strip % (4 // self.input_shape[3]) == 0
+            quad = QUAD_DEFAULT[kind] and self.quad_takes(strip)
         frames = frames_per_thread
         if frames is None:
             frames = quad_frames_default(kind, self.input_shape) if quad else FRAMES_DEFAULT[kind]
@@ -302,7 +301,7 @@ class Corrector:
         for name, value in (("words", words), ("wstore", wstore)):
             if value and not self.word_builds_apply:
                 raise ValueError(f"{name} applies to the uint8 bilinear strip kernel on 3 channels only")
-        if quad and not (self.quad_build_applies and strip % (4 // self.input_shape[3]) == 0):
+        if quad and not self.quad_takes(strip):
             raise ValueError(f"quad applies to the uint8 bilinear strip kernel on 1, 2 or 4 channels with a strip "
                              f"of whole 4-byte units only, got {self.input_shape[3]} channels, strip {strip!r}")
         self.strip, self.frames_per_thread, self.band = int(strip), int(frames), int(band)
@@ -318,6 +317,12 @@ class Corrector:
     def quad_build_applies(self) -> bool:
         """Whether the ``quad`` build applies: the uint8 strip kernel on 1, 2 or 4 channels."""
         return self.fast_frac is not None and self.input_shape[3] in (1, 2, 4)
+
+    def quad_takes(self, strip) -> bool:
+        """Whether the ``quad`` build can be built at this ``strip``: it applies, and the strip is
+        whole 4-byte units (4 // channels pixels)."""
+        return (self.quad_build_applies and isinstance(strip, (int, np.integer)) and not isinstance(strip, bool)
+                and strip % (4 // self.input_shape[3]) == 0)
 
     @property
     def word_builds_apply(self) -> bool:

@@ -89,7 +89,7 @@ def candidates(corr) -> list:
     n = corr.input_shape[0]
     frames = [1] if corr.per_frame else [f for f in (1, 2, 4, 8) if f <= n] or [1]
     rgb = corr.word_builds_apply
-    quad = bool(QUAD_DEFAULT[kind] and corr.quad_build_applies and STRIP_DEFAULT[kind] % (4 // corr.input_shape[3]) == 0)
+    quad = bool(QUAD_DEFAULT[kind] and corr.quad_takes(STRIP_DEFAULT[kind]))
     frames_default = quad_frames_default(kind, corr.input_shape) if quad else FRAMES_DEFAULT[kind]
     default = {"strip": STRIP_DEFAULT[kind], "frames_per_thread": frames_default,
                "words": WORDS_DEFAULT[kind] and rgb, "wstore": False, "band": BAND_DEFAULT[kind], "quad": quad}
