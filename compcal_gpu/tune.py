@@ -122,7 +122,7 @@ def _effective(corr, choices) -> list:
     band = BAND_DEFAULT[kind]
     unique = []
     for c in choices:
-        quad = c.get("quad", QUAD_DEFAULT[kind] and corr.quad_build_applies and int(c["strip"]) % 4 == 0)
+        quad = c.get("quad", QUAD_DEFAULT[kind] and corr.quad_takes(int(c["strip"])))
         c = dict(c, frames_per_thread=1 if corr.per_frame else min(int(c["frames_per_thread"]), n),
                  band=int(c.get("band", band)) if corr.fast_frac is not None else 1, quad=bool(quad))
         if c not in unique:

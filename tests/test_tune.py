@@ -1,5 +1,6 @@
 """Choosing a Corrector's build by timing it (compcal_gpu.tune), on Warp's CPU device."""
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -243,3 +244,18 @@ def test_tune_times_the_quad_build_where_it_applies(rng):
     rgb, rcal = rgb_job(rng, n=2)
     bad = cc.Corrector(rcal, rgb.shape, np.uint8, device="cpu").tune(reps=1, cache=False, choices=[quad])
     assert not bad.success and "quad applies" in bad.failed["4 px, 2 frames, quad"]  # frames: at most the batch
+
+
+def test_a_choice_without_quad_takes_the_default_configure_would(monkeypatch):
+    # a choice that names no quad gets the device's default where the quad build takes the
+    # strip, by the channels' unit (4 // channels pixels), as configure's default does: with the
+    # quad build a default (as on a GPU), RGBA at a strip of 2 takes it, grey at 2 and RGB not
+    monkeypatch.setitem(sys.modules["compcal_gpu.correct"].QUAD_DEFAULT, "cpu", True)
+    cal = cc.Calibration("projective", cc.MODELS["projective"].pack({"xc": 20.0, "yc": 10.0}), (40, 20))
+    base = {"strip": 2, "frames_per_thread": 1, "words": False, "wstore": False}
+    for ch, want in ((4, True), (2, True), (1, False), (3, False)):
+        corr = cc.Corrector(cal, (2, 20, 40, ch), np.uint8, device="cpu")
+        (got,) = tune._effective(corr, [base])
+        assert got["quad"] is want and corr.quad_takes(2) is want, (ch, got)
+        corr.configure(2, 1)
+        assert corr.fast_quad is want  # what configure builds for the same choice
