@@ -445,6 +445,17 @@ def test_strip_kernel_pixels_per_thread_keep_the_accuracy(channels, w, rng):
             cc.Corrector(cal, frames.shape, np.uint8, device="cpu", strip=bad)
 
 
+def poisoned_runs(corr, src, dst):
+    """``corr.launch(src, dst)`` into outputs poisoned with 0 and with 255: the two results, which
+    are equal where every pixel was written."""
+    got = []
+    for value in (0, 255):
+        dst.numpy()[...] = value  # a view of the CPU array
+        corr.launch(src, dst)
+        got.append(dst.numpy().copy())
+    return got
+
+
 @pytest.mark.parametrize("channels, border", [(1, "constant"), (3, "replicate"), (4, "reflect"), (3, "constant")])
 def test_strip_kernel_frames_per_thread_gives_the_same_bytes(channels, border, rng):
     # the map evaluated once for several frames: every frame of a batch whose size is no multiple
@@ -459,12 +470,7 @@ def test_strip_kernel_frames_per_thread_gives_the_same_bytes(channels, border, r
         corr = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", border=border, fill=40.0,
                             frames_per_thread=fpt)
         assert corr.fast is not None and corr.kernel_frames == min(fpt, n)
-        dst = corr.empty_output()
-        poisoned = dst.numpy()  # a view of the CPU array: the fill reaches dst
-        for value in (0, 255):
-            poisoned[...] = value
-            corr.launch(src, dst)
-            outs.setdefault(fpt, []).append(dst.numpy().copy())
+        outs[fpt] = poisoned_runs(corr, src, corr.empty_output())
         assert np.array_equal(outs[fpt][0], outs[fpt][1]), f"{fpt} frames a thread left pixels unwritten"
     for fpt in (2, 4, 8, 16):
         np.testing.assert_array_equal(outs[fpt][0], outs[1][0])
@@ -540,13 +546,7 @@ def test_strip_kernel_band_builds_give_the_same_bytes(channels, border, rng):
                                 frames_per_thread=4)
             corr.configure(1, 4, band=band)
             assert corr.band == band and corr.fast is not None and corr.fast_width // 32 == -(-w // 32)
-            dst = corr.empty_output()
-            poisoned = dst.numpy()  # a view of the CPU array
-            got = []
-            for value in (0, 255):
-                poisoned[...] = value
-                corr.launch(src, dst)
-                got.append(dst.numpy().copy())
+            got = poisoned_runs(corr, src, corr.empty_output())
             assert np.array_equal(got[0], got[1]), f"band {band} left pixels of {h}x{w} unwritten"
             outs[band] = got[0]
         for band in (2, 8, 32):
@@ -554,17 +554,6 @@ def test_strip_kernel_band_builds_give_the_same_bytes(channels, border, rng):
         for i in (0, 6):
             assert_close(outs[8][i], reference_correct(frames[i], cal.model, cal.params, border=border, fill=40.0),
                          np.uint8)
-
-
-def poisoned_runs(corr, src, dst):
-    """``corr.launch(src, dst)`` into outputs poisoned with 0 and with 255: the two results, which
-    are equal where every pixel was written."""
-    got = []
-    for value in (0, 255):
-        dst.numpy()[...] = value  # a view of the CPU array
-        corr.launch(src, dst)
-        got.append(dst.numpy().copy())
-    return got
 
 
 @pytest.mark.parametrize("channels, border", [(1, "constant"), (1, "replicate"), (1, "reflect"), (2, "constant"),
