@@ -24,6 +24,8 @@ ap.add_argument("--calls", type=int, default=10)
 ap.add_argument("--n", type=int, default=16)
 ap.add_argument("--small", action="store_true", help="a 384x216 plane (a dry run on the CPU device)")
 ap.add_argument("--pair", action="store_true", help="only I420 with the chroma planes' frames a thread varied")
+ap.add_argument("--overlap", action="store_true",
+                help="only whole YUV 4:2:0 batches at the defaults, the chroma launch on its own stream or not")
 a = ap.parse_args()
 wp.config.quiet = True
 wp.init()
@@ -55,6 +57,32 @@ if a.pair:  # I420, U and V in one launch: the chroma planes' frames a thread (l
         t = timed(lambda: yc.launch(ysrc, ydst))
         row(f"i420, luma {yc.luma.kernel_frames} frames; chroma {frames} frames, band {band}: U+V launch "
             f"{pair * 1e3:.4f} ms", n, t, 2 * ysrc.size, ycopy)
+    sys.exit(0)
+if a.overlap:  # the defaults, with the chroma launch beside the luma launch (Yuv420Corrector overlap)
+    yshape = (n, h * 3 // 2, w)
+    ysrc = wp.array(rng.integers(0, 256, yshape, dtype=np.uint8), device=dev)
+    ydst = wp.empty(yshape, dtype=wp.uint8, device=dev)
+    for rnd in range(2):
+        ycopy = row(f"device copy, {n}x {w}x{h} YUV 4:2:0", n, timed(lambda: wp.copy(ydst, ysrc)), 2 * ysrc.size)
+        for layout in ("i420", "nv12"):
+            ref = None
+            for overlap in (False, True):
+                yc = cc.Yuv420Corrector(cal, n, h, w, layout, device=dev, overlap=overlap and dev.is_cuda)
+                t = timed(lambda: yc.launch(ysrc, ydst))
+                views = [yc._views(b_) for b_ in (ysrc, ydst)]
+                luma = timed(lambda: yc.luma.launch(views[0][0], views[1][0]))
+                if layout == "i420":
+                    chroma = timed(lambda: yc.chroma.launch_pair(views[0][1][0], views[1][1][0], (h // 2) * (w // 2)))
+                else:
+                    chroma = timed(lambda: yc.chroma.launch(views[0][1][0], views[1][1][0]))
+                row(f"{layout}, overlap {yc.overlap} (alone: luma {luma * 1e3:.4f} ms, chroma {chroma * 1e3:.4f} ms,"
+                    f" sum {(luma + chroma) * 1e3:.4f})", n, t, 2 * ysrc.size, ycopy)
+                out = ydst.numpy().astype(np.int16)
+                if ref is None:
+                    ref = out
+                else:
+                    d = np.abs(out - ref)
+                    print(f"    against overlap False: max |d| {int(d.max())}")
     sys.exit(0)
 # -- one luma plane ---------------------------------------------------------------------------
 shape = (n, h, w, 1)

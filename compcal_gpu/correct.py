@@ -66,6 +66,11 @@ QUAD_FRAMES_DEFAULT = {"cuda": ((8, 16), 4), "cpu": ((8, 8), 8)}
 QUAD_LARGE_PLANE = 3840 * 2160
 #: Buffer pairs whose recorded launches a Corrector keeps (:meth:`Corrector.launch`).
 LAUNCH_CACHE = 16
+#: Whether a :class:`Yuv420Corrector` runs its chroma launch on a second stream beside the luma
+#: launch (forked from and joined back into the caller's stream), so that the chroma blocks fill
+#: the SMs the luma launch's last wave leaves idle and no launch waits for the other to drain: on a
+#: GPU (to be measured: bench/diag_quad.py --overlap); not on the CPU device, which has no streams
+OVERLAP_DEFAULT = {"cuda": True, "cpu": False}
 
 
 def quad_frames_default(kind: str, shape) -> int:
@@ -649,12 +654,16 @@ class Yuv420Corrector:
         full_range: the constant border is black in full range (Y = 0) instead of limited (Y = 16).
         device, interp, border, what, scale, origin, frames_per_thread: as for :class:`Corrector`
             (the output has the input's size; every plane takes the frames a thread).
+        overlap: run the chroma launch on a stream of its own beside the luma launch (CUDA
+            devices only; None: :data:`OVERLAP_DEFAULT`).
     """
 
     def __init__(self, calibration, n, height, width, layout="i420", dtype=np.uint8, bit_depth=None, device=None,
                  interp="bilinear", border="constant", siting="left", full_range=False, what="all",
-                 scale=None, origin=None, frames_per_thread=None):
+                 scale=None, origin=None, frames_per_thread=None, overlap=None):
         _wp()
+        if overlap is not None and not isinstance(overlap, (bool, np.bool_)):
+            raise ValueError(f"overlap must be True, False or None, got {overlap!r}")
         if layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
         if siting not in SITINGS:
@@ -683,6 +692,11 @@ class Yuv420Corrector:
         self.chroma.max_val = self.luma.max_val
         self.shape = (n, height * 3 // 2, width)
         self._plane_views = _Recent(2 * LAUNCH_CACHE)
+        kind = "cuda" if self.device.is_cuda else "cpu"
+        if overlap and not self.device.is_cuda:
+            raise ValueError(f"overlap needs a CUDA device (streams), got device {self.device}")
+        self.overlap = OVERLAP_DEFAULT[kind] if overlap is None else bool(overlap)
+        self._sides = {}  # the caller's stream handle -> (side stream, fork event, join event)
 
     def tune(self, reps: int = 10, choices=None, cache=True):
         """Tune both planes' kernels (:meth:`Corrector.tune`, each plane on a batch of its own
@@ -717,14 +731,34 @@ class Yuv420Corrector:
     def launch(self, src, dst, stream=None):
         """Correct packed Warp arrays ``src`` -> ``dst`` (both (N, H*3/2, W), contiguous, on the device).
         The plane views of the last :data:`LAUNCH_CACHE` buffers are kept (with the planes'
-        recorded launches, :meth:`Corrector.launch`)."""
+        recorded launches, :meth:`Corrector.launch`). With ``overlap`` the chroma launch runs on a
+        stream of its own, forked from ``stream`` (else the device's current stream) before the
+        luma launch and joined back into it after, so the work is ordered on ``stream`` as without."""
         ys, cs = self._views(src)
         yd, cd = self._views(dst)
+        main = side = None
+        if self.overlap:  # fork: the chroma stream waits for the caller's stream
+            main = stream if stream is not None else _wp().get_stream(self.device)
+            side, fork, join = self._side(main)
+            side.wait_event(main.record_event(fork))
         self.luma.launch(ys, yd, stream=stream)
+        cstream = side if side is not None else stream
         if self.layout == "i420":  # U and V: one launch where the quad build serves both
-            self.chroma.launch_pair(cs[0], cd[0], (self.height // 2) * (self.width // 2), stream=stream)
+            self.chroma.launch_pair(cs[0], cd[0], (self.height // 2) * (self.width // 2), stream=cstream)
         else:
-            self.chroma.launch(cs[0], cd[0], stream=stream)
+            self.chroma.launch(cs[0], cd[0], stream=cstream)
+        if side is not None:  # join: the caller's stream waits for the chroma launch
+            main.wait_event(side.record_event(join))
+
+    def _side(self, main):
+        """The chroma stream and the fork and join events that serve the caller's stream ``main``
+        (one set a caller's stream, so that threads on streams of their own never share an event)."""
+        wp = _wp()
+        key = main.cuda_stream
+        got = self._sides.get(key)
+        if got is None:
+            got = self._sides.setdefault(key, (wp.Stream(self.device), wp.Event(self.device), wp.Event(self.device)))
+        return got
 
     def __call__(self, frames):
         """Correct a packed numpy batch (N, H*3/2, W); returns numpy of the same shape and dtype."""

@@ -846,6 +846,19 @@ def test_yuv420_frames_per_thread_gives_the_same_planes(layout, rng):
         cc.Yuv420Corrector(cal, n, h, w, layout, device="cpu", frames_per_thread=0)
 
 
+def test_yuv420_overlap_is_for_cuda_devices_only(rng):
+    # the chroma launch beside the luma launch needs streams: off by default on the CPU device,
+    # refused when asked for there, and a bool (or None) otherwise
+    cal = random_calibration(rng, "projective", 26, 18)
+    assert cc.Yuv420Corrector(cal, 2, 18, 26, device="cpu").overlap is False
+    assert cc.Yuv420Corrector(cal, 2, 18, 26, device="cpu", overlap=False).overlap is False
+    with pytest.raises(ValueError, match="overlap needs a CUDA device"):
+        cc.Yuv420Corrector(cal, 2, 18, 26, device="cpu", overlap=True)
+    for bad in (1, "yes"):
+        with pytest.raises(ValueError, match=f"overlap must be True, False or None, got {bad!r}"):
+            cc.Yuv420Corrector(cal, 2, 18, 26, device="cpu", overlap=bad)
+
+
 def test_strip_kernel_frames_per_thread_is_one_for_per_frame_rows(rng):
     # rows of their own per frame cannot share a map; frames_per_thread must be at least 1
     frames = np.stack([smooth_image(rng, 12, 40, 3, np.uint8) for _ in range(3)])
