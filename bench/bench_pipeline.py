@@ -28,6 +28,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import compcal_gpu as cc  # noqa: E402
 from compcal_gpu.batch import BatchOptions, correct_files, plan_jobs  # noqa: E402
+from compcal_gpu.procs import Workers  # noqa: E402
 from compcal_gpu.correct import resolve_device  # noqa: E402
 from compcal_gpu.demo import _distortion_maps, photograph, scene_image  # noqa: E402
 from compcal_gpu.models import MODELS  # noqa: E402
@@ -73,8 +74,9 @@ def codec_stages() -> dict:
     return tot
 
 
-def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, variants):
-    """cv2's job once, then compcal under each of ``variants`` ((name, BatchOptions fields) pairs)."""
+def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, variants, cli_procs=()):
+    """cv2's job once, then compcal under each of ``variants`` ((name, BatchOptions fields) pairs),
+    then whole ``compcal correct`` commands with each of ``cli_procs``."""
     import cv2
 
     mx, my = cc.remap_maps(cal, (W, H))
@@ -102,17 +104,30 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
     jobs, _ = plan_jobs([folder], out, cal_path)
     first = None
     for vname, fields in variants:
+        fields = dict(fields)
+        pool = fields.pop("pool", False)
         o = BatchOptions(**{"batch": batch, "jobs": threads, "device": device, **fields})
         # warm-up (CUDA context, kernel build or cache load, codec set-up) on a batch for each
-        # GPU worker, untimed: each worker's first batch sets up its codecs (about 0.17 s each)
+        # GPU worker, untimed: each worker's first batch sets up its codecs (about 0.17 s each);
+        # for a pool of worker processes, each process's GPU workers
         warm = os.path.join(work, "warm")
         per = max(o.batch, max(o.jpeg_batch, o.tiff_batch) if o.codecs != "cpu" else 0)
-        correct_files(cal, plan_jobs([os.path.join(folder, nm) for nm in names[:per * o.gpu_workers]], warm,
-                                     cal_path)[0], o)
+        workers = Workers(cal, o, o.procs) if pool else None
+        warm_jobs = plan_jobs([os.path.join(folder, nm) for nm in names[:per * o.gpu_workers * (o.procs if pool
+                                                                                                  else 1)]],
+                              warm, cal_path)[0]
+        if workers:
+            workers.run(warm_jobs)
+        else:
+            correct_files(cal, warm_jobs, dataclasses.replace(o, procs=1))
         shutil.rmtree(warm, ignore_errors=True)
         shutil.rmtree(out, ignore_errors=True)
         before = codec_stages()
-        s = correct_files(cal, jobs, o)
+        if workers:
+            s = workers.run(jobs)
+            workers.close()
+        else:
+            s = correct_files(cal, jobs, o)
         assert not s.failed, s.failed[:3]
         stages = {k: v - before.get(k, 0.0) for k, v in codec_stages().items()}
         print(f"    compcal, {vname:<42} {s.files_per_s:8.1f} files/s ({s.wall_s:.2f} s)   ratio to cv2 "
@@ -131,6 +146,17 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
             d = [np.abs(a - b) for a, b in zip(got, first)]
             print(f"        outputs vs the first variant's (2 files): mean |d| {np.mean([x.mean() for x in d]):.3f}, "
                   f"99th percentile {max(np.percentile(x, 99) for x in d):.0f}, max {max(x.max() for x in d)}", flush=True)
+        shutil.rmtree(out, ignore_errors=True)
+    if cli_procs:  # whole `compcal correct` commands, start-up included (the interpreter, Warp, workers)
+        for procs in cli_procs:
+            shutil.rmtree(out, ignore_errors=True)
+            cmd = [sys.executable, "-m", "compcal_gpu.cli", "correct", folder, "-c", cal_path, "-o", out,
+                   "--device", device, "--quiet", "--procs", str(procs)]
+            t0 = time.perf_counter()
+            subprocess.run(cmd, check=True)
+            t = time.perf_counter() - t0
+            print(f"    `compcal correct --procs {procs}` (0: auto), wall clock from the command's start: "
+                  f"{n / t:8.1f} files/s ({t:.2f} s)   ratio to cv2 {n / t / (n / t_cv):.2f}x", flush=True)
         shutil.rmtree(out, ignore_errors=True)
 
 
@@ -385,17 +411,27 @@ def main():
 
         variants = [("host codecs (OpenImageIO), 2 workers a GPU", {"codecs": "cpu"})]
         if available() and device.startswith("cuda"):
-            # jobs 0: compcal's own default threads (GPU_JPEG_THREADS; every core writing with the split)
-            nv = {"codecs": "gpu", "jpeg_encoder": "nvimgcodec"}
-            variants += [("GPU codecs, defaults (Warp encoder, batch 32, 8+8 threads)", {"codecs": "gpu", "jobs": 0}),
-                         ("GPU codecs, defaults, --no-sync", {"codecs": "gpu", "jobs": 0, "sync": False}),
-                         ("nvImageCodec encoder, batch 32, 4+4 threads", dict(nv, jobs=0)),
-                         ("Warp encoder, batch 64", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 64}),
-                         ("Warp encoder, 16+16 threads", {"codecs": "gpu", "jobs": 16}),
-                         ("GPU codecs, defaults again", {"codecs": "gpu", "jobs": 0}),
-                         ("defaults, full-size first batches", {"codecs": "gpu", "jobs": 0, "start_batches": ()}),
-                         ("GPU codecs, defaults, --no-sync again", {"codecs": "gpu", "jobs": 0, "sync": False}),
-                         ("Warp encoder, 16+16 threads, --no-sync", {"codecs": "gpu", "jobs": 16, "sync": False})]
+            # jobs 0: compcal's own default threads (GPU_JPEG_THREADS); procs 0 (auto): 3 worker
+            # processes for this folder, started inside the timing as in a `compcal correct` run;
+            # "pool": the workers started and warmed up before the timing (compcal_gpu.procs.Workers)
+            one = {"codecs": "gpu", "jobs": 0, "procs": 1}
+            variants += [("GPU codecs, 1 process (Warp encoder, batch 32, 8+8 threads)", one),
+                         ("GPU codecs, 1 process, --no-sync", dict(one, sync=False)),
+                         ("GPU codecs, defaults (3 processes started in the timing)", {"codecs": "gpu", "jobs": 0}),
+                         ("GPU codecs, 3 processes, warm", {"codecs": "gpu", "jobs": 0, "procs": 3, "pool": True}),
+                         ("GPU codecs, 2 processes, warm", {"codecs": "gpu", "jobs": 0, "procs": 2, "pool": True}),
+                         ("GPU codecs, 4 processes, warm", {"codecs": "gpu", "jobs": 0, "procs": 4, "pool": True}),
+                         ("GPU codecs, 3 processes, warm, 4+4 threads", {"codecs": "gpu", "jobs": 4, "procs": 3,
+                                                                         "pool": True}),
+                         ("GPU codecs, 3 processes, warm, --no-sync", {"codecs": "gpu", "jobs": 0, "procs": 3,
+                                                                       "pool": True, "sync": False}),
+                         ("nvImageCodec encoder, 1 process, 4+4 threads", {"codecs": "gpu", "jobs": 0, "procs": 1,
+                                                                           "jpeg_encoder": "nvimgcodec"}),
+                         ("GPU codecs, 1 process again", one),
+                         ("GPU codecs, defaults again (3 processes started in the timing)",
+                          {"codecs": "gpu", "jobs": 0}),
+                         ("GPU codecs, 3 processes, warm, again", {"codecs": "gpu", "jobs": 0, "procs": 3,
+                                                                   "pool": True})]
             if os.environ.get("BENCH_WARP"):  # the Warp encoder's tuning rows, alternating with nvImageCodec's
                 variants = variants[:1] + [
                     ("Warp encoder, batch 32", {"codecs": "gpu", "jobs": 0, "jpeg_encoder": "warp", "jpeg_batch": 32}),
@@ -421,11 +457,14 @@ def main():
                              ("GPU codecs, batch 16", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 16}),
                              ("GPU codecs, batch 32 again", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 32})]
         bench_folder("1920x1080 JPEG (q90 in, q95 out)", jdir, cal, cal_path, args.work, device, args.threads,
-                     args.batch, variants)
+                     args.batch, variants, (1, 0, 1, 0) if device.startswith("cuda") else ())
     if args.tiffs:
         variants = [("host codecs (OpenImageIO), 2 workers a GPU", {"codecs": "cpu"})]
         if device.startswith("cuda"):
             variants += [("GPU codecs (our LZW kernels), batch 32", {"codecs": "gpu"}),
+                         ("GPU codecs, 3 processes, warm", {"codecs": "gpu", "procs": 3, "pool": True}),
+                         ("GPU codecs, 3 processes, warm, 8+8 threads", {"codecs": "gpu", "jobs": 8, "procs": 3,
+                                                                         "pool": True}),
                          ("GPU codecs, --no-sync", {"codecs": "gpu", "sync": False}),
                          ("host codecs, --no-sync", {"codecs": "cpu", "sync": False}),
                          ("GPU codecs, 8+8 threads, --no-sync", {"codecs": "gpu", "jobs": 8, "sync": False}),

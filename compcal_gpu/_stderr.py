@@ -12,11 +12,15 @@ caller that captured ``sys.stderr`` (pytest's capsys, an embedding program) keep
 """
 from __future__ import annotations
 
+import contextlib
 import faulthandler
 import io
 import os
 import sys
 import threading
+
+_active = []  # the open LibraryLines (at most one in practice)
+_active_lock = threading.Lock()
 
 #: Starts of the lines the relay drops: each is a C library's copy of an error the command
 #: reports in its own line (OpenImageIO passes libpng's error text on).
@@ -54,6 +58,8 @@ class LibraryLines:
         self._thread = threading.Thread(target=self._relay, args=(r,), name="compcal-stderr", daemon=True)
         self._thread.start()
         self.active = True
+        with _active_lock:
+            _active.append(self)
         return self
 
     def _relay(self, r):
@@ -84,6 +90,8 @@ class LibraryLines:
         if not self.active:
             return False
         self.active = False
+        with _active_lock:
+            _active.remove(self)
         sys.stderr.flush()
         os.dup2(self._saved, 2)  # closes the pipe's writing end: the relay reads to its end and stops
         self._thread.join(timeout=5.0)
@@ -92,3 +100,23 @@ class LibraryLines:
         sys.stderr = self._old
         os.close(self._saved)
         return False
+
+
+@contextlib.contextmanager
+def direct_stderr():
+    """Descriptor 2 the process's own stderr again for the duration, where a :class:`LibraryLines`
+    is open: for starting child processes (worker processes, multiprocessing's resource tracker),
+    which would otherwise hold the relay's pipe open after the command ends, so that its relay
+    never saw the pipe's end (each worker opens its own :class:`LibraryLines`)."""
+    with _active_lock:
+        lines = _active[-1] if _active else None
+    if lines is None:
+        yield
+        return
+    pipe = os.dup(2)
+    os.dup2(lines._saved, 2)
+    try:
+        yield
+    finally:
+        os.dup2(pipe, 2)
+        os.close(pipe)

@@ -85,6 +85,7 @@ class BatchOptions:
     jpeg_encoder: str = "auto"  # GPU codec path's encoder: JPEG_ENCODERS ("warp": compcal_gpu.jpeg_encode)
     start_batches: tuple = START_BATCHES  # GPU codec paths: the first batches' sizes (then jpeg_batch / tiff_batch)
     memory: int | None = None  # bytes of images in flight at most (about); None: memory_budget()
+    procs: int = 0  # worker processes (compcal_gpu.procs); 0: auto (PROCS_GPU_JPEG for GPU-path JPEG folders)
 
     def __post_init__(self):
         if self.codecs not in CODECS:
@@ -106,6 +107,8 @@ class BatchOptions:
         check_png_level(self.png_level)
         if self.memory is not None and not int(self.memory) >= 1:
             raise ValueError(f"memory must be a positive number of bytes, got {self.memory!r}")
+        if isinstance(self.procs, bool) or not isinstance(self.procs, int) or self.procs < 0:
+            raise ValueError(f"procs must be 0 (auto) or a number of processes, got {self.procs!r}")
         if any(int(n) < 1 for n in self.start_batches):
             raise ValueError(f"start_batches must be sizes of at least 1, got {self.start_batches!r}")
         # the correction's own options, checked here once rather than failing every file
@@ -443,11 +446,27 @@ def in_flight_cap(size, memory) -> int:
     return max(8, int(memory // (4 * int(size[0]) * int(size[1]))))
 
 
-def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = None, progress: Progress | None = None
-                  ) -> BatchSummary:
+def job_processes(opts: BatchOptions, todo, gpu_jpeg: bool, cuda: bool) -> int:
+    """Worker processes for these jobs: ``opts.procs``, or for 0 (auto) :data:`~compcal_gpu.procs.PROCS_GPU_JPEG`
+    where at least :data:`~compcal_gpu.procs.PROCS_MIN_FILES` of them take the GPU JPEG path on CUDA
+    devices, else 1; never more than the jobs."""
+    from .procs import PROCS_GPU_JPEG, PROCS_MIN_FILES
+
+    n = opts.procs
+    if n == 0:
+        many = gpu_jpeg and cuda and sum(_jpeg_to_jpeg(j) for j in todo) >= PROCS_MIN_FILES
+        n = PROCS_GPU_JPEG if many else 1
+    return max(1, min(n, len(todo)))
+
+
+def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = None, progress: Progress | None = None,
+                  on_file=None) -> BatchSummary:
     """Correct every job's input into its output. Decoding and encoding run in ``opts.jobs``
     threads each, feeding GPU batches of up to ``opts.batch`` same-shaped images; at most a few
-    batches are in memory at once. Failures are collected, never raised."""
+    batches are in memory at once; with :func:`job_processes` above 1 the jobs are dealt over
+    worker processes (:class:`compcal_gpu.procs.Workers`), each running this pipeline. Failures are
+    collected, never raised. ``on_file(src, error)`` is called as each file ends (error None where
+    its output was written, else the message that ``summary.failed`` holds)."""
     opts = opts or BatchOptions()
     todo = [j for j in jobs if j.action == "correct"]
     if opts.codecs == "gpu" and not available() and any(_jpeg_to_jpeg(j) for j in todo):
@@ -455,6 +474,15 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     devices = resolve_devices(opts.device)
     cuda = all(d.is_cuda for d in devices)
     gpu_jpeg = opts.codecs == "gpu" or (opts.codecs == "auto" and available() and cuda)
+    procs = job_processes(opts, todo, gpu_jpeg, cuda)
+    if procs > 1:
+        from .procs import Workers
+
+        progress = progress or Progress(len(todo), quiet=True)
+        with Workers(calibration, opts, procs) as workers:
+            summary = workers.run(jobs, progress)
+        progress.close()
+        return summary
     gpu_tiff = opts.codecs == "gpu" or (opts.codecs == "auto" and cuda)
     encoder = opts.jpeg_encoder if opts.jpeg_encoder != "auto" else ("warp" if cuda else "nvimgcodec")
     host_encode = gpu_jpeg and opts.host_encode and encoder == "nvimgcodec"  # the Warp encoder leaves no share
@@ -482,6 +510,8 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
         msg = str(exc) if str(exc).startswith(job.src) or str(exc).startswith(job.dst) else f"{job.src}: {exc}"
         summary.failed.append({"file": job.src, "error": msg})
         progress.update(1, failed=1)
+        if on_file:
+            on_file(job.src, msg)
 
     with fast_switching(), ThreadPoolExecutor(threads, thread_name_prefix="decode") as dpool, \
             ThreadPoolExecutor(write_threads, thread_name_prefix="encode") as epool, \
@@ -499,6 +529,8 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
                     summary.encode_s += fut.result()
                     summary.done += 1
                     progress.update(1)
+                    if on_file:
+                        on_file(job.src, None)
                 except Exception as exc:  # noqa: BLE001 - reported per file, the batch goes on
                     fail(job, exc)
 

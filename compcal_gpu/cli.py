@@ -354,7 +354,7 @@ def _cmd_correct(args) -> int:
     opts = BatchOptions(batch=args.batch, jobs=args.jobs, device=args.device, interp=args.interp, border=args.border,
                         fill=args.fill, what=args.what, mode=args.mode, quality=args.quality, png_level=args.png_level,
                         metadata=not args.no_metadata, codecs=args.codecs, host_encode=args.host_encode,
-                        sync=not args.no_sync,
+                        sync=not args.no_sync, procs=args.procs,
                         jpeg_encoder=args.jpeg_encoder)
     jobs, ignored = plan_jobs(args.inputs, args.output, args.calibration, args.overwrite, args.resume,
                               args.inside_input)
@@ -899,6 +899,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output geometry: the input's size, the whole corrected field, or the largest valid rectangle")
     k.add_argument("--batch", type=int, default=8, help="images per GPU batch")
     k.add_argument("--jobs", type=int, default=0, help="decode and encode threads (default: all cores; 4 when every file takes the GPU JPEG path)")
+    k.add_argument("--procs", type=int, default=0,
+                   help="worker processes, each running the decode, GPU and encode threads on its share of the "
+                        "files (default 0, auto: 3 where 256 or more JPEGs take the GPU JPEG path, whose work "
+                        "one interpreter cannot keep up with; else 1)")
     g = k.add_mutually_exclusive_group()
     g.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     g.add_argument("--resume", action="store_true", help="skip outputs newer than their input and the calibration")

@@ -48,6 +48,11 @@ def digest(folder):
 @pytest.fixture
 def tree(tmp_path, rng):
     """An input tree of several formats, depths and channel counts, plus a calibration file."""
+    return make_tree(tmp_path, rng)
+
+
+def make_tree(tmp_path, rng):
+    """The :func:`tree` fixture's files: (input folder, calibration file, {name: (channels, dtype)})."""
     src = tmp_path / "in"
     (src / "sub" / "deep").mkdir(parents=True)
     files = {"a.png": (3, np.uint8), "sub/b.tif": (1, np.uint16), "sub/deep/c.exr": (4, np.float16),
@@ -187,22 +192,29 @@ def test_bad_files_are_reported_and_the_batch_goes_on(tree, tmp_path, capsys):
     assert not (tmp_path / "out" / "corrupt.jpg").exists() and not (tmp_path / "out" / "sub" / "truncated.png").exists()
 
 
-def test_bad_png_gives_our_line_alone_on_stderr(tree, tmp_path):
+@pytest.mark.parametrize("procs", [1, 2])
+def test_bad_png_gives_our_line_alone_on_stderr(tree, tmp_path, procs):
     # libpng printed "libpng error: IDAT: CRC error" from C before the command's own line, which
-    # says the same; the command's stderr is its own lines alone (the progress lines and the errors)
+    # says the same; the command's stderr is its own lines alone (the progress lines and the errors),
+    # from worker processes too (each filters its own), and the command ends when its work does
+    # (with workers, multiprocessing's resource tracker had held the filter's pipe open: 5 s more)
     src, cal_path, files = tree
     good = bytearray((src / "a.png").read_bytes())
     good[len(good) // 2] ^= 0xFF  # a bit flip inside the pixel data: IDAT's CRC fails
     (src / "flip.png").write_bytes(bytes(good))
     (src / "junk.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 10)
+    t0 = time.perf_counter()
     p = subprocess.run([sys.executable, "-m", "compcal_gpu.cli", "correct", str(src), "-c", str(cal_path), "-o",
-                        str(tmp_path / "out"), "--device", "cpu"], capture_output=True, text=True)
+                        str(tmp_path / "out"), "--device", "cpu", "--procs", str(procs)], capture_output=True, text=True)
+    wall = time.perf_counter() - t0
     assert p.returncode == 1
     lines = [ln for ln in p.stderr.splitlines() if not ln.startswith("Warp CUDA warning")]
     assert not [ln for ln in lines if "libpng" in ln], p.stderr
     assert all(ln.startswith(("compcal: error: ", "correct: ")) for ln in lines[:-1]) and "2 failed" in lines[-1]
     assert sum(f"{src / 'flip.png'}: corrupt image data (PNG read error: IDAT: " in ln for ln in lines) == 1, p.stderr
     assert sum(f"{src / 'junk.png'}: not a readable image" in ln for ln in lines) == 1
+    summary = re.search(r"; ([0-9.]+) s, [0-9.]+ files/s on cpu", lines[-1])
+    assert summary and wall < float(summary.group(1)) + 4.5, (wall, lines[-1])  # no 5 s wait at the end
 
 
 def test_library_lines_relay(tmp_path):
