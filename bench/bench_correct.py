@@ -484,6 +484,11 @@ def main():
             yc = cc.Yuv420Corrector(demo_calibration(fw, fh), fn_, fh, fw, layout, device=device)
             t = gpu_time(lambda: yc.launch(s_w, d_w), wp, device, a.reps)
             row(f"compcal 3840x2160 YUV 4:2:0 {layout} u8 bilinear", fn_, t, 2 * s_t.numel(), copy_gbs)
+            if device.is_cuda:  # session 22's A/B: the chroma launch after the luma launch on one stream
+                ys = cc.Yuv420Corrector(demo_calibration(fw, fh), fn_, fh, fw, layout, device=device, overlap=False)
+                t = gpu_time(lambda: ys.launch(s_w, d_w), wp, device, a.reps)
+                row(f"compcal 3840x2160 YUV 4:2:0 {layout} u8 bilinear, one stream (overlap off)", fn_, t,
+                    2 * s_t.numel(), copy_gbs)
             # session 16's A/B, longer strips for the planes, and session 18's frames a thread (SASS,
             # bench/sass_strip.py --channels 1: 84 instructions a luma sample at 4 px a thread, 75 at
             # 8; about 28 at 4 px and 8 frames a thread)

@@ -4,15 +4,16 @@
 # the chroma launch on its own stream or not (Yuv420Corrector overlap), beside the copy; "procs":
 # the JPEG folder job over 1-3 processes on one GPU (bench/probe_processes.py, never run on a GPU
 # before); "profile": the JPEG folder job under yappi; "jpeg", "tiff", "video": bench_pipeline's rows;
-# "formats", "resident": bench_correct's rows.
-# Usage: bash bench/device_session22.sh [STEP ...]   (steps: overlap procs profile jpeg tiff video formats resident)
+# "formats", "resident": bench_correct's rows; "yuv": bench_correct's YUV rows alone (--quick).
+# Usage: bash bench/device_session22.sh [STEP ...]   (steps: overlap procs profile jpeg tiff video yuv formats resident)
 ARGS="$*"
 source "$(dirname "$0")/device_lib.sh"
 want overlap && step diag_overlap 200 python3 bench/diag_quad.py --overlap --reps 20 --calls 10
 want procs && step procs 200 python3 bench/probe_processes.py --jpegs 500 --procs 1,2,3
 want profile && step profile 150 python3 bench/probe_jpeg_profile.py --jpegs 500
-want jpeg && step pipeline_jpeg 200 python3 bench/bench_pipeline.py --device cuda --jpegs 500 --tiffs 0 --frames 0 --work /tmp/pipe
-want tiff && step pipeline_tiff 130 python3 bench/bench_pipeline.py --device cuda --jpegs 0 --tiffs 200 --frames 0 --work /tmp/pipe
+want yuv && step correct_yuv 200 python3 bench/bench_correct.py --sections formats --quick --reps 20 --calls 10
+want jpeg && step pipeline_jpeg 400 python3 bench/bench_pipeline.py --device cuda --jpegs 500 --tiffs 0 --frames 0 --work /tmp/pipe
+want tiff && step pipeline_tiff 200 python3 bench/bench_pipeline.py --device cuda --jpegs 0 --tiffs 200 --frames 0 --work /tmp/pipe
 want video && step pipeline_video 200 python3 bench/bench_pipeline.py --device cuda --jpegs 0 --tiffs 0 --frames 600 --work /tmp/pipe
 want formats && step correct_formats 420 python3 bench/bench_correct.py --sections formats --reps 20 --calls 10
 want resident && step correct_resident 300 python3 bench/bench_correct.py --sections check,resident,baselines --quick --reps 20 --calls 10
