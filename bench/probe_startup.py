@@ -26,6 +26,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--jpegs", type=int, default=32)
     ap.add_argument("--work", default="/tmp/probe-startup")
+    ap.add_argument("--profile", action="store_true", help="cProfile the first correct_files (top functions)")
     a = ap.parse_args()
     import numpy as np
 
@@ -61,7 +62,16 @@ def main():
     print(f"  (inputs made, not counted; Corrector output {out.shape})", flush=True)
     stamp("Corrector built and run once (its kernels)", [t0])
     jobs, _ = plan_jobs([jdir], os.path.join(a.work, "out"), cal_path)
+    if a.profile:
+        import cProfile
+        import pstats
+
+        prof = cProfile.Profile()
+        prof.enable()
     s = correct_files(truth, jobs, BatchOptions(device="cuda:0", procs=1))
+    if a.profile:
+        prof.disable()
+        pstats.Stats(prof).sort_stats("cumulative").print_stats(45)
     stamp(f"first correct_files of {len(jobs)} JPEGs (codecs, encoder), {s.wall_s:.2f} s inside")
     shutil.rmtree(os.path.join(a.work, "out"))
     s = correct_files(truth, jobs, BatchOptions(device="cuda:0", procs=1))
