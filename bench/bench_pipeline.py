@@ -112,14 +112,14 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
         # for a pool of worker processes, each process's GPU workers
         warm = os.path.join(work, "warm")
         per = max(o.batch, max(o.jpeg_batch, o.tiff_batch) if o.codecs != "cpu" else 0)
-        workers = Workers(cal, o, o.procs) if pool else None
+        workers = Workers(cal, o, o.procs - 1) if pool else None  # (this process works too)
         warm_jobs = plan_jobs([os.path.join(folder, nm) for nm in names[:per * o.gpu_workers * (o.procs if pool
                                                                                                   else 1)]],
                               warm, cal_path)[0]
-        if workers:
-            workers.run(warm_jobs)
-        else:
-            correct_files(cal, warm_jobs, dataclasses.replace(o, procs=1))
+        if workers:  # the workers alone first (else this process takes the files before they start)
+            workers.run(warm_jobs, local=False)
+            shutil.rmtree(warm, ignore_errors=True)
+        correct_files(cal, warm_jobs, dataclasses.replace(o, procs=1))
         shutil.rmtree(warm, ignore_errors=True)
         shutil.rmtree(out, ignore_errors=True)
         before = codec_stages()
@@ -411,26 +411,27 @@ def main():
 
         variants = [("host codecs (OpenImageIO), 2 workers a GPU", {"codecs": "cpu"})]
         if available() and device.startswith("cuda"):
-            # jobs 0: compcal's own default threads (GPU_JPEG_THREADS); procs 0 (auto): 3 worker
-            # processes for this folder, started inside the timing as in a `compcal correct` run;
-            # "pool": the workers started and warmed up before the timing (compcal_gpu.procs.Workers)
+            # jobs 0: compcal's own default threads (GPU_JPEG_THREADS); procs 0 (auto): this process
+            # and 3 workers (PROCS_GPU_JPEG) for this folder, the workers started inside the timing
+            # as in a `compcal correct` run; "pool": procs - 1 workers started and warmed up before
+            # the timing (compcal_gpu.procs.Workers), this process working beside them
             one = {"codecs": "gpu", "jobs": 0, "procs": 1}
             variants += [("GPU codecs, 1 process (Warp encoder, batch 32, 8+8 threads)", one),
                          ("GPU codecs, 1 process, --no-sync", dict(one, sync=False)),
-                         ("GPU codecs, defaults (3 processes started in the timing)", {"codecs": "gpu", "jobs": 0}),
-                         ("GPU codecs, 3 processes, warm", {"codecs": "gpu", "jobs": 0, "procs": 3, "pool": True}),
-                         ("GPU codecs, 2 processes, warm", {"codecs": "gpu", "jobs": 0, "procs": 2, "pool": True}),
+                         ("GPU codecs, defaults (workers started in the timing)", {"codecs": "gpu", "jobs": 0}),
                          ("GPU codecs, 4 processes, warm", {"codecs": "gpu", "jobs": 0, "procs": 4, "pool": True}),
-                         ("GPU codecs, 3 processes, warm, 4+4 threads", {"codecs": "gpu", "jobs": 4, "procs": 3,
+                         ("GPU codecs, 3 processes, warm", {"codecs": "gpu", "jobs": 0, "procs": 3, "pool": True}),
+                         ("GPU codecs, 5 processes, warm", {"codecs": "gpu", "jobs": 0, "procs": 5, "pool": True}),
+                         ("GPU codecs, 4 processes, warm, 4+4 threads", {"codecs": "gpu", "jobs": 4, "procs": 4,
                                                                          "pool": True}),
-                         ("GPU codecs, 3 processes, warm, --no-sync", {"codecs": "gpu", "jobs": 0, "procs": 3,
+                         ("GPU codecs, 4 processes, warm, --no-sync", {"codecs": "gpu", "jobs": 0, "procs": 4,
                                                                        "pool": True, "sync": False}),
                          ("nvImageCodec encoder, 1 process, 4+4 threads", {"codecs": "gpu", "jobs": 0, "procs": 1,
                                                                            "jpeg_encoder": "nvimgcodec"}),
                          ("GPU codecs, 1 process again", one),
-                         ("GPU codecs, defaults again (3 processes started in the timing)",
+                         ("GPU codecs, defaults again (workers started in the timing)",
                           {"codecs": "gpu", "jobs": 0}),
-                         ("GPU codecs, 3 processes, warm, again", {"codecs": "gpu", "jobs": 0, "procs": 3,
+                         ("GPU codecs, 4 processes, warm, again", {"codecs": "gpu", "jobs": 0, "procs": 4,
                                                                    "pool": True})]
             if os.environ.get("BENCH_WARP"):  # the Warp encoder's tuning rows, alternating with nvImageCodec's
                 variants = variants[:1] + [

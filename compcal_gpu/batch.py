@@ -460,13 +460,15 @@ def job_processes(opts: BatchOptions, todo, gpu_jpeg: bool, cuda: bool) -> int:
 
 
 def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = None, progress: Progress | None = None,
-                  on_file=None) -> BatchSummary:
+                  on_file=None, feed=None) -> BatchSummary:
     """Correct every job's input into its output. Decoding and encoding run in ``opts.jobs``
     threads each, feeding GPU batches of up to ``opts.batch`` same-shaped images; at most a few
     batches are in memory at once; with :func:`job_processes` above 1 the jobs are dealt over
     worker processes (:class:`compcal_gpu.procs.Workers`), each running this pipeline. Failures are
     collected, never raised. ``on_file(src, error)`` is called as each file ends (error None where
-    its output was written, else the message that ``summary.failed`` holds)."""
+    its output was written, else the message that ``summary.failed`` holds). ``feed``: an iterator
+    of the jobs to run, taken as the pipeline has room (:mod:`compcal_gpu.procs`: a share of a
+    job dealt over processes); ``jobs`` then only informs the pipeline's set-up (thread counts)."""
     opts = opts or BatchOptions()
     todo = [j for j in jobs if j.action == "correct"]
     if opts.codecs == "gpu" and not available() and any(_jpeg_to_jpeg(j) for j in todo):
@@ -474,12 +476,13 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     devices = resolve_devices(opts.device)
     cuda = all(d.is_cuda for d in devices)
     gpu_jpeg = opts.codecs == "gpu" or (opts.codecs == "auto" and available() and cuda)
-    procs = job_processes(opts, todo, gpu_jpeg, cuda)
+    procs = job_processes(opts, todo, gpu_jpeg, cuda) if feed is None else 1
     if procs > 1:
         from .procs import Workers
 
         progress = progress or Progress(len(todo), quiet=True)
-        with Workers(calibration, opts, procs) as workers:
+        # this process works on the files at once; the other processes join in as they start
+        with Workers(calibration, opts, procs - 1) as workers:
             summary = workers.run(jobs, progress)
         progress.close()
         return summary
@@ -605,7 +608,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
             elif sum(len(v) for v in groups.values()) > window:
                 run_group(next(iter(groups)))  # many shapes: do not hold images forever
 
-        for job in todo:
+        for job in todo if feed is None else feed:
             if gpu_jpeg and _jpeg_to_jpeg(job):
                 decodes.append((job, dpool.submit(_read_jpeg, job, calibration.size)))
             elif gpu_tiff and _tiff_to_tiff(job):

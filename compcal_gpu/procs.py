@@ -4,8 +4,10 @@ One interpreter cannot keep the GPU codec path busy: on an H100 host the JPEG fo
 files/s in one process with 1.6 of its 16 cores busy on average, the rest of its threads waiting
 for the interpreter's lock; the same files dealt over 2 and 3 processes on the one GPU ran 1,097-1,215
 and 1,319-1,371 files/s (session 22, ``bench/h100_s22_run1_procs.log``). So :func:`correct_files`
-(:mod:`compcal_gpu.batch`) deals its jobs over :class:`Workers`: spawned processes that each run
-the same thread pipeline on their share, every one on all of the job's devices.
+(:mod:`compcal_gpu.batch`) with ``procs`` N runs its own thread pipeline at once and starts N - 1
+:class:`Workers`, spawned processes that run the same pipeline, every one on all of the job's
+devices; each process takes the files in chunks as it is ready for them (a worker's first chunk
+when it has started, some seconds in), so a job over processes is never held up by their start.
 
 Rules kept from the one-process job: every output is written by a worker under a temporary name
 and renamed (a worker killed mid-file leaves no partial file under a final name); a bad file is
@@ -13,13 +15,15 @@ reported by name and the others go on; a worker that ends before its share is do
 crashed) fails exactly the files it had not reported, naming its exit code, and the rest of the
 job goes on in the other workers. Progress counts every worker's files as they finish.
 
-Protocol: the parent puts one task (a list of jobs, or None to stop) on each worker's own queue;
-the workers put ``("ready", k, error)`` once set up, ``("file", k, src, error)`` for each file
-finished (error None when written) and ``("done", k, summary)`` at the end of a task on one shared
-queue.
+Protocol: the parent puts ``("run", id, jobs)`` on each worker's own queue (all the run's jobs,
+which set up its pipeline's threads), answers each ``("want", k, id)`` with ``("jobs", id, chunk)``
+(an empty chunk: no more) and puts None to stop it; the workers put ``("ready", k, error)`` once
+set up, ``("want", k, id)``, ``("file", k, src, error)`` for each file finished (error None when
+written) and ``("done", k, id, summary)`` at the end of a run on one shared queue.
 """
 from __future__ import annotations
 
+import collections
 import contextlib
 import multiprocessing as mp
 import multiprocessing.connection  # noqa: F401 - mp.connection.wait
@@ -35,13 +39,17 @@ from .calibration import Calibration
 
 __all__ = ["Workers", "PROCS_GPU_JPEG", "PROCS_MIN_FILES"]
 
-#: Worker processes of ``procs=0`` (auto) where the job's files take the GPU JPEG path on CUDA
-#: devices (H100, session 22: 1 / 2 / 3 processes 607-612 / 1,097-1,215 / 1,319-1,371 files/s).
-PROCS_GPU_JPEG = 3
-#: The fewest GPU-path JPEGs for which auto takes several processes (each worker pays its own
-#: start: the interpreter, Warp, a CUDA context, the kernels and codecs, about a second or two,
-#: in parallel with the others).
-PROCS_MIN_FILES = 256
+#: Processes (the job's own and its workers) of ``procs=0`` (auto) where the job's files take the
+#: GPU JPEG path on CUDA devices (H100, session 22, 500 1080p JPEGs, workers warmed up beforehand:
+#: 1 process 662 files/s; 2 / 3 / 4 worker processes alone 1,067 / 1,225-1,265 / 1,391).
+PROCS_GPU_JPEG = 4
+#: The fewest GPU-path JPEGs for which auto takes several processes: a worker is ready some
+#: seconds after it is started (H100 host: about 5 s for the interpreter, Warp, a CUDA context,
+#: nvImageCodec and its first batch; bench/probe_startup.py), and meanwhile this process works
+#: alone, so small jobs gain nothing.
+PROCS_MIN_FILES = 128
+#: The most files a worker is given at a time (fewer towards the end, so that the workers finish together).
+CHUNK = 32
 #: Seconds between liveness checks of the workers while waiting for their messages.
 POLL_S = 0.5
 
@@ -83,7 +91,7 @@ def _serve(k, cal_dict, opts, tasks, results):
         from .batch import correct_files
 
         cal = Calibration.from_dict(cal_dict)
-    except Exception as exc:  # noqa: BLE001 - reported to the parent, which fails the share
+    except Exception as exc:  # noqa: BLE001 - reported to the parent
         results.put(("ready", k, f"{type(exc).__name__}: {exc}"))
         return
     results.put(("ready", k, None))
@@ -91,12 +99,25 @@ def _serve(k, cal_dict, opts, tasks, results):
         task = tasks.get()
         if task is None:
             return
+        _, run_id, todo = task
+
+        def feed():  # the parent's chunks of jobs, asked for as the pipeline takes them
+            while True:
+                results.put(("want", k, run_id))
+                msg = tasks.get()
+                if msg is None:
+                    raise _Stopped()
+                if not msg[2]:
+                    return
+                yield from msg[2]
+
         try:
-            s = correct_files(cal, task, opts, on_file=lambda src, err: results.put(("file", k, src, err)))
-        except Exception as exc:  # noqa: BLE001 - the share's unreported files fail with it
-            results.put(("done", k, f"{type(exc).__name__}: {exc}"))
+            s = correct_files(cal, todo, opts, on_file=lambda src, err: results.put(("file", k, src, err)),
+                              feed=feed())
+        except Exception as exc:  # noqa: BLE001 - the files it was given and did not report fail with it
+            results.put(("done", k, run_id, f"{type(exc).__name__}: {exc}"))
             continue
-        results.put(("done", k, s))
+        results.put(("done", k, run_id, s))
 
 
 @contextlib.contextmanager
@@ -117,6 +138,69 @@ def _main_not_imported():
             setattr(main, k, v)
 
 
+class _Shared:
+    """The run's progress as the parent's own pipeline sees it: updates pass, its close does not
+    (the workers' files are still coming)."""
+
+    def __init__(self, progress):
+        self.progress = progress
+
+    def update(self, n=1, failed=0):
+        if self.progress:
+            self.progress.update(n, failed=failed)
+
+    def close(self):
+        pass
+
+
+class _RunState:
+    """One run's bookkeeping, shared by the parent's pipeline and its dispatcher thread."""
+
+    def __init__(self, todo, run_id, progress):
+        self.left = collections.deque(todo)
+        self.run_id, self.progress = run_id, progress
+        self.lock = threading.Lock()
+        self.given = collections.defaultdict(set)  # worker -> files given and not reported
+        self.failed = {}
+        self.summaries = []
+        self.waiting = set()
+
+    def chunk_size(self, takers: int) -> int:
+        """Guided: half an even share of what is left, at most :data:`CHUNK` files."""
+        return max(1, min(CHUNK, len(self.left) // (2 * max(1, takers))))
+
+    def take(self, n: int) -> list:
+        with self.lock:
+            return [self.left.popleft() for _ in range(min(n, len(self.left)))]
+
+    def local_feed(self):
+        while True:
+            got = self.take(1)
+            if not got:
+                return
+            yield got[0]
+
+    def local_file(self, src, err):
+        if err is not None:
+            self.failed[src] = err
+
+    def fail(self, src, msg):
+        self.failed[src] = msg
+        if self.progress:
+            self.progress.update(1, failed=1)
+
+    def report(self, k, src, err):
+        self.given[k].discard(src)
+        if err is not None:
+            self.failed[src] = err
+        if self.progress:
+            self.progress.update(1, failed=int(err is not None))
+
+    def fail_given(self, k, why):
+        for src in sorted(self.given.pop(k, ())):
+            self.fail(src, f"{src}: not corrected: {why}")
+
+
 def _device_spec(device):
     """``BatchOptions.device`` as something a spawned process can take: Warp devices by alias."""
     if isinstance(device, (list, tuple)):
@@ -132,8 +216,8 @@ class Workers:
 
     Args:
         calibration: the :class:`Calibration`.
-        opts: the :class:`~compcal_gpu.batch.BatchOptions` every worker runs with (their
-            ``procs`` is set to 1 and ``memory`` divided among them).
+        opts: the :class:`~compcal_gpu.batch.BatchOptions` every worker (and the parent's own
+            pipeline) runs with (``procs`` set to 1 and ``memory`` divided among the n + 1).
         n: worker processes, at least 1.
     """
 
@@ -145,7 +229,7 @@ class Workers:
         self.n = n
         from ._stderr import direct_stderr
 
-        memory = max(1, (opts.memory or memory_budget()) // n)
+        memory = max(1, (opts.memory or memory_budget()) // (n + 1))  # (the parent's own pipeline too)
         self.opts = replace(opts, procs=1, memory=memory, device=_device_spec(opts.device))
         ctx = mp.get_context("spawn")  # CUDA state cannot be forked
         with direct_stderr(), _main_not_imported():  # (the queues' locks start multiprocessing's resource tracker)
@@ -156,8 +240,9 @@ class Workers:
                                        name=f"compcal-worker-{k}") for k in range(n)]
             for p in self._procs:
                 p.start()
-        self._ready = [False] * n
         self._setup_error = [None] * n
+        self._run_id = 0
+        self.calibration = calibration
 
     @property
     def pids(self) -> list:
@@ -173,91 +258,83 @@ class Workers:
             return f"ended with exit code {p.exitcode}"
         return None
 
-    def run(self, jobs, progress=None):
-        """Run ``jobs`` (the ``"correct"`` ones; see :func:`~compcal_gpu.batch.plan_jobs`) dealt in
-        turn over the workers; returns the merged :class:`~compcal_gpu.batch.BatchSummary`."""
-        from .batch import BatchSummary
+    def run(self, jobs, progress=None, local: bool = True):
+        """Run ``jobs`` (the ``"correct"`` ones; see :func:`~compcal_gpu.batch.plan_jobs`) over the
+        workers and, with ``local``, this process's own pipeline, which starts on them at once while
+        the workers start up; each takes chunks of the files as it is ready for them. Returns the
+        merged :class:`~compcal_gpu.batch.BatchSummary`."""
+        from .batch import BatchSummary, correct_files
 
         t0 = time.perf_counter()
         todo = [j for j in jobs if j.action == "correct"]
         summary = BatchSummary(total=len(jobs), skipped=len(jobs) - len(todo))
-        shares = [todo[k::self.n] for k in range(self.n)]
-        open_files = [{j.src for j in s} for s in shares]
-        failed = {}
-        waiting = set()
-        for k, share in enumerate(shares):
-            if not share:
-                continue
-            why = self._ended(k)
-            if why:
-                for j in share:
-                    failed[j.src] = f"{j.src}: not corrected: worker process {k} {why}"
-                open_files[k] = set()
-                continue
-            self._tasks[k].put(share)
-            waiting.add(k)
-        devices = []
+        self._run_id += 1
+        st = _RunState(todo, self._run_id, progress)
+        for k in range(self.n):
+            if self._ended(k) is None:
+                self._tasks[k].put(("run", st.run_id, todo))
+                st.waiting.add(k)
+        dispatcher = threading.Thread(target=self._dispatch, args=(st, local), daemon=True,
+                                      name="compcal-dispatch")
+        dispatcher.start()
         try:
-            while waiting:
-                try:
-                    msg = self._results.get(timeout=POLL_S)
-                except queue.Empty:
-                    for k in list(waiting):
-                        # (nothing came for POLL_S: whatever a dead worker had sent has been read)
-                        why = self._ended(k)
-                        if why:
-                            for src in sorted(open_files[k]):
-                                failed[src] = f"{src}: not corrected: worker process {k} {why} before this file"
-                                if progress:
-                                    progress.update(1, failed=1)
-                            open_files[k] = set()
-                            waiting.discard(k)
-                    continue
-                self._handle(msg, open_files, failed, waiting, summary, devices, progress)
+            if local:
+                s = correct_files(self.calibration, todo, self.opts, _Shared(progress), on_file=st.local_file,
+                                  feed=st.local_feed())
+                st.summaries.append(s)
+            while dispatcher.is_alive():
+                dispatcher.join(POLL_S)
         except BaseException:
             self.close(terminate=True)
             raise
-        summary.failed = [{"file": j.src, "error": failed[j.src]} for j in todo if j.src in failed]
+        for s in st.summaries:
+            summary.decode_s += s.decode_s
+            summary.kernel_s += s.kernel_s
+            summary.encode_s += s.encode_s
+            summary.host_encoded += s.host_encoded
+        summary.failed = [{"file": j.src, "error": st.failed[j.src]} for j in todo if j.src in st.failed]
         summary.done = len(todo) - len(summary.failed)
-        summary.device = f"{','.join(sorted(set(devices))) or '-'} ({self.n} processes)"
+        devices = sorted({d for s in st.summaries for d in s.device.split(",") if d})
+        summary.device = f"{','.join(devices) or '-'} ({len(st.summaries)} processes)"
         summary.wall_s = time.perf_counter() - t0
         return summary
 
-    def _handle(self, msg, open_files, failed, waiting, summary, devices, progress):
-        kind, k = msg[0], msg[1]
-        if kind == "ready":
-            self._ready[k] = True
-            self._setup_error[k] = msg[2]
-        elif kind == "file":
-            src, err = msg[2], msg[3]
-            open_files[k].discard(src)
-            if err is not None:
-                failed[src] = err
-            if progress:
-                progress.update(1, failed=int(err is not None))
-        elif kind == "done":
-            s = msg[2]
-            # files the worker did not report (its pipeline raised) fail with its reason
-            why = f"worker process {k}: {s}" if isinstance(s, str) else f"worker process {k} did not report it"
-            for src in sorted(open_files[k]):
-                failed[src] = f"{src}: not corrected: {why}"
-                if progress:
-                    progress.update(1, failed=1)
-            if not isinstance(s, str):
-                summary.decode_s += s.decode_s
-                summary.kernel_s += s.kernel_s
-                summary.encode_s += s.encode_s
-                summary.host_encoded += s.host_encoded
-                devices.extend(d for d in s.device.split(",") if d)
-            open_files[k] = set()
-            waiting.discard(k)
-        if kind == "ready" and msg[2] is not None and k in waiting:
-            for src in sorted(open_files[k]):
-                failed[src] = f"{src}: not corrected: worker process {k} could not start: {msg[2]}"
-                if progress:
-                    progress.update(1, failed=1)
-            open_files[k] = set()
-            waiting.discard(k)
+    def _dispatch(self, st, local):
+        """The parent's thread for a run: answers the workers' asks for jobs, counts their files,
+        and fails the files a worker that ended had been given and not reported."""
+        while st.waiting:
+            try:
+                msg = self._results.get(timeout=POLL_S)
+            except queue.Empty:
+                # nothing came for POLL_S: whatever a dead worker had sent has been read
+                for k in list(st.waiting):
+                    why = self._ended(k)
+                    if why:
+                        st.fail_given(k, f"worker process {k} {why} before this file")
+                        st.waiting.discard(k)
+                continue
+            kind, k = msg[0], msg[1]
+            if kind == "ready":
+                self._setup_error[k] = msg[2]
+                if msg[2] is not None:
+                    st.waiting.discard(k)
+            elif kind == "want" and msg[2] == st.run_id:
+                chunk = st.take(st.chunk_size(len(st.waiting) + int(local)))
+                st.given[k].update(j.src for j in chunk)
+                self._tasks[k].put(("jobs", st.run_id, chunk))
+            elif kind == "file":
+                st.report(k, msg[2], msg[3])
+            elif kind == "done" and msg[2] == st.run_id:
+                s = msg[3]
+                if isinstance(s, str):
+                    st.fail_given(k, f"worker process {k}: {s}")
+                else:
+                    st.summaries.append(s)
+                    st.fail_given(k, f"worker process {k} did not report it")
+                st.waiting.discard(k)
+        if not local:  # nobody left to take the rest
+            for j in st.take(len(st.left)):
+                st.fail(j.src, f"{j.src}: not corrected: no worker process left")
 
     def close(self, terminate: bool = False):
         """Stop the workers (``terminate``: at once, else after their current task)."""

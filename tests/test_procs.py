@@ -2,6 +2,7 @@
 process, a killed worker fails exactly its unfinished files, a killed job stops its workers."""
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -66,7 +67,7 @@ def test_a_killed_worker_fails_exactly_its_unfinished_files(tmp_path, rng):
     opts = BatchOptions(device="cpu", batch=1, jobs=1)
     with Workers(cal, opts, 2) as workers:
         got = {}
-        t = threading.Thread(target=lambda: got.update(s=workers.run(jobs)))
+        t = threading.Thread(target=lambda: got.update(s=workers.run(jobs, local=False)))
         t.start()
         deadline = time.time() + 120
         while time.time() < deadline and len(os.listdir(out) if out.exists() else []) < 4:
@@ -74,28 +75,45 @@ def test_a_killed_worker_fails_exactly_its_unfinished_files(tmp_path, rng):
         os.kill(workers.pids[0], signal.SIGKILL)
         t.join(300)
         s = got["s"]
-        # a worker that is gone takes no more work: a second run fails its share at once, by name
-        again = workers.run(jobs[:4])
-    finals = sorted(f for f in os.listdir(out) if not f.startswith("."))
+        finals = sorted(f for f in os.listdir(out) if not f.startswith("."))
+        for f in finals:  # every file under a final name is complete and right
+            np.testing.assert_array_equal(read_image(out / f).pixels,
+                                          cc.correct(read_image(src / f).pixels, cal, device="cpu"))
+        # the worker left takes all the next run's files (the gone one is asked for nothing)
+        shutil.rmtree(out)
+        again = workers.run(jobs[:6], local=False)
+        assert (again.done, again.failed) == (6, []) and again.device == "cpu (1 processes)"
+        # with no worker left and the parent not working, every file fails by name
+        os.kill(workers.pids[1], signal.SIGKILL)
+        time.sleep(0.5)
+        none_left = workers.run(jobs[:3], local=False)
     failed = {os.path.basename(f["file"]): f["error"] for f in s.failed}
     assert s.done == len(finals) and s.done + len(failed) == n and failed
     assert set(failed) == {f"f{i:03d}.png" for i in range(n)} - set(finals)  # exactly the unwritten ones
-    share0 = {os.path.basename(j.src) for j in jobs[0::2]}
-    assert set(failed) <= share0  # only the killed worker's
+    assert len(failed) <= 32 + 4  # what the killed worker had been given, not what was left
     for name, msg in failed.items():
         assert msg.startswith(str(src / name)) and "worker process 0 ended with exit code -9 before this file" in msg
-    for f in finals:  # every file under a final name is complete and right
-        np.testing.assert_array_equal(read_image(out / f).pixels, cc.correct(read_image(src / f).pixels, cal,
-                                                                               device="cpu"))
-    assert {os.path.basename(f["file"]) for f in again.failed} == {os.path.basename(j.src) for j in jobs[0:4:2]}
-    assert all("worker process 0 ended with exit code -9" in f["error"] for f in again.failed)
-    assert again.done == 2
-    # a rerun with --resume completes the rest
-    assert run_cli("correct", src, "-c", tmp_path / "c.json", "-o", out, "--device", "cpu", "--resume", "--quiet",
-                   "--procs", "2", "--summary", tmp_path / "s.json") == 0
-    r = json.loads((tmp_path / "s.json").read_text())
-    assert r["done"] == len(failed) and r["skipped"] == n - len(failed)
-    assert sorted(f for f in os.listdir(out) if not f.startswith(".")) == sorted(os.listdir(src))
+    assert none_left.done == 0 and [f["file"] for f in none_left.failed] == [j.src for j in jobs[:3]]
+    assert all(f["error"].endswith("not corrected: no worker process left") for f in none_left.failed)
+
+
+def test_the_parent_works_while_its_workers_start(tmp_path, rng):
+    # a job over processes starts on its files at once in its own pipeline: with the workers
+    # still starting (or never asked), the parent alone corrects what it takes, and right
+    src = tmp_path / "in"
+    src.mkdir()
+    for i in range(6):
+        write_image(src / f"f{i}.png", smooth(rng, 48, 64, 3, np.uint8))
+    cal = calibration()
+    cal.save(tmp_path / "c.json")
+    jobs, _ = plan_jobs([src], tmp_path / "out", tmp_path / "c.json")
+    with Workers(cal, BatchOptions(device="cpu"), 1) as workers:
+        os.kill(workers.pids[0], signal.SIGKILL)  # a worker that never starts
+        s = workers.run(jobs)
+    assert (s.done, s.failed) == (6, []) and s.device == "cpu (1 processes)"
+    for j in jobs:
+        np.testing.assert_array_equal(read_image(j.dst).pixels, cc.correct(read_image(j.src).pixels, cal,
+                                                                         device="cpu"))
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
@@ -132,6 +150,12 @@ def test_a_killed_job_stops_its_workers_and_leaves_no_partial_file(tmp_path, rng
     for f in seen:
         np.testing.assert_array_equal(read_image(out / f).pixels,
                                       cc.correct(read_image(src / f).pixels, cal, device="cpu"))
+    # a rerun with --resume completes the rest
+    assert run_cli("correct", src, "-c", tmp_path / "c.json", "-o", out, "--device", "cpu", "--resume", "--quiet",
+                   "--procs", "2", "--summary", tmp_path / "s.json") == 0
+    r = json.loads((tmp_path / "s.json").read_text())
+    assert r["skipped"] >= len(seen) and r["done"] + r["skipped"] == n
+    assert finals() == sorted(os.listdir(src))
 
 
 def test_job_processes_rule_and_checks():
