@@ -396,6 +396,8 @@ def main():
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--video-stages", action="store_true", help="also time each video stage alone")
+    ap.add_argument("--jpeg-rows", choices=["all", "cli"], default="all",
+                    help="cli: only cv2's job and whole `compcal correct` commands for the JPEG folder")
     args = ap.parse_args()
     device = str(resolve_device(args.device))
     shutil.rmtree(args.work, ignore_errors=True)
@@ -418,7 +420,8 @@ def main():
             one = {"codecs": "gpu", "jobs": 0, "procs": 1}
             variants += [("GPU codecs, 1 process (Warp encoder, batch 32, 8+8 threads)", one),
                          ("GPU codecs, 1 process, --no-sync", dict(one, sync=False)),
-                         ("GPU codecs, defaults (workers started in the timing)", {"codecs": "gpu", "jobs": 0}),
+                         ("GPU codecs, 4 processes, workers started in the timing", {"codecs": "gpu", "jobs": 0,
+                                                                                     "procs": 4}),
                          ("GPU codecs, 4 processes, warm", {"codecs": "gpu", "jobs": 0, "procs": 4, "pool": True}),
                          ("GPU codecs, 3 processes, warm", {"codecs": "gpu", "jobs": 0, "procs": 3, "pool": True}),
                          ("GPU codecs, 5 processes, warm", {"codecs": "gpu", "jobs": 0, "procs": 5, "pool": True}),
@@ -429,8 +432,8 @@ def main():
                          ("nvImageCodec encoder, 1 process, 4+4 threads", {"codecs": "gpu", "jobs": 0, "procs": 1,
                                                                            "jpeg_encoder": "nvimgcodec"}),
                          ("GPU codecs, 1 process again", one),
-                         ("GPU codecs, defaults again (workers started in the timing)",
-                          {"codecs": "gpu", "jobs": 0}),
+                         ("GPU codecs, 4 processes, workers started in the timing, again",
+                          {"codecs": "gpu", "jobs": 0, "procs": 4}),
                          ("GPU codecs, 4 processes, warm, again", {"codecs": "gpu", "jobs": 0, "procs": 4,
                                                                    "pool": True})]
             if os.environ.get("BENCH_WARP"):  # the Warp encoder's tuning rows, alternating with nvImageCodec's
@@ -457,8 +460,10 @@ def main():
                                                                   "jpeg_batch": 32}),
                              ("GPU codecs, batch 16", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 16}),
                              ("GPU codecs, batch 32 again", {"codecs": "gpu", "jobs": 0, "jpeg_batch": 32})]
+        if args.jpeg_rows == "cli":  # cv2's job and whole commands only (a large folder: where auto takes processes)
+            variants = []
         bench_folder("1920x1080 JPEG (q90 in, q95 out)", jdir, cal, cal_path, args.work, device, args.threads,
-                     args.batch, variants, (1, 0, 1, 0) if device.startswith("cuda") else ())
+                     args.batch, variants, (1, 4, 0, 1, 4, 0) if device.startswith("cuda") else ())
     if args.tiffs:
         variants = [("host codecs (OpenImageIO), 2 workers a GPU", {"codecs": "cpu"})]
         if device.startswith("cuda"):

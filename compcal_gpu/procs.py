@@ -40,14 +40,17 @@ from .calibration import Calibration
 __all__ = ["Workers", "PROCS_GPU_JPEG", "PROCS_MIN_FILES"]
 
 #: Processes (the job's own and its workers) of ``procs=0`` (auto) where the job's files take the
-#: GPU JPEG path on CUDA devices (H100, session 22, 500 1080p JPEGs, workers warmed up beforehand:
-#: 1 process 662 files/s; 2 / 3 / 4 worker processes alone 1,067 / 1,225-1,265 / 1,391).
+#: GPU JPEG path on CUDA devices (H100, session 22, 500 1080p JPEGs, workers warmed up beforehand,
+#: bench/h100_s22_run5_pipeline_jpeg.log: 1 process 453-543 files/s; 3 / 4 / 5 processes 908 /
+#: 1,086-1,176 / 273: five time-slice the GPU badly).
 PROCS_GPU_JPEG = 4
-#: The fewest GPU-path JPEGs for which auto takes several processes: a worker is ready some
-#: seconds after it is started (H100 host: about 5 s for the interpreter, Warp, a CUDA context,
-#: nvImageCodec and its first batch; bench/probe_startup.py), and meanwhile this process works
-#: alone, so small jobs gain nothing.
-PROCS_MIN_FILES = 128
+#: The fewest GPU-path JPEGs for which auto takes several processes. A worker is ready about 5 s
+#: after it is started (H100 host: the interpreter, Warp, a CUDA context, nvImageCodec and its
+#: first batch; bench/probe_startup.py), and while the workers start, this process's own pipeline
+#: ran at a third of its speed (500 JPEGs: 3.2 s against 1.1 s alone), the GPU time-sliced with
+#: the workers' set-up: about 2 s lost, won back at 1.4 ms a file from 4 warm processes after some
+#: 1,600 files.
+PROCS_MIN_FILES = 2000
 #: The most files a worker is given at a time (fewer towards the end, so that the workers finish together).
 CHUNK = 32
 #: Seconds between liveness checks of the workers while waiting for their messages.
