@@ -396,6 +396,7 @@ def main():
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--video-stages", action="store_true", help="also time each video stage alone")
+    ap.add_argument("--cli-procs", default="1,4,0,1,4,0", help="--procs of the whole-command JPEG rows (GPU)")
     ap.add_argument("--jpeg-rows", choices=["all", "cli"], default="all",
                     help="cli: only cv2's job and whole `compcal correct` commands for the JPEG folder")
     args = ap.parse_args()
@@ -463,7 +464,8 @@ def main():
         if args.jpeg_rows == "cli":  # cv2's job and whole commands only (a large folder: where auto takes processes)
             variants = []
         bench_folder("1920x1080 JPEG (q90 in, q95 out)", jdir, cal, cal_path, args.work, device, args.threads,
-                     args.batch, variants, (1, 4, 0, 1, 4, 0) if device.startswith("cuda") else ())
+                     args.batch, variants, [int(v) for v in args.cli_procs.split(",")] if device.startswith("cuda")
+                     else ())
     if args.tiffs:
         variants = [("host codecs (OpenImageIO), 2 workers a GPU", {"codecs": "cpu"})]
         if device.startswith("cuda"):
