@@ -901,7 +901,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--jobs", type=int, default=0, help="decode and encode threads (default: all cores; 4 when every file takes the GPU JPEG path)")
     k.add_argument("--procs", type=int, default=0,
                    help="worker processes, each running the decode, GPU and encode threads on its share of the "
-                        "files (default 0, auto: 4 where 2,000 or more JPEGs take the GPU JPEG path, whose work "
+                        "files (default 0, auto: 4 where 5,000 or more JPEGs take the GPU JPEG path, whose work "
                         "one interpreter cannot keep up with; else 1)")
     g = k.add_mutually_exclusive_group()
     g.add_argument("--overwrite", action="store_true", help="replace existing outputs")

@@ -47,10 +47,11 @@ PROCS_GPU_JPEG = 4
 #: The fewest GPU-path JPEGs for which auto takes several processes. A worker is ready about 5 s
 #: after it is started (H100 host: the interpreter, Warp, a CUDA context, nvImageCodec and its
 #: first batch; bench/probe_startup.py), and while the workers start, this process's own pipeline
-#: ran at a third of its speed (500 JPEGs: 3.2 s against 1.1 s alone), the GPU time-sliced with
-#: the workers' set-up: about 2 s lost, won back at 1.4 ms a file from 4 warm processes after some
-#: 1,600 files.
-PROCS_MIN_FILES = 2000
+#: runs at a third of its speed (500 JPEGs: 3.2 s against 1.1 s alone), the GPU time-sliced with
+#: their set-up. Whole `compcal correct` commands on an H100 host (session 22, 1080p JPEGs):
+#: 3,000 files 10.1 s with one process, 11.4-11.5 s with 4; 10,000 files 21.7-21.9 s against
+#: 15.8-16.0 s; the two cross near 4,700 files.
+PROCS_MIN_FILES = 5000
 #: The most files a worker is given at a time (fewer towards the end, so that the workers finish together).
 CHUNK = 32
 #: Seconds between liveness checks of the workers while waiting for their messages.
