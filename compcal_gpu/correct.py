@@ -69,7 +69,8 @@ LAUNCH_CACHE = 16
 #: Whether a :class:`Yuv420Corrector` runs its chroma launch on a second stream beside the luma
 #: launch (forked from and joined back into the caller's stream), so that the chroma blocks fill
 #: the SMs the luma launch's last wave leaves idle and no launch waits for the other to drain: on a
-#: GPU (to be measured: bench/diag_quad.py --overlap); not on the CPU device, which has no streams
+#: GPU (H100, session 22, 4K batches of 16: I420 79,099 -> 81,777 frames/s, NV12 80,271 -> 83,022;
+#: bench/h100_s22_run3_correct_yuv.log); not on the CPU device, which has no streams
 OVERLAP_DEFAULT = {"cuda": True, "cpu": False}
 
 
