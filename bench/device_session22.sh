@@ -5,7 +5,7 @@
 # the JPEG folder job over 1-3 processes on one GPU (bench/probe_processes.py, never run on a GPU
 # before); "profile": the JPEG folder job under yappi; "jpeg", "tiff", "video": bench_pipeline's rows;
 # "formats", "resident": bench_correct's rows; "yuv": bench_correct's YUV rows alone (--quick).
-# Usage: bash bench/device_session22.sh [STEP ...]   (steps: overlap procs profile jpeg tiff video startup startprof jpegcli jpeg10k yuv formats resident)
+# Usage: bash bench/device_session22.sh [STEP ...]   (steps: overlap procs profile jpeg tiff video startup stages startprof jpegcli jpeg10k yuv formats resident)
 ARGS="$*"
 source "$(dirname "$0")/device_lib.sh"
 want overlap && step diag_overlap 200 python3 bench/diag_quad.py --overlap --reps 20 --calls 10
@@ -14,6 +14,10 @@ want profile && step profile 150 python3 bench/probe_jpeg_profile.py --jpegs 500
 if want startup; then
   step startup_1 120 python3 bench/probe_startup.py
   step startup_2 120 python3 bench/probe_startup.py
+fi
+if want stages; then
+  step startup_stages_1 120 python3 bench/probe_startup.py --stages
+  step startup_stages_2 120 python3 bench/probe_startup.py --stages
 fi
 want startprof && step startup_profile 120 python3 bench/probe_startup.py --profile
 want jpegcli && step pipeline_jpeg_cli 400 python3 bench/bench_pipeline.py --device cuda --jpegs 3000 --tiffs 0 --frames 0 --jpeg-rows cli --work /tmp/pipe

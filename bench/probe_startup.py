@@ -27,6 +27,8 @@ def main():
     ap.add_argument("--jpegs", type=int, default=32)
     ap.add_argument("--work", default="/tmp/probe-startup")
     ap.add_argument("--profile", action="store_true", help="cProfile the first correct_files (top functions)")
+    ap.add_argument("--stages", action="store_true",
+                    help="instead of correct_files: a JpegCodec's first batches stage by stage, each synchronised")
     a = ap.parse_args()
     import numpy as np
 
@@ -61,6 +63,9 @@ def main():
     out = corr(np.zeros((8, 1080, 1920, 3), np.uint8))
     print(f"  (inputs made, not counted; Corrector output {out.shape})", flush=True)
     stamp("Corrector built and run once (its kernels)", [t0])
+    if a.stages:
+        stages(a, jdir, truth, dev, wp, np)
+        return
     jobs, _ = plan_jobs([jdir], os.path.join(a.work, "out"), cal_path)
     if a.profile:
         import cProfile
@@ -78,6 +83,35 @@ def main():
     stamp(f"second correct_files, {s.wall_s:.2f} s inside")
     print(f"  total {time.perf_counter() - t_start:.2f} s; Warp kernel cache {wp.config.kernel_cache_dir}", flush=True)
     shutil.rmtree(a.work, ignore_errors=True)
+
+
+def stages(a, jdir, truth, dev, wp, np):
+    """A JpegCodec built, then three batches decoded, corrected and encoded with a synchronisation
+    after each stage, so that each stage's first-time GPU work shows where it happens."""
+    from compcal_gpu.gpu_jpeg import JpegCodec
+    from compcal_gpu.multi import CorrectorCache
+
+    data = [open(os.path.join(jdir, n), "rb").read() for n in sorted(os.listdir(jdir))]
+    t0 = [time.perf_counter()]
+    codec = JpegCodec(dev, "warp")
+    stamp("JpegCodec(cuda, warp) built", t0)
+    correctors = CorrectorCache(truth)
+    nv = codec.nv
+    cs = codec.stream.cuda_stream
+    for rnd in range(3):
+        imgs = codec.decoder.decode([nv.CodeStream(d) for d in data], params=codec.dparams, cuda_stream=cs)
+        wp.synchronize_stream(codec.stream)
+        stamp(f"batch {rnd}: decode {len(data)}", t0)
+        h, w, c = imgs[0].shape
+        corr = correctors.get(dev, (1, h, w, c), np.uint8)
+        dst = wp.empty((len(imgs), h, w, c), dtype=wp.uint8, device=dev)
+        for k, im in enumerate(imgs):
+            corr.launch(codec._src(im), dst[k:k + 1], stream=codec.stream)
+        wp.synchronize_stream(codec.stream)
+        stamp(f"batch {rnd}: correct", t0)
+        enc = codec.warp_encoder.encode(dst, 95, "4:2:0", stream=codec.stream, as_parts=True)
+        wp.synchronize_stream(codec.stream)
+        stamp(f"batch {rnd}: encode ({sum(e is not None for e in enc)} streams)", t0)
 
 
 if __name__ == "__main__":

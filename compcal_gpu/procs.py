@@ -11,9 +11,10 @@ when it has started, some seconds in), so a job over processes is never held up 
 
 Rules kept from the one-process job: every output is written by a worker under a temporary name
 and renamed (a worker killed mid-file leaves no partial file under a final name); a bad file is
-reported by name and the others go on; a worker that ends before its share is done (killed,
-crashed) fails exactly the files it had not reported, naming its exit code, and the rest of the
-job goes on in the other workers. Progress counts every worker's files as they finish.
+reported by name and the others go on; a worker that ends before its run is done (killed,
+crashed) fails exactly the files it had been given and not reported, naming its exit code, and
+the rest of the job goes on in the other processes; a killed job's workers stop (they watch the
+parent's life). Progress counts every process's files as they finish.
 
 Protocol: the parent puts ``("run", id, jobs)`` on each worker's own queue (all the run's jobs,
 which set up its pipeline's threads), answers each ``("want", k, id)`` with ``("jobs", id, chunk)``
