@@ -27,6 +27,9 @@ def main():
     ap.add_argument("--jpegs", type=int, default=32)
     ap.add_argument("--work", default="/tmp/probe-startup")
     ap.add_argument("--profile", action="store_true", help="cProfile the first correct_files (top functions)")
+    ap.add_argument("--decoders", action="store_true",
+                    help="is nvImageCodec's first-decode cost a decoder's or the process's? (tiny image first, "
+                         "then a 1080p batch, on two decoders; and a decoder made in another thread)")
     ap.add_argument("--stages", action="store_true",
                     help="instead of correct_files: a JpegCodec's first batches stage by stage, each synchronised")
     a = ap.parse_args()
@@ -66,6 +69,9 @@ def main():
     if a.stages:
         stages(a, jdir, truth, dev, wp, np)
         return
+    if a.decoders:
+        decoders(jdir, np)
+        return
     jobs, _ = plan_jobs([jdir], os.path.join(a.work, "out"), cal_path)
     if a.profile:
         import cProfile
@@ -83,6 +89,41 @@ def main():
     stamp(f"second correct_files, {s.wall_s:.2f} s inside")
     print(f"  total {time.perf_counter() - t_start:.2f} s; Warp kernel cache {wp.config.kernel_cache_dir}", flush=True)
     shutil.rmtree(a.work, ignore_errors=True)
+
+
+def decoders(jdir, np):
+    import cv2
+    from compcal_gpu.gpu_jpeg import _nv
+
+    nv = _nv()
+    data = [open(os.path.join(jdir, n), "rb").read() for n in sorted(os.listdir(jdir))]
+    tiny = cv2.imencode(".jpg", np.full((16, 16, 3), 128, np.uint8))[1].tobytes()
+    params = nv.DecodeParams(apply_exif_orientation=False, color_spec=nv.ColorSpec.SRGB)
+    t0 = [time.perf_counter()]
+    d1 = nv.Decoder(device_id=0)
+    stamp("decoder 1 made", t0)
+    d1.decode([nv.CodeStream(tiny)], params=params)
+    stamp("decoder 1: first decode, a 16x16 JPEG", t0)
+    d1.decode([nv.CodeStream(d) for d in data], params=params)
+    stamp(f"decoder 1: {len(data)} 1080p JPEGs", t0)
+    d1.decode([nv.CodeStream(d) for d in data], params=params)
+    stamp(f"decoder 1: {len(data)} 1080p JPEGs again", t0)
+    d2 = nv.Decoder(device_id=0)
+    stamp("decoder 2 made", t0)
+    d2.decode([nv.CodeStream(d) for d in data], params=params)
+    stamp(f"decoder 2: first decode, {len(data)} 1080p JPEGs", t0)
+    d2.decode([nv.CodeStream(d) for d in data], params=params)
+    stamp(f"decoder 2: {len(data)} 1080p JPEGs again", t0)
+    import threading
+
+    def other():
+        d3 = nv.Decoder(device_id=0)
+        d3.decode([nv.CodeStream(d) for d in data[:8]], params=params)
+
+    th = threading.Thread(target=other)
+    th.start()
+    th.join()
+    stamp("decoder 3, in another thread: made and first decode of 8", t0)
 
 
 def stages(a, jdir, truth, dev, wp, np):
