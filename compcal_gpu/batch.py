@@ -19,8 +19,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ._io import atomic_write_bytes, check_output_folder, is_partial_of
-from .gpu_jpeg import (ENCODERS, JPEG_EXTENSIONS, HostShare, available, encode_on_host, give_codec, prewarm,
-                       take_codec)
+from .gpu_jpeg import ENCODERS, JPEG_EXTENSIONS, HostShare, available, encode_on_host, give_codec, take_codec
 from .gpu_tiff import TiffItem, give_tiff_codec, read_tiff, take_tiff_codec
 from .jpeg_markers import JpegStream, read_header, with_segments, without_exif_thumbnail
 from .calibration import Calibration
@@ -477,8 +476,6 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     devices = resolve_devices(opts.device)
     cuda = all(d.is_cuda for d in devices)
     gpu_jpeg = opts.codecs == "gpu" or (opts.codecs == "auto" and available() and cuda)
-    if gpu_jpeg and cuda:
-        prewarm([d.ordinal for d in devices])  # (started already by the command or a worker: a no-op)
     procs = job_processes(opts, todo, gpu_jpeg, cuda) if feed is None else 1
     if procs > 1:
         from .procs import Workers

@@ -347,11 +347,7 @@ def _cmd_correct(args) -> int:
     from ._io import atomic_write_bytes
     from .batch import BatchOptions, correct_files, plan_jobs, stale_partials
     from .calibration import Calibration
-    from .gpu_jpeg import cuda_ordinals, prewarm
     from .progress import Progress
-
-    if args.codecs != "cpu" and not args.dry_run:
-        prewarm(cuda_ordinals(args.device))  # nvImageCodec's set-up beside the rest of the start
 
     cal = Calibration.load(args.calibration)
     _warn_fold(cal, args.calibration, args.what)

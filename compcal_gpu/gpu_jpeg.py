@@ -35,7 +35,7 @@ import numpy as np
 from .jpeg_markers import JPEG_EXTENSIONS, SUBSAMPLINGS, subsampling_suffix
 from .multi import IdlePool
 
-__all__ = ["available", "cuda_ordinals", "prewarm", "encode_on_host", "HostShare", "JpegCodec", "take_codec", "give_codec", "JPEG_EXTENSIONS",
+__all__ = ["available", "encode_on_host", "HostShare", "JpegCodec", "take_codec", "give_codec", "JPEG_EXTENSIONS",
            "ENCODERS"]
 
 _module = {}
@@ -65,71 +65,6 @@ def _nv():
 def available() -> bool:
     """Whether nvImageCodec is installed."""
     return _nv() is not None
-
-
-_prewarm = {"started": set()}
-_prewarm_lock = threading.Lock()
-def _cuda_driver() -> bool:
-    """Whether the CUDA driver library loads (else nvImageCodec would print its failure on stderr)."""
-    import ctypes
-
-    try:
-        ctypes.CDLL("libcuda.so.1")
-        return True
-    except OSError:
-        return False
-
-
-def cuda_ordinals(spec) -> list:
-    """The CUDA device ordinals a device spec names, without starting Warp: None, "cuda" and "all"
-    give [0] (the set-up :func:`prewarm` does is mostly the process's), "cuda:N" [N], "cpu" none;
-    lists and "a,b" strings the union; Warp devices their ordinal."""
-    if spec is None:
-        return [0]
-    if isinstance(spec, (list, tuple)):
-        return sorted({i for s in spec for i in cuda_ordinals(s)})
-    if not isinstance(spec, str):  # a Warp device
-        return [int(spec.ordinal)] if getattr(spec, "is_cuda", False) else []
-    if "," in spec:
-        return cuda_ordinals([p.strip() for p in spec.split(",")])
-    spec = spec.strip()
-    if spec in ("cuda", "all"):
-        return [0]
-    if spec.startswith("cuda:") and spec[5:].isdigit():
-        return [int(spec[5:])]
-    return []
-
-
-def prewarm(device_ids=(0,)) -> None:
-    """Set nvImageCodec's GPU decoding up for the CUDA devices ``device_ids`` in a background thread
-    (once a process and device): its import and its first decode in a process cost about 0.6 s and
-    1.1-1.5 s on an H100 host (later decoders' first decodes 0.4 s, bench/h100_s22_run9_startup_decoders.log),
-    which then overlap the rest of the start (Warp's import and init, the kernels, the plan) instead
-    of holding up the first batch. Quiet where nvImageCodec or the device is missing.
-    ``COMPCAL_PREWARM=0`` in the environment turns it off (for timing the difference)."""
-    if os.environ.get("COMPCAL_PREWARM", "1") == "0" or not _cuda_driver():
-        return
-    with _prewarm_lock:
-        ids = [int(i) for i in device_ids if int(i) not in _prewarm["started"]]
-        _prewarm["started"].update(ids)
-    if not ids:
-        return
-
-    def run():
-        try:
-            nv = _nv()
-            if nv is None:
-                return
-            import cv2
-
-            tiny = cv2.imencode(".jpg", np.full((16, 16, 3), 128, np.uint8))[1].tobytes()
-            params = nv.DecodeParams(apply_exif_orientation=False, color_spec=nv.ColorSpec.SRGB)
-            for i in ids:
-                nv.Decoder(device_id=i).decode([nv.CodeStream(tiny)], params=params)
-        except Exception:  # noqa: BLE001 - a set-up only: the real decoders report real problems
-            pass
-
-    threading.Thread(target=run, daemon=True, name="compcal-prewarm").start()
 
 
 

@@ -93,10 +93,6 @@ def _worker(k, cal_dict, opts, tasks, results):
 
 def _serve(k, cal_dict, opts, tasks, results):
     try:
-        if opts.codecs != "cpu":
-            from .gpu_jpeg import cuda_ordinals, prewarm
-
-            prewarm(cuda_ordinals(opts.device))  # beside Warp's import and the rest of the worker's start
         from .batch import correct_files
 
         cal = Calibration.from_dict(cal_dict)

@@ -175,26 +175,3 @@ def test_job_processes_rule_and_checks():
     for bad in (0, True, 2.0):
         with pytest.raises(ValueError, match=f"n must be an integer of at least 1, got {bad!r}"):
             Workers(calibration(), BatchOptions(), bad)
-
-
-def test_cuda_ordinals_of_device_specs():
-    from compcal_gpu.gpu_jpeg import cuda_ordinals
-
-    assert cuda_ordinals(None) == [0] and cuda_ordinals("cuda") == [0] and cuda_ordinals("all") == [0]
-    assert cuda_ordinals("cuda:2") == [2] and cuda_ordinals("cpu") == [] and cuda_ordinals("cuda:x") == []
-    assert cuda_ordinals("cuda:1, cuda:0,cpu") == [0, 1] and cuda_ordinals(["cuda:3", "cuda:1"]) == [1, 3]
-    import warp as wp
-
-    assert cuda_ordinals(wp.get_device("cpu")) == []
-
-
-def test_prewarm_is_quiet_without_a_cuda_driver(capfd):
-    # nvImageCodec prints its failure to load libcuda on stderr: prewarm must not get that far here
-    from compcal_gpu import gpu_jpeg
-
-    if gpu_jpeg._cuda_driver():
-        pytest.skip("a CUDA driver loads on this machine: prewarm runs for real")
-    gpu_jpeg.prewarm([0])
-    time.sleep(0.3)
-    assert "compcal-prewarm" not in [t.name for t in threading.enumerate()]
-    assert capfd.readouterr().err == ""
