@@ -74,7 +74,8 @@ def codec_stages() -> dict:
     return tot
 
 
-def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, variants, cli_procs=()):
+def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, variants, cli_procs=(),
+                 cli_codecs=("auto",)):
     """cv2's job once, then compcal under each of ``variants`` ((name, BatchOptions fields) pairs),
     then whole ``compcal correct`` commands with each of ``cli_procs``."""
     import cv2
@@ -149,14 +150,16 @@ def bench_folder(label, folder, cal, cal_path, work, device, threads, batch, var
         shutil.rmtree(out, ignore_errors=True)
     if cli_procs:  # whole `compcal correct` commands, start-up included (the interpreter, Warp, workers)
         for procs in cli_procs:
-            shutil.rmtree(out, ignore_errors=True)
-            cmd = [sys.executable, "-m", "compcal_gpu.cli", "correct", folder, "-c", cal_path, "-o", out,
-                   "--device", device, "--quiet", "--procs", str(procs)]
-            t0 = time.perf_counter()
-            subprocess.run(cmd, check=True)
-            t = time.perf_counter() - t0
-            print(f"    `compcal correct --procs {procs}` (0: auto), wall clock from the command's start: "
-                  f"{n / t:8.1f} files/s ({t:.2f} s)   ratio to cv2 {n / t / (n / t_cv):.2f}x", flush=True)
+            for codecs in cli_codecs:
+                shutil.rmtree(out, ignore_errors=True)
+                cmd = [sys.executable, "-m", "compcal_gpu.cli", "correct", folder, "-c", cal_path, "-o", out,
+                       "--device", device, "--quiet", "--procs", str(procs), "--codecs", codecs]
+                t0 = time.perf_counter()
+                subprocess.run(cmd, check=True)
+                t = time.perf_counter() - t0
+                print(f"    `compcal correct --procs {procs} --codecs {codecs}` (0: auto), wall clock from the "
+                      f"command's start: {n / t:8.1f} files/s ({t:.2f} s)   ratio to cv2 {n / t / (n / t_cv):.2f}x",
+                      flush=True)
         shutil.rmtree(out, ignore_errors=True)
 
 
@@ -397,6 +400,7 @@ def main():
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--video-stages", action="store_true", help="also time each video stage alone")
     ap.add_argument("--cli-procs", default="1,4,0,1,4,0", help="--procs of the whole-command JPEG rows (GPU)")
+    ap.add_argument("--cli-codecs", default="auto", help="--codecs of each whole-command row (e.g. auto,cpu)")
     ap.add_argument("--jpeg-rows", choices=["all", "cli"], default="all",
                     help="cli: only cv2's job and whole `compcal correct` commands for the JPEG folder")
     args = ap.parse_args()
@@ -465,7 +469,7 @@ def main():
             variants = []
         bench_folder("1920x1080 JPEG (q90 in, q95 out)", jdir, cal, cal_path, args.work, device, args.threads,
                      args.batch, variants, [int(v) for v in args.cli_procs.split(",")] if device.startswith("cuda")
-                     else ())
+                     else (), args.cli_codecs.split(","))
     if args.tiffs:
         variants = [("host codecs (OpenImageIO), 2 workers a GPU", {"codecs": "cpu"})]
         if device.startswith("cuda"):

@@ -5,7 +5,7 @@
 # the JPEG folder job over 1-3 processes on one GPU (bench/probe_processes.py, never run on a GPU
 # before); "profile": the JPEG folder job under yappi; "jpeg", "tiff", "video": bench_pipeline's rows;
 # "formats", "resident": bench_correct's rows; "yuv": bench_correct's YUV rows alone (--quick).
-# Usage: bash bench/device_session22.sh [STEP ...]   (steps: overlap procs profile jpeg tiff video startup stages decoders startprof jpegcli jpeg10k yuv formats resident)
+# Usage: bash bench/device_session22.sh [STEP ...]   (steps: overlap procs profile jpeg tiff video startup stages decoders startprof jpegcli jpeg10k smallcli yuv formats resident)
 ARGS="$*"
 source "$(dirname "$0")/device_lib.sh"
 want overlap && step diag_overlap 200 python3 bench/diag_quad.py --overlap --reps 20 --calls 10
@@ -23,6 +23,7 @@ want decoders && step startup_decoders 120 python3 bench/probe_startup.py --deco
 want startprof && step startup_profile 120 python3 bench/probe_startup.py --profile
 want jpegcli && step pipeline_jpeg_cli 400 python3 bench/bench_pipeline.py --device cuda --jpegs 3000 --tiffs 0 --frames 0 --jpeg-rows cli --work /tmp/pipe
 want jpeg10k && step pipeline_jpeg_10k 500 python3 bench/bench_pipeline.py --device cuda --jpegs 10000 --tiffs 0 --frames 0 --jpeg-rows cli --cli-procs 1,1,4,1,4 --work /tmp/pipe
+want smallcli && for nj in 100 500 1500; do step pipeline_jpeg_cli_$nj 200 python3 bench/bench_pipeline.py --device cuda --jpegs $nj --tiffs 0 --frames 0 --jpeg-rows cli --cli-procs 1,1,1 --cli-codecs auto,cpu --work /tmp/pipe; done
 want yuv && step correct_yuv 200 python3 bench/bench_correct.py --sections formats --quick --reps 20 --calls 10
 want jpeg && step pipeline_jpeg 400 python3 bench/bench_pipeline.py --device cuda --jpegs 500 --tiffs 0 --frames 0 --work /tmp/pipe
 want tiff && step pipeline_tiff 200 python3 bench/bench_pipeline.py --device cuda --jpegs 0 --tiffs 200 --frames 0 --work /tmp/pipe
