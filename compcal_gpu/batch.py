@@ -19,7 +19,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ._io import atomic_write_bytes, check_output_folder, is_partial_of
-from .gpu_jpeg import ENCODERS, JPEG_EXTENSIONS, HostShare, available, encode_on_host, give_codec, take_codec
+from .gpu_jpeg import (ENCODERS, JPEG_EXTENSIONS, HostShare, available, codecs_set_up, encode_on_host, give_codec,
+                       take_codec)
 from .gpu_tiff import TiffItem, give_tiff_codec, read_tiff, take_tiff_codec
 from .jpeg_markers import JpegStream, read_header, with_segments, without_exif_thumbnail
 from .calibration import Calibration
@@ -49,9 +50,17 @@ START_BATCHES = (8, 16)
 
 #: ``BatchOptions.codecs``: where JPEG inputs with JPEG outputs, and TIFF inputs with TIFF outputs,
 #: are decoded and encoded: "auto" on the GPU where the devices are CUDA (JPEG: and nvImageCodec
-#: is installed), "gpu" on the devices whatever they are (how the CPU device tests these paths),
-#: "cpu" by OpenImageIO on the host's cores.
+#: is installed, and :func:`jpeg_on_gpu` finds enough of them), "gpu" on the devices whatever
+#: they are (how the CPU device tests these paths), "cpu" by OpenImageIO on the host's cores.
 CODECS = ("auto", "gpu", "cpu")
+#: The fewest JPEG -> JPEG files for which ``codecs="auto"`` takes the GPU JPEG path in a process
+#: that has not set it up yet. Setting it up (nvImageCodec's import and its first decode, about
+#: 1.7-2 s on an H100 host) costs more than it wins on small folders: whole `compcal correct`
+#: commands on 1080p JPEGs (session 22, bench/h100_s22_run11_pipeline_jpeg_cli_*.log), GPU codecs
+#: against host codecs: 100 files 4.89-4.90 s against 2.80-2.83 s, 500 files 5.60-5.64 against
+#: 4.02-4.13, 1,500 files 7.44-7.73 against 7.26-7.48; the rates after the start (about 555 and
+#: 333 files/s) put the crossing near 1,750 files.
+GPU_JPEG_MIN_FILES = 2000
 #: Host read and write threads each (``jobs=0``) when every file takes the GPU codec path, by
 #: encoder (H100, session 7: 8 + 8 beat 4 + 4 with the Warp encoder, 1,058 against 930-940
 #: files/s; with nvImageCodec's 4 + 4 beat 16 + 16, which compete with its calls for the GIL).
@@ -446,6 +455,16 @@ def in_flight_cap(size, memory) -> int:
     return max(8, int(memory // (4 * int(size[0]) * int(size[1]))))
 
 
+def jpeg_on_gpu(codecs: str, n_jpeg: int, cuda: bool) -> bool:
+    """Whether a job's JPEG -> JPEG files (``n_jpeg`` of them) take the GPU JPEG path: always with
+    ``codecs`` "gpu", never with "cpu"; with "auto" on CUDA devices where nvImageCodec is
+    installed and either this process has set its GPU codecs up already or there are at least
+    :data:`GPU_JPEG_MIN_FILES` (below that the set-up costs more than the path wins)."""
+    if codecs != "auto":
+        return codecs == "gpu"
+    return cuda and (codecs_set_up() or n_jpeg >= GPU_JPEG_MIN_FILES) and available()
+
+
 def job_processes(opts: BatchOptions, todo, gpu_jpeg: bool, cuda: bool) -> int:
     """Worker processes for these jobs: ``opts.procs``, or for 0 (auto) :data:`~compcal_gpu.procs.PROCS_GPU_JPEG`
     where at least :data:`~compcal_gpu.procs.PROCS_MIN_FILES` of them take the GPU JPEG path on CUDA
@@ -475,7 +494,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
         raise ValueError("codecs='gpu' needs nvImageCodec for JPEGs (pip install compcal-gpu[nvimgcodec])")
     devices = resolve_devices(opts.device)
     cuda = all(d.is_cuda for d in devices)
-    gpu_jpeg = opts.codecs == "gpu" or (opts.codecs == "auto" and available() and cuda)
+    gpu_jpeg = jpeg_on_gpu(opts.codecs, sum(_jpeg_to_jpeg(j) for j in todo), cuda)
     procs = job_processes(opts, todo, gpu_jpeg, cuda) if feed is None else 1
     if procs > 1:
         from .procs import Workers

@@ -919,7 +919,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "slower than the pipeline; a killed run still leaves no partial file, a power cut may)")
     k.add_argument("--codecs", choices=["auto", "gpu", "cpu"], default="auto",
                    help="JPEG to JPEG: decode and encode on the GPU with nvImageCodec (gpu; auto when it is "
-                        "installed and the devices are CUDA); TIFF to TIFF (uncompressed or LZW): with our own "
+                        "installed, the devices are CUDA and 2,000 or more JPEGs take it: its set-up, about 2 s, "
+                        "costs more than it wins on fewer); TIFF to TIFF (uncompressed or LZW): with our own "
                         "Warp kernels (gpu; auto on CUDA devices); or with OpenImageIO on the host cores (cpu)")
     k.add_argument("--jpeg-encoder", choices=["auto", "nvimgcodec", "warp"], default="auto",
                    help="with GPU codecs, what encodes: compcal's own baseline JPEG encoder in Warp kernels (warp; "

@@ -35,7 +35,7 @@ import numpy as np
 from .jpeg_markers import JPEG_EXTENSIONS, SUBSAMPLINGS, subsampling_suffix
 from .multi import IdlePool
 
-__all__ = ["available", "encode_on_host", "HostShare", "JpegCodec", "take_codec", "give_codec", "JPEG_EXTENSIONS",
+__all__ = ["available", "codecs_set_up", "encode_on_host", "HostShare", "JpegCodec", "take_codec", "give_codec", "JPEG_EXTENSIONS",
            "ENCODERS"]
 
 _module = {}
@@ -127,6 +127,11 @@ def take_codec(device, encoder: str = "nvimgcodec") -> "JpegCodec":
 
 def give_codec(codec: "JpegCodec") -> None:
     _pool.give((str(codec.device), codec.encoder_name), codec)
+
+
+def codecs_set_up() -> bool:
+    """Whether this process has set up a GPU (CUDA) codec already (its nvImageCodec initialised)."""
+    return any(c.device.is_cuda for c in _pool.idle())
 
 
 class JpegCodec:

@@ -175,3 +175,27 @@ def test_job_processes_rule_and_checks():
     for bad in (0, True, 2.0):
         with pytest.raises(ValueError, match=f"n must be an integer of at least 1, got {bad!r}"):
             Workers(calibration(), BatchOptions(), bad)
+
+
+def test_jpeg_on_gpu_rule(rng):
+    # auto: the GPU JPEG path on CUDA devices for enough files, or where this process has set the
+    # GPU codecs up already (their set-up is what small folders would pay for); gpu / cpu as asked
+    from compcal_gpu.batch import GPU_JPEG_MIN_FILES, jpeg_on_gpu
+    from compcal_gpu.gpu_jpeg import available, codecs_set_up
+
+    assert jpeg_on_gpu("gpu", 0, cuda=False) and not jpeg_on_gpu("cpu", 10 ** 6, cuda=True)
+    assert not jpeg_on_gpu("auto", 10 ** 6, cuda=False)
+    assert not codecs_set_up()  # no CUDA codec in this process (CI has no GPU)
+    assert not jpeg_on_gpu("auto", GPU_JPEG_MIN_FILES - 1, cuda=True)
+    assert jpeg_on_gpu("auto", GPU_JPEG_MIN_FILES, cuda=True) == available()
+
+
+def test_cpu_codecs_do_not_count_as_gpu_codecs_set_up():
+    from compcal_gpu.gpu_jpeg import available, codecs_set_up, give_codec, take_codec
+
+    if not available():
+        pytest.skip("nvImageCodec is not installed")
+    import warp as wp
+
+    give_codec(take_codec(wp.get_device("cpu")))  # a CPU codec in the pool: not the GPU set-up
+    assert not codecs_set_up()
