@@ -35,8 +35,8 @@ import numpy as np
 from .jpeg_markers import JPEG_EXTENSIONS, SUBSAMPLINGS, subsampling_suffix
 from .multi import IdlePool
 
-__all__ = ["available", "codecs_set_up", "encode_on_host", "HostShare", "JpegCodec", "take_codec", "give_codec", "JPEG_EXTENSIONS",
-           "ENCODERS"]
+__all__ = ["available", "codecs_set_up", "encode_on_host", "HostShare", "JpegCodec", "take_codec", "give_codec",
+           "JPEG_EXTENSIONS", "ENCODERS"]
 
 _module = {}
 _import_lock = threading.Lock()
