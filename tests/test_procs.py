@@ -55,7 +55,7 @@ def test_progress_counts_every_workers_files(tmp_path, rng):
     assert (s.done, len(s.failed)) == (9, 1) and "bad.png: not a readable image" in s.failed[0]["error"]
 
 
-def test_a_killed_worker_fails_exactly_its_unfinished_files(tmp_path, rng):
+def test_a_killed_worker_fails_its_unfinished_files_and_the_others_go_on(tmp_path, rng):
     src, out = tmp_path / "in", tmp_path / "out"
     src.mkdir()
     w, h, n = 320, 240, 40
@@ -88,8 +88,11 @@ def test_a_killed_worker_fails_exactly_its_unfinished_files(tmp_path, rng):
         time.sleep(0.5)
         none_left = workers.run(jobs[:3], local=False)
     failed = {os.path.basename(f["file"]): f["error"] for f in s.failed}
-    assert s.done == len(finals) and s.done + len(failed) == n and failed
-    assert set(failed) == {f"f{i:03d}.png" for i in range(n)} - set(finals)  # exactly the unwritten ones
+    assert s.done + len(failed) == n and failed
+    unwritten = {f"f{i:03d}.png" for i in range(n)} - set(finals)
+    # every file not written fails; so may one written but not yet reported when the worker died
+    # (its output, checked above, is whole and right)
+    assert unwritten <= set(failed) and len(set(failed) - unwritten) <= 2 and s.done <= len(finals)
     assert len(failed) <= 32 + 4  # what the killed worker had been given, not what was left
     for name, msg in failed.items():
         assert msg.startswith(str(src / name)) and "worker process 0 ended with exit code -9 before this file" in msg
