@@ -465,17 +465,17 @@ def jpeg_on_gpu(codecs: str, n_jpeg: int, cuda: bool) -> bool:
     return cuda and (codecs_set_up() or n_jpeg >= GPU_JPEG_MIN_FILES) and available()
 
 
-def job_processes(opts: BatchOptions, todo, gpu_jpeg: bool, cuda: bool) -> int:
-    """Worker processes for these jobs: ``opts.procs``, or for 0 (auto) :data:`~compcal_gpu.procs.PROCS_GPU_JPEG`
-    where at least :data:`~compcal_gpu.procs.PROCS_MIN_FILES` of them take the GPU JPEG path on CUDA
-    devices, else 1; never more than the jobs."""
+def job_processes(opts: BatchOptions, n_todo: int, n_jpeg: int, gpu_jpeg: bool, cuda: bool) -> int:
+    """Processes for ``n_todo`` jobs, ``n_jpeg`` of them JPEG -> JPEG: ``opts.procs``, or for 0 (auto)
+    :data:`~compcal_gpu.procs.PROCS_GPU_JPEG` where at least :data:`~compcal_gpu.procs.PROCS_MIN_FILES`
+    of them take the GPU JPEG path on CUDA devices, else 1; never more than the jobs."""
     from .procs import PROCS_GPU_JPEG, PROCS_MIN_FILES
 
     n = opts.procs
     if n == 0:
-        many = gpu_jpeg and cuda and sum(_jpeg_to_jpeg(j) for j in todo) >= PROCS_MIN_FILES
+        many = gpu_jpeg and cuda and n_jpeg >= PROCS_MIN_FILES
         n = PROCS_GPU_JPEG if many else 1
-    return max(1, min(n, len(todo)))
+    return max(1, min(n, n_todo))
 
 
 def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = None, progress: Progress | None = None,
@@ -490,16 +490,17 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     job dealt over processes); ``jobs`` then only informs the pipeline's set-up (thread counts)."""
     opts = opts or BatchOptions()
     todo = [j for j in jobs if j.action == "correct"]
-    if opts.codecs == "gpu" and not available() and any(_jpeg_to_jpeg(j) for j in todo):
+    n_jpeg = sum(_jpeg_to_jpeg(j) for j in todo)
+    if opts.codecs == "gpu" and not available() and n_jpeg:
         raise ValueError("codecs='gpu' needs nvImageCodec for JPEGs (pip install compcal-gpu[nvimgcodec])")
     devices = resolve_devices(opts.device)
     cuda = all(d.is_cuda for d in devices)
-    gpu_jpeg = jpeg_on_gpu(opts.codecs, sum(_jpeg_to_jpeg(j) for j in todo), cuda)
-    procs = job_processes(opts, todo, gpu_jpeg, cuda) if feed is None else 1
+    gpu_jpeg = jpeg_on_gpu(opts.codecs, n_jpeg, cuda)
+    progress = progress or Progress(len(todo), quiet=True)
+    procs = job_processes(opts, len(todo), n_jpeg, gpu_jpeg, cuda) if feed is None else 1
     if procs > 1:
         from .procs import Workers
 
-        progress = progress or Progress(len(todo), quiet=True)
         # this process works on the files at once; the other processes join in as they start
         with Workers(calibration, opts, procs - 1) as workers:
             summary = workers.run(jobs, progress)
@@ -509,7 +510,7 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     encoder = opts.jpeg_encoder if opts.jpeg_encoder != "auto" else ("warp" if cuda else "nvimgcodec")
     host_encode = gpu_jpeg and opts.host_encode and encoder == "nvimgcodec"  # the Warp encoder leaves no share
     threads = write_threads = opts.jobs or os.cpu_count() or 1
-    if not opts.jobs and gpu_jpeg and todo and all(_jpeg_to_jpeg(j) for j in todo):
+    if not opts.jobs and gpu_jpeg and todo and n_jpeg == len(todo):
         # only bytes to read and write on the host: a few threads, which leave the GIL to the codec
         # workers (see GPU_JPEG_THREADS); every core writes where the host encodes part of the
         # batches (libjpeg-turbo releases the GIL)
@@ -518,7 +519,6 @@ def correct_files(calibration: Calibration, jobs, opts: BatchOptions | None = No
     # host encodes kept in flight on the GPU codec path: two a write thread
     share = HostShare(2 * write_threads if host_encode else 0)
     summary = BatchSummary(total=len(jobs), skipped=len(jobs) - len(todo))
-    progress = progress or Progress(len(todo), quiet=True)
     kernels = _Kernels(calibration, opts, encoder)
     t_start = time.perf_counter()
     window = max(2 * opts.batch, 2 * threads, 2 * write_threads, 2 * opts.jpeg_batch if gpu_jpeg else 0,

@@ -164,14 +164,15 @@ def test_a_killed_job_stops_its_workers_and_leaves_no_partial_file(tmp_path, rng
 def test_job_processes_rule_and_checks():
     jpegs = [Job(f"/in/{i}.jpg", f"/out/{i}.jpg") for i in range(PROCS_MIN_FILES)]
     auto = BatchOptions()
-    assert job_processes(auto, jpegs, gpu_jpeg=True, cuda=True) == PROCS_GPU_JPEG
-    assert job_processes(auto, jpegs[:-1], gpu_jpeg=True, cuda=True) == 1  # too few to pay the workers' start
-    assert job_processes(auto, jpegs, gpu_jpeg=False, cuda=True) == 1
-    assert job_processes(auto, jpegs, gpu_jpeg=True, cuda=False) == 1
+    assert job_processes(auto, len(jpegs), len(jpegs), gpu_jpeg=True, cuda=True) == PROCS_GPU_JPEG
+    # too few to pay the workers' start
+    assert job_processes(auto, len(jpegs) - 1, len(jpegs) - 1, gpu_jpeg=True, cuda=True) == 1
+    assert job_processes(auto, len(jpegs), len(jpegs), gpu_jpeg=False, cuda=True) == 1
+    assert job_processes(auto, len(jpegs), len(jpegs), gpu_jpeg=True, cuda=False) == 1
     pngs = [Job(f"/in/{i}.png", f"/out/{i}.png") for i in range(PROCS_MIN_FILES)]
-    assert job_processes(auto, pngs, gpu_jpeg=True, cuda=True) == 1
-    assert job_processes(BatchOptions(procs=4), pngs[:2], gpu_jpeg=False, cuda=False) == 2  # no more than the jobs
-    assert job_processes(BatchOptions(procs=4), pngs, gpu_jpeg=False, cuda=False) == 4
+    assert job_processes(auto, len(pngs), 0, gpu_jpeg=True, cuda=True) == 1
+    assert job_processes(BatchOptions(procs=4), 2, 0, gpu_jpeg=False, cuda=False) == 2  # no more than the jobs
+    assert job_processes(BatchOptions(procs=4), len(pngs), 0, gpu_jpeg=False, cuda=False) == 4
     for bad in (-1, 1.5, True, "2"):
         with pytest.raises(ValueError, match=f"procs must be 0 \\(auto\\) or a number of processes, got {bad!r}"):
             BatchOptions(procs=bad)
