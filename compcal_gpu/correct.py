@@ -40,6 +40,11 @@ FRAMES_DEFAULT = {"cuda": 4, "cpu": 8}
 #: on a GPU, where the L1's load requests bound it (H100, session 19: with 4 frames a thread
 #: 1.27x the byte loads); not on the CPU device, where it costs more instructions than it saves
 WORDS_DEFAULT = {"cuda": True, "cpu": False}
+#: Whether the ``words`` build takes its ``pairs`` form (a row's words by address, a frame further
+#: by one 64-bit addition, and each channel's two taps of a row weighed by one byte permutation
+#: and one 2-way dot product: the same bytes, 155 SASS instructions against 200 for an interior
+#: pixel's 4 frames, sm_90, session 23); not on the CPU device, where the words build is off
+PAIRS_DEFAULT = {"cuda": True, "cpu": False}
 #: Output rows a band of the uint8 strip kernel (``band``, a power of two): a block's warps take
 #: the same 128 pixels of ``band`` consecutive rows instead of neighbouring pieces of one row, so
 #: the input rows that neighbouring output rows share are read into one SM's L1 once. 8 on a GPU
@@ -232,6 +237,7 @@ class Corrector:
     fast_words: bool = field(default=False, init=False, repr=False)
     fast_wstore: bool = field(default=False, init=False, repr=False)
     fast_quad: bool = field(default=False, init=False, repr=False)
+    fast_pairs: bool = field(default=False, init=False, repr=False)
 
     def __post_init__(self):
         _wp()
@@ -276,7 +282,8 @@ class Corrector:
         self.configure(self.strip, self.frames_per_thread)
 
     def configure(self, strip: int | None = None, frames_per_thread: int | None = None, words: bool | None = None,
-                  wstore: bool = False, band: int | None = None, quad: bool | None = None):
+                  wstore: bool = False, band: int | None = None, quad: bool | None = None,
+                  pairs: bool | None = None):
         """Rebuild the kernels for ``strip`` pixels and ``frames_per_thread`` frames a thread (None:
         the device's :data:`STRIP_DEFAULT` / :data:`FRAMES_DEFAULT`) and, for the uint8 strip
         kernel on RGB, the ``words`` build (an interior pixel's taps of a row from aligned 32-bit
@@ -285,7 +292,8 @@ class Corrector:
         multiples of 4 takes the byte loads (stores), and ``band`` output rows a band of the strip
         kernel (a power of two; None: :data:`BAND_DEFAULT`), and for 1, 2 or 4 channels the ``quad``
         build (None: :data:`QUAD_DEFAULT` where the strip is whole 4-byte units; strides or an output pointer no
-        multiples of 4 take the plain build). What :meth:`tune` sets; the output bytes are the same
+        multiples of 4 take the plain build), and the words build's ``pairs`` form (None:
+        :data:`PAIRS_DEFAULT` where the words build is on). What :meth:`tune` sets; the output bytes are the same
         for every choice but the strip and the quad build (which evaluate the map incrementally at
         other pixels: within one code value)."""
         self._forget_launches()
@@ -294,6 +302,10 @@ class Corrector:
         if words is None:
             words = WORDS_DEFAULT[kind] and self.word_builds_apply
         band = BAND_DEFAULT[kind] if band is None else band
+        if pairs is None:
+            pairs = PAIRS_DEFAULT[kind] and bool(words)
+        if pairs and not words:
+            raise ValueError("pairs is a form of the words build: it needs words=True")
         if quad is None:
             quad = QUAD_DEFAULT[kind] and self.quad_takes(strip)
         frames = frames_per_thread
@@ -317,7 +329,7 @@ class Corrector:
         self.kernel = kernels_module("remap").get_kernel(self.wp_dtype, ch, self.interp, self.border,
                                                          self.kernel_frames)
         if self.fast_frac is not None:
-            self._pick_fast(words=words, wstore=wstore, quad=bool(quad))
+            self._pick_fast(words=words, wstore=wstore, quad=bool(quad), pairs=bool(pairs))
 
     @property
     def quad_build_applies(self) -> bool:
@@ -345,13 +357,14 @@ class Corrector:
             wp.synchronize_stream(wp.get_stream(self.device))
         self.coef_row0 = kernels_module("remap").coef_struct(self.rows[0])
         if self.fast_frac is not None:
-            self._pick_fast(words=self.fast_words, wstore=self.fast_wstore, quad=self.fast_quad)
+            self._pick_fast(words=self.fast_words, wstore=self.fast_wstore, quad=self.fast_quad,
+                            pairs=self.fast_pairs)
 
     def _pick_fast(self, guard: bool | None = None, hoist: bool = False, words: bool | None = None,
-                   wstore: bool | None = None, quad: bool | None = None):
+                   wstore: bool | None = None, quad: bool | None = None, pairs: bool | None = None):
         """The strip kernel for the current rows: without the alpha, radial, k2/k3 or p1/p2 terms
         where every row's are zero. ``guard`` (None: where :func:`reaches_no_image`), ``hoist``,
-        ``words``, ``wstore`` and ``quad`` (None: as built so far) force those build options (benchmark and
+        ``words``, ``wstore``, ``quad`` and ``pairs`` (None: as built so far) force those build options (benchmark and
         test variants)."""
         self._forget_launches()
         strip_u8, rm = kernels_module("strip_u8"), kernels_module("remap")
@@ -370,11 +383,13 @@ class Corrector:
         self.fast_words = bool(self.fast_words if words is None else words)
         self.fast_wstore = bool(self.fast_wstore if wstore is None else wstore)
         self.fast_quad = bool(self.fast_quad if quad is None else quad)
+        self.fast_pairs = bool(self.fast_pairs if pairs is None else pairs) and self.fast_words
         # a launch whose frames are whole groups takes the build without a test a frame (with one
         # frame a thread there is none to leave out: one build); strides the words, wstore or quad
         # build cannot take get the byte loads or stores
         self.fast_build = lambda whole, words_=self.fast_words, wstore_=self.fast_wstore, quad_=self.fast_quad, \
-            planes=1: build(whole=whole and frames > 1, words=words_, wstore=wstore_, quad=quad_, planes=planes)
+            planes=1, pairs_=self.fast_pairs: build(whole=whole and frames > 1, words=words_, wstore=wstore_,
+                                                    quad=quad_, planes=planes, pairs=pairs_ and words_)
         self.fast = self.fast_build(self.input_shape[0] % frames == 0)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(

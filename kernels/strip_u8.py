@@ -220,6 +220,10 @@ memcpy((void*)p, &w, 4);
 def store_word_at(p: wp.uint64, v: int): ...
 
 
+@wp.func_native("((unsigned char*)p)[k] = (unsigned char)v;")
+def store_byte_at(p: wp.uint64, k: int, v: int): ...
+
+
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
 float r;
@@ -401,7 +405,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                      per_frame: bool = False, radial: bool = True, extended: bool = False, guard: bool = False,
                      hoist: bool = False, tangential: bool = False, frames: int = 1, whole: bool = False,
                      words: bool = False, wstore: bool = False, band: int = 1, quad: bool = False,
-                     planes: int = 1):
+                     planes: int = 1, pairs: bool = False):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
@@ -426,7 +430,12 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     (RGB only; the launch's row and frame strides must be multiples of 4) to read an interior
     pixel's two taps of a row, 6 bytes, with 3 aligned 32-bit loads and byte extraction instead of
     6 byte loads (:func:`word_start`: half the L1 load requests for more instructions; 1.23x the
-    default on an H100 at 4 frames a thread, session 19), ``wstore`` True (RGB only; the output's
+    default on an H100 at 4 frames a thread, session 19), ``pairs`` True (with ``words``) for its
+    form that reads a row's words by address (a frame further: one 64-bit addition, stores too) and
+    weighs each channel's two taps of a row by one byte permutation and one 2-way dot product
+    (:func:`row_dot`) instead of two byte extractions and two multiply-adds (the same bytes; SASS,
+    sm_90, 4 frames a thread: 155 instructions for an interior pixel's frames against 200),
+    ``wstore`` True (RGB only; the output's
     pointer and strides must be multiples of 4) to store the pixels of a warp wholly inside its
     row as 24 aligned words, exchanged by shuffles (:func:`store_rgb_warp`: a third of the store
     requests and L2 sectors written, for more instructions: slower on an H100, 23,446 against
@@ -465,6 +474,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         raise ValueError(f"the words build is for 3 channels, got {channels!r}")
     if wstore and int(channels) != 3:
         raise ValueError(f"the wstore build is for 3 channels, got {channels!r}")
+    if pairs and not words:
+        raise ValueError("the pairs build is a form of the words build: it needs words=True")
     qp = 4 // int(channels) if int(channels) in (1, 2, 4) else 0  # pixels a unit of the quad build
     if quad and (not qp or int(strip) % qp or words or wstore):
         raise ValueError(f"the quad build is for 1, 2 or 4 channels, strips of whole 4-byte units and no word "
@@ -555,6 +566,30 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                   + byte_of(hb, 0) * w11) >> wp.static(shift)
         out[2] = (wp.static(half) + byte_of(la, 2) * w00 + byte_of(ha, 1) * w10 + byte_of(lb, 2) * w01
                   + byte_of(hb, 1) * w11) >> wp.static(shift)
+        return out
+
+    @wp.func
+    def blend_pairs(pa: wp.uint64, sy: wp.uint64, s: int, hi3: bool, wxp: int, iy: int, ey: int) -> vec_c:
+        """The ``pairs`` form of :func:`blend_words`: the upper row's 6 bytes start at byte ``s / 8`` of
+        the aligned word at address ``pa``, the lower row's ``sy`` bytes on; the third word of a row
+        is read only where ``hi3`` (``s`` = 24: the 6th byte lies in it). Each row's 8 bytes from the
+        first are funnel-shifted out of its words, a channel's two taps picked by one byte
+        permutation and weighed by one 2-way dot product with the packed x weights ``wxp`` =
+        (1 - ex) | ex << 16 (:func:`row_dot`), and the rows by ``iy``, ``ey``: the byte path's
+        integer sums (sums of the same products), to the bit."""
+        pb = pa + sy
+        a1 = load_word_at(pa, 4)
+        la = funnel(load_word_at(pa, 0), a1, s)
+        ha = funnel(a1, load_word_at_if(pa, 8, hi3), s)
+        b1 = load_word_at(pb, 4)
+        lb = funnel(load_word_at(pb, 0), b1, s)
+        hb = funnel(b1, load_word_at_if(pb, 8, hi3), s)
+        out = vec_c()
+        for ch in range(wp.static(nch)):
+            # bytes ch and ch + 3 of the row's 8 (la, ha): the left and the right tap's channel ch
+            sel = ch | ((ch + wp.static(nch)) << 4)
+            out[ch] = (wp.static(half) + row_dot(la, ha, sel, wxp) * iy + row_dot(lb, hb, sel, wxp) * ey) >> wp.static(
+                shift)
         return out
 
     @wp.func
@@ -864,8 +899,17 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                             wa = word_start(src, a0)
                             ws = (a0 - wa) * 8
                             wo2 = wp.where(ws == 24, 8, 4)
+                        if wp.static(pairs):
+                            # the row's words by address (a frame further: one 64-bit addition)
+                            pw = address(src, wa)
+                            wxp = ix | (ex << 16)
+                            hi3 = ws == 24
+                            syp = wp.uint64(sp.sy)
+                            snp = wp.uint64(sp.sn)
                         if wp.static(nfr == 1):
-                            if wp.static(words):
+                            if wp.static(pairs):
+                                vals[p] = blend_pairs(pw, syp, ws, hi3, wxp, iy, ey)
+                            elif wp.static(words):
                                 vals[p] = blend_words(src, wa, sp.sy, ws, wo2, w00, w10, w01, w11)
                             else:
                                 vals[p] = blend_inner(src, a0, b0, w00, w10, w01, w11)
@@ -874,7 +918,10 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                             for f in range(wp.static(nfr)):
                                 if f < count:
                                     d = f * sp.sn
-                                    if wp.static(words):
+                                    if wp.static(pairs):
+                                        fvals[f] = blend_pairs(pw, syp, ws, hi3, wxp, iy, ey)
+                                        pw = pw + snp
+                                    elif wp.static(words):
                                         fvals[f] = blend_words(src, wa + d, sp.sy, ws, wo2, w00, w10, w01, w11)
                                     else:
                                         fvals[f] = blend_inner(src, a0 + d, b0 + d, w00, w10, w01, w11)
@@ -901,6 +948,14 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                                     if f < count:
                                         for ch in range(wp.static(nch)):
                                             store_u8(dst, o + f * dp.sn + ch, fvals[f, ch])
+                        elif wp.static(pairs):
+                            po = address(dst, o)
+                            dsn = wp.uint64(dp.sn)
+                            for f in range(wp.static(nfr)):
+                                if f < count:
+                                    for ch in range(wp.static(nch)):
+                                        store_byte_at(po, ch, fvals[f, ch])
+                                    po = po + dsn
                         else:
                             for f in range(wp.static(nfr)):
                                 if f < count:

@@ -489,22 +489,24 @@ def test_strip_kernel_frames_per_thread_gives_the_same_bytes(channels, border, r
 
 
 @pytest.mark.parametrize("fpt", [1, 4])
-@pytest.mark.parametrize("words, wstore", [(True, False), (False, True), (True, True)])
-def test_strip_kernel_words_variant_gives_the_same_bytes(fpt, words, wstore, rng):
-    # the builds reading an RGB row's two taps with aligned word loads, and storing a warp's
-    # pixels as aligned words (on the CPU device: the same test of which warps are whole, with
-    # byte stores; the GPU's shuffles are checked by bench_correct.py's check rows): the same
-    # bytes as the byte loads and stores, for taps at every alignment (pixels of 3 bytes, and a
-    # source that starts 1..3 bytes past an aligned address), interior and border pixels, a row's
-    # last warp partly outside it (52 = 32 + 20 pixels), an output 1..3 bytes past an aligned
-    # address (the byte build), poisoned outputs
+@pytest.mark.parametrize("words, wstore, pairs", [(True, False, False), (True, False, True), (False, True, False),
+                                                  (True, True, False), (True, True, True)])
+def test_strip_kernel_words_variant_gives_the_same_bytes(fpt, words, wstore, pairs, rng):
+    # the builds reading an RGB row's two taps with aligned word loads (by offsets, or by
+    # address with the taps weighed in pairs), and storing a warp's pixels as aligned words (on
+    # the CPU device: the same test of which warps are whole, with byte stores; the GPU's shuffles
+    # are checked by bench_correct.py's check rows): the same bytes as the byte loads and stores,
+    # for taps at every alignment (pixels of 3 bytes, and a source that starts 1..3 bytes past an
+    # aligned address), interior and border pixels, a row's last warp partly outside it (52 = 32 +
+    # 20 pixels), an output 1..3 bytes past an aligned address (the byte build), poisoned outputs
     n, h, w = 4, 21, 52  # rows of 156 bytes: the build needs strides that are multiples of 4
     frames = np.stack([smooth_image(rng, h, w, 3, np.uint8) for _ in range(n)])
     cal = random_calibration(rng, "projective+k2", w, h)
     base = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0, frames_per_thread=fpt)
     variant = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0, frames_per_thread=fpt)
-    variant.configure(variant.strip, fpt, words, wstore)
+    variant.configure(variant.strip, fpt, words, wstore, pairs=pairs)
     assert variant.fast is not base.fast and (variant.fast_words, variant.fast_wstore) == (words, wstore)
+    assert variant.fast_pairs == pairs
     ref = base(frames)
     for shift in range(4):
         buf = warp.array(np.zeros(frames.size + 8, np.uint8), dtype=warp.uint8, device="cpu")
@@ -524,6 +526,10 @@ def test_strip_kernel_words_variant_gives_the_same_bytes(fpt, words, wstore, rng
                                                           frames_per_thread=fpt)(wide))
     with pytest.raises(ValueError, match="the words build is for 3 channels"):
         kernels_module("strip_u8").get_kernel_strip(4, "constant", 11, words=True)
+    with pytest.raises(ValueError, match="the pairs build is a form of the words build"):
+        kernels_module("strip_u8").get_kernel_strip(3, "constant", 11, pairs=True)
+    with pytest.raises(ValueError, match="pairs is a form of the words build: it needs words=True"):
+        odd.configure(odd.strip, fpt, words=False, pairs=True)
     with pytest.raises(ValueError, match="the wstore build is for 3 channels"):
         kernels_module("strip_u8").get_kernel_strip(1, "constant", 11, wstore=True)
 

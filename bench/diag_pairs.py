@@ -1,0 +1,66 @@
+"""The RGB words build's ``pairs`` form (a row's words by address, each channel's two taps of a
+row weighed by one byte permutation and one 2-way dot product) against the plain words build, on
+4K and 1080p RGB u8 batches beside a device copy of the same bytes; every row's output compared
+with the plain words build's at 4 frames a thread (session 23).
+
+    python bench/diag_pairs.py [--reps 20] [--calls 10] [--rounds 2]
+"""
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import numpy as np  # noqa: E402
+import warp as wp  # noqa: E402
+
+import compcal_gpu as cc  # noqa: E402
+from bench_correct import demo_calibration, row  # noqa: E402
+from compcal_gpu.tune import median_seconds  # noqa: E402
+
+ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+ap.add_argument("--reps", type=int, default=20)
+ap.add_argument("--calls", type=int, default=10)
+ap.add_argument("--rounds", type=int, default=2)
+ap.add_argument("--small", action="store_true", help="384x216 frames (a dry run on the CPU device)")
+a = ap.parse_args()
+wp.config.quiet = True
+wp.init()
+dev = wp.get_device("cuda:0") if wp.is_cuda_available() else wp.get_device("cpu")
+rng = np.random.default_rng(5)
+print(f"device {dev.name if dev.is_cuda else 'cpu'}; {a.calls} calls a sample, median of {a.reps}")
+
+
+def timed(fn):
+    return median_seconds(fn, dev, a.reps, warm=3, calls=a.calls)
+
+
+sizes = [((384, 216), 8)] if a.small else [((3840, 2160), 8), ((1920, 1080), 32)]
+builds = [(4, False), (4, True), (8, False), (8, True), (2, True), (16, True)]
+for rnd in range(a.rounds):
+    for (w, h), n in sizes:
+        cal = demo_calibration(w, h)
+        shape = (n, h, w, 3)
+        src = wp.array(rng.integers(0, 256, shape, dtype=np.uint8), device=dev)
+        dst = wp.empty(shape, dtype=wp.uint8, device=dev)
+        nbytes = 2 * src.size
+        copy = row(f"round {rnd + 1}: device copy, {n}x {w}x{h} RGB u8", n, timed(lambda: wp.copy(dst, src)), nbytes)
+        ref = None
+        for frames, pairs in builds:
+            if frames > n:
+                continue
+            corr = cc.Corrector(cal, shape, np.uint8, device=dev)
+            corr.configure(corr.strip, frames, words=True, pairs=pairs)
+            t = timed(lambda: corr.launch(src, dst))
+            row(f"RGB {w}x{h}, {corr.strip} px, {frames} frames, band {corr.band}, words"
+                f"{', pairs' if pairs else ''}", n, t, nbytes, copy)
+            out = dst.numpy().astype(np.int16)
+            if ref is None:
+                ref = out
+            else:
+                d = np.abs(out - ref)
+                print(f"    against 4 frames, plain words: {int((d > 0).sum())} of {d.size} bytes differ, "
+                      f"max {int(d.max())}")
+        default = cc.Corrector(cal, shape, np.uint8, device=dev)
+        row(f"RGB {w}x{h}, default ({default.kernel_frames} frames, pairs {default.fast_pairs})", n,
+            timed(lambda: default.launch(src, dst)), nbytes, copy)
