@@ -3,9 +3,18 @@
 # pairs form against the plain words build, 4K and 1080p RGB u8, beside the copy
 # (bench/diag_pairs.py); "resident": bench_correct's check, resident and baseline rows (--quick:
 # the default, the tune, NPP, torch, cv2); "formats": bench_correct's other formats.
-# Usage: bash bench/device_session23.sh [STEP ...]   (steps: pairs resident formats)
+# Usage: bash bench/device_session23.sh [STEP ...]   (steps: pairs resident formats ncu)
 ARGS="$*"
 source "$(dirname "$0")/device_lib.sh"
 want pairs && step diag_pairs 240 python3 bench/diag_pairs.py --reps 20 --calls 10 --rounds 2
 want resident && step correct_resident 300 python3 bench/bench_correct.py --sections check,resident,baselines --quick --reps 20 --calls 10
 want formats && step correct_formats 420 python3 bench/bench_correct.py --sections formats --reps 20 --calls 10
+if want ncu; then
+  NCU=$(command -v ncu || echo /usr/local/cuda/bin/ncu)
+  for args in "--pairs 1" "--pairs 0" "--pairs 1 --wstore 1" "--channels 4"; do
+    step "ncu_${args//[^a-z0-9]/_}" 150 "$NCU" --kernel-name regex:remap_strip --launch-skip 3 --launch-count 1 \
+      --section SpeedOfLight --section MemoryWorkloadAnalysis --section MemoryWorkloadAnalysis_Tables \
+      --section WarpStateStats --section SchedulerStats --section Occupancy --section ComputeWorkloadAnalysis \
+      --section LaunchStats python3 bench/diag_strip.py $args
+  done
+fi
