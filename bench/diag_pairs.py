@@ -1,7 +1,9 @@
 """The RGB words build's ``pairs`` form (a row's words by address, each channel's two taps of a
-row weighed by one byte permutation and one 2-way dot product) against the plain words build, on
-4K and 1080p RGB u8 batches beside a device copy of the same bytes; every row's output compared
-with the plain words build's at 4 frames a thread (session 23).
+row weighed by one byte permutation and one 2-way dot product) and the ``stage`` build (a warp's
+run of each frame stored through shared memory as aligned words) against the plain words build,
+on 4K and 1080p RGB u8 batches beside a device copy of the same bytes; every row's output
+compared with the plain words build's at 4 frames a thread, and check rows for the stage build's
+edges (session 23).
 
     python bench/diag_pairs.py [--reps 20] [--calls 10] [--rounds 2]
 """
@@ -36,7 +38,27 @@ def timed(fn):
 
 
 sizes = [((384, 216), 8)] if a.small else [((3840, 2160), 8), ((1920, 1080), 32)]
-builds = [(4, False), (4, True), (8, False), (8, True), (2, True), (16, True)]
+builds = [(4, False, False), (4, True, False), (4, False, True), (4, True, True), (8, True, True), (2, True, True),
+          (16, True, True)]
+# the stage build's edges on the GPU: a group of frames short of the batch, a row's overhanging
+# last warp (180 = 128 + 52 pixels), an output 1..3 bytes past alignment (the build without it)
+cn, ch_, cw = 5, 97, 180
+cframes = rng.integers(0, 256, (cn, ch_, cw, 3), dtype=np.uint8)
+ccal = demo_calibration(cw, ch_, "projective+k2")
+plain = cc.Corrector(ccal, cframes.shape, np.uint8, device=dev, strip=4)
+plain.configure(4, 4, words=True, pairs=False, stage=False)
+cref = plain(cframes)
+for fpt, pairs in ((2, True), (4, True), (4, False)):
+    cs = cc.Corrector(ccal, cframes.shape, np.uint8, device=dev, strip=4)
+    cs.configure(4, fpt, words=True, pairs=pairs, stage=True)
+    for shift in range(4):
+        raw = wp.array(np.full(cframes.size + 8, 7, np.uint8), dtype=wp.uint8, device=dev)
+        out = wp.array(ptr=raw.ptr + shift, shape=cframes.shape, dtype=wp.uint8, device=dev)
+        cs.launch(wp.array(cframes, dtype=wp.uint8, device=dev), out)
+        got = raw.numpy()
+        d = np.abs(got[shift:shift + cframes.size].reshape(cframes.shape).astype(int) - cref)
+        print(f"check stage, {fpt} frames, pairs {pairs}, output {shift} bytes past alignment: max |out - plain| = "
+              f"{int(d.max())}, bytes outside written: {int((got[:shift] != 7).sum() + (got[shift + cframes.size:] != 7).sum())}")
 for rnd in range(a.rounds):
     for (w, h), n in sizes:
         cal = demo_calibration(w, h)
@@ -46,14 +68,14 @@ for rnd in range(a.rounds):
         nbytes = 2 * src.size
         copy = row(f"round {rnd + 1}: device copy, {n}x {w}x{h} RGB u8", n, timed(lambda: wp.copy(dst, src)), nbytes)
         ref = None
-        for frames, pairs in builds:
-            if frames > n:
+        for frames, pairs, stage in builds:
+            if frames > n or (a.small and stage):
                 continue
             corr = cc.Corrector(cal, shape, np.uint8, device=dev)
-            corr.configure(corr.strip, frames, words=True, pairs=pairs)
+            corr.configure(corr.strip, frames, words=True, pairs=pairs, stage=stage)
             t = timed(lambda: corr.launch(src, dst))
             row(f"RGB {w}x{h}, {corr.strip} px, {frames} frames, band {corr.band}, words"
-                f"{', pairs' if pairs else ''}", n, t, nbytes, copy)
+                f"{', pairs' if pairs else ''}{', stage' if stage else ''}", n, t, nbytes, copy)
             out = dst.numpy().astype(np.int16)
             if ref is None:
                 ref = out
@@ -62,5 +84,6 @@ for rnd in range(a.rounds):
                 print(f"    against 4 frames, plain words: {int((d > 0).sum())} of {d.size} bytes differ, "
                       f"max {int(d.max())}")
         default = cc.Corrector(cal, shape, np.uint8, device=dev)
-        row(f"RGB {w}x{h}, default ({default.kernel_frames} frames, pairs {default.fast_pairs})", n,
+        row(f"RGB {w}x{h}, default ({default.kernel_frames} frames, pairs {default.fast_pairs}, "
+            f"stage {default.fast_stage})", n,
             timed(lambda: default.launch(src, dst)), nbytes, copy)

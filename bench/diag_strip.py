@@ -22,6 +22,7 @@ ap.add_argument("--channels", type=int, default=3)
 ap.add_argument("--quad", type=int, default=None, help="1: the quad build, 0: not (default: the device's)")
 ap.add_argument("--pairs", type=int, default=None, help="RGB: 1 the words build's pairs form, 0 not (default: the device's)")
 ap.add_argument("--wstore", type=int, default=0, help="RGB: 1 the word stores")
+ap.add_argument("--stage", type=int, default=None, help="RGB: 1 the stage build, 0 not (default: the device's)")
 a = ap.parse_args()
 wp.init()
 dev = wp.get_device("cuda:0")
@@ -31,10 +32,11 @@ src = wp.array(np.random.default_rng(0).integers(0, 256, (n, h, w, ch), dtype=np
 dst = wp.empty((n, h, w, ch), dtype=wp.uint8, device=dev)
 corr = cc.Corrector(demo_calibration(w, h), (n, h, w, ch), np.uint8, device=dev, block_dim=a.block)
 corr.configure(corr.strip, corr.frames_per_thread, band=a.band, quad=None if a.quad is None else bool(a.quad),
-               wstore=bool(a.wstore), pairs=None if a.pairs is None else bool(a.pairs))
+               wstore=bool(a.wstore), pairs=None if a.pairs is None else bool(a.pairs),
+               stage=None if a.stage is None else bool(a.stage))
 for _ in range(6):
     corr.launch(src, dst)
 wp.synchronize_device(dev)
 print("strip", corr.strip, "frames", corr.kernel_frames, "words", corr.fast_words, "band", corr.band, "quad", corr.fast_quad,
-      "pairs", corr.fast_pairs, "wstore", corr.fast_wstore, "block",
+      "pairs", corr.fast_pairs, "wstore", corr.fast_wstore, "stage", corr.fast_stage, "block",
       corr.block_dim, "ok")

@@ -45,6 +45,12 @@ WORDS_DEFAULT = {"cuda": True, "cpu": False}
 #: and one 2-way dot product: the same bytes, 155 SASS instructions against 200 for an interior
 #: pixel's 4 frames, sm_90, session 23); not on the CPU device, where the words build is off
 PAIRS_DEFAULT = {"cuda": True, "cpu": False}
+#: Whether the uint8 RGB strip kernel with several frames a thread stores a warp's run of each
+#: frame through shared memory as aligned words (``stage``: each 32-byte sector of the output
+#: reaches the L2 once and whole instead of in three partial writes), where the output's pointer
+#: and strides are multiples of 4 and a block has at most ``STAGE_WARPS`` warps; not on the CPU
+#: device (no shared memory: there the build stores its bytes in place)
+STAGE_DEFAULT = {"cuda": True, "cpu": False}
 #: Output rows a band of the uint8 strip kernel (``band``, a power of two): a block's warps take
 #: the same 128 pixels of ``band`` consecutive rows instead of neighbouring pieces of one row, so
 #: the input rows that neighbouring output rows share are read into one SM's L1 once. 8 on a GPU
@@ -238,6 +244,7 @@ class Corrector:
     fast_wstore: bool = field(default=False, init=False, repr=False)
     fast_quad: bool = field(default=False, init=False, repr=False)
     fast_pairs: bool = field(default=False, init=False, repr=False)
+    fast_stage: bool = field(default=False, init=False, repr=False)
 
     def __post_init__(self):
         _wp()
@@ -283,7 +290,7 @@ class Corrector:
 
     def configure(self, strip: int | None = None, frames_per_thread: int | None = None, words: bool | None = None,
                   wstore: bool = False, band: int | None = None, quad: bool | None = None,
-                  pairs: bool | None = None):
+                  pairs: bool | None = None, stage: bool | None = None):
         """Rebuild the kernels for ``strip`` pixels and ``frames_per_thread`` frames a thread (None:
         the device's :data:`STRIP_DEFAULT` / :data:`FRAMES_DEFAULT`) and, for the uint8 strip
         kernel on RGB, the ``words`` build (an interior pixel's taps of a row from aligned 32-bit
@@ -293,7 +300,9 @@ class Corrector:
         kernel (a power of two; None: :data:`BAND_DEFAULT`), and for 1, 2 or 4 channels the ``quad``
         build (None: :data:`QUAD_DEFAULT` where the strip is whole 4-byte units; strides or an output pointer no
         multiples of 4 take the plain build), and the words build's ``pairs`` form (None:
-        :data:`PAIRS_DEFAULT` where the words build is on). What :meth:`tune` sets; the output bytes are the same
+        :data:`PAIRS_DEFAULT` where the words build is on) and the ``stage`` build (None:
+        :data:`STAGE_DEFAULT` where it applies: RGB, several frames a thread, no word stores, at most
+        ``STAGE_WARPS`` warps a block). What :meth:`tune` sets; the output bytes are the same
         for every choice but the strip and the quad build (which evaluate the map incrementally at
         other pixels: within one code value)."""
         self._forget_launches()
@@ -326,10 +335,19 @@ class Corrector:
         n, ch = self.input_shape[0], self.input_shape[3]
         # frames a thread of either kernel: never more than the batch has, 1 for per-frame rows
         self.kernel_frames = 1 if self.per_frame else min(self.frames_per_thread, n)
+        stage_fits = (self.word_builds_apply and self.kernel_frames > 1 and not wstore
+                      and self.block_dim <= kernels_module("strip_u8").STAGE_WARPS * kernels_module("strip_u8").LANES)
+        if stage is None:
+            stage = STAGE_DEFAULT[kind] and stage_fits
+        if stage and not stage_fits:
+            raise ValueError(f"stage applies to the uint8 bilinear strip kernel on 3 channels with several frames a "
+                             f"thread, no word stores and at most {kernels_module('strip_u8').STAGE_WARPS} warps a "
+                             f"block, got {ch} channels, {self.kernel_frames} frames a thread, wstore={wstore!r}, "
+                             f"block_dim={self.block_dim}")
         self.kernel = kernels_module("remap").get_kernel(self.wp_dtype, ch, self.interp, self.border,
                                                          self.kernel_frames)
         if self.fast_frac is not None:
-            self._pick_fast(words=words, wstore=wstore, quad=bool(quad), pairs=bool(pairs))
+            self._pick_fast(words=words, wstore=wstore, quad=bool(quad), pairs=bool(pairs), stage=bool(stage))
 
     @property
     def quad_build_applies(self) -> bool:
@@ -358,13 +376,14 @@ class Corrector:
         self.coef_row0 = kernels_module("remap").coef_struct(self.rows[0])
         if self.fast_frac is not None:
             self._pick_fast(words=self.fast_words, wstore=self.fast_wstore, quad=self.fast_quad,
-                            pairs=self.fast_pairs)
+                            pairs=self.fast_pairs, stage=self.fast_stage)
 
     def _pick_fast(self, guard: bool | None = None, hoist: bool = False, words: bool | None = None,
-                   wstore: bool | None = None, quad: bool | None = None, pairs: bool | None = None):
+                   wstore: bool | None = None, quad: bool | None = None, pairs: bool | None = None,
+                   stage: bool | None = None):
         """The strip kernel for the current rows: without the alpha, radial, k2/k3 or p1/p2 terms
         where every row's are zero. ``guard`` (None: where :func:`reaches_no_image`), ``hoist``,
-        ``words``, ``wstore``, ``quad`` and ``pairs`` (None: as built so far) force those build options (benchmark and
+        ``words``, ``wstore``, ``quad``, ``pairs`` and ``stage`` (None: as built so far) force those build options (benchmark and
         test variants)."""
         self._forget_launches()
         strip_u8, rm = kernels_module("strip_u8"), kernels_module("remap")
@@ -384,12 +403,14 @@ class Corrector:
         self.fast_wstore = bool(self.fast_wstore if wstore is None else wstore)
         self.fast_quad = bool(self.fast_quad if quad is None else quad)
         self.fast_pairs = bool(self.fast_pairs if pairs is None else pairs) and self.fast_words
+        self.fast_stage = bool(self.fast_stage if stage is None else stage)
         # a launch whose frames are whole groups takes the build without a test a frame (with one
         # frame a thread there is none to leave out: one build); strides the words, wstore or quad
         # build cannot take get the byte loads or stores
         self.fast_build = lambda whole, words_=self.fast_words, wstore_=self.fast_wstore, quad_=self.fast_quad, \
-            planes=1, pairs_=self.fast_pairs: build(whole=whole and frames > 1, words=words_, wstore=wstore_,
-                                                    quad=quad_, planes=planes, pairs=pairs_ and words_)
+            planes=1, pairs_=self.fast_pairs, stage=self.fast_stage: build(
+                whole=whole and frames > 1, words=words_, wstore=wstore_, quad=quad_, planes=planes,
+                pairs=pairs_ and words_, stage=stage)
         self.fast = self.fast_build(self.input_shape[0] % frames == 0)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(
@@ -465,11 +486,13 @@ class Corrector:
             words = self.fast_words and sp.sy % 4 == 0 and sp.sn % 4 == 0  # else the byte loads
             aligned = dp.sy % 4 == 0 and dp.sn % 4 == 0 and dst.ptr % 4 == 0
             wstore = self.fast_wstore and aligned  # else bytes
+            stage = self.fast_stage and aligned  # else the runs' bytes stored in place
             quad = self.fast_quad and aligned and sp.sy % 4 == 0 and sp.sn % 4 == 0  # else the plain build
             quad = quad and (not pitch or pitch % 4 == 0)
-            kernel = (self.fast if n == self.input_shape[0] and (words, wstore, quad) == (
-                self.fast_words, self.fast_wstore, self.fast_quad) and not pitch
-                else self.fast_build(n % self.kernel_frames == 0, words, wstore, quad, 2 if pitch and quad else 1))
+            kernel = (self.fast if n == self.input_shape[0] and (words, wstore, quad, stage) == (
+                self.fast_words, self.fast_wstore, self.fast_quad, self.fast_stage) and not pitch
+                else self.fast_build(n % self.kernel_frames == 0, words, wstore, quad, 2 if pitch and quad else 1,
+                                     stage=stage))
         if pitch and not quad:  # one launch a plane
             es = np.dtype(wp.dtype_to_numpy(src.dtype)).itemsize
             cmds = []

@@ -47,6 +47,9 @@ _REGS_OPTION = "cuda_max_registers" in inspect.signature(wp.kernel).parameters
 #: Pixels a thread, and their spacing along the row (the warp width).
 STRIP = 4
 LANES = 32
+#: Warps a block of the ``stage`` build (its shared buffer holds this many warps' outputs): the
+#: launch's threads a block must be at most ``STAGE_WARPS * LANES``.
+STAGE_WARPS = 4
 BORDERS = ("constant", "replicate", "reflect")
 
 
@@ -222,6 +225,35 @@ def store_word_at(p: wp.uint64, v: int): ...
 
 @wp.func_native("((unsigned char*)p)[k] = (unsigned char)v;")
 def store_byte_at(p: wp.uint64, k: int, v: int): ...
+
+
+# The ``stage`` build stores an RGB warp's 32 x strip pixels of a frame (96 x strip bytes, a whole
+# run of the output row) through a shared buffer: each lane puts its pixels' bytes there (shared
+# byte stores, which cost the L2 nothing), then the warp writes the run as aligned words, 32
+# consecutive words an instruction, so that every 32-byte sector of the output reaches the L2 once
+# and whole (a lane's byte stores, 3 bytes apart, send each sector three partial writes). Every
+# lane of the warp must call stage_flush (the caller's test is the same for the whole warp).
+# Warp's CPU device runs a thread at a time: there stage_put stores the byte at its place in the
+# output, and stage_flush does nothing.
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+((unsigned char*)sb)[k] = (unsigned char)v;
+#else
+*(unsigned char*)po = (unsigned char)v;
+#endif
+""")
+def stage_put(sb: wp.uint64, k: int, po: wp.uint64, v: int): ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+__syncwarp();
+const unsigned* q = (const unsigned*)(sb + k0) + lane;
+unsigned* d = (unsigned*)pw + lane;
+for (int j = 0; j < words; j += 32) d[j] = q[j];
+#endif
+""")
+def stage_flush(sb: wp.uint64, k0: int, pw: wp.uint64, lane: int, words: int): ...
 
 
 @wp.func_native("""
@@ -405,7 +437,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                      per_frame: bool = False, radial: bool = True, extended: bool = False, guard: bool = False,
                      hoist: bool = False, tangential: bool = False, frames: int = 1, whole: bool = False,
                      words: bool = False, wstore: bool = False, band: int = 1, quad: bool = False,
-                     planes: int = 1, pairs: bool = False):
+                     planes: int = 1, pairs: bool = False, stage: bool = False):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
@@ -476,6 +508,9 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         raise ValueError(f"the wstore build is for 3 channels, got {channels!r}")
     if pairs and not words:
         raise ValueError("the pairs build is a form of the words build: it needs words=True")
+    if stage and (int(channels) != 3 or int(frames) < 2 or wstore):
+        raise ValueError(f"the stage build is for 3 channels, 2 or more frames a thread and no word stores, got "
+                         f"channels={channels!r}, frames={frames!r}, wstore={wstore!r}")
     qp = 4 // int(channels) if int(channels) in (1, 2, 4) else 0  # pixels a unit of the quad build
     if quad and (not qp or int(strip) % qp or words or wstore):
         raise ValueError(f"the quad build is for 1, 2 or 4 channels, strips of whole 4-byte units and no word "
@@ -529,6 +564,17 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     vec_pf = wp.types.vector(length=max(qp, 1), dtype=wp.float32)
     mat_sc = wp.types.matrix(shape=(int(strip), nch), dtype=wp.int32)
     mat_fc = wp.types.matrix(shape=(nfr, nch), dtype=wp.int32)
+    run = LANES * int(strip) * nch  # a warp's output bytes of a frame (the stage build)
+    per_warp = nfr * run
+
+    # the stage build's shared buffer (STAGE_WARPS warps' runs of every frame) and this warp's part
+    stage_src = ("#if defined(__CUDA_ARCH__)\n"
+                 f"__shared__ __align__(16) unsigned char compcal_stage[{STAGE_WARPS * per_warp}];\n"
+                 f"return (unsigned long long)(compcal_stage + (threadIdx.x >> 5) * {per_warp});\n"
+                 "#else\nreturn 0ull;\n#endif\n")
+
+    @wp.func_native(stage_src)
+    def stage_base() -> wp.uint64: ...
 
     @wp.func
     def blend(src: wp.array(dtype=wp.uint8), a0: int, a1: int, b0: int, b1: int, w00: int, w10: int, w01: int,
@@ -747,6 +793,11 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                 count = wp.min(ax.nf - n * wp.static(nfr), wp.static(nfr))
             fvals = mat_fc()
         x_first = x
+        staged = False
+        if wp.static(stage):
+            # the warp's whole run of 32 x strip pixels lies in the row (the same test for the warp)
+            staged = x - lane + wp.static(LANES * strip) <= wo
+            sb = stage_base()
         qk = c.k
         qk2 = c.k2
         qk3 = c.k3
@@ -948,14 +999,24 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                                     if f < count:
                                         for ch in range(wp.static(nch)):
                                             store_u8(dst, o + f * dp.sn + ch, fvals[f, ch])
-                        elif wp.static(pairs):
+                        elif wp.static(pairs or stage):
                             po = address(dst, o)
                             dsn = wp.uint64(dp.sn)
-                            for f in range(wp.static(nfr)):
-                                if f < count:
-                                    for ch in range(wp.static(nch)):
-                                        store_byte_at(po, ch, fvals[f, ch])
-                                    po = po + dsn
+                            if staged:
+                                # into the warp's shared run of each frame, written out after the strip
+                                k = p * wp.static(LANES * nch) + lane * wp.static(nch)
+                                for f in range(wp.static(nfr)):
+                                    if f < count:
+                                        for ch in range(wp.static(nch)):
+                                            stage_put(sb, k + f * wp.static(run) + ch, po + wp.uint64(ch),
+                                                      fvals[f, ch])
+                                        po = po + dsn
+                            else:
+                                for f in range(wp.static(nfr)):
+                                    if f < count:
+                                        for ch in range(wp.static(nch)):
+                                            store_byte_at(po, ch, fvals[f, ch])
+                                        po = po + dsn
                         else:
                             for f in range(wp.static(nfr)):
                                 if f < count:
@@ -968,6 +1029,14 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                 if wp.static(alpha):
                     au = au + step_au
                     av = av + step_av
+            if wp.static(stage):
+                if staged:
+                    # each frame's run as aligned words, 32 consecutive ones a store instruction
+                    pw = address(dst, o_first - lane * wp.static(nch))
+                    for f in range(wp.static(nfr)):
+                        if f < count:
+                            stage_flush(sb, f * wp.static(run), pw, lane, wp.static(run // 4))
+                            pw = pw + wp.uint64(dp.sn)
             if wp.static(nfr == 1):
                 x = x_first
                 for p in range(wp.static(strip)):

@@ -534,6 +534,37 @@ def test_strip_kernel_words_variant_gives_the_same_bytes(fpt, words, wstore, pai
         kernels_module("strip_u8").get_kernel_strip(1, "constant", 11, wstore=True)
 
 
+@pytest.mark.parametrize("pairs", [False, True])
+def test_strip_kernel_stage_build_gives_the_same_bytes(pairs, rng):
+    # the build storing a warp's run of each frame through shared memory (on the CPU device each
+    # byte goes to its place at once: this checks the build's addresses, the frames of a group
+    # short of the batch (5 frames, 4 a thread), rows of a whole run (4 px a thread: 128 pixels)
+    # and one that overhangs them (52 more, stored byte by byte), and an output 1..3 bytes past
+    # alignment (the build without it); the GPU's shared runs are checked by
+    # bench/diag_pairs.py's rows); and its ValueErrors
+    n, h, w = 5, 21, 180
+    frames = np.stack([smooth_image(rng, h, w, 3, np.uint8) for _ in range(n)])
+    cal = random_calibration(rng, "projective+k2", w, h)
+    ref = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0, frames_per_thread=4, strip=4)(frames)
+    st = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0, frames_per_thread=4)
+    st.configure(4, 4, words=pairs, pairs=pairs, stage=True)
+    assert st.fast_stage and st.fast_pairs == pairs
+    for shift in range(4):
+        out = warp.array(np.full(frames.size + 8, 7, np.uint8), dtype=warp.uint8, device="cpu")
+        dst = warp.array(ptr=out.ptr + shift, shape=frames.shape, dtype=warp.uint8, device="cpu")
+        st.launch(warp.array(frames, dtype=warp.uint8, device="cpu"), dst)
+        np.testing.assert_array_equal(out.numpy()[shift:shift + frames.size].reshape(frames.shape), ref)
+        assert (out.numpy()[:shift] == 7).all() and (out.numpy()[shift + frames.size:] == 7).all()
+    with pytest.raises(ValueError, match="stage applies to the uint8 bilinear strip kernel on 3 channels"):
+        st.configure(st.strip, 1, stage=True)
+    with pytest.raises(ValueError, match="stage applies to .* no word stores"):
+        st.configure(st.strip, 4, wstore=True, stage=True)
+    with pytest.raises(ValueError, match="stage applies to .* at most 4 warps a block"):
+        cc.Corrector(cal, frames.shape, np.uint8, device="cpu", block_dim=256).configure(None, 4, stage=True)
+    with pytest.raises(ValueError, match="the stage build is for 3 channels, 2 or more frames"):
+        kernels_module("strip_u8").get_kernel_strip(3, "constant", 11, frames=1, stage=True)
+
+
 @pytest.mark.parametrize("channels, border", [(1, "constant"), (3, "replicate"), (4, "reflect")])
 def test_strip_kernel_band_builds_give_the_same_bytes(channels, border, rng):
     # warps going down bands of rows (the GPU default is 8) write the same bytes as warps going
