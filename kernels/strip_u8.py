@@ -1000,18 +1000,18 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                                         for ch in range(wp.static(nch)):
                                             store_u8(dst, o + f * dp.sn + ch, fvals[f, ch])
                         elif wp.static(pairs or stage):
-                            po = address(dst, o)
-                            dsn = wp.uint64(dp.sn)
                             if staged:
                                 # into the warp's shared run of each frame, written out after the strip
+                                # (the output address only for the CPU device, which stores in place)
                                 k = p * wp.static(LANES * nch) + lane * wp.static(nch)
                                 for f in range(wp.static(nfr)):
                                     if f < count:
                                         for ch in range(wp.static(nch)):
-                                            stage_put(sb, k + f * wp.static(run) + ch, po + wp.uint64(ch),
-                                                      fvals[f, ch])
-                                        po = po + dsn
+                                            stage_put(sb, k + f * wp.static(run) + ch,
+                                                      address(dst, o + f * dp.sn + ch), fvals[f, ch])
                             else:
+                                po = address(dst, o)
+                                dsn = wp.uint64(dp.sn)
                                 for f in range(wp.static(nfr)):
                                     if f < count:
                                         for ch in range(wp.static(nch)):
