@@ -25,6 +25,8 @@ ap.add_argument("--reps", type=int, default=20)
 ap.add_argument("--calls", type=int, default=10)
 ap.add_argument("--rounds", type=int, default=2)
 ap.add_argument("--small", action="store_true", help="384x216 frames (a dry run on the CPU device)")
+ap.add_argument("--sweep", action="store_true",
+                help="only 4K RGB at the defaults with strips, bands and threads a block varied, and the tune")
 a = ap.parse_args()
 wp.config.quiet = True
 wp.init()
@@ -38,6 +40,33 @@ def timed(fn):
 
 
 sizes = [((384, 216), 8)] if a.small else [((3840, 2160), 8), ((1920, 1080), 32)]
+if a.sweep:
+    w, h = sizes[0][0]
+    n = 8
+    cal = demo_calibration(w, h)
+    shape = (n, h, w, 3)
+    src = wp.array(rng.integers(0, 256, shape, dtype=np.uint8), device=dev)
+    dst = wp.empty(shape, dtype=wp.uint8, device=dev)
+    nbytes = 2 * src.size
+    for rnd in range(a.rounds):
+        copy = row(f"round {rnd + 1}: device copy, {n}x {w}x{h} RGB u8", n, timed(lambda: wp.copy(dst, src)), nbytes)
+        ref = None
+        for strip, band, block in ((4, 8, 128), (4, 4, 128), (4, 16, 128), (4, 2, 128), (4, 32, 128), (4, 8, 64),
+                                   (4, 16, 64), (2, 8, 128), (8, 8, 128), (8, 4, 64)):
+            corr = cc.Corrector(cal, shape, np.uint8, device=dev, block_dim=block)
+            corr.configure(strip, 4, band=band)
+            t = timed(lambda: corr.launch(src, dst))
+            row(f"RGB {w}x{h}, {strip} px, {corr.kernel_frames} frames, band {band}, {block} threads/block, "
+                f"pairs {corr.fast_pairs}, stage {corr.fast_stage}", n, t, nbytes, copy)
+            out = dst.numpy().astype(np.int16)
+            if strip == 4:
+                ref = out if ref is None else ref
+                print(f"    against the first row: max |d| {int(np.abs(out - ref).max())}")
+        tuned = cc.Corrector(cal, shape, np.uint8, device=dev)
+        res = tuned.tune(src, reps=a.reps, cache=False)
+        print(f"tune: {res.message}")
+        row(f"RGB {w}x{h}, tuned", n, timed(lambda: tuned.launch(src, dst)), nbytes, copy)
+    sys.exit(0)
 builds = [(4, False, False), (4, True, False), (4, False, True), (4, True, True), (8, True, True), (2, True, True),
           (16, True, True)]
 # the stage build's edges on the GPU: a group of frames short of the batch, a row's overhanging
