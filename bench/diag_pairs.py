@@ -70,23 +70,30 @@ if a.sweep:
 builds = [(4, False, False), (4, True, False), (4, False, True), (4, True, True), (8, True, True), (2, True, True),
           (16, True, True)]
 # the stage build's edges on the GPU: a group of frames short of the batch, a row's overhanging
-# last warp (180 = 128 + 52 pixels), an output 1..3 bytes past alignment (the build without it)
-cn, ch_, cw = 5, 97, 180
+# last warp (300 = 2 x 128 + 44 pixels at 4 px a thread; runs of 32, 64, 128 and 256 pixels at
+# 1, 2, 4 and 8), an output 1..3 bytes past alignment (the build without it)
+cn, ch_, cw = 5, 97, 300
 cframes = rng.integers(0, 256, (cn, ch_, cw, 3), dtype=np.uint8)
 ccal = demo_calibration(cw, ch_, "projective+k2")
 plain = cc.Corrector(ccal, cframes.shape, np.uint8, device=dev, strip=4)
 plain.configure(4, 4, words=True, pairs=False, stage=False)
 cref = plain(cframes)
-for fpt, pairs in ((2, True), (4, True), (4, False)):
-    cs = cc.Corrector(ccal, cframes.shape, np.uint8, device=dev, strip=4)
-    cs.configure(4, fpt, words=True, pairs=pairs, stage=True)
+for strip, fpt, pairs in ((4, 2, True), (4, 4, True), (4, 4, False), (2, 4, True), (8, 4, True), (1, 4, True)):
+    if strip != 4:  # other strips evaluate the map at other pixels: their own plain build
+        ref_ = cc.Corrector(ccal, cframes.shape, np.uint8, device=dev, strip=strip)
+        ref_.configure(strip, 4, words=True, pairs=False, stage=False)
+        cref_ = ref_(cframes)
+    else:
+        cref_ = cref
+    cs = cc.Corrector(ccal, cframes.shape, np.uint8, device=dev, strip=strip)
+    cs.configure(strip, fpt, words=True, pairs=pairs, stage=True)
     for shift in range(4):
         raw = wp.array(np.full(cframes.size + 8, 7, np.uint8), dtype=wp.uint8, device=dev)
         out = wp.array(ptr=raw.ptr + shift, shape=cframes.shape, dtype=wp.uint8, device=dev)
         cs.launch(wp.array(cframes, dtype=wp.uint8, device=dev), out)
         got = raw.numpy()
-        d = np.abs(got[shift:shift + cframes.size].reshape(cframes.shape).astype(int) - cref)
-        print(f"check stage, {fpt} frames, pairs {pairs}, output {shift} bytes past alignment: max |out - plain| = "
+        d = np.abs(got[shift:shift + cframes.size].reshape(cframes.shape).astype(int) - cref_)
+        print(f"check stage, {strip} px, {fpt} frames, pairs {pairs}, output {shift} bytes past alignment: max |out - plain| = "
               f"{int(d.max())}, bytes outside written: {int((got[:shift] != 7).sum() + (got[shift + cframes.size:] != 7).sum())}")
 for rnd in range(a.rounds):
     for (w, h), n in sizes:

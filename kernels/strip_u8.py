@@ -250,7 +250,7 @@ def stage_put(sb: wp.uint64, k: int, po: wp.uint64, v: int): ...
 __syncwarp();
 const unsigned* q = (const unsigned*)(sb + k0) + lane;
 unsigned* d = (unsigned*)pw + lane;
-for (int j = 0; j < words; j += 32) d[j] = q[j];
+for (int j = 0; j < words; j += 32) if (lane + j < words) d[j] = q[j];
 #endif
 """)
 def stage_flush(sb: wp.uint64, k0: int, pw: wp.uint64, lane: int, words: int): ...
