@@ -4,9 +4,11 @@
 # copy, with the stage build's check rows (bench/diag_pairs.py); "ncu": Nsight Compute on the
 # pairs form, the plain words build, pairs with the word stores, and RGBA's quad build; "ncustage":
 # on the stage build with and without pairs; "sweep": the default 4K RGB build's strips, bands and
-# threads a block, and the tune; "regs": a register cap on the defaults (bench/diag_regs.py); "resident": bench_correct's check, resident and
+# threads a block, and the tune; "knobs": the L2 prefetch hint
+# and streaming stores of the pairs / stage builds (kernels.strip_u8.L2_FETCH, STREAM_STORES);
+# "regs": a register cap on the defaults (bench/diag_regs.py); "resident": bench_correct's check, resident and
 # baseline rows (--quick: the default, the tune, NPP); "formats": bench_correct's other formats.
-# Usage: bash bench/device_session23.sh [STEP ...]   (steps: pairs sweep regs ncustage resident formats ncu)
+# Usage: bash bench/device_session23.sh [STEP ...]   (steps: pairs knobs sweep regs ncustage resident formats ncu)
 ARGS="$*"
 source "$(dirname "$0")/device_lib.sh"
 NCU=$(command -v ncu || echo /usr/local/cuda/bin/ncu)
@@ -17,6 +19,7 @@ profile() {  # profile DIAG_STRIP_ARGS
     --section LaunchStats python3 bench/diag_strip.py $1
 }
 want pairs && step diag_pairs 240 python3 bench/diag_pairs.py --reps 20 --calls 10 --rounds 2
+want knobs && step diag_pairs_knobs 300 python3 bench/diag_pairs.py --knobs --reps 20 --calls 10 --rounds 2
 want sweep && step diag_pairs_sweep 240 python3 bench/diag_pairs.py --sweep --reps 20 --calls 10 --rounds 2
 want regs && step diag_regs 200 python3 bench/diag_regs.py
 if want ncustage; then

@@ -25,6 +25,8 @@ ap.add_argument("--reps", type=int, default=20)
 ap.add_argument("--calls", type=int, default=10)
 ap.add_argument("--rounds", type=int, default=2)
 ap.add_argument("--small", action="store_true", help="384x216 frames (a dry run on the CPU device)")
+ap.add_argument("--knobs", action="store_true",
+                help="only 4K and 1080p RGB at the defaults with kernels.strip_u8's L2_FETCH and STREAM_STORES varied")
 ap.add_argument("--sweep", action="store_true",
                 help="only 4K RGB at the defaults with strips, bands and threads a block varied, and the tune")
 a = ap.parse_args()
@@ -40,6 +42,34 @@ def timed(fn):
 
 
 sizes = [((384, 216), 8)] if a.small else [((3840, 2160), 8), ((1920, 1080), 32)]
+if a.knobs:
+    from compcal_gpu._kernels import kernels_module
+
+    strip_u8 = kernels_module("strip_u8")
+    for rnd in range(a.rounds):
+        for (w, h), n in sizes:
+            cal = demo_calibration(w, h)
+            shape = (n, h, w, 3)
+            src = wp.array(rng.integers(0, 256, shape, dtype=np.uint8), device=dev)
+            dst = wp.empty(shape, dtype=wp.uint8, device=dev)
+            nbytes = 2 * src.size
+            copy = row(f"round {rnd + 1}: device copy, {n}x {w}x{h} RGB u8", n, timed(lambda: wp.copy(dst, src)),
+                       nbytes)
+            ref = None
+            for fetch, stream in ((0, False), (64, False), (128, False), (256, False), (0, True), (128, True),
+                                  (256, True)):
+                strip_u8.L2_FETCH, strip_u8.STREAM_STORES = fetch, stream
+                strip_u8.get_kernel_strip.cache_clear()
+                corr = cc.Corrector(cal, shape, np.uint8, device=dev)
+                t = timed(lambda: corr.launch(src, dst))
+                row(f"RGB {w}x{h} default (pairs {corr.fast_pairs}, stage {corr.fast_stage}), L2 fetch {fetch}, "
+                    f"streaming stores {stream}", n, t, nbytes, copy)
+                out = dst.numpy().astype(np.int16)
+                ref = out if ref is None else ref
+                print(f"    against the first row: max |d| {int(np.abs(out - ref).max())}")
+            strip_u8.L2_FETCH, strip_u8.STREAM_STORES = 0, False
+            strip_u8.get_kernel_strip.cache_clear()
+    sys.exit(0)
 if a.sweep:
     w, h = sizes[0][0]
     n = 8

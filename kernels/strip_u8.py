@@ -42,6 +42,13 @@ wp.set_module_options({"enable_backward": False})
 #: choice, 40 for the RGB default, so 75 % occupancy), read when a build is made: an experiment's
 #: knob (bench/diag_regs.py), not a default.
 MAX_REGISTERS = None
+#: Experiment knobs of the RGB ``pairs`` / ``stage`` builds, read when a build is made (session 23,
+#: bench/diag_pairs.py --knobs): ``L2_FETCH`` 0, 64, 128 or 256: the L2 prefetch size hint of the
+#: pairs form's word loads (PTX ``ld.global.nc.L2::<n>B``; 0: none); ``STREAM_STORES``: the stage
+#: build's word stores as streaming (``st.global.cs``: evict first), so that the output's lines do
+#: not push the input's out of the L2.
+L2_FETCH = 0
+STREAM_STORES = False
 _REGS_OPTION = "cuda_max_registers" in inspect.signature(wp.kernel).parameters
 
 #: Pixels a thread, and their spacing along the row (the warp width).
@@ -245,15 +252,57 @@ def store_byte_at(p: wp.uint64, k: int, v: int): ...
 def stage_put(sb: wp.uint64, k: int, po: wp.uint64, v: int): ...
 
 
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-__syncwarp();
-const unsigned* q = (const unsigned*)(sb + k0) + lane;
-unsigned* d = (unsigned*)pw + lane;
-for (int j = 0; j < words; j += 32) if (lane + j < words) d[j] = q[j];
-#endif
-""")
+def _flush_src(stream: bool) -> str:
+    """stage_flush's code: plain or streaming word stores."""
+    put = "__stcs(d + j, q[j]);" if stream else "d[j] = q[j];"
+    return ("#if defined(__CUDA_ARCH__)\n__syncwarp();\n"
+            "const unsigned* q = (const unsigned*)(sb + k0) + lane;\nunsigned* d = (unsigned*)pw + lane;\n"
+            f"for (int j = 0; j < words; j += 32) if (lane + j < words) {put}\n#endif\n")
+
+
+@wp.func_native(_flush_src(False))
 def stage_flush(sb: wp.uint64, k0: int, pw: wp.uint64, lane: int, words: int): ...
+
+
+@wp.func_native(_flush_src(True))
+def stage_flush_cs(sb: wp.uint64, k0: int, pw: wp.uint64, lane: int, words: int): ...
+
+
+def _load_src(fetch: int, predicated: bool) -> str:
+    """A word load's code with an L2 prefetch size hint of ``fetch`` bytes (the CPU: memcpy)."""
+    cond = "if (q) " if predicated else ""
+    return ("unsigned w = 0u;\n#if defined(__CUDA_ARCH__)\n"
+            f"{cond}asm(\"ld.global.nc.L2::{int(fetch)}B.u32 %0, [%1];\" : \"=r\"(w) : \"l\"(p + k));\n"
+            f"#else\n{cond}memcpy(&w, (const void*)(p + k), 4);\n#endif\nreturn (int)w;\n")
+
+
+@wp.func_native(_load_src(64, False))
+def load_word_l2_64(p: wp.uint64, k: int) -> int: ...
+
+
+@wp.func_native(_load_src(64, True))
+def load_word_l2_64_if(p: wp.uint64, k: int, q: bool) -> int: ...
+
+
+@wp.func_native(_load_src(128, False))
+def load_word_l2_128(p: wp.uint64, k: int) -> int: ...
+
+
+@wp.func_native(_load_src(128, True))
+def load_word_l2_128_if(p: wp.uint64, k: int, q: bool) -> int: ...
+
+
+@wp.func_native(_load_src(256, False))
+def load_word_l2_256(p: wp.uint64, k: int) -> int: ...
+
+
+@wp.func_native(_load_src(256, True))
+def load_word_l2_256_if(p: wp.uint64, k: int, q: bool) -> int: ...
+
+
+#: (load, predicated load) of the pairs form by L2_FETCH
+_PAIR_LOADS = {0: (load_word_at, load_word_at_if), 64: (load_word_l2_64, load_word_l2_64_if),
+               128: (load_word_l2_128, load_word_l2_128_if), 256: (load_word_l2_256, load_word_l2_256_if)}
 
 
 @wp.func_native("""
@@ -614,6 +663,9 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                   + byte_of(hb, 1) * w11) >> wp.static(shift)
         return out
 
+    ldw, ldw_if = _PAIR_LOADS[int(L2_FETCH)]
+    flush = stage_flush_cs if STREAM_STORES else stage_flush
+
     @wp.func
     def blend_pairs(pa: wp.uint64, sy: wp.uint64, s: int, hi3: bool, wxp: int, iy: int, ey: int) -> vec_c:
         """The ``pairs`` form of :func:`blend_words`: the upper row's 6 bytes start at byte ``s / 8`` of
@@ -624,12 +676,12 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         (1 - ex) | ex << 16 (:func:`row_dot`), and the rows by ``iy``, ``ey``: the byte path's
         integer sums (sums of the same products), to the bit."""
         pb = pa + sy
-        a1 = load_word_at(pa, 4)
-        la = funnel(load_word_at(pa, 0), a1, s)
-        ha = funnel(a1, load_word_at_if(pa, 8, hi3), s)
-        b1 = load_word_at(pb, 4)
-        lb = funnel(load_word_at(pb, 0), b1, s)
-        hb = funnel(b1, load_word_at_if(pb, 8, hi3), s)
+        a1 = ldw(pa, 4)
+        la = funnel(ldw(pa, 0), a1, s)
+        ha = funnel(a1, ldw_if(pa, 8, hi3), s)
+        b1 = ldw(pb, 4)
+        lb = funnel(ldw(pb, 0), b1, s)
+        hb = funnel(b1, ldw_if(pb, 8, hi3), s)
         out = vec_c()
         for ch in range(wp.static(nch)):
             # bytes ch and ch + 3 of the row's 8 (la, ha): the left and the right tap's channel ch
@@ -1035,7 +1087,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                     pw = address(dst, o_first - lane * wp.static(nch))
                     for f in range(wp.static(nfr)):
                         if f < count:
-                            stage_flush(sb, f * wp.static(run), pw, lane, wp.static(run // 4))
+                            flush(sb, f * wp.static(run), pw, lane, wp.static(run // 4))
                             pw = pw + wp.uint64(dp.sn)
             if wp.static(nfr == 1):
                 x = x_first
