@@ -45,6 +45,11 @@ sizes = [((384, 216), 8)] if a.small else [((3840, 2160), 8), ((1920, 1080), 32)
 if a.knobs:
     from compcal_gpu._kernels import kernels_module
 
+    # (L2_FETCH, STREAM_STORES, PREFETCH_NEXT, frames a thread, band)
+    KNOBS = ((0, False, False, 4, 8), (256, False, False, 4, 8), (256, True, False, 4, 8), (256, False, True, 4, 8),
+             (0, False, True, 4, 8), (256, False, False, 8, 8), (256, False, False, 4, 4), (256, False, False, 4, 16),
+             (256, False, False, 2, 8), (128, False, False, 8, 8), (256, False, True, 8, 8))
+
     strip_u8 = kernels_module("strip_u8")
     for rnd in range(a.rounds):
         for (w, h), n in sizes:
@@ -56,19 +61,49 @@ if a.knobs:
             copy = row(f"round {rnd + 1}: device copy, {n}x {w}x{h} RGB u8", n, timed(lambda: wp.copy(dst, src)),
                        nbytes)
             ref = None
-            for fetch, stream in ((0, False), (64, False), (128, False), (256, False), (0, True), (128, True),
-                                  (256, True)):
-                strip_u8.L2_FETCH, strip_u8.STREAM_STORES = fetch, stream
+            for fetch, stream, pre, frames, band in KNOBS:
+                strip_u8.L2_FETCH, strip_u8.STREAM_STORES, strip_u8.PREFETCH_NEXT = fetch, stream, pre
                 strip_u8.get_kernel_strip.cache_clear()
                 corr = cc.Corrector(cal, shape, np.uint8, device=dev)
+                corr.configure(corr.strip, frames, band=band)
                 t = timed(lambda: corr.launch(src, dst))
-                row(f"RGB {w}x{h} default (pairs {corr.fast_pairs}, stage {corr.fast_stage}), L2 fetch {fetch}, "
-                    f"streaming stores {stream}", n, t, nbytes, copy)
+                row(f"RGB {w}x{h} (pairs {corr.fast_pairs}, stage {corr.fast_stage}, {frames} frames, band {band}), "
+                    f"L2 fetch {fetch}, streaming stores {stream}, prefetch next {pre}", n, t, nbytes, copy)
                 out = dst.numpy().astype(np.int16)
                 ref = out if ref is None else ref
                 print(f"    against the first row: max |d| {int(np.abs(out - ref).max())}")
-            strip_u8.L2_FETCH, strip_u8.STREAM_STORES = 0, False
+            strip_u8.L2_FETCH, strip_u8.STREAM_STORES, strip_u8.PREFETCH_NEXT = 0, False, False
             strip_u8.get_kernel_strip.cache_clear()
+        # the quad build's loads with the L2 hint: whole 4K YUV 4:2:0 batches of 16 and 4K RGBA
+        yshape = (16, 2160 * 3 // 2, 3840) if not a.small else (4, 216 * 3 // 2, 384)
+        ysrc = wp.array(rng.integers(0, 256, yshape, dtype=np.uint8), device=dev)
+        ydst = wp.empty(yshape, dtype=wp.uint8, device=dev)
+        yw, yh = yshape[2], yshape[1] * 2 // 3
+        ycopy = row(f"round {rnd + 1}: device copy, {yshape[0]}x {yw}x{yh} YUV 4:2:0", yshape[0],
+                    timed(lambda: wp.copy(ydst, ysrc)), 2 * ysrc.size)
+        for layout in ("i420", "nv12"):
+            yref = None
+            for fetch in (0, 128, 256):
+                strip_u8.QUAD_L2_FETCH = fetch
+                strip_u8.get_kernel_strip.cache_clear()
+                yc = cc.Yuv420Corrector(demo_calibration(yw, yh), yshape[0], yh, yw, layout, device=dev)
+                row(f"{layout} defaults, quad L2 fetch {fetch}", yshape[0], timed(lambda: yc.launch(ysrc, ydst)),
+                    2 * ysrc.size, ycopy)
+                out = ydst.numpy().astype(np.int16)
+                yref = out if yref is None else yref
+                print(f"    against the first row: max |d| {int(np.abs(out - yref).max())}")
+        ashape = (8, yh, yw, 4)
+        asrc = wp.array(rng.integers(0, 256, ashape, dtype=np.uint8), device=dev)
+        adst = wp.empty(ashape, dtype=wp.uint8, device=dev)
+        acopy = row(f"round {rnd + 1}: device copy, 8x {yw}x{yh} RGBA u8", 8, timed(lambda: wp.copy(adst, asrc)),
+                    2 * asrc.size)
+        for fetch in (0, 256):
+            strip_u8.QUAD_L2_FETCH = fetch
+            strip_u8.get_kernel_strip.cache_clear()
+            ac = cc.Corrector(demo_calibration(yw, yh), ashape, np.uint8, device=dev)
+            row(f"RGBA defaults, quad L2 fetch {fetch}", 8, timed(lambda: ac.launch(asrc, adst)), 2 * asrc.size, acopy)
+        strip_u8.QUAD_L2_FETCH = 0
+        strip_u8.get_kernel_strip.cache_clear()
     sys.exit(0)
 if a.sweep:
     w, h = sizes[0][0]

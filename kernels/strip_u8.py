@@ -49,6 +49,11 @@ MAX_REGISTERS = None
 #: not push the input's out of the L2.
 L2_FETCH = 0
 STREAM_STORES = False
+#: More knobs (session 23): ``QUAD_L2_FETCH``: L2_FETCH for the quad build's word loads;
+#: ``PREFETCH_NEXT``: the pairs form prefetches into the L1 the lines of the strip's next pixel
+#: (32 pixels on: ``3 * LANES`` bytes further in both rows of each frame) while it reads this one.
+QUAD_L2_FETCH = 0
+PREFETCH_NEXT = False
 _REGS_OPTION = "cuda_max_registers" in inspect.signature(wp.kernel).parameters
 
 #: Pixels a thread, and their spacing along the row (the warp width).
@@ -298,6 +303,14 @@ def load_word_l2_256(p: wp.uint64, k: int) -> int: ...
 
 @wp.func_native(_load_src(256, True))
 def load_word_l2_256_if(p: wp.uint64, k: int, q: bool) -> int: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+asm volatile("prefetch.global.L1 [%0];" :: "l"(p));
+#endif
+""")
+def prefetch_l1(p: wp.uint64): ...
 
 
 #: (load, predicated load) of the pairs form by L2_FETCH
@@ -664,6 +677,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         return out
 
     ldw, ldw_if = _PAIR_LOADS[int(L2_FETCH)]
+    qldw, qldw_if = _PAIR_LOADS[int(QUAD_L2_FETCH)]
+    prefetch_next = bool(PREFETCH_NEXT)
     flush = stage_flush_cs if STREAM_STORES else stage_flush
 
     @wp.func
@@ -676,6 +691,9 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         (1 - ex) | ex << 16 (:func:`row_dot`), and the rows by ``iy``, ``ey``: the byte path's
         integer sums (sums of the same products), to the bit."""
         pb = pa + sy
+        if wp.static(prefetch_next):
+            prefetch_l1(pa + wp.uint64(3 * LANES))
+            prefetch_l1(pb + wp.uint64(3 * LANES))
         a1 = ldw(pa, 4)
         la = funnel(ldw(pa, 0), a1, s)
         ha = funnel(a1, ldw_if(pa, 8, hi3), s)
@@ -762,12 +780,12 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                    wxs: vec_pi, w0s: vec_pi, w1s: vec_pi, w2s: vec_pi):
         """One frame of a quad build's unit on its word path: the rows at pa, pb, pc (2 aligned
         words each; the second only where ``need_hi``), the output word at po."""
-        a_lo = load_word_at(pa, 0)
-        a_hi = load_word_at_if(pa, 4, need_hi)
-        b_lo = load_word_at(pb, 0)
-        b_hi = load_word_at_if(pb, 4, need_hi)
-        c_lo = load_word_at(pc, 0)
-        c_hi = load_word_at_if(pc, 4, need_hi)
+        a_lo = qldw(pa, 0)
+        a_hi = qldw_if(pa, 4, need_hi)
+        b_lo = qldw(pb, 0)
+        b_hi = qldw_if(pb, 4, need_hi)
+        c_lo = qldw(pc, 0)
+        c_hi = qldw_if(pc, 4, need_hi)
         sums = vec4i()
         for k in range(4):
             p = k // wp.static(nch)
