@@ -7,8 +7,9 @@
 # threads a block, and the tune; "knobs": the L2 prefetch hint
 # and streaming stores of the pairs / stage builds (kernels.strip_u8.L2_FETCH, STREAM_STORES);
 # "regs": a register cap on the defaults (bench/diag_regs.py); "resident": bench_correct's check, resident and
-# baseline rows (--quick: the default, the tune, NPP); "formats": bench_correct's other formats.
-# Usage: bash bench/device_session23.sh [STEP ...]   (steps: pairs knobs sweep regs ncustage resident formats ncu)
+# baseline rows (--quick: the default, the tune, NPP); "yuv": bench_correct's YUV
+# rows (--quick); "formats": bench_correct's other formats.
+# Usage: bash bench/device_session23.sh [STEP ...]   (steps: pairs knobs sweep regs ncustage resident yuv formats ncu)
 ARGS="$*"
 source "$(dirname "$0")/device_lib.sh"
 NCU=$(command -v ncu || echo /usr/local/cuda/bin/ncu)
@@ -27,6 +28,7 @@ if want ncustage; then
   profile "--pairs 0 --stage 1"
 fi
 want resident && step correct_resident 300 python3 bench/bench_correct.py --sections check,resident,baselines --quick --reps 20 --calls 10
+want yuv && step correct_yuv 200 python3 bench/bench_correct.py --sections formats --quick --reps 20 --calls 10
 want formats && step correct_formats 420 python3 bench/bench_correct.py --sections formats --reps 20 --calls 10
 if want ncu; then
   for args in "--pairs 1 --stage 0" "--pairs 0 --stage 0" "--pairs 1 --wstore 1 --stage 0" "--channels 4"; do

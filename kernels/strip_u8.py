@@ -42,17 +42,25 @@ wp.set_module_options({"enable_backward": False})
 #: choice, 40 for the RGB default, so 75 % occupancy), read when a build is made: an experiment's
 #: knob (bench/diag_regs.py), not a default.
 MAX_REGISTERS = None
-#: Experiment knobs of the RGB ``pairs`` / ``stage`` builds, read when a build is made (session 23,
+#: Knobs of the RGB ``pairs`` / ``stage`` builds, read when a build is made (session 23,
 #: bench/diag_pairs.py --knobs): ``L2_FETCH`` 0, 64, 128 or 256: the L2 prefetch size hint of the
 #: pairs form's word loads (PTX ``ld.global.nc.L2::<n>B``; 0: none); ``STREAM_STORES``: the stage
 #: build's word stores as streaming (``st.global.cs``: evict first), so that the output's lines do
 #: not push the input's out of the L2.
-L2_FETCH = 0
+L2_FETCH = 256
 STREAM_STORES = False
 #: More knobs (session 23): ``QUAD_L2_FETCH``: L2_FETCH for the quad build's word loads;
 #: ``PREFETCH_NEXT``: the pairs form prefetches into the L1 the lines of the strip's next pixel
 #: (32 pixels on: ``3 * LANES`` bytes further in both rows of each frame) while it reads this one.
-QUAD_L2_FETCH = 0
+#: H100, 10 launches a sample (bench/h100_s23_run6_diag_pairs_knobs.log, run7): the hint of
+#: 256 bytes took 4K RGB u8 (pairs + stage) from 41,212-41,306 to 43,680-43,840 frames/s (64: no
+#: change, 128: 43,418-43,470), 1080p from 164,785-165,448 to 173,327-174,825, the quad build's
+#: 4K I420 from 81,333-81,658 to 84,051-84,319, NV12 from 82,688-82,936 to 84,510-84,903 and RGBA
+#: from 37,697-37,756 to 39,301-39,454 (88 % of copy): the gather's L2 misses wait on the DRAM,
+#: and the 256-byte fetch brings the lines that the strip's next pixels and the neighbouring warps
+#: read next. Streaming stores: no change (43,525-43,822); the L1 prefetch of the next pixel: on
+#: its own 42,604-42,800, with the hint 43,346-43,548: the defaults stay off.
+QUAD_L2_FETCH = 256
 PREFETCH_NEXT = False
 _REGS_OPTION = "cuda_max_registers" in inspect.signature(wp.kernel).parameters
 
@@ -240,29 +248,58 @@ def store_byte_at(p: wp.uint64, k: int, v: int): ...
 
 
 # The ``stage`` build stores an RGB warp's 32 x strip pixels of a frame (96 x strip bytes, a whole
-# run of the output row) through a shared buffer: each lane puts its pixels' bytes there (shared
-# byte stores, which cost the L2 nothing), then the warp writes the run as aligned words, 32
-# consecutive words an instruction, so that every 32-byte sector of the output reaches the L2 once
-# and whole (a lane's byte stores, 3 bytes apart, send each sector three partial writes). Every
-# lane of the warp must call stage_flush (the caller's test is the same for the whole warp).
-# Warp's CPU device runs a thread at a time: there stage_put stores the byte at its place in the
-# output, and stage_flush does nothing.
+# run of the output row) through a shared buffer: each lane puts each of its pixels there as one
+# word (bytes R, G, B and one unused: a shared word store, which costs the L2 nothing), then the
+# warp writes the run as aligned words, 32 consecutive words an instruction, so that every 32-byte
+# sector of the output reaches the L2 once and whole (a lane's byte stores, 3 bytes apart, send
+# each sector three partial writes). Output word m of the run holds bytes 4m..4m+3: bytes c..2 of
+# pixel q = m + m // 3 and bytes 0..c of pixel q + 1, c = m % 3, which one byte permutation of the
+# two pixels' words picks. Every lane of the warp must call stage_flush (the caller's test is the
+# same for the whole warp). Warp's CPU device runs a thread at a time: there stage_put stores the
+# pixel's 3 bytes at their place in the output, and stage_flush does nothing.
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
-((unsigned char*)sb)[k] = (unsigned char)v;
+((unsigned*)sb)[k] = (unsigned)v;
 #else
-*(unsigned char*)po = (unsigned char)v;
+unsigned char* q = (unsigned char*)po;
+q[0] = (unsigned char)v; q[1] = (unsigned char)(v >> 8); q[2] = (unsigned char)(v >> 16);
 #endif
 """)
 def stage_put(sb: wp.uint64, k: int, po: wp.uint64, v: int): ...
 
 
 def _flush_src(stream: bool) -> str:
-    """stage_flush's code: plain or streaming word stores."""
-    put = "__stcs(d + j, q[j]);" if stream else "d[j] = q[j];"
+    """stage_flush's code (``k0``: the frame's first pixel word in the buffer, ``words``: the run's
+    output words): plain or streaming word stores."""
+    put = "__stcs(d + m, w);" if stream else "d[m] = w;"
     return ("#if defined(__CUDA_ARCH__)\n__syncwarp();\n"
-            "const unsigned* q = (const unsigned*)(sb + k0) + lane;\nunsigned* d = (unsigned*)pw + lane;\n"
-            f"for (int j = 0; j < words; j += 32) if (lane + j < words) {put}\n#endif\n")
+            "const unsigned* q = (const unsigned*)sb + k0;\nunsigned* d = (unsigned*)pw;\n"
+            "for (int j = 0; j < words; j += 32) {\n  int m = lane + j;\n  if (m < words) {\n"
+            "    int t = m / 3, c = m - 3 * t;\n"
+            "    unsigned sel = (unsigned)(0x654254214210ull >> (16 * c)) & 0xffffu;\n"
+            f"    unsigned w = __byte_perm(q[m + t], q[m + t + 1], sel);\n    {put}\n  }}\n}}\n#endif\n")
+
+
+# A pixel's 3 channel values as one word (bytes R, G, B): from values in the low byte (the byte
+# path) or in the top byte (the pairs form's stage sums, see mix2_top).
+@wp.func_native("return (int)((unsigned)r | ((unsigned)g << 8) | ((unsigned)b << 16));")
+def pack3_low(r: int, g: int, b: int) -> int: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return (int)__byte_perm(__byte_perm((unsigned)r, (unsigned)g, 0x73u), (unsigned)b, 0x0710u);
+#else
+return (int)(((unsigned)r >> 24) | (((unsigned)g >> 24) << 8) | (((unsigned)b >> 24) << 16));
+#endif
+""")
+def pack3_top(r: int, g: int, b: int) -> int: ...
+
+
+# Two rows' sums weighed by iy, ey scaled by 2^(24 - 2F), with the rounding half 2^23: the rounded
+# value lands in the top byte (as mix3; unsigned, at most 255 * 2^24 + 2^23 < 2^32).
+@wp.func_native("return (int)(8388608u + (unsigned)r0 * (unsigned)w0 + (unsigned)r1 * (unsigned)w1);")
+def mix2_top(r0: int, r1: int, w0: int, w1: int) -> int: ...
 
 
 @wp.func_native(_flush_src(False))
@@ -276,9 +313,11 @@ def stage_flush_cs(sb: wp.uint64, k0: int, pw: wp.uint64, lane: int, words: int)
 def _load_src(fetch: int, predicated: bool) -> str:
     """A word load's code with an L2 prefetch size hint of ``fetch`` bytes (the CPU: memcpy)."""
     cond = "if (q) " if predicated else ""
-    return ("unsigned w = 0u;\n#if defined(__CUDA_ARCH__)\n"
+    # (on CUDA a predicated load's word is left unset where it is not read: no zeroing move; its
+    # bytes are never used then)
+    return ("#if defined(__CUDA_ARCH__)\nunsigned w;\n"
             f"{cond}asm(\"ld.global.nc.L2::{int(fetch)}B.u32 %0, [%1];\" : \"=r\"(w) : \"l\"(p + k));\n"
-            f"#else\n{cond}memcpy(&w, (const void*)(p + k), 4);\n#endif\nreturn (int)w;\n")
+            f"#else\nunsigned w = 0u;\n{cond}memcpy(&w, (const void*)(p + k), 4);\n#endif\nreturn (int)w;\n")
 
 
 @wp.func_native(_load_src(64, False))
@@ -627,7 +666,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     mat_sc = wp.types.matrix(shape=(int(strip), nch), dtype=wp.int32)
     mat_fc = wp.types.matrix(shape=(nfr, nch), dtype=wp.int32)
     run = LANES * int(strip) * nch  # a warp's output bytes of a frame (the stage build)
-    per_warp = nfr * run
+    slots = LANES * int(strip)  # and its pixels, a shared word each
+    per_warp = nfr * slots * 4
 
     # the stage build's shared buffer (STAGE_WARPS warps' runs of every frame) and this warp's part
     stage_src = ("#if defined(__CUDA_ARCH__)\n"
@@ -682,6 +722,28 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     flush = stage_flush_cs if STREAM_STORES else stage_flush
 
     @wp.func
+    def pair_rows(pa: wp.uint64, sy: wp.uint64, s: int, hi3: bool):
+        """The pairs form's two rows: each row's 8 bytes from the pixel's first tap (see blend_pairs)."""
+        pb = pa + sy
+        if wp.static(prefetch_next):
+            prefetch_l1(pa + wp.uint64(3 * LANES))
+            prefetch_l1(pb + wp.uint64(3 * LANES))
+        a1 = ldw(pa, 4)
+        b1 = ldw(pb, 4)
+        return (funnel(ldw(pa, 0), a1, s), funnel(a1, ldw_if(pa, 8, hi3), s), funnel(ldw(pb, 0), b1, s),
+                funnel(b1, ldw_if(pb, 8, hi3), s))
+
+    @wp.func
+    def blend_pairs_packed(pa: wp.uint64, sy: wp.uint64, s: int, hi3: bool, wxp: int, iyw: int, eyw: int) -> int:
+        """:func:`blend_pairs` as one word (bytes R, G, B) for the stage build, the rows weighed by
+        ``iyw``, ``ewy`` = iy, ey scaled by 2^(24 - 2F) so that each rounded sum lands in its top
+        byte (:func:`mix2_top`, :func:`pack3_top`): the same values."""
+        la, ha, lb, hb = pair_rows(pa, sy, s, hi3)
+        return pack3_top(mix2_top(row_dot(la, ha, 0x30, wxp), row_dot(lb, hb, 0x30, wxp), iyw, eyw),
+                         mix2_top(row_dot(la, ha, 0x41, wxp), row_dot(lb, hb, 0x41, wxp), iyw, eyw),
+                         mix2_top(row_dot(la, ha, 0x52, wxp), row_dot(lb, hb, 0x52, wxp), iyw, eyw))
+
+    @wp.func
     def blend_pairs(pa: wp.uint64, sy: wp.uint64, s: int, hi3: bool, wxp: int, iy: int, ey: int) -> vec_c:
         """The ``pairs`` form of :func:`blend_words`: the upper row's 6 bytes start at byte ``s / 8`` of
         the aligned word at address ``pa``, the lower row's ``sy`` bytes on; the third word of a row
@@ -690,16 +752,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         permutation and weighed by one 2-way dot product with the packed x weights ``wxp`` =
         (1 - ex) | ex << 16 (:func:`row_dot`), and the rows by ``iy``, ``ey``: the byte path's
         integer sums (sums of the same products), to the bit."""
-        pb = pa + sy
-        if wp.static(prefetch_next):
-            prefetch_l1(pa + wp.uint64(3 * LANES))
-            prefetch_l1(pb + wp.uint64(3 * LANES))
-        a1 = ldw(pa, 4)
-        la = funnel(ldw(pa, 0), a1, s)
-        ha = funnel(a1, ldw_if(pa, 8, hi3), s)
-        b1 = ldw(pb, 4)
-        lb = funnel(ldw(pb, 0), b1, s)
-        hb = funnel(b1, ldw_if(pb, 8, hi3), s)
+        la, ha, lb, hb = pair_rows(pa, sy, s, hi3)
         out = vec_c()
         for ch in range(wp.static(nch)):
             # bytes ch and ch + 3 of the row's 8 (la, ha): the left and the right tap's channel ch
@@ -1039,13 +1092,26 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                             for f in range(wp.static(nfr)):
                                 if f < count:
                                     d = f * sp.sn
-                                    if wp.static(pairs):
+                                    if wp.static(pairs and stage):  # one word (R, G, B) a pixel
+                                        fvals[f, 0] = blend_pairs_packed(pw, syp, ws, hi3, wxp,
+                                                                         iy << wp.static(24 - shift),
+                                                                         ey << wp.static(24 - shift))
+                                        pw = pw + snp
+                                    elif wp.static(pairs):
                                         fvals[f] = blend_pairs(pw, syp, ws, hi3, wxp, iy, ey)
                                         pw = pw + snp
                                     elif wp.static(words):
-                                        fvals[f] = blend_words(src, wa + d, sp.sy, ws, wo2, w00, w10, w01, w11)
+                                        fv = blend_words(src, wa + d, sp.sy, ws, wo2, w00, w10, w01, w11)
+                                        if wp.static(stage):
+                                            fvals[f, 0] = pack3_low(fv[0], fv[1], fv[2])
+                                        else:
+                                            fvals[f] = fv
                                     else:
-                                        fvals[f] = blend_inner(src, a0 + d, b0 + d, w00, w10, w01, w11)
+                                        fv = blend_inner(src, a0 + d, b0 + d, w00, w10, w01, w11)
+                                        if wp.static(stage):
+                                            fvals[f, 0] = pack3_low(fv[0], fv[1], fv[2])
+                                        else:
+                                            fvals[f] = fv
                     else:
                         t00, t10, t01, t11, w00, w10, w01, w11, rnd = border_taps(u, v, s_base, sp.sy, w, h, fill, ax)
                         if wp.static(nfr == 1):
@@ -1054,7 +1120,11 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                             for f in range(wp.static(nfr)):
                                 if f < count:
                                     d = f * sp.sn
-                                    fvals[f] = blend(src, t00 + d, t10 + d, t01 + d, t11 + d, w00, w10, w01, w11, rnd)
+                                    fv = blend(src, t00 + d, t10 + d, t01 + d, t11 + d, w00, w10, w01, w11, rnd)
+                                    if wp.static(stage):
+                                        fvals[f, 0] = pack3_low(fv[0], fv[1], fv[2])
+                                    else:
+                                        fvals[f] = fv
                     if wp.static(nfr > 1):
                         # this pixel's frames stored at once (each frame's loads came first)
                         o = o_first + p * wp.static(LANES * nch)
@@ -1073,19 +1143,22 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                             if staged:
                                 # into the warp's shared run of each frame, written out after the strip
                                 # (the output address only for the CPU device, which stores in place)
-                                k = p * wp.static(LANES * nch) + lane * wp.static(nch)
+                                k = p * wp.static(LANES) + lane
                                 for f in range(wp.static(nfr)):
                                     if f < count:
-                                        for ch in range(wp.static(nch)):
-                                            stage_put(sb, k + f * wp.static(run) + ch,
-                                                      address(dst, o + f * dp.sn + ch), fvals[f, ch])
+                                        stage_put(sb, k + f * wp.static(slots), address(dst, o + f * dp.sn),
+                                                  fvals[f, 0])
                             else:
                                 po = address(dst, o)
                                 dsn = wp.uint64(dp.sn)
                                 for f in range(wp.static(nfr)):
                                     if f < count:
-                                        for ch in range(wp.static(nch)):
-                                            store_byte_at(po, ch, fvals[f, ch])
+                                        if wp.static(stage):  # the pixel's word: bytes R, G, B
+                                            for ch in range(wp.static(nch)):
+                                                store_byte_at(po, ch, fvals[f, 0] >> wp.static(8 * ch))
+                                        else:
+                                            for ch in range(wp.static(nch)):
+                                                store_byte_at(po, ch, fvals[f, ch])
                                         po = po + dsn
                         else:
                             for f in range(wp.static(nfr)):
@@ -1105,7 +1178,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                     pw = address(dst, o_first - lane * wp.static(nch))
                     for f in range(wp.static(nfr)):
                         if f < count:
-                            flush(sb, f * wp.static(run), pw, lane, wp.static(run // 4))
+                            flush(sb, f * wp.static(slots), pw, lane, wp.static(run // 4))
                             pw = pw + wp.uint64(dp.sn)
             if wp.static(nfr == 1):
                 x = x_first
