@@ -41,16 +41,24 @@ FRAMES_DEFAULT = {"cuda": 4, "cpu": 8}
 #: 1.27x the byte loads); not on the CPU device, where it costs more instructions than it saves
 WORDS_DEFAULT = {"cuda": True, "cpu": False}
 #: Whether the ``words`` build takes its ``pairs`` form (a row's words by address, a frame further
-#: by one 64-bit addition, and each channel's two taps of a row weighed by one byte permutation
-#: and one 2-way dot product: the same bytes, 155 SASS instructions against 200 for an interior
-#: pixel's 4 frames, sm_90, session 23); not on the CPU device, where the words build is off
+#: by one 64-bit addition, each channel's two taps of a row weighed by one byte permutation and
+#: one 2-way dot product, the loads with the L2 prefetch hint of kernels.strip_u8.L2_FETCH: the
+#: same bytes, 155 SASS instructions against 200 for an interior pixel's 4 frames, sm_90). H100,
+#: session 23, 10 launches a sample: 4K RGB u8 40,240-40,314 -> 44,654-44,659 frames/s (75.5 % of
+#: the copy), 1080p 161,049-161,193 -> 178,452-178,654 (bench/h100_s23_run8_diag_pairs.log; the
+#: form with plain loads alone: 40,294-40,388, so the hint is most of it); not on the CPU device,
+#: where the words build is off
 PAIRS_DEFAULT = {"cuda": True, "cpu": False}
 #: Whether the uint8 RGB strip kernel with several frames a thread stores a warp's run of each
 #: frame through shared memory as aligned words (``stage``: each 32-byte sector of the output
 #: reaches the L2 once and whole instead of in three partial writes), where the output's pointer
-#: and strides are multiples of 4 and a block has at most ``STAGE_WARPS`` warps; not on the CPU
-#: device (no shared memory: there the build stores its bytes in place)
-STAGE_DEFAULT = {"cuda": True, "cpu": False}
+#: and strides are multiples of 4 and a block has at most ``STAGE_WARPS`` warps. Off: on an H100
+#: (session 23, 10 launches a sample) it took 4K RGB from 40,294-40,388 to 41,175-41,332 frames/s
+#: with the pairs form's plain loads (L2 throughput 84 -> 63 % in Nsight Compute), but once those
+#: loads carry the L2 prefetch hint (kernels.strip_u8.L2_FETCH) the pairs form alone is faster:
+#: 44,654-44,659 against 43,957-43,982 with the stage (bench/h100_s23_run8_diag_pairs.log); and
+#: the CPU device has no shared memory (there the build stores its bytes in place)
+STAGE_DEFAULT = {"cuda": False, "cpu": False}
 #: Output rows a band of the uint8 strip kernel (``band``, a power of two): a block's warps take
 #: the same 128 pixels of ``band`` consecutive rows instead of neighbouring pieces of one row, so
 #: the input rows that neighbouring output rows share are read into one SM's L1 once. 8 on a GPU

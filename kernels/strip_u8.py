@@ -310,12 +310,12 @@ def stage_flush(sb: wp.uint64, k0: int, pw: wp.uint64, lane: int, words: int): .
 def stage_flush_cs(sb: wp.uint64, k0: int, pw: wp.uint64, lane: int, words: int): ...
 
 
-def _load_src(fetch: int, predicated: bool) -> str:
-    """A word load's code with an L2 prefetch size hint of ``fetch`` bytes (the CPU: memcpy)."""
+def _load_src(fetch: int, predicated: bool, zero: bool = False) -> str:
+    """A word load's code with an L2 prefetch size hint of ``fetch`` bytes (the CPU: memcpy); a
+    predicated one's word is 0 where not read if ``zero``, else (CUDA) left unset: no zeroing move,
+    for callers that never use its bytes then."""
     cond = "if (q) " if predicated else ""
-    # (on CUDA a predicated load's word is left unset where it is not read: no zeroing move; its
-    # bytes are never used then)
-    return ("#if defined(__CUDA_ARCH__)\nunsigned w;\n"
+    return (f"#if defined(__CUDA_ARCH__)\nunsigned w{' = 0u' if zero else ''};\n"
             f"{cond}asm(\"ld.global.nc.L2::{int(fetch)}B.u32 %0, [%1];\" : \"=r\"(w) : \"l\"(p + k));\n"
             f"#else\nunsigned w = 0u;\n{cond}memcpy(&w, (const void*)(p + k), 4);\n#endif\nreturn (int)w;\n")
 
@@ -344,6 +344,14 @@ def load_word_l2_256(p: wp.uint64, k: int) -> int: ...
 def load_word_l2_256_if(p: wp.uint64, k: int, q: bool) -> int: ...
 
 
+@wp.func_native(_load_src(128, True, zero=True))
+def load_word_l2_128_if0(p: wp.uint64, k: int, q: bool) -> int: ...
+
+
+@wp.func_native(_load_src(256, True, zero=True))
+def load_word_l2_256_if0(p: wp.uint64, k: int, q: bool) -> int: ...
+
+
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
 asm volatile("prefetch.global.L1 [%0];" :: "l"(p));
@@ -352,9 +360,12 @@ asm volatile("prefetch.global.L1 [%0];" :: "l"(p));
 def prefetch_l1(p: wp.uint64): ...
 
 
-#: (load, predicated load) of the pairs form by L2_FETCH
+#: (load, predicated load) of the pairs form by L2_FETCH, and of the quad build by QUAD_L2_FETCH
+#: (its predicated words zeroed where not read, as measured: session 23, run 7)
 _PAIR_LOADS = {0: (load_word_at, load_word_at_if), 64: (load_word_l2_64, load_word_l2_64_if),
                128: (load_word_l2_128, load_word_l2_128_if), 256: (load_word_l2_256, load_word_l2_256_if)}
+_QUAD_LOADS = {0: (load_word_at, load_word_at_if), 128: (load_word_l2_128, load_word_l2_128_if0),
+               256: (load_word_l2_256, load_word_l2_256_if0)}
 
 
 @wp.func_native("""
@@ -717,7 +728,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         return out
 
     ldw, ldw_if = _PAIR_LOADS[int(L2_FETCH)]
-    qldw, qldw_if = _PAIR_LOADS[int(QUAD_L2_FETCH)]
+    qldw, qldw_if = _QUAD_LOADS[int(QUAD_L2_FETCH)]
     prefetch_next = bool(PREFETCH_NEXT)
     flush = stage_flush_cs if STREAM_STORES else stage_flush
 
