@@ -41,6 +41,16 @@ def timed(fn):
     return median_seconds(fn, dev, a.reps, warm=3, calls=a.calls)
 
 
+def rgb_batch(w, h, n, rnd):
+    """(calibration, shape, source, destination, bytes moved, copy GB/s) of an n-frame RGB u8 batch,
+    the copy of the same bytes timed (its row printed)."""
+    shape = (n, h, w, 3)
+    src = wp.array(rng.integers(0, 256, shape, dtype=np.uint8), device=dev)
+    dst = wp.empty(shape, dtype=wp.uint8, device=dev)
+    copy = row(f"round {rnd + 1}: device copy, {n}x {w}x{h} RGB u8", n, timed(lambda: wp.copy(dst, src)), 2 * src.size)
+    return demo_calibration(w, h), shape, src, dst, 2 * src.size, copy
+
+
 sizes = [((384, 216), 8)] if a.small else [((3840, 2160), 8), ((1920, 1080), 32)]
 if a.knobs:
     from compcal_gpu._kernels import kernels_module
@@ -53,13 +63,7 @@ if a.knobs:
     strip_u8 = kernels_module("strip_u8")
     for rnd in range(a.rounds):
         for (w, h), n in sizes:
-            cal = demo_calibration(w, h)
-            shape = (n, h, w, 3)
-            src = wp.array(rng.integers(0, 256, shape, dtype=np.uint8), device=dev)
-            dst = wp.empty(shape, dtype=wp.uint8, device=dev)
-            nbytes = 2 * src.size
-            copy = row(f"round {rnd + 1}: device copy, {n}x {w}x{h} RGB u8", n, timed(lambda: wp.copy(dst, src)),
-                       nbytes)
+            cal, shape, src, dst, nbytes, copy = rgb_batch(w, h, n, rnd)
             ref = None
             for fetch, stream, pre, frames, band in KNOBS:
                 strip_u8.L2_FETCH, strip_u8.STREAM_STORES, strip_u8.PREFETCH_NEXT = fetch, stream, pre
@@ -106,15 +110,9 @@ if a.knobs:
         strip_u8.get_kernel_strip.cache_clear()
     sys.exit(0)
 if a.sweep:
-    w, h = sizes[0][0]
-    n = 8
-    cal = demo_calibration(w, h)
-    shape = (n, h, w, 3)
-    src = wp.array(rng.integers(0, 256, shape, dtype=np.uint8), device=dev)
-    dst = wp.empty(shape, dtype=wp.uint8, device=dev)
-    nbytes = 2 * src.size
+    (w, h), n = sizes[0]
     for rnd in range(a.rounds):
-        copy = row(f"round {rnd + 1}: device copy, {n}x {w}x{h} RGB u8", n, timed(lambda: wp.copy(dst, src)), nbytes)
+        cal, shape, src, dst, nbytes, copy = rgb_batch(w, h, n, rnd)
         ref = None
         for strip, band, block in ((4, 8, 128), (4, 4, 128), (4, 16, 128), (4, 2, 128), (4, 32, 128), (4, 8, 64),
                                    (4, 16, 64), (2, 8, 128), (8, 8, 128), (8, 4, 64)):
@@ -162,12 +160,7 @@ for strip, fpt, pairs in ((4, 2, True), (4, 4, True), (4, 4, False), (2, 4, True
               f"{int(d.max())}, bytes outside written: {int((got[:shift] != 7).sum() + (got[shift + cframes.size:] != 7).sum())}")
 for rnd in range(a.rounds):
     for (w, h), n in sizes:
-        cal = demo_calibration(w, h)
-        shape = (n, h, w, 3)
-        src = wp.array(rng.integers(0, 256, shape, dtype=np.uint8), device=dev)
-        dst = wp.empty(shape, dtype=wp.uint8, device=dev)
-        nbytes = 2 * src.size
-        copy = row(f"round {rnd + 1}: device copy, {n}x {w}x{h} RGB u8", n, timed(lambda: wp.copy(dst, src)), nbytes)
+        cal, shape, src, dst, nbytes, copy = rgb_batch(w, h, n, rnd)
         ref = None
         for frames, pairs, stage in builds:
             if frames > n or (a.small and stage):
