@@ -20,7 +20,12 @@ Protocol: the parent puts ``("run", id, jobs)`` on each worker's own queue (all 
 which set up its pipeline's threads), answers each ``("want", k, id)`` with ``("jobs", id, chunk)``
 (an empty chunk: no more) and puts None to stop it; the workers put ``("ready", k, error)`` once
 set up, ``("want", k, id)``, ``("file", k, src, error)`` for each file finished (error None when
-written) and ``("done", k, id, summary)`` at the end of a run on one shared queue.
+written) and ``("done", k, id, summary)`` at the end of a run on one shared queue. Once this
+process's own pipeline has finished and no files are left, a worker that has not asked for any
+in this run (still starting, on a small job) is not waited for: its ask is answered at once, an
+empty chunk put on its queue ahead of it, and its later messages of that run are ignored (each
+message names its run), so a small job ends when its files are done, not when its workers are
+ready; the worker reads that answer, ends its run and takes the next.
 """
 from __future__ import annotations
 
@@ -168,7 +173,9 @@ class _RunState:
         self.given = collections.defaultdict(set)  # worker -> files given and not reported
         self.failed = {}
         self.summaries = []
-        self.waiting = set()
+        self.waiting = set()  # workers whose end of this run is waited for
+        self.asked = set()  # workers that have asked for files in this run
+        self.local_done = False  # this process's own pipeline has finished
 
     def chunk_size(self, takers: int) -> int:
         """Guided: half an even share of what is left, at most :data:`CHUNK` files."""
@@ -287,6 +294,7 @@ class Workers:
                 s = correct_files(self.calibration, todo, self.opts, _Shared(progress), on_file=st.local_file,
                                   feed=st.local_feed())
                 st.summaries.append(s)
+                st.local_done = True
             while dispatcher.is_alive():
                 dispatcher.join(POLL_S)
         except BaseException:
@@ -308,6 +316,12 @@ class Workers:
         """The parent's thread for a run: answers the workers' asks for jobs, counts their files,
         and fails the files a worker that ended had been given and not reported."""
         while st.waiting:
+            if st.local_done and not st.left:
+                for k in list(st.waiting - st.asked):  # never asked: answered ahead, not waited for
+                    self._tasks[k].put(("jobs", st.run_id, []))
+                    st.waiting.discard(k)
+                if not st.waiting:
+                    break
             try:
                 msg = self._results.get(timeout=POLL_S)
             except queue.Empty:
@@ -323,13 +337,14 @@ class Workers:
                 self._setup_error[k] = msg[2]
                 if msg[2] is not None:
                     st.waiting.discard(k)
-            elif kind == "want" and msg[2] == st.run_id:
+            elif kind == "want" and msg[2] == st.run_id and k in st.waiting:
+                st.asked.add(k)
                 chunk = st.take(st.chunk_size(len(st.waiting) + int(local)))
                 st.given[k].update(j.src for j in chunk)
                 self._tasks[k].put(("jobs", st.run_id, chunk))
             elif kind == "file":
                 st.report(k, msg[2], msg[3])
-            elif kind == "done" and msg[2] == st.run_id:
+            elif kind == "done" and msg[2] == st.run_id and k in st.waiting:
                 s = msg[3]
                 if isinstance(s, str):
                     st.fail_given(k, f"worker process {k}: {s}")

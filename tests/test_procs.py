@@ -38,7 +38,9 @@ def test_processes_give_the_outputs_and_reports_of_one_process(tmp_path, rng):
     assert {k: v[0] for k, v in one.items()} == {k: v[0] for k, v in three.items()}  # byte for byte
     assert reports[3]["failed"] == reports[1]["failed"] and len(reports[3]["failed"]) == 2
     assert (reports[3]["done"], reports[3]["total"]) == (reports[1]["done"], reports[1]["total"]) == (len(files), 7)
-    assert reports[3]["device"] == "cpu (3 processes)" and reports[1]["device"] == "cpu"
+    # (the processes that took part: a worker not yet started when this process had done every
+    # file is not waited for, so 1 to 3 on a job this small)
+    assert reports[3]["device"] in {f"cpu ({n} processes)" for n in (1, 2, 3)} and reports[1]["device"] == "cpu"
 
 
 def test_progress_counts_every_workers_files(tmp_path, rng):
@@ -115,6 +117,38 @@ def test_the_parent_works_while_its_workers_start(tmp_path, rng):
         s = workers.run(jobs)
     assert (s.done, s.failed) == (6, []) and s.device == "cpu (1 processes)"
     for j in jobs:
+        np.testing.assert_array_equal(read_image(j.dst).pixels, cc.correct(read_image(j.src).pixels, cal,
+                                                                         device="cpu"))
+
+
+def test_a_job_ends_with_its_files_and_its_idle_workers_take_the_next_run(tmp_path, rng):
+    # workers that have not asked for files by the time this process has done them all (here:
+    # stopped, as if still starting) are not waited for: the run ends with its files; once they
+    # go on, they read the answer left for them, end that run and take the next one's files right
+    src1, src2 = tmp_path / "in1", tmp_path / "in2"
+    for d, n in ((src1, 3), (src2, 8)):
+        d.mkdir()
+        for i in range(n):
+            write_image(d / f"f{i}.png", smooth(rng, 48, 64, 3, np.uint8))
+    cal = calibration()
+    cal.save(tmp_path / "c.json")
+    jobs1, _ = plan_jobs([src1], tmp_path / "out1", tmp_path / "c.json")
+    jobs2, _ = plan_jobs([src2], tmp_path / "out2", tmp_path / "c.json")
+    with Workers(cal, BatchOptions(device="cpu"), 2) as workers:
+        for pid in workers.pids:
+            os.kill(pid, signal.SIGSTOP)
+        got = {}
+        t = threading.Thread(target=lambda: got.update(s=workers.run(jobs1)), daemon=True)
+        t.start()
+        t.join(120)
+        assert not t.is_alive(), "the run waited for workers that never asked for files"
+        for pid in workers.pids:
+            os.kill(pid, signal.SIGCONT)
+        s2 = workers.run(jobs2, local=False)  # the workers alone
+    s1 = got["s"]
+    assert (s1.done, s1.failed) == (3, []) and s1.device == "cpu (1 processes)"
+    assert (s2.done, s2.failed) == (8, []) and s2.device == "cpu (2 processes)"
+    for j in jobs1 + jobs2:
         np.testing.assert_array_equal(read_image(j.dst).pixels, cc.correct(read_image(j.src).pixels, cal,
                                                                          device="cpu"))
 
