@@ -1,5 +1,6 @@
 """The RGB words build's ``pairs`` form (a row's words by address, each channel's two taps of a
-row weighed by one byte permutation and one 2-way dot product) and the ``stage`` build (a warp's
+row weighed by one byte permutation and one 2-way dot product; with ``row_const`` the input's row
+stride built in) and the ``stage`` build (a warp's
 run of each frame stored through shared memory as aligned words) against the plain words build,
 on 4K and 1080p RGB u8 batches beside a device copy of the same bytes; every row's output
 compared with the plain words build's at 4 frames a thread, and check rows for the stage build's
@@ -130,8 +131,9 @@ if a.sweep:
         print(f"tune: {res.message}")
         row(f"RGB {w}x{h}, tuned", n, timed(lambda: tuned.launch(src, dst)), nbytes, copy)
     sys.exit(0)
-builds = [(4, False, False), (4, True, False), (4, False, True), (4, True, True), (8, True, True), (2, True, True),
-          (16, True, True)]
+# (frames a thread, pairs, stage, row_const)
+builds = [(4, False, False, False), (4, True, False, False), (4, True, False, True), (4, False, True, False),
+          (4, True, True, False), (8, True, False, False), (8, True, False, True), (2, True, False, False)]
 # the stage build's edges on the GPU: a group of frames short of the batch, a row's overhanging
 # last warp (300 = 2 x 128 + 44 pixels at 4 px a thread; runs of 32, 64, 128 and 256 pixels at
 # 1, 2, 4 and 8), an output 1..3 bytes past alignment (the build without it)
@@ -162,14 +164,15 @@ for rnd in range(a.rounds):
     for (w, h), n in sizes:
         cal, shape, src, dst, nbytes, copy = rgb_batch(w, h, n, rnd)
         ref = None
-        for frames, pairs, stage in builds:
+        for frames, pairs, stage, row_const in builds:
             if frames > n or (a.small and stage):
                 continue
             corr = cc.Corrector(cal, shape, np.uint8, device=dev)
-            corr.configure(corr.strip, frames, words=True, pairs=pairs, stage=stage)
+            corr.configure(corr.strip, frames, words=True, pairs=pairs, stage=stage, row_const=row_const)
             t = timed(lambda: corr.launch(src, dst))
             row(f"RGB {w}x{h}, {corr.strip} px, {frames} frames, band {corr.band}, words"
-                f"{', pairs' if pairs else ''}{', stage' if stage else ''}", n, t, nbytes, copy)
+                f"{', pairs' if pairs else ''}{', stage' if stage else ''}{', row const' if row_const else ''}", n,
+                t, nbytes, copy)
             out = dst.numpy().astype(np.int16)
             if ref is None:
                 ref = out
@@ -179,5 +182,5 @@ for rnd in range(a.rounds):
                       f"max {int(d.max())}")
         default = cc.Corrector(cal, shape, np.uint8, device=dev)
         row(f"RGB {w}x{h}, default ({default.kernel_frames} frames, pairs {default.fast_pairs}, "
-            f"stage {default.fast_stage})", n,
+            f"stage {default.fast_stage}, row const {default.fast_row_const})", n,
             timed(lambda: default.launch(src, dst)), nbytes, copy)

@@ -6,7 +6,7 @@ toolkit's) lists it. Each straight-line block is printed with its size and its g
 loads, so the per-thread and per-pixel paths can be added up (bench/RESULTS.md, session 15).
 
     python bench/sass_strip.py [--channels 3] [--alpha] [--no-radial] [--extended] [--guard] [--hoist] [--tangential]
-                               [--strip 4] [--frames 1 [--whole]] [--words [--pairs]] [--stage] [--wstore] [--band 1] [--quad] [--border constant]
+                               [--strip 4] [--frames 1 [--whole]] [--words [--pairs [--row-bytes N]]] [--stage] [--wstore] [--band 1] [--quad] [--border constant]
                                [--arch 90] [--dump FILE]
 """
 import argparse
@@ -70,6 +70,7 @@ def main():
     ap.add_argument("--whole", action="store_true", help="with --frames: batches of whole frame groups")
     ap.add_argument("--words", action="store_true", help="RGB taps by aligned word loads")
     ap.add_argument("--pairs", action="store_true", help="with --words: row pairs by address, dp2a (session 23)")
+    ap.add_argument("--row-bytes", type=int, default=0, help="with --pairs: the input row stride built in")
     ap.add_argument("--stage", action="store_true", help="RGB, frames > 1: a warp's runs stored through shared memory")
     ap.add_argument("--wstore", action="store_true", help="a warp's RGB pixels stored as aligned words (shuffles)")
     ap.add_argument("--band", type=int, default=1, help="rows a band (session 20)")
@@ -88,7 +89,7 @@ def main():
     k = strip_u8.get_kernel_strip(a.channels, a.border, 11, a.alpha, a.strip or strip_u8.STRIP, False,
                                   not a.no_radial, a.extended, a.guard, a.hoist, a.tangential, a.frames, a.whole,
                                   words=a.words, wstore=a.wstore, band=a.band, quad=a.quad,
-                                  pairs=a.pairs, stage=a.stage)
+                                  pairs=a.pairs, stage=a.stage, row_bytes=a.row_bytes)
     with tempfile.TemporaryDirectory() as tmp:
         (ptx,) = wp.compile_aot_module(k.module, arch=a.arch, module_dir=tmp, use_ptx=True)
         text = open(ptx).read()

@@ -59,6 +59,11 @@ PAIRS_DEFAULT = {"cuda": True, "cpu": False}
 #: 44,654-44,659 against 43,957-43,982 with the stage (bench/h100_s23_run8_diag_pairs.log); and
 #: the CPU device has no shared memory (there the build stores its bytes in place)
 STAGE_DEFAULT = {"cuda": False, "cpu": False}
+#: Whether the ``pairs`` form is built with the input's row stride as a constant (``row_const``:
+#: the lower row's words loaded at constant offsets from the upper row's address, 2 SASS
+#: instructions a pixel-frame fewer of about 40; launches on rows of another stride take the
+#: build without it). Off: not yet timed on a GPU (session 23 had no device time left for it)
+ROW_CONST_DEFAULT = {"cuda": False, "cpu": False}
 #: Output rows a band of the uint8 strip kernel (``band``, a power of two): a block's warps take
 #: the same 128 pixels of ``band`` consecutive rows instead of neighbouring pieces of one row, so
 #: the input rows that neighbouring output rows share are read into one SM's L1 once. 8 on a GPU
@@ -253,6 +258,7 @@ class Corrector:
     fast_quad: bool = field(default=False, init=False, repr=False)
     fast_pairs: bool = field(default=False, init=False, repr=False)
     fast_stage: bool = field(default=False, init=False, repr=False)
+    fast_row_const: bool = field(default=False, init=False, repr=False)
 
     def __post_init__(self):
         _wp()
@@ -298,7 +304,7 @@ class Corrector:
 
     def configure(self, strip: int | None = None, frames_per_thread: int | None = None, words: bool | None = None,
                   wstore: bool = False, band: int | None = None, quad: bool | None = None,
-                  pairs: bool | None = None, stage: bool | None = None):
+                  pairs: bool | None = None, stage: bool | None = None, row_const: bool | None = None):
         """Rebuild the kernels for ``strip`` pixels and ``frames_per_thread`` frames a thread (None:
         the device's :data:`STRIP_DEFAULT` / :data:`FRAMES_DEFAULT`) and, for the uint8 strip
         kernel on RGB, the ``words`` build (an interior pixel's taps of a row from aligned 32-bit
@@ -310,7 +316,8 @@ class Corrector:
         multiples of 4 take the plain build), and the words build's ``pairs`` form (None:
         :data:`PAIRS_DEFAULT` where the words build is on) and the ``stage`` build (None:
         :data:`STAGE_DEFAULT` where it applies: RGB, several frames a thread, no word stores, at most
-        ``STAGE_WARPS`` warps a block). What :meth:`tune` sets; the output bytes are the same
+        ``STAGE_WARPS`` warps a block) and ``row_const`` (None: :data:`ROW_CONST_DEFAULT` where the
+        pairs form is on). What :meth:`tune` sets; the output bytes are the same
         for every choice but the strip and the quad build (which evaluate the map incrementally at
         other pixels: within one code value)."""
         self._forget_launches()
@@ -323,6 +330,10 @@ class Corrector:
             pairs = PAIRS_DEFAULT[kind] and bool(words)
         if pairs and not words:
             raise ValueError("pairs is a form of the words build: it needs words=True")
+        if row_const is None:
+            row_const = ROW_CONST_DEFAULT[kind] and bool(pairs)
+        if row_const and not pairs:
+            raise ValueError("row_const is an option of the pairs form: it needs pairs=True")
         if quad is None:
             quad = QUAD_DEFAULT[kind] and self.quad_takes(strip)
         frames = frames_per_thread
@@ -355,7 +366,8 @@ class Corrector:
         self.kernel = kernels_module("remap").get_kernel(self.wp_dtype, ch, self.interp, self.border,
                                                          self.kernel_frames)
         if self.fast_frac is not None:
-            self._pick_fast(words=words, wstore=wstore, quad=bool(quad), pairs=bool(pairs), stage=bool(stage))
+            self._pick_fast(words=words, wstore=wstore, quad=bool(quad), pairs=bool(pairs), stage=bool(stage),
+                            row_const=bool(row_const))
 
     @property
     def quad_build_applies(self) -> bool:
@@ -384,14 +396,14 @@ class Corrector:
         self.coef_row0 = kernels_module("remap").coef_struct(self.rows[0])
         if self.fast_frac is not None:
             self._pick_fast(words=self.fast_words, wstore=self.fast_wstore, quad=self.fast_quad,
-                            pairs=self.fast_pairs, stage=self.fast_stage)
+                            pairs=self.fast_pairs, stage=self.fast_stage, row_const=self.fast_row_const)
 
     def _pick_fast(self, guard: bool | None = None, hoist: bool = False, words: bool | None = None,
                    wstore: bool | None = None, quad: bool | None = None, pairs: bool | None = None,
-                   stage: bool | None = None):
+                   stage: bool | None = None, row_const: bool | None = None):
         """The strip kernel for the current rows: without the alpha, radial, k2/k3 or p1/p2 terms
         where every row's are zero. ``guard`` (None: where :func:`reaches_no_image`), ``hoist``,
-        ``words``, ``wstore``, ``quad``, ``pairs`` and ``stage`` (None: as built so far) force those build options (benchmark and
+        ``words``, ``wstore``, ``quad``, ``pairs``, ``stage`` and ``row_const`` (None: as built so far) force those build options (benchmark and
         test variants)."""
         self._forget_launches()
         strip_u8, rm = kernels_module("strip_u8"), kernels_module("remap")
@@ -412,13 +424,15 @@ class Corrector:
         self.fast_quad = bool(self.fast_quad if quad is None else quad)
         self.fast_pairs = bool(self.fast_pairs if pairs is None else pairs) and self.fast_words
         self.fast_stage = bool(self.fast_stage if stage is None else stage)
+        self.fast_row_const = bool(self.fast_row_const if row_const is None else row_const) and self.fast_pairs
+        row_bytes = w * ch  # the row stride of a contiguous batch, which row_const builds in
         # a launch whose frames are whole groups takes the build without a test a frame (with one
         # frame a thread there is none to leave out: one build); strides the words, wstore or quad
         # build cannot take get the byte loads or stores
         self.fast_build = lambda whole, words_=self.fast_words, wstore_=self.fast_wstore, quad_=self.fast_quad, \
-            planes=1, pairs_=self.fast_pairs, stage=self.fast_stage: build(
+            planes=1, pairs_=self.fast_pairs, stage=self.fast_stage, row_=self.fast_row_const: build(
                 whole=whole and frames > 1, words=words_, wstore=wstore_, quad=quad_, planes=planes,
-                pairs=pairs_ and words_, stage=stage)
+                pairs=pairs_ and words_, stage=stage, row_bytes=row_bytes if row_ and pairs_ and words_ else 0)
         self.fast = self.fast_build(self.input_shape[0] % frames == 0)
         self.fast_width = lanes * -(-wo // (lanes * strip))
         self.fast_axes = functools.lru_cache(maxsize=64)(
@@ -495,12 +509,13 @@ class Corrector:
             aligned = dp.sy % 4 == 0 and dp.sn % 4 == 0 and dst.ptr % 4 == 0
             wstore = self.fast_wstore and aligned  # else bytes
             stage = self.fast_stage and aligned  # else the runs' bytes stored in place
+            row = self.fast_row_const and sp.sy == self.input_shape[2] * ch  # else the stride read at run time
             quad = self.fast_quad and aligned and sp.sy % 4 == 0 and sp.sn % 4 == 0  # else the plain build
             quad = quad and (not pitch or pitch % 4 == 0)
-            kernel = (self.fast if n == self.input_shape[0] and (words, wstore, quad, stage) == (
-                self.fast_words, self.fast_wstore, self.fast_quad, self.fast_stage) and not pitch
+            kernel = (self.fast if n == self.input_shape[0] and (words, wstore, quad, stage, row) == (
+                self.fast_words, self.fast_wstore, self.fast_quad, self.fast_stage, self.fast_row_const) and not pitch
                 else self.fast_build(n % self.kernel_frames == 0, words, wstore, quad, 2 if pitch and quad else 1,
-                                     stage=stage))
+                                     stage=stage, row_=row))
         if pitch and not quad:  # one launch a plane
             es = np.dtype(wp.dtype_to_numpy(src.dtype)).itemsize
             cmds = []

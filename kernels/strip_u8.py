@@ -549,7 +549,7 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                      per_frame: bool = False, radial: bool = True, extended: bool = False, guard: bool = False,
                      hoist: bool = False, tangential: bool = False, frames: int = 1, whole: bool = False,
                      words: bool = False, wstore: bool = False, band: int = 1, quad: bool = False,
-                     planes: int = 1, pairs: bool = False, stage: bool = False):
+                     planes: int = 1, pairs: bool = False, stage: bool = False, row_bytes: int = 0):
     """Bilinear uint8 kernel, ``strip`` pixels a thread (see the module text).
 
     Build-time options: ``channels`` 1..4, ``border`` in :data:`BORDERS`, ``frac`` = F from
@@ -579,7 +579,10 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     weighs each channel's two taps of a row by one byte permutation and one 2-way dot product
     (:func:`row_dot`) instead of two byte extractions and two multiply-adds (the same bytes; SASS,
     sm_90, 4 frames a thread: 155 instructions for an interior pixel's frames against 200),
-    ``wstore`` True (RGB only; the output's
+    ``row_bytes`` (the pairs form; 0: read at run time) the input's row stride as a build constant,
+    so that the lower row's words are loads at constant offsets from the upper row's address (2 SASS
+    instructions a pixel-frame fewer; a launch whose rows are another stride takes a build without
+    it), ``wstore`` True (RGB only; the output's
     pointer and strides must be multiples of 4) to store the pixels of a warp wholly inside its
     row as 24 aligned words, exchanged by shuffles (:func:`store_rgb_warp`: a third of the store
     requests and L2 sectors written, for more instructions: slower on an H100, 23,446 against
@@ -620,6 +623,10 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         raise ValueError(f"the wstore build is for 3 channels, got {channels!r}")
     if pairs and not words:
         raise ValueError("the pairs build is a form of the words build: it needs words=True")
+    row_bytes = int(row_bytes)
+    if row_bytes and (not pairs or row_bytes < 0 or row_bytes % 4 or row_bytes >= 1 << 23):
+        raise ValueError(f"row_bytes (the pairs form's input row stride as a build constant) must be 0, or a "
+                         f"multiple of 4 below 2^23 with pairs=True, got {row_bytes!r}")
     if stage and (int(channels) != 3 or int(frames) < 2 or wstore):
         raise ValueError(f"the stage build is for 3 channels, 2 or more frames a thread and no word stores, got "
                          f"channels={channels!r}, frames={frames!r}, wstore={wstore!r}")
@@ -735,14 +742,20 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
     @wp.func
     def pair_rows(pa: wp.uint64, sy: wp.uint64, s: int, hi3: bool):
         """The pairs form's two rows: each row's 8 bytes from the pixel's first tap (see blend_pairs)."""
-        pb = pa + sy
         if wp.static(prefetch_next):
             prefetch_l1(pa + wp.uint64(3 * LANES))
-            prefetch_l1(pb + wp.uint64(3 * LANES))
+            prefetch_l1(pa + sy + wp.uint64(3 * LANES))
         a1 = ldw(pa, 4)
-        b1 = ldw(pb, 4)
-        return (funnel(ldw(pa, 0), a1, s), funnel(a1, ldw_if(pa, 8, hi3), s), funnel(ldw(pb, 0), b1, s),
-                funnel(b1, ldw_if(pb, 8, hi3), s))
+        if wp.static(row_bytes > 0):  # the lower row at a constant offset (the load's immediate)
+            b0 = ldw(pa, wp.static(row_bytes))
+            b1 = ldw(pa, wp.static(row_bytes + 4))
+            b2 = ldw_if(pa, wp.static(row_bytes + 8), hi3)
+        else:
+            pb = pa + sy
+            b0 = ldw(pb, 0)
+            b1 = ldw(pb, 4)
+            b2 = ldw_if(pb, 8, hi3)
+        return (funnel(ldw(pa, 0), a1, s), funnel(a1, ldw_if(pa, 8, hi3), s), funnel(b0, b1, s), funnel(b1, b2, s))
 
     @wp.func
     def blend_pairs_packed(pa: wp.uint64, sy: wp.uint64, s: int, hi3: bool, wxp: int, iyw: int, eyw: int) -> int:

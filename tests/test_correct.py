@@ -534,6 +534,36 @@ def test_strip_kernel_words_variant_gives_the_same_bytes(fpt, words, wstore, pai
         kernels_module("strip_u8").get_kernel_strip(1, "constant", 11, wstore=True)
 
 
+def test_strip_kernel_row_const_gives_the_same_bytes(rng):
+    # the pairs form with the input's row stride built in: the same bytes as with it read at run
+    # time, on a contiguous batch (the constant) and on a view whose rows lie further apart (the
+    # launch takes the build without it); and its ValueErrors
+    n, h, w = 4, 21, 52
+    frames = np.stack([smooth_image(rng, h, w, 3, np.uint8) for _ in range(n)])
+    cal = random_calibration(rng, "projective+k2", w, h)
+    base = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0, frames_per_thread=4)
+    base.configure(base.strip, 4, words=True, pairs=True, row_const=False)
+    ref = base(frames)
+    rc = cc.Corrector(cal, frames.shape, np.uint8, device="cpu", fill=40.0, frames_per_thread=4)
+    rc.configure(rc.strip, 4, words=True, pairs=True, row_const=True)
+    assert rc.fast_row_const and not base.fast_row_const
+    np.testing.assert_array_equal(rc(frames), ref)
+    wide = np.zeros((n, h, 64, 3), np.uint8)  # rows of 192 bytes, of which the view takes 156
+    wide[:, :, :w] = frames
+    held = warp.array(wide, dtype=warp.uint8, device="cpu")
+    view = warp.array(ptr=held.ptr, shape=frames.shape, strides=(h * 192, 192, 3, 1), dtype=warp.uint8, device="cpu")
+    out = warp.array(np.full(frames.shape, 7, np.uint8), dtype=warp.uint8, device="cpu")
+    rc.launch(view, out)
+    np.testing.assert_array_equal(out.numpy(), ref)
+    with pytest.raises(ValueError, match="row_const is an option of the pairs form: it needs pairs=True"):
+        rc.configure(rc.strip, 4, words=True, pairs=False, row_const=True)
+    for bad in (6, -4, 1 << 23):
+        with pytest.raises(ValueError, match="row_bytes .* must be 0, or a multiple of 4 below 2\\^23"):
+            kernels_module("strip_u8").get_kernel_strip(3, "constant", 11, words=True, pairs=True, row_bytes=bad)
+    with pytest.raises(ValueError, match="row_bytes .* with pairs=True"):
+        kernels_module("strip_u8").get_kernel_strip(3, "constant", 11, words=True, row_bytes=156)
+
+
 @pytest.mark.parametrize("pairs", [False, True])
 def test_strip_kernel_stage_build_gives_the_same_bytes(pairs, rng):
     # the build storing a warp's run of each frame through shared memory (on the CPU device each
