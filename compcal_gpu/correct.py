@@ -317,7 +317,8 @@ class Corrector:
         :data:`PAIRS_DEFAULT` where the words build is on) and the ``stage`` build (None:
         :data:`STAGE_DEFAULT` where it applies: RGB, several frames a thread, no word stores, at most
         ``STAGE_WARPS`` warps a block) and ``row_const`` (None: :data:`ROW_CONST_DEFAULT` where the
-        pairs form is on). What :meth:`tune` sets; the output bytes are the same
+        pairs form is on). What :meth:`tune` sets (but pairs, stage and row_const, which keep
+        their defaults there); the output bytes are the same
         for every choice but the strip and the quad build (which evaluate the map incrementally at
         other pixels: within one code value)."""
         self._forget_launches()
