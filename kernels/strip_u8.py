@@ -763,9 +763,11 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
         ``iyw``, ``ewy`` = iy, ey scaled by 2^(24 - 2F) so that each rounded sum lands in its top
         byte (:func:`mix2_top`, :func:`pack3_top`): the same values."""
         la, ha, lb, hb = pair_rows(pa, sy, s, hi3)
-        return pack3_top(mix2_top(row_dot(la, ha, 0x30, wxp), row_dot(lb, hb, 0x30, wxp), iyw, eyw),
-                         mix2_top(row_dot(la, ha, 0x41, wxp), row_dot(lb, hb, 0x41, wxp), iyw, eyw),
-                         mix2_top(row_dot(la, ha, 0x52, wxp), row_dot(lb, hb, 0x52, wxp), iyw, eyw))
+        sums = vec_c()
+        for ch in range(wp.static(nch)):
+            sel = ch | ((ch + wp.static(nch)) << 4)  # as in blend_pairs
+            sums[ch] = mix2_top(row_dot(la, ha, sel, wxp), row_dot(lb, hb, sel, wxp), iyw, eyw)
+        return pack3_top(sums[0], sums[1], sums[2])
 
     @wp.func
     def blend_pairs(pa: wp.uint64, sy: wp.uint64, s: int, hi3: bool, wxp: int, iy: int, ey: int) -> vec_c:
@@ -784,6 +786,14 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
             out[ch] = (wp.static(half) + row_dot(la, ha, sel, wxp) * iy + row_dot(lb, hb, sel, wxp) * ey) >> wp.static(
                 shift)
         return out
+
+    @wp.func
+    def frame_value(v: vec_c) -> vec_c:
+        """What a pixel-frame keeps until its store: its channels, or for the stage build one word
+        of them (bytes R, G, B) in the first."""
+        if wp.static(stage):
+            return vec_c(pack3_low(v[0], v[1], v[2]), 0, 0)
+        return v
 
     @wp.func
     def position(c: Coef, nu: float, nv: float, de: float, au: float, av: float, qk: float, qk2: float, qk3: float,
@@ -1125,17 +1135,10 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                                         fvals[f] = blend_pairs(pw, syp, ws, hi3, wxp, iy, ey)
                                         pw = pw + snp
                                     elif wp.static(words):
-                                        fv = blend_words(src, wa + d, sp.sy, ws, wo2, w00, w10, w01, w11)
-                                        if wp.static(stage):
-                                            fvals[f, 0] = pack3_low(fv[0], fv[1], fv[2])
-                                        else:
-                                            fvals[f] = fv
+                                        fvals[f] = frame_value(blend_words(src, wa + d, sp.sy, ws, wo2, w00, w10,
+                                                                           w01, w11))
                                     else:
-                                        fv = blend_inner(src, a0 + d, b0 + d, w00, w10, w01, w11)
-                                        if wp.static(stage):
-                                            fvals[f, 0] = pack3_low(fv[0], fv[1], fv[2])
-                                        else:
-                                            fvals[f] = fv
+                                        fvals[f] = frame_value(blend_inner(src, a0 + d, b0 + d, w00, w10, w01, w11))
                     else:
                         t00, t10, t01, t11, w00, w10, w01, w11, rnd = border_taps(u, v, s_base, sp.sy, w, h, fill, ax)
                         if wp.static(nfr == 1):
@@ -1144,11 +1147,8 @@ def get_kernel_strip(channels: int, border: str, frac: int, alpha: bool = True, 
                             for f in range(wp.static(nfr)):
                                 if f < count:
                                     d = f * sp.sn
-                                    fv = blend(src, t00 + d, t10 + d, t01 + d, t11 + d, w00, w10, w01, w11, rnd)
-                                    if wp.static(stage):
-                                        fvals[f, 0] = pack3_low(fv[0], fv[1], fv[2])
-                                    else:
-                                        fvals[f] = fv
+                                    fvals[f] = frame_value(blend(src, t00 + d, t10 + d, t01 + d, t11 + d, w00, w10,
+                                                                 w01, w11, rnd))
                     if wp.static(nfr > 1):
                         # this pixel's frames stored at once (each frame's loads came first)
                         o = o_first + p * wp.static(LANES * nch)
