@@ -355,13 +355,14 @@ class Corrector:
         n, ch = self.input_shape[0], self.input_shape[3]
         # frames a thread of either kernel: never more than the batch has, 1 for per-frame rows
         self.kernel_frames = 1 if self.per_frame else min(self.frames_per_thread, n)
+        strip_u8 = kernels_module("strip_u8")
         stage_fits = (self.word_builds_apply and self.kernel_frames > 1 and not wstore
-                      and self.block_dim <= kernels_module("strip_u8").STAGE_WARPS * kernels_module("strip_u8").LANES)
+                      and self.block_dim <= strip_u8.STAGE_WARPS * strip_u8.LANES)
         if stage is None:
             stage = STAGE_DEFAULT[kind] and stage_fits
         if stage and not stage_fits:
             raise ValueError(f"stage applies to the uint8 bilinear strip kernel on 3 channels with several frames a "
-                             f"thread, no word stores and at most {kernels_module('strip_u8').STAGE_WARPS} warps a "
+                             f"thread, no word stores and at most {strip_u8.STAGE_WARPS} warps a "
                              f"block, got {ch} channels, {self.kernel_frames} frames a thread, wstore={wstore!r}, "
                              f"block_dim={self.block_dim}")
         self.kernel = kernels_module("remap").get_kernel(self.wp_dtype, ch, self.interp, self.border,
@@ -425,8 +426,10 @@ class Corrector:
         self.fast_quad = bool(self.fast_quad if quad is None else quad)
         self.fast_pairs = bool(self.fast_pairs if pairs is None else pairs) and self.fast_words
         self.fast_stage = bool(self.fast_stage if stage is None else stage)
-        self.fast_row_const = bool(self.fast_row_const if row_const is None else row_const) and self.fast_pairs
         row_bytes = w * ch  # the row stride of a contiguous batch, which row_const builds in
+        # (rows that are no multiples of 4 bytes never take the words build: nothing to build in)
+        self.fast_row_const = (bool(self.fast_row_const if row_const is None else row_const) and self.fast_pairs
+                               and row_bytes % 4 == 0)
         # a launch whose frames are whole groups takes the build without a test a frame (with one
         # frame a thread there is none to leave out: one build); strides the words, wstore or quad
         # build cannot take get the byte loads or stores

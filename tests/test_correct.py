@@ -555,6 +555,13 @@ def test_strip_kernel_row_const_gives_the_same_bytes(rng):
     out = warp.array(np.full(frames.shape, 7, np.uint8), dtype=warp.uint8, device="cpu")
     rc.launch(view, out)
     np.testing.assert_array_equal(out.numpy(), ref)
+    # rows of 159 bytes: no words build at launch, so nothing to build in (the plain build, the same bytes)
+    odd = np.stack([smooth_image(rng, h, w + 1, 3, np.uint8) for _ in range(n)])
+    oc = cc.Corrector(cal, odd.shape, np.uint8, device="cpu", frames_per_thread=4)
+    oc.configure(oc.strip, 4, words=True, pairs=True, row_const=True)
+    assert not oc.fast_row_const
+    np.testing.assert_array_equal(oc(odd), cc.Corrector(cal, odd.shape, np.uint8, device="cpu",
+                                                        frames_per_thread=4)(odd))
     with pytest.raises(ValueError, match="row_const is an option of the pairs form: it needs pairs=True"):
         rc.configure(rc.strip, 4, words=True, pairs=False, row_const=True)
     for bad in (6, -4, 1 << 23):
